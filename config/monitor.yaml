@@ -1,0 +1,70 @@
+# falm_monitor parameters (ROS 2 parameter file; also read by `falm replay`).
+# Every parameter of the schema (falm_monitor/config.py) with its default.
+# Weights: divide each component by its tracking tolerance, so that ||dX|| = 1
+# means 'at tolerance'; amplitude_floor and amplitude_limit are in those units.
+falm_monitor:
+  ros__parameters:
+    # navigation state topic (relative, remappable)
+    state_topic: state
+    # reference (guidance) topic
+    reference_topic: reference
+    # message type of the state topic one of nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, geometry_msgs/msg/PoseWithCovarianceStamped, geometry_msgs/msg/TwistStamped, std_msgs/msg/Float64MultiArray
+    state_type: nav_msgs/msg/Odometry
+    # message type of the reference topic one of nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, geometry_msgs/msg/PoseWithCovarianceStamped, geometry_msgs/msg/TwistStamped, std_msgs/msg/Float64MultiArray
+    reference_type: nav_msgs/msg/Odometry
+    # perturbation components, in order: position, velocity, attitude, angular_rate, array one of position, velocity, attitude, angular_rate, array
+    components: [position, velocity]
+    # weight per component (one value: all), per scalar element (one per element), or one per component; dX = W (state - reference)
+    weights: [1.0]
+    # Float64MultiArray element indices used by the 'array' component
+    array_indices: [0]
+    # a reference older than this makes no sample (counted 'stale_reference') [s] range (0, inf]
+    reference_timeout_s: 0.5
+    # how much reference history is kept for interpolation [s] range (0, inf]
+    reference_buffer_s: 2.0
+    # time stamp of a sample: message header stamp or receive time one of header, receive
+    time_source: header
+    # reliability of the two subscriptions (best_effort accepts both) one of best_effort, reliable
+    qos_reliability: best_effort
+    # history depth of the two subscriptions range [1, inf]
+    qos_depth: 10
+    # period of /diagnostics [s] range (0, inf]
+    diagnostics_period_s: 1.0
+    # inputs silent this long make /diagnostics STALE [s] range (0, inf]
+    stale_timeout_s: 1.0
+    # /diagnostics WARN when p_bound exceeds this above the amplitude floor range [0, 1]
+    warn_p_bound: 0.9
+    # sliding time window of ln||dX|| for alpha and beta [s] range (0, inf]
+    window_s: 2.0
+    # order of the l_p norm of dX (1, 2, inf or any p >= 1) range [1, inf]
+    p: 2.0
+    # floor of ||dX|| before the logarithm (counted as 'floored') [dX units] range (0, inf]
+    eps: 1.0e-12
+    # samples the window needs before indicators are valid range [3, inf]
+    min_samples: 10
+    # |alpha| below this reads as 0, so rounding noise of a constant log norm (a floored or fixed dX) never counts as growth [1/s] range [0, inf]
+    alpha_resolution: 1.0e-07
+    # floor of beta in j_risk and p_bound [1/s] range (0, inf]
+    beta_min: 1.0e-09
+    # horizon H of the Chernoff bound p_bound [s] range (0, inf]
+    horizon_s: 1.0
+    # speed floor of the velocity-normalised alpha_norm [m/s] range (0, inf]
+    v_min: 0.1
+    # a gap between samples longer than this resets the window [s] range (0, inf]
+    max_gap_s: 0.5
+    # samples closer in time than this to the previous one are duplicates [s] range (0, inf]
+    min_dt_s: 1.0e-09
+    # ||dX|| at or below this never alarms (tracking-noise gate) [dX units] range [0, inf]
+    amplitude_floor: 1.0
+    # ||dX|| above this alarms whatever the growth (0 disables) [dX units] range [0, inf]
+    amplitude_limit: 0.0
+    # growth condition: alpha above this [1/s] range [-inf, inf]
+    alpha_threshold: 0.05
+    # growth condition: p_bound above this range [0, 1]
+    p_max: 0.5
+    # which growth test the alarm applies one of alpha, p_bound, alpha_or_p_bound, alpha_and_p_bound
+    growth_condition: alpha
+    # the alarm condition must hold this long before the alarm is raised [s] range [0, inf]
+    hold_s: 0.2
+    # the condition must be absent this long before the alarm clears [s] range [0, inf]
+    clear_s: 1.0

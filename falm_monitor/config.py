@@ -1,0 +1,496 @@
+"""One parameter schema for the estimator, the node, the replay and the YAML file.
+
+Every tunable of the project is a field of :class:`EstimatorConfig` (the
+streaming estimator of theory.md section 4) or :class:`MonitorConfig` (topics,
+message types, perturbation components: what the node and the replay need on top
+of the estimator). Each field carries its unit, range and a one-line description
+in ``dataclasses.field(metadata=...)``; :func:`parameter_specs` turns that into
+the list the node declares as ROS parameters, the replay turns into options, and
+:func:`load_config` reads from a ROS 2 parameter file::
+
+    falm_monitor:            # or /** or /<namespace>/falm_monitor
+      ros__parameters:
+        window_s: 2.0
+        components: [position, velocity]
+
+Parameter names are flat (``window_s``, not ``estimator.window_s``) so that
+``ros2 param set /falm_monitor window_s 1.0`` works as a user expects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import FalmError
+
+NODE_NAME = "falm_monitor"
+
+
+class ConfigError(FalmError, ValueError):
+    """A parameter has a bad value or a configuration file cannot be used.
+
+    The message names the parameter (or file) and says what is wrong, on one line.
+    """
+
+
+def param(
+    default: Any,
+    description: str,
+    *,
+    unit: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    choices: Sequence[str] | None = None,
+    read_only: bool = False,
+    item: type | None = None,
+) -> Any:
+    """Declare one schema field: default, unit, range and description.
+
+    ``lo``/``hi`` bound numbers (``lo_open`` excludes ``lo`` itself); ``choices``
+    lists the allowed strings; ``item`` is the element type of a list field;
+    ``read_only`` marks parameters that need a restart of the node to change.
+    """
+    meta = {
+        "description": description,
+        "unit": unit,
+        "lo": lo,
+        "hi": hi,
+        "lo_open": lo_open,
+        "choices": tuple(choices) if choices else None,
+        "read_only": read_only,
+        "item": item,
+    }
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """What the node, the replay's options and the docs need of one parameter."""
+
+    name: str
+    default: Any
+    type: type
+    description: str
+    unit: str
+    lo: float | None
+    hi: float | None
+    lo_open: bool
+    choices: tuple[str, ...] | None
+    read_only: bool
+    item: type | None
+
+    def describe(self) -> str:
+        """One line: description, unit and range, as shown in ``--help`` and ROS."""
+        parts = [self.description]
+        if self.unit:
+            parts.append(f"[{self.unit}]")
+        if self.choices:
+            parts.append("one of " + ", ".join(self.choices))
+        if self.lo is not None or self.hi is not None:
+            lo = "-inf" if self.lo is None else f"{self.lo:g}"
+            hi = "inf" if self.hi is None else f"{self.hi:g}"
+            parts.append(f"range {'(' if self.lo_open else '['}{lo}, {hi}]")
+        return " ".join(parts)
+
+
+def _check_number(spec: ParamSpec, value: Any) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        try:
+            value = spec.type(value)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"parameter '{spec.name}': expected a {spec.type.__name__}, got {value!r}"
+            ) from None
+    if spec.type is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ConfigError(f"parameter '{spec.name}': expected an integer, got {value!r}")
+        value = int(value)
+    else:
+        value = float(value)
+    if math.isnan(value):
+        raise ConfigError(f"parameter '{spec.name}': NaN is not a valid value")
+    low = spec.lo is not None and (value < spec.lo or (spec.lo_open and value == spec.lo))
+    if low or (spec.hi is not None and value > spec.hi):
+        raise ConfigError(
+            f"parameter '{spec.name}' = {value!r} is out of range: {spec.describe()}"
+        )
+    return value
+
+
+def check_value(spec: ParamSpec, value: Any) -> Any:
+    """Coerce ``value`` to the parameter's type and check its range.
+
+    Raises:
+        ConfigError: naming the parameter, on a wrong type or an out-of-range value.
+    """
+    if spec.type is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise ConfigError(f"parameter '{spec.name}': expected true or false, got {value!r}")
+    if spec.type is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"parameter '{spec.name}': expected a string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise ConfigError(
+                f"parameter '{spec.name}' = {value!r}: expected one of {', '.join(spec.choices)}"
+            )
+        return value
+    if spec.type is list:
+        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+            raise ConfigError(f"parameter '{spec.name}': expected a list, got {value!r}")
+        out = []
+        for v in value:
+            if spec.item is str:
+                if not isinstance(v, str):
+                    raise ConfigError(f"parameter '{spec.name}': expected strings, got {v!r}")
+                if spec.choices and v not in spec.choices:
+                    raise ConfigError(
+                        f"parameter '{spec.name}': {v!r} is not one of {', '.join(spec.choices)}"
+                    )
+                out.append(v)
+            else:
+                sub = dataclasses.replace(spec, type=spec.item or float)
+                out.append(_check_number(sub, v))
+        return out
+    return _check_number(spec, value)
+
+
+def _specs_of(cls: type) -> list[ParamSpec]:
+    specs = []
+    for f in dataclasses.fields(cls):
+        if not f.metadata:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        typ = type(default)
+        specs.append(
+            ParamSpec(
+                name=f.name,
+                default=default,
+                type=typ,
+                description=f.metadata["description"],
+                unit=f.metadata["unit"],
+                lo=f.metadata["lo"],
+                hi=f.metadata["hi"],
+                lo_open=f.metadata["lo_open"],
+                choices=f.metadata["choices"],
+                read_only=f.metadata["read_only"],
+                item=f.metadata["item"],
+            )
+        )
+    return specs
+
+
+class _Validated:
+    """Mixin: validate every schema field after construction."""
+
+    def __post_init__(self) -> None:
+        for spec in _specs_of(type(self)):
+            object.__setattr__(self, spec.name, check_value(spec, getattr(self, spec.name)))
+        self._check_relations()
+
+    def _check_relations(self) -> None:
+        """Constraints between parameters; overridden where there are some."""
+
+
+GROWTH_CONDITIONS = ("alpha", "p_bound", "alpha_or_p_bound", "alpha_and_p_bound")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig(_Validated):
+    """Parameters of :class:`falm_monitor.estimator.TransientEstimator` (theory.md s.4).
+
+    All fields have defaults: ``EstimatorConfig()`` works and
+    ``EstimatorConfig(window_s=1.0, p=2)`` overrides. Values are checked on
+    construction; a bad one raises :class:`ConfigError` naming the parameter.
+    """
+
+    window_s: float = param(
+        2.0, "sliding time window of ln||dX|| for alpha and beta", unit="s", lo=0.0, lo_open=True
+    )
+    p: float = param(
+        2.0, "order of the l_p norm of dX (1, 2, inf or any p >= 1)", lo=1.0, hi=math.inf
+    )
+    eps: float = param(
+        1e-12, "floor of ||dX|| before the logarithm (counted as 'floored')", unit="dX units",
+        lo=0.0, lo_open=True,
+    )
+    min_samples: int = param(10, "samples the window needs before indicators are valid", lo=3)
+    alpha_resolution: float = param(
+        1e-7, "|alpha| below this reads as 0, so rounding noise of a constant log norm "
+        "(a floored or fixed dX) never counts as growth", unit="1/s", lo=0.0,
+    )
+    beta_min: float = param(
+        1e-9, "floor of beta in j_risk and p_bound", unit="1/s", lo=0.0, lo_open=True
+    )
+    horizon_s: float = param(
+        1.0, "horizon H of the Chernoff bound p_bound", unit="s", lo=0.0, lo_open=True
+    )
+    v_min: float = param(
+        0.1, "speed floor of the velocity-normalised alpha_norm", unit="m/s", lo=0.0,
+        lo_open=True,
+    )
+    max_gap_s: float = param(
+        0.5, "a gap between samples longer than this resets the window", unit="s", lo=0.0,
+        lo_open=True,
+    )
+    min_dt_s: float = param(
+        1e-9, "samples closer in time than this to the previous one are duplicates", unit="s",
+        lo=0.0, lo_open=True,
+    )
+    amplitude_floor: float = param(
+        1.0, "||dX|| at or below this never alarms (tracking-noise gate)", unit="dX units",
+        lo=0.0,
+    )
+    amplitude_limit: float = param(
+        0.0, "||dX|| above this alarms whatever the growth (0 disables)", unit="dX units",
+        lo=0.0,
+    )
+    alpha_threshold: float = param(
+        0.05, "growth condition: alpha above this", unit="1/s", lo=-math.inf
+    )
+    p_max: float = param(
+        0.5, "growth condition: p_bound above this", lo=0.0, hi=1.0
+    )
+    growth_condition: str = param(
+        "alpha", "which growth test the alarm applies", choices=GROWTH_CONDITIONS
+    )
+    hold_s: float = param(
+        0.2, "the alarm condition must hold this long before the alarm is raised", unit="s",
+        lo=0.0,
+    )
+    clear_s: float = param(
+        1.0, "the condition must be absent this long before the alarm clears", unit="s", lo=0.0
+    )
+
+    def _check_relations(self) -> None:
+        if self.amplitude_limit and self.amplitude_limit <= self.amplitude_floor:
+            raise ConfigError(
+                f"parameter 'amplitude_limit' = {self.amplitude_limit!r} must exceed "
+                f"'amplitude_floor' = {self.amplitude_floor!r} (or be 0 to disable)"
+            )
+
+
+MESSAGE_TYPES = (
+    "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "geometry_msgs/msg/TwistStamped",
+    "std_msgs/msg/Float64MultiArray",
+)
+COMPONENTS = ("position", "velocity", "attitude", "angular_rate", "array")
+
+
+@dataclass(frozen=True)
+class MonitorConfig(_Validated):
+    """Everything the node and the replay need: topics, types, perturbation, estimator.
+
+    ``estimator`` holds the :class:`EstimatorConfig`; its fields are flattened
+    into the same namespace as the others in ROS parameters and YAML.
+    """
+
+    state_topic: str = param("state", "navigation state topic (relative, remappable)",
+                             read_only=True)
+    reference_topic: str = param("reference", "reference (guidance) topic", read_only=True)
+    state_type: str = param("nav_msgs/msg/Odometry", "message type of the state topic",
+                            choices=MESSAGE_TYPES, read_only=True)
+    reference_type: str = param("nav_msgs/msg/Odometry", "message type of the reference topic",
+                                choices=MESSAGE_TYPES, read_only=True)
+    components: list = param(
+        ["position", "velocity"],
+        "perturbation components, in order: position, velocity, attitude, angular_rate, array",
+        choices=COMPONENTS, item=str,
+    )
+    weights: list = param(
+        [1.0],
+        "weight per component (one value: all), per scalar element (one per element), or "
+        "one per component; dX = W (state - reference)",
+        item=float,
+    )
+    array_indices: list = param(
+        [0], "Float64MultiArray element indices used by the 'array' component", item=int
+    )
+    reference_timeout_s: float = param(
+        0.5, "a reference older than this makes no sample (counted 'stale_reference')",
+        unit="s", lo=0.0, lo_open=True,
+    )
+    reference_buffer_s: float = param(
+        2.0, "how much reference history is kept for interpolation", unit="s", lo=0.0,
+        lo_open=True,
+    )
+    time_source: str = param(
+        "header", "time stamp of a sample: message header stamp or receive time",
+        choices=("header", "receive"),
+    )
+    qos_reliability: str = param(
+        "best_effort", "reliability of the two subscriptions (best_effort accepts both)",
+        choices=("best_effort", "reliable"), read_only=True,
+    )
+    qos_depth: int = param(10, "history depth of the two subscriptions", lo=1, read_only=True)
+    diagnostics_period_s: float = param(
+        1.0, "period of /diagnostics", unit="s", lo=0.0, lo_open=True, read_only=True
+    )
+    stale_timeout_s: float = param(
+        1.0, "inputs silent this long make /diagnostics STALE", unit="s", lo=0.0, lo_open=True
+    )
+    warn_p_bound: float = param(
+        0.9, "/diagnostics WARN when p_bound exceeds this above the amplitude floor",
+        lo=0.0, hi=1.0,
+    )
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    def _check_relations(self) -> None:
+        if not self.components:
+            raise ConfigError("parameter 'components': at least one component is needed")
+        if len(set(self.components)) != len(self.components):
+            raise ConfigError(f"parameter 'components' repeats a component: {self.components}")
+        if not self.weights:
+            raise ConfigError("parameter 'weights': at least one weight is needed")
+        if any(w < 0 for w in self.weights):
+            raise ConfigError(f"parameter 'weights': weights must be >= 0, got {self.weights}")
+        if "array" in self.components and any(i < 0 for i in self.array_indices):
+            raise ConfigError(f"parameter 'array_indices' must be >= 0, got {self.array_indices}")
+        if not isinstance(self.estimator, EstimatorConfig):
+            raise ConfigError("parameter 'estimator' must be an EstimatorConfig")
+
+    # -- flat views ---------------------------------------------------------------
+    def to_flat(self) -> dict[str, Any]:
+        """All parameters as one flat mapping (ROS parameter names)."""
+        out = {s.name: getattr(self, s.name) for s in _specs_of(MonitorConfig)}
+        out.update({s.name: getattr(self.estimator, s.name) for s in _specs_of(EstimatorConfig)})
+        return out
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], base: MonitorConfig | None = None
+                  ) -> MonitorConfig:
+        """Build from flat parameter names, over ``base`` (defaults if None).
+
+        Raises:
+            ConfigError: an unknown name (with the nearest known one), or a bad value.
+        """
+        base = base or cls()
+        mon_names = {s.name for s in _specs_of(MonitorConfig)}
+        est_names = {s.name for s in _specs_of(EstimatorConfig)}
+        unknown = [k for k in values if k not in mon_names | est_names]
+        if unknown:
+            k = unknown[0]
+            near = difflib.get_close_matches(k, sorted(mon_names | est_names), n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise ConfigError(f"unknown parameter '{k}'{hint}")
+        est = dataclasses.replace(
+            base.estimator, **{k: v for k, v in values.items() if k in est_names}
+        )
+        return dataclasses.replace(
+            base, estimator=est, **{k: v for k, v in values.items() if k in mon_names}
+        )
+
+    def with_values(self, **values: Any) -> MonitorConfig:
+        """Return a copy with some flat parameters replaced (validated)."""
+        return MonitorConfig.from_flat(values, base=self)
+
+
+def parameter_specs() -> list[ParamSpec]:
+    """Return the whole schema, flat: monitor parameters first, then the estimator's."""
+    return _specs_of(MonitorConfig) + _specs_of(EstimatorConfig)
+
+
+def _yaml_safe_load(text: str, source: str) -> Any:
+    import yaml  # PyYAML: the format ROS 2 parameter files use; a dependency
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{source}:{where} is not valid YAML") from None
+
+
+def params_from_yaml(text: str, source: str = "<yaml>", node_name: str = NODE_NAME
+                     ) -> dict[str, Any]:
+    """Return the flat parameter mapping in a ROS 2 parameter file's text.
+
+    Accepts ``falm_monitor:``, ``/falm_monitor:``, ``/<ns>/falm_monitor:`` and the
+    wildcard ``/**:`` as node keys (wildcard values first, the node's own override),
+    each with ``ros__parameters``; a plain mapping of parameters is accepted too.
+    Nested mappings under ``ros__parameters`` are flattened with dots, as ROS does.
+    """
+    data = _yaml_safe_load(text, source)
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    sections = []
+    for key, value in data.items():
+        key_s = str(key)
+        if isinstance(value, Mapping) and "ros__parameters" in value:
+            if key_s in ("/**", "**"):
+                sections.insert(0, value["ros__parameters"])
+            elif key_s.rstrip("/").split("/")[-1] == node_name:
+                sections.append(value["ros__parameters"])
+    if not sections:
+        if any(isinstance(v, Mapping) and "ros__parameters" in v for v in data.values()):
+            raise ConfigError(f"{source}: no section for node '{node_name}' or '/**'")
+        sections = [data]
+    flat: dict[str, Any] = {}
+    for section in sections:
+        if section is None:
+            continue
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"{source}: ros__parameters must be a mapping")
+        flat.update(_flatten(section))
+    return flat
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+                ) -> MonitorConfig:
+    """Read a ROS 2 parameter file into a :class:`MonitorConfig` (no ROS needed).
+
+    Args:
+        path: the YAML file; ``None`` gives the defaults.
+        overrides: flat parameters applied after the file (command-line options).
+
+    Raises:
+        ConfigError: file missing or unreadable, bad YAML, unknown parameter, bad value.
+    """
+    values: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {p}") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise ConfigError(f"cannot read config file {p}: {err}") from None
+        values = params_from_yaml(text, str(p))
+    if overrides:
+        values.update({k: v for k, v in overrides.items() if v is not None})
+    return MonitorConfig.from_flat(values)
+
+
+def config_to_yaml(config: MonitorConfig, node_name: str = NODE_NAME) -> str:
+    """Return the ROS 2 parameter file for ``config`` (inf written as YAML's .inf)."""
+    import yaml
+
+    flat = config.to_flat()
+    return yaml.safe_dump({node_name: {"ros__parameters": flat}}, sort_keys=False)

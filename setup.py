@@ -1,0 +1,45 @@
+"""ament_python package setup; also `pip install .` outside ROS."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "falm_monitor"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
+    ],
+    python_requires=">=3.10",
+    install_requires=[
+        "setuptools",
+        "numpy>=1.26",
+        "scipy>=1.11",
+        "rosbags>=0.10",
+        "PyYAML>=6.0",
+        "matplotlib>=3.6",
+        "tqdm>=4.64",
+    ],
+    extras_require={
+        "test": ["pytest>=7", "hypothesis>=6.80"],
+        "dev": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5"],
+    },
+    zip_safe=True,
+    maintainer="falm_monitor maintainers",
+    maintainer_email="falm-monitor@example.org",
+    description="Finite-amplitude logarithmic-measure transient-stability monitor for ROS 2",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "falm = falm_monitor.cli:main",
+            "monitor_node = falm_monitor.node:main",
+        ],
+    },
+)
