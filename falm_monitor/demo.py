@@ -18,8 +18,10 @@ from .estimator import TransientEstimator
 
 def synthetic_stream(seed: int = 0, rate_hz: float = 100.0, t_onset: float = 20.0,
                      t_end: float = 30.0, growth: float = 0.8, noise: float = 0.2):
-    """(t, dx) of the synthetic demo: 6-D noise of std ``noise`` (dX units), then
-    from ``t_onset`` a component growing as ``exp(growth (t - t_onset))``.
+    """Return (t, dx) of the synthetic demo stream.
+
+    6-D noise of std ``noise`` (dX units), then from ``t_onset`` a component
+    growing as ``exp(growth (t - t_onset))``.
     """
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, t_end, 1.0 / rate_hz)

@@ -617,13 +617,36 @@ def estimate_batch(t: np.ndarray, dx: np.ndarray, config: EstimatorConfig | None
 
 
 # ---------------------------------------------------------------------------------
+def _window_starts(seg: np.ndarray, w: float) -> np.ndarray:
+    """``searchsorted(seg, seg - w, 'left')`` for a strictly increasing ``seg``.
+
+    Searches every 64th row, steps the rows between by one (exact for steady
+    sampling), verifies every row and searches again only where the step guess
+    was wrong: the same answer as a full search at a fraction of its cost.
+    """
+    n = len(seg)
+    cut = seg - w
+    if n < 256:
+        return np.searchsorted(seg, cut, side="left")
+    j = np.arange(n)
+    base = np.searchsorted(seg, cut[::64], side="left")
+    s = np.minimum(np.repeat(base, 64)[:n] + (j & 63), j)
+    ok = seg.take(s) >= cut
+    below = s > 0
+    ok[below] &= seg.take(s[below] - 1) < cut[below]
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        s[bad] = np.searchsorted(seg, cut[bad], side="left")
+    return s
+
+
 def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0: int,
-                 seg0: np.ndarray):
+                 seg0: np.ndarray | None):
     """Centred window sums over rows s[j]..k0+j (inclusive) for each new row j.
 
     Prefix sums restart every ``K`` rows (K >= 16 times the longest window). A
     row's origin is the first row of its chunk or of its segment (``seg0``: index
-    of the segment's first row), whichever is later, so rounding stays
+    of the segment's first row; None: one segment), whichever is later, so rounding stays
     proportional to a chunk, not to the series, and the short windows after a
     reset are as exact as the streaming path's. A window spans at most two
     chunks; the older part is shifted into the newer part's origin. Returns
@@ -642,9 +665,13 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
     starts = np.arange(nch) * K
     c_t = T[starts]
     c_l = L[starts]
-    oi = np.maximum(np.repeat(starts, K)[:N], seg0)  # origin row of each row
-    o_t = T[oi]
-    o_l = L[oi]
+    if seg0 is None:  # one segment: every row's origin is its chunk's first row
+        o_t = np.repeat(c_t, K)[:N]
+        o_l = np.repeat(c_l, K)[:N]
+    else:
+        oi = np.maximum(np.repeat(starts, K)[:N], seg0)  # origin row of each row
+        o_t = T[oi]
+        o_l = L[oi]
 
     def pad2(a: np.ndarray) -> np.ndarray:
         if pad:
@@ -669,14 +696,16 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
     ex_s = s + cs
     in_k = k + ck + 1
     # same chunk: rows s..k = incl[k] - excl[s]; crossing windows are fixed below
-    sums = flat[:, in_k] - flat[:, ex_s]
+    sums = np.take(flat, in_k, axis=1) - np.take(flat, ex_s, axis=1)
     sx, sy, sxx, sxy, sq_inc = sums
     if cross.any():
         ci = np.flatnonzero(cross)
         sc = s[ci]
         a_end = (cs[ci] + 1) * K - 1  # last row of the older chunk
-        ax, ay, axx, axy, aq = flat[:, a_end + cs[ci] + 1] - flat[:, ex_s[ci]]
-        bx, by, bxx, bxy, bq = flat[:, in_k[ci]] - flat[:, (ck[ci] * K) + ck[ci]]
+        ax, ay, axx, axy, aq = (np.take(flat, a_end + cs[ci] + 1, axis=1)
+                                - np.take(flat, ex_s[ci], axis=1))
+        bx, by, bxx, bxy, bq = (np.take(flat, in_k[ci], axis=1)
+                                - np.take(flat, ck[ci] * K + ck[ci], axis=1))
         na = (a_end - sc + 1).astype(float)
         dt = o_t[sc] - c_t[ck[ci]]  # older origin in the newer one
         dl = o_l[sc] - c_l[ck[ci]]
@@ -815,12 +844,14 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     w = est._w
     for a, b in zip(seg_starts, seg_ends):
         seg = T[a:b]
-        s[a:b] = a + np.searchsorted(seg, seg - w, side="left")
+        s[a:b] = a + _window_starts(seg, w)
         t_r[a:b] = seg[0]
     if H:
         t_r[: seg_ends[0]] = est._t_r
     sk = s[H:]
-    seg0 = np.maximum.accumulate(np.where(R, np.arange(len(T)), 0))
+    seg0 = None
+    if len(seg_starts) > 1:
+        seg0 = np.maximum.accumulate(np.where(R, np.arange(len(T)), 0))
     n, dxx, dxy, sq = _window_sums(T, L, Q, sk, H, seg0)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         alpha = np.where((n >= 2) & (dxx > 0.0), dxy / dxx, np.nan)
