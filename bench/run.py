@@ -77,6 +77,27 @@ def estimator() -> None:
            ">= 10,000,000")
 
 
+@section
+def measure() -> None:
+    """Pointwise finite-amplitude measure over 10^6 pairs of a 6-D field."""
+    from falm_monitor.measure import fa_measure
+
+    print("measure (issue 3)")
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((6, 6))
+
+    def field(x: np.ndarray) -> np.ndarray:  # 6-D nonlinear field: linear + cubic + sin
+        return x @ A.T - 0.1 * x**3 + np.sin(np.roll(x, 1, axis=-1))
+
+    n = 1_000_000
+    x = rng.standard_normal((n, 6))
+    dx = 0.1 * rng.standard_normal((n, 6))
+    for p in (2.0, 1.0, float("inf"), 3.0):
+        fa_measure(field, x[:1000], dx[:1000], p)
+        el = best_of(lambda p=p: fa_measure(field, x, dx, p), 3)
+        report(f"fa_measure p={p:g}, 10^6 pairs of a 6-D field", n / el, "pairs/s")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sections", nargs="*", choices=[*SECTIONS, []], help="sections to run")
