@@ -28,7 +28,9 @@ setup(
     ],
     extras_require={
         "test": ["pytest>=7", "hypothesis>=6.80"],
-        "dev": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5"],
+        # what `make test` installs: tests, lint, and colcon to prove the ament layout
+        "dev": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5", "colcon-core",
+                "colcon-ros", "colcon-python-setup-py", "catkin_pkg"],
     },
     zip_safe=True,
     maintainer="falm_monitor maintainers",

@@ -98,7 +98,126 @@ def measure() -> None:
         report(f"fa_measure p={p:g}, 10^6 pairs of a 6-D field", n / el, "pairs/s")
 
 
+@section
+def pipeline() -> None:
+    """Node pipeline cost per state message, from a rosbags Odometry object."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from falm_monitor.bagio import OdometryEncoder
+    from falm_monitor.config import MonitorConfig
+    from falm_monitor.pipeline import MonitorPipeline
+
+    print("pipeline (issue 4)")
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    enc = OdometryEncoder()
+    rng = np.random.default_rng(0)
+    n = 20000
+    msgs = []
+    for k in range(n):
+        t = 1.7e9 + 0.02 * k
+        p = (30.0 * k * 0.02, 0.0, 100.0)
+        ref = ts.deserialize_cdr(enc.encode(t, p, (0, 0, 0, 1), (30.0, 0, 0), (0, 0, 0)),
+                                 "nav_msgs/msg/Odometry")
+        d = 0.2 * rng.standard_normal(3)
+        st = ts.deserialize_cdr(enc.encode(t, tuple(np.add(p, d)), (0, 0, 0, 1), (30.0, 0, 0),
+                                           (0, 0, 0)), "nav_msgs/msg/Odometry")
+        msgs.append((t, ref, st))
+    for comps in (["position", "velocity"], ["position", "velocity", "attitude"]):
+        pipe = MonitorPipeline(MonitorConfig(components=comps))
+        per = []
+        clock = time.perf_counter_ns
+        for t, ref, st in msgs:
+            pipe.on_reference(ref, t)
+            t0 = clock()
+            pipe.on_state(st, t)
+            per.append(clock() - t0)
+        arr = np.array(per[1000:]) * 1e-3
+        label = "+".join(comps)
+        report(f"on_state ({label}) median", float(np.median(arr)), "us")
+        report(f"on_state ({label}) p99", float(np.percentile(arr, 99)), "us", "<= 50 us")
+
+
+def _replay_child(bag: str, out: str) -> None:
+    """Run one replay in this process and print its peak RSS in KiB.
+
+    VmHWM, not getrusage: ru_maxrss survives fork and exec on Linux, so a child
+    would report the benchmark's own peak while it built the bags.
+    """
+    from pathlib import Path
+
+    from falm_monitor.config import MonitorConfig
+    from falm_monitor.replay import replay_bag
+
+    cfg = MonitorConfig(state_topic="/bench/state", reference_topic="/bench/reference")
+    replay_bag(Path(bag), cfg, Path(out))
+    status = Path("/proc/self/status").read_text()
+    print(next(int(ln.split()[1]) for ln in status.splitlines() if ln.startswith("VmHWM:")))
+
+
+def _bench_bag(path, n_msgs: int, storage: str):
+    from falm_monitor.bagio import OdometrySeries, write_odometry_bag
+
+    n = n_msgs // 2
+    rng = np.random.default_rng(1)
+    t = 1.7e9 + 0.01 * np.arange(n)
+    pos = np.stack([30.0 * (t - t[0]), np.zeros(n), 100.0 - 0.5 * (t - t[0])], axis=1)
+    vel = np.tile([30.0, 0.0, -0.5], (n, 1))
+    ref = OdometrySeries(t, pos, vel)
+    st = OdometrySeries(t, pos + 0.2 * rng.standard_normal((n, 3)),
+                        vel + 0.1 * rng.standard_normal((n, 3)))
+    return write_odometry_bag(path, {"/bench/reference": ref, "/bench/state": st},
+                              storage=storage, receive_delay_s=0.001)
+
+
+@section
+def replay() -> None:
+    """Replay messages/s next to rosbags' raw iteration, and peak memory vs bag length."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    from falm_monitor.config import MonitorConfig
+    from falm_monitor.replay import replay_bag
+
+    print("replay (issue 5)")
+    tmp = Path(tempfile.mkdtemp(prefix="falm-bench-"))
+    cfg = MonitorConfig(state_topic="/bench/state", reference_topic="/bench/reference")
+    for storage in ("sqlite3", "mcap"):
+        bag = _bench_bag(tmp / f"b1_{storage}", 1_000_000, storage)
+
+        def raw(bag=bag) -> int:
+            with AnyReader([bag]) as r:
+                k = 0
+                for _ in r.messages(connections=r.connections):
+                    k += 1
+                return k
+
+        raw()
+        t_raw = best_of(raw, 2)
+        t_rep = best_of(lambda bag=bag: replay_bag(bag, cfg, tmp / "out"), 2)
+        report(f"{storage}: rosbags raw iteration", 1e6 / t_raw, "msg/s")
+        report(f"{storage}: falm replay (CSV + summary)", 1e6 / t_rep, "msg/s")
+        report(f"{storage}: replay / raw ratio", t_raw / t_rep, "", ">= 0.5")
+    rss = {}
+    for n in (1_000_000, 4_000_000):
+        bag = _bench_bag(tmp / f"mem_{n}", n, "mcap")
+        out = subprocess.run([sys.executable, __file__, "--child", str(bag), str(tmp / "mo")],
+                             capture_output=True, text=True, check=True).stdout
+        rss[n] = int(out.strip().splitlines()[-1]) / 1024.0
+        report(f"peak RSS replaying {n:,} messages", rss[n], "MiB")
+    report("peak memory, 4x the messages / 1x", rss[4_000_000] / rss[1_000_000], "",
+           "<= 1.5")
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
+        _replay_child(sys.argv[2], sys.argv[3])
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sections", nargs="*", choices=[*SECTIONS, []], help="sections to run")
     args = ap.parse_args(argv)

@@ -30,11 +30,14 @@ fault has a counter in :attr:`TransientEstimator.counters` (see :class:`Counters
 
 Window membership: sample ``i`` is in the window of sample ``k`` when
 ``t_i >= t_k - window_s`` (and no reset lies between them). The streaming path
-keeps shifted running sums, updated in O(1) per sample and recomputed exactly
-(``math.fsum``) whenever as many updates as the window holds have passed, so they
-cannot drift. The batch twin computes the same sums with chunked prefix sums whose
-origins move with the chunk, so it keeps 1e-9 parity on series of any length (a
-global ``cumsum`` does not: its rounding grows with the series).
+keeps shifted running sums, updated in O(1) per sample and recomputed afresh from
+the window (centred values, one pass) every ``max(2 n, 256)`` updates, so they
+cannot drift: amortised O(1), and rare enough to stay out of the p99 latency.
+The batch twin computes the same sums with chunked prefix sums whose origins move
+with the chunk, so it keeps 1e-9 parity on series of any length (a global
+``cumsum`` does not: its rounding grows with the series). The increment sum of
+beta is kept shifted by a reference rate in both paths, so beta, a small
+difference of sums, stays well conditioned.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from itertools import islice
 
 import numpy as np
 
@@ -66,7 +70,7 @@ INDICATOR_NAMES: tuple[str, ...] = (
 #: Counters of :class:`Counters` that reject a sample (it makes no output).
 REJECT_REASONS: tuple[str, ...] = ("nonfinite_t", "nonfinite_dx", "bad_length", "duplicate_t")
 
-_RECOMPUTE_MIN = 128  # recompute the running sums at least every this many updates
+_RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
 _BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
 
 
@@ -163,16 +167,44 @@ class BatchResult(dict):
     counters: Counters
 
 
+# The fast norms add element by element in index order, exactly as the batch path
+# adds columns (log_norm_batch): both paths then see bit-identical ln||dX||, which
+# matters because beta is a small difference of sums of squared increments.
+# (Not math.hypot or sum(): different rounding, and sum() is compensated from 3.12.)
+def _sumsq(*x: float) -> float:
+    s = 0.0
+    for v in x:
+        s += v * v
+    return s
+
+
+def _sumabs(*x: float) -> float:
+    s = 0.0
+    for v in x:
+        s += abs(v)
+    return s
+
+
 def _norm_fn(p: float):
-    """Return the fast l_p norm of a short sequence (may overflow: caller checks)."""
+    """Return the fast norm function: ``||x||_p^e`` with e = 2 for p = 2, else 1.
+
+    May overflow or underflow (the caller checks and rescales).
+    """
     if p == 2.0:
-        return math.hypot
+        return _sumsq
     if p == 1.0:
-        return lambda *x: sum(map(abs, x))
+        return _sumabs
     if math.isinf(p):
         return _norm_inf
     inv = 1.0 / p
-    return lambda *x: sum(abs(v) ** p for v in x) ** inv
+
+    def norm_p(*x: float) -> float:
+        s = 0.0
+        for v in x:
+            s += abs(v) ** p
+        return s**inv
+
+    return norm_p
 
 
 def _norm_inf(*x: float) -> float:
@@ -211,23 +243,27 @@ def log_norm_batch(dx: np.ndarray, p: float) -> np.ndarray:
     element; an all-zero row gives -inf. Rows with non-finite values give NaN.
     """
     dx = np.asarray(dx, dtype=float)
-    if p == 2.0:
-        s = np.einsum("ij,ij->i", dx, dx)
-        with np.errstate(divide="ignore", invalid="ignore"):
+    ncol = dx.shape[1]
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        if p == 2.0:  # column by column: the streaming path's order (see _norm_fn)
+            s = dx[:, 0] * dx[:, 0] if ncol else np.zeros(len(dx))
+            for j in range(1, ncol):
+                s = s + dx[:, j] * dx[:, j]
             out = 0.5 * np.log(s)
-        bad = ~(np.isfinite(out) & (s > 1e-290))
-    else:
-        a = np.abs(dx)
-        if p == 1.0:
-            r = a.sum(axis=1)
-        elif math.isinf(p):
-            r = a.max(axis=1) if a.shape[1] else np.zeros(len(a))
+            bad = ~(np.isfinite(out) & (s > 1e-290))
         else:
-            with np.errstate(over="ignore"):
-                r = (a**p).sum(axis=1) ** (1.0 / p)
-        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.abs(dx)
+            if math.isinf(p):
+                r = a.max(axis=1) if ncol else np.zeros(len(a))
+            else:
+                col = (lambda j: a[:, j]) if p == 1.0 else (lambda j: a[:, j] ** p)
+                r = col(0) if ncol else np.zeros(len(a))
+                for j in range(1, ncol):
+                    r = r + col(j)
+                if p != 1.0:
+                    r = r ** (1.0 / p)
             out = np.log(r)
-        bad = ~(np.isfinite(out) & (r > 1e-290))
+            bad = ~(np.isfinite(out) & (r > 1e-290))
     if bad.any():
         idx = np.flatnonzero(bad)
         sub = np.abs(dx[idx])
@@ -314,7 +350,10 @@ class TransientEstimator:
 
     # -- state --------------------------------------------------------------------
     def _clear_window(self) -> None:
-        self._win: deque[tuple[float, float, float]] = deque()  # (t, l, q) q = Y^2/dt
+        # (t, l, q): q = (Y - c dt)^2 / dt of the increment ending at this sample,
+        # with the shift rate c (see _recompute); the oldest sample's q is unused
+        self._win: deque[tuple[float, float, float]] = deque()
+        self._c = 0.0
         self._t0 = 0.0  # origin of the shifted sums
         self._l0 = 0.0
         self._sx = self._sy = self._sxx = self._sxy = self._sq = 0.0
@@ -363,11 +402,44 @@ class TransientEstimator:
         )
 
     def _recompute(self) -> None:
-        """Move the origin to the oldest sample and recompute the sums exactly."""
-        if self._win:
-            self._t0, self._l0 = self._win[0][0], self._win[0][1]
-        self._sx, self._sy, self._sxx, self._sxy, self._sq = self.exact_sums()
+        """Re-centre and recompute the running sums exactly.
+
+        The origin moves to the oldest sample, and the shift rate ``c`` of the
+        increment sum ``sum (Y - c dt)^2 / dt`` to the window's mean rate: beta is
+        the small difference of that sum and ``(sum Y - c T)^2 / T``, which stays
+        well conditioned only while ``c`` is close to the rate itself.
+        """
+        win = self._win
         self._since = 0
+        if not win:
+            self._sx = self._sy = self._sxx = self._sxy = self._sq = 0.0
+            return
+        t0, l0, _ = win[0]
+        self._t0, self._l0 = t0, l0
+        span = win[-1][0] - t0
+        c = (win[-1][1] - l0) / span if span > 0 else 0.0
+        c = c if math.isfinite(c) else 0.0
+        self._c = c
+        # one pass of fresh sums over centred values: no drift survives it, and it
+        # is cheap enough not to show in the node's per-message latency
+        sx = sy = sxx = sxy = sq = 0.0
+        rows = [win[0]]
+        ta, la = t0, l0
+        for tb, lb, _ in islice(win, 1, None):
+            d = tb - ta
+            r = (lb - la) - c * d
+            q = r * r / d
+            rows.append((tb, lb, q))
+            x = tb - t0
+            y = lb - l0
+            sx += x
+            sy += y
+            sxx += x * x
+            sxy += x * y
+            sq += q
+            ta, la = tb, lb
+        self._win = deque(rows)
+        self._sx, self._sy, self._sxx, self._sxy, self._sq = sx, sy, sxx, sxy, sq
 
     # -- streaming ----------------------------------------------------------------
     def update(self, t: float, dx: Sequence[float], speed: float | None = None
@@ -400,11 +472,11 @@ class TransientEstimator:
                 return None
         try:
             r = self._norm(*dx)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             cnt.nonfinite_dx += 1
             return None
-        if 0.0 < r < math.inf:
-            lv = math.log(r)
+        if 1e-290 < r < math.inf:
+            lv = 0.5 * math.log(r) if self._p == 2.0 else math.log(r)
         else:
             lv = _scaled_log_norm(dx, self._p)
             if lv is None:
@@ -441,7 +513,8 @@ class TransientEstimator:
             alpha_inst = math.nan
         else:
             y_inc = lv - self._l_prev
-            q = y_inc * y_inc / d
+            r_inc = y_inc - self._c * d
+            q = r_inc * r_inc / d
             self._sq += q
             alpha_inst = y_inc / d
         win.append((t, lv, q))
@@ -467,7 +540,7 @@ class TransientEstimator:
         self._l_prev = lv
         n = len(win)
         self._since += 1
-        if self._since >= n and self._since >= _RECOMPUTE_MIN:
+        if self._since >= 2 * n and self._since >= _RECOMPUTE_MIN:
             self._recompute()
 
         alpha = beta = j_risk = p_bound = math.nan
@@ -481,8 +554,9 @@ class TransientEstimator:
                     alpha = 0.0
             if n >= 3:
                 t_old, l_old, _ = win[0]
-                s_y = lv - l_old
-                beta = (self._sq - s_y * s_y / (t - t_old)) / (n - 2)
+                span = t - t_old
+                s_r = (lv - l_old) - self._c * span
+                beta = (self._sq - s_r * s_r / span) / (n - 2)
                 if beta < 0.0:
                     beta = 0.0
                 bf = beta if beta > self._beta_min else self._beta_min
@@ -568,7 +642,9 @@ class TransientEstimator:
 
         Returns:
             A :class:`BatchResult` of arrays of length N. The estimator's state
-            afterwards is what N calls of :meth:`update` would have left.
+            afterwards is what N calls of :meth:`update` would have left; the
+            alarm transitions are in ``result.events`` (not left for
+            :meth:`pop_events`).
 
         Raises:
             ValueError: if the arrays' shapes do not fit (a usage error, not data).
@@ -640,17 +716,71 @@ def _window_starts(seg: np.ndarray, w: float) -> np.ndarray:
     return s
 
 
-def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0: int,
+def _increment_sums(T: np.ndarray, L: np.ndarray, dT: np.ndarray, dL: np.ndarray,
+                    inc: np.ndarray, s: np.ndarray, k: np.ndarray, nmax: int) -> np.ndarray:
+    """``sum (Y_i - a dt_i)^2 / dt_i`` over the increments s+1..k of each window.
+
+    ``a`` is the window's mean rate. The sum is kept as ``sum (Y - c dt)^2 / dt``
+    with ``c`` the mean rate of a chunk of at least two windows (so ``c`` stays
+    near the local rate and the final difference stays well conditioned, as in the
+    streaming path) and converted to ``a`` at the end; a window spans at most two
+    such chunks, whose rates are reconciled with
+    ``(Y - cB d)^2/d = (Y - cA d)^2/d + 2 (cA - cB)(Y - cA d) + (cA - cB)^2 d``.
+    """
+    N = len(T)
+    Kq = 4
+    while Kq < 2 * nmax and Kq < N:
+        Kq *= 2
+    nq = -(-N // Kq)
+    starts = np.arange(nq) * Kq
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rate = np.add.reduceat(dL, starts) / np.add.reduceat(dT, starts)
+    rate = np.where(np.isfinite(rate), rate, 0.0)
+    c_row = np.repeat(rate, Kq)[:N]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = dL - c_row * dT
+        Q = np.where(inc, r * r / np.where(inc, dT, 1.0), 0.0)
+    pad = nq * Kq - N
+    buf = np.zeros((nq, Kq + 1))
+    buf[:, 1:] = (np.concatenate([Q, np.zeros(pad)]) if pad else Q).reshape(nq, Kq)
+    np.cumsum(buf[:, 1:], axis=1, out=buf[:, 1:])
+    flat = buf.reshape(-1)
+    ck = k // Kq
+    cs = s // Kq
+    # rows s+1..k of one chunk: incl[k] - incl[s]
+    sq = flat[k + ck + 1] - flat[s + cs + 1]
+    cross = np.flatnonzero(cs != ck)
+    if len(cross):
+        sc, kc = s[cross], k[cross]
+        a_end = (cs[cross] + 1) * Kq - 1
+        part_a = flat[a_end + cs[cross] + 1] - flat[sc + cs[cross] + 1]  # rows s+1..a_end
+        part_b = flat[kc + ck[cross] + 1] - flat[ck[cross] * Kq + ck[cross]]
+        ca, cb = rate[cs[cross]], rate[ck[cross]]
+        dc = ca - cb
+        sy_a = L[a_end] - L[sc]
+        sd_a = T[a_end] - T[sc]
+        sq[cross] = part_b + part_a + 2.0 * dc * (sy_a - ca * sd_a) + dc * dc * sd_a
+    span = T[k] - T[s]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_r = (L[k] - L[s]) - rate[ck] * span
+        return sq - s_r * s_r / span
+
+
+def _window_sums(T: np.ndarray, L: np.ndarray, R: np.ndarray, s: np.ndarray, k0: int,
                  seg0: np.ndarray | None):
     """Centred window sums over rows s[j]..k0+j (inclusive) for each new row j.
 
     Prefix sums restart every ``K`` rows (K >= 16 times the longest window). A
     row's origin is the first row of its chunk or of its segment (``seg0``: index
-    of the segment's first row; None: one segment), whichever is later, so rounding stays
-    proportional to a chunk, not to the series, and the short windows after a
-    reset are as exact as the streaming path's. A window spans at most two
-    chunks; the older part is shifted into the newer part's origin. Returns
-    (n, dxx, dxy, sq) where ``sq`` sums Q over rows s+1..k.
+    of the segment's first row; None: one segment), whichever is later, so
+    rounding stays proportional to a chunk, not to the series, and the short
+    windows after a reset are as exact as the streaming path's. The increment
+    sum for beta is shifted by the chunk's mean rate ``c``,
+    ``sum (Y - c dt)^2 / dt``, for the conditioning the streaming path gets from
+    its own shift. A window spans at most two chunks; the older part is shifted
+    into the newer part's origin and rate. ``R`` flags rows that start a segment
+    (their increment is not one). Returns (n, dxx, dxy, bnum) with
+    ``bnum = sum over the window's increments of (Y - a dt)^2 / dt``, a = mean rate.
     """
     N = len(T)
     k = np.arange(k0, N)
@@ -672,6 +802,16 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
         oi = np.maximum(np.repeat(starts, K)[:N], seg0)  # origin row of each row
         o_t = T[oi]
         o_l = L[oi]
+    # increments ending at each row (none at a segment's first row)
+    dT = np.empty(N)
+    dL = np.empty(N)
+    dT[0] = dL[0] = 0.0
+    np.subtract(T[1:], T[:-1], out=dT[1:])
+    np.subtract(L[1:], L[:-1], out=dL[1:])
+    inc = ~R
+    inc[0] = False
+    dT = np.where(inc, dT, 0.0)
+    dL = np.where(inc, dL, 0.0)
 
     def pad2(a: np.ndarray) -> np.ndarray:
         if pad:
@@ -680,16 +820,15 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
 
     # one cumsum per quantity into rows with a leading zero: for row r of chunk c,
     # the exclusive prefix sits at flat index r + c and the inclusive one at r + c + 1
-    buf = np.zeros((5, nch, K + 1))
+    buf = np.zeros((4, nch, K + 1))
     X = buf[0, :, 1:]
     X[...] = pad2(T - o_t)
     Y = buf[1, :, 1:]
     Y[...] = pad2(L - o_l)
     np.multiply(X, X, out=buf[2, :, 1:])
     np.multiply(X, Y, out=buf[3, :, 1:])
-    buf[4, :, 1:] = pad2(Q)
     np.cumsum(buf[:, :, 1:], axis=2, out=buf[:, :, 1:])
-    flat = buf.reshape(5, -1)
+    flat = buf.reshape(4, -1)
     ck = k // K
     cs = s // K
     cross = cs != ck
@@ -697,15 +836,15 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
     in_k = k + ck + 1
     # same chunk: rows s..k = incl[k] - excl[s]; crossing windows are fixed below
     sums = np.take(flat, in_k, axis=1) - np.take(flat, ex_s, axis=1)
-    sx, sy, sxx, sxy, sq_inc = sums
+    sx, sy, sxx, sxy = sums
     if cross.any():
         ci = np.flatnonzero(cross)
         sc = s[ci]
         a_end = (cs[ci] + 1) * K - 1  # last row of the older chunk
-        ax, ay, axx, axy, aq = (np.take(flat, a_end + cs[ci] + 1, axis=1)
-                                - np.take(flat, ex_s[ci], axis=1))
-        bx, by, bxx, bxy, bq = (np.take(flat, in_k[ci], axis=1)
-                                - np.take(flat, ck[ci] * K + ck[ci], axis=1))
+        ax, ay, axx, axy = (np.take(flat, a_end + cs[ci] + 1, axis=1)
+                            - np.take(flat, ex_s[ci], axis=1))
+        bx, by, bxx, bxy = (np.take(flat, in_k[ci], axis=1)
+                            - np.take(flat, ck[ci] * K + ck[ci], axis=1))
         na = (a_end - sc + 1).astype(float)
         dt = o_t[sc] - c_t[ck[ci]]  # older origin in the newer one
         dl = o_l[sc] - c_l[ck[ci]]
@@ -714,18 +853,19 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
         sy[ci] = by + ay + na * dl
         sxx[ci] = bxx + axx + 2.0 * dt * ax + na * dt * dt
         sxy[ci] = bxy + axy + dt * ay + dl * ax + na * dt * dl
-        sq_inc[ci] = bq + aq
-    sq = sq_inc - Q[s]  # Q of row s belongs to the increment before the window
     nf = n.astype(float)
     with np.errstate(divide="ignore", invalid="ignore"):
         dxx = sxx - sx * sx / nf
         dxy = sxy - sx * sy / nf
+    bnum = _increment_sums(T, L, dT, dL, inc, s, k, int(n.max(initial=1)))
     # windows far shorter than a chunk (filling after a reset, sparse data): their
     # origin would be up to K rows away, so sum them directly about their newest row
     short = np.flatnonzero(n * 64 <= K)
     if len(short):
         ks, ns = k[short], n[short]
         tk, lk = T[ks], L[ks]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a_rate = (lk - L[s[short]]) / (tk - T[s[short]])
         zx = np.zeros(len(short))
         zy, zxx, zxy, zq = zx.copy(), zx.copy(), zx.copy(), zx.copy()
         for j in range(1, int(ns.max())):
@@ -737,14 +877,17 @@ def _window_sums(T: np.ndarray, L: np.ndarray, Q: np.ndarray, s: np.ndarray, k0:
             zy += yj
             zxx += xj * xj
             zxy += xj * yj
-            zq += np.where(j < ns - 1, Q[idx], 0.0)
-        zq += np.where(ns >= 2, Q[ks], 0.0)
+            nxt = np.minimum(idx + 1, N - 1)  # the increment idx -> idx + 1
+            dtj = T[nxt] - T[idx]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rj = (L[nxt] - L[idx]) - a_rate * dtj
+                zq += np.where(m, rj * rj / np.where(m, dtj, 1.0), 0.0)
         nsf = ns.astype(float)
         with np.errstate(divide="ignore", invalid="ignore"):
             dxx[short] = zxx - zx * zx / nsf
             dxy[short] = zxy - zx * zy / nsf
-        sq[short] = zq
-    return n, dxx, dxy, sq
+        bnum[short] = zq
+    return n, dxx, dxy, bnum
 
 
 def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarray | None
@@ -831,9 +974,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     l_prev[0] = est._l_prev
     with np.errstate(divide="ignore", invalid="ignore"):
         y_inc = lv - l_prev
-        q_new = np.where(reset, 0.0, y_inc * y_inc / d)
         alpha_inst = np.where(reset, np.nan, y_inc / d)
-    Q = np.concatenate([hist[:, 2], q_new])
     R = np.concatenate([np.zeros(H, dtype=bool), reset])
     if H:
         R[0] = True
@@ -852,13 +993,11 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     seg0 = None
     if len(seg_starts) > 1:
         seg0 = np.maximum.accumulate(np.where(R, np.arange(len(T)), 0))
-    n, dxx, dxy, sq = _window_sums(T, L, Q, sk, H, seg0)
+    n, dxx, dxy, bnum = _window_sums(T, L, R, sk, H, seg0)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         alpha = np.where((n >= 2) & (dxx > 0.0), dxy / dxx, np.nan)
         alpha[np.abs(alpha) < est._alpha_res] = 0.0
-        s_y = lv - L[sk]
-        beta = (sq - s_y * s_y / (tc - T[sk])) / (n - 2)
-        beta = np.where(n >= 3, np.maximum(beta, 0.0), np.nan)
+        beta = np.where(n >= 3, np.maximum(bnum, 0.0) / (n - 2), np.nan)
         bf = np.maximum(beta, est._beta_min)
         j_risk = alpha * alpha / bf
         p_bound = np.where(alpha > 0.0, 1.0, np.exp(-j_risk * est._half_h))
@@ -913,7 +1052,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
 
     # carry the state over as the streaming path would have left it
     last_s = int(s[-1])
-    est._win = deque(zip(T[last_s:].tolist(), L[last_s:].tolist(), Q[last_s:].tolist()))
+    est._win = deque(zip(T[last_s:].tolist(), L[last_s:].tolist(), [0.0] * (len(T) - last_s)))
     est._t_r = float(t_r[-1])
     est._recompute()
     est._t_prev = float(tc[-1])
@@ -1047,5 +1186,4 @@ def _alarm_batch(est: TransientEstimator, tc: np.ndarray, code: np.ndarray,
     else:
         al.clear_since = None
         al.cond_since = None if (not last_on or toggled_in_last) else lr_start
-    est._events.extend(events)
     return state

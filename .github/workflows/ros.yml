@@ -1,0 +1,43 @@
+# Builds and tests falm_monitor on a real ROS 2 Jazzy install (Ubuntu 24.04), so the
+# node tests that skip elsewhere (test/test_node.py) run against rclpy for real.
+name: ros2-jazzy
+on:
+  push:
+  pull_request:
+jobs:
+  colcon:
+    runs-on: ubuntu-24.04
+    container:
+      image: ros:jazzy-ros-base
+    defaults:
+      run:
+        shell: bash
+    steps:
+      - uses: actions/checkout@v4
+        with:
+          path: src/falm_monitor
+      - name: Install dependencies (rosdep, then what rosdep takes from pip)
+        run: |
+          apt-get update
+          apt-get install -y python3-pip python3-hypothesis ros-jazzy-diagnostic-msgs
+          rosdep update
+          rosdep install --from-paths src --ignore-src -y --rosdistro jazzy \
+            || pip3 install --break-system-packages rosbags
+      - name: colcon build
+        run: |
+          source /opt/ros/jazzy/setup.bash
+          colcon build --event-handlers console_direct+
+      - name: colcon test
+        run: |
+          source /opt/ros/jazzy/setup.bash
+          source install/setup.bash
+          colcon test --event-handlers console_direct+ --pytest-args -q
+          colcon test-result --verbose
+      - name: Node smoke test (ros2 run, topics)
+        run: |
+          source /opt/ros/jazzy/setup.bash
+          source install/setup.bash
+          timeout 10 ros2 launch falm_monitor monitor.launch.py & sleep 5
+          ros2 node list | grep falm_monitor
+          ros2 topic list | grep /falm/alarm
+          wait || true

@@ -1,0 +1,179 @@
+"""The ROS-free pipeline: streaming (node) == vectorised (replay), reference rules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rosbags.typesys import Stores, get_typestore
+
+from falm_monitor.adapters import CdrExtractor
+from falm_monitor.bagio import OdometryEncoder
+from falm_monitor.config import MonitorConfig
+from falm_monitor.estimator import INDICATOR_NAMES
+from falm_monitor.pipeline import FieldArrays, MonitorPipeline, process_arrays
+from falm_monitor.status import ERROR, OK, STALE, WARN, indicator_vector, monitor_status
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+ENC = OdometryEncoder("moon", "lander")
+
+
+def quat_z(a):
+    return (0.0, 0.0, math.sin(a / 2), math.cos(a / 2))
+
+
+def scenario(seed=0, loop=False):
+    """Interleaved (role, recv_time, raw) of a reference at 20 Hz and a state at 50 Hz."""
+    rng = np.random.default_rng(seed)
+    msgs = []
+    for k in range(1200):  # reference, 60 s
+        t = 10.0 + k * 0.05
+        if 20.0 < t < 21.0:
+            continue  # a reference outage: states go stale
+        pos = (100.0 * t, 5.0 * t, 1000.0 - 2.0 * t)
+        msgs.append(("ref", t + 0.003, ENC.encode(t, pos, quat_z(0.05 * t), (100.0, 5.0, -2.0),
+                                                   (0, 0, 0.05))))
+    for k in range(3000):  # state
+        t = 10.0 + k * 0.02 + 0.004
+        grow = math.exp(0.6 * (t - 50.0)) if t > 50 else 0.0
+        d = rng.normal(size=3) * 0.3 + np.array([grow, 0, 0])
+        pos = (100.0 * t + d[0], 5.0 * t + d[1], 1000.0 - 2.0 * t + d[2])
+        q = quat_z(0.05 * t + 0.01 * rng.normal())
+        if k == 700:
+            q = (0.0, 0.0, 0.0, 0.0)  # bad quaternion
+        msgs.append(("state", t + rng.uniform(0.0, 0.015),
+                     ENC.encode(t, pos, q, (100.0 + d[0], 5.0, -2.0), (0, 0, 0.05))))
+    if loop:  # the bag loops: a second copy with stamps going back
+        msgs += [(r, t + 70.0, raw) for r, t, raw in msgs[:400]]
+        msgs += [(r, t - 55.0 + 70.0, ENC.encode(t - 55.0, (0, 0, 0), (0, 0, 0, 1), (0, 0, 0),
+                                                  (0, 0, 0)))
+                 for r, t, raw in [("ref", 10.0 + 0.05 * i, None) for i in range(5)]]
+    msgs.sort(key=lambda m: m[1])
+    return msgs
+
+
+CFG = MonitorConfig(components=["position", "velocity", "attitude"],
+                    weights=[1.0, 1.0, 100.0], reference_timeout_s=0.2).with_values(
+    window_s=1.0, amplitude_floor=1.5, hold_s=0.2)
+
+
+def run_streaming(msgs, cfg=CFG):
+    pipe = MonitorPipeline(cfg)
+    rows = []
+    for role, t, raw in msgs:
+        m = TS.deserialize_cdr(raw, "nav_msgs/msg/Odometry")
+        if role == "ref":
+            pipe.on_reference(m, t)
+        else:
+            r = pipe.on_state(m, t)
+            if r is not None:
+                rows.append(r)
+    return pipe, rows
+
+
+def run_vectorised(msgs, cfg=CFG, chunk=1000):
+    pipe = MonitorPipeline(cfg)
+    ext = CdrExtractor("nav_msgs/msg/Odometry")
+    cols = {n: [] for n in ("t", *INDICATOR_NAMES)}
+    events = []
+    for a in range(0, len(msgs), chunk):
+        part = msgs[a:a + chunk]
+        arrays = {}
+        for role in ("state", "ref"):
+            sel = [(a + i, m) for i, m in enumerate(part) if m[0] == role]
+            d = ext.extract([m[2] for _, m in sel])
+            arrays[role] = FieldArrays(np.array([i for i, _ in sel], dtype=np.int64), d["t"],
+                                       d["ok"], d["pos"], d["vel"], d["quat"], d["rate"])
+        res, _src = process_arrays(pipe, arrays["state"], arrays["ref"])
+        if res is None:
+            continue
+        acc = res["accepted"]
+        for n in cols:
+            cols[n].append(res[n][acc])
+        events += res.events
+    return pipe, {n: np.concatenate(v) for n, v in cols.items()}, events
+
+
+def compare(rows, cols):
+    assert len(rows) == len(cols["t"]) > 0
+    np.testing.assert_array_equal([r.t for r in rows], cols["t"])
+    for n in ("alarm", "valid"):
+        np.testing.assert_array_equal([getattr(r, n) for r in rows], cols[n])
+    for n in INDICATOR_NAMES:
+        if n in ("alarm", "valid"):
+            continue
+        a = np.array([getattr(r, n) for r in rows], dtype=float)
+        b = cols[n]
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b), n)
+        m = np.isfinite(a)
+        scale = np.abs(a[m]).max() if m.any() else 1.0
+        # j_risk = alpha^2 / beta carries alpha's relative error twice and beta's once
+        rtol = 3e-9 if n == "j_risk" else 1e-9
+        np.testing.assert_array_less(np.abs(a[m] - b[m]), rtol * (np.abs(a[m]) + scale) + 1e-300,
+                                     err_msg=n)
+
+
+@pytest.mark.parametrize("chunk", [97, 1000, 100000])
+def test_streaming_pipeline_equals_vectorised(chunk):
+    msgs = scenario()
+    pipe_s, rows = run_streaming(msgs)
+    pipe_v, cols, events = run_vectorised(msgs, chunk=chunk)
+    compare(rows, cols)
+    assert pipe_s.counters == pipe_v.counters
+    assert pipe_s.estimator.counters == pipe_v.estimator.counters
+    assert pipe_s.estimator.pop_events() == events
+    c = pipe_s.counters
+    assert c.stale_reference > 0 and c.bad_state == 1
+    assert any(e.kind == "raised" for e in events)
+
+
+def test_reference_loop_takes_streaming_rules_too():
+    msgs = scenario(seed=1, loop=True)
+    pipe_s, rows = run_streaming(msgs)
+    pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
+    compare(rows, cols)
+    assert pipe_s.counters == pipe_v.counters
+    assert pipe_s.counters.reference_backwards >= 1
+
+
+def test_interpolation_is_exact_on_a_linear_reference():
+    cfg = MonitorConfig(components=["position", "velocity"]).with_values(eps=1e-9)
+    pipe = MonitorPipeline(cfg)
+    for k in range(50):  # references at 10 Hz, each followed by a state before it
+        t = k * 0.1
+        pipe.on_reference(TS.deserialize_cdr(ENC.encode(t, (3.0 * t, -t, 2.0), (0, 0, 0, 1),
+                                                        (3.0, -1.0, 0.0), (0, 0, 0)),
+                                             "nav_msgs/msg/Odometry"), t)
+        if k == 0:
+            continue
+        t = k * 0.1 - 0.037  # between the last two references
+        r = pipe.on_state(TS.deserialize_cdr(ENC.encode(t, (3.0 * t, -t, 2.0), (0, 0, 0, 1),
+                                                        (3.0, -1.0, 0.0), (0, 0, 0)),
+                                             "nav_msgs/msg/Odometry"), t)
+        assert r.log_norm < math.log(1e-8)  # dX = 0 up to rounding of 3 t
+    # a state 1 s after the newest reference is stale (timeout 0.5 s)
+    t = 5.9 + 1.0
+    assert pipe.on_state(TS.deserialize_cdr(ENC.encode(t, (0, 0, 0), (0, 0, 0, 1), (0, 0, 0),
+                                                       (0, 0, 0)), "nav_msgs/msg/Odometry"),
+                         t) is None
+    assert pipe.counters.stale_reference == 1
+
+
+def test_status_levels_and_indicator_vector():
+    cfg = MonitorConfig()
+    pipe = MonitorPipeline(cfg)
+    assert monitor_status(cfg, None, False, None, 0.1).level == STALE
+    assert monitor_status(cfg, None, False, 0.1, 5.0).level == STALE
+    assert monitor_status(cfg, None, True, 0.1, 0.1).level == ERROR
+    from falm_monitor.estimator import Indicators
+
+    ind = Indicators(1.0, math.log(5.0), 0.1, 0.2, math.nan, 0.01, 4.0, 1.0, 0.5, 0.1, False,
+                     True)
+    assert monitor_status(cfg, ind, False, 0.1, 0.1).level == WARN
+    quiet = Indicators(1.0, math.log(0.5), 0.1, 0.2, math.nan, 0.01, 4.0, 1.0, 0.5, 0.1, False,
+                       True)
+    assert monitor_status(cfg, quiet, False, 0.1, 0.1).level == OK  # below the floor
+    v = indicator_vector(ind)
+    assert len(v) == 12 and v[0] == 1.0 and v[-2:] == [0.0, 1.0]
+    assert pipe.warnings == []

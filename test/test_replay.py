@@ -1,0 +1,229 @@
+"""`falm replay`: parity with the node pipeline, outputs, gating and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from falm_monitor.bagio import OdometrySeries, write_odometry_bag
+from falm_monitor.cli import main
+from falm_monitor.config import MonitorConfig
+from falm_monitor.pipeline import MonitorPipeline
+from falm_monitor.replay import CSV_COLUMNS, replay_bag
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT.parent / "shared" / "data" / "rosbag2-fixtures"
+needs_fixtures = pytest.mark.skipif(not FIXTURES.is_dir(),
+                                    reason=f"rosbag2 fixture bags not found at {FIXTURES}")
+TS = get_typestore(Stores.ROS2_JAZZY)
+
+
+def flight(n=4000, rate=50.0, seed=0, diverge_at=None, nan_at=()):
+    """Reference and state series of a vehicle moving at 30 m/s, tracking noise 0.2 m."""
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + np.arange(n) / rate  # epoch stamps
+    tau = t - 1.7e9
+    pos = np.stack([30.0 * tau, np.zeros(n), 100.0 - 0.5 * tau], axis=1)
+    vel = np.tile([30.0, 0.0, -0.5], (n, 1))
+    ref = OdometrySeries(t, pos, vel)
+    d = 0.2 * rng.standard_normal((n, 3))
+    if diverge_at is not None:
+        tau = np.maximum(t - 1.7e9 - diverge_at, 0.0)
+        d[:, 0] += np.where(tau > 0, 2.0 * np.exp(0.7 * tau), 0.0)
+    st_pos = pos + d
+    st_vel = vel + 0.1 * rng.standard_normal((n, 3))
+    for k in nan_at:
+        st_pos[k, 1] = np.nan
+    return ref, OdometrySeries(t, st_pos, st_vel)
+
+
+def make_bag(path, storage="mcap", **kw):
+    ref, st = flight(**kw)
+    return write_odometry_bag(path, {"/lander/reference": ref, "/lander/state": st},
+                              storage=storage, receive_delay_s=0.002)
+
+
+CFG = MonitorConfig(state_topic="state", reference_topic="reference").with_values(
+    window_s=1.0, amplitude_floor=1.5, hold_s=0.2)
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == list(CSV_COLUMNS)
+    return np.array(rows[1:], dtype=float)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_replay_equals_node_pipeline(tmp_path, storage):
+    bag = make_bag(tmp_path / "bag", storage, diverge_at=60.0, nan_at=(5, 600))
+    s = replay_bag(bag, CFG, tmp_path / "out")
+    got = read_csv(tmp_path / "out" / "indicators.csv")
+    # the node's path: deserialised message objects, one at a time, in bag order
+    pipe = MonitorPipeline(CFG)
+    rows = []
+    with AnyReader([bag], default_typestore=TS) as reader:
+        for conn, ts, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic.endswith("reference"):
+                pipe.on_reference(msg, ts * 1e-9)
+            else:
+                r = pipe.on_state(msg, ts * 1e-9)
+                if r is not None:
+                    rows.append([r.t] + [float(getattr(r, c)) for c in CSV_COLUMNS[1:]])
+    ref = np.array(rows)
+    assert got.shape == ref.shape
+    np.testing.assert_array_equal(got[:, 0], ref[:, 0])  # %.17g round-trips exactly
+    np.testing.assert_array_equal(got[:, -2:], ref[:, -2:])  # alarm, valid
+    fin = np.isfinite(ref[:, 1:-2])
+    np.testing.assert_array_equal(np.isfinite(got[:, 1:-2]), fin)
+    # CSV keeps 12 significant digits; values near a column's rounding floor (alpha
+    # near 0) compare against the column's scale, as in the estimator's parity tests
+    for j in range(1, len(CSV_COLUMNS) - 2):
+        m = fin[:, j - 1]
+        a, b = ref[m, j], got[m, j]
+        scale = np.abs(a).max()
+        assert np.all(np.abs(a - b) <= 1e-9 * (np.abs(a) + scale)), CSV_COLUMNS[j]
+    assert s["n_state"] == 4000 and s["n_reference"] == 4000
+    assert s["n_rejected"]["bad_state"] == 2
+    assert s["alarm"] is True and s["alarm_intervals"][0][2] == "growth"
+    assert 60.0 <= s["alarm_intervals"][0][0] - 1.7e9 <= 60.0 + 1.0 + 0.2
+    assert s["alpha_max"] > 0.5 and s["n_samples"] == len(got)
+
+
+def test_outputs_are_deterministic_and_complete(tmp_path):
+    bag = make_bag(tmp_path / "bag", n=2000)
+    outs = []
+    for k in range(2):
+        assert main(["replay", str(bag), "--out", str(tmp_path / f"o{k}"), "--quiet"]) == 0
+        outs.append(tmp_path / f"o{k}")
+    for name in ("indicators.csv", "summary.json"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes()
+    s = json.loads((outs[0] / "summary.json").read_text())
+    for key in ("alpha_max", "alpha_mean", "instability_frequency", "cumulative_instability",
+                "beta_max", "j_risk_min", "p_bound_max", "alarm", "alarm_intervals", "n_state",
+                "n_reference", "n_samples", "n_rejected", "duration_s", "topics", "config"):
+        assert key in s, key
+    assert s["topics"]["state"] == "/lander/state"
+    assert s["alarm"] is False and s["duration_s"] == pytest.approx(39.98, abs=1e-6)
+
+
+def test_fail_on_alarm_junit_and_ranking(tmp_path, capsys):
+    calm = make_bag(tmp_path / "calm", n=3000)
+    bad = make_bag(tmp_path / "bad", n=3000, diverge_at=40.0)
+    junit = tmp_path / "r.xml"
+    rc = main(["replay", str(calm), str(bad), "--out", str(tmp_path / "o"), "--junit",
+               str(junit), "--fail-on-alarm"])
+    assert rc == 1
+    out = capsys.readouterr().out
+    assert "ranked by transient risk" in out
+    rank_lines = [ln for ln in out.splitlines() if ln.strip().startswith(("1 ", "2 "))]
+    assert "calm" in rank_lines[0] and "bad" in rank_lines[1]
+    assert (tmp_path / "o" / "calm" / "summary.json").exists()
+    assert (tmp_path / "o" / "bad" / "indicators.csv").exists()
+    xml = junit.read_text()
+    assert xml.count("<testcase") == 2 and xml.count("<failure") == 1
+    assert main(["replay", str(calm), "--out", str(tmp_path / "o2"), "--quiet",
+                 "--fail-on-alarm"]) == 0
+
+
+def test_write_bag_holds_the_node_topics(tmp_path):
+    bag = make_bag(tmp_path / "bag", n=1500, diverge_at=20.0)
+    replay_bag(bag, CFG, tmp_path / "o", write_bag=True)
+    csvd = read_csv(tmp_path / "o" / "indicators.csv")
+    with AnyReader([tmp_path / "o" / "falm_mcap"]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics["/falm/alpha"] == "std_msgs/msg/Float64"
+        assert topics["/falm/alarm"] == "std_msgs/msg/Bool"
+        assert topics["/falm/indicators"] == "std_msgs/msg/Float64MultiArray"
+        alpha = [reader.deserialize(raw, c.msgtype).data for c, _, raw in
+                 reader.messages([c for c in reader.connections if c.topic == "/falm/alpha"])]
+        alarm = [reader.deserialize(raw, c.msgtype).data for c, _, raw in
+                 reader.messages([c for c in reader.connections if c.topic == "/falm/alarm"])]
+        ind = [reader.deserialize(raw, c.msgtype) for c, _, raw in
+               reader.messages([c for c in reader.connections
+                                if c.topic == "/falm/indicators"])][:1]
+    col = list(CSV_COLUMNS).index("alpha")
+    np.testing.assert_allclose(np.array(alpha), csvd[:, col], rtol=1e-11, equal_nan=True)
+    assert np.array(alarm).any() and len(alarm) == len(csvd)
+    assert [d.label for d in ind[0].layout.dim][:3] == ["log_norm", "alpha_inst", "alpha"]
+
+
+def run_cli(args, capsys):
+    rc = main(args)
+    err = capsys.readouterr().err
+    return rc, err
+
+
+@needs_fixtures
+@pytest.mark.parametrize("name, args, match", [
+    ("missing", [], "no such file"),
+    ("wrong_rmw_test_mcap", [], "wrong_format"),
+    ("cdr_test_mcap", [], "state topic 'state' is not in the bag; topics: /array_topic "
+                          "[test_msgs/msg/Arrays], /test_topic [test_msgs/msg/BasicTypes]"),
+    ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic"],
+     "has type test_msgs/msg/BasicTypes, but the configuration expects nav_msgs/msg/Odometry"),
+    ("wbag_mcap", [], "is not in the bag; topics: AAA [std_msgs/msg/String]"),
+])
+def test_real_bags_of_the_wrong_kind_are_refused_clearly(tmp_path, capsys, name, args, match):
+    rc, err = run_cli(["replay", str(FIXTURES / name), "--out", str(tmp_path / "o"), *args],
+                      capsys)
+    assert rc == 2
+    assert match in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_not_a_bag_truncated_corrupted_and_empty(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    rc, err = run_cli(["replay", str(tmp_path / "empty"), "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and "not a ROS 2 bag" in err
+    # truncated mcap: half the file
+    bag = make_bag(tmp_path / "trunc", n=3000)
+    f = next(bag.glob("*.mcap"))
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) // 2])
+    rc, err = run_cli(["replay", str(bag), "--out", str(tmp_path / "o1")], capsys)
+    assert rc == 2 and err.startswith("falm: error:") and err.count("\n") == 1
+    # corrupted sqlite3: garbage over the database
+    bag = make_bag(tmp_path / "corrupt", storage="sqlite3", n=1000)
+    f = next(bag.glob("*.db3"))
+    raw = bytearray(f.read_bytes())
+    raw[100:4000] = b"\xff" * 3900
+    f.write_bytes(bytes(raw))
+    rc, err = run_cli(["replay", str(bag), "--out", str(tmp_path / "o2")], capsys)
+    assert rc == 2 and "Traceback" not in err and err.count("\n") == 1
+    # metadata claims messages, the storage file has none
+    bag = make_bag(tmp_path / "claims", n=500)
+    ref, st = flight(n=0)  # the same topics, no messages: a valid, empty storage file
+    empty = write_odometry_bag(tmp_path / "emptybag", {"/lander/reference": ref,
+                                                        "/lander/state": st})
+    shutil.copyfile(next(empty.glob("*.mcap")), next(bag.glob("*.mcap")))
+    rc, err = run_cli(["replay", str(bag), "--out", str(tmp_path / "o3")], capsys)
+    assert rc == 2 and "none could be read" in err
+
+
+def test_python_m_entry_and_help():
+    out = subprocess.run([sys.executable, "-m", "falm_monitor", "replay", "--help"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "--fail-on-alarm" in out and "--write-bag" in out
+    bad = subprocess.run([sys.executable, "-m", "falm_monitor", "replay"], capture_output=True,
+                         text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_bad_config_is_exit_2(tmp_path, capsys):
+    bag = make_bag(tmp_path / "bag", n=200)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("falm_monitor:\n  ros__parameters:\n    window_s: -1.0\n")
+    rc, err = run_cli(["replay", str(bag), "--config", str(cfg)], capsys)
+    assert rc == 2 and "window_s" in err and math.isfinite(1.0)
