@@ -317,26 +317,43 @@ class CdrExtractor:
             out[name] = np.full((n, cnt), np.nan)
         if n == 0:
             return out
-        # layout key per message: (endianness, float block offset, total length)
+        # the usual case: one layout for the whole batch (same length, same frame-id
+        # lengths), checked for every message with one vectorised comparison
+        lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
+        if (lens == lens[0]).all():
+            lay = self._layout(raws[0], nstr)
+            if lay is not None:
+                endian, off, length, words = lay
+                arr = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(n, length)
+                cols = np.concatenate([np.arange(4)] + [np.arange(w, w + 4) for w in words])
+                same = (arr[:, cols] == arr[0, cols]).all(axis=1)
+                if same.all():
+                    self._fill(out, arr, np.arange(n), endian, off, length, fields)
+                    return out
+        # mixed layouts: group the messages by layout
         keys: dict[tuple[str, int, int], list[int]] = {}
         for i, raw in enumerate(raws):
-            k = self._layout_key(raw, nstr)
-            if k is not None:
-                keys.setdefault(k, []).append(i)
+            lay = self._layout(raw, nstr)
+            if lay is not None:
+                keys.setdefault(lay[:3], []).append(i)
         for (endian, off, length), idx in keys.items():
-            ii = np.asarray(idx, dtype=np.intp)
-            buf = b"".join(bytes(raws[i]) for i in idx)
-            arr = np.frombuffer(buf, dtype=np.uint8).reshape(len(idx), length)
-            head = arr[:, 4:12].copy().view(endian + "u4")
-            out["t"][ii] = head[:, 0].astype(np.int32) + head[:, 1] * 1e-9
-            nfl = (length - off) // 8
-            block = np.ascontiguousarray(arr[:, off:off + nfl * 8]).view(endian + "f8")
-            for name, (fo, cnt) in fields.items():
-                out[name][ii] = block[:, fo:fo + cnt]
-            out["ok"][ii] = True
+            arr = np.frombuffer(b"".join([raws[i] for i in idx]), dtype=np.uint8).reshape(
+                len(idx), length)
+            self._fill(out, arr, np.asarray(idx, dtype=np.intp), endian, off, length, fields)
         return out
 
-    def _layout_key(self, raw, nstr: int) -> tuple[str, int, int] | None:
+    @staticmethod
+    def _fill(out: dict[str, np.ndarray], arr: np.ndarray, ii: np.ndarray, endian: str,
+              off: int, length: int, fields: dict[str, tuple[int, int]]) -> None:
+        head = np.ascontiguousarray(arr[:, 4:12]).view(endian + "u4")
+        out["t"][ii] = head[:, 0].astype(np.int32) + head[:, 1] * 1e-9
+        for name, (fo, cnt) in fields.items():  # copy only the bytes of each field
+            a = off + 8 * fo
+            out[name][ii] = np.ascontiguousarray(arr[:, a:a + 8 * cnt]).view(endian + "f8")
+        out["ok"][ii] = True
+
+    def _layout(self, raw, nstr: int) -> tuple[str, int, int, list[int]] | None:
+        """(endianness, float block offset, length, offsets of the string-length words)."""
         ln = len(raw)
         if ln < 16:
             return None
@@ -345,17 +362,19 @@ class CdrExtractor:
             return None
         endian = "<" if kind == 1 else ">"
         o = 8  # after sec, nanosec (offsets relative to the body start, +4 in raw)
+        words = []
         for _ in range(nstr):
             o = (o + 3) & ~3
             if 4 + o + 4 > ln:
                 return None
+            words.append(4 + o)
             (slen,) = struct.unpack_from(endian + "I", raw, 4 + o)
             o += 4 + slen
         o = (o + 7) & ~7
         need = 4 + o + 8 * _MIN_FLOATS[self.msgtype]
         if need > ln:
             return None
-        return endian, 4 + o, ln
+        return endian, 4 + o, ln, words
 
     def _extract_array(self, raws: Sequence[bytes]) -> dict[str, np.ndarray]:
         n = len(raws)

@@ -368,9 +368,11 @@ def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays
     use = has & ~stale
     k_use = np.flatnonzero(use)
     ref_at: dict[str, np.ndarray] = {}
+    wanted = {"pos": pipe._lerp_pos, "vel": True, "quat": pipe._needs_quat,
+              "rate": pipe._lerp_rate, "arr": pipe._lerp_arr}
     for k in keys:
         a = R[k]
-        if a is None:
+        if a is None or not wanted[k]:
             continue
         a0, a1, uu = a[j0[k_use]], a[j1[k_use]], u[k_use]
         if k == "quat":
@@ -379,7 +381,8 @@ def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays
             ref_at[k] = np.where(exact[:, None], a0, interp)
         else:
             ref_at[k] = a0 + uu[:, None] * (a1 - a0)
-    st_use = {k: getattr(st_g, k)[k_use] for k in keys if getattr(st_g, k) is not None}
+    st_use = {k: getattr(st_g, k)[k_use] for k in keys
+              if getattr(st_g, k) is not None and wanted[k]}
     # the reference buffer after the chunk, as the streaming path keeps it
     if len(T):
         lo_end = int(np.searchsorted(T, T[-1] - keep, side="left"))

@@ -23,6 +23,7 @@ import math
 import struct
 import sys
 from collections.abc import Sequence
+from itertools import islice
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import escape
@@ -367,19 +368,29 @@ def replay_bag(bag: Path, config: MonitorConfig, out: Path, *, write_bag: bool =
         read = 0
         try:
             it = reader.messages(connections=st_conns + rf_conns)
+            single = st_conns[0] if len(st_conns) == 1 else None
             while True:
+                # the per-message loop is the replay's floor: keep it to appends
                 sb, rb = _RoleBuf(), _RoleBuf()
-                n = 0
-                for conn, ts, raw in it:
-                    b = sb if id(conn) in st_ids else rb
-                    b.raws.append(raw)
-                    b.seq.append(read + n)
-                    b.recv.append(ts)
-                    n += 1
-                    if n >= CHUNK:
-                        break
+                roles = bytearray()
+                s_raw, s_recv = sb.raws.append, sb.recv.append
+                r_raw, r_recv = rb.raws.append, rb.recv.append
+                role = roles.append
+                for conn, ts, raw in islice(it, CHUNK):
+                    if conn is single or (single is None and id(conn) in st_ids):
+                        s_raw(raw)
+                        s_recv(ts)
+                        role(1)
+                    else:
+                        r_raw(raw)
+                        r_recv(ts)
+                        role(0)
+                n = len(roles)
                 if n == 0:
                     break
+                flags = np.frombuffer(bytes(roles), dtype=np.uint8)
+                sb.seq = np.flatnonzero(flags) + read
+                rb.seq = np.flatnonzero(flags == 0) + read
                 read += n
                 sa = _arrays(st_ext, sb, use_header, HAS_HEADER[config.state_type])
                 ra = _arrays(rf_ext, rb, use_header, HAS_HEADER[config.reference_type])
