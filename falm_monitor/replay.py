@@ -23,8 +23,8 @@ import math
 import struct
 import sys
 from collections.abc import Sequence
-from itertools import islice
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 from xml.sax.saxutils import escape
 
