@@ -214,6 +214,49 @@ def replay() -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
+@section
+def mc() -> None:
+    """1000-realisation exact-protocol study vs a solve_ivp loop: time and accuracy."""
+    from falm_monitor.validation import (
+        evaluate,
+        initial_conditions,
+        integrate_fixed,
+        integrate_loop,
+    )
+
+    print("validate-mc (issue 6)")
+    n = 1000
+    x0 = initial_conditions(n, 0)
+    dx0 = np.tile([1e-2, 0.0], (n, 1))
+    integrate_fixed(x0[:10], dx0[:10], 20.0, 0.01, 1, 10.0)
+    t_fix = best_of(lambda: evaluate(integrate_fixed(x0, dx0, 20.0, 0.01, 1, 10.0), "exact"), 2)
+    t0 = time.perf_counter()
+    evaluate(integrate_loop(x0, dx0, 20.0, 0.01, 10.0), "exact")
+    t_loop = time.perf_counter() - t0
+    report("exact protocol, 1000 realisations, vectorised fixed-step RK8", t_fix, "s")
+    report("plain loop of solve_ivp DOP853 (rtol 1e-10, atol 1e-12)", t_loop, "s")
+    report("speed-up", t_loop / t_fix, "x", ">= 20")
+    sub = np.arange(40)  # includes escaping realisations
+    ref = integrate_loop(x0[sub], dx0[sub], 20.0, 0.01, 10.0, rtol=1e-13, atol=1e-30)
+    fix = integrate_fixed(x0[sub], dx0[sub], 20.0, 0.01, 1, 10.0)
+    lp = integrate_loop(x0[sub], dx0[sub], 20.0, 0.01, 10.0)
+
+    def max_err(tr) -> float:
+        worst = 0.0
+        for j in range(len(sub)):
+            # grid points both have, clear of the last 0.5 s before an escape
+            end = min(ref.escape_t[j], tr.escape_t[j]) - 0.5
+            m = ref.valid[j] & tr.valid[j] & (ref.t < end)
+            a = np.log(np.linalg.norm(tr.dx[j][m], axis=1))
+            b = np.log(np.linalg.norm(ref.dx[j][m], axis=1))
+            worst = max(worst, float(np.max(np.abs(a - b))) if m.any() else 0.0)
+        return worst
+
+    report(f"max |ln||dx|| error| vs rtol 1e-13 reference ({len(sub)} realisations, "
+           f"{int(np.isfinite(ref.escape_t).sum())} escaping): fixed-step", max_err(fix), "")
+    report("  same for the solve_ivp loop", max_err(lp), "", "fixed-step <= loop")
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
         _replay_child(sys.argv[2], sys.argv[3])
