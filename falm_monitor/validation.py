@@ -247,7 +247,7 @@ def integrate_loop(x0: np.ndarray, dx0: np.ndarray, t_end: float, dt: float, bou
 
 def integrate_paper(x0: np.ndarray, dx0: np.ndarray, t_end: float, dt: float, bound: float
                     ) -> Trajectories:
-    """Integrate the paper's way: nominal and perturbed separately, RK45, rtol 1e-10, atol 1e-12."""
+    """Integrate as the paper: nominal and perturbed apart, RK45, rtol 1e-10, atol 1e-12."""
     from scipy.integrate import solve_ivp
 
     R = len(x0)
