@@ -21,6 +21,7 @@ _SUBCOMMANDS: list[tuple[str, str, str]] = [
     # (name, module, help); each module has add_arguments(parser) and run(args) -> int
     ("replay", "falm_monitor.replay", "replay recorded ROS 2 bags through the monitor"),
     ("validate-mc", "falm_monitor.validation", "reproduce the paper's Monte Carlo table"),
+    ("report", "falm_monitor.report", "telemetry figures and an HTML page of replay outputs"),
     ("demo", "falm_monitor.demo", "run the whole pipeline on the embedded default"),
 ]
 

@@ -200,9 +200,12 @@ def _norm_fn(p: float):
 
     def norm_p(*x: float) -> float:
         s = 0.0
-        for v in x:
-            s += abs(v) ** p
-        return s**inv
+        try:
+            for v in x:
+                s += abs(float(v)) ** p
+            return s**inv
+        except OverflowError:  # too large for ** : the caller's scaled path takes it
+            return math.inf
 
     return norm_p
 
@@ -461,6 +464,8 @@ class TransientEstimator:
         if not math.isfinite(t):
             cnt.nonfinite_t += 1
             return None
+        if type(dx) is np.ndarray:  # Python floats: faster here, and no numpy warnings
+            dx = dx.tolist()
         try:
             n = len(dx)
         except TypeError:

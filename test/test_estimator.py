@@ -121,6 +121,11 @@ def test_log_norm_of_enormous_and_tiny_vectors_is_exact():
     r = est.update(0.01, [3e-200, 4e-200, 0.0])
     assert r.log_norm == pytest.approx(math.log(5e-200), rel=1e-13)
     assert est.counters.floored == 0
+    # general p with Python floats: ** overflows; the sample is rescaled, not rejected
+    e3 = TransientEstimator(EstimatorConfig(p=2.5))
+    r = e3.update(0.0, [1e300, 2e300])
+    assert r is not None and r.log_norm == pytest.approx(
+        math.log(1e300) + math.log((1 + 2**2.5) ** (1 / 2.5)), rel=1e-13)
     x = np.array([[1e300, -1e300, 2e300], [3e-200, 4e-200, 0.0], [0.0, 0.0, 0.0]])
     for p in (1.0, 2.0, math.inf, 3.0):
         got = log_norm_batch(x, p)

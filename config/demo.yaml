@@ -1,0 +1,21 @@
+# falm_monitor settings for the lunar-descent demo (`falm demo`): the topics the
+# simulator writes, and weights that make ||dX|| = 1 mean "at tracking tolerance"
+# (10 m in position, 1 m/s in velocity), and eps at the navigation resolution
+# (||dX|| = 0.2: 2 m, 0.2 m/s): below it dX carries no growth information, and
+# the logarithm of a vanishing error must not read as instability. Everything
+# not set here keeps the default of config/monitor.yaml.
+falm_monitor:
+  ros__parameters:
+    state_topic: /lander/state
+    reference_topic: /lander/reference
+    components: [position, velocity]
+    weights: [0.1, 1.0]
+    eps: 0.2
+    window_s: 5.0
+    amplitude_floor: 1.0
+    alpha_threshold: 0.05
+    hold_s: 2.0
+    clear_s: 10.0
+    horizon_s: 10.0
+    v_min: 1.0
+    max_gap_s: 1.0

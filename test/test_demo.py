@@ -1,0 +1,93 @@
+"""The lunar-descent simulator, the demo's claims, and the report."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from falm_monitor.cli import main
+from falm_monitor.report import FIGURES, find_runs, make_report
+from falm_monitor.sim import FAILED, G_MOON, SUCCESS, Vehicle, plan, simulate
+
+
+def test_plan_is_kinematically_consistent_and_feasible():
+    t, R, V, A = plan()
+    dt = t[1] - t[0]
+    # positions integrate the velocities (trapezoid), velocities the accelerations
+    np.testing.assert_allclose(np.diff(R, axis=0), 0.5 * (V[1:] + V[:-1]) * dt, atol=1e-6)
+    acc = A + np.array([0.0, 0.0, -G_MOON])
+    np.testing.assert_allclose(np.diff(V, axis=0), acc[:-1] * dt, atol=1e-9)
+    veh = Vehicle()
+    # the thrust acceleration never asks more than the engine gives at the start mass
+    # (it burns mass, so the same force gives more acceleration later)
+    assert np.linalg.norm(A, axis=1).max() * veh.mass0 <= veh.thrust_max * 3.0
+    # it starts at 30 km, 1.69 km/s, and reaches the ground slowly
+    assert R[0, 2] == 30_000.0 and V[0, 0] == 1690.0
+    k = np.flatnonzero(R[:, 2] <= 0.0)[0]
+    assert abs(V[k, 2]) < 2.0 and abs(V[k, 0]) < 0.5
+
+
+def test_energy_balance_of_the_flight():
+    """Without dispersions the truth follows the plan; thrust work explains the energy."""
+    quiet = dataclasses.replace(SUCCESS, thrust_noise=0.0, init_pos_sigma=0.0,
+                                init_vel_sigma=0.0)
+    tel = simulate(quiet)
+    assert tel.outcome == "landed" and tel.touchdown_speed < 3.0
+    e = 0.5 * np.sum(tel.truth_vel**2, axis=1) + G_MOON * tel.truth_pos[:, 2]
+    assert e[-1] < 0.01 * e[0]  # braking removed the orbital energy
+    assert np.all(np.diff(e) < 1.0)  # the engine only ever takes energy out here
+
+
+def test_reproducible_by_seed_and_seed_matters():
+    a, b = simulate(FAILED), simulate(FAILED)
+    np.testing.assert_array_equal(a.nav_pos, b.nav_pos)
+    c = simulate(dataclasses.replace(FAILED, seed=99))
+    assert not np.array_equal(a.nav_pos, c.nav_pos)
+
+
+def test_outcomes_of_the_two_scenarios():
+    s, f = simulate(SUCCESS), simulate(FAILED)
+    assert s.outcome == "landed" and f.outcome == "crashed"
+    assert f.touchdown_t < s.touchdown_t
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--out", str(out)]) == 0
+    return out
+
+
+def test_demo_claims(demo_dir, capsys):
+    import json
+
+    fs = json.loads((demo_dir / "replay" / "failed" / "summary.json").read_text())
+    ss = json.loads((demo_dir / "replay" / "successful" / "summary.json").read_text())
+    for key in ("alpha_max", "alpha_mean", "instability_frequency", "cumulative_instability",
+                "beta_max"):
+        assert fs[key] > ss[key], key
+    assert ss["alarm"] is False and fs["alarm"] is True
+    crash = simulate(FAILED).touchdown_t
+    terminal = [a - fs["t_start"] for a, _, _ in fs["alarm_intervals"]
+                if a - fs["t_start"] > FAILED.anomaly[1]]
+    assert terminal and terminal[0] < crash - 10.0  # raised well before the failure
+    for name in ("failed", "successful"):
+        assert (demo_dir / "bags" / name / "metadata.yaml").exists()
+
+
+def test_report_has_every_figure_and_series(demo_dir, tmp_path):
+    res = make_report([demo_dir / "replay"], tmp_path / "rep")
+    assert sorted(res["runs"]) == ["failed", "successful"]
+    assert set(res["figures"]) == {stem for stem, *_ in FIGURES}
+    for f in res["figures"].values():
+        assert f["path"].stat().st_size > 10_000
+        assert sorted(f["series"]) == ["failed", "successful"]
+    page = res["html"].read_text()
+    assert page.count("data:image/png;base64,") == 6 and "Summary" in page
+    assert "<script" not in page  # self-contained, static
+    assert main(["report", str(tmp_path / "nothing")]) == 2
+    runs = find_runs([demo_dir / "replay" / "failed"])
+    assert len(runs) == 1 and math.isfinite(runs[0].data["t"][0])
