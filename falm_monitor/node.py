@@ -21,7 +21,6 @@ from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
     ParameterDescriptor,
-    ParameterType,
     SetParametersResult,
 )
 from rclpy.clock import JumpThreshold
@@ -45,17 +44,6 @@ from .config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
 from .pipeline import MonitorPipeline
 from .status import INDICATOR_LABELS, LEVEL_NAMES, indicator_vector, monitor_status
 
-_KINDS = {
-    "double": ParameterType.PARAMETER_DOUBLE,
-    "integer": ParameterType.PARAMETER_INTEGER,
-    "string": ParameterType.PARAMETER_STRING,
-    "bool": ParameterType.PARAMETER_BOOL,
-    "double_array": ParameterType.PARAMETER_DOUBLE_ARRAY,
-    "integer_array": ParameterType.PARAMETER_INTEGER_ARRAY,
-    "string_array": ParameterType.PARAMETER_STRING_ARRAY,
-}
-
-
 def _msg_class(name: str):
     pkg, _, cls = name.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), cls)
@@ -64,10 +52,13 @@ def _msg_class(name: str):
 def _descriptor(spec) -> ParameterDescriptor:
     from .status import ros_parameter_kind
 
+    # dynamic typing: a YAML `window_s: 2` (an integer) must not stop the node; the
+    # schema coerces and validates every value in _on_set_parameters instead
     d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
-                            type=_KINDS[ros_parameter_kind(spec)])
+                            dynamic_typing=True)
+    d.additional_constraints = f"type: {ros_parameter_kind(spec)}"
     if spec.choices:
-        d.additional_constraints = "one of: " + ", ".join(spec.choices)
+        d.additional_constraints += "; one of: " + ", ".join(spec.choices)
     finite = (spec.lo is not None and math.isfinite(spec.lo) and spec.hi is not None
               and math.isfinite(spec.hi))
     if finite and spec.type is float and not spec.lo_open:

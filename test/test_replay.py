@@ -227,3 +227,31 @@ def test_bad_config_is_exit_2(tmp_path, capsys):
     cfg.write_text("falm_monitor:\n  ros__parameters:\n    window_s: -1.0\n")
     rc, err = run_cli(["replay", str(bag), "--config", str(cfg)], capsys)
     assert rc == 2 and "window_s" in err and math.isfinite(1.0)
+
+
+@pytest.mark.parametrize("mode", ["file", "message"])
+def test_zstd_compressed_bags(tmp_path, mode):
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    from falm_monitor.bagio import OdometryEncoder
+
+    ref, st = flight(n=600, diverge_at=5.0)
+    path = tmp_path / f"zstd_{mode}"
+    w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP if mode == "message"
+               else StoragePlugin.SQLITE3)
+    w.set_compression(CompressionMode.FILE if mode == "file" else CompressionMode.MESSAGE,
+                      CompressionFormat.ZSTD)
+    w.open()
+    cs = w.add_connection("/lander/state", "nav_msgs/msg/Odometry", typestore=TS)
+    cr = w.add_connection("/lander/reference", "nav_msgs/msg/Odometry", typestore=TS)
+    enc = OdometryEncoder()
+    for (tr, pr, qr, vr, wr), (ts_, ps, qs, vs, ws) in zip(ref.rows(), st.rows()):
+        ns = int(round(tr * 1e9))
+        w.write(cr, ns, enc.encode(tr, pr, qr, vr, wr))
+        w.write(cs, ns + 1000, enc.encode(ts_, ps, qs, vs, ws))
+    w.close()
+    plain = make_bag(tmp_path / "plain", n=600, diverge_at=5.0)
+    a = replay_bag(path, CFG, tmp_path / "oa")
+    b = replay_bag(plain, CFG, tmp_path / "ob")
+    assert a["n_samples"] == b["n_samples"] == 600 and a["alarm"] and b["alarm"]
+    assert a["alpha_max"] == pytest.approx(b["alpha_max"], rel=1e-9)
