@@ -44,6 +44,7 @@ from .config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
 from .pipeline import MonitorPipeline
 from .status import INDICATOR_LABELS, LEVEL_NAMES, indicator_vector, monitor_status
 
+
 def _msg_class(name: str):
     pkg, _, cls = name.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), cls)
