@@ -229,13 +229,19 @@ def mc() -> None:
     x0 = initial_conditions(n, 0)
     dx0 = np.tile([1e-2, 0.0], (n, 1))
     integrate_fixed(x0[:10], dx0[:10], 20.0, 0.01, 1, 10.0)
-    t_fix = best_of(lambda: evaluate(integrate_fixed(x0, dx0, 20.0, 0.01, 1, 10.0), "exact"), 2)
+    t_fix = best_of(lambda: integrate_fixed(x0, dx0, 20.0, 0.01, 1, 10.0), 2)
+    tr = integrate_fixed(x0, dx0, 20.0, 0.01, 1, 10.0)
+    t_eval = best_of(lambda: evaluate(tr, "exact"), 2)
     t0 = time.perf_counter()
-    evaluate(integrate_loop(x0, dx0, 20.0, 0.01, 10.0), "exact")
+    integrate_loop(x0, dx0, 20.0, 0.01, 10.0)
     t_loop = time.perf_counter() - t0
     report("exact protocol, 1000 realisations, vectorised fixed-step RK8", t_fix, "s")
-    report("plain loop of solve_ivp DOP853 (rtol 1e-10, atol 1e-12)", t_loop, "s")
-    report("speed-up", t_loop / t_fix, "x", ">= 20")
+    report("plain loop of solve_ivp DOP853 (rtol 1e-10, atol 1e-12), same grid, event",
+           t_loop, "s")
+    report("speed-up of the integration", t_loop / t_fix, "x", ">= 20")
+    report("metrics of the 1000 realisations (the same for both)", t_eval, "s")
+    report("speed-up of the whole study (integration + metrics)",
+           (t_loop + t_eval) / (t_fix + t_eval), "x")
     sub = np.arange(40)  # includes escaping realisations
     ref = integrate_loop(x0[sub], dx0[sub], 20.0, 0.01, 10.0, rtol=1e-13, atol=1e-30)
     fix = integrate_fixed(x0[sub], dx0[sub], 20.0, 0.01, 1, 10.0)

@@ -35,7 +35,6 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .adapters import (
-    FLOAT64_ARRAY,
     HAS_HEADER,
     AdapterError,
     Fields,
@@ -430,22 +429,4 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, st_idx: np.ndarra
     return res, np.asarray(src, dtype=np.intp)
 
 
-def fields_to_arrays(items: list[Fields], seq: np.ndarray) -> FieldArrays:
-    """Pack converted :class:`Fields` into :class:`FieldArrays` (tests, small inputs)."""
-    n = len(items)
-
-    def col(name: str, k: int) -> np.ndarray | None:
-        vals = [getattr(f, name) for f in items]
-        if not vals or vals[0] is None:
-            return None
-        return np.array(vals, dtype=float).reshape(n, k)
-
-    return FieldArrays(
-        np.asarray(seq), np.array([np.nan if f.t is None else f.t for f in items]),
-        np.ones(n, dtype=bool), col("pos", 3), col("vel", 3), col("quat", 4), col("rate", 3),
-        col("arr", len(items[0].arr) if items and items[0].arr is not None else 0),
-    )
-
-
-__all__ = ["MonitorPipeline", "PipelineCounters", "FieldArrays", "process_arrays",
-           "fields_to_arrays", "FLOAT64_ARRAY"]
+__all__ = ["MonitorPipeline", "PipelineCounters", "FieldArrays", "process_arrays"]

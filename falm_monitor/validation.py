@@ -204,10 +204,12 @@ def integrate_fixed(x0: np.ndarray, dx0: np.ndarray, t_end: float, dt: float, su
                     alive &= ~gone
                     znew[:, ~alive] = 0.0  # frozen: keeps the arithmetic finite
                 z = znew
-                prev_size = np.where(alive, sz, prev_size)
-            out[k][:, alive] = z[:, alive]
+                prev_size = sz  # frozen rows are already out of `alive`
+            out[k] = z  # escaped rows: NaN from their escape on, set below
             if not alive.any():
                 break
+    gone_at = t[:, None] >= esc[None, :]  # (T, R): grid points at or after the escape
+    out[np.broadcast_to(gone_at[:, None, :], out.shape)] = np.nan
     traj = out.transpose(2, 0, 1)  # (R, T, 4)
     return Trajectories(t, traj[:, :, :2], traj[:, :, 2:], esc)
 
@@ -316,12 +318,53 @@ def _rank(a: np.ndarray) -> np.ndarray:
     return rankdata(a)
 
 
+def _rows_corr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Pearson correlation of (R, T) arrays (NaN for a constant row)."""
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, (a * b).sum(axis=1) / den, np.nan)
+
+
 def evaluate(tr: Trajectories, protocol: str, start_index: int = 0) -> list[Realisation]:
-    """Compute the true rate, both predictions and their error metrics per realisation."""
+    """Compute the true rate, both predictions and their error metrics per realisation.
+
+    Realisations that ran the whole grid are evaluated together (row-wise array
+    operations); the rest (escaped ones) one by one on their truncated grid. A
+    row's numbers depend on that row alone, whatever else is in the batch.
+    """
+    from scipy.stats import rankdata
+
     h = tr.t[1] - tr.t[0]
-    out = []
-    for r in range(len(tr.escape_t)):
-        m = tr.valid[r] & np.all(np.isfinite(tr.dx[r]), axis=1)
+    R, T = tr.escape_t.shape[0], len(tr.t)
+    finite = tr.valid & np.all(np.isfinite(tr.dx), axis=2)
+    full = finite.all(axis=1)
+    out: list[Realisation | None] = [None] * R
+    idx = np.flatnonzero(full)
+    if len(idx):
+        xn, dx = tr.xn[idx], tr.dx[idx]
+        lnorm = np.log(np.sqrt(np.einsum("rti,rti->rt", dx, dx)) / math.hypot(*DX0))
+        true = np.gradient(lnorm, h, axis=1) if protocol == "paper" else _diff4(lnorm, h)
+        jac = jacobian_mu2(xn)
+        fa = fa_rate(xn, dx)
+        ej, ef = jac - true, fa - true
+        ok = np.isfinite(ej).all(axis=1) & np.isfinite(ef).all(axis=1)
+        rt, rj, rf = rankdata(true, axis=1), rankdata(jac, axis=1), rankdata(fa, axis=1)
+        stats = (np.sqrt(np.mean(ej**2, axis=1)), np.sqrt(np.mean(ef**2, axis=1)),
+                 np.mean(np.abs(ej), axis=1), np.mean(np.abs(ef), axis=1),
+                 np.max(np.abs(ej), axis=1), np.max(np.abs(ef), axis=1),
+                 _rows_corr(jac, true), _rows_corr(fa, true),
+                 _rows_corr(rj, rt), _rows_corr(rf, rt))
+        for j, r in enumerate(idx):
+            if not ok[j]:
+                full[r] = False  # a non-finite rate somewhere: the careful path below
+                continue
+            out[r] = Realisation(start_index + int(r), (float(tr.xn[r, 0, 0]),
+                                                        float(tr.xn[r, 0, 1])),
+                                 False, math.inf, T, *(float(st[j]) for st in stats))
+    for r in np.flatnonzero(~full):
+        m = finite[r]
         npts = int(m.sum())
         lnorm = np.log(np.linalg.norm(tr.dx[r, :npts], axis=1) / math.hypot(*DX0))
         if protocol == "paper":
@@ -334,16 +377,16 @@ def evaluate(tr: Trajectories, protocol: str, start_index: int = 0) -> list[Real
         ej, ef = jac - true, fa - true
         ok = np.isfinite(ej) & np.isfinite(ef)
         ej, ef, tt, jj, ff = ej[ok], ef[ok], true[ok], jac[ok], fa[ok]
-        out.append(Realisation(
-            start_index + r, (float(tr.xn[r, 0, 0]), float(tr.xn[r, 0, 1])),
+        out[r] = Realisation(
+            start_index + int(r), (float(tr.xn[r, 0, 0]), float(tr.xn[r, 0, 1])),
             bool(np.isfinite(tr.escape_t[r])), float(tr.escape_t[r]), int(ok.sum()),
             float(np.sqrt(np.mean(ej**2))), float(np.sqrt(np.mean(ef**2))),
             float(np.mean(np.abs(ej))), float(np.mean(np.abs(ef))),
             float(np.max(np.abs(ej))), float(np.max(np.abs(ef))),
             _corr(jj, tt), _corr(ff, tt),
             _corr(_rank(jj), _rank(tt)), _corr(_rank(ff), _rank(tt)),
-        ))
-    return out
+        )
+    return [r for r in out if r is not None]
 
 
 def aggregate(rows: list[Realisation], escaped: str = "truncate") -> dict:
@@ -496,16 +539,19 @@ def plots(out: Path, study: Study, rows: dict[str, list[Realisation]]) -> list[P
           else integrate_fixed(x0, dx0, study.t_end, study.dt, study.substeps, study.bound))
     lnorm = np.log(np.linalg.norm(tr.dx[0], axis=1) / study.dx0)
     true = np.gradient(lnorm, study.dt) if protocol == "paper" else _diff4(lnorm, study.dt)
+    def save(fig, ax, name: str) -> None:
+        ax.legend()
+        paths.append(out / name)
+        fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+        plt.close(fig)
+
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(tr.t, true, "k", lw=2, label="observed growth rate")
     ax.plot(tr.t, fa_rate(tr.xn[0], tr.dx[0]), "C0--", label="finite-amplitude measure")
     ax.plot(tr.t, jacobian_mu2(tr.xn[0]), "C3:", label="Jacobian measure mu_2(J)")
     ax.set(xlabel="t [s]", ylabel="growth rate [1/s]",
            title=f"realisation {rep.index}, x0 = ({rep.x0[0]:.3f}, {rep.x0[1]:.3f})")
-    ax.legend()
-    paths.append(out / "mc_prediction.png")
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, ax, "mc_prediction.png")
     rj = np.array([r.rmse_jac for r in rr])
     rf = np.array([r.rmse_fa for r in rr])
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -514,10 +560,7 @@ def plots(out: Path, study: Study, rows: dict[str, list[Realisation]]) -> list[P
     ax.hist(rj, bins=bins, alpha=0.6, label="Jacobian", color="C3")
     ax.hist(rf, bins=bins, alpha=0.6, label="finite-amplitude", color="C0")
     ax.set(xscale="log", xlabel="RMSE [1/s]", ylabel="realisations", title="RMSE distribution")
-    ax.legend()
-    paths.append(out / "mc_rmse.png")
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, ax, "mc_rmse.png")
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.hist([r.pearson_jac for r in rr if math.isfinite(r.pearson_jac)], bins=40, alpha=0.6,
             color="C3", label="Jacobian")
@@ -525,20 +568,14 @@ def plots(out: Path, study: Study, rows: dict[str, list[Realisation]]) -> list[P
             color="C0", label="finite-amplitude")
     ax.set(xlabel="Pearson correlation with the observed rate", ylabel="realisations",
            title="correlation")
-    ax.legend()
-    paths.append(out / "mc_correlation.png")
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, ax, "mc_correlation.png")
     fig, ax = plt.subplots(figsize=(5, 5))
     ax.loglog(rj, rf, ".", ms=3)
     lim = [min(rj.min(), rf.min()), max(rj.max(), rf.max())]
     ax.plot(lim, lim, "k--", lw=1, label="equal error")
     ax.set(xlabel="Jacobian RMSE", ylabel="finite-amplitude RMSE",
            title="per-realisation dominance")
-    ax.legend()
-    paths.append(out / "mc_dominance.png")
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, ax, "mc_dominance.png")
     return paths
 
 
