@@ -733,6 +733,7 @@ def _increment_sums(T: np.ndarray, L: np.ndarray, dT: np.ndarray, dL: np.ndarray
     ``(Y - cB d)^2/d = (Y - cA d)^2/d + 2 (cA - cB)(Y - cA d) + (cA - cB)^2 d``.
     """
     N = len(T)
+    k0 = int(k[0]) if len(k) else N
     Kq = 4
     while Kq < 2 * nmax and Kq < N:
         Kq *= 2
@@ -765,9 +766,9 @@ def _increment_sums(T: np.ndarray, L: np.ndarray, dT: np.ndarray, dL: np.ndarray
         sy_a = L[a_end] - L[sc]
         sd_a = T[a_end] - T[sc]
         sq[cross] = part_b + part_a + 2.0 * dc * (sy_a - ca * sd_a) + dc * dc * sd_a
-    span = T[k] - T[s]
+    span = T[k0:] - T[s]  # k runs k0..N-1: slices, not gathers
     with np.errstate(divide="ignore", invalid="ignore"):
-        s_r = (L[k] - L[s]) - rate[ck] * span
+        s_r = (L[k0:] - L[s]) - c_row[k0:] * span
         return sq - s_r * s_r / span
 
 
