@@ -9,7 +9,6 @@ in this VM would otherwise dominate the first pass).
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -273,7 +272,6 @@ def main(argv: list[str] | None = None) -> int:
     names = args.sections or list(SECTIONS)
     for name in names:
         SECTIONS[name]()
-    _ = statistics  # kept for sections that report medians
     return 0
 
 
