@@ -16,13 +16,16 @@ jobs:
       - uses: actions/checkout@v4
         with:
           path: src/falm_monitor
-      - name: Install dependencies (rosdep, then what rosdep takes from pip)
+      - name: Install dependencies (Ubuntu packages, rosbags from pip, then rosdep)
         run: |
           apt-get update
-          apt-get install -y python3-pip python3-hypothesis ros-jazzy-diagnostic-msgs
+          apt-get install -y python3-pip python3-numpy python3-scipy python3-yaml \
+            python3-matplotlib python3-tqdm python3-pytest python3-hypothesis \
+            ros-jazzy-diagnostic-msgs ros-jazzy-launch-ros
+          pip3 install --break-system-packages rosbags
           rosdep update
           rosdep install --from-paths src --ignore-src -y --rosdistro jazzy \
-            || pip3 install --break-system-packages rosbags
+            --skip-keys python3-rosbags-pip
       - name: colcon build
         run: |
           source /opt/ros/jazzy/setup.bash
