@@ -907,7 +907,6 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     res = BatchResult()
     res.events = []
     res.counters = cnt
-    nan_col = np.full(N, np.nan)
     accepted = np.zeros(N, dtype=bool)
 
     ok_t = np.isfinite(t)
@@ -942,7 +941,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
 
     M = len(cand)
     if M == 0:
-        _finish_empty(est, res, t, nan_col, accepted)
+        _finish_empty(est, res, t, accepted)
         return res
     if est._dim is None:
         est._dim = ndim
@@ -1069,7 +1068,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     def put(vals: np.ndarray) -> np.ndarray:
         if all_in:
             return vals
-        col = nan_col.copy()
+        col = np.full(N, np.nan)
         col[cand] = vals
         return col
 
@@ -1097,7 +1096,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     return res
 
 
-def _finish_empty(est, res, t, nan_col, accepted) -> None:
+def _finish_empty(est, res, t, accepted) -> None:
     res["t"] = t
     res["accepted"] = accepted
     for name in INDICATOR_NAMES:
@@ -1106,7 +1105,7 @@ def _finish_empty(est, res, t, nan_col, accepted) -> None:
         elif name == "valid":
             res[name] = np.zeros(len(t), dtype=bool)
         else:
-            res[name] = nan_col.copy()
+            res[name] = np.full(len(t), np.nan)
 
 
 _CAUSES = ("", "amplitude", "growth", "risk")

@@ -42,7 +42,14 @@ except ImportError:  # Humble and older
 
 from .config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
 from .pipeline import MonitorPipeline
-from .status import INDICATOR_LABELS, LEVEL_NAMES, indicator_vector, monitor_status
+from .status import (
+    INDICATOR_LABELS,
+    LEVEL_NAMES,
+    indicator_vector,
+    monitor_status,
+    ros_default,
+    ros_parameter_kind,
+)
 
 
 def _msg_class(name: str):
@@ -51,8 +58,6 @@ def _msg_class(name: str):
 
 
 def _descriptor(spec) -> ParameterDescriptor:
-    from .status import ros_parameter_kind
-
     # dynamic typing: a YAML `window_s: 2` (an integer) must not stop the node; the
     # schema coerces and validates every value in _on_set_parameters instead
     d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
@@ -77,8 +82,6 @@ class MonitorNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self._specs = {s.name: s for s in parameter_specs()}
-        from .status import ros_default
-
         for spec in self._specs.values():
             self.declare_parameter(spec.name, ros_default(spec), _descriptor(spec))
         try:

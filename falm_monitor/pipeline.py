@@ -46,7 +46,7 @@ from .adapters import (
     slerp_batch,
 )
 from .config import MonitorConfig
-from .estimator import BatchResult, Indicators, TransientEstimator
+from .estimator import INDICATOR_NAMES, BatchResult, Indicators, TransientEstimator
 
 
 @dataclass(slots=True)
@@ -419,11 +419,9 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, st_idx: np.ndarra
         return None, np.zeros(0, dtype=np.intp)
     res = BatchResult({"t": np.array([r.t for r in rows]),
                        "accepted": np.ones(len(rows), dtype=bool)})
-    for name in ("log_norm", "alpha_inst", "alpha", "alpha_norm", "beta", "j_risk", "p_bound",
-                 "instability_frequency", "cumulative_instability"):
-        res[name] = np.array([getattr(r, name) for r in rows], dtype=float)
-    res["alarm"] = np.array([r.alarm for r in rows], dtype=bool)
-    res["valid"] = np.array([r.valid for r in rows], dtype=bool)
+    for name in INDICATOR_NAMES:
+        dtype = bool if name in ("alarm", "valid") else float
+        res[name] = np.array([getattr(r, name) for r in rows], dtype=dtype)
     res.events = pipe.estimator.pop_events()
     res.counters = pipe.estimator.counters
     return res, np.asarray(src, dtype=np.intp)

@@ -213,7 +213,7 @@ class OutputBag:
 
     def write(self, stamps_ns: np.ndarray, res: dict[str, np.ndarray]) -> None:
         M, L, D = self._array
-        names = [n for n in INDICATOR_NAMES]
+        names = list(INDICATOR_NAMES)
         layout = L(dim=[D(label=n, size=1, stride=1) for n in names], data_offset=0)
         cols = {n: res[n] for n in names}
         for i, ts in enumerate(stamps_ns.tolist()):
