@@ -32,10 +32,13 @@ Window membership: sample ``i`` is in the window of sample ``k`` when
 ``t_i >= t_k - window_s`` (and no reset lies between them). The streaming path
 keeps shifted running sums, updated in O(1) per sample and recomputed afresh from
 the window (centred values, one pass) every ``max(2 n, 256)`` updates, so they
-cannot drift: amortised O(1), and rare enough to stay out of the p99 latency.
+cannot drift: amortised O(1), and rare enough to stay out of the p99 latency. A
+spike's increment leaving the window would take the digits of the increment sum
+with it, so that event recomputes at once (each spike can cause it once).
 The batch twin computes the same sums with chunked prefix sums whose origins move
 with the chunk, so it keeps 1e-9 parity on series of any length (a global
-``cumsum`` does not: its rounding grows with the series). The increment sum of
+``cumsum`` does not: its rounding grows with the series); windows whose prefix
+difference has lost its digits to a spike are summed directly. The increment sum of
 beta is kept shifted by a reference rate in both paths, so beta, a small
 difference of sums, stays well conditioned.
 """
@@ -71,6 +74,9 @@ INDICATOR_NAMES: tuple[str, ...] = (
 REJECT_REASONS: tuple[str, ...] = ("nonfinite_t", "nonfinite_dx", "bad_length", "duplicate_t")
 
 _RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
+# a difference of sums whose terms exceed its value by this much is recomputed: its
+# rounding (eps times the terms) would exceed 1e-12 of the value
+_CANCEL = 1e4
 _BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
 
 
@@ -239,21 +245,22 @@ def _scaled_log_norm(dx: Sequence[float], p: float) -> float | None:
     return math.log(m) + math.log(r)
 
 
-def log_norm_batch(dx: np.ndarray, p: float) -> np.ndarray:
+def log_norm_batch(dx: np.ndarray, p: float, out: np.ndarray | None = None) -> np.ndarray:
     """Row-wise ln ||dx||_p of an (N, n) array, exact in the log domain.
 
     Rows whose norm would overflow or underflow are rescaled by their largest
     element; an all-zero row gives -inf. Rows with non-finite values give NaN.
+    ``out``: optional float array of shape (N,) for the result.
     """
     dx = np.asarray(dx, dtype=float)
     ncol = dx.shape[1]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         if p == 2.0:  # column by column: the streaming path's order (see _norm_fn)
-            s = dx[:, 0] * dx[:, 0] if ncol else np.zeros(len(dx))
+            sq = dx * dx  # one contiguous pass, then the columns in order
+            r = np.empty(len(dx)) if out is None else out
+            r[:] = sq[:, 0] if ncol else 0.0
             for j in range(1, ncol):
-                s = s + dx[:, j] * dx[:, j]
-            out = 0.5 * np.log(s)
-            bad = ~(np.isfinite(out) & (s > 1e-290))
+                r += sq[:, j]
         else:
             a = np.abs(dx)
             if math.isinf(p):
@@ -265,8 +272,16 @@ def log_norm_batch(dx: np.ndarray, p: float) -> np.ndarray:
                     r = r + col(j)
                 if p != 1.0:
                     r = r ** (1.0 / p)
-            out = np.log(r)
-            bad = ~(np.isfinite(out) & (r > 1e-290))
+        # rows outside (1e-290, inf), or NaN, take the scaled path below; two
+        # reductions tell whether there are any
+        fine = len(r) == 0 or (r.min() > 1e-290 and r.max() < math.inf)
+        bad = np.zeros(0, dtype=bool) if fine else ~((r > 1e-290) & (r < math.inf))
+        if out is None or r is out:
+            out = np.log(r, out=r)
+        else:
+            out = np.log(r, out=out)
+        if p == 2.0:
+            out *= 0.5
     if bad.any():
         idx = np.flatnonzero(bad)
         sub = np.abs(dx[idx])
@@ -530,8 +545,10 @@ class TransientEstimator:
         self._sxx += x * x
         self._sxy += x * y
         cut = t - self._w
+        lost = False
         if win[0][0] < cut:
             t0, l0 = self._t0, self._l0
+            q_out = 0.0
             while win[0][0] < cut:
                 to, lo, _ = win.popleft()
                 xo = to - t0
@@ -540,12 +557,18 @@ class TransientEstimator:
                 self._sy -= yo
                 self._sxx -= xo * xo
                 self._sxy -= xo * yo
-                self._sq -= win[0][2]
+                qo = win[0][2]
+                self._sq -= qo
+                if qo > q_out:
+                    q_out = qo
+            # an increment far larger than the rest (a spike) leaving the window
+            # takes the digits of the increment sum with it: recompute now
+            lost = q_out > _CANCEL * self._sq
         self._t_prev = t
         self._l_prev = lv
         n = len(win)
         self._since += 1
-        if self._since >= 2 * n and self._since >= _RECOMPUTE_MIN:
+        if lost or (self._since >= 2 * n and self._since >= _RECOMPUTE_MIN):
             self._recompute()
 
         alpha = beta = j_risk = p_bound = math.nan
@@ -666,23 +689,30 @@ class TransientEstimator:
             speed = np.asarray(speed, dtype=float).reshape(-1)
             if speed.shape != t.shape:
                 raise ValueError(f"speed must have shape ({len(t)},), got {speed.shape}")
-        # Chunks that fit in cache, each carrying the state to the next: faster than
-        # whole-array passes, and memory stays bounded by the chunk, not the series.
-        step = max(_BATCH_CHUNK, 8 * len(self._win))
-        if len(t) <= step:
-            return _batch(self, t, dx, speed)
+        N = len(t)
         res = BatchResult()
         res.events = []
         res.counters = self.counters
-        for i in range(0, len(t), step):
-            part = _batch(self, t[i:i + step], dx[i:i + step],
-                          None if speed is None else speed[i:i + step])
-            if not res:
-                for k, v in part.items():
-                    res[k] = np.empty(len(t), dtype=v.dtype)
-            for k, v in part.items():
-                res[k][i:i + step] = v
-            res.events.extend(part.events)
+        res["t"] = t
+        res["accepted"] = np.empty(N, dtype=bool)
+        for name in INDICATOR_NAMES:
+            if name == "alpha_norm" and speed is None:
+                # no speed, no information: a read-only NaN view, not N floats of memory
+                res[name] = np.broadcast_to(np.float64(np.nan), (N,))
+            else:
+                res[name] = np.empty(N, dtype=bool if name in ("alarm", "valid") else float)
+        # Chunks that fit in cache, each carrying the state to the next: faster than
+        # whole-array passes, and the work memory is bounded by the chunk.
+        step = max(_BATCH_CHUNK, 8 * len(self._win))
+        hist = None
+        for i in range(0, N, step):
+            j = min(i + step, N)
+            out = {k: v[i:j] for k, v in res.items() if k != "t" and v.flags.writeable}
+            hist = _batch(self, t[i:j], dx[i:j], None if speed is None else speed[i:j],
+                          out, res.events, hist)
+        if hist is not None:  # the window as the streaming path keeps it
+            self._win = deque(zip(hist[0].tolist(), hist[1].tolist(), [0.0] * len(hist[0])))
+            self._recompute()
         return res
 
 
@@ -698,175 +728,245 @@ def estimate_batch(t: np.ndarray, dx: np.ndarray, config: EstimatorConfig | None
 
 
 # ---------------------------------------------------------------------------------
-def _window_starts(seg: np.ndarray, w: float) -> np.ndarray:
-    """``searchsorted(seg, seg - w, 'left')`` for a strictly increasing ``seg``.
+# The batch twin. It avoids what is slow in numpy: np.cumsum (a sequential loop,
+# about ten times an elementwise add), np.where and boolean indexing over whole
+# arrays, and fresh temporaries. Rare cases (faults, resets, short windows) are
+# found with one reduction or a search and handled on their rows only.
+_BLOCK = 8  # rows per block of the blocked prefix sums
+
+
+def _prefix_chunks(a: np.ndarray, K: int) -> None:
+    """In place: inclusive prefix sums within every K-row chunk of each row of ``a``.
+
+    ``a`` is C-contiguous with shape (q, F), F a multiple of K, K of ``_BLOCK``.
+    Blocks of ``_BLOCK`` rows are summed with vector adds across all blocks at once,
+    then each block gets the sum of the blocks before it in its chunk (a cumsum
+    over block totals only): twice as fast as ``np.cumsum``, same size of rounding.
+    """
+    B = _BLOCK
+    v = a.reshape(-1, B)
+    for j in range(1, B):
+        np.add(v[:, j], v[:, j - 1], out=v[:, j])
+    if K > B:
+        before = np.zeros((a.size // K, K // B))
+        np.cumsum(v[:, B - 1].reshape(-1, K // B)[:, :-1], axis=1, out=before[:, 1:])
+        # one contiguous add (a broadcast over blocks of 8 would loop 8 at a time)
+        a += np.repeat(before.reshape(-1), B).reshape(a.shape)
+
+
+def _chunkwise(op, a: np.ndarray, per_chunk: np.ndarray, K: int, out: np.ndarray) -> None:
+    """``out = op(a, per_chunk[row // K])`` without building the per-row array."""
+    n = len(a)
+    full = n // K
+    if full:
+        op(a[:full * K].reshape(full, K), per_chunk[:full, None],
+           out=out[:full * K].reshape(full, K))
+    if full * K < n:
+        op(a[full * K:], per_chunk[full], out=out[full * K:])
+
+
+def _first_at_least(x: np.ndarray, x0: float, thr: float) -> int:
+    """First index i of the non-decreasing ``x`` with the float test ``x[i] - x0 >= thr``.
+
+    A search on ``x0 + thr`` lands within a row of the answer (rounding of the sum);
+    the answer is then fixed with the exact test the streaming path makes.
+    """
+    n = len(x)
+    i = int(np.searchsorted(x, x0 + thr, side="left"))
+    while i > 0 and x[i - 1] - x0 >= thr:
+        i -= 1
+    while i < n and not (x[i] - x0 >= thr):
+        i += 1
+    return i
+
+
+def _window_starts(seg: np.ndarray, w: float, first: int = 0) -> np.ndarray:
+    """``searchsorted(seg, seg - w, 'left')[first:]`` for a strictly increasing ``seg``.
 
     Searches every 64th row, steps the rows between by one (exact for steady
     sampling), verifies every row and searches again only where the step guess
     was wrong: the same answer as a full search at a fraction of its cost.
     """
-    n = len(seg)
-    cut = seg - w
+    cut = seg[first:] - w
+    n = len(cut)
     if n < 256:
         return np.searchsorted(seg, cut, side="left")
-    j = np.arange(n)
-    base = np.searchsorted(seg, cut[::64], side="left")
-    s = np.minimum(np.repeat(base, 64)[:n] + (j & 63), j)
+    i = np.arange(n)
+    s = np.repeat(np.searchsorted(seg, cut[::64], side="left"), 64)[:n]
+    s += i & 63
+    i += first
+    np.minimum(s, i, out=s)
+    # s[i] is right iff seg[s] >= cut > seg[s - 1]; at s = 0, seg[-1] (the largest
+    # stamp) fails the second test and that row is searched again: harmless
     ok = seg.take(s) >= cut
-    below = s > 0
-    ok[below] &= seg.take(s[below] - 1) < cut[below]
+    ok &= seg.take(s - 1) < cut
     if not ok.all():
         bad = np.flatnonzero(~ok)
         s[bad] = np.searchsorted(seg, cut[bad], side="left")
     return s
 
 
-def _increment_sums(T: np.ndarray, L: np.ndarray, dT: np.ndarray, dL: np.ndarray,
-                    inc: np.ndarray, s: np.ndarray, k: np.ndarray, nmax: int) -> np.ndarray:
-    """``sum (Y_i - a dt_i)^2 / dt_i`` over the increments s+1..k of each window.
-
-    ``a`` is the window's mean rate. The sum is kept as ``sum (Y - c dt)^2 / dt``
-    with ``c`` the mean rate of a chunk of at least two windows (so ``c`` stays
-    near the local rate and the final difference stays well conditioned, as in the
-    streaming path) and converted to ``a`` at the end; a window spans at most two
-    such chunks, whose rates are reconciled with
-    ``(Y - cB d)^2/d = (Y - cA d)^2/d + 2 (cA - cB)(Y - cA d) + (cA - cB)^2 d``.
-    """
-    N = len(T)
-    k0 = int(k[0]) if len(k) else N
-    Kq = 4
-    while Kq < 2 * nmax and Kq < N:
-        Kq *= 2
-    nq = -(-N // Kq)
-    starts = np.arange(nq) * Kq
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rate = np.add.reduceat(dL, starts) / np.add.reduceat(dT, starts)
-    rate = np.where(np.isfinite(rate), rate, 0.0)
-    c_row = np.repeat(rate, Kq)[:N]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = dL - c_row * dT
-        Q = np.where(inc, r * r / np.where(inc, dT, 1.0), 0.0)
-    pad = nq * Kq - N
-    buf = np.zeros((nq, Kq + 1))
-    buf[:, 1:] = (np.concatenate([Q, np.zeros(pad)]) if pad else Q).reshape(nq, Kq)
-    np.cumsum(buf[:, 1:], axis=1, out=buf[:, 1:])
-    flat = buf.reshape(-1)
-    ck = k // Kq
-    cs = s // Kq
-    # rows s+1..k of one chunk: incl[k] - incl[s]
-    sq = flat[k + ck + 1] - flat[s + cs + 1]
-    cross = np.flatnonzero(cs != ck)
-    if len(cross):
-        sc, kc = s[cross], k[cross]
-        a_end = (cs[cross] + 1) * Kq - 1
-        part_a = flat[a_end + cs[cross] + 1] - flat[sc + cs[cross] + 1]  # rows s+1..a_end
-        part_b = flat[kc + ck[cross] + 1] - flat[ck[cross] * Kq + ck[cross]]
-        ca, cb = rate[cs[cross]], rate[ck[cross]]
-        dc = ca - cb
-        sy_a = L[a_end] - L[sc]
-        sd_a = T[a_end] - T[sc]
-        sq[cross] = part_b + part_a + 2.0 * dc * (sy_a - ca * sd_a) + dc * dc * sd_a
-    span = T[k0:] - T[s]  # k runs k0..N-1: slices, not gathers
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s_r = (L[k0:] - L[s]) - c_row[k0:] * span
-        return sq - s_r * s_r / span
-
-
-def _window_sums(T: np.ndarray, L: np.ndarray, R: np.ndarray, s: np.ndarray, k0: int,
-                 seg0: np.ndarray | None):
+def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndarray,
+                 k0: int):
     """Centred window sums over rows s[j]..k0+j (inclusive) for each new row j.
 
     Prefix sums restart every ``K`` rows (K >= 16 times the longest window). A
-    row's origin is the first row of its chunk or of its segment (``seg0``: index
-    of the segment's first row; None: one segment), whichever is later, so
-    rounding stays proportional to a chunk, not to the series, and the short
-    windows after a reset are as exact as the streaming path's. The increment
-    sum for beta is shifted by the chunk's mean rate ``c``,
-    ``sum (Y - c dt)^2 / dt``, for the conditioning the streaming path gets from
-    its own shift. A window spans at most two chunks; the older part is shifted
-    into the newer part's origin and rate. ``R`` flags rows that start a segment
-    (their increment is not one). Returns (n, dxx, dxy, bnum) with
-    ``bnum = sum over the window's increments of (Y - a dt)^2 / dt``, a = mean rate.
+    row's origin is the first row of its chunk or of its segment (``seg_starts``:
+    first rows of the segments, ascending, starting with 0), whichever is later,
+    so rounding stays proportional to a chunk, not to the series, and the short
+    windows after a reset are as exact as the streaming path's. A window spans
+    at most two chunks; the older part is shifted into the newer part's origin.
+
+    The increment sum for beta, ``sum (Y - c dt)^2 / dt``, is shifted by the
+    chunk's mean rate ``c``, for the conditioning the streaming path gets from
+    its own shift (beta is a small difference of sums), and its prefix restarts
+    every ``Kq >= 2`` windows' rows: a positive sum over a whole chunk would
+    cost beta digits. A window's increments in the older chunk are converted to
+    the newer rate with ``(Y - cb d)^2/d = (Y - ca d)^2/d + (ca - cb) (2 Y -
+    (ca + cb) d)``. A segment's first row has no increment.
+
+    Returns (n, nf, dxx, dxy, bnum): window counts (int and float), centred
+    ``sum (x - mean)^2`` and ``sum (x - mean)(y - mean)``, and ``bnum = sum over
+    the window's increments of (Y - a dt)^2 / dt`` with a the window's mean rate.
     """
     N = len(T)
     k = np.arange(k0, N)
-    n = k - s + 1
+    n = k - s
+    n += 1
+    nmax = int(n.max(initial=1))
     # K >= 16 windows: few windows cross a chunk boundary, and the rounding of a
     # window sum (about 12 eps (K/n)^3 of its centred value) stays near 1e-11.
     K = 64
-    while K < 16 * int(n.max(initial=1)) and K < N:
+    while K < 16 * nmax and K < N:
         K *= 2
+    if K >= N:  # one chunk: pad to a block only
+        K = -(-N // _BLOCK) * _BLOCK
     nch = -(-N // K)
-    pad = nch * K - N
+    F = nch * K
     starts = np.arange(nch) * K
-    c_t = T[starts]
-    c_l = L[starts]
-    if seg0 is None:  # one segment: every row's origin is its chunk's first row
-        o_t = np.repeat(c_t, K)[:N]
-        o_l = np.repeat(c_l, K)[:N]
+    one_seg = len(seg_starts) == 1
+    if one_seg:  # every row's origin is its chunk's first row
+        oi = None
     else:
+        seg0 = np.repeat(seg_starts, np.diff(np.append(seg_starts, N)))
         oi = np.maximum(np.repeat(starts, K)[:N], seg0)  # origin row of each row
-        o_t = T[oi]
-        o_l = L[oi]
-    # increments ending at each row (none at a segment's first row)
+
+    W = np.empty((4, F))  # X, Y, XX, XY; prefix sums in place
+    W[:, N:] = 0.0
+    X, Y = W[0, :N], W[1, :N]
+    if oi is None:
+        _chunkwise(np.subtract, T, T[starts], K, X)
+        _chunkwise(np.subtract, L, L[starts], K, Y)
+    else:
+        np.subtract(T, T.take(oi), out=X)
+        np.subtract(L, L.take(oi), out=Y)
+    np.multiply(X, X, out=W[2, :N])
+    np.multiply(X, Y, out=W[3, :N])
+    # increments ending at each row; a segment's first row has none
     dT = np.empty(N)
     dL = np.empty(N)
-    dT[0] = dL[0] = 0.0
     np.subtract(T[1:], T[:-1], out=dT[1:])
     np.subtract(L[1:], L[:-1], out=dL[1:])
-    inc = ~R
-    inc[0] = False
-    dT = np.where(inc, dT, 0.0)
-    dL = np.where(inc, dL, 0.0)
+    dT[seg_starts] = 0.0
+    dL[seg_starts] = 0.0
+    Kq = 8
+    while Kq < 2 * nmax and Kq < N:
+        Kq *= 2
+    sub = np.arange(0, N, Kq)
+    Fq = len(sub) * Kq
+    # Q's prefix restarts every sub-chunk, so that it stays of the size of a
+    # window's sum (a positive sum over 16 windows would cost beta a digit); row 1
+    # is row 0 minus its sub-chunk's total: the sum over the rows after r
+    PQ = np.empty((2, Fq))
+    PQ[0, N:] = 0.0
+    Q = PQ[0, :N]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rate = np.add.reduceat(dL, starts) / np.add.reduceat(dT, starts)
+    rate[~np.isfinite(rate)] = 0.0
+    _chunkwise(np.multiply, dT, rate, K, Q)
+    np.subtract(dL, Q, out=Q)
+    np.multiply(Q, Q, out=Q)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(Q, dT, out=Q)
+    Q[seg_starts] = 0.0
+    _prefix_chunks(W, K)
+    _prefix_chunks(PQ[:1], Kq)
+    P2 = PQ.reshape(2, -1, Kq)
+    np.subtract(P2[0], P2[0, :, -1:], out=P2[1])
 
-    def pad2(a: np.ndarray) -> np.ndarray:
-        if pad:
-            a = np.concatenate([a, np.zeros(pad)])
-        return a.reshape(nch, K)
-
-    # one cumsum per quantity into rows with a leading zero: for row r of chunk c,
-    # the exclusive prefix sits at flat index r + c and the inclusive one at r + c + 1
-    buf = np.zeros((4, nch, K + 1))
-    X = buf[0, :, 1:]
-    X[...] = pad2(T - o_t)
-    Y = buf[1, :, 1:]
-    Y[...] = pad2(L - o_l)
-    np.multiply(X, X, out=buf[2, :, 1:])
-    np.multiply(X, Y, out=buf[3, :, 1:])
-    np.cumsum(buf[:, :, 1:], axis=2, out=buf[:, :, 1:])
-    flat = buf.reshape(4, -1)
-    ck = k // K
-    cs = s // K
-    cross = cs != ck
-    ex_s = s + cs
-    in_k = k + ck + 1
-    # same chunk: rows s..k = incl[k] - excl[s]; crossing windows are fixed below
-    sums = np.take(flat, in_k, axis=1) - np.take(flat, ex_s, axis=1)
+    # exclusive prefix at s (rows s..k); a prefix that starts at a chunk's first
+    # row is 0
+    G = np.take(W, s - 1, axis=1)
+    lo = np.searchsorted(s, starts, side="left")
+    hi = np.searchsorted(s, starts, side="right")
+    for a, b in zip(lo.tolist(), hi.tolist()):
+        if b > a:
+            G[:, a:b] = 0.0
+    # windows whose start lies in the chunk before their own: rows starts[c]..
+    # of chunk c up to the first whose s reaches starts[c] (s is non-decreasing)
+    ci = np.concatenate([np.arange(max(int(starts[c]) - k0, 0), int(lo[c]))
+                         for c in range(1, nch)] or [np.zeros(0, dtype=np.intp)])
+    ci = ci.astype(np.intp)
+    if len(ci):
+        Gc = G[:, ci]
+    sums = np.subtract(W[:, k0:N], G, out=G)
     sx, sy, sxx, sxy = sums
-    if cross.any():
-        ci = np.flatnonzero(cross)
+    # increments s+1..k: the prefix at k less the one at s or, when s lies in the
+    # sub-chunk before k's, plus the sum over the rows after s in that sub-chunk
+    e = np.repeat(sub - 1, Kq)[k0:N]  # last row before the newest row's sub-chunk
+    idx = (s <= e).astype(np.intp)
+    idx *= Fq
+    idx += s
+    sq = PQ.reshape(-1).take(idx)
+    np.subtract(PQ[0, k0:N], sq, out=sq)
+    # a spike's increment elsewhere in the sub-chunk of s makes the prefixes
+    # large and their difference inexact: such windows are summed directly below
+    lost = P2[0, :, -1].take(s // Kq) > _CANCEL * sq
+    if len(ci):
+        kc = ci + k0
         sc = s[ci]
-        a_end = (cs[ci] + 1) * K - 1  # last row of the older chunk
-        ax, ay, axx, axy = (np.take(flat, a_end + cs[ci] + 1, axis=1)
-                            - np.take(flat, ex_s[ci], axis=1))
-        bx, by, bxx, bxy = (np.take(flat, in_k[ci], axis=1)
-                            - np.take(flat, ck[ci] * K + ck[ci], axis=1))
+        ck = kc // K
+        cs = sc // K
+        a_end = (cs + 1) * K - 1  # last row of the older chunk
+        ax, ay, axx, axy = W[:, a_end] - Gc
+        bx, by, bxx, bxy = W[:, kc]
         na = (a_end - sc + 1).astype(float)
-        dt = o_t[sc] - c_t[ck[ci]]  # older origin in the newer one
-        dl = o_l[sc] - c_l[ck[ci]]
+        o_s = starts[cs] if oi is None else oi[sc]
+        dt = T[o_s] - T[starts[ck]]  # older origin in the newer one
+        dl = L[o_s] - L[starts[ck]]
         # rows of the older chunk in the newer origin: x' = x + dt, y' = y + dl
         sx[ci] = bx + ax + na * dt
         sy[ci] = by + ay + na * dl
         sxx[ci] = bxx + axx + 2.0 * dt * ax + na * dt * dt
         sxy[ci] = bxy + axy + dt * ay + dl * ax + na * dt * dl
+        ca, cb = rate[cs], rate[ck]
+        sy_a = L[a_end] - L[sc]
+        sd_a = T[a_end] - T[sc]
+        sq[ci] += (ca - cb) * (2.0 * sy_a - (ca + cb) * sd_a)
     nf = n.astype(float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        dxx = sxx - sx * sx / nf
-        dxy = sxy - sx * sy / nf
-    bnum = _increment_sums(T, L, dT, dL, inc, s, k, int(n.max(initial=1)))
+        dxx = sx * sx
+        dxx /= nf
+        np.subtract(sxx, dxx, out=dxx)
+        dxy = sx * sy
+        dxy /= nf
+        np.subtract(sxy, dxy, out=dxy)
+        span = T.take(s)
+        np.subtract(T[k0:], span, out=span)
+        s_r = L.take(s)
+        np.subtract(L[k0:], s_r, out=s_r)
+        c_k = np.repeat(rate, K)[k0:N]  # the shift rate of each newest row
+        c_k *= span
+        s_r -= c_k
+        s_r *= s_r
+        s_r /= span
+        bnum = np.subtract(sq, s_r, out=s_r)
     # windows far shorter than a chunk (filling after a reset, sparse data): their
     # origin would be up to K rows away, so sum them directly about their newest row
-    short = np.flatnonzero(n * 64 <= K)
+    short = n * 64 <= K
+    if lost.any():
+        short |= lost
+    short = np.flatnonzero(short) if short.any() else ()
     if len(short):
         ks, ns = k[short], n[short]
         tk, lk = T[ks], L[ks]
@@ -893,219 +993,272 @@ def _window_sums(T: np.ndarray, L: np.ndarray, R: np.ndarray, s: np.ndarray, k0:
             dxx[short] = zxx - zx * zx / nsf
             dxy[short] = zxy - zx * zy / nsf
         bnum[short] = zq
-    return n, dxx, dxy, bnum
+    return n, nf, dxx, dxy, bnum
 
 
-def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarray | None
-           ) -> BatchResult:
-    """One vectorised chunk (shapes already checked by update_batch)."""
+def _steps(tc: np.ndarray, t_prev: float | None) -> np.ndarray:
+    """Stamp differences to the previous accepted stamp (NaN for the first ever)."""
+    d = np.empty(len(tc))
+    if len(tc):
+        np.subtract(tc[1:], tc[:-1], out=d[1:])
+        d[0] = tc[0] - t_prev if t_prev is not None else math.nan
+    return d
+
+
+def _min_step(d: np.ndarray) -> float:
+    """Smallest stamp step, ignoring the NaN of a first-ever sample (inf if none)."""
+    m = float(d[1:].min()) if len(d) > 1 else math.inf
+    return m if not len(d) or math.isnan(d[0]) else min(m, float(d[0]))
+
+
+def _max_step(d: np.ndarray) -> float:
+    """Largest stamp step, ignoring the NaN of a first-ever sample (-inf if none)."""
+    m = float(d[1:].max()) if len(d) > 1 else -math.inf
+    return m if not len(d) or math.isnan(d[0]) else max(m, float(d[0]))
+
+
+_Hist = tuple[np.ndarray, np.ndarray]
+
+
+def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarray | None,
+           out: dict[str, np.ndarray], events: list[AlarmEvent], hist: _Hist | None
+           ) -> _Hist | None:
+    """One vectorised chunk (shapes checked by update_batch), written into ``out``.
+
+    ``hist`` is the window (stamps, log norms) the previous chunk left, or None to
+    take it from the estimator; returns the window this chunk leaves (None: no
+    change). The caller stores it in the estimator after the last chunk: the
+    running sums need recomputing once per call, not once per chunk.
+    """
     c = est.config
     N = len(t)
     cnt = est.counters
     cnt.received += N
     alarm_before = est._alarm.raised
-    res = BatchResult()
-    res.events = []
-    res.counters = cnt
-    accepted = np.zeros(N, dtype=bool)
-
-    ok_t = np.isfinite(t)
-    cnt.nonfinite_t += int(N - ok_t.sum())
     ndim = dx.shape[1]
     if (est._dim is not None and ndim != est._dim) or ndim == 0:
-        cnt.bad_length += int(ok_t.sum())
-        cand = np.zeros(0, dtype=np.intp)
-        lv_all = np.zeros(0)
+        n_ok = int(np.isfinite(t).sum())
+        cnt.nonfinite_t += N - n_ok
+        cnt.bad_length += n_ok
+        _finish_empty(est, out)
+        return hist
+    lv = log_norm_batch(dx, est._p, out=out["log_norm"])
+    # One reduction each finds out whether anything is non-finite (NaN propagates;
+    # a finite sum that overflows only sends us to the exact test).
+    if math.isfinite(np.add.reduce(t)) and not math.isnan(np.add.reduce(lv)):
+        cand = None  # every row is a candidate
+        tc = t
+        n_ok = N
     else:
-        lv_all = log_norm_batch(dx, est._p)
-        ok_dx = ~np.isnan(lv_all)
-        cnt.nonfinite_dx += int((ok_t & ~ok_dx).sum())
-        cand = np.flatnonzero(ok_t & ok_dx)
+        ok_t = np.isfinite(t)
+        ok = ~np.isnan(lv)
+        ok &= ok_t
+        n_ok = int(ok.sum())
+        cnt.nonfinite_t += N - int(ok_t.sum())
+        cnt.nonfinite_dx += int(ok_t.sum()) - n_ok
+        cand = np.flatnonzero(ok)
+        tc = t[cand]
+        lv = lv[cand]
 
     # duplicates: compared with the previous *accepted* stamp, so iterate until stable
-    tc = t[cand]
     min_dt = c.min_dt_s
     t_prev0 = est._t_prev
-    while len(cand):
-        prev = np.empty(len(tc))
-        prev[1:] = tc[:-1]
-        prev[0] = t_prev0 if t_prev0 is not None else np.nan
-        d = tc - prev
-        dup = (d >= 0.0) & (d < min_dt)
-        if not dup.any():
-            break
-        keep = ~dup
-        cand, tc = cand[keep], tc[keep]
-    n_ok = int((ok_t & ~np.isnan(lv_all)).sum()) if len(lv_all) else 0
-    cnt.duplicate_t += n_ok - len(cand)
+    d = _steps(tc, t_prev0)
+    if _min_step(d) < min_dt:
+        while True:
+            dup = d >= 0.0
+            dup &= d < min_dt
+            if not dup.any():
+                break
+            keep = ~dup
+            cand = np.arange(N)[keep] if cand is None else cand[keep]
+            tc, lv = tc[keep], lv[keep]
+            d = _steps(tc, t_prev0)
+    M = len(tc)
+    cnt.duplicate_t += n_ok - M
+    direct = cand is None  # every row accepted: compute into the output columns
 
-    M = len(cand)
+    def dest(name: str) -> np.ndarray:
+        return out[name] if direct else np.empty(M)
+
     if M == 0:
-        _finish_empty(est, res, t, accepted)
-        return res
+        _finish_empty(est, out)
+        return hist
     if est._dim is None:
         est._dim = ndim
     cnt.accepted += M
-    accepted[cand] = True
-    lv = lv_all[cand]
-    floored = lv < est._log_eps
-    cnt.floored += int(floored.sum())
-    lv = np.where(floored, est._log_eps, lv)
-    if t_prev0 is None:
-        d = np.empty(M)
-        d[0] = np.nan
-        d[1:] = np.diff(tc)
+    if lv.min() < est._log_eps:
+        floored = lv < est._log_eps
+        cnt.floored += int(floored.sum())
+        lv[floored] = est._log_eps
+    if _min_step(d) >= 0.0 and _max_step(d) <= c.max_gap_s:
+        reset = np.zeros(0, dtype=np.intp)
     else:
-        d = np.diff(tc, prepend=t_prev0)
-    back = d < 0.0
-    gap = d > c.max_gap_s
-    reset = back | gap
-    if t_prev0 is None:
-        reset[0] = True
-    cnt.time_backwards += int(back.sum())
-    cnt.gap += int(gap.sum())
+        reset = np.flatnonzero((d < 0.0) | (d > c.max_gap_s))
+        cnt.time_backwards += int((d[reset] < 0.0).sum())
+        cnt.gap += int((d[reset] > c.max_gap_s).sum())
+    if t_prev0 is None and (not len(reset) or reset[0] != 0):
+        reset = np.concatenate([[0], reset]).astype(np.intp)
 
     # combined arrays: the carried window first (one segment), then the new rows
-    H = len(est._win)
-    if H and not reset[0]:
-        hist = np.array(est._win, dtype=float).reshape(H, 3)
-    else:
-        hist = np.zeros((0, 3))
-        H = 0
-    T = np.concatenate([hist[:, 0], tc])
-    L = np.concatenate([hist[:, 1], lv])
-    l_prev = np.empty(M)
-    l_prev[1:] = lv[:-1]
-    l_prev[0] = est._l_prev
-    with np.errstate(divide="ignore", invalid="ignore"):
-        y_inc = lv - l_prev
-        alpha_inst = np.where(reset, np.nan, y_inc / d)
-    R = np.concatenate([np.zeros(H, dtype=bool), reset])
+    if hist is None and est._win:
+        rows = np.array(est._win, dtype=float).reshape(-1, 3)
+        hist = (rows[:, 0], rows[:, 1])
+    H = 0 if hist is None or (len(reset) and reset[0] == 0) else len(hist[0])
     if H:
-        R[0] = True
-    seg_starts = np.flatnonzero(R)
-    seg_ends = np.append(seg_starts[1:], len(T))
-    s = np.empty(len(T), dtype=np.intp)
-    t_r = np.empty(len(T))
+        T = np.concatenate([hist[0], tc])
+        L = np.concatenate([hist[1], lv])
+        seg_starts = np.concatenate([[0], H + reset]).astype(np.intp)
+    else:  # no history: the first row starts a segment (t_prev None, or a reset)
+        T, L = tc, lv
+        seg_starts = reset.astype(np.intp)
+        if not len(seg_starts) or seg_starts[0] != 0:
+            seg_starts = np.concatenate([[0], seg_starts]).astype(np.intp)
+    alpha_inst = dest("alpha_inst")
+    np.subtract(lv[1:], lv[:-1], out=alpha_inst[1:])
+    alpha_inst[0] = lv[0] - est._l_prev
+    with np.errstate(divide="ignore", invalid="ignore"):
+        alpha_inst /= d
+    alpha_inst[reset] = np.nan
+
+    # window starts and the first stamp of each new row's segment
     w = est._w
-    for a, b in zip(seg_starts, seg_ends):
-        seg = T[a:b]
-        s[a:b] = a + _window_starts(seg, w)
-        t_r[a:b] = seg[0]
-    if H:
-        t_r[: seg_ends[0]] = est._t_r
-    sk = s[H:]
-    seg0 = None
-    if len(seg_starts) > 1:
-        seg0 = np.maximum.accumulate(np.where(R, np.arange(len(T)), 0))
-    n, dxx, dxy, bnum = _window_sums(T, L, R, sk, H, seg0)
+    seg_ends = np.append(seg_starts[1:], len(T))
+    parts = []
+    t_r0 = []
+    for a, b in zip(seg_starts.tolist(), seg_ends.tolist()):
+        first = max(H - a, 0)
+        if b - a > first:
+            parts.append(a + _window_starts(T[a:b], w, first))
+            t_r0.append(est._t_r if a == 0 and H else float(T[a]))
+    s = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    n, nf, dxx, dxy, bnum = _window_sums(T, L, seg_starts, s, H)
+    n_min = int(n.min())
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        alpha = np.where((n >= 2) & (dxx > 0.0), dxy / dxx, np.nan)
-        alpha[np.abs(alpha) < est._alpha_res] = 0.0
-        beta = np.where(n >= 3, np.maximum(bnum, 0.0) / (n - 2), np.nan)
-        bf = np.maximum(beta, est._beta_min)
-        j_risk = alpha * alpha / bf
-        p_bound = np.where(alpha > 0.0, 1.0, np.exp(-j_risk * est._half_h))
-    p_bound = np.where(n >= 3, p_bound, np.nan)
-    j_risk = np.where(n >= 3, j_risk, np.nan)
-    filled = (n >= c.min_samples) & (n >= 3) & (tc - t_r[H:] >= w)
-    finite = np.isfinite(j_risk) & np.isfinite(alpha_inst)
-    valid = filled & finite
-    cnt.nonfinite_indicator += int((filled & ~finite).sum())
+        alpha = np.divide(dxy, dxx, out=dest("alpha"))
+        if n_min < 2 or not dxx.min() > 0.0:
+            alpha[(n < 2) | ~(dxx > 0.0)] = np.nan
+        tiny = np.abs(alpha) < est._alpha_res
+        if tiny.any():
+            alpha[tiny] = 0.0
+        np.maximum(bnum, 0.0, out=bnum)
+        nf -= 2.0
+        beta = np.divide(bnum, nf, out=dest("beta"))
+        if n_min < 3:
+            beta[n < 3] = np.nan
+        j_risk = np.maximum(beta, est._beta_min, out=dest("j_risk"))  # NaN stays NaN
+        np.divide(alpha * alpha, j_risk, out=j_risk)
+        p_bound = np.multiply(j_risk, -est._half_h, out=dest("p_bound"))
+        np.exp(p_bound, out=p_bound)
+        p_bound[alpha > 0.0] = 1.0
+        if n_min < 3:
+            p_bound[n < 3] = np.nan
 
+    # valid: window filled (min_samples, and window_s since the segment's first
+    # stamp; elapsed time grows within a segment) and finite indicators
+    filled = np.zeros(M, dtype=bool)
+    n_need = max(c.min_samples, 3)
+    seg_new = [max(a - H, 0) for a in seg_starts.tolist()]
+    seg_new_end = seg_new[1:] + [M]
+    for a, b, tr in zip(seg_new, seg_new_end, t_r0):
+        i0 = a + _first_at_least(tc[a:b], tr, w)
+        filled[i0:b] = True
+    if n_min < n_need:
+        filled &= n >= n_need
+    valid = filled
+    if not (math.isfinite(np.add.reduce(j_risk)) and math.isfinite(np.add.reduce(alpha_inst))):
+        valid = filled & np.isfinite(j_risk) & np.isfinite(alpha_inst)
+        cnt.nonfinite_indicator += int(filled.sum() - valid.sum())
+
+    # running totals carried from before (blocked prefix sums: rounding of the
+    # order of the streaming path's, relative 1e-16 per step)
     cum = est._cum
-    dv = np.where(valid, d, 0.0)
-    pos = valid & (alpha > 0.0)
-    # running totals carried from before; the rounding order differs from the
-    # streaming path's by one association only (relative 1e-16)
-    t_total = np.cumsum(dv)
+    Mp = -(-M // _BLOCK) * _BLOCK
+    acc = np.zeros((3, Mp))
+    pos = alpha > 0.0
+    pos &= valid
+    np.copyto(acc[0, :M], d, where=valid)
+    np.copyto(acc[1, :M], d, where=pos)
+    with np.errstate(invalid="ignore"):
+        np.copyto(acc[2, :M], alpha * d, where=pos)
+    _prefix_chunks(acc, Mp)
+    t_total, t_pos, cumi = acc[:, :M]
     t_total += cum.t_total
-    dp = np.where(pos, d, 0.0)
-    t_pos = np.cumsum(dp)
     t_pos += cum.t_pos
-    dp = np.where(pos, alpha * d, 0.0)
-    cumi = np.cumsum(dp)
     cumi += cum.cum
-    with np.errstate(divide="ignore", invalid="ignore"):
-        freq = np.where(t_total > 0.0, t_pos / t_total, 0.0)
+    freq = dest("instability_frequency")
+    freq[:] = 0.0
+    np.divide(t_pos, t_total, out=freq, where=t_total > 0.0)
     cum.t_total, cum.t_pos, cum.cum = float(t_total[-1]), float(t_pos[-1]), float(cumi[-1])
-
-    alpha_norm = np.full(M, np.nan)
-    if sp is not None:
-        spc = sp[cand]
-        fin = np.isfinite(spc)
-        cnt.nonfinite_speed += int((~fin).sum())
-        alpha_norm = np.where(fin, alpha / np.maximum(np.where(fin, spc, 1.0), c.v_min), np.nan)
 
     # alarm condition codes: 0 none, 1 amplitude, 2 growth, 3 risk
     code = np.zeros(M, dtype=np.int8)
-    gate = valid & (lv > est._log_floor)
-    g = alpha > c.alpha_threshold
-    r = p_bound > c.p_max
+    gate = lv > est._log_floor
+    gate &= valid
     mode = c.growth_condition
-    if mode == "alpha":
-        code[gate & g] = 2
-    elif mode == "p_bound":
-        code[gate & r] = 3
-    elif mode == "alpha_or_p_bound":
-        code[gate & r] = 3
-        code[gate & g] = 2
-    else:
-        code[gate & g & r] = 2
-    code[lv > est._log_limit] = 1
-    alarm = _alarm_batch(est, tc, code, res.events)
+    if mode != "alpha":
+        r = p_bound > c.p_max
+        r &= gate
+    if mode in ("p_bound", "alpha_or_p_bound"):
+        code[r] = 3
+    if mode != "p_bound":
+        g = alpha > c.alpha_threshold
+        g &= r if mode == "alpha_and_p_bound" else gate
+        code[g] = 2
+    if est._log_limit < math.inf:
+        code[lv > est._log_limit] = 1
+    alarm = _alarm_batch(est, tc, code, events)
 
     # carry the state over as the streaming path would have left it
     last_s = int(s[-1])
-    est._win = deque(zip(T[last_s:].tolist(), L[last_s:].tolist(), [0.0] * (len(T) - last_s)))
-    est._t_r = float(t_r[-1])
-    est._recompute()
+    hist = (T[last_s:].copy(), L[last_s:].copy())
+    est._t_r = t_r0[-1]
     est._t_prev = float(tc[-1])
     est._l_prev = float(lv[-1])
 
-    all_in = M == N
-
-    def put(vals: np.ndarray) -> np.ndarray:
-        if all_in:
-            return vals
-        col = np.full(N, np.nan)
-        col[cand] = vals
-        return col
-
-    res["t"] = t
-    res["accepted"] = accepted
-    res["log_norm"] = put(lv)
-    res["alpha_inst"] = put(alpha_inst)
-    res["alpha"] = put(alpha)
-    res["alpha_norm"] = put(alpha_norm)
-    res["beta"] = put(beta)
-    res["j_risk"] = put(j_risk)
-    res["p_bound"] = put(p_bound)
-    res["instability_frequency"] = put(freq)
-    res["cumulative_instability"] = put(cumi)
+    cols = {"cumulative_instability": cumi}
+    if not direct:
+        cols.update({"log_norm": lv, "alpha_inst": alpha_inst, "alpha": alpha, "beta": beta,
+                     "j_risk": j_risk, "p_bound": p_bound, "instability_frequency": freq})
+    if "alpha_norm" in out:
+        alpha_norm = np.full(M, np.nan)
+        if sp is not None:
+            spc = sp if cand is None else sp[cand]
+            fin = np.isfinite(spc)
+            cnt.nonfinite_speed += M - int(fin.sum())
+            with np.errstate(invalid="ignore"):
+                np.divide(alpha, np.maximum(spc, c.v_min), out=alpha_norm, where=fin)
+        cols["alpha_norm"] = alpha_norm
+    if direct:
+        out["accepted"][:] = True
+        for name, v in cols.items():
+            out[name][:] = v
+        out["alarm"][:] = alarm
+        out["valid"][:] = valid
+        return hist
+    out["accepted"][:] = False
+    out["accepted"][cand] = True
+    for name, v in cols.items():
+        col = out[name]
+        col[:] = np.nan
+        col[cand] = v
     # alarm of rejected rows: the state the alarm had then (forward fill)
-    if all_in:
-        res["alarm"] = alarm
-        res["valid"] = valid
-    else:
-        idx = np.searchsorted(cand, np.arange(N), side="right") - 1
-        res["alarm"] = np.where(idx >= 0, alarm[np.maximum(idx, 0)], alarm_before)
-        vcol = np.zeros(N, dtype=bool)
-        vcol[cand] = valid
-        res["valid"] = vcol
-    return res
+    idx = np.searchsorted(cand, np.arange(N), side="right") - 1
+    out["alarm"][:] = np.where(idx >= 0, alarm[np.maximum(idx, 0)], alarm_before)
+    out["valid"][:] = False
+    out["valid"][cand] = valid
+    return hist
 
 
-def _finish_empty(est, res, t, accepted) -> None:
-    res["t"] = t
-    res["accepted"] = accepted
-    for name in INDICATOR_NAMES:
+def _finish_empty(est: TransientEstimator, out: dict[str, np.ndarray]) -> None:
+    """Fill the rows of a chunk without one accepted sample."""
+    for name, col in out.items():
         if name == "alarm":
-            res[name] = np.full(len(t), est._alarm.raised)
-        elif name == "valid":
-            res[name] = np.zeros(len(t), dtype=bool)
+            col[:] = est._alarm.raised
+        elif name in ("valid", "accepted"):
+            col[:] = False
         else:
-            res[name] = np.full(len(t), np.nan)
+            col[:] = np.nan
 
 
 _CAUSES = ("", "amplitude", "growth", "risk")
@@ -1162,29 +1315,34 @@ def _alarm_batch(est: TransientEstimator, tc: np.ndarray, code: np.ndarray,
             # rid is non-decreasing: a run's first qualifying row is where rid changes
             pos = np.flatnonzero(np.diff(rid, prepend=-1) != 0)
             first_ok[rid[pos]] = ok_idx[pos]
-    toggles = np.zeros(M, dtype=np.int8)
+    # A qualifying run toggles the state iff its kind differs from the state,
+    # which is the kind of the last toggling run: so the toggles are where the
+    # kinds of the qualifying runs change (the state before counts as a kind).
+    qual = np.flatnonzero(first_ok >= 0)
+    kind = run_on[qual]
+    before = np.empty(len(kind), dtype=bool)
+    before[:1] = al.raised
+    before[1:] = kind[:-1]
+    toggles = qual[kind != before]
+    state = np.empty(M, dtype=bool)
     raised = al.raised
     cause = al.cause
-    for ri in np.flatnonzero(first_ok >= 0):
+    since = 0  # the state is `raised` from row `since` on, until the next toggle
+    for ri in toggles.tolist():
         i = int(first_ok[ri])
-        if run_on[ri] and not raised:
-            raised = True
+        state[since:i] = raised
+        since, raised = i, not raised
+        if raised:
             cause = _CAUSES[int(code[i])]
-            toggles[i] = 1
-            events.append(AlarmEvent(float(tc[i]), "raised", cause))
-        elif not run_on[ri] and raised:
-            raised = False
-            toggles[i] = -1
-            events.append(AlarmEvent(float(tc[i]), "cleared", cause))
-    state = (int(al.raised) + np.cumsum(toggles)) > 0
-    # the streaming state after the last sample
+        events.append(AlarmEvent(float(tc[i]), "raised" if raised else "cleared", cause))
+    state[since:] = raised
     last = len(rs) - 1
+    toggled_in_last = bool(len(toggles)) and int(toggles[-1]) == last
+    # the streaming state after the last sample: which run-timer is pending
     al.raised = raised
     al.cause = cause
     last_on = bool(run_on[last])
-    # which run-timer is pending after the batch
     lr_start = float(start_t[last])
-    toggled_in_last = bool((toggles[rs[last]:] != 0).any())
     if raised:
         al.cond_since = None
         al.clear_since = None if (last_on or toggled_in_last) else lr_start

@@ -170,6 +170,52 @@ def test_streaming_equals_batch_with_faults(cfg):
     assert len(batch.events) > 0
 
 
+@pytest.mark.parametrize("fault", ["none", "backwards", "duplicate", "gap", "nan_t", "nan_dx",
+                                   "zero_dx", "huge_dx"])
+def test_streaming_equals_batch_with_one_fault(fault):
+    """Each fault alone, on a clean series: the batch's fast path meets each slow path."""
+    rng = np.random.default_rng(11)
+    n = 5000
+    t = np.cumsum(rng.uniform(0.008, 0.012, n))
+    dx = np.exp(0.3 * t)[:, None] * (1.0 + 0.01 * rng.standard_normal((n, 3)))
+    k = 2500
+    if fault == "backwards":
+        t[k:] -= 2.0
+    elif fault == "duplicate":
+        t[k] = t[k - 1]
+    elif fault == "gap":
+        t[k:] += 3.0
+    elif fault == "nan_t":
+        t[k] = np.nan
+    elif fault == "nan_dx":
+        dx[k, 1] = np.inf
+    elif fault == "zero_dx":
+        dx[k] = 0.0
+    elif fault == "huge_dx":
+        dx[k] = 1e300
+    cfg = EstimatorConfig(window_s=1.0, hold_s=0.05, clear_s=0.1, max_gap_s=0.5)
+    est, rows = run_stream(t, dx, cfg)
+    batch = estimate_batch(t, dx, cfg)
+    assert_parity(rows, batch)
+    assert est.counters == batch.counters
+    assert est.pop_events() == batch.events
+
+
+def test_spike_leaving_the_window_leaves_exact_sums():
+    """A 1e300 spike's increments dwarf the rest; once they leave, the sums are exact."""
+    cfg = EstimatorConfig(window_s=1.0)
+    est = TransientEstimator(cfg)
+    rng = np.random.default_rng(3)
+    for k in range(400):
+        t = 0.01 * k
+        v = 1e300 if k == 150 else math.exp(0.3 * t) * (1 + 0.01 * rng.standard_normal())
+        est.update(t, [v, v])
+        if k in (252, 253, 260, 300):  # the spike has just left, and a little later
+            run = np.array(est.running_sums())
+            exact = np.array(est.exact_sums())
+            assert np.all(np.abs(run - exact) <= 1e-12 * np.abs(exact) + 1e-12), k
+
+
 def test_batch_in_chunks_continues_the_stream():
     t, dx, speed = faulty_series(20000, 6)
     cfg = EstimatorConfig(window_s=0.5, hold_s=0.05, clear_s=0.2)
