@@ -71,9 +71,16 @@ def estimator() -> None:
     dxb = 0.3 * rng.standard_normal((N, 6))
     cfg = EstimatorConfig(window_s=2.0)
     estimate_batch(tb[:200_000], dxb[:200_000], cfg)
-    el = best_of(lambda: estimate_batch(tb, dxb, cfg), 3)
-    report("batch estimate_batch, 10^7 samples of 6-D dx", N / el, "samples/s",
+    # Five runs: in this VM, faulting in the 0.7 GB of fresh result columns
+    # costs 0.1 s in some runs and up to 1 s in others (huge-page compaction)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        estimate_batch(tb, dxb, cfg)
+        times.append(time.perf_counter() - t0)
+    report("batch estimate_batch, 10^7 samples of 6-D dx", N / min(times), "samples/s",
            ">= 10,000,000")
+    report("  median of the 5 runs", N / float(np.median(times)), "samples/s")
 
 
 @section

@@ -741,14 +741,15 @@ def _prefix_chunks(a: np.ndarray, K: int) -> None:
     ``a`` is C-contiguous with shape (q, F), F a multiple of K, K of ``_BLOCK``.
     Blocks of ``_BLOCK`` rows are summed with vector adds across all blocks at once,
     then each block gets the sum of the blocks before it in its chunk (a cumsum
-    over block totals only): twice as fast as ``np.cumsum``, same size of rounding.
+    over block totals only): about twice as fast as ``np.cumsum``, whose loop is
+    sequential, with rounding of the same size.
     """
     B = _BLOCK
     v = a.reshape(-1, B)
     for j in range(1, B):
         np.add(v[:, j], v[:, j - 1], out=v[:, j])
     if K > B:
-        before = np.zeros((a.size // K, K // B))
+        before = np.zeros((a.size // K, K // B))  # exclusive prefix of block totals
         np.cumsum(v[:, B - 1].reshape(-1, K // B)[:, :-1], axis=1, out=before[:, 1:])
         # one contiguous add (a broadcast over blocks of 8 would loop 8 at a time)
         a += np.repeat(before.reshape(-1), B).reshape(a.shape)
@@ -830,9 +831,8 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     the window's increments of (Y - a dt)^2 / dt`` with a the window's mean rate.
     """
     N = len(T)
-    k = np.arange(k0, N)
-    n = k - s
-    n += 1
+    n = np.arange(k0 + 1, N + 1)
+    n -= s
     nmax = int(n.max(initial=1))
     # K >= 16 windows: few windows cross a chunk boundary, and the rounding of a
     # window sum (about 12 eps (K/n)^3 of its centred value) stays near 1e-11.
@@ -881,7 +881,11 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     PQ[0, N:] = 0.0
     Q = PQ[0, :N]
     with np.errstate(divide="ignore", invalid="ignore"):
-        rate = np.add.reduceat(dL, starts) / np.add.reduceat(dT, starts)
+        if oi is None:  # one segment: the chunk's end points tell its mean rate
+            ends = np.minimum(starts + K, N) - 1
+            rate = (L[ends] - L[starts]) / (T[ends] - T[starts])
+        else:
+            rate = np.add.reduceat(dL, starts) / np.add.reduceat(dT, starts)
     rate[~np.isfinite(rate)] = 0.0
     _chunkwise(np.multiply, dT, rate, K, Q)
     np.subtract(dL, Q, out=Q)
@@ -914,14 +918,16 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     # increments s+1..k: the prefix at k less the one at s or, when s lies in the
     # sub-chunk before k's, plus the sum over the rows after s in that sub-chunk
     e = np.repeat(sub - 1, Kq)[k0:N]  # last row before the newest row's sub-chunk
-    idx = (s <= e).astype(np.intp)
-    idx *= Fq
+    idx = np.multiply(s <= e, Fq)
     idx += s
     sq = PQ.reshape(-1).take(idx)
     np.subtract(PQ[0, k0:N], sq, out=sq)
     # a spike's increment elsewhere in the sub-chunk of s makes the prefixes
     # large and their difference inexact: such windows are summed directly below
-    lost = P2[0, :, -1].take(s // Kq) > _CANCEL * sq
+    tot = P2[0, :, -1]
+    lost = None
+    if tot.max() > _CANCEL * sq.min():
+        lost = tot.take(s // Kq) > _CANCEL * sq
     if len(ci):
         kc = ci + k0
         sc = s[ci]
@@ -963,12 +969,14 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
         bnum = np.subtract(sq, s_r, out=s_r)
     # windows far shorter than a chunk (filling after a reset, sparse data): their
     # origin would be up to K rows away, so sum them directly about their newest row
-    short = n * 64 <= K
-    if lost.any():
-        short |= lost
-    short = np.flatnonzero(short) if short.any() else ()
+    short = ()
+    if int(n.min()) * 64 <= K or lost is not None:
+        sel = n * 64 <= K
+        if lost is not None:
+            sel |= lost
+        short = np.flatnonzero(sel)
     if len(short):
-        ks, ns = k[short], n[short]
+        ks, ns = short + k0, n[short]
         tk, lk = T[ks], L[ks]
         with np.errstate(divide="ignore", invalid="ignore"):
             a_rate = (lk - L[s[short]]) / (tk - T[s[short]])
@@ -1174,21 +1182,20 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     # order of the streaming path's, relative 1e-16 per step)
     cum = est._cum
     Mp = -(-M // _BLOCK) * _BLOCK
-    acc = np.zeros((3, Mp))
-    pos = alpha > 0.0
-    pos &= valid
-    np.copyto(acc[0, :M], d, where=valid)
-    np.copyto(acc[1, :M], d, where=pos)
-    with np.errstate(invalid="ignore"):
-        np.copyto(acc[2, :M], alpha * d, where=pos)
+    acc = np.empty((3, Mp))
+    acc[:, M:] = 0.0
+    d[reset] = 0.0  # never valid; their steps may be NaN or negative
+    dv = np.multiply(d, valid, out=acc[0, :M])  # time steps counted
+    np.multiply(dv, alpha > 0.0, out=acc[1, :M])  # ... with alpha > 0
+    np.fmax(alpha, 0.0, out=acc[2, :M])  # fmax: NaN alpha counts 0
+    acc[2, :M] *= dv
+    acc[:, 0] += (cum.t_total, cum.t_pos, cum.cum)
     _prefix_chunks(acc, Mp)
     t_total, t_pos, cumi = acc[:, :M]
-    t_total += cum.t_total
-    t_pos += cum.t_pos
-    cumi += cum.cum
     freq = dest("instability_frequency")
-    freq[:] = 0.0
-    np.divide(t_pos, t_total, out=freq, where=t_total > 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(t_pos, t_total, out=freq)
+    freq[:int(np.searchsorted(t_total, 0.0, side="right"))] = 0.0  # no valid time yet
     cum.t_total, cum.t_pos, cum.cum = float(t_total[-1]), float(t_pos[-1]), float(cumi[-1])
 
     # alarm condition codes: 0 none, 1 amplitude, 2 growth, 3 risk

@@ -386,3 +386,15 @@ def test_property_random_faults_never_crash_and_match_batch(steps, p):
     batch = estimate_batch(t, dx, cfg)
     assert batch.counters == c
     assert_parity(rows, batch)
+
+
+@pytest.mark.parametrize("q,F,K", [(4, 65536, 4096), (1, 1024, 512), (3, 72, 72), (1, 8, 8),
+                                   (5, 3 * 4096, 4096)])
+def test_blocked_prefix_sums_equal_chunked_cumsum(q, F, K):
+    """The batch's blocked prefix sums equal np.cumsum within each K-row chunk."""
+    from falm_monitor.estimator import _prefix_chunks
+
+    a = np.random.default_rng(q + K).standard_normal((q, F))
+    want = np.cumsum(a.reshape(q, -1, K), axis=2).reshape(q, F)
+    _prefix_chunks(a, K)
+    np.testing.assert_allclose(a, want, rtol=0, atol=1e-13 * K)
