@@ -918,7 +918,7 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     # increments s+1..k: the prefix at k less the one at s or, when s lies in the
     # sub-chunk before k's, plus the sum over the rows after s in that sub-chunk
     e = np.repeat(sub - 1, Kq)[k0:N]  # last row before the newest row's sub-chunk
-    idx = np.multiply(s <= e, Fq)
+    idx = np.multiply(s <= e, Fq, dtype=np.intp)
     idx += s
     sq = PQ.reshape(-1).take(idx)
     np.subtract(PQ[0, k0:N], sq, out=sq)
