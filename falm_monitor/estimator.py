@@ -167,6 +167,8 @@ class BatchResult(dict):
     Rows of rejected samples have ``accepted`` False, ``valid`` False and NaN
     indicators (``alarm`` holds the state it had). ``events`` lists the alarm
     transitions; ``counters`` is the estimator's :class:`Counters` afterwards.
+    Without a speed, ``alpha_norm`` is all NaN and stored as a read-only
+    broadcast view (no memory); ``t`` is the input stamps themselves.
     """
 
     events: list[AlarmEvent]

@@ -216,6 +216,15 @@ def test_spike_leaving_the_window_leaves_exact_sums():
             assert np.all(np.abs(run - exact) <= 1e-12 * np.abs(exact) + 1e-12), k
 
 
+def test_batch_leaves_its_inputs_untouched():
+    t, dx, speed = faulty_series(3000, 8)
+    copies = (t.copy(), dx.copy(), speed.copy())
+    res = estimate_batch(t, dx, EstimatorConfig(window_s=0.5), speed=speed)
+    for before, after in zip(copies, (t, dx, speed)):
+        np.testing.assert_array_equal(before, after)
+    assert np.isfinite(res["alpha_norm"]).any()
+
+
 def test_batch_in_chunks_continues_the_stream():
     t, dx, speed = faulty_series(20000, 6)
     cfg = EstimatorConfig(window_s=0.5, hold_s=0.05, clear_s=0.2)
