@@ -216,13 +216,18 @@ def test_spike_leaving_the_window_leaves_exact_sums():
             assert np.all(np.abs(run - exact) <= 1e-12 * np.abs(exact) + 1e-12), k
 
 
-def test_batch_leaves_its_inputs_untouched():
+@pytest.mark.parametrize("faulty", [True, False])
+def test_batch_leaves_its_inputs_untouched(faulty):
     t, dx, speed = faulty_series(3000, 8)
+    if not faulty:  # every row accepted: the path that writes into the result columns
+        rng = np.random.default_rng(8)
+        t, dx, speed = np.arange(3000) * 0.01, rng.standard_normal((3000, 6)), np.full(3000, 5.0)
     copies = (t.copy(), dx.copy(), speed.copy())
     res = estimate_batch(t, dx, EstimatorConfig(window_s=0.5), speed=speed)
     for before, after in zip(copies, (t, dx, speed)):
         np.testing.assert_array_equal(before, after)
     assert np.isfinite(res["alpha_norm"]).any()
+    assert res["accepted"].all() != faulty
 
 
 def test_batch_in_chunks_continues_the_stream():
