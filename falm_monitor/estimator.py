@@ -857,8 +857,14 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     W[:, N:] = 0.0
     X, Y = W[0, :N], W[1, :N]
     if oi is None:
-        _chunkwise(np.subtract, T, T[starts], K, X)
-        _chunkwise(np.subtract, L, L[starts], K, Y)
+        # the origin of a chunk: its middle stamp and its mean log norm, so that
+        # the centred values are small (a glitch at its first row, say, would
+        # otherwise offset every y of the chunk and cost Dxy digits)
+        c_t = T[np.minimum(starts + K // 2, N - 1)]
+        with np.errstate(invalid="ignore"):
+            c_l = np.add.reduceat(L, starts) / np.diff(np.append(starts, N))
+        _chunkwise(np.subtract, T, c_t, K, X)
+        _chunkwise(np.subtract, L, c_l, K, Y)
     else:
         np.subtract(T, T.take(oi), out=X)
         np.subtract(L, L.take(oi), out=Y)
@@ -889,12 +895,7 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
         else:
             rate = np.add.reduceat(dL, starts) / np.add.reduceat(dT, starts)
     rate[~np.isfinite(rate)] = 0.0
-    _chunkwise(np.multiply, dT, rate, K, Q)
-    np.subtract(dL, Q, out=Q)
-    np.multiply(Q, Q, out=Q)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(Q, dT, out=Q)
-    Q[seg_starts] = 0.0
+    _increments_q(dT, dL, rate, K, seg_starts, Q)
     _prefix_chunks(W, K)
     _prefix_chunks(PQ[:1], Kq)
     P2 = PQ.reshape(2, -1, Kq)
@@ -926,10 +927,15 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     np.subtract(PQ[0, k0:N], sq, out=sq)
     # a spike's increment elsewhere in the sub-chunk of s makes the prefixes
     # large and their difference inexact: such windows are summed directly below
+    # An increment that dwarfs a window's (a spike) elsewhere in the sub-chunk of
+    # s makes the prefixes large and their difference inexact: such windows are
+    # summed from dyadic block sums instead, which take no differences.
     tot = P2[0, :, -1]
-    lost = None
     if tot.max() > _CANCEL * sq.min():
-        lost = tot.take(s // Kq) > _CANCEL * sq
+        lost = np.flatnonzero(tot.take(s // Kq) > _CANCEL * sq)
+        if len(lost):
+            q = _increments_q(dT, dL, rate, K, seg_starts, np.empty(N))
+            sq[lost] = _range_sums(q, s[lost] + 1, lost + (k0 + 1))
     if len(ci):
         kc = ci + k0
         sc = s[ci]
@@ -939,9 +945,12 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
         ax, ay, axx, axy = W[:, a_end] - Gc
         bx, by, bxx, bxy = W[:, kc]
         na = (a_end - sc + 1).astype(float)
-        o_s = starts[cs] if oi is None else oi[sc]
-        dt = T[o_s] - T[starts[ck]]  # older origin in the newer one
-        dl = L[o_s] - L[starts[ck]]
+        if oi is None:  # older origin in the newer one
+            dt = c_t[cs] - c_t[ck]
+            dl = c_l[cs] - c_l[ck]
+        else:
+            dt = T[oi[sc]] - T[starts[ck]]
+            dl = L[oi[sc]] - L[starts[ck]]
         # rows of the older chunk in the newer origin: x' = x + dt, y' = y + dl
         sx[ci] = bx + ax + na * dt
         sy[ci] = by + ay + na * dl
@@ -971,12 +980,7 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
         bnum = np.subtract(sq, s_r, out=s_r)
     # windows far shorter than a chunk (filling after a reset, sparse data): their
     # origin would be up to K rows away, so sum them directly about their newest row
-    short = ()
-    if int(n.min()) * 64 <= K or lost is not None:
-        sel = n * 64 <= K
-        if lost is not None:
-            sel |= lost
-        short = np.flatnonzero(sel)
+    short = np.flatnonzero(n * 64 <= K) if int(n.min()) * 64 <= K else ()
     if len(short):
         ks, ns = short + k0, n[short]
         tk, lk = T[ks], L[ks]
@@ -1004,6 +1008,46 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
             dxy[short] = zxy - zx * zy / nsf
         bnum[short] = zq
     return n, nf, dxx, dxy, bnum
+
+
+def _increments_q(dT: np.ndarray, dL: np.ndarray, rate: np.ndarray, K: int,
+                  seg_starts: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``(dL - c dt)^2 / dt`` of each row's increment, c = its chunk's rate (0: none)."""
+    _chunkwise(np.multiply, dT, rate, K, out)
+    np.subtract(dL, out, out=out)
+    np.multiply(out, out, out=out)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(out, dT, out=out)
+    out[seg_starts] = 0.0
+    return out
+
+
+def _range_sums(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``q[lo:hi].sum()`` for each pair, from dyadic block sums (a segment tree).
+
+    Each range is the sum of at most two blocks a level, never a difference of
+    prefix sums, so a huge value outside a range costs it nothing; O(log n) per
+    range.
+    """
+    out = np.zeros(len(lo))
+    lo = lo.copy()
+    hi = hi.copy()
+    level = q
+    while True:
+        act = lo < hi
+        if not act.any():
+            return out
+        m = np.flatnonzero(act & (lo & 1).astype(bool))
+        out[m] += level[lo[m]]
+        lo[m] += 1
+        m = np.flatnonzero(act & (hi & 1).astype(bool))
+        hi[m] -= 1
+        out[m] += level[hi[m]]
+        lo >>= 1
+        hi >>= 1
+        if len(level) % 2:
+            level = np.append(level, 0.0)
+        level = level[0::2] + level[1::2]
 
 
 def _steps(tc: np.ndarray, t_prev: float | None) -> np.ndarray:

@@ -412,3 +412,37 @@ def test_blocked_prefix_sums_equal_chunked_cumsum(q, F, K):
     want = np.cumsum(a.reshape(q, -1, K), axis=2).reshape(q, F)
     _prefix_chunks(a, K)
     np.testing.assert_allclose(a, want, rtol=0, atol=1e-13 * K)
+
+
+def test_dyadic_range_sums_equal_direct_sums_and_ignore_spikes_outside():
+    from falm_monitor.estimator import _range_sums
+
+    rng = np.random.default_rng(5)
+    q = rng.random(1001)
+    lo = rng.integers(0, 1001, 400)
+    hi = np.minimum(lo + rng.integers(0, 300, 400), 1001)
+    want = np.array([math.fsum(q[a:b]) for a, b in zip(lo, hi)])
+    np.testing.assert_allclose(_range_sums(q, lo, hi), want, rtol=1e-14, atol=0)
+    q[500] = 1e300  # outside every range below: no digit of theirs may be lost
+    lo, hi = np.array([0, 501, 300]), np.array([500, 900, 500])
+    want = np.array([math.fsum(q[a:b]) for a, b in zip(lo, hi)])
+    np.testing.assert_allclose(_range_sums(q, lo, hi), want, rtol=1e-14, atol=0)
+
+
+def test_streaming_equals_batch_on_glitchy_telemetry():
+    """Glitches (dX 1e12 times for one sample) every 3 s: both paths keep their digits."""
+    rng = np.random.default_rng(12)
+    n = 20000
+    t = np.arange(n) * 0.01
+    dx = np.exp(0.001 * np.cumsum(rng.standard_normal(n)))[:, None] * (
+        1 + 1e-4 * rng.standard_normal((n, 4)))
+    dx[::300] *= 1e12
+    cfg = EstimatorConfig(window_s=1.0)
+    est, rows = run_stream(t, dx, cfg)
+    batch = estimate_batch(t, dx, cfg)
+    assert_parity(rows, batch)
+    # between glitches, beta to 1e-9 of itself, not of the glitches' scale (alpha and
+    # j_risk, near 0 here, are at their rounding floor: assert_parity covers them)
+    calm = (np.arange(n) % 300 > 102) & (np.arange(n) > 300)
+    a = np.array([r.beta for r in rows])[calm]
+    np.testing.assert_allclose(batch["beta"][calm], a, rtol=1e-9, atol=0)
