@@ -813,12 +813,14 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
                  k0: int):
     """Centred window sums over rows s[j]..k0+j (inclusive) for each new row j.
 
-    Prefix sums restart every ``K`` rows (K >= 16 times the longest window). A
-    row's origin is the first row of its chunk or of its segment (``seg_starts``:
-    first rows of the segments, ascending, starting with 0), whichever is later,
-    so rounding stays proportional to a chunk, not to the series, and the short
-    windows after a reset are as exact as the streaming path's. A window spans
-    at most two chunks; the older part is shifted into the newer part's origin.
+    Prefix sums restart every ``K`` rows (K >= 16 times the longest window), so
+    rounding stays proportional to a chunk, not to the series. With one segment
+    a chunk's origin is its middle stamp and mean log norm; with several
+    (``seg_starts``: first rows of the segments, ascending, starting with 0) a
+    row's origin is the first row of its chunk or of its segment, whichever is
+    later, so the short windows after a reset are as exact as the streaming
+    path's. A window spans at most two chunks; the older part is shifted into
+    the newer part's origin.
 
     The increment sum for beta, ``sum (Y - c dt)^2 / dt``, is shifted by the
     chunk's mean rate ``c``, for the conditioning the streaming path gets from
@@ -826,7 +828,8 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     every ``Kq >= 2`` windows' rows: a positive sum over a whole chunk would
     cost beta digits. A window's increments in the older chunk are converted to
     the newer rate with ``(Y - cb d)^2/d = (Y - ca d)^2/d + (ca - cb) (2 Y -
-    (ca + cb) d)``. A segment's first row has no increment.
+    (ca + cb) d)``. A segment's first row has no increment. Windows next to a
+    spike are summed from dyadic block sums (:func:`_range_sums`).
 
     Returns (n, nf, dxx, dxy, bnum): window counts (int and float), centred
     ``sum (x - mean)^2`` and ``sum (x - mean)(y - mean)``, and ``bnum = sum over
@@ -846,8 +849,7 @@ def _window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.nda
     nch = -(-N // K)
     F = nch * K
     starts = np.arange(nch) * K
-    one_seg = len(seg_starts) == 1
-    if one_seg:  # every row's origin is its chunk's first row
+    if len(seg_starts) == 1:  # one origin a chunk (below)
         oi = None
     else:
         seg0 = np.repeat(seg_starts, np.diff(np.append(seg_starts, N)))
@@ -1059,16 +1061,12 @@ def _steps(tc: np.ndarray, t_prev: float | None) -> np.ndarray:
     return d
 
 
-def _min_step(d: np.ndarray) -> float:
-    """Smallest stamp step, ignoring the NaN of a first-ever sample (inf if none)."""
-    m = float(d[1:].min()) if len(d) > 1 else math.inf
-    return m if not len(d) or math.isnan(d[0]) else min(m, float(d[0]))
-
-
-def _max_step(d: np.ndarray) -> float:
-    """Largest stamp step, ignoring the NaN of a first-ever sample (-inf if none)."""
-    m = float(d[1:].max()) if len(d) > 1 else -math.inf
-    return m if not len(d) or math.isnan(d[0]) else max(m, float(d[0]))
+def _step_range(d: np.ndarray) -> tuple[float, float]:
+    """Smallest and largest stamp step, ignoring a first-ever sample's NaN."""
+    lo, hi = (float(d[1:].min()), float(d[1:].max())) if len(d) > 1 else (math.inf, -math.inf)
+    if len(d) and not math.isnan(d[0]):
+        lo, hi = min(lo, float(d[0])), max(hi, float(d[0]))
+    return lo, hi
 
 
 _Hist = tuple[np.ndarray, np.ndarray]
@@ -1118,7 +1116,8 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
     min_dt = c.min_dt_s
     t_prev0 = est._t_prev
     d = _steps(tc, t_prev0)
-    if _min_step(d) < min_dt:
+    d_lo, d_hi = _step_range(d)
+    if d_lo < min_dt:
         while True:
             dup = d >= 0.0
             dup &= d < min_dt
@@ -1128,6 +1127,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
             cand = np.arange(N)[keep] if cand is None else cand[keep]
             tc, lv = tc[keep], lv[keep]
             d = _steps(tc, t_prev0)
+        d_lo, d_hi = _step_range(d)
     M = len(tc)
     cnt.duplicate_t += n_ok - M
     direct = cand is None  # every row accepted: compute into the output columns
@@ -1145,7 +1145,7 @@ def _batch(est: TransientEstimator, t: np.ndarray, dx: np.ndarray, sp: np.ndarra
         floored = lv < est._log_eps
         cnt.floored += int(floored.sum())
         lv[floored] = est._log_eps
-    if _min_step(d) >= 0.0 and _max_step(d) <= c.max_gap_s:
+    if d_lo >= 0.0 and d_hi <= c.max_gap_s:
         reset = np.zeros(0, dtype=np.intp)
     else:
         reset = np.flatnonzero((d < 0.0) | (d > c.max_gap_s))
