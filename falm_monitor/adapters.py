@@ -286,10 +286,6 @@ _MIN_FLOATS = {ODOMETRY: 3 + 4 + 36 + 3 + 3 + 36, POSE_STAMPED: 7, POSE_COV_STAM
                TWIST_STAMPED: 6}
 
 
-class CdrError(AdapterError):
-    """Raw bytes that are not a valid CDR message of the expected type."""
-
-
 class CdrExtractor:
     """Read stamps and kinematic fields straight from CDR-serialised messages.
 

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import FalmError
+from .estimator.rules import risk_batch
 
 VectorField = Callable[[np.ndarray], np.ndarray]
 
@@ -112,15 +113,6 @@ def matrix_norm(A, p: float = 2) -> np.ndarray:
         return np.linalg.norm(A, ord=2, axis=(-2, -1))
     flat = A.reshape(-1, *A.shape[-2:])
     return np.array([_pnorm_power(M, p) for M in flat]).reshape(A.shape[:-2])
-
-
-def _dual(v: np.ndarray, p: float) -> np.ndarray:
-    """Unit-l_q vector attaining <dual, v> = ||v||_p (q = p/(p-1))."""
-    nv = vector_norm(v, p)
-    if nv == 0:
-        return np.zeros_like(v)
-    a = np.abs(v) / nv
-    return np.sign(v) * a ** (p - 1.0)
 
 
 def _starts(n: int, extra: int, seed: int = 12345) -> list[np.ndarray]:
@@ -570,15 +562,12 @@ def risk_index(alpha, beta) -> np.ndarray | float:
     Defined for ``beta > 0``; at ``beta = 0`` it is the limit (inf, or NaN when
     alpha = 0 too). Blind to the sign of alpha: large J with alpha > 0 is
     confident *growth* (theory.md section 3). Negative beta raises MeasureError.
+    The same rule as the estimator's (:func:`falm_monitor.estimator.rules.risk_batch`)
+    with no floor on beta.
     """
-    a = np.asarray(alpha, dtype=float)
-    b = np.asarray(beta, dtype=float)
-    if np.any(np.isnan(a)) or np.any(np.isnan(b)):
-        raise MeasureError("alpha and beta must not be NaN")
-    if np.any(b < 0):
-        raise MeasureError("beta must be >= 0")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        j = np.where(b > 0, a * a / np.where(b > 0, b, 1.0), np.where(a != 0, np.inf, np.nan))
+    a, b, _ = _risk_inputs(alpha, beta, 1.0)
+    j = np.empty(a.shape)
+    risk_batch(a, b, 0.0, 0.5, j, np.empty(a.shape))
     return float(j) if j.ndim == 0 else j
 
 
@@ -588,19 +577,24 @@ def chernoff_bound(alpha, beta, horizon) -> np.ndarray | float:
     ``exp(-alpha^2 H / (2 beta)) = exp(-J_risk H / 2)`` for ``alpha <= 0``, and 1
     for ``alpha > 0``, where the bound says nothing (theory.md section 3). With
     ``beta = 0`` the increment is deterministic: 0 for alpha < 0, 1 for alpha = 0.
+    The estimator's rule (:func:`falm_monitor.estimator.rules.risk_batch`) with no
+    floor on beta.
     """
-    a = np.asarray(alpha, dtype=float)
-    b = np.asarray(beta, dtype=float)
-    h = np.asarray(horizon, dtype=float)
-    if np.any(np.isnan(a)) or np.any(np.isnan(b)) or np.any(np.isnan(h)):
+    a, b, h = _risk_inputs(alpha, beta, horizon)
+    p = np.empty(a.shape)
+    risk_batch(a, b, 0.0, 0.5 * h, np.empty(a.shape), p)
+    return float(p) if p.ndim == 0 else p
+
+
+def _risk_inputs(alpha, beta, horizon) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Broadcast and check: no NaN, beta and horizon not negative."""
+    a, b, h = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (alpha, beta,
+                                                                          horizon)))
+    if np.isnan(a).any() or np.isnan(b).any() or np.isnan(h).any():
         raise MeasureError("alpha, beta and horizon must not be NaN")
-    if np.any(b < 0) or np.any(h < 0):
+    if (b < 0).any() or (h < 0).any():
         raise MeasureError("beta and horizon must be >= 0")
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        expo = np.where(b > 0, -a * a * h / (2.0 * np.where(b > 0, b, 1.0)),
-                        np.where((a < 0) & (h > 0), -np.inf, 0.0))
-        out = np.where(a > 0, 1.0, np.exp(expo))
-    return float(out) if out.ndim == 0 else out
+    return a, b, h
 
 
 # -- design ranking ----------------------------------------------------------------------------

@@ -417,13 +417,11 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, st_idx: np.ndarra
                 src.append(int(st_idx[o]))
     if not rows:
         return None, np.zeros(0, dtype=np.intp)
-    res = BatchResult({"t": np.array([r.t for r in rows]),
-                       "accepted": np.ones(len(rows), dtype=bool)})
+    cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}
     for name in INDICATOR_NAMES:
         dtype = bool if name in ("alarm", "valid") else float
-        res[name] = np.array([getattr(r, name) for r in rows], dtype=dtype)
-    res.events = pipe.estimator.pop_events()
-    res.counters = pipe.estimator.counters
+        cols[name] = np.array([getattr(r, name) for r in rows], dtype=dtype)
+    res = BatchResult(cols, pipe.estimator.pop_events(), pipe.estimator.counters.copy())
     return res, np.asarray(src, dtype=np.intp)
 
 

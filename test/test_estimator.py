@@ -30,12 +30,13 @@ def run_stream(t, dx, cfg, speed=None):
     return est, rows
 
 
-def assert_parity(rows, batch, rtol=1e-9):
+def assert_parity(rows, batch, rtol=1e-9, half_h=None):
     """Streaming rows equal the batch columns: exact for flags, rtol for floats.
 
     Floats compare with |a - b| <= rtol (|a| + scale), scale = the column's largest
     magnitude: values at the rounding floor of a column (alpha near 0) have no
-    relative accuracy in either path.
+    relative accuracy in either path. With ``half_h`` (H / 2 of the config),
+    p_bound = exp(-J H / 2) may also differ by what the two J_risk imply.
     """
     acc = np.array([r is not None for r in rows])
     np.testing.assert_array_equal(acc, batch["accepted"])
@@ -50,8 +51,11 @@ def assert_parity(rows, batch, rtol=1e-9):
         if not m.any():
             continue
         scale = np.max(np.abs(a[m]))
-        np.testing.assert_array_less(np.abs(a[m] - b[m]), rtol * (np.abs(a[m]) + scale) + 1e-300,
-                                     err_msg=name)
+        tol = rtol * (np.abs(a[m]) + scale) + 1e-300
+        if name == "p_bound" and half_h is not None:
+            j_s = np.array([r.j_risk for r in rr])[m]
+            tol += a[m] * half_h * np.abs(j_s - batch["j_risk"][acc][m]) * (1 + 1e-6)
+        np.testing.assert_array_less(np.abs(a[m] - b[m]), tol, err_msg=name)
 
 
 # -- closed forms ----------------------------------------------------------------------
@@ -406,7 +410,7 @@ def test_property_random_faults_never_crash_and_match_batch(steps, p):
                                    (5, 3 * 4096, 4096)])
 def test_blocked_prefix_sums_equal_chunked_cumsum(q, F, K):
     """The batch's blocked prefix sums equal np.cumsum within each K-row chunk."""
-    from falm_monitor.estimator import _prefix_chunks
+    from falm_monitor.estimator.sums import prefix_chunks as _prefix_chunks
 
     a = np.random.default_rng(q + K).standard_normal((q, F))
     want = np.cumsum(a.reshape(q, -1, K), axis=2).reshape(q, F)
@@ -415,7 +419,7 @@ def test_blocked_prefix_sums_equal_chunked_cumsum(q, F, K):
 
 
 def test_dyadic_range_sums_equal_direct_sums_and_ignore_spikes_outside():
-    from falm_monitor.estimator import _range_sums
+    from falm_monitor.estimator.sums import range_sums as _range_sums
 
     rng = np.random.default_rng(5)
     q = rng.random(1001)
@@ -446,3 +450,75 @@ def test_streaming_equals_batch_on_glitchy_telemetry():
     calm = (np.arange(n) % 300 > 102) & (np.arange(n) > 300)
     a = np.array([r.beta for r in rows])[calm]
     np.testing.assert_allclose(batch["beta"][calm], a, rtol=1e-9, atol=0)
+
+
+# -- parity on every rule -------------------------------------------------------------------
+RULE_KINDS = ("regular", "close", "duplicate", "backwards", "gap", "floor", "grow", "decay")
+
+
+@st.composite
+def rule_series(draw):
+    """Stamps and dX whose every stretch hits one rule; each rule at least once."""
+    kinds = ["regular", *draw(st.permutations(RULE_KINDS))]
+    kinds += draw(st.lists(st.sampled_from(RULE_KINDS), max_size=6))
+    seed = draw(st.integers(0, 2**31))
+    rng = np.random.default_rng(seed)
+    t, lg, out_t, out_l, zero = 100.0, 0.0, [], [], []
+    for kind in kinds:
+        m = int(rng.integers(5, 60))
+        if kind == "close":  # steps below min_dt: every min_dt one is kept
+            dts = rng.uniform(0.0005, 0.0024, m)
+        elif kind == "duplicate":
+            dts = np.zeros(m // 5 + 1)
+        elif kind == "backwards":
+            dts = np.concatenate([[-rng.uniform(0.05, 3.0)], rng.uniform(0.01, 0.03, m)])
+        elif kind == "gap":
+            dts = np.concatenate([[rng.uniform(0.6, 3.0)], rng.uniform(0.01, 0.03, m)])
+        else:
+            dts = rng.uniform(0.004, 0.03, 3 * m)
+        rate = {"grow": 2.0, "decay": -2.0}.get(kind, 0.0)
+        if kind == "grow":  # above the floor, and growing for over window + hold
+            lg = max(lg, math.log(1.5))
+            dts = rng.uniform(0.004, 0.03, 60)
+        for dt in dts:
+            t += dt
+            lg += rate * max(dt, 0.0) + 0.05 * rng.standard_normal()
+            out_t.append(t)
+            out_l.append(lg)
+            zero.append(kind == "floor" and rng.random() < 0.5)
+    t = np.array(out_t)
+    direction = rng.standard_normal(3)
+    dx = np.exp(np.array(out_l))[:, None] * direction / np.linalg.norm(direction)
+    dx[np.array(zero)] = 0.0
+    return t, dx, kinds
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                  HealthCheck.data_too_large])
+@given(series=rule_series(), cut=st.floats(0.0, 1.0),
+       mode=st.sampled_from(["alpha", "p_bound", "alpha_or_p_bound", "alpha_and_p_bound"]))
+def test_property_parity_on_every_rule(series, cut, mode):
+    """min_dt, duplicates, backwards, gaps, floors, amplitude gate, hold/clear: both paths."""
+    t, dx, kinds = series
+    cfg = EstimatorConfig(window_s=0.25, min_samples=4, min_dt_s=2.5e-3, max_gap_s=0.5,
+                          eps=1e-3, amplitude_floor=1.2, alpha_threshold=0.5, hold_s=0.05,
+                          clear_s=0.1, growth_condition=mode, p_max=0.6)
+    est, rows = run_stream(t, dx, cfg)
+    batch = estimate_batch(t, dx, cfg)
+    # steep growth next to flat stretches puts alpha at its column's rounding floor
+    # in places; p_bound is compared with what that implies for J_risk
+    assert_parity(rows, batch, half_h=0.5 * cfg.horizon_s)
+    assert est.counters == batch.counters
+    assert est.pop_events() == batch.events
+    c = est.counters
+    # every rule was hit by this example
+    assert c.duplicate_t > 0 and c.time_backwards > 0 and c.gap > 0 and c.floored > 0
+    assert mode == "p_bound" or any(e.kind == "raised" for e in batch.events)
+    # the same in two batches cut anywhere
+    k = int(cut * len(t))
+    two = TransientEstimator(cfg)
+    a, b = two.update_batch(t[:k], dx[:k]), two.update_batch(t[k:], dx[k:])
+    joined = {n: np.concatenate([a[n], b[n]]) for n in ("accepted", *INDICATOR_NAMES)}
+    assert_parity(rows, joined, half_h=0.5 * cfg.horizon_s)
+    assert a.events + b.events == batch.events
+    assert two.counters == c

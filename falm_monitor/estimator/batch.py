@@ -1,0 +1,265 @@
+"""The batch path: the streaming step's rules over arrays, chunk by chunk.
+
+:func:`update_batch` cuts the input into cache-sized chunks; :func:`_chunk` runs
+one through the batch form of every rule in :mod:`.rules` (window sums from
+:mod:`.sums`) and leaves the :class:`~.state.EstimatorState` as the streaming
+step would have. Rare cases (faults, resets, duplicates, floors, windows still
+filling) are found with one reduction each and handled on their rows only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from . import rules
+from .lognorm import log_norm_batch
+from .records import FLAG_NAMES, INDICATOR_NAMES, BatchResult
+from .state import EstimatorState, Params
+from .streaming import recompute
+from .sums import prefix_chunks, window_starts, window_sums
+
+_BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
+
+_Hist = tuple[np.ndarray, np.ndarray]  # the window's stamps and log norms
+
+
+def _check_shapes(t, dx, speed) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    t = np.asarray(t, dtype=float).reshape(-1)
+    dx = np.asarray(dx, dtype=float)
+    if dx.ndim == 1 and len(t) == len(dx):
+        dx = dx[:, None]
+    if dx.ndim != 2 or dx.shape[0] != t.shape[0]:
+        raise ValueError(f"dx must have shape (N, n) with N = len(t) = {len(t)}, got {dx.shape}")
+    if speed is not None:
+        speed = np.asarray(speed, dtype=float).reshape(-1)
+        if speed.shape != t.shape:
+            raise ValueError(f"speed must have shape ({len(t)},), got {speed.shape}")
+    return t, dx, speed
+
+
+def update_batch(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
+                 speed: np.ndarray | None = None) -> BatchResult:
+    """Process arrays at once; the same results as the streaming step on each row.
+
+    See :meth:`~.streaming.TransientEstimator.update_batch`.
+    """
+    t, dx, speed = _check_shapes(t, dx, speed)
+    N = len(t)
+    cols: dict[str, np.ndarray] = {"t": t, "accepted": np.empty(N, dtype=bool)}
+    for name in INDICATOR_NAMES:
+        if name == "alpha_norm" and speed is None:
+            # no speed, no information: a read-only NaN view, not N floats of memory
+            cols[name] = np.broadcast_to(np.float64(np.nan), (N,))
+        else:
+            cols[name] = np.empty(N, dtype=bool if name in FLAG_NAMES else float)
+    events: list = []
+    # Chunks that fit in cache, each carrying the state to the next: faster than
+    # whole-array passes, and the work memory is bounded by the chunk.
+    step = max(_BATCH_CHUNK, 8 * len(s.win))
+    hist = None
+    for i in range(0, N, step):
+        j = min(i + step, N)
+        out = {n: v[i:j] for n, v in cols.items() if n != "t" and v.flags.writeable}
+        hist = _chunk(s, k, t[i:j], dx[i:j], None if speed is None else speed[i:j], out,
+                      events, hist)
+    if hist is not None:  # the window as the streaming path keeps it
+        s.win = deque(zip(hist[0].tolist(), hist[1].tolist(), [0.0] * len(hist[0])))
+        recompute(s)
+    return BatchResult(cols, events, s.counters.copy())
+
+
+def _fill_empty(s: EstimatorState, out: dict[str, np.ndarray]) -> None:
+    """Fill the rows of a chunk without one accepted sample."""
+    for name, col in out.items():
+        if name == "alarm":
+            col[:] = s.alarm.raised
+        elif name in ("valid", "accepted"):
+            col[:] = False
+        else:
+            col[:] = np.nan
+
+
+def _candidates(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
+                out: dict[str, np.ndarray]):
+    """Rows with a finite stamp and dX (counted), their stamps and log norms.
+
+    Returns (cand or None for all rows, tc, lv, n_ok).
+    """
+    cnt = s.counters
+    lv = log_norm_batch(dx, k.p, out=out["log_norm"])
+    # One reduction each finds out whether anything is non-finite (NaN propagates;
+    # a finite sum that overflows only sends us to the exact test).
+    if math.isfinite(np.add.reduce(t)) and not math.isnan(np.add.reduce(lv)):
+        return None, t, lv, len(t)
+    ok_t = np.isfinite(t)
+    ok = ~np.isnan(lv)
+    ok &= ok_t
+    n_ok = int(ok.sum())
+    cnt.nonfinite_t += len(t) - int(ok_t.sum())
+    cnt.nonfinite_dx += int(ok_t.sum()) - n_ok
+    cand = np.flatnonzero(ok)
+    return cand, t[cand], lv[cand], n_ok
+
+
+def _steps(tc: np.ndarray, t_prev: float | None) -> np.ndarray:
+    """Stamp differences to the previous accepted stamp (NaN for the first ever)."""
+    d = np.empty(len(tc))
+    if len(tc):
+        np.subtract(tc[1:], tc[:-1], out=d[1:])
+        d[0] = tc[0] - t_prev if t_prev is not None else math.nan
+    return d
+
+
+def _segments(s: EstimatorState, tc: np.ndarray, lv: np.ndarray, reset: np.ndarray,
+              hist: _Hist | None):
+    """Join the carried window and the new rows into one series, cut at each reset.
+
+    Returns (T, L, seg_starts, H): H carried rows first (one segment), then the
+    new rows; ``seg_starts`` are the first rows of the segments.
+    """
+    if hist is None and s.win:
+        rows = np.array(s.win, dtype=float).reshape(-1, 3)
+        hist = (rows[:, 0], rows[:, 1])
+    H = 0 if hist is None or (len(reset) and reset[0] == 0) else len(hist[0])
+    if H:
+        T = np.concatenate([hist[0], tc])
+        L = np.concatenate([hist[1], lv])
+        seg_starts = np.concatenate([[0], H + reset]).astype(np.intp)
+    else:  # no history: the first row starts a segment (first sample, or a reset)
+        T, L = tc, lv
+        seg_starts = reset.astype(np.intp)
+        if not len(seg_starts) or seg_starts[0] != 0:
+            seg_starts = np.concatenate([[0], seg_starts]).astype(np.intp)
+    return T, L, seg_starts, H
+
+
+def _windows(s: EstimatorState, k: Params, T: np.ndarray, seg_starts: np.ndarray, H: int,
+             M: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Window starts of the new rows, each row's segment start stamp, and those stamps."""
+    seg_ends = np.append(seg_starts[1:], len(T))
+    parts, t_r0, sizes = [], [], []
+    for a, b in zip(seg_starts.tolist(), seg_ends.tolist()):
+        first = max(H - a, 0)
+        if b - a > first:
+            parts.append(a + window_starts(T[a:b], k.window_s, first))
+            t_r0.append(s.t_r if a == 0 and H else float(T[a]))
+            sizes.append(b - a - first)
+    starts = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    t_seg = np.float64(t_r0[0]) if len(t_r0) == 1 else np.repeat(t_r0, sizes)
+    return starts, t_seg, t_r0
+
+
+def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
+           sp: np.ndarray | None, out: dict[str, np.ndarray], events: list,
+           hist: _Hist | None) -> _Hist | None:
+    """One vectorised chunk (shapes checked by update_batch), written into ``out``.
+
+    ``hist`` is the window (stamps, log norms) the previous chunk left, or None to
+    take it from the state; returns the window this chunk leaves (None: no
+    change). The caller stores it in the state after the last chunk: the
+    running sums need recomputing once per call, not once per chunk.
+    """
+    N = len(t)
+    cnt = s.counters
+    cnt.received += N
+    alarm_before = s.alarm.raised
+    ndim = dx.shape[1]
+    if (s.dim is not None and ndim != s.dim) or ndim == 0:
+        n_ok = int(np.isfinite(t).sum())
+        cnt.nonfinite_t += N - n_ok
+        cnt.bad_length += n_ok
+        _fill_empty(s, out)
+        return hist
+    cand, tc, lv, n_ok = _candidates(s, k, t, dx, out)
+    keep = rules.accepted_stamps(tc, s.t_prev, k.min_dt)
+    if keep is not None:
+        cand = np.flatnonzero(keep) if cand is None else cand[keep]
+        tc, lv = tc[keep], lv[keep]
+    M = len(tc)
+    cnt.duplicate_t += n_ok - M
+    if M == 0:
+        _fill_empty(s, out)
+        return hist
+    if s.dim is None:
+        s.dim = ndim
+    cnt.accepted += M
+    if lv.min() < k.log_eps:
+        floored = lv < k.log_eps
+        cnt.floored += int(floored.sum())
+        lv[floored] = k.log_eps
+    d = _steps(tc, s.t_prev)
+    reset, n_back, n_gap = rules.resets(d, k.max_gap)
+    cnt.time_backwards += n_back
+    cnt.gap += n_gap
+    T, L, seg_starts, H = _segments(s, tc, lv, reset, hist)
+    direct = cand is None  # every row accepted: compute into the output columns
+
+    def dest(name: str) -> np.ndarray:
+        return out[name] if direct else np.empty(M)
+
+    alpha_inst = dest("alpha_inst")
+    np.subtract(lv[1:], lv[:-1], out=alpha_inst[1:])
+    alpha_inst[0] = lv[0] - s.l_prev
+    with np.errstate(divide="ignore", invalid="ignore"):
+        alpha_inst /= d
+    alpha_inst[reset] = np.nan
+
+    starts, t_seg, t_r0 = _windows(s, k, T, seg_starts, H, M)
+    n, dxx, dxy, bnum = window_sums(T, L, seg_starts, starts, H)
+    alpha, beta, j_risk, p_bound = rules.indicators_batch(
+        n, dxy, dxx, bnum, k.alpha_res, k.beta_min, k.half_h,
+        (dest("alpha"), dest("beta"), dest("j_risk"), dest("p_bound")))
+    valid, n_bad = rules.is_valid_batch(n, tc - t_seg, j_risk, alpha_inst, k.min_samples,
+                                        k.window_s)
+    cnt.nonfinite_indicator += n_bad
+    d[reset] = 0.0  # never valid; their steps may be NaN or negative
+    freq = dest("instability_frequency")
+    cumi = rules.accumulate_batch(s.cum, d, alpha, valid, freq, prefix_chunks)
+    code = rules.alarm_cause_batch(lv, valid, alpha, p_bound, k.alarm)
+    alarm = rules.alarm_batch(s.alarm, tc, code, k.alarm.hold_s, k.alarm.clear_s, events)
+
+    # carry the state over as the streaming path would have left it
+    hist = (T[int(starts[-1]):].copy(), L[int(starts[-1]):].copy())
+    s.t_r = t_r0[-1]
+    s.t_prev = float(tc[-1])
+    s.l_prev = float(lv[-1])
+
+    cols = {"cumulative_instability": cumi}
+    if not direct:
+        cols.update({"log_norm": lv, "alpha_inst": alpha_inst, "alpha": alpha, "beta": beta,
+                     "j_risk": j_risk, "p_bound": p_bound, "instability_frequency": freq})
+    if "alpha_norm" in out:
+        if sp is None:
+            cols["alpha_norm"] = np.full(M, np.nan)
+        else:
+            cols["alpha_norm"], n_bad = rules.normalised_alpha_batch(
+                alpha, sp if cand is None else sp[cand], k.v_min)
+            cnt.nonfinite_speed += n_bad
+    _write(out, cols, alarm, valid, cand, N, alarm_before)
+    return hist
+
+
+def _write(out: dict[str, np.ndarray], cols: dict[str, np.ndarray], alarm: np.ndarray,
+           valid: np.ndarray, cand: np.ndarray | None, N: int, alarm_before: bool) -> None:
+    """Write the accepted rows' columns into ``out``; rejected rows get NaN."""
+    if cand is None:
+        out["accepted"][:] = True
+        for name, v in cols.items():
+            out[name][:] = v
+        out["alarm"][:] = alarm
+        out["valid"][:] = valid
+        return
+    out["accepted"][:] = False
+    out["accepted"][cand] = True
+    for name, v in cols.items():
+        col = out[name]
+        col[:] = np.nan
+        col[cand] = v
+    # alarm of rejected rows: the state the alarm had then (forward fill)
+    idx = np.searchsorted(cand, np.arange(N), side="right") - 1
+    out["alarm"][:] = np.where(idx >= 0, alarm[np.maximum(idx, 0)], alarm_before)
+    out["valid"][:] = False
+    out["valid"][cand] = valid

@@ -1,0 +1,194 @@
+"""Records of the estimator: indicator names, per-sample indicators, counters, events.
+
+One table (:data:`INDICATORS`) names every indicator with its kind and unit; the
+CSV columns, the ``falm/indicators`` layout, the output bag and the status module
+all read it. Modes and causes are enums (:class:`Cause`, :class:`Transition`,
+:class:`GrowthCondition`), so a rule compares members, not strings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, fields
+from enum import Enum, IntEnum
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class IndicatorSpec:
+    """One indicator: its name, whether it is a flag, its unit and meaning."""
+
+    name: str
+    unit: str
+    description: str
+    flag: bool = False
+
+
+#: Every indicator, in the order of CSV columns and of the indicators topic.
+INDICATORS: tuple[IndicatorSpec, ...] = (
+    IndicatorSpec("log_norm", "ln(dX units)", "ln max(||dX||_p, eps)"),
+    IndicatorSpec("alpha_inst", "1/s", "finite difference of the log norm"),
+    IndicatorSpec("alpha", "1/s", "least-squares slope of the log norm over the window"),
+    IndicatorSpec("alpha_norm", "1/m", "alpha / max(reference speed, v_min)"),
+    IndicatorSpec("beta", "1/s", "diffusion variability of the log-norm increments"),
+    IndicatorSpec("j_risk", "1/s", "alpha^2 / max(beta, beta_min) (eq:risk_metric)"),
+    IndicatorSpec("p_bound", "", "Chernoff bound over horizon_s (eq:final_probability_bound)"),
+    IndicatorSpec("instability_frequency", "", "fraction of valid time with alpha > 0"),
+    IndicatorSpec("cumulative_instability", "", "integral of max(alpha, 0) dt"),
+    IndicatorSpec("alarm", "", "the alarm is raised", flag=True),
+    IndicatorSpec("valid", "", "the window is filled and the indicators finite", flag=True),
+)
+INDICATOR_NAMES: tuple[str, ...] = tuple(s.name for s in INDICATORS)
+#: The boolean indicators (flags); every other indicator is a float.
+FLAG_NAMES: frozenset[str] = frozenset(s.name for s in INDICATORS if s.flag)
+FLOAT_NAMES: tuple[str, ...] = tuple(s.name for s in INDICATORS if not s.flag)
+
+#: Counters of :class:`Counters` that reject a sample (it makes no output).
+REJECT_REASONS: tuple[str, ...] = ("nonfinite_t", "nonfinite_dx", "bad_length", "duplicate_t")
+
+
+class Cause(IntEnum):
+    """What makes the alarm condition true on a sample; the value is its batch code.
+
+    The priority when several hold is AMPLITUDE, then GROWTH, then RISK
+    (:func:`falm_monitor.estimator.rules.alarm_cause`).
+    """
+
+    NONE = 0
+    AMPLITUDE = 1  # ||dX|| above amplitude_limit
+    GROWTH = 2  # alpha above alpha_threshold (above the amplitude floor)
+    RISK = 3  # p_bound above p_max (above the amplitude floor)
+
+    @property
+    def label(self) -> str:
+        """The name used in events, summaries and logs ('' for NONE)."""
+        return "" if self is Cause.NONE else self.name.lower()
+
+
+class Transition(str, Enum):
+    """Kind of an :class:`AlarmEvent` (compares equal to its value)."""
+
+    RAISED = "raised"
+    CLEARED = "cleared"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class GrowthCondition(str, Enum):
+    """Which growth test the alarm applies (parameter ``growth_condition``)."""
+
+    ALPHA = "alpha"
+    P_BOUND = "p_bound"
+    ALPHA_OR_P_BOUND = "alpha_or_p_bound"
+    ALPHA_AND_P_BOUND = "alpha_and_p_bound"
+
+
+@dataclass(slots=True)
+class Indicators:
+    """The indicators of one accepted sample (names: :data:`INDICATOR_NAMES`).
+
+    ``alpha_norm`` is NaN when no speed was supplied; the others are finite
+    whenever ``valid`` is true. Units: :data:`INDICATORS`.
+    """
+
+    t: float
+    log_norm: float
+    alpha_inst: float
+    alpha: float
+    alpha_norm: float
+    beta: float
+    j_risk: float
+    p_bound: float
+    instability_frequency: float
+    cumulative_instability: float
+    alarm: bool
+    valid: bool
+
+    def as_dict(self) -> dict[str, float | bool]:
+        """``t`` and every indicator by name."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True, slots=True)
+class AlarmEvent:
+    """A transition of the alarm at stamp ``t``.
+
+    ``kind`` is a :class:`Transition` (equal to 'raised' or 'cleared'); ``cause``
+    the label of the :class:`Cause` that raised it ('amplitude', 'growth' or
+    'risk'); a 'cleared' event repeats the cause it ends.
+    """
+
+    t: float
+    kind: Transition
+    cause: str
+
+
+@dataclass(slots=True)
+class Counters:
+    """What happened to the samples given to the estimator.
+
+    ``received`` = ``accepted`` + the rejections (:data:`REJECT_REASONS`):
+
+    * ``nonfinite_t``: time stamp NaN, infinite or not a real number;
+    * ``nonfinite_dx``: an element of ``dx`` NaN, infinite or not a real number;
+    * ``bad_length``: ``dx`` not of the length of the first accepted sample;
+    * ``duplicate_t``: closer than ``min_dt_s`` after the previous accepted stamp.
+
+    Counted on accepted samples: ``time_backwards`` and ``gap`` (the window was
+    reset, as after a bag loop or a simulation reset, or a pause longer than
+    ``max_gap_s``), ``floored`` (``||dX|| < eps``, logged at ``ln eps``),
+    ``nonfinite_speed`` (speed ignored, ``alpha_norm`` NaN) and
+    ``nonfinite_indicator`` (an indicator overflowed; the sample is not valid).
+    """
+
+    received: int = 0
+    accepted: int = 0
+    nonfinite_t: int = 0
+    nonfinite_dx: int = 0
+    bad_length: int = 0
+    duplicate_t: int = 0
+    time_backwards: int = 0
+    gap: int = 0
+    floored: int = 0
+    nonfinite_speed: int = 0
+    nonfinite_indicator: int = 0
+
+    @property
+    def rejected(self) -> int:
+        """Samples that made no output."""
+        return self.nonfinite_t + self.nonfinite_dx + self.bad_length + self.duplicate_t
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def copy(self) -> Counters:
+        return dataclasses.replace(self)
+
+
+@dataclass(frozen=True)
+class BatchResult(Mapping):
+    """What the batch path returns: a read-only mapping of columns, events, counters.
+
+    Keys: ``'t'``, ``'accepted'`` and each indicator name, arrays of shape (N,).
+    Rows of rejected samples have ``accepted`` False, ``valid`` False and NaN
+    indicators (``alarm`` holds the state it had). ``events`` lists the alarm
+    transitions, oldest first; ``counters`` is a copy of the estimator's
+    :class:`Counters` afterwards. Without a speed, ``alpha_norm`` is a read-only
+    broadcast view of NaN (no memory); ``t`` is the input stamps themselves.
+    """
+
+    columns: dict[str, np.ndarray]
+    events: list[AlarmEvent]
+    counters: Counters
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.columns[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.columns)
+
+    def __len__(self) -> int:
+        return len(self.columns)

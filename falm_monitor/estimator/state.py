@@ -1,0 +1,98 @@
+"""The estimator's explicit state and the constants derived from its configuration.
+
+Both paths take an :class:`EstimatorState` and a :class:`Params` and leave the
+state as the other path would have (filterpy's ``predict``/``update`` on ``(x, P)``
+and ``batch_filter`` looping them are the model): the streaming step changes it
+sample by sample, the batch path chunk by chunk, so the two can be mixed.
+
+Window notation (the streaming running sums): each window sample is ``(t, l, q)``
+with ``q = (Y - c dt)^2 / dt`` of the increment ending at it (the oldest sample's
+``q`` is unused); ``x = t - t0``, ``y = l - l0`` are centred on the origin
+``(t0, l0)``; ``sx, sy, sxx, sxy`` are sums of ``x, y, x^2, x y`` and ``sq`` the sum
+of ``q`` over the window's increments, shifted by the rate ``c``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from ..config import EstimatorConfig
+from .lognorm import log_norm_fn
+from .records import AlarmEvent, Counters, GrowthCondition
+from .rules import AlarmState, AlarmThresholds, Cumulative
+
+
+@dataclass(frozen=True, slots=True)
+class Params:
+    """Constants of one configuration, computed once (log-domain thresholds)."""
+
+    config: EstimatorConfig
+    p: float
+    log_norm: object  # dx -> ln ||dx||_p (lognorm.log_norm_fn)
+    window_s: float
+    log_eps: float
+    beta_min: float
+    alpha_res: float
+    half_h: float
+    min_dt: float
+    max_gap: float
+    min_samples: int
+    v_min: float
+    alarm: AlarmThresholds
+
+    @classmethod
+    def of(cls, c: EstimatorConfig) -> Params:
+        return cls(
+            config=c, p=float(c.p), log_norm=log_norm_fn(float(c.p)), window_s=float(c.window_s),
+            log_eps=math.log(c.eps), beta_min=float(c.beta_min),
+            alpha_res=float(c.alpha_resolution), half_h=0.5 * float(c.horizon_s),
+            min_dt=float(c.min_dt_s), max_gap=float(c.max_gap_s),
+            min_samples=int(c.min_samples), v_min=float(c.v_min),
+            alarm=AlarmThresholds(
+                log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
+                log_limit=math.log(c.amplitude_limit) if c.amplitude_limit > 0 else math.inf,
+                alpha_threshold=float(c.alpha_threshold), p_max=float(c.p_max),
+                mode=GrowthCondition(c.growth_condition), hold_s=float(c.hold_s),
+                clear_s=float(c.clear_s)),
+        )
+
+
+@dataclass
+class EstimatorState:
+    """Everything the estimator carries from one sample to the next (module docstring)."""
+
+    counters: Counters = field(default_factory=Counters)
+    events: list[AlarmEvent] = field(default_factory=list)
+    dim: int | None = None  # length of dX, fixed by the first accepted sample
+    t_prev: float | None = None  # the previous accepted stamp
+    l_prev: float = 0.0  # its log norm
+    alarm: AlarmState = field(default_factory=AlarmState)
+    cum: Cumulative = field(default_factory=Cumulative)
+    win: deque = field(default_factory=deque)  # (t, l, q) of the window's samples
+    c: float = 0.0  # shift rate of the increment sum
+    t0: float = 0.0  # origin of the centred sums
+    l0: float = 0.0
+    sx: float = 0.0
+    sy: float = 0.0
+    sxx: float = 0.0
+    sxy: float = 0.0
+    sq: float = 0.0
+    t_r: float = 0.0  # first stamp since the last reset
+    since: int = 0  # updates since the last exact recomputation
+
+    def clear_window(self) -> None:
+        """Empty the window and its sums (a reset keeps the alarm and the totals)."""
+        self.win = deque()
+        self.c = self.t0 = self.l0 = 0.0
+        self.sx = self.sy = self.sxx = self.sxy = self.sq = 0.0
+        self.t_r = 0.0
+        self.since = 0
+
+    def reset(self) -> None:
+        """Forget everything but the counters: window, cumulative indicators, alarm."""
+        self.clear_window()
+        self.t_prev = None
+        self.cum = Cumulative()
+        self.alarm = AlarmState()

@@ -1,0 +1,334 @@
+"""The streaming step: one sample in, its indicators out, O(1) work (theory.md s.4).
+
+:func:`step` updates an :class:`~.state.EstimatorState` with one sample by the
+rules of :mod:`.rules`; :class:`TransientEstimator` holds a state and its
+:class:`~.state.Params` and is what the pipeline and the node use.
+
+Running sums: shifted to the origin ``(t0, l0)`` and updated in O(1) per sample;
+recomputed afresh from the window (centred values, one pass) every
+``max(2 n, 256)`` updates, so they cannot drift: amortised O(1), and rare enough
+to stay out of the p99 latency. A spike's increment leaving the window would take
+the digits of the increment sum with it, so that event recomputes at once (each
+spike can cause it once).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from functools import partial
+from itertools import islice
+
+import numpy as np
+
+from ..config import EstimatorConfig
+from .records import AlarmEvent, BatchResult, Indicators
+from .rules import (
+    BACKWARDS,
+    DUPLICATE,
+    GAP,
+    NEXT,
+    accumulate,
+    alarm_cause,
+    alarm_step,
+    indicators,
+    is_valid,
+    normalised_alpha,
+    step_kind,
+)
+from .state import EstimatorState, Params
+
+_RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
+# a difference of sums whose terms exceed its value by this much is recomputed: its
+# rounding (eps times the terms) would exceed 1e-12 of the value
+CANCEL = 1e4
+
+
+def recompute(s: EstimatorState) -> None:
+    """Re-centre and recompute the running sums exactly from the window.
+
+    The origin moves to the oldest sample, and the shift rate ``c`` of the
+    increment sum ``sum (Y - c dt)^2 / dt`` to the window's mean rate: beta is the
+    small difference of that sum and ``(sum Y - c T)^2 / T``, which stays well
+    conditioned only while ``c`` is close to the rate itself.
+    """
+    win = s.win
+    s.since = 0
+    if not win:
+        s.sx = s.sy = s.sxx = s.sxy = s.sq = 0.0
+        return
+    t0, l0, _ = win[0]
+    s.t0, s.l0 = t0, l0
+    span = win[-1][0] - t0
+    c = (win[-1][1] - l0) / span if span > 0 else 0.0
+    c = c if math.isfinite(c) else 0.0
+    s.c = c
+    sx = sy = sxx = sxy = sq = 0.0
+    rows = [win[0]]
+    ta, la = t0, l0
+    for tb, lb, _ in islice(win, 1, None):
+        d = tb - ta
+        r = (lb - la) - c * d
+        q = r * r / d
+        rows.append((tb, lb, q))
+        x = tb - t0
+        y = lb - l0
+        sx += x
+        sy += y
+        sxx += x * x
+        sxy += x * y
+        sq += q
+        ta, la = tb, lb
+    s.win = deque(rows)
+    s.sx, s.sy, s.sxx, s.sxy, s.sq = sx, sy, sxx, sxy, sq
+
+
+def _slide(s: EstimatorState, t: float, lv: float, q: float, w: float) -> bool:
+    """Append a sample to the window and its sums, drop those older than ``t - w``.
+
+    Returns whether an outgoing increment dwarfed the sum that remains (a spike
+    left: the caller recomputes).
+    """
+    win = s.win
+    win.append((t, lv, q))
+    x = t - s.t0
+    y = lv - s.l0
+    s.sx += x
+    s.sy += y
+    s.sxx += x * x
+    s.sxy += x * y
+    cut = t - w
+    if not win[0][0] < cut:
+        return False
+    t0, l0 = s.t0, s.l0
+    q_out = 0.0
+    while win[0][0] < cut:
+        to, lo, _ = win.popleft()
+        xo = to - t0
+        yo = lo - l0
+        s.sx -= xo
+        s.sy -= yo
+        s.sxx -= xo * xo
+        s.sxy -= xo * yo
+        qo = win[0][2]
+        s.sq -= qo
+        if qo > q_out:
+            q_out = qo
+    return q_out > CANCEL * s.sq
+
+
+def _stamp(t) -> float | None:
+    try:
+        t = float(t)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return t if math.isfinite(t) else None
+
+
+def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
+         speed: float | None = None) -> Indicators | None:
+    """Take one sample into ``s``; return its indicators, or None if it was rejected.
+
+    Never raises on data: a stamp or an element that is not a finite real number,
+    a wrong length or a duplicate stamp is counted in ``s.counters`` and rejected.
+    """
+    cnt = s.counters
+    cnt.received += 1
+    try:
+        t = float(t)
+    except (TypeError, ValueError, OverflowError):  # not a real number, or beyond float
+        t = math.nan
+    if not -math.inf < t < math.inf:
+        cnt.nonfinite_t += 1
+        return None
+    if type(dx) is np.ndarray:  # Python floats: faster here, and no numpy warnings
+        dx = dx.tolist()
+    try:
+        n = len(dx)
+    except TypeError:
+        cnt.bad_length += 1
+        return None
+    if n != s.dim and (s.dim is not None or n == 0):
+        cnt.bad_length += 1
+        return None
+    lv = k.log_norm(dx)
+    if lv is None:
+        cnt.nonfinite_dx += 1
+        return None
+    t_prev = s.t_prev
+    d = None if t_prev is None else t - t_prev
+    kind = step_kind(d, k.min_dt, k.max_gap)
+    if kind is DUPLICATE:
+        cnt.duplicate_t += 1
+        return None
+    if s.dim is None:
+        s.dim = n
+    cnt.accepted += 1
+    if kind is BACKWARDS:
+        cnt.time_backwards += 1
+    elif kind is GAP:
+        cnt.gap += 1
+    if lv < k.log_eps:
+        lv = k.log_eps
+        cnt.floored += 1
+
+    if kind is NEXT:
+        y_inc = lv - s.l_prev
+        r_inc = y_inc - s.c * d
+        q = r_inc * r_inc / d
+        s.sq += q
+        alpha_inst = y_inc / d
+    else:  # a window starts here
+        s.clear_window()
+        s.t0, s.l0, s.t_r = t, lv, t
+        q = 0.0
+        alpha_inst = math.nan
+    lost = _slide(s, t, lv, q, k.window_s)
+    s.t_prev = t
+    s.l_prev = lv
+    win = s.win
+    n = len(win)
+    s.since += 1
+    if lost or (s.since >= 2 * n and s.since >= _RECOMPUTE_MIN):
+        recompute(s)
+
+    sx = s.sx
+    if n >= 3:
+        t_old, l_old, _ = win[0]
+        span = t - t_old
+        s_r = (lv - l_old) - s.c * span
+        bnum = s.sq - s_r * s_r / span
+    else:
+        bnum = math.nan
+    alpha, beta, j_risk, p_bound = indicators(n, s.sxy - sx * s.sy / n, s.sxx - sx * sx / n,
+                                              bnum, k.alpha_res, k.beta_min, k.half_h)
+    valid = is_valid(n, t - s.t_r, j_risk, alpha_inst, k.min_samples, k.window_s)
+    if valid is not True:
+        if valid is False:
+            cnt.nonfinite_indicator += 1
+        valid = False
+    freq = accumulate(s.cum, d, alpha, valid)
+
+    alpha_norm = math.nan
+    if speed is not None:
+        sp = _stamp(speed)  # the same test: a finite real number
+        if sp is None:
+            cnt.nonfinite_speed += 1
+        else:
+            alpha_norm = normalised_alpha(alpha, sp, k.v_min)
+
+    cause = alarm_cause(lv, valid, alpha, p_bound, k.alarm)
+    ev = alarm_step(s.alarm, cause, t, k.alarm.hold_s, k.alarm.clear_s)
+    if ev is not None:
+        s.events.append(ev)
+    return Indicators(t, lv, alpha_inst, alpha, alpha_norm, beta, j_risk, p_bound, freq,
+                      s.cum.cum, s.alarm.raised, valid)
+
+
+class TransientEstimator:
+    """Streaming estimator of the empirical transient indicators (package docstring).
+
+    ``update(t, dx, speed=None)`` costs O(1) per sample and returns an
+    :class:`Indicators` for an accepted sample, or ``None`` for a rejected one
+    (counted in :attr:`counters`). :meth:`update_batch` processes arrays with the
+    vectorised twin and leaves the estimator in the state the streaming path
+    would have reached, so the two can be mixed (the replay feeds chunks).
+
+    The alarm state machine is :func:`.rules.alarm_step` on the condition of
+    :func:`.rules.alarm_cause`. A window reset (time backwards, gap) does not
+    clear the alarm by itself: the window must refill and show the condition
+    gone for ``clear_s``.
+    """
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config if config is not None else EstimatorConfig()
+        self.params = Params.of(self.config)
+        self.state = EstimatorState()
+        # the per-message call: step() bound to this state, without a Python frame
+        # in between (the method below documents it)
+        self.update = partial(step, self.state, self.params)
+
+    @property
+    def counters(self):
+        """The :class:`~.records.Counters` of every sample given so far."""
+        return self.state.counters
+
+    def update(self, t: float, dx: Sequence[float], speed: float | None = None
+               ) -> Indicators | None:
+        """Take one sample; return its indicators, or None if it was rejected.
+
+        Args:
+            t: time stamp in seconds.
+            dx: the weighted perturbation vector (any sequence of real numbers).
+            speed: optional reference speed in m/s for ``alpha_norm``.
+
+        Never raises on bad data: every rejection is counted (:class:`Counters`).
+        """
+        return step(self.state, self.params, t, dx, speed)
+
+    def update_batch(self, t: np.ndarray, dx: np.ndarray, speed: np.ndarray | None = None
+                     ) -> BatchResult:
+        """Process arrays at once; same results as :meth:`update` on each row.
+
+        Args:
+            t: shape (N,), seconds.
+            dx: shape (N, n), the weighted perturbations.
+            speed: shape (N,) or None, m/s.
+
+        Returns:
+            A :class:`BatchResult` of arrays of length N. The estimator's state
+            afterwards is what N calls of :meth:`update` would have left; the
+            alarm transitions are in ``result.events`` (not left for
+            :meth:`pop_events`).
+
+        Raises:
+            ValueError: if the arrays' shapes do not fit (a usage error, not data).
+        """
+        from .batch import update_batch
+
+        return update_batch(self.state, self.params, t, dx, speed)
+
+    def reset(self) -> None:
+        """Forget everything but the counters: window, cumulative indicators, alarm."""
+        self.state.reset()
+
+    @property
+    def alarm(self) -> bool:
+        """Whether the alarm is raised now."""
+        return self.state.alarm.raised
+
+    @property
+    def window_len(self) -> int:
+        """Samples in the window now."""
+        return len(self.state.win)
+
+    def pop_events(self) -> list[AlarmEvent]:
+        """Return the alarm transitions since the last call, oldest first."""
+        ev, self.state.events = self.state.events, []
+        return ev
+
+    def running_sums(self) -> tuple[float, float, float, float, float]:
+        """Return the running sums (Sx, Sy, Sxx, Sxy, Sq) in the shifted origin."""
+        s = self.state
+        return s.sx, s.sy, s.sxx, s.sxy, s.sq
+
+    def exact_sums(self) -> tuple[float, float, float, float, float]:
+        """Return the same sums recomputed exactly (``math.fsum``) from the window."""
+        s = self.state
+        xs = [t - s.t0 for t, _, _ in s.win]
+        ys = [lv - s.l0 for _, lv, _ in s.win]
+        qs = [q for _, _, q in s.win]
+        return (math.fsum(xs), math.fsum(ys), math.fsum(x * x for x in xs),
+                math.fsum(x * y for x, y in zip(xs, ys)), math.fsum(qs[1:]))
+
+
+def estimate_batch(t: np.ndarray, dx: np.ndarray, config: EstimatorConfig | None = None,
+                   speed: np.ndarray | None = None) -> BatchResult:
+    """Vectorised twin of :class:`TransientEstimator` over whole arrays.
+
+    ``t`` shape (N,) in s, ``dx`` shape (N, n), ``speed`` shape (N,) in m/s or None.
+    Returns a mapping from indicator name to an array of length N equal to the
+    streaming results within 1e-9 relative (see :class:`BatchResult`).
+    """
+    return TransientEstimator(config).update_batch(t, dx, speed)

@@ -1,0 +1,182 @@
+"""Each rule of the estimator: the scalar form row by row equals the batch form.
+
+Hypothesis generates inputs that hit every branch of a rule (the ``note`` calls
+and the final counts make sure the interesting cases were generated).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from falm_monitor.estimator import rules
+from falm_monitor.estimator.records import Cause, GrowthCondition
+from falm_monitor.estimator.sums import prefix_chunks
+
+SETTINGS = settings(max_examples=200, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+MIN_DT, MAX_GAP = 0.01, 0.5
+
+# steps that hit each branch of step_kind: duplicates (0 and below min_dt), normal,
+# backwards, gaps
+steps = st.lists(st.one_of(st.just(0.0), st.floats(0.0, MIN_DT, exclude_max=True),
+                           st.floats(MIN_DT, MAX_GAP), st.floats(-2.0, -1e-6),
+                           st.floats(MAX_GAP, 3.0, exclude_min=True)),
+                 min_size=1, max_size=120)
+
+
+def sequential_steps(t, t_prev):
+    """The scalar rule applied in order: kind of each stamp, and the kept stamps."""
+    kinds, last = [], t_prev
+    for x in t:
+        k = rules.step_kind(None if last is None else x - last, MIN_DT, MAX_GAP)
+        kinds.append(k)
+        if k is not rules.Step.DUPLICATE:
+            last = x
+    return kinds
+
+
+@SETTINGS
+@given(d=steps, t_prev=st.one_of(st.none(), st.floats(-1.0, 1.0)))
+def test_step_rule_batch_equals_scalar(d, t_prev):
+    t = np.cumsum(d) + 10.0
+    kinds = sequential_steps(t.tolist(), t_prev)
+    keep = rules.accepted_stamps(t, t_prev, MIN_DT)
+    want_keep = np.array([k is not rules.Step.DUPLICATE for k in kinds])
+    np.testing.assert_array_equal(np.ones(len(t), bool) if keep is None else keep, want_keep)
+    tk = t[want_keep]
+    dd = np.empty(len(tk))
+    dd[1:] = np.diff(tk)
+    dd[0] = tk[0] - t_prev if t_prev is not None else np.nan
+    rows, n_back, n_gap = rules.resets(dd, MAX_GAP)
+    kept = [k for k in kinds if k is not rules.Step.DUPLICATE]
+    starts = [i for i, k in enumerate(kept) if k in (rules.Step.FIRST, rules.Step.BACKWARDS,
+                                                     rules.Step.GAP)]
+    np.testing.assert_array_equal(rows, starts)
+    assert n_back == kept.count(rules.Step.BACKWARDS)
+    assert n_gap == kept.count(rules.Step.GAP)
+
+
+def test_step_rule_keeps_every_min_dt_in_a_run_of_close_stamps():
+    """The reported bug: 1 ms stamps with min_dt 2.5 ms keep every third, not only the first."""
+    t = np.arange(5000) * 1e-3
+    keep = rules.accepted_stamps(t, None, 2.5e-3)
+    assert keep.sum() == 1667
+    np.testing.assert_array_equal(np.flatnonzero(keep), np.arange(0, 5000, 3))
+
+
+sums = st.tuples(st.integers(0, 40),
+                 st.one_of(st.floats(-1e3, 1e3), st.just(math.nan)),
+                 st.one_of(st.floats(-1.0, 1e3), st.just(0.0), st.just(math.nan)),
+                 st.one_of(st.floats(-1.0, 1e3), st.just(0.0), st.just(math.nan)))
+
+
+@SETTINGS
+@given(rows=st.lists(sums, min_size=1, max_size=50), beta_min=st.sampled_from([0.0, 1e-9, 0.3]),
+       half_h=st.sampled_from([0.0, 0.5, 5.0]), res=st.sampled_from([0.0, 1e-7, 0.5]))
+def test_indicator_formulas_batch_equal_scalar(rows, beta_min, half_h, res):
+    n = np.array([r[0] for r in rows])
+    dxy, dxx, bnum = (np.array([r[j] for r in rows], dtype=float) for j in (1, 2, 3))
+    want = np.array([rules.indicators(*r, res, beta_min, half_h) for r in rows])
+    out = tuple(np.empty(len(rows)) for _ in range(4))
+    got = np.array(rules.indicators_batch(n, dxy, dxx, bnum.copy(), res, beta_min, half_h,
+                                          out)).T
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=1e-15)
+
+
+@SETTINGS
+@given(rows=st.lists(st.tuples(st.integers(0, 20), st.floats(0.0, 3.0),
+                               st.one_of(st.floats(-5, 5), st.just(math.inf), st.just(math.nan)),
+                               st.one_of(st.floats(-5, 5), st.just(math.nan))),
+                     min_size=1, max_size=60),
+       min_samples=st.integers(3, 12))
+def test_validity_batch_equals_scalar(rows, min_samples):
+    n, el, j, ai = (np.array([r[i] for r in rows], dtype=float) for i in range(4))
+    want = [rules.is_valid(*r, min_samples, 1.5) for r in rows]
+    got, bad = rules.is_valid_batch(n.astype(int), el, j, ai, min_samples, 1.5)
+    np.testing.assert_array_equal(got, [w is True for w in want])
+    assert bad == sum(w is False for w in want)
+
+
+@SETTINGS
+@given(rows=st.lists(st.tuples(st.floats(0.0, 0.1), st.one_of(st.floats(-3, 3), st.just(0.0),
+                                                               st.just(math.nan)),
+                               st.booleans()), min_size=1, max_size=80),
+       before=st.tuples(st.floats(0, 10), st.floats(0, 1), st.floats(0, 5)))
+def test_running_totals_batch_equal_scalar(rows, before):
+    c0 = rules.Cumulative(before[0], min(before[0], before[1] * before[0]), before[2])
+    cs = rules.Cumulative(c0.t_total, c0.t_pos, c0.cum)
+    freq_s, cum_s = [], []
+    for d, a, v in rows:
+        freq_s.append(rules.accumulate(cs, d, a, v))
+        cum_s.append(cs.cum)
+    cb = rules.Cumulative(c0.t_total, c0.t_pos, c0.cum)
+    d, a, v = (np.array([r[i] for r in rows]) for i in range(3))
+    freq_b = np.empty(len(rows))
+    cum_b = rules.accumulate_batch(cb, d, a, v.astype(bool), freq_b, prefix_chunks)
+    np.testing.assert_allclose(freq_b, freq_s, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(cum_b, cum_s, rtol=1e-12, atol=1e-15)
+    assert (cb.t_total, cb.t_pos) == pytest.approx((cs.t_total, cs.t_pos), rel=1e-12)
+
+
+@SETTINGS
+@given(rows=st.lists(st.tuples(st.one_of(st.floats(-3, 3), st.just(math.nan)),
+                               st.one_of(st.floats(0, 50), st.just(math.nan), st.just(math.inf))),
+                     min_size=1, max_size=40))
+def test_normalised_alpha_batch_equals_scalar(rows):
+    a, sp = (np.array([r[i] for r in rows]) for i in range(2))
+    want = np.array([rules.normalised_alpha(x, y, 0.5) for x, y in rows])
+    got, bad = rules.normalised_alpha_batch(a, sp, 0.5)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=1e-15)
+    assert bad == int((~np.isfinite(sp)).sum())
+
+
+def thresholds(mode, limit=True, hold=0.1, clear=0.3):
+    return rules.AlarmThresholds(log_floor=0.0, log_limit=math.log(20.0) if limit else math.inf,
+                                 alpha_threshold=0.1, p_max=0.5, mode=mode, hold_s=hold,
+                                 clear_s=clear)
+
+
+@SETTINGS
+@given(rows=st.lists(st.tuples(st.floats(-2.0, 4.0), st.booleans(),
+                               st.one_of(st.floats(-1, 1), st.just(math.nan)),
+                               st.one_of(st.floats(0, 1), st.just(math.nan))),
+                     min_size=1, max_size=60),
+       mode=st.sampled_from(list(GrowthCondition)), limit=st.booleans())
+def test_alarm_cause_batch_equals_scalar_with_its_priority(rows, mode, limit):
+    th = thresholds(mode, limit)
+    want = [rules.alarm_cause(*r, th) for r in rows]
+    lv, v, a, p = (np.array([r[i] for r in rows]) for i in range(4))
+    got = rules.alarm_cause_batch(lv, v.astype(bool), a, p, th)
+    np.testing.assert_array_equal(got, [int(w) for w in want])
+
+
+@SETTINGS
+@given(codes=st.lists(st.sampled_from([0, 0, 1, 2, 3]), min_size=1, max_size=150),
+       dt=st.lists(st.floats(0.001, 0.2), min_size=150, max_size=150),
+       cut=st.integers(0, 150), hold=st.sampled_from([0.0, 0.05, 0.3]),
+       clear=st.sampled_from([0.0, 0.1, 0.6]))
+def test_alarm_machine_batch_equals_scalar_across_a_cut(codes, dt, cut, hold, clear):
+    """The state machine over runs equals the per-sample one, also when the batch is cut."""
+    t = np.cumsum(dt[:len(codes)])
+    code = np.array(codes, dtype=np.int8)
+    al = rules.AlarmState()
+    ev_s, state_s = [], []
+    for ti, ci in zip(t.tolist(), codes):
+        e = rules.alarm_step(al, Cause(ci), ti, hold, clear)
+        if e is not None:
+            ev_s.append(e)
+        state_s.append(al.raised)
+    alb = rules.AlarmState()
+    ev_b: list = []
+    parts = [rules.alarm_batch(alb, t[a:b], code[a:b], hold, clear, ev_b)
+             for a, b in ((0, cut), (cut, len(t))) if b > a]
+    np.testing.assert_array_equal(np.concatenate(parts), state_s)
+    assert ev_b == ev_s
+    assert alb == al
