@@ -522,3 +522,19 @@ def test_property_parity_on_every_rule(series, cut, mode):
     assert_parity(rows, joined, half_h=0.5 * cfg.horizon_s)
     assert a.events + b.events == batch.events
     assert two.counters == c
+
+
+@pytest.mark.parametrize("t, dx, reason", [
+    (0.0, [1j], "nonfinite_dx"), (0.0, [1.0, 2j], "nonfinite_dx"),
+    (10**400, [1.0], "nonfinite_t"), (1j, [1.0], "nonfinite_t"),
+    (0.0, [10**400], "nonfinite_dx"), (0.0, ["1.0"], "nonfinite_dx"),
+    (0.0, [None], "nonfinite_dx"), (None, [1.0], "nonfinite_t"),
+])
+def test_update_never_raises_and_counts_every_reject(t, dx, reason):
+    """The docstring's promise: bad input is a counted rejection, never an exception."""
+    for p in (2.0, 1.0, math.inf, 3.0):
+        est = TransientEstimator(EstimatorConfig(p=p))
+        assert est.update(t, dx) is None
+        c = est.counters
+        assert getattr(c, reason) == 1
+        assert c.received == c.accepted + c.rejected == 1

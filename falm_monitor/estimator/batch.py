@@ -27,6 +27,9 @@ _Hist = tuple[np.ndarray, np.ndarray]  # the window's stamps and log norms
 
 
 def _check_shapes(t, dx, speed) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    if any(np.iscomplexobj(a) for a in (t, dx, speed) if a is not None):
+        raise ValueError("t, dx and speed must be real (a complex array would lose its "
+                         "imaginary part)")
     t = np.asarray(t, dtype=float).reshape(-1)
     dx = np.asarray(dx, dtype=float)
     if dx.ndim == 1 and len(t) == len(dx):

@@ -40,7 +40,7 @@ def _ln_l1(dx: Sequence[float]) -> float | None:
     s = 0.0
     try:
         for v in dx:
-            s += abs(v)
+            s += v if v > 0.0 else -v  # not abs(): |1j| would make a complex real
     except _NOT_REAL:
         return None
     if type(s) is float and 1e-290 < s < _inf:
@@ -51,6 +51,8 @@ def _ln_l1(dx: Sequence[float]) -> float | None:
 def _ln_linf(dx: Sequence[float]) -> float | None:
     try:
         s = sum(dx)  # max() passes over NaN (comparisons are false): look for one here
+        if isinstance(s, complex):  # abs() would make it real
+            return None
         m = max(map(abs, dx)) if s == s else math.nan
     except _NOT_REAL:
         return None
@@ -77,7 +79,7 @@ def log_norm_fn(p: float) -> Callable[[Sequence[float]], float | None]:
         s = 0.0
         try:
             for v in dx:
-                s += abs(float(v)) ** p
+                s += (v if v > 0.0 else -v) ** p
             r = s**inv
         except OverflowError:  # too large for ** : the scaled path takes it
             r = _inf
