@@ -1,5 +1,6 @@
 # falm_monitor parameters (ROS 2 parameter file; also read by `falm replay`).
-# Every parameter of the schema (falm_monitor/config.py) with its default.
+# Every parameter of the schema (falm_monitor/config.py) with its default; this
+# file is written by `python -m falm_monitor.config config/monitor.yaml`.
 # Weights: divide each component by its tracking tolerance, so that ||dX|| = 1
 # means 'at tolerance'; amplitude_floor and amplitude_limit are in those units.
 falm_monitor:
@@ -8,63 +9,87 @@ falm_monitor:
     state_topic: state
     # reference (guidance) topic
     reference_topic: reference
-    # message type of the state topic one of nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, geometry_msgs/msg/PoseWithCovarianceStamped, geometry_msgs/msg/TwistStamped, std_msgs/msg/Float64MultiArray
+    # message type of the state topic one of nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, geometry_msgs/msg/PoseWithCovarianceStamped, geometry_msgs/msg/TwistStamped, geometry_msgs/msg/TransformStamped, tf2_msgs/msg/TFMessage, sensor_msgs/msg/Imu, sensor_msgs/msg/NavSatFix, std_msgs/msg/Float64MultiArray
     state_type: nav_msgs/msg/Odometry
-    # message type of the reference topic one of nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, geometry_msgs/msg/PoseWithCovarianceStamped, geometry_msgs/msg/TwistStamped, std_msgs/msg/Float64MultiArray
+    # message type of the reference topic one of nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, geometry_msgs/msg/PoseWithCovarianceStamped, geometry_msgs/msg/TwistStamped, geometry_msgs/msg/TransformStamped, tf2_msgs/msg/TFMessage, sensor_msgs/msg/Imu, sensor_msgs/msg/NavSatFix, std_msgs/msg/Float64MultiArray
     reference_type: nav_msgs/msg/Odometry
+    # child frame whose pose is the state, when state_type is tf2_msgs/msg/TFMessage
+    state_tf_child: ''
+    # child frame whose pose is the reference, when reference_type is tf2_msgs/msg/TFMessage
+    reference_tf_child: ''
     # perturbation components, in order: position, velocity, attitude, angular_rate, array one of position, velocity, attitude, angular_rate, array
     components: [position, velocity]
-    # weight per component (one value: all), per scalar element (one per element), or one per component; dX = W (state - reference)
+    # weight per component (one value: all), per scalar element (one per element), or one per component; dX = W (state - reference); 1/tolerance makes ||dX|| = 1 the tolerance range [0, 1e+12]
     weights: [1.0]
-    # Float64MultiArray element indices used by the 'array' component
+    # Float64MultiArray element indices used by the 'array' component range [0, 1e+06]
     array_indices: [0]
+    # compare in the x-y plane only: x, y, vx, vy, heading, yaw rate (wheeled robots); alignment fits a planar transform
+    planar: false
+    # frame of nav_msgs/Odometry's twist: child (REP 105: child_frame_id, rotated into the pose frame before comparing) or header (publishers that put it in the pose frame) one of child, header
+    twist_frame: child
+    # check: never compare state and reference given in different frames without a transform or an alignment; ignore: compare them as they are one of check, ignore
+    frame_policy: check
+    # frame in which dX is formed, via TF (empty: the state's frame)
+    target_frame: ''
+    # a transform is used this far beyond its newest (or before its oldest) sample, held, never extrapolated [s] range [0, 1e+06]
+    tf_tolerance_s: 0.1
+    # how much TF history is kept for interpolation [s] range (0, 1e+06]
+    tf_buffer_s: 10.0
+    # fit the state (an estimate) to the reference (ground truth) before comparing: none, origin (first pose), se3 or sim3 (Umeyama) one of none, origin, se3, sim3
+    align: none
+    # seconds from the start of the overlap used to fit the alignment (0: all of it offline; the node needs a positive value) [s] range [0, 1e+09]
+    align_s: 0.0
+    # added to every state stamp (a state log stamped from 0 against epoch stamps) [s] range [-1e+12, 1e+12]
+    state_time_offset_s: 0.0
     # a reference older than this makes no sample (counted 'stale_reference') [s] range (0, inf]
     reference_timeout_s: 0.5
-    # how much reference history is kept for interpolation [s] range (0, inf]
+    # a state newer than the newest reference is compared with the reference extrapolated at most this far (counted 'extrapolated'; beyond it 'beyond_extrapolation') [s] range [0, 1e+06]
+    max_extrapolation_s: 0.2
+    # how much reference history is kept for interpolation [s] range (0, 1e+06]
     reference_buffer_s: 2.0
     # time stamp of a sample: message header stamp or receive time one of header, receive
     time_source: header
     # reliability of the two subscriptions (best_effort accepts both) one of best_effort, reliable
     qos_reliability: best_effort
-    # history depth of the two subscriptions range [1, inf]
+    # history depth of the two subscriptions range [1, 100000]
     qos_depth: 10
-    # period of /diagnostics [s] range (0, inf]
+    # period of /diagnostics [s] range [0.01, 3600]
     diagnostics_period_s: 1.0
     # inputs silent this long make /diagnostics STALE [s] range (0, inf]
     stale_timeout_s: 1.0
     # /diagnostics WARN when p_bound exceeds this above the amplitude floor range [0, 1]
     warn_p_bound: 0.9
-    # sliding time window of ln||dX|| for alpha and beta [s] range (0, inf]
+    # sliding time window of ln||dX|| for alpha and beta [s] range [0.001, 1e+06]
     window_s: 2.0
     # order of the l_p norm of dX (1, 2, inf or any p >= 1) range [1, inf]
     p: 2.0
-    # floor of ||dX|| before the logarithm (counted as 'floored') [dX units] range (0, inf]
+    # floor of ||dX|| before the logarithm (counted as 'floored') [dX units] range (0, 1000]
     eps: 1.0e-12
-    # samples the window needs before indicators are valid range [3, inf]
+    # samples the window needs before indicators are valid range [3, 1e+06]
     min_samples: 10
-    # |alpha| below this reads as 0, so rounding noise of a constant log norm (a floored or fixed dX) never counts as growth [1/s] range [0, inf]
+    # |alpha| below this reads as 0, so rounding noise of a constant log norm (a floored or fixed dX) never counts as growth [1/s] range [0, 1000]
     alpha_resolution: 1.0e-07
-    # floor of beta in j_risk and p_bound [1/s] range (0, inf]
+    # floor of beta in j_risk and p_bound [1/s] range (0, 1e+06]
     beta_min: 1.0e-09
-    # horizon H of the Chernoff bound p_bound [s] range (0, inf]
+    # horizon H of the Chernoff bound p_bound [s] range (0, 1e+06]
     horizon_s: 1.0
-    # speed floor of the velocity-normalised alpha_norm [m/s] range (0, inf]
+    # speed floor of the velocity-normalised alpha_norm [m/s] range (0, 1e+06]
     v_min: 0.1
-    # a gap between samples longer than this resets the window [s] range (0, inf]
+    # a gap between samples longer than this resets the window (inf: never) [s] range (0, inf]
     max_gap_s: 0.5
-    # samples closer in time than this to the previous one are duplicates [s] range (0, inf]
+    # samples closer in time than this to the previous one are duplicates [s] range (0, 1]
     min_dt_s: 1.0e-09
-    # ||dX|| at or below this never alarms (tracking-noise gate) [dX units] range [0, inf]
+    # ||dX|| at or below this never alarms (tracking-noise gate) [dX units] range [0, 1e+09]
     amplitude_floor: 1.0
-    # ||dX|| above this alarms whatever the growth (0 disables) [dX units] range [0, inf]
+    # ||dX|| above this alarms whatever the growth (0 disables) [dX units] range [0, 1e+09]
     amplitude_limit: 0.0
-    # growth condition: alpha above this [1/s] range [-inf, inf]
+    # growth condition: alpha above this [1/s] range [-1e+06, 1e+06]
     alpha_threshold: 0.05
     # growth condition: p_bound above this range [0, 1]
     p_max: 0.5
     # which growth test the alarm applies one of alpha, p_bound, alpha_or_p_bound, alpha_and_p_bound
     growth_condition: alpha
-    # the alarm condition must hold this long before the alarm is raised [s] range [0, inf]
+    # the alarm condition must hold this long before the alarm is raised [s] range [0, 1e+06]
     hold_s: 0.2
-    # the condition must be absent this long before the alarm clears [s] range [0, inf]
+    # the condition must be absent this long before the alarm clears (inf: latch) [s] range [0, inf]
     clear_s: 1.0

@@ -1,7 +1,9 @@
 """The ``falm`` command: one entry point, one subcommand per job.
 
-Exit codes: 0 success, 1 an alarm was raised and the user asked to gate on it,
-2 bad usage or bad input (one line on stderr, no traceback).
+Exit codes (:class:`~falm_monitor.errors.ExitCode`): 0 success, 1 an alarm was
+raised and the user asked to gate on it, 2 bad usage, bad input, nothing
+computed or an I/O error (one line on stderr, no traceback), 3 a log was
+damaged part-way and only its readable prefix was replayed.
 """
 
 from __future__ import annotations
@@ -11,15 +13,12 @@ import sys
 from collections.abc import Callable, Sequence
 
 from . import __version__
-from .errors import FalmError
-
-EXIT_OK = 0
-EXIT_ALARM = 1
-EXIT_USAGE = 2
+from .errors import ExitCode, FalmError
 
 _SUBCOMMANDS: list[tuple[str, str, str]] = [
     # (name, module, help); each module has add_arguments(parser) and run(args) -> int
-    ("replay", "falm_monitor.replay", "replay recorded ROS 2 bags through the monitor"),
+    ("replay", "falm_monitor.replay",
+     "replay recorded logs (ROS 2 and ROS 1 bags, PX4 ULog) through the monitor"),
     ("validate-mc", "falm_monitor.validation", "reproduce the paper's Monte Carlo table"),
     ("report", "falm_monitor.report", "telemetry figures and an HTML page of replay outputs"),
     ("demo", "falm_monitor.demo", "run the whole pipeline on the embedded default"),
@@ -29,7 +28,7 @@ _SUBCOMMANDS: list[tuple[str, str, str]] = [
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse exits 2 already; keep one line
         self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+        self.exit(ExitCode.ERROR, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,17 +54,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     run: Callable[[argparse.Namespace], int] | None = getattr(args, "_run", None)
     if run is None:
         parser.print_help(sys.stderr)
-        return EXIT_USAGE
+        return ExitCode.ERROR
     try:
         return int(run(args))
     except FalmError as err:
         print(f"falm: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
+        return int(err.exit_code)
+    except OSError as err:  # an I/O failure the command did not name itself
+        name = f" {err.filename}" if err.filename else ""
+        from .outputs import os_problem
+
+        print(f"falm: error:{name}: {os_problem(err)}", file=sys.stderr)
+        return ExitCode.ERROR
     except KeyboardInterrupt:
         print("falm: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # `falm ... | head`
-        return EXIT_OK
+        return ExitCode.OK
 
 
 if __name__ == "__main__":

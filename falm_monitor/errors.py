@@ -1,8 +1,32 @@
-"""Exceptions of falm_monitor: each carries a one-line message for the user.
+"""Exceptions and exit codes of falm_monitor: each error carries a one-line message.
 
-The command line prints ``falm: error: <message>`` and exits 2 for any of them.
+The command line prints ``falm: error: <message>`` and exits with the error's
+:class:`ExitCode`; never a traceback for an expected failure.
 """
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class ExitCode(IntEnum):
+    """Exit codes of the ``falm`` command (README and ``--help`` list them)."""
+
+    OK = 0  # done, every result complete
+    ALARM = 1  # an alarm was raised and --fail-on-alarm was given
+    ERROR = 2  # bad usage, bad input, nothing computed, or an I/O failure
+    INCOMPLETE = 3  # a log was damaged part-way: results cover its readable prefix
 
 
 class FalmError(Exception):
     """Base of the project's expected errors (bad input, bad usage)."""
+
+    exit_code = ExitCode.ERROR
+
+
+class InputError(FalmError):
+    """A log, a topic or a file cannot be used as given (the message says why)."""
+
+
+class OutputError(FalmError):
+    """Results cannot be written (the message names the path and the OS error)."""

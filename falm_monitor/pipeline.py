@@ -2,89 +2,92 @@
 
 The node and the replay both run this; neither holds math of its own.
 
-Streaming (:class:`MonitorPipeline`, the node): ``on_reference`` buffers a
-reference; ``on_state`` converts the state, interpolates the reference to the
-state's stamp, forms ``dX`` (:class:`~falm_monitor.adapters.Perturbation`) and
-feeds the :class:`~falm_monitor.estimator.TransientEstimator`.
+Streaming (:class:`MonitorPipeline`, the node): ``on_reference`` converts and
+buffers a reference; ``on_tf`` feeds the transform buffer; ``on_state``
+converts the state, finds its reference (:mod:`falm_monitor.reference`),
+expresses both in one frame (:mod:`falm_monitor.frames`), forms ``dX``
+(:class:`~falm_monitor.adapters.Perturbation`) and feeds the
+:class:`~falm_monitor.estimator.TransientEstimator`.
 
 Vectorised (:func:`process_arrays`, the replay): the same rules on arrays of
-fields in bag order, giving the same indicator sequence.
-
-Reference rules (both paths):
-
-* references are kept in time order; a stamp equal to the newest is ignored
-  (``reference_duplicate``), an older one clears the buffer (``reference_backwards``,
-  as after a bag loop); references older than ``reference_buffer_s`` before the
-  newest drop out;
-* a state between two buffered references gets their linear interpolation
-  (slerp for attitude), stale when the nearer one is more than
-  ``reference_timeout_s`` away; a state newer than every reference gets the
-  linear extrapolation of the last two (the newest alone when there is one),
-  stale beyond the timeout; a state older than every reference gets the oldest,
-  stale beyond the timeout;
-* a stale reference makes no sample (``stale_reference``); no reference yet:
-  ``no_reference``.
+fields in arrival order, giving the same indicator sequence; the pipeline's
+streaming state is left as the streaming path would have left it, so chunks
+can follow each other.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
-from dataclasses import dataclass, fields
+from collections import Counter
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .adapters import (
-    HAS_HEADER,
-    AdapterError,
-    Fields,
-    Perturbation,
-    fields_from_msg,
-    quat_normalise,
-    quat_normalise_batch,
-    slerp,
-    slerp_batch,
-)
+from .adapters import AdapterError, FrameTable, Perturbation, fields_from_msg
+from .adapters.fields import Fields
+from .align import NO_ALIGNMENT, Alignment
 from .config import MonitorConfig
-from .estimator import INDICATOR_NAMES, BatchResult, Indicators, TransientEstimator
+from .conversion import FIELD_OF, EnuOrigin, FieldArrays, RoleSpec, convert, convert_batch
+from .estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators, TransientEstimator
+from .frames import FrameRule
+from .reference import Loc, ReferenceBuffer, interpolate, interpolate_batch, locate, locate_batch
+from .tf import TfBuffer
+
+_INSIDE, _BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.INSIDE, Loc.BEFORE, Loc.AFTER,
+                                                   Loc.STALE, Loc.BEYOND, Loc.NONE)
 
 
-@dataclass(slots=True)
+@dataclass
 class PipelineCounters:
-    """What happened to the messages (the estimator counts the samples it gets)."""
+    """What happened to the messages (the estimator counts the samples it gets).
+
+    Every state message is counted once in ``n_state`` and ends in exactly one
+    of: ``samples`` (given to the estimator), ``bad_state`` (rejected by the
+    conversion rule; reasons in ``bad_state_reasons``), ``absent_state`` (a
+    TFMessage without the state's child frame), ``aligning`` (the node's
+    alignment was still being fitted), ``no_reference``, ``invalid_reference``
+    (none since a rejected reference), ``stale_reference``,
+    ``beyond_extrapolation``, ``no_transform`` (TF could not relate the frames
+    at that stamp) or ``frame_mismatch`` (different frames, nothing relates
+    them). ``extrapolated`` counts the samples whose reference was extrapolated.
+    """
 
     n_state: int = 0
     n_reference: int = 0
     samples: int = 0
-    no_reference: int = 0
-    stale_reference: int = 0
     bad_state: int = 0
+    absent_state: int = 0
+    aligning: int = 0
+    no_reference: int = 0
+    invalid_reference: int = 0
+    stale_reference: int = 0
+    beyond_extrapolation: int = 0
+    no_transform: int = 0
+    frame_mismatch: int = 0
+    extrapolated: int = 0
     bad_reference: int = 0
+    absent_reference: int = 0
     reference_duplicate: int = 0
     reference_backwards: int = 0
+    bad_state_reasons: dict = field(default_factory=dict)
+    bad_reference_reasons: dict = field(default_factory=dict)
 
-    def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+    def as_dict(self) -> dict[str, int | dict]:
+        return {f.name: (dict(getattr(self, f.name)) if isinstance(getattr(self, f.name), dict)
+                         else getattr(self, f.name)) for f in fields(self)}
+
+    def count_reason(self, role: str, reason: str, n: int = 1) -> None:
+        d = self.bad_state_reasons if role == "state" else self.bad_reference_reasons
+        d[reason] = d.get(reason, 0) + n
+
+    def unmatched(self) -> dict[str, int]:
+        """Return the state messages that made no sample, by reason (zeros left out)."""
+        keys = ("bad_state", "absent_state", "aligning", "no_reference", "invalid_reference",
+                "stale_reference", "beyond_extrapolation", "no_transform", "frame_mismatch")
+        return {k: getattr(self, k) for k in keys if getattr(self, k)}
 
 
-def _lerp(a, b, u: float):
-    if len(a) == 3:  # the common case, unrolled (the node's hot path)
-        return (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]), a[2] + u * (b[2] - a[2]))
-    return tuple(x + u * (y - x) for x, y in zip(a, b))
-
-
-def _finite(f: Fields) -> bool:
-    # one sum is finite only if every term is (inf - inf is NaN); only a sum that
-    # overflows from finite terms needs the element-wise look
-    acc = 0.0
-    for v in (f.pos, f.vel, f.rate, f.arr):
-        if v is not None:
-            for x in v:
-                acc += x
-    if math.isfinite(acc):
-        return True
-    return all(math.isfinite(x) for v in (f.pos, f.vel, f.rate, f.arr) if v is not None
-               for x in v)
+_LOC_COUNTER = {_STALE: "stale_reference", _BEYOND: "beyond_extrapolation"}
 
 
 class MonitorPipeline:
@@ -92,337 +95,409 @@ class MonitorPipeline:
 
     Args:
         config: the monitor configuration (topics' types, components, weights,
-            estimator parameters).
+            frames, estimator parameters).
+        alignment: a fitted transform applied to every state (the replay fits it
+            beforehand; the node fits it online, :class:`falm_monitor.frames.OnlineAligner`).
     """
 
-    def __init__(self, config: MonitorConfig | None = None) -> None:
-        self.config = config if config is not None else MonitorConfig()
-        self.perturbation = Perturbation(self.config)
-        self.estimator = TransientEstimator(self.config.estimator)
+    def __init__(self, config: MonitorConfig | None = None,
+                 alignment: Alignment = NO_ALIGNMENT) -> None:
+        self.config = c = config if config is not None else MonitorConfig()
+        self.perturbation = Perturbation(c)
+        self.estimator = TransientEstimator(c.estimator)
         self.counters = PipelineCounters()
         self.warnings: list[str] = []
-        self._buf: deque[Fields] = deque()
+        self.specs = {r: RoleSpec.of(c, r) for r in ("state", "reference")}
+        self.references = ReferenceBuffer(c.reference_buffer_s)
+        self.tf = TfBuffer(c.tf_tolerance_s, c.tf_buffer_s)
+        self.frames_table = FrameTable()
+        self.enu = EnuOrigin()
+        self.frames = FrameRule(c, self.tf)
+        self.alignment = alignment
+        self.aligner = None  # the node's OnlineAligner, when it fits one
         self._idx = self.perturbation.indices
-        self._timeout = self.config.reference_timeout_s
-        self._keep = self.config.reference_buffer_s
-        self._use_header = self.config.time_source == "header"
-        for role, typ in (("state", self.config.state_type),
-                          ("reference", self.config.reference_type)):
-            if not HAS_HEADER[typ] and self._use_header:
-                self.warnings.append(
-                    f"{role} type {typ} has no header: its samples are stamped with "
-                    "receive time"
-                )
-        comps = self.perturbation.components
-        self._needs_quat = "attitude" in comps
-        # which reference fields to interpolate: the perturbation's, and the
-        # velocity for alpha_norm's speed
-        self._lerp_pos = "position" in comps
-        self._lerp_rate = "angular_rate" in comps
-        self._lerp_arr = "array" in comps
-
-    # -- conversion --------------------------------------------------------------------
-    def _convert(self, msg, msgtype: str, recv_t: float) -> Fields | None:
-        try:
-            f = fields_from_msg(msg, msgtype, self._idx)
-        except (AdapterError, AttributeError, TypeError, ValueError):
-            return None
-        return self._finish(f, recv_t)
-
-    def _finish(self, f: Fields, recv_t: float) -> Fields | None:
-        if f.t is None or not self._use_header:
-            f.t = float(recv_t)
-        if not math.isfinite(f.t):
-            return None
-        if self._needs_quat:
-            if f.quat is None:
-                return None
-            q = quat_normalise(f.quat)
-            if q is None:
-                return None
-            f.quat = q
-        if not _finite(f):
-            return None
-        return f
+        for role, spec in self.specs.items():
+            if c.time_source == "header" and not spec.use_header:
+                self.warnings.append(f"{role} type {spec.msgtype} has no header: its samples "
+                                     "are stamped with receive time")
+        # which reference fields to interpolate: the perturbation's (velocity always,
+        # for alpha_norm's speed)
+        self.want = frozenset(FIELD_OF[k] for k in c.components) | {"vel"}
 
     # -- inputs ------------------------------------------------------------------------
-    def on_reference(self, msg, recv_t: float) -> None:
-        """Buffer one reference message received at ``recv_t`` (s)."""
-        self.counters.n_reference += 1
-        f = self._convert(msg, self.config.reference_type, recv_t)
-        if f is None:
-            self.counters.bad_reference += 1
-            return
-        self.add_reference(f)
+    def _convert(self, msg, role: str, recv_t: float) -> tuple[Fields | None, str]:
+        spec = self.specs[role]
+        try:
+            f = fields_from_msg(msg, spec.msgtype, self._idx, spec.tf_child)
+        except (AdapterError, AttributeError, TypeError, ValueError):
+            return None, "malformed"
+        return convert(f, recv_t, spec, self.enu)
 
-    def add_reference(self, f: Fields) -> None:
-        """Buffer converted reference fields (used by on_reference and the replay)."""
-        buf = self._buf
-        if buf:
-            last = buf[-1].t
-            if f.t == last:
-                self.counters.reference_duplicate += 1
+    def on_reference(self, msg, recv_t: float) -> None:
+        """Convert and buffer one reference message received at ``recv_t`` (s)."""
+        self.counters.n_reference += 1
+        self.add_reference(*self._convert(msg, "reference", recv_t))
+
+    def add_reference(self, f: Fields | None, reason: str = "") -> None:
+        """Buffer converted reference fields, or a rejection (``f`` None with its reason)."""
+        c = self.counters
+        if f is None:
+            if reason == "absent":
+                c.absent_reference += 1
                 return
-            if f.t < last:
-                self.counters.reference_backwards += 1
-                buf.clear()
-        buf.append(f)
-        cut = f.t - self._keep
-        while buf[0].t < cut:
-            buf.popleft()
+            c.bad_reference += 1
+            c.count_reason("reference", reason)
+            self.references.reject()
+            return
+        what = self.references.add(f)
+        if what:
+            setattr(c, what, getattr(c, what) + 1)
+
+    def on_tf(self, msg, static: bool = False) -> None:
+        """Feed the transforms of one tf2_msgs/TFMessage (from /tf or /tf_static)."""
+        for tr in msg.transforms:
+            s = tr.header.stamp
+            x = tr.transform
+            self.tf.add(tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"),
+                        s.sec + s.nanosec * 1e-9,
+                        (x.translation.x, x.translation.y, x.translation.z),
+                        (x.rotation.x, x.rotation.y, x.rotation.z, x.rotation.w), static)
 
     def on_state(self, msg, recv_t: float) -> Indicators | None:
         """Process one state message; return its indicators, or None (counted)."""
         self.counters.n_state += 1
-        f = self._convert(msg, self.config.state_type, recv_t)
+        f, reason = self._convert(msg, "state", recv_t)
         if f is None:
-            self.counters.bad_state += 1
+            c = self.counters
+            if reason == "absent":
+                c.absent_state += 1
+            else:
+                c.bad_state += 1
+                c.count_reason("state", reason)
             return None
         return self.add_state(f)
 
-    def _interp(self, f0: Fields, f1: Fields, u: float, t: float) -> Fields:
-        if u == 0.0:
-            return f0
-        return Fields(
-            t,
-            _lerp(f0.pos, f1.pos, u) if self._lerp_pos else None,
-            None if f0.vel is None else _lerp(f0.vel, f1.vel, u),
-            slerp(f0.quat, f1.quat, u) if self._needs_quat else None,
-            _lerp(f0.rate, f1.rate, u) if self._lerp_rate else None,
-            _lerp(f0.arr, f1.arr, u) if self._lerp_arr else None,
-        )
-
-    def reference_at(self, t: float) -> Fields | None:
-        """Return the reference at ``t`` by the module's rules; None if none or stale."""
-        buf = self._buf
-        n = len(buf)
-        if n == 0:
-            self.counters.no_reference += 1
-            return None
-        i = n
-        while i > 0 and buf[i - 1].t > t:
-            i -= 1
-        tmo = self._timeout
-        if i == 0:
-            f0 = buf[0]
-            if f0.t - t > tmo:
-                self.counters.stale_reference += 1
-                return None
-            return f0
-        if i < n:
-            f0, f1 = buf[i - 1], buf[i]
-            if min(t - f0.t, f1.t - t) > tmo:
-                self.counters.stale_reference += 1
-                return None
-            return self._interp(f0, f1, (t - f0.t) / (f1.t - f0.t), t)
-        f1 = buf[-1]
-        if t - f1.t > tmo:
-            self.counters.stale_reference += 1
-            return None
-        if n == 1:
-            return f1
-        f0 = buf[-2]
-        return self._interp(f0, f1, (t - f0.t) / (f1.t - f0.t), t)
+    def reference_at(self, t: float) -> tuple[Fields | None, Loc]:
+        """Return the reference at ``t`` by the rules of :mod:`falm_monitor.reference`."""
+        buf = self.references
+        loc, i0, i1, u = locate(buf.times, t, self.config.reference_timeout_s,
+                                self.config.max_extrapolation_s)
+        if loc >= _STALE:
+            return None, loc
+        rows = buf.rows
+        return interpolate(rows[i0], rows[i1], u, t, self.want), loc
 
     def add_state(self, f: Fields) -> Indicators | None:
-        """Process converted state fields (used by on_state and the replay)."""
-        r = self.reference_at(f.t)
+        """Process converted state fields (used by on_state and the replay's fallback)."""
+        c = self.counters
+        r, loc = self.reference_at(f.t)
         if r is None:
+            if loc is _NONE:
+                if self.references.broken:
+                    c.invalid_reference += 1
+                else:
+                    c.no_reference += 1
+            else:
+                name = _LOC_COUNTER[loc]
+                setattr(c, name, getattr(c, name) + 1)
             return None
-        dx = self.perturbation.vector(f, r)
+        if self.aligner is not None and not self.aligner.ready:
+            self.aligner.add(f, r)
+            c.aligning += 1
+            if self.aligner.ready:
+                self.alignment = self.aligner.alignment
+            return None
+        if not self.alignment.identity:
+            f.pos, f.vel, f.quat = self.alignment.apply(f.pos, f.vel, f.quat)
+        pair = self.frames.express(f, r)
+        if isinstance(pair, str):
+            setattr(c, pair, getattr(c, pair) + 1)
+            return None
+        s_f, r_f = pair
+        if loc is _AFTER and f.t > self.references.times[-1]:
+            c.extrapolated += 1
+        dx = self.perturbation.vector(s_f, r_f)
         speed = None
         if r.vel is not None:
             v = r.vel
             speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-        self.counters.samples += 1
+        c.samples += 1
         return self.estimator.update(f.t, dx, speed)
 
     def reset(self) -> None:
-        """Forget references and the estimator's window (time jumped: sim reset, bag loop)."""
-        self._buf.clear()
+        """Forget references, transforms and the window (time jumped: sim reset, bag loop)."""
+        self.references.clear()
+        self.references.broken = False
+        self.tf = TfBuffer(self.config.tf_tolerance_s, self.config.tf_buffer_s)
+        self.frames = FrameRule(self.config, self.tf)
         self.estimator.reset()
 
 
 # -- vectorised twin ---------------------------------------------------------------------
 @dataclass
-class FieldArrays:
-    """Fields of many messages of one role, in bag order.
-
-    ``seq`` is each message's position in the bag's message order (state and
-    reference share one numbering), ``t`` the time stamp used (header or
-    receive), and ``pos``/``vel``/``quat``/``rate``/``arr`` (N, k) arrays (absent
-    ones None); ``ok`` marks messages that could be read.
-    """
+class TfArrays:
+    """Transforms of many /tf and /tf_static messages, one row per transform."""
 
     seq: np.ndarray
     t: np.ndarray
-    ok: np.ndarray
-    pos: np.ndarray | None = None
-    vel: np.ndarray | None = None
-    quat: np.ndarray | None = None
-    rate: np.ndarray | None = None
-    arr: np.ndarray | None = None
+    parent: list[str]
+    child: list[str]
+    trans: np.ndarray
+    quat: np.ndarray
+    static: np.ndarray
 
-    def take(self, idx: np.ndarray) -> FieldArrays:
-        def sub(a):
-            return None if a is None else a[idx]
-
-        return FieldArrays(self.seq[idx], self.t[idx], self.ok[idx], sub(self.pos),
-                           sub(self.vel), sub(self.quat), sub(self.rate), sub(self.arr))
-
-    def row(self, i: int) -> Fields:
-        def tup(a):
-            return None if a is None else tuple(a[i].tolist())
-
-        return Fields(float(self.t[i]), tup(self.pos), tup(self.vel), tup(self.quat),
-                      tup(self.rate), tup(self.arr))
+    @classmethod
+    def empty(cls) -> TfArrays:
+        return cls(np.zeros(0, np.int64), np.zeros(0), [], [], np.zeros((0, 3)),
+                   np.zeros((0, 4)), np.zeros(0, bool))
 
 
-def _clean(pipe: MonitorPipeline, fa: FieldArrays) -> tuple[FieldArrays, np.ndarray]:
-    """Apply the streaming conversion checks to arrays; return the good rows."""
-    ok = fa.ok & np.isfinite(fa.t)
-    if pipe._needs_quat:
-        q, qok = quat_normalise_batch(np.where(np.isfinite(fa.quat), fa.quat, 0.0))
-        fa = FieldArrays(fa.seq, fa.t, fa.ok, fa.pos, fa.vel, q, fa.rate, fa.arr)
-        ok &= qok
-    for a in (fa.pos, fa.vel, fa.rate, fa.arr):
-        if a is not None:
-            ok &= np.isfinite(a).all(axis=1)
-    good = np.flatnonzero(ok)
-    return fa.take(good), good
+def _feed_tf(pipe: MonitorPipeline, tf: TfArrays | None) -> None:
+    if tf is None:
+        return
+    for k in range(len(tf.seq)):
+        pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]), tuple(tf.trans[k].tolist()),
+                    tuple(tf.quat[k].tolist()), bool(tf.static[k]), int(tf.seq[k]),
+                    prune=False)
 
 
-def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays
-                   ) -> tuple[BatchResult | None, np.ndarray]:
+def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
+                   tf: TfArrays | None = None) -> tuple[BatchResult | None, np.ndarray]:
     """Run one chunk of messages through ``pipe`` with the vectorised path.
 
     Returns the estimator's batch result over the samples this chunk produced and
     the index (into ``state``) of the state message behind each sample. The
-    pipeline's streaming state (reference buffer, estimator, counters) is left as
-    the streaming path would have left it, so chunks can follow each other.
-    Reference stamps that are not strictly increasing (a bag loop) take the
-    streaming path for this chunk: same rules, just slower.
+    pipeline's streaming state (references, transforms, estimator, counters) is
+    left as the streaming path would have left it, so chunks can follow each
+    other. References out of stamp order (a bag loop) and the node's online
+    alignment take the streaming path for the chunk: same rules, just slower.
+    """
+    m = match_arrays(pipe, state, ref, tf)
+    if m is None:
+        return _process_streaming(pipe, state, ref, tf)
+    st, rf, idx = m
+    if not len(idx):
+        return None, np.zeros(0, dtype=np.intp)
+    dx = pipe.perturbation.vectors(st, rf)
+    speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
+    pipe.counters.samples += len(idx)
+    return pipe.estimator.update_batch(st["t"], dx, speed), idx
+
+
+def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
+                 tf: TfArrays | None = None):
+    """Run the vectorised path up to dX: each usable state and its reference, one frame.
+
+    Returns ``(state fields, reference fields, index into state)`` for the
+    states that make a sample, with the counters updated; or None when this
+    chunk must take the streaming path (the caller then does).
     """
     c = pipe.counters
-    c.n_state += len(state.t)
-    c.n_reference += len(ref.t)
-    ref_g, _ = _clean(pipe, ref)
-    c.bad_reference += len(ref.t) - len(ref_g.t)
-    st_g, st_idx = _clean(pipe, state)
-    c.bad_state += len(state.t) - len(st_g.t)
-    # the carried buffer first, as references that arrived before everything here
-    carried = list(pipe._buf)
-    tr_new = ref_g.t
-    monotone = (len(tr_new) < 2 or bool(np.all(tr_new[1:] > tr_new[:-1])))
-    if carried and len(tr_new) and not tr_new[0] > carried[-1].t:
+    _claim_enu(pipe, state, ref)
+    st_g, st_idx, st_why = convert_batch(state, pipe.specs["state"], pipe.enu, pipe.frames_table)
+    rf_g, rf_idx, rf_why = convert_batch(ref, pipe.specs["reference"], pipe.enu,
+                                         pipe.frames_table)
+    tr = rf_g.t
+    buf = pipe.references
+    carried = list(buf.rows)
+    monotone = len(tr) < 2 or bool(np.all(tr[1:] > tr[:-1]))
+    if carried and len(tr) and not tr[0] > buf.times[-1]:
         monotone = False
-    if not monotone:
-        return _process_streaming(pipe, st_g, st_idx, ref_g)
+    if not monotone or pipe.aligner is not None and not pipe.aligner.ready:
+        return None
+    _feed_tf(pipe, tf)
+    c.n_state += len(state)
+    c.n_reference += len(ref)
+    _count_reasons(c, "state", st_why)
+    _count_reasons(c, "reference", rf_why)
+    # rejected references end the history: the good ones before each are not usable
+    # (a TFMessage without the reference's child carries nothing, and is not one)
+    rejected = np.ones(len(ref), dtype=bool)
+    rejected[rf_idx] = False
+    if ref.present is not None:
+        rejected &= ~(ref.ok & ~ref.present)
+    bad_seq = ref.seq[rejected]
     H = len(carried)
+    T = np.concatenate([buf.times, tr]) if H else tr
     keys = ("pos", "vel", "quat", "rate", "arr")
-
-    def stack(name: str, new: np.ndarray | None) -> np.ndarray | None:
+    R = {}
+    for k in keys:
+        new = getattr(rf_g, k)
         if new is None:
-            return None
-        if H == 0:
-            return new
-        old = np.array([getattr(f, name) for f in carried], dtype=float).reshape(H, -1)
-        return np.concatenate([old, new])
-
-    T = np.concatenate([[f.t for f in carried], tr_new]) if H else tr_new
-    R = {k: stack(k, getattr(ref_g, k)) for k in keys}
-    # references available to each state: those earlier in bag order
-    m = H + np.searchsorted(ref_g.seq, st_g.seq, side="left")
+            continue
+        old = (np.array([getattr(f, k) for f in carried], dtype=float).reshape(H, -1) if H
+               else np.zeros((0, new.shape[1])))
+        R[k] = np.concatenate([old, new]) if H else new
     ts = st_g.t
+    # references available to each state: those earlier in arrival order, after the
+    # last rejected one before it, within reference_buffer_s of the newest
+    m = H + np.searchsorted(rf_g.seq, st_g.seq, side="left")
+    k_bad = np.searchsorted(bad_seq, st_g.seq, side="left") - 1
+    b = (np.where(k_bad >= 0, H + np.searchsorted(rf_g.seq, bad_seq[np.maximum(k_bad, 0)],
+                                                  side="left"), 0) if len(bad_seq)
+         else np.zeros(len(st_g.seq), dtype=np.intp))
     keep = pipe.config.reference_buffer_s
-    tmo = pipe.config.reference_timeout_s
-    has = m > 0
     newest = T[np.maximum(m - 1, 0)] if len(T) else np.zeros(len(ts))
     lo = np.searchsorted(T, newest - keep, side="left") if len(T) else np.zeros(len(ts), int)
-    lo = np.minimum(lo, np.maximum(m - 1, 0))
-    i = np.clip(np.searchsorted(T, ts, side="right"), lo, m) if len(T) else np.zeros(len(ts),
-                                                                                   int)
-    before = has & (i == lo)
-    inside = has & (i > lo) & (i < m)
-    after = has & (i == m) & ~before
-    n_buf = m - lo
-    # bracketing rows and the interpolation weight, per case
-    j0 = np.where(inside, i - 1, np.where(after, np.maximum(m - 2, lo), lo))
-    j1 = np.where(inside, i, np.where(after, m - 1, lo))
-    j0 = np.where(has, j0, 0)
-    j1 = np.where(has, j1, 0)
-    t0 = T[j0] if len(T) else np.zeros(len(ts))
-    t1 = T[j1] if len(T) else np.zeros(len(ts))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(j1 > j0, (ts - t0) / (t1 - t0), 0.0)
-    stale = np.zeros(len(ts), dtype=bool)
-    stale |= before & ((t0 - ts) > tmo)
-    stale |= inside & (np.minimum(ts - t0, t1 - ts) > tmo)
-    stale |= after & ((ts - t1) > tmo)
-    single_after = after & (n_buf == 1)
-    u = np.where(single_after | before, 0.0, u)
-    j0 = np.where(single_after, j1, j0)
-    c.no_reference += int((~has).sum())
-    c.stale_reference += int(stale.sum())
-    use = has & ~stale
-    k_use = np.flatnonzero(use)
-    ref_at: dict[str, np.ndarray] = {}
-    wanted = {"pos": pipe._lerp_pos, "vel": True, "quat": pipe._needs_quat,
-              "rate": pipe._lerp_rate, "arr": pipe._lerp_arr}
-    for k in keys:
-        a = R[k]
-        if a is None or not wanted[k]:
+    lo = np.maximum(np.minimum(lo, np.maximum(m - 1, 0)), b)
+    loc, j0, j1, u = locate_batch(T, lo, m, ts, pipe.config.reference_timeout_s,
+                                  pipe.config.max_extrapolation_s)
+    none = loc == _NONE
+    broken = (k_bad >= 0) | (buf.broken and not H)
+    c.invalid_reference += int((none & broken).sum())
+    c.no_reference += int((none & ~broken).sum())
+    c.stale_reference += int((loc == _STALE).sum())
+    c.beyond_extrapolation += int((loc == _BEYOND).sum())
+    use = np.flatnonzero(loc < _STALE)
+    _carry_references(pipe, T, R, rf_g, bad_seq, H, keys)
+    if not len(use):
+        return {}, {}, np.zeros(0, dtype=np.intp)
+    rf_at = interpolate_batch(R, j0[use], j1[use], u[use], pipe.want)
+    rf_at["t"] = ts[use]
+    rf_at["frame"] = _frame_codes(rf_g.frame, j1[use] - H, carried, pipe.frames_table)
+    st = {k: getattr(st_g, k)[use] for k in (*keys, "frame")
+          if getattr(st_g, k) is not None}
+    st["t"] = ts[use]
+    if not pipe.alignment.identity:
+        st["pos"], st["vel"], st["quat"] = pipe.alignment.apply_batch(
+            st.get("pos"), st.get("vel"), st.get("quat"))
+        st = {k: v for k, v in st.items() if v is not None}
+    extrap = (loc[use] == _AFTER) & (ts[use] > T[np.maximum(m[use] - 1, 0)])
+    ok, why = pipe.frames.express_batch(st, rf_at, st_g.seq[use], pipe.frames_table.names)
+    for name, n in why.items():
+        setattr(c, name, getattr(c, name) + n)
+    c.extrapolated += int((extrap & ok).sum())
+    sel = np.flatnonzero(ok)
+    pipe.tf.prune()
+    st = {k: v[sel] for k, v in st.items()}
+    rf_at = {k: v[sel] for k, v in rf_at.items()}
+    return st, rf_at, st_idx[use[sel]]
+
+
+def _claim_enu(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays) -> None:
+    """Claim the ENU origin: the first valid fix of either NavSatFix topic, in order."""
+    cands = []
+    for fa, role in ((state, "state"), (ref, "reference")):
+        if pipe.specs[role].navsat and len(fa):
+            t = fa.t if pipe.specs[role].use_header else fa.recv
+            good = np.flatnonzero(fa.ok & (fa.status >= 0) & np.isfinite(t)
+                                  & np.isfinite(fa.pos).all(axis=1))
+            cands.append((fa.seq[good], fa.pos[good]))
+    pipe.enu.claim_first(cands)
+
+
+def _count_reasons(c: PipelineCounters, role: str, why: Counter) -> None:
+    for reason, n in why.items():
+        if reason == "absent":
+            if role == "state":
+                c.absent_state += n
+            else:
+                c.absent_reference += n
             continue
-        a0, a1, uu = a[j0[k_use]], a[j1[k_use]], u[k_use]
-        if k == "quat":
-            interp = slerp_batch(a0, a1, uu)
-            exact = (uu == 0.0) | (j0[k_use] == j1[k_use])
-            ref_at[k] = np.where(exact[:, None], a0, interp)
+        if role == "state":
+            c.bad_state += n
         else:
-            ref_at[k] = a0 + uu[:, None] * (a1 - a0)
-    st_use = {k: getattr(st_g, k)[k_use] for k in keys
-              if getattr(st_g, k) is not None and wanted[k]}
-    # the reference buffer after the chunk, as the streaming path keeps it
-    if len(T):
-        lo_end = int(np.searchsorted(T, T[-1] - keep, side="left"))
-        pipe._buf = deque(
-            Fields(float(T[r]), *(None if R[k] is None else tuple(R[k][r].tolist())
-                                  for k in keys))
-            for r in range(lo_end, len(T))
-        )
-    if len(k_use) == 0:
-        return None, np.zeros(0, dtype=np.intp)
-    dx = pipe.perturbation.vectors(st_use, ref_at)
-    speed = np.sqrt(np.einsum("ij,ij->i", ref_at["vel"], ref_at["vel"])) if "vel" in ref_at \
-        else None
-    c.samples += len(k_use)
-    res = pipe.estimator.update_batch(ts[k_use], dx, speed)
-    return res, st_idx[k_use]
+            c.bad_reference += n
+        c.count_reason(role, reason, n)
 
 
-def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, st_idx: np.ndarray,
-                       ref: FieldArrays) -> tuple[BatchResult | None, np.ndarray]:
-    """Fallback of :func:`process_arrays`: interleave by bag order, one at a time."""
-    order = np.argsort(np.concatenate([st.seq, ref.seq]), kind="stable")
-    ns = len(st.seq)
+def _frame_codes(new_frames, rows: np.ndarray, carried: list[Fields], table: FrameTable
+                 ) -> np.ndarray:
+    """Frame code of each reference row (negative rows: carried references)."""
+    if new_frames is None:
+        return np.full(len(rows), -1, dtype=np.int32)
+    out = np.empty(len(rows), dtype=np.int32)
+    old = rows < 0
+    if old.any():
+        codes = np.array([table.code(f.frame) for f in carried], dtype=np.int32)
+        out[old] = codes[rows[old] + len(carried)]
+    out[~old] = new_frames[rows[~old]]
+    return out
+
+
+def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: FieldArrays,
+                      bad_seq: np.ndarray, H: int, keys) -> None:
+    """Leave the reference buffer as the streaming path would after this chunk."""
+    buf = pipe.references
+    last_good = int(rf_g.seq[-1]) if len(rf_g.seq) else -1
+    last_bad = int(bad_seq[-1]) if len(bad_seq) else -1
+    if last_bad > last_good or (last_bad >= 0 and not len(T)):
+        buf.reject()
+        return
+    start = H + int(np.searchsorted(rf_g.seq, last_bad, side="right")) if last_bad >= 0 else 0
+    if start >= len(T):
+        return
+    lo = max(int(np.searchsorted(T, T[-1] - pipe.config.reference_buffer_s, side="left")),
+             start)
+    names = pipe.frames_table.names
+    carried = list(buf.rows)
+    buf.clear()
+    for r in range(lo, len(T)):
+        if r < H:
+            fr = carried[r].frame
+        else:
+            code = rf_g.frame[r - H] if rf_g.frame is not None else -1
+            fr = names[code] if code >= 0 else ""
+        buf.rows.append(Fields(float(T[r]), *(None if k not in R else tuple(R[k][r].tolist())
+                                              for k in keys), frame=fr))
+        buf.times.append(float(T[r]))
+    buf.broken = False
+
+
+def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
+                       tf: TfArrays | None) -> tuple[BatchResult | None, np.ndarray]:
+    """Fallback of :func:`process_arrays`: interleave by arrival order, one at a time."""
+    names = pipe.frames_table.names
+    events = []
+    for k in range(len(st)):
+        events.append((int(st.seq[k]), 0, k))
+    for k in range(len(ref)):
+        events.append((int(ref.seq[k]), 1, k))
+    if tf is not None:
+        for k in range(len(tf.seq)):
+            events.append((int(tf.seq[k]), 2, k))
+    events.sort()
     rows: list[Indicators] = []
     src: list[int] = []
-    for o in order:
-        if o >= ns:
-            pipe.add_reference(ref.row(int(o - ns)))
+    c = pipe.counters
+    for _, kind, k in events:
+        if kind == 2:
+            pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
+                        tuple(tf.trans[k].tolist()), tuple(tf.quat[k].tolist()),
+                        bool(tf.static[k]), int(tf.seq[k]))
+            continue
+        fa = st if kind == 0 else ref
+        role = "state" if kind == 0 else "reference"
+        f, recv = fa.row(k, names)
+        if not fa.ok[k]:
+            f, reason = None, "malformed"
         else:
-            ind = pipe.add_state(st.row(int(o)))
-            if ind is not None:
-                rows.append(ind)
-                src.append(int(st_idx[o]))
+            f, reason = convert(f, recv, pipe.specs[role], pipe.enu)
+        if kind == 1:
+            c.n_reference += 1
+            pipe.add_reference(f, reason)
+            continue
+        c.n_state += 1
+        if f is None:
+            if reason == "absent":
+                c.absent_state += 1
+            else:
+                c.bad_state += 1
+                c.count_reason("state", reason)
+            continue
+        ind = pipe.add_state(f)
+        if ind is not None:
+            rows.append(ind)
+            src.append(k)
     if not rows:
         return None, np.zeros(0, dtype=np.intp)
     cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}
     for name in INDICATOR_NAMES:
-        dtype = bool if name in ("alarm", "valid") else float
-        cols[name] = np.array([getattr(r, name) for r in rows], dtype=dtype)
+        cols[name] = np.array([getattr(r, name) for r in rows],
+                              dtype=bool if name in FLAG_NAMES else float)
     res = BatchResult(cols, pipe.estimator.pop_events(), pipe.estimator.counters.copy())
     return res, np.asarray(src, dtype=np.intp)
 
 
-__all__ = ["MonitorPipeline", "PipelineCounters", "FieldArrays", "process_arrays"]
+__all__ = ["FieldArrays", "MonitorPipeline", "PipelineCounters", "TfArrays", "match_arrays",
+           "process_arrays"]

@@ -257,14 +257,25 @@ def quaternions(dirs: np.ndarray) -> np.ndarray:
 
 
 def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9):
-    """Write a descent as a ROS 2 bag: /lander/state, /lander/reference, /lander/truth."""
+    """Write a descent as a ROS 2 bag: /lander/state, /lander/reference, /lander/truth.
+
+    nav_msgs/Odometry as REP 105 has it: pose in the ``moon`` frame, twist in the
+    body (child) frame, so the velocity is rotated into the body by the attitude.
+    """
     from .bagio import OdometrySeries, write_odometry_bag
+
+    from scipy.spatial.transform import Rotation
 
     t = epoch + tel.t
     q = quaternions(tel.thrust_dir)
+    body = Rotation.from_quat(q).inv()  # Odometry's twist is in the child (body) frame
+
+    def series(pos, vel):
+        return OdometrySeries(t, pos, body.apply(vel), q)
+
     topics = {
-        "/lander/state": OdometrySeries(t, tel.nav_pos, tel.nav_vel, q),
-        "/lander/reference": OdometrySeries(t, tel.ref_pos, tel.ref_vel, q),
-        "/lander/truth": OdometrySeries(t, tel.truth_pos, tel.truth_vel, q),
+        "/lander/state": series(tel.nav_pos, tel.nav_vel),
+        "/lander/reference": series(tel.ref_pos, tel.ref_vel),
+        "/lander/truth": series(tel.truth_pos, tel.truth_vel),
     }
     return write_odometry_bag(path, topics, storage=storage, receive_delay_s=0.004)

@@ -74,7 +74,7 @@ def run_streaming(msgs, cfg=CFG):
 
 def run_vectorised(msgs, cfg=CFG, chunk=1000):
     pipe = MonitorPipeline(cfg)
-    ext = CdrExtractor("nav_msgs/msg/Odometry")
+    ext = CdrExtractor("nav_msgs/msg/Odometry", frames=pipe.frames_table)
     cols = {n: [] for n in ("t", *INDICATOR_NAMES)}
     events = []
     for a in range(0, len(msgs), chunk):
@@ -83,8 +83,8 @@ def run_vectorised(msgs, cfg=CFG, chunk=1000):
         for role in ("state", "ref"):
             sel = [(a + i, m) for i, m in enumerate(part) if m[0] == role]
             d = ext.extract([m[2] for _, m in sel])
-            arrays[role] = FieldArrays(np.array([i for i, _ in sel], dtype=np.int64), d["t"],
-                                       d["ok"], d["pos"], d["vel"], d["quat"], d["rate"])
+            arrays[role] = FieldArrays.from_extract(
+                d, [i for i, _ in sel], [round(m[1] * 1e9) for _, m in sel])
         res, _src = process_arrays(pipe, arrays["state"], arrays["ref"])
         if res is None:
             continue

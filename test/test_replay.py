@@ -20,6 +20,7 @@ from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
 from falm_monitor.pipeline import MonitorPipeline
 from falm_monitor.replay import CSV_COLUMNS, replay_bag
+from falm_monitor.status import INDICATOR_LABELS
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT.parent / "shared" / "data" / "rosbag2-fixtures"
@@ -156,7 +157,9 @@ def test_write_bag_holds_the_node_topics(tmp_path):
     col = list(CSV_COLUMNS).index("alpha")
     np.testing.assert_allclose(np.array(alpha), csvd[:, col], rtol=1e-11, equal_nan=True)
     assert np.array(alarm).any() and len(alarm) == len(csvd)
-    assert [d.label for d in ind[0].layout.dim][:3] == ["log_norm", "alpha_inst", "alpha"]
+    # the node's falm/indicators layout (t first): one layout for the topic everywhere
+    assert [d.label for d in ind[0].layout.dim] == list(INDICATOR_LABELS)
+    assert [d.label for d in ind[0].layout.dim][1:4] == ["log_norm", "alpha_inst", "alpha"]
 
 
 def run_cli(args, capsys):
@@ -171,7 +174,13 @@ def run_cli(args, capsys):
     ("wrong_rmw_test_mcap", [], "wrong_format"),
     ("cdr_test_mcap", [], "state topic 'state' is not in the bag; topics: /array_topic "
                           "[test_msgs/msg/Arrays], /test_topic [test_msgs/msg/BasicTypes]"),
+    # the type comes from the bag: an unsupported one is named with the supported ones
     ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic"],
+     "has type test_msgs/msg/BasicTypes, which the monitor cannot read; supported: "
+     "nav_msgs/msg/Odometry"),
+    # a type the user sets must match the bag
+    ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic",
+                          "--state-type", "nav_msgs/msg/Odometry"],
      "has type test_msgs/msg/BasicTypes, but the configuration expects nav_msgs/msg/Odometry"),
     ("wbag_mcap", [], "is not in the bag; topics: AAA [std_msgs/msg/String]"),
 ])

@@ -14,8 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from falm_monitor.estimator import rules
-from falm_monitor.estimator.records import Cause, GrowthCondition
+from falm_monitor.estimator.records import Cause
 from falm_monitor.estimator.sums import prefix_chunks
+from falm_monitor.interfaces import GrowthCondition
 
 SETTINGS = settings(max_examples=200, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])

@@ -32,6 +32,7 @@ state both paths take), :mod:`.streaming` (the O(1) step and
 :meth:`TransientEstimator.update`: each fault has a counter (:class:`Counters`).
 """
 
+from ..interfaces import GrowthCondition
 from .batch import update_batch
 from .lognorm import log_norm_batch, log_norm_fn
 from .records import (
@@ -44,7 +45,6 @@ from .records import (
     BatchResult,
     Cause,
     Counters,
-    GrowthCondition,
     Indicators,
     IndicatorSpec,
     Transition,

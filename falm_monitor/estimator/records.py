@@ -3,7 +3,7 @@
 One table (:data:`INDICATORS`) names every indicator with its kind and unit; the
 CSV columns, the ``falm/indicators`` layout, the output bag and the status module
 all read it. Modes and causes are enums (:class:`Cause`, :class:`Transition`,
-:class:`GrowthCondition`), so a rule compares members, not strings.
+:class:`~falm_monitor.interfaces.GrowthCondition`), so a rule compares members, not strings.
 """
 
 from __future__ import annotations
@@ -75,15 +75,6 @@ class Transition(str, Enum):
 
     def __str__(self) -> str:
         return self.value
-
-
-class GrowthCondition(str, Enum):
-    """Which growth test the alarm applies (parameter ``growth_condition``)."""
-
-    ALPHA = "alpha"
-    P_BOUND = "p_bound"
-    ALPHA_OR_P_BOUND = "alpha_or_p_bound"
-    ALPHA_AND_P_BOUND = "alpha_and_p_bound"
 
 
 @dataclass(slots=True)

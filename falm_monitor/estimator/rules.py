@@ -26,7 +26,8 @@ from enum import IntEnum
 
 import numpy as np
 
-from .records import AlarmEvent, Cause, GrowthCondition, Transition
+from ..interfaces import GrowthCondition
+from .records import AlarmEvent, Cause, Transition
 
 
 # -- 1. acceptance and reset ---------------------------------------------------------------
@@ -175,7 +176,7 @@ def indicators_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, bnum: np.n
 def slope_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, resolution: float,
                 out: np.ndarray) -> np.ndarray:
     """Alpha of :func:`indicators` over arrays (into ``out``)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         np.divide(dxy, dxx, out=out)
     if int(n.min(initial=2)) < 2 or not dxx.min(initial=1.0) > 0.0:
         out[(n < 2) | ~(dxx > 0.0)] = np.nan

@@ -19,8 +19,9 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from ..config import EstimatorConfig
+from ..interfaces import GrowthCondition
 from .lognorm import log_norm_fn
-from .records import AlarmEvent, Counters, GrowthCondition
+from .records import AlarmEvent, Counters
 from .rules import AlarmState, AlarmThresholds, Cumulative
 
 

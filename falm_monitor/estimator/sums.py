@@ -28,6 +28,9 @@ import numpy as np
 from .streaming import CANCEL
 
 BLOCK = 8  # rows per block of the blocked prefix sums
+# sum x^2 more than this times the centred sum costs the window's dxx a relative
+# 1e4 eps (2e-12); a regular window in its chunk stays near 800 (module docstring)
+_ILL = 1e4
 
 
 def prefix_chunks(a: np.ndarray, K: int) -> None:
@@ -357,7 +360,16 @@ def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndar
         s_r *= s_r
         s_r /= span
         bnum = np.subtract(sq, s_r, out=s_r)
-    short = np.flatnonzero(n * 64 <= ch.K) if int(n.min()) * 64 <= ch.K else ()
-    if len(short):
-        _short_windows(T, L, s, n, k0, short, dxx, dxy, bnum)
+    # windows far shorter than a chunk (filling after a reset, sparse data), and
+    # windows whose stamps sit far from their chunk's origin compared with their own
+    # span (a burst of close stamps: sum x^2 dwarfs the centred sum and its digits
+    # cancel) are summed directly about their newest row
+    short = n * 64 <= ch.K
+    with np.errstate(invalid="ignore"):
+        ill = sxx > _ILL * dxx
+    if ill.any():
+        short |= ill
+    rows = np.flatnonzero(short) if short.any() else ()
+    if len(rows):
+        _short_windows(T, L, s, n, k0, rows, dxx, dxy, bnum)
     return n, dxx, dxy, bnum

@@ -1,0 +1,316 @@
+"""The replay's fast path: kinematic fields straight from CDR bytes, many at once.
+
+:class:`CdrExtractor` reads the fields :func:`~.fields.fields_from_msg` would
+give, without deserialising: messages sharing one layout (the same length and
+the same frame ids: the usual case) with one vectorised view, the rest grouped
+by layout. A message too short or otherwise malformed is marked not ok (counted
+by the caller), never guessed. tf2_msgs/TFMessage (a sequence of transforms)
+is parsed message by message (:func:`parse_tf_message`), as is
+Float64MultiArray.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..interfaces import TYPES
+from .fields import (
+    FLOAT64_ARRAY,
+    IMU,
+    NAVSATFIX,
+    ODOMETRY,
+    POSE_COV_STAMPED,
+    POSE_STAMPED,
+    TF_MESSAGE,
+    TRANSFORM_STAMPED,
+    TWIST_STAMPED,
+    AdapterError,
+    frame_name,
+)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where a fixed-size type's fields are, after its header strings.
+
+    ``strings``: the string fields after the stamp (frame, child); ``pre``:
+    small fields between them and the float64 block, (name, struct code);
+    ``floats``: field -> (float64 offset, count) from the 8-aligned block start
+    (CDR aligns relative to the byte after the 4-byte encapsulation header);
+    ``min_floats``: the block's float64 count (shorter messages are malformed).
+    """
+
+    strings: tuple[str, ...]
+    floats: dict[str, tuple[int, int]]
+    min_floats: int
+    pre: tuple[tuple[str, str], ...] = ()
+
+
+_LAYOUTS = {
+    ODOMETRY: _Layout(("frame", "child"), {"pos": (0, 3), "quat": (3, 4), "vel": (43, 3),
+                                           "rate": (46, 3)}, 3 + 4 + 36 + 3 + 3 + 36),
+    POSE_STAMPED: _Layout(("frame",), {"pos": (0, 3), "quat": (3, 4)}, 7),
+    POSE_COV_STAMPED: _Layout(("frame",), {"pos": (0, 3), "quat": (3, 4)}, 7 + 36),
+    TWIST_STAMPED: _Layout(("frame",), {"vel": (0, 3), "rate": (3, 3)}, 6),
+    TRANSFORM_STAMPED: _Layout(("frame", "child"), {"pos": (0, 3), "quat": (3, 4)}, 7),
+    IMU: _Layout(("frame",), {"quat": (0, 4), "rate": (13, 3)}, 4 + 9 + 3 + 9 + 3 + 9),
+    # NavSatStatus (int8 status, uint16 service) sits between frame_id and the floats
+    NAVSATFIX: _Layout(("frame",), {"pos": (0, 3)}, 3 + 9, (("status", "b"), ("service", "H"))),
+}
+_ALIGN = {"b": 1, "B": 1, "H": 2, "h": 2, "I": 4, "i": 4}
+
+
+def _string(raw, o: int, endian: str, ln: int) -> tuple[str, int] | None:
+    """Read a CDR string at body offset ``o`` (4-aligned); return it and the offset after."""
+    o = (o + 3) & ~3
+    if 4 + o + 4 > ln:
+        return None
+    (slen,) = struct.unpack_from(endian + "I", raw, 4 + o)
+    if slen == 0 or 4 + o + 4 + slen > ln:
+        return None
+    text = bytes(raw[4 + o + 4:4 + o + 4 + slen - 1]).decode("utf-8", "replace")
+    return text, o + 4 + slen
+
+
+class FrameTable:
+    """Frame names as small integer codes, shared by the messages of a replay."""
+
+    def __init__(self) -> None:
+        self.names: list[str] = []
+        self._codes: dict[str, int] = {}
+
+    def code(self, name: str) -> int:
+        """Return the code of a frame id (compared without a leading '/')."""
+        name = frame_name(name)
+        c = self._codes.get(name)
+        if c is None:
+            c = self._codes[name] = len(self.names)
+            self.names.append(name)
+        return c
+
+
+def _endian(raw) -> str | None:
+    if len(raw) < 16 or raw[0] != 0 or raw[1] not in (0, 1):
+        return None
+    return "<" if raw[1] == 1 else ">"
+
+
+class CdrExtractor:
+    """Read stamps, frames and kinematic fields straight from CDR-serialised messages.
+
+    ``extract(raws)`` takes a list of ``bytes``/``memoryview`` messages of one
+    type and returns ``{'t', 'ok', 'frame', 'child', <fields>}``: arrays of the
+    fields the type carries (``pos``, ``vel``, ``quat``, ``rate``, ``arr``,
+    ``status``), frame codes of :attr:`frames` (-1 where absent) and the ``ok``
+    mask. For a TFMessage, ``present`` marks the messages that hold ``tf_child``.
+    """
+
+    def __init__(self, msgtype: str, indices: Sequence[int] = (), tf_child: str = "",
+                 frames: FrameTable | None = None) -> None:
+        if msgtype not in TYPES:
+            raise AdapterError(f"unsupported message type {msgtype!r}")
+        self.msgtype = msgtype
+        self.indices = np.asarray(list(indices), dtype=np.intp)
+        self.tf_child = tf_child
+        self.frames = frames if frames is not None else FrameTable()
+
+    def _empty(self, n: int) -> dict[str, np.ndarray]:
+        out = {"t": np.full(n, np.nan), "ok": np.zeros(n, dtype=bool),
+               "frame": np.full(n, -1, dtype=np.int32), "child": np.full(n, -1, dtype=np.int32)}
+        if self.msgtype == FLOAT64_ARRAY:
+            out["arr"] = np.full((n, len(self.indices)), np.nan)
+        elif self.msgtype == TF_MESSAGE:
+            out.update(pos=np.full((n, 3), np.nan), quat=np.full((n, 4), np.nan),
+                       present=np.zeros(n, dtype=bool))
+        else:
+            lay = _LAYOUTS[self.msgtype]
+            for name, (_, cnt) in lay.floats.items():
+                out[name] = np.full((n, cnt), np.nan)
+            for name, _ in lay.pre:
+                out[name] = np.zeros(n, dtype=np.int32)
+        return out
+
+    def extract(self, raws: Sequence[bytes]) -> dict[str, np.ndarray]:
+        n = len(raws)
+        out = self._empty(n)
+        if n == 0:
+            return out
+        if self.msgtype == FLOAT64_ARRAY:
+            self._extract_array(raws, out)
+            return out
+        if self.msgtype == TF_MESSAGE:
+            self._extract_tf(raws, out)
+            return out
+        lay = _LAYOUTS[self.msgtype]
+        # the usual case: one layout for the whole batch (same length, same frame ids),
+        # checked for every message with one vectorised comparison
+        lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
+        if (lens == lens[0]).all():
+            info = self._layout(raws[0], lay)
+            if info is not None:
+                arr = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(n, int(lens[0]))
+                cols = np.concatenate([np.arange(a, b) for a, b in info.key_ranges])
+                same = (arr[:, cols] == arr[0, cols]).all(axis=1)
+                if same.all():
+                    self._fill(out, arr, np.arange(n), info, lay)
+                    return out
+        # mixed layouts: group the messages by layout
+        groups: dict[tuple, tuple[_Info, list[int]]] = {}
+        for i, raw in enumerate(raws):
+            info = self._layout(raw, lay)
+            if info is not None:
+                groups.setdefault(info.key, (info, []))[1].append(i)
+        for info, idx in groups.values():
+            arr = np.frombuffer(b"".join([raws[i] for i in idx]), dtype=np.uint8).reshape(
+                len(idx), info.length)
+            self._fill(out, arr, np.asarray(idx, dtype=np.intp), info, lay)
+        return out
+
+    def _fill(self, out: dict[str, np.ndarray], arr: np.ndarray, ii: np.ndarray,
+              info: _Info, lay: _Layout) -> None:
+        e = info.endian
+        head = np.ascontiguousarray(arr[:, 4:12]).view(e + "u4")
+        out["t"][ii] = head[:, 0].astype(np.int32) + head[:, 1] * 1e-9
+        for name, (fo, cnt) in lay.floats.items():  # copy only the bytes of each field
+            a = info.block + 8 * fo
+            out[name][ii] = np.ascontiguousarray(arr[:, a:a + 8 * cnt]).view(e + "f8")
+        for (name, code), off in zip(lay.pre, info.pre):
+            size = struct.calcsize(code)
+            out[name][ii] = np.ascontiguousarray(arr[:, off:off + size]).view(
+                e + {"b": "i1", "B": "u1", "H": "u2", "h": "i2"}[code])[:, 0]
+        for key, name in zip(lay.strings, info.names):
+            out[key][ii] = self.frames.code(name)
+        out["ok"][ii] = True
+
+    def _layout(self, raw, lay: _Layout) -> _Info | None:
+        """Where this message's fields are, or None if it is malformed."""
+        endian = _endian(raw)
+        if endian is None:
+            return None
+        ln = len(raw)
+        o = 8  # after sec, nanosec (offsets relative to the body start, +4 in raw)
+        names, ranges = [], [(0, 4)]  # the encapsulation header
+        for _ in lay.strings:
+            start = (o + 3) & ~3
+            got = _string(raw, o, endian, ln)
+            if got is None:
+                return None
+            names.append(got[0])
+            ranges.append((4 + start, 4 + got[1]))  # length word and the bytes
+            o = got[1]
+        pre = []
+        for _, code in lay.pre:
+            a = _ALIGN[code]
+            o = (o + a - 1) & ~(a - 1)
+            pre.append(4 + o)
+            o += struct.calcsize(code)
+        o = (o + 7) & ~7
+        if 4 + o + 8 * lay.min_floats > ln:
+            return None
+        return _Info(endian, 4 + o, ln, tuple(names), tuple(pre), tuple(ranges),
+                     (endian, 4 + o, ln, tuple(names)))
+
+    def _extract_array(self, raws: Sequence[bytes], out: dict[str, np.ndarray]) -> None:
+        need = int(self.indices.max()) + 1 if len(self.indices) else 0
+        for i, raw in enumerate(raws):
+            vals = _f64_array_from_cdr(raw)
+            if vals is None or len(vals) < need:
+                continue
+            out["arr"][i] = vals[self.indices]
+            out["ok"][i] = True
+
+    def _extract_tf(self, raws: Sequence[bytes], out: dict[str, np.ndarray]) -> None:
+        want = self.tf_child
+        for i, raw in enumerate(raws):
+            trs = parse_tf_message(raw)
+            if trs is None:
+                continue
+            out["ok"][i] = True
+            for t, parent, child, tr, q in trs:
+                if child == want:
+                    out["t"][i] = t
+                    out["pos"][i] = tr
+                    out["quat"][i] = q
+                    out["frame"][i] = self.frames.code(parent)
+                    out["child"][i] = self.frames.code(child)
+                    out["present"][i] = True
+                    break
+
+
+@dataclass(frozen=True)
+class _Info:
+    endian: str
+    block: int  # raw offset of the float64 block
+    length: int
+    names: tuple[str, ...]  # the frame strings
+    pre: tuple[int, ...]  # raw offsets of the pre-block fields
+    key_ranges: tuple[tuple[int, int], ...]  # bytes that must agree to share this layout
+    key: tuple
+
+
+Transform = tuple[float, str, str, tuple[float, float, float], tuple[float, float, float, float]]
+
+
+def parse_tf_message(raw) -> list[Transform] | None:
+    """Parse a tf2_msgs/TFMessage in CDR: (stamp, parent, child, translation, rotation)s.
+
+    None if malformed.
+    """
+    ln = len(raw)
+    if ln < 8 or raw[0] != 0 or raw[1] not in (0, 1):
+        return None
+    e = "<" if raw[1] == 1 else ">"
+    try:
+        (count,) = struct.unpack_from(e + "I", raw, 4)
+        o = 4
+        out = []
+        for _ in range(count):
+            o = (o + 3) & ~3
+            sec, nsec = struct.unpack_from(e + "iI", raw, 4 + o)
+            o += 8
+            parent = _string(raw, o, e, ln)
+            if parent is None:
+                return None
+            child = _string(raw, parent[1], e, ln)
+            if child is None:
+                return None
+            o = (child[1] + 7) & ~7
+            v = struct.unpack_from(e + "7d", raw, 4 + o)
+            o += 56
+            out.append((sec + nsec * 1e-9, parent[0], child[0], v[:3], v[3:]))
+        return out
+    except struct.error:
+        return None
+
+
+def _f64_array_from_cdr(raw) -> np.ndarray | None:
+    """Return the ``data`` of a Float64MultiArray in CDR, or None if malformed."""
+    ln = len(raw)
+    e = _endian(raw)
+    if e is None:
+        return None
+    o = 0
+    try:
+        (ndim,) = struct.unpack_from(e + "I", raw, 4 + o)
+        o += 4
+        for _ in range(ndim):  # MultiArrayDimension: string label, uint32 size, stride
+            o = (o + 3) & ~3
+            (slen,) = struct.unpack_from(e + "I", raw, 4 + o)
+            o += 4 + slen
+            o = (o + 3) & ~3
+            o += 8
+        o = (o + 3) & ~3
+        o += 4  # data_offset
+        o = (o + 3) & ~3
+        (count,) = struct.unpack_from(e + "I", raw, 4 + o)
+        o += 4
+        o = (o + 7) & ~7
+        if 4 + o + 8 * count > ln:
+            return None
+        return np.frombuffer(bytes(raw), dtype=e + "f8", count=count, offset=4 + o)
+    except struct.error:
+        return None

@@ -1,0 +1,112 @@
+"""The weighted perturbation ``dX = W (x_state - x_ref)`` of theory.md section 4.
+
+Position, velocity and angular-rate differences, the attitude error as the
+rotation vector of ``q_ref^-1 q_state``, and selected Float64MultiArray
+elements; with ``planar``, only what lies in the x-y plane: x, y, vx, vy, the
+heading difference and the yaw rate (wheeled robots). Both arguments must be in
+one frame already (:mod:`falm_monitor.frames`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import ConfigError, MonitorConfig
+from ..interfaces import SIZES, TYPES
+from .fields import Fields
+from .rotations import (
+    attitude_error,
+    attitude_error_batch,
+    wrap_angle,
+    wrap_angle_batch,
+    yaw_batch,
+)
+from .rotations import yaw as yaw_of
+
+_KEY = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr"}
+_PLANAR_SIZES = {"position": 2, "velocity": 2, "attitude": 1, "angular_rate": 1}
+_AXES = {"position": "xyz", "velocity": "xyz", "attitude": "xyz", "angular_rate": "xyz"}
+_PLANAR_AXES = {"position": "xy", "velocity": "xy", "attitude": ("yaw",),
+                "angular_rate": "z"}
+
+
+class Perturbation:
+    """``dX = W (state - reference)`` for the configured components.
+
+    Raises ConfigError at construction when a component is not carried by the
+    state or the reference type, or the weights do not fit.
+    """
+
+    def __init__(self, config: MonitorConfig) -> None:
+        comps = list(config.components)
+        for role, typ in (("state", config.state_type), ("reference", config.reference_type)):
+            missing = [c for c in comps if c not in TYPES[typ].provides]
+            if missing:
+                raise ConfigError(
+                    f"parameter 'components': {role} type {typ} does not carry "
+                    f"{', '.join(missing)} (it has: {', '.join(sorted(TYPES[typ].provides))})"
+                )
+        self.components = comps
+        self.planar = bool(config.planar)
+        self.indices = tuple(int(i) for i in config.array_indices)
+        sizes_of = _PLANAR_SIZES if self.planar else SIZES
+        sizes = [len(self.indices) if c == "array" else sizes_of[c] for c in comps]
+        self.dim = sum(sizes)
+        w = [float(v) for v in config.weights]
+        if len(w) == 1:
+            full = w * self.dim
+        elif len(w) == len(comps):
+            full = [wi for wi, n in zip(w, sizes) for _ in range(n)]
+        elif len(w) == self.dim:
+            full = w
+        else:
+            raise ConfigError(
+                f"parameter 'weights': {len(w)} values fit neither 1, the {len(comps)} "
+                f"components nor the {self.dim} elements of dX"
+            )
+        self.weights = tuple(full)
+        self.weight_array = np.array(full)
+        axes = _PLANAR_AXES if self.planar else _AXES
+        self.labels = [f"{c}[{i}]" if c == "array" else f"{c}.{a}"
+                       for c in comps
+                       for i, a in (zip(self.indices, self.indices) if c == "array"
+                                    else enumerate(axes[c]))]
+
+    def vector(self, s: Fields, r: Fields) -> list[float]:
+        """Return the weighted perturbation of a state and an (interpolated) reference."""
+        out: list[float] = []
+        planar = self.planar
+        for c in self.components:
+            if c == "attitude":
+                if planar:
+                    out.append(wrap_angle(yaw_of(s.quat) - yaw_of(r.quat)))
+                else:
+                    out.extend(attitude_error(r.quat, s.quat))
+                continue
+            a, b = getattr(s, _KEY[c]), getattr(r, _KEY[c])
+            if planar and c != "array":
+                if c == "angular_rate":
+                    out.append(a[2] - b[2])
+                else:
+                    out.extend((a[0] - b[0], a[1] - b[1]))
+            else:
+                out.extend(x - y for x, y in zip(a, b))
+        return [v * wi for v, wi in zip(out, self.weights)]
+
+    def vectors(self, s: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> np.ndarray:
+        """Vectorised :meth:`vector` over arrays of fields (N, k) -> (N, dim)."""
+        cols = []
+        planar = self.planar
+        for c in self.components:
+            if c == "attitude":
+                if planar:
+                    cols.append(wrap_angle_batch(yaw_batch(s["quat"]) - yaw_batch(r["quat"]))
+                                [:, None])
+                else:
+                    cols.append(attitude_error_batch(r["quat"], s["quat"]))
+                continue
+            d = s[_KEY[c]] - r[_KEY[c]]
+            if planar and c != "array":
+                d = d[:, 2:3] if c == "angular_rate" else d[:, :2]
+            cols.append(d)
+        return np.concatenate(cols, axis=1) * self.weight_array

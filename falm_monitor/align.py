@@ -1,0 +1,170 @@
+"""Alignment of an estimate to its ground truth before comparing (the evo convention).
+
+An estimator's frame is arbitrary up to a rigid (SE(3)) or similarity (Sim(3))
+transform against motion capture; comparing the two unaligned measures the frame
+offset, not the estimate. ``align`` fits that transform to time-matched
+positions and applies it to the state (the estimate):
+
+* ``origin``: the first state pose onto the first reference pose (translation
+  only when the state type has no orientation);
+* ``se3``: Umeyama's closed form (SVD) on the matched positions, no scale;
+* ``sim3``: the same with scale;
+* with ``planar``: the same in the x-y plane, a rotation about z only.
+
+Applied to the state: ``p' = s R p + t``, ``v' = s R v`` (for a velocity already
+in the pose frame), ``q' = R q``; angular rates are body quantities and stay.
+The fitted transform and its residual go into summary.json and the node's log.
+
+Reference: S. Umeyama, "Least-squares estimation of transformation parameters
+between two point patterns", IEEE TPAMI 13(4), 1991.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .adapters.rotations import quat_mul, quat_rotate, rotate_batch
+from .errors import FalmError
+
+
+class AlignmentError(FalmError):
+    """The alignment cannot be fitted (too few pairs, degenerate geometry)."""
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool
+            ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares ``dst ~ s R src + t`` for (N, d) point sets; returns (R, t, s).
+
+    Raises:
+        AlignmentError: fewer than ``d`` pairs, or points on a line (a rotation
+            about it would be undetermined).
+    """
+    n, d = src.shape
+    if n < d:
+        raise AlignmentError(f"alignment needs at least {d} matched positions, got {n}")
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    sigma = xd.T @ xs / n
+    U, D, Vt = np.linalg.svd(sigma)
+    if d > 1 and not D[d - 2] > 1e-12 * max(D[0], 1e-300):
+        raise AlignmentError("the matched positions lie on a line or a point, so the "
+                             "rotation is undetermined: use align origin, or a longer align_s")
+    S = np.eye(d)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[-1, -1] = -1.0
+    R = U @ S @ Vt
+    var_s = (xs * xs).sum() / n
+    s = float(np.trace(np.diag(D) @ S) / var_s) if with_scale and var_s > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """A fitted transform ``x -> s R x + t`` for the state, and how well it fits."""
+
+    mode: str
+    quat: tuple[float, float, float, float]  # R as a unit quaternion (x, y, z, w)
+    translation: tuple[float, float, float]
+    scale: float
+    residual_rms: float  # of the matched positions after the fit [m]
+    n_pairs: int
+
+    @property
+    def identity(self) -> bool:
+        return self.mode == "none"
+
+    def as_dict(self) -> dict:
+        return {"mode": self.mode, "rotation_xyzw": list(self.quat),
+                "translation": list(self.translation), "scale": self.scale,
+                "residual_rms": self.residual_rms, "n_pairs": self.n_pairs}
+
+    def describe(self) -> str:
+        ang = math.degrees(2.0 * math.acos(min(1.0, abs(self.quat[3]))))
+        t = ", ".join(f"{v:.4g}" for v in self.translation)
+        return (f"alignment {self.mode}: rotation {ang:.3f} deg, translation ({t}) m, "
+                f"scale {self.scale:.6g}, residual {self.residual_rms:.4g} m RMS over "
+                f"{self.n_pairs} positions")
+
+    # scalar form (the node, per message) and batch form (the replay)
+    def apply(self, pos, vel, quat):
+        """Apply to one state's position, velocity and orientation (each may be None)."""
+        q, s, t = self.quat, self.scale, self.translation
+        if pos is not None:
+            r = quat_rotate(q, pos)
+            pos = (s * r[0] + t[0], s * r[1] + t[1], s * r[2] + t[2])
+        if vel is not None:
+            r = quat_rotate(q, vel)
+            vel = (s * r[0], s * r[1], s * r[2])
+        if quat is not None:
+            quat = quat_mul(q, quat)
+        return pos, vel, quat
+
+    def apply_batch(self, pos, vel, quat):
+        """Row-wise :meth:`apply` of (N, 3), (N, 3) and (N, 4) arrays (each may be None)."""
+        qs = None
+        if pos is not None or vel is not None or quat is not None:
+            n = len(next(a for a in (pos, vel, quat) if a is not None))
+            qs = np.tile(self.quat, (n, 1))
+        if pos is not None:
+            pos = self.scale * rotate_batch(qs, pos) + np.asarray(self.translation)
+        if vel is not None:
+            vel = self.scale * rotate_batch(qs, vel)
+        if quat is not None and len(quat):
+            quat = (Rotation.from_quat(qs) * Rotation.from_quat(quat)).as_quat()
+        return pos, vel, quat
+
+
+NO_ALIGNMENT = Alignment("none", (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 1.0, 0.0, 0)
+
+
+def fit_alignment(mode: str, state_pos: np.ndarray, ref_pos: np.ndarray, *,
+                  planar: bool = False, state_quat0=None, ref_quat0=None) -> Alignment:
+    """Fit the transform of ``mode`` taking the state positions onto the reference ones.
+
+    ``state_pos``, ``ref_pos``: (N, 3) time-matched positions (the fit window);
+    ``state_quat0``, ``ref_quat0``: the first orientations, for ``origin``.
+
+    Raises:
+        AlignmentError: no pairs, or a degenerate fit (see :func:`umeyama`).
+    """
+    if mode == "none":
+        return NO_ALIGNMENT
+    src, dst = np.asarray(state_pos, float), np.asarray(ref_pos, float)
+    if not len(src):
+        raise AlignmentError("alignment: no time-matched state and reference positions in "
+                             "the fit window")
+    if mode == "origin":
+        if state_quat0 is not None and ref_quat0 is not None:
+            sq = state_quat0
+            q = quat_mul(ref_quat0, (-sq[0], -sq[1], -sq[2], sq[3]))
+            if planar:  # about z only
+                yaw = 2.0 * math.atan2(q[2], q[3])
+                q = (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
+        else:
+            q = (0.0, 0.0, 0.0, 1.0)
+        r = quat_rotate(q, src[0])
+        t = dst[0] - np.asarray(r)
+        if planar:
+            t[2] = 0.0
+        al = Alignment(mode, tuple(q), tuple(float(v) for v in t), 1.0, 0.0, 1)
+    else:
+        scale = mode == "sim3"
+        if planar:
+            R2, t2, s = umeyama(src[:, :2], dst[:, :2], scale)
+            yaw = math.atan2(R2[1, 0], R2[0, 0])
+            q = (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
+            t = (float(t2[0]), float(t2[1]), 0.0)
+        else:
+            R, t3, s = umeyama(src, dst, scale)
+            q = tuple(float(v) for v in Rotation.from_matrix(R).as_quat())
+            t = tuple(float(v) for v in t3)
+        al = Alignment(mode, q, t, float(s), 0.0, len(src))
+    moved, _, _ = al.apply_batch(src, None, None)
+    d = (moved - dst)[:, :2] if planar else moved - dst
+    rms = float(np.sqrt((d * d).sum(axis=1).mean()))
+    return Alignment(al.mode, al.quat, al.translation, al.scale, rms, len(src))

@@ -1,0 +1,371 @@
+"""Reading recorded logs: rosbag2 folders and files, split mcap, ROS 1 bags.
+
+:func:`open_log` recognises a log by its content (magic bytes, not its name) and
+returns a :class:`BagSource` (a context manager) whose :meth:`BagSource.messages`
+yields every message of the requested topics as CDR bytes, in the order they
+were recorded:
+
+* a rosbag2 folder (``metadata.yaml``, metadata versions 4-9, sqlite3 or mcap,
+  zstd file or message compression);
+* a folder of ``.mcap`` (or ``.db3``) files without ``metadata.yaml`` (split
+  rosbag2 files, a Foxglove export): its files in name order, as one bag;
+* a single ``.mcap`` or ``.db3`` file;
+* ROS 1 bags (one ``.bag`` file, or a folder of them): each message is
+  converted to CDR exactly as ``rosbags-convert`` does, so a ROS 1 bag replays
+  as its conversion would.
+
+Only the topics asked for are read; a topic whose definition or serialization
+cannot be read stops nothing unless it is asked for, and then the error names
+it. rosbags' storage readers do the file formats (rosbags' ``rosbag2/reader.py``
+is the model of this module); its directory reader refuses a whole bag for one
+topic's serialization format, so the metadata is read here.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+from collections.abc import Generator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+from .errors import InputError
+
+MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
+         b"ULog\x01\x12\x35": "ulog"}
+SUFFIX = {"mcap": ".mcap", "sqlite3": ".db3", "ros1": ".bag", "ulog": ".ulg"}
+
+
+class BagReadError(InputError):
+    """Reading failed part-way (a truncated or corrupted storage, a CRC failure)."""
+
+
+def one_line(err: BaseException, limit: int = 160) -> str:
+    """Return an exception as one short line (parser dumps are cut)."""
+    text = " ".join((str(err) or type(err).__name__).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def sniff(path: Path) -> str | None:
+    """Return the storage format of a file by its first bytes (mcap, sqlite3, ros1, ulog)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except OSError:
+        return None
+    return next((kind for magic, kind in MAGIC.items() if head.startswith(magic)), None)
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One topic of a log: its type, message count, serialization and connections."""
+
+    name: str
+    msgtype: str
+    count: int
+    serialization: str  # 'cdr', 'ros1', or what the bag says
+    connections: tuple
+
+
+def _zstd():
+    if sys.version_info >= (3, 14):
+        from compression import zstd
+    else:  # rosbags depends on the backport
+        from backports import zstd
+    return zstd
+
+
+class BagSource:
+    """An open log (see :func:`open_log`); use it as a context manager.
+
+    Attributes:
+        path: what the user gave.
+        kind: 'rosbag2', 'rosbag2 files', 'rosbag1'.
+        topics: name -> :class:`TopicInfo`.
+        claimed: the message count the metadata claims per topic.
+        notes: remarks worth a line in the log (a split folder read as one bag).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.kind = ""
+        self.topics: dict[str, TopicInfo] = {}
+        self.claimed: dict[str, int] = {}
+        self.notes: list[str] = []
+        self.start_ns = 0
+        self.end_ns = 0
+        self._storages: list = []
+        self._compressed_messages = False
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._converters: dict[str, object] = {}
+
+    # -- context manager ------------------------------------------------------------
+    def __enter__(self) -> BagSource:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for st in self._storages:
+            try:
+                st.close()
+            except Exception:  # closing a damaged file must not hide the real error
+                pass
+        self._storages = []
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    # -- reading ----------------------------------------------------------------------
+    def topic(self, name: str) -> TopicInfo:
+        return self.topics[name]
+
+    def messages(self, topics: Sequence[str], start_ns: int | None = None
+                 ) -> Generator[tuple[object, int, bytes], None, None]:
+        """Read the messages of ``topics`` in recorded order.
+
+        Args:
+            topics: topic names of :attr:`topics`.
+            start_ns: only messages received at or after this time.
+
+        Yields:
+            (connection, receive time in ns, CDR bytes); ``connection.topic`` is the
+            topic's name.
+
+        Raises:
+            BagReadError: the storage is damaged (the consumer knows how many
+                messages came before).
+            InputError: a requested ROS 1 topic's definition cannot be converted.
+        """
+        wanted = set(topics)
+        zstd = _zstd() if self._compressed_messages else None
+        for st in self._storages:
+            conns = [c for c in st.connections if c.topic in wanted]
+            if not conns:
+                continue
+            convert = {c.id: self._converter(c) for c in conns} if self.kind == "rosbag1" \
+                else None
+            it = st.messages(conns, start_ns) if start_ns is not None else st.messages(conns)
+            try:
+                if zstd is None and convert is None:
+                    # the usual case: no Python of ours per message (the replay's floor)
+                    yield from it
+                    continue
+                for conn, ts, data in it:
+                    if zstd is not None:
+                        data = zstd.decompress(data)
+                    if convert is not None:
+                        data = bytes(convert[conn.id](data))
+                    yield conn, ts, data
+            except (InputError, GeneratorExit):
+                raise
+            except Exception as err:  # storage errors: truncated, corrupted, CRC
+                raise BagReadError(f"{self.path}: damaged ({describe_damage(err)})") from None
+
+    def _converter(self, conn):
+        """Return the ROS 1 -> CDR conversion of a connection, as rosbags-convert does it."""
+        key = conn.msgtype
+        if key in self._converters:
+            return self._converters[key]
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        header = get_typestore(Stores.ROS2_FOXY).fielddefs["std_msgs/msg/Header"]
+        ts = get_typestore(Stores.EMPTY)
+        try:
+            types = get_types_from_msg(conn.msgdef.data, conn.msgtype)
+        except Exception as err:
+            raise InputError(f"{self.path}: topic '{conn.topic}': its ROS 1 definition of "
+                             f"{conn.msgtype} does not parse ({one_line(err, 80)})") from None
+        types.pop("std_msgs/msg/Header", None)
+        ts.register({**types, "std_msgs/msg/Header": header})
+
+        def convert(raw, _ts=ts, _t=conn.msgtype):
+            return _ts.ros1_to_cdr(raw, _t)
+
+        self._converters[key] = convert
+        return convert
+
+
+def describe_damage(err: BaseException) -> str:
+    """Name a storage error for a user: a checksum failure says so."""
+    text = one_line(err)
+    if "checksum" in text.lower() or "crc" in text.lower():
+        return f"CRC check failed: {text}"
+    return f"{type(err).__name__}: {text}"
+
+
+# -- opening ---------------------------------------------------------------------------
+def open_log(path: Path) -> BagSource:
+    """Open a recorded log for reading.
+
+    Args:
+        path: a rosbag2 folder, a folder of .mcap/.db3/.bag files, or one such file.
+
+    Returns:
+        The open :class:`BagSource`.
+
+    Raises:
+        InputError: a missing path, something that is not a log, unreadable
+            metadata or storage (one line, naming the file).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    src = BagSource(path)
+    try:
+        if path.is_dir():
+            _open_folder(src, path)
+        else:
+            kind = sniff(path)
+            if kind in ("mcap", "sqlite3"):
+                src.kind = "rosbag2 file"
+                _open_storages(src, [path], kind)
+            elif kind == "ros1":
+                src.kind = "rosbag1"
+                _open_ros1(src, [path])
+            elif kind == "ulog":
+                raise InputError(f"{path}: a PX4 ULog file; open it with falm_monitor.ulog")
+            else:
+                raise InputError(f"{path}: not a recorded log (expected a rosbag2 folder, or "
+                                 ".mcap, .db3, .bag or .ulg file)")
+    except BaseException:
+        src.close()
+        raise
+    return src
+
+
+def _open_folder(src: BagSource, path: Path) -> None:
+    meta = path / "metadata.yaml"
+    if meta.exists():
+        src.kind = "rosbag2"
+        _open_rosbag2(src, path, meta)
+        return
+    files = sorted(p for p in path.iterdir() if p.is_file())
+    kinds = {p: sniff(p) for p in files}
+    for kind, label in (("mcap", ".mcap"), ("sqlite3", ".db3"), ("ros1", ".bag")):
+        found = [p for p in files if kinds[p] == kind]
+        if found:
+            if kind == "ros1":
+                src.kind = "rosbag1"
+                _open_ros1(src, found)
+            else:
+                src.kind = "rosbag2 files"
+                _open_storages(src, found, kind)
+            if len(found) > 1:
+                src.notes.append(f"{path}: no metadata.yaml; read its {len(found)} {label} "
+                                 "files in name order as one bag")
+            return
+    raise InputError(f"{path}: not a ROS 2 bag (no metadata.yaml) nor a folder of .mcap, .db3 "
+                     "or ROS 1 .bag files")
+
+
+def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
+    import yaml
+
+    try:
+        info = yaml.safe_load(meta.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
+        version = int(info["version"])
+        files = [path / Path(f).name for f in info["relative_file_paths"]]
+        storage = str(info["storage_identifier"])
+        topics = info.get("topics_with_message_count") or []
+        mode = str(info.get("compression_mode", "") or "").lower()
+        fmt = str(info.get("compression_format", "") or "")
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError,
+            ValueError) as err:
+        raise InputError(f"{meta}: not valid rosbag2 metadata ({one_line(err, 80)})") from None
+    if version > 9:
+        raise InputError(f"{meta}: rosbag2 metadata version {version} is newer than this "
+                         "reader knows (4-9)")
+    missing = [str(f.name) for f in files if not f.exists()]
+    if missing:
+        raise InputError(f"{path}: storage files listed in metadata.yaml are missing: "
+                         f"{', '.join(missing[:4])}")
+    if storage not in ("sqlite3", "mcap"):
+        raise InputError(f"{path}: storage '{storage}' is not supported (sqlite3, mcap)")
+    if mode not in ("", "none", "file", "message"):
+        raise InputError(f"{path}: compression mode '{mode}' is not supported")
+    if mode in ("file", "message") and fmt != "zstd":
+        raise InputError(f"{path}: compression format '{fmt}' is not supported (zstd)")
+    for t in topics:
+        try:
+            src.claimed[t["topic_metadata"]["name"]] = int(t["message_count"])
+        except (KeyError, TypeError, ValueError):
+            continue
+    if mode == "file":
+        zstd = _zstd()
+        src._tmp = tempfile.TemporaryDirectory(prefix="falm-bag-")
+        plain = []
+        for f in files:
+            out = Path(src._tmp.name) / f.stem
+            try:
+                with open(f, "rb") as bio, zstd.open(bio, "rb") as zin, open(out, "wb") as fo:
+                    shutil.copyfileobj(zin, fo)
+            except Exception as err:
+                raise InputError(f"{f}: cannot decompress ({one_line(err, 80)})") from None
+            plain.append(out)
+        files = plain
+    src._compressed_messages = mode == "message"
+    _open_storages(src, files, storage)
+
+
+def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
+    from rosbags.rosbag2.storage_mcap import McapReader
+    from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+    plugin = McapReader if kind == "mcap" else Sqlite3Reader
+    for f in files:
+        st = plugin(f)
+        try:
+            st.open()
+        except Exception as err:
+            raise InputError(f"{f}: cannot open {kind} storage ({describe_damage(err)})") \
+                from None
+        src._storages.append(st)
+    _collect_topics(src, lambda c: getattr(c.ext, "serialization_format", "cdr") or "cdr")
+
+
+def _open_ros1(src: BagSource, files: list[Path]) -> None:
+    from rosbags.rosbag1 import Reader
+
+    for f in files:
+        st = Reader(f)
+        try:
+            st.open()
+        except Exception as err:
+            raise InputError(f"{f}: cannot open ROS 1 bag ({describe_damage(err)})") from None
+        src._storages.append(st)
+    _collect_topics(src, lambda c: "ros1")
+    src.claimed = {n: t.count for n, t in src.topics.items()}
+
+
+def _collect_topics(src: BagSource, fmt_of) -> None:
+    topics: dict[str, list] = {}
+    for st in src._storages:
+        for c in st.connections:
+            topics.setdefault(c.topic, []).append(c)
+    for name, conns in topics.items():
+        types = {c.msgtype for c in conns}
+        fmts = {fmt_of(c) for c in conns}
+        src.topics[name] = TopicInfo(name, types.pop() if len(types) == 1 else
+                                     " | ".join(sorted(types)), sum(c.msgcount for c in conns),
+                                     fmts.pop() if len(fmts) == 1 else " | ".join(sorted(fmts)),
+                                     tuple(conns))
+    starts, ends = [], []
+    for st in src._storages:
+        try:
+            if hasattr(st, "metadata"):
+                starts.append(st.metadata.start_time)
+                ends.append(st.metadata.end_time)
+            else:
+                starts.append(st.start_time)
+                ends.append(st.end_time)
+        except Exception:  # a storage without times (empty): nothing to add
+            continue
+    src.start_ns = min(starts, default=0)
+    src.end_ns = max(ends, default=0)
+    for name, t in src.topics.items():
+        src.claimed.setdefault(name, t.count)

@@ -1,0 +1,98 @@
+"""The project's tables of names: message types, components, output topics.
+
+One home for what several modules must agree on (rosbags' ``interfaces`` is the
+model: frozen records and enums). The configuration schema takes its choices
+from here, the adapters their dispatch, the node and the replay's output bag
+their topics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class MsgType(str, Enum):
+    """The message types the monitor reads (the value is the ROS 2 type name)."""
+
+    ODOMETRY = "nav_msgs/msg/Odometry"
+    POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+    POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+    TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+    TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+    IMU = "sensor_msgs/msg/Imu"
+    NAVSATFIX = "sensor_msgs/msg/NavSatFix"
+    FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class Component(str, Enum):
+    """A part of the perturbation dX (parameter ``components``)."""
+
+    POSITION = "position"
+    VELOCITY = "velocity"
+    ATTITUDE = "attitude"
+    ANGULAR_RATE = "angular_rate"
+    ARRAY = "array"
+
+
+class GrowthCondition(str, Enum):
+    """Which growth test the alarm applies (parameter ``growth_condition``)."""
+
+    ALPHA = "alpha"
+    P_BOUND = "p_bound"
+    ALPHA_OR_P_BOUND = "alpha_or_p_bound"
+    ALPHA_AND_P_BOUND = "alpha_and_p_bound"
+
+
+@dataclass(frozen=True)
+class TypeInfo:
+    """What one message type carries, and where its frames are.
+
+    ``provides``: the components it can give. ``header``: it has a
+    std_msgs/Header (stamp and frame_id). ``child``: it names a child frame
+    (Odometry, TransformStamped, TFMessage). ``vel_frame``: the frame its
+    velocity is expressed in, 'child' (Odometry, REP 105) or 'header'.
+    """
+
+    provides: frozenset[str]
+    header: bool = True
+    child: bool = False
+    vel_frame: str = "header"
+
+
+P, V, A, R, ARR = (c.value for c in Component)
+TYPES: dict[str, TypeInfo] = {
+    MsgType.ODOMETRY.value: TypeInfo(frozenset({P, V, A, R}), child=True, vel_frame="child"),
+    MsgType.POSE_STAMPED.value: TypeInfo(frozenset({P, A})),
+    MsgType.POSE_COV_STAMPED.value: TypeInfo(frozenset({P, A})),
+    MsgType.TWIST_STAMPED.value: TypeInfo(frozenset({V, R})),
+    MsgType.TRANSFORM_STAMPED.value: TypeInfo(frozenset({P, A}), child=True),
+    MsgType.TF_MESSAGE.value: TypeInfo(frozenset({P, A}), child=True),
+    MsgType.IMU.value: TypeInfo(frozenset({A, R})),
+    MsgType.NAVSATFIX.value: TypeInfo(frozenset({P})),
+    MsgType.FLOAT64_ARRAY.value: TypeInfo(frozenset({ARR}), header=False),
+}
+#: The supported type names, in the order help texts list them.
+MESSAGE_TYPES: tuple[str, ...] = tuple(TYPES)
+COMPONENTS: tuple[str, ...] = tuple(c.value for c in Component)
+SIZES = {P: 3, V: 3, A: 3, R: 3}
+
+#: The node's output topics under its namespace (``falm/<name>``) and their types;
+#: the replay's output bag writes the same.
+OUTPUT_TOPICS: dict[str, str] = {
+    "alpha": "std_msgs/msg/Float64",
+    "beta": "std_msgs/msg/Float64",
+    "j_risk": "std_msgs/msg/Float64",
+    "p_bound": "std_msgs/msg/Float64",
+    "log_norm": "std_msgs/msg/Float64",
+    "alarm": "std_msgs/msg/Bool",
+    "level": "std_msgs/msg/UInt8",
+    "indicators": "std_msgs/msg/Float64MultiArray",
+}
+#: The Float64 output topics, each one indicator of the same name.
+SCALAR_TOPICS: tuple[str, ...] = tuple(n for n, t in OUTPUT_TOPICS.items()
+                                       if t == "std_msgs/msg/Float64")

@@ -1,0 +1,361 @@
+"""Result files of a replay, written so that nothing partial ever looks complete.
+
+* :class:`RunOutput`: a run's folder is written as a set, in a fresh temporary
+  sibling (so nothing planted in the old folder is followed), then swapped in
+  with two renames; a run that fails leaves only a ``summary.json`` saying
+  ``"status": "failed"`` and why, never an older run's results. A non-empty
+  folder is replaced only with ``overwrite``.
+* :class:`CsvSink`: ``indicators.csv``; on long bags a second process formats
+  the rows (formatting costs about as much as reading the message); it dies with
+  the replay (Linux parent-death signal, and it watches its parent), and a write
+  error in it (a full disk) stops the replay within a second.
+* :class:`OutputBag`: an mcap bag of the node's output topics.
+* :func:`write_text_atomic`: any other file (JUnit, fleet tables).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import struct
+import sys
+import tempfile
+from contextlib import suppress
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+
+from .errors import OutputError
+from .interfaces import OUTPUT_TOPICS, SCALAR_TOPICS
+from .status import INDICATOR_LABELS
+
+#: indicators.csv's columns: the labels of the node's falm/indicators topic
+CSV_COLUMNS = INDICATOR_LABELS
+
+
+def os_problem(err: OSError) -> str:
+    """Return an OS error in words a user acts on (a full disk says so)."""
+    if err.errno == errno.ENOSPC:
+        return "disk full (ENOSPC)"
+    if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return "permission denied (read-only?)"
+    return err.strerror or type(err).__name__
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write a file by a temporary name and a rename, so it is whole or absent.
+
+    Raises:
+        OutputError: the path is a folder, or the OS refuses (one line).
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path} is a folder; give a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError as err:
+        with suppress(OSError, UnboundLocalError):
+            os.unlink(tmp)
+        raise OutputError(f"cannot write {path}: {os_problem(err)}") from None
+
+
+def _remove(path: Path) -> None:
+    if path.is_symlink() or path.is_file():
+        path.unlink()
+    elif path.exists():
+        shutil.rmtree(path)
+
+
+class RunOutput:
+    """One run's result folder (module docstring); use as a context manager.
+
+    Args:
+        final: where the results end up.
+        overwrite: replace a non-empty ``final``.
+
+    Raises:
+        OutputError: ``final`` is a file, is not empty without ``overwrite``, or
+            cannot be created (one line, naming it).
+    """
+
+    def __init__(self, final: Path, overwrite: bool = False) -> None:
+        self.final = Path(final)
+        self.overwrite = overwrite
+        self.path: Path | None = None
+        self.done = False
+
+    def __enter__(self) -> RunOutput:
+        f = self.final
+        if f.exists() and not f.is_dir():
+            raise OutputError(f"output {f} exists and is not a folder; give a folder")
+        if f.is_dir() and any(f.iterdir()) and not self.overwrite:
+            raise OutputError(f"output folder {f} is not empty: give --overwrite to replace "
+                              "its results, or another --out")
+        try:
+            f.parent.mkdir(parents=True, exist_ok=True)
+            self.path = Path(tempfile.mkdtemp(prefix=f".{f.name}.part-", dir=f.parent))
+        except OSError as err:
+            raise OutputError(f"cannot create output folder {f}: {os_problem(err)}") from None
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if not self.done:
+            self.fail(str(exc) if exc is not None else "the run stopped before its results "
+                      "were complete")
+
+    def commit(self) -> None:
+        """Swap the finished folder in place of ``final``."""
+        try:
+            self._swap(self.path)
+        except OSError as err:
+            raise OutputError(f"cannot move the results into {self.final}: "
+                              f"{os_problem(err)}") from None
+        self.done = True
+
+    def _swap(self, new: Path) -> None:
+        f = self.final
+        old = None
+        if f.exists() or f.is_symlink():
+            old = Path(tempfile.mkdtemp(prefix=f".{f.name}.old-", dir=f.parent))
+            os.rmdir(old)
+            os.rename(f, old)
+        os.rename(new, f)
+        if old is not None:
+            _remove(old)
+
+    def fail(self, message: str) -> None:
+        """Leave ``final`` holding only a summary.json that says the run failed, and why."""
+        self.done = True
+        if self.path is not None:
+            with suppress(OSError):
+                _remove(self.path)
+        marker = {"status": "failed", "complete": False, "error": message}
+        try:
+            tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.part-",
+                                        dir=self.final.parent))
+            (tmp / "summary.json").write_text(json.dumps(marker, indent=2) + "\n",
+                                              encoding="utf-8")
+            self._swap(tmp)
+        except OSError:
+            # cannot even write the marker (a full disk): at least leave no old result
+            with suppress(OSError):
+                if self.final.exists() or self.final.is_symlink():
+                    _remove(self.final)
+
+
+# -- indicators.csv --------------------------------------------------------------------
+def csv_text(block: np.ndarray) -> str:
+    """CSV rows of a (n, 12) block: t with 17 digits (round-trips), floats 12, flags 0/1."""
+    fmt = ",".join(["%.17g"] + ["%.12g"] * (block.shape[1] - 3) + ["%d", "%d"])
+    return "".join(fmt % r + "\n" for r in map(tuple, block.tolist()))
+
+
+def _die_with_parent() -> None:
+    """Ask Linux for SIGKILL when the parent dies (the replay killed with -9)."""
+    if sys.platform.startswith("linux"):
+        with suppress(Exception):
+            import ctypes
+            import signal
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+
+
+def _csv_worker(path: str, queue, errors, parent: int) -> None:  # runs in a child process
+    import queue as q
+
+    _die_with_parent()
+    try:
+        with open(path, "a", encoding="ascii", newline="") as fh:
+            while True:
+                try:
+                    block = queue.get(timeout=0.5)
+                except q.Empty:
+                    if os.getppid() != parent:  # orphaned: the replay is gone
+                        return
+                    continue
+                if block is None:
+                    break
+                fh.write(csv_text(block))
+    except OSError as err:
+        errors.put(os_problem(err))
+        sys.exit(1)
+
+
+class CsvSink:
+    """``indicators.csv`` (header, then a row per sample); a context manager.
+
+    Args:
+        path: the file.
+        parallel: format rows in a second process (long bags).
+
+    Raises:
+        OutputError: a write fails (a full disk says so), within about a second
+            of the failure even when the worker process writes.
+    """
+
+    def __init__(self, path: Path, parallel: bool) -> None:
+        self.path = Path(path)
+        self._proc = None
+        self._fh = None
+        self._parallel = parallel
+
+    def __enter__(self) -> CsvSink:
+        try:
+            self.path.write_text(",".join(CSV_COLUMNS) + "\n", encoding="ascii")
+            if not self._parallel:
+                self._fh = open(self.path, "a", encoding="ascii", newline="")  # noqa: SIM115
+                return self
+        except OSError as err:
+            raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._queue = ctx.Queue(maxsize=4)
+        self._errors = ctx.Queue()
+        self._proc = ctx.Process(target=_csv_worker, daemon=True,
+                                 args=(str(self.path), self._queue, self._errors, os.getpid()))
+        self._proc.start()
+        return self
+
+    def _worker_failed(self) -> OutputError:
+        try:
+            why = self._errors.get(timeout=1.0)
+        except Exception:  # no message: it died of something else
+            why = f"the writer process exited with {self._proc.exitcode}"
+        return OutputError(f"cannot write {self.path}: {why}")
+
+    def write(self, block: np.ndarray) -> None:
+        if not len(block):
+            return
+        if self._proc is None:
+            try:
+                self._fh.write(csv_text(block))
+            except OSError as err:
+                raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
+            return
+        import queue as q
+
+        while True:
+            try:
+                self._queue.put(block, timeout=0.5)
+                return
+            except q.Full:
+                if not self._proc.is_alive():
+                    raise self._worker_failed() from None
+
+    def close(self) -> None:
+        """Finish the file; raises OutputError if any write failed."""
+        if self._proc is not None:
+            proc, self._proc = self._proc, None
+            import queue as q
+
+            while proc.is_alive():
+                try:
+                    self._queue.put(None, timeout=0.5)
+                    break
+                except q.Full:
+                    continue
+            proc.join()
+            if proc.exitcode != 0:
+                self._proc = proc
+                err = self._worker_failed()
+                self._proc = None
+                raise err
+        if self._fh is not None:
+            fh, self._fh = self._fh, None
+            try:
+                fh.close()
+            except OSError as err:
+                raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
+
+    def abort(self) -> None:
+        """Stop without finishing (the run failed): no process is left behind."""
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join()
+            self._proc = None
+        if self._fh is not None:
+            with suppress(OSError):
+                self._fh.close()
+            self._fh = None
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+# -- the output bag -------------------------------------------------------------------
+def _float64_cdr(v: float) -> bytes:
+    return b"\x00\x01\x00\x00" + struct.pack("<d", v)
+
+
+def _bool_cdr(v: bool) -> bytes:
+    return b"\x00\x01\x00\x00" + (b"\x01" if v else b"\x00") + b"\x00\x00\x00"
+
+
+def _uint8_cdr(v: int) -> bytes:
+    return b"\x00\x01\x00\x00" + bytes([int(v) & 0xFF]) + b"\x00\x00\x00"
+
+
+class OutputBag:
+    """An mcap bag of the node's output topics (Foxglove, PlotJuggler, ros2 bag play).
+
+    Written into a fresh folder of the run (it never deletes anything); a
+    context manager.
+    """
+
+    def __init__(self, path: Path, namespace: str = "/falm") -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        self.ts = get_typestore(Stores.ROS2_JAZZY)
+        self.writer = Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP)
+        self.namespace = namespace
+        self._open = False
+
+    def __enter__(self) -> OutputBag:
+        self.writer.open()
+        self._open = True
+        self.conns = {name: self.writer.add_connection(f"{self.namespace}/{name}", typ,
+                                                       typestore=self.ts)
+                      for name, typ in OUTPUT_TOPICS.items()}
+        M = self.ts.types["std_msgs/msg/Float64MultiArray"]
+        L = self.ts.types["std_msgs/msg/MultiArrayLayout"]
+        D = self.ts.types["std_msgs/msg/MultiArrayDimension"]
+        self._array = M
+        self._layout = L(dim=[D(label=n, size=1, stride=1) for n in CSV_COLUMNS],
+                         data_offset=0)
+        return self
+
+    def write(self, stamps_ns: np.ndarray, res, level: np.ndarray | None = None) -> None:
+        M = self._array
+        cols = {n: res[n] for n in CSV_COLUMNS}
+        w = self.writer.write
+        for i, ts in enumerate(stamps_ns.tolist()):
+            for name in SCALAR_TOPICS:
+                w(self.conns[name], ts, _float64_cdr(float(cols[name][i])))
+            w(self.conns["alarm"], ts, _bool_cdr(bool(cols["alarm"][i])))
+            w(self.conns["level"], ts, _uint8_cdr(0 if level is None else int(level[i])))
+            data = np.array([float(cols[n][i]) for n in CSV_COLUMNS])
+            raw = self.ts.serialize_cdr(M(layout=self._layout, data=data), M.__msgtype__)
+            w(self.conns["indicators"], ts, bytes(raw))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._open:
+            self._open = False
+            try:
+                self.writer.close()
+            except OSError as err:
+                if exc_type is None:
+                    raise OutputError(f"cannot write the output bag: {os_problem(err)}") \
+                        from None

@@ -1,0 +1,405 @@
+"""From an opened log to the pipeline's arrays: topics, chunks, a look before replaying.
+
+* :func:`resolve` finds the state and reference topics (relative names match
+  any namespace), takes their types from the log unless the configuration sets
+  them, and refuses what cannot be compared, with the log's topics listed.
+* :func:`read_chunks` yields the log in chunks of :class:`Chunk` (field arrays
+  of both roles and the /tf transforms, in arrival order), reading the needed
+  fields straight from the CDR bytes.
+* :func:`probe` reads the first and last messages of both topics (and the
+  transforms known at the start) for the checks that must come before a
+  replay: do the stamps overlap, are the frames related.
+* :func:`list_topics` is ``falm replay LOG --list``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from itertools import islice
+
+import numpy as np
+
+from .adapters import CdrExtractor, FrameTable, parse_tf_message
+from .adapters.cdr import _LAYOUTS, _string
+from .bags import BagReadError, BagSource
+from .config import ConfigError, MonitorConfig
+from .conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
+from .errors import InputError
+from .interfaces import MESSAGE_TYPES, TYPES
+from .pipeline import TfArrays
+from .tf import TfBuffer
+from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
+
+CHUNK = 1 << 16  # messages per vectorised chunk
+TF_TOPICS = {"/tf": False, "/tf_static": True}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a replay reads: the two topics, their types, the transform topics."""
+
+    state_topic: str
+    reference_topic: str
+    tf_topics: tuple[str, ...] = ()
+
+
+@dataclass
+class Chunk:
+    """One chunk of a log: both roles' fields, the transforms, how many messages."""
+
+    state: FieldArrays
+    reference: FieldArrays
+    tf: TfArrays | None
+    n_read: int
+    state_recv_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+def _match(topics: dict, name: str, role: str, where: str = "bag") -> str:
+    if name in topics:
+        return name
+    if not name.startswith("/"):
+        if "/" + name in topics:
+            return "/" + name
+        cands = sorted(t for t in topics if t.endswith("/" + name))
+        if len(cands) > 1:
+            raise InputError(f"{role} topic '{name}' matches several topics: "
+                             f"{', '.join(cands)}; give the full name")
+        if cands:
+            return cands[0]
+    listing = ", ".join(f"{t} [{_type_of(v)}]" for t, v in sorted(topics.items())) or "none"
+    raise InputError(f"{role} topic '{name}' is not in the {where}; topics: {listing}")
+
+
+def _type_of(info) -> str:
+    if not hasattr(info, "msgtype"):
+        return ULOG_TYPE
+    fmt = info.serialization
+    return info.msgtype if fmt in ("cdr", "ros1") else f"{info.msgtype}, serialized {fmt}"
+
+
+def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[str]
+            ) -> tuple[MonitorConfig, Plan]:
+    """Resolve the topics and types of a replay; return the configuration to use.
+
+    ``explicit`` names the parameters the user set (file or command line): a type
+    set there must match the log; otherwise the log's type is used.
+
+    Raises:
+        InputError: a topic absent (the log's topics listed), the same topic twice,
+            an unsupported type (the supported ones listed), a serialization that
+            is not CDR, a topic with no messages.
+    """
+    if isinstance(src, UlogSource):
+        st, rf = ulog_topics(config, explicit)
+        st, rf = (_match(src.data, st, "state", "ULog"),
+                  _match(src.data, rf, "reference", "ULog"))
+        if st == rf:
+            raise InputError(f"state and reference are the same ULog topic '{st}'")
+        return config, Plan(st, rf)
+    topics = src.topics
+    names = {}
+    values = {}
+    for role in ("state", "reference"):
+        name = _match(topics, getattr(config, f"{role}_topic"), role)
+        info = topics[name]
+        key = f"{role}_type"
+        if key in explicit and info.msgtype != getattr(config, key):
+            raise InputError(f"{role} topic '{name}' has type {info.msgtype}, but the "
+                             f"configuration expects {getattr(config, key)} (set {key}, or "
+                             f"--{role}-type)")
+        if info.msgtype not in TYPES:
+            raise InputError(f"{role} topic '{name}' has type {info.msgtype}, which the "
+                             f"monitor cannot read; supported: {', '.join(MESSAGE_TYPES)}")
+        if info.serialization not in ("cdr", "ros1"):
+            raise InputError(f"{role} topic '{name}' has serialization format "
+                             f"'{info.serialization}'; only cdr (and ROS 1 bags) are supported")
+        if not info.count:
+            claimed = src.claimed.get(name, 0)
+            if claimed:
+                raise InputError(f"{src.path}: metadata claims {claimed} messages on {role} "
+                                 f"topic '{name}', but none could be read (truncated or "
+                                 "corrupted?)")
+            raise InputError(f"{role} topic '{name}' has no messages in the log")
+        names[role] = name
+        values[key] = info.msgtype
+    if names["state"] == names["reference"]:
+        raise InputError(f"state and reference are the same topic '{names['state']}': dX would "
+                         "be zero; give two topics (--list shows them)")
+    try:
+        config = config.with_values(**values)
+    except ConfigError as err:
+        raise InputError(f"the log's types do not fit the configuration: {err}") from None
+    tf = tuple(t for t in TF_TOPICS if t in topics and topics[t].msgtype ==
+               "tf2_msgs/msg/TFMessage" and t not in names.values())
+    return config, Plan(names["state"], names["reference"], tf)
+
+
+# -- reading in chunks --------------------------------------------------------------
+def _arrays(ext: CdrExtractor, raws: list, recv: list, seq: np.ndarray) -> FieldArrays:
+    return FieldArrays.from_extract(ext.extract(raws), seq, recv)
+
+
+def _tf_arrays(raws: list, seqs: np.ndarray, static: list[bool]) -> TfArrays:
+    rows_seq, t, par, chi, tr, q, st = [], [], [], [], [], [], []
+    for raw, s, is_static in zip(raws, seqs.tolist(), static):
+        for stamp, parent, child, trans, rot in parse_tf_message(raw) or ():
+            rows_seq.append(s)
+            t.append(stamp)
+            par.append(parent.lstrip("/"))
+            chi.append(child.lstrip("/"))
+            tr.append(trans)
+            q.append(rot)
+            st.append(is_static)
+    if not rows_seq:
+        return TfArrays.empty()
+    return TfArrays(np.array(rows_seq, np.int64), np.array(t), par, chi, np.array(tr),
+                    np.array(q), np.array(st, bool))
+
+
+def extractors(config: MonitorConfig, indices, frames: FrameTable
+               ) -> tuple[CdrExtractor, CdrExtractor]:
+    return (CdrExtractor(config.state_type, indices, config.state_tf_child, frames),
+            CdrExtractor(config.reference_type, indices, config.reference_tf_child, frames))
+
+
+def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
+                frames: FrameTable, indices=(), chunk: int = CHUNK) -> Iterator[Chunk]:
+    """Yield the log as :class:`Chunk` s in arrival order (see the module docstring).
+
+    Raises:
+        BagReadError: the storage is damaged part-way (the chunks before it were
+            yielded).
+    """
+    if isinstance(src, UlogSource):
+        yield from _ulog_chunks(src, config, plan, frames, chunk)
+        return
+    st_ext, rf_ext = extractors(config, indices, frames)
+    role_of = {plan.state_topic: 0, plan.reference_topic: 1}
+    for t in plan.tf_topics:
+        role_of[t] = 3 if TF_TOPICS[t] else 2
+    # the roles by connection identity (the storages yield their own connection objects)
+    by_id = {id(c): role_of[name] for name in role_of for c in src.topics[name].connections}
+    sc = src.topics[plan.state_topic].connections
+    s_conn = sc[0] if len(sc) == 1 else None
+    it = src.messages(list(role_of))
+    read = 0
+    damage = None
+    while damage is None:
+        # the per-message loop is the replay's floor: keep it to appends
+        s_raw, s_recv, s_seq, r_raw, r_recv, r_seq, t_raw, t_seq, t_static = (
+            [], [], [], [], [], [], [], [], [])
+        k = read
+        try:
+            for conn, ts, raw in islice(it, chunk):
+                role = 0 if conn is s_conn else by_id[id(conn)]
+                if role == 0:
+                    s_raw.append(raw)
+                    s_recv.append(ts)
+                    s_seq.append(k)
+                elif role == 1:
+                    r_raw.append(raw)
+                    r_recv.append(ts)
+                    r_seq.append(k)
+                else:
+                    t_raw.append(raw)
+                    t_seq.append(k)
+                    t_static.append(role == 3)
+                k += 1
+        except BagReadError as err:  # keep what came before the damage
+            damage = BagReadError(f"{err} after {k} messages of the replayed topics")
+        n = k - read
+        if n:
+            read = k
+            tf = _tf_arrays(t_raw, np.asarray(t_seq, np.int64), t_static) if t_raw else None
+            yield Chunk(_arrays(st_ext, s_raw, s_recv, np.asarray(s_seq, np.int64)),
+                        _arrays(rf_ext, r_raw, r_recv, np.asarray(r_seq, np.int64)), tf, n,
+                        np.asarray(s_recv, np.int64))
+        if damage is None and n < chunk:
+            return
+    raise damage
+
+
+def _ulog_chunks(src: UlogSource, config: MonitorConfig, plan: Plan, frames: FrameTable,
+                 chunk: int) -> Iterator[Chunk]:
+    st, rf = ulog_arrays(src, config, plan.state_topic, plan.reference_topic, frames)
+    total = len(st) + len(rf)
+    for a in range(0, max(total, 1), chunk):
+        b = a + chunk
+        si = np.flatnonzero((st.seq >= a) & (st.seq < b))
+        ri = np.flatnonzero((rf.seq >= a) & (rf.seq < b))
+        part = st.take(si)
+        yield Chunk(part, rf.take(ri), None, len(si) + len(ri),
+                    np.round(part.t * 1e9).astype(np.int64))
+
+
+# -- looking before replaying ---------------------------------------------------------
+@dataclass
+class Probe:
+    """Stamp ranges (after the time base and offset) and frames of both topics."""
+
+    state_range: tuple[float, float] | None
+    reference_range: tuple[float, float] | None
+    state_frame: str | None
+    reference_frame: str | None
+    tf: TfBuffer
+    reference_period: float | None = None
+
+
+def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
+                   start_ns: int | None, limit: int, indices) -> dict:
+    """Return converted stamps and the first frame of each role, from a stretch of the log."""
+    out = {"state": ([], None), "reference": ([], None)}
+    if isinstance(src, UlogSource):
+        st, rf = ulog_arrays(src, config, plan.state_topic, plan.reference_topic, frames)
+        arrays = {"state": st, "reference": rf}
+    else:
+        st_ext, rf_ext = extractors(config, indices, frames)
+        raws = {"state": ([], []), "reference": ([], [])}
+        topic_role = {plan.state_topic: "state", plan.reference_topic: "reference"}
+        for n, (conn, ts, raw) in enumerate(src.messages(list(topic_role), start_ns)):
+            r, rc = raws[topic_role[conn.topic]]
+            r.append(raw)
+            rc.append(ts)
+            if n >= 4 * limit and all(len(v[0]) >= limit for v in raws.values()):
+                break
+            if n > 50 * limit:
+                break
+        arrays = {}
+        for role, ext in (("state", st_ext), ("reference", rf_ext)):
+            r, rc = raws[role]
+            arrays[role] = _arrays(ext, r, rc, np.arange(len(r), dtype=np.int64))
+    for role, fa in arrays.items():
+        good, _, _ = convert_batch(fa, RoleSpec.of(config, role), EnuOrigin(), frames)
+        t = good.t[np.isfinite(good.t)]
+        fr = (frames.names[int(good.frame[0])] if good.frame is not None and len(good)
+              and good.frame[0] >= 0 else ("" if len(good) else None))
+        out[role] = (t, fr)
+    return out
+
+
+def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indices=(),
+          limit: int = 64) -> Probe:
+    """Look at the start and the end of both topics (module docstring)."""
+    frames = FrameTable()
+    head = _stamps_frames(src, config, plan, frames, None, limit, indices)
+    tail = head
+    if isinstance(src, BagSource) and src.end_ns > src.start_ns:
+        span = 5_000_000_000
+        while True:
+            tail = _stamps_frames(src, config, plan, frames, max(src.end_ns - span,
+                                                                 src.start_ns), limit, indices)
+            if all(len(tail[r][0]) for r in tail) or src.end_ns - span <= src.start_ns:
+                break
+            span *= 4
+
+    def rng(role):
+        ts = [a for a in (head[role][0], tail[role][0]) if len(a)]
+        if not ts:
+            return None
+        allt = np.concatenate(ts)
+        return float(allt.min()), float(allt.max())
+
+    tf = TfBuffer(config.tf_tolerance_s, math.inf)
+    if isinstance(src, BagSource) and plan.tf_topics:
+        for n, (conn, _, raw) in enumerate(src.messages(list(plan.tf_topics))):
+            for stamp, parent, child, trans, rot in parse_tf_message(raw) or ():
+                tf.add(parent.lstrip("/"), child.lstrip("/"), stamp, trans, rot,
+                       TF_TOPICS[conn.topic])
+            if n > 20_000:  # the tree is known by then; the replay reads all of it
+                break
+    ref_t = np.sort(head["reference"][0])
+    period = float(np.median(np.diff(ref_t))) if len(ref_t) > 2 else None
+    return Probe(rng("state"), rng("reference"), head["state"][1], head["reference"][1], tf,
+                 period)
+
+
+def check_overlap(p: Probe, config: MonitorConfig) -> None:
+    """Refuse a pairing whose stamps never come near each other (one line, the fix).
+
+    Raises:
+        InputError: the two topics' stamp ranges do not overlap.
+    """
+    a, b = p.state_range, p.reference_range
+    if a is None or b is None:
+        role = "state" if a is None else "reference"
+        raise InputError(f"no {role} message could be used (every one was rejected or "
+                         "unreadable); see --list")
+    slack = config.reference_timeout_s
+    if a[0] <= b[1] + slack and b[0] <= a[1] + slack:
+        return
+    off = b[0] - a[0]
+    raise InputError(
+        f"the state's stamps ({a[0]:.3f}..{a[1]:.3f} s) and the reference's "
+        f"({b[0]:.3f}..{b[1]:.3f} s) do not overlap: they are {off:.6g} s apart; add "
+        f"--time-offset {off:.6f} (added to the state stamps), or use --time-base receive")
+
+
+# -- --list --------------------------------------------------------------------------
+def _header(raw) -> tuple[float, str] | None:
+    """Return stamp and frame_id of a CDR message that starts with a std_msgs/Header."""
+    if len(raw) < 16 or raw[0] != 0 or raw[1] not in (0, 1):
+        return None
+    e = "<" if raw[1] == 1 else ">"
+    sec = int.from_bytes(bytes(raw[4:8]), "little" if e == "<" else "big", signed=True)
+    nsec = int.from_bytes(bytes(raw[8:12]), "little" if e == "<" else "big")
+    got = _string(raw, 8, e, len(raw))
+    return (sec + nsec * 1e-9, got[0]) if got else None
+
+
+def list_topics(src: BagSource | UlogSource) -> str:
+    """Return a table of the log's topics: type, count, rate, stamps, frames, use."""
+    rows = []
+    if isinstance(src, UlogSource):
+        for name, d in sorted(src.data.items()):
+            t = np.asarray(d["timestamp"], float) * 1e-6
+            rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+            rows.append((name, ULOG_TYPE, len(t), rate,
+                         f"{t[0]:.3f}..{t[-1]:.3f}" if len(t) else "-", "px4_local_ned", ""))
+    else:
+        seen: dict[str, list] = {n: [] for n in src.topics}
+        frames: dict[str, set] = {n: set() for n in src.topics}
+        headed = {n for n, i in src.topics.items() if _has_header(i)}
+        recv: dict[str, list] = {n: [] for n in src.topics}
+        for conn, ts, raw in src.messages(list(src.topics)):
+            topic = conn.topic
+            recv[topic].append(ts)
+            if topic in headed:
+                h = _header(raw)
+                if h is not None:
+                    seen[topic].append(h[0])
+                    if len(frames[topic]) < 4:
+                        frames[topic].add(h[1])
+        for name, info in sorted(src.topics.items()):
+            r = np.asarray(recv[name], float) * 1e-9
+            rate = (len(r) - 1) / (r[-1] - r[0]) if len(r) > 1 and r[-1] > r[0] else 0.0
+            st = seen[name]
+            span = f"{min(st):.3f}..{max(st):.3f}" if st else "-"
+            use = "state/reference" if info.msgtype in TYPES else ""
+            rows.append((name, info.msgtype, info.count, rate, span,
+                         ",".join(sorted(frames[name])) or "-", use))
+    head = ("topic", "type", "count", "rate [Hz]", "header stamps [s]", "frame ids", "usable as")
+    widths = [max(len(str(r[i])) if i != 3 else 9 for r in [head, *rows]) for i in range(7)]
+    lines = ["  ".join(str(h).ljust(w) for h, w in zip(head, widths))]
+    for r in rows:
+        cells = [r[0], r[1], str(r[2]), f"{r[3]:.3g}", r[4], r[5], r[6]]
+        lines.append("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
+    lines.append(f"({src.kind}: {src.path})")
+    return "\n".join(lines)
+
+
+def _has_header(info) -> bool:
+    if info.msgtype in _LAYOUTS:
+        return True
+    if info.msgtype in TYPES:
+        return TYPES[info.msgtype].header and info.msgtype != "tf2_msgs/msg/TFMessage"
+    c = info.connections[0] if info.connections else None
+    text = getattr(getattr(c, "msgdef", None), "data", "") or ""
+    first = next((ln.split() for ln in text.splitlines()
+                  if ln.strip() and not ln.lstrip().startswith(("#", "="))), [])
+    return bool(first) and first[0] in ("std_msgs/Header", "Header", "std_msgs/msg/Header")
+
+
+__all__ = ["CHUNK", "Chunk", "Plan", "Probe", "check_overlap", "list_topics", "probe",
+           "read_chunks", "resolve"]

@@ -1,0 +1,192 @@
+"""The reference rules: which reference a state is compared with, stated once.
+
+The node applies them message by message (:class:`ReferenceBuffer`,
+:func:`locate`, :func:`interpolate`), the replay on arrays (:func:`locate_batch`,
+:func:`interpolate_batch`); ``test/test_reference.py`` checks each pair.
+
+* References are kept in stamp order. A stamp equal to the newest is ignored
+  (``reference_duplicate``); an older one clears the buffer
+  (``reference_backwards``, as after a bag loop); references more than
+  ``reference_buffer_s`` before the newest drop out.
+* A rejected reference (NaN, bad quaternion, no fix) ends the history: the
+  buffer is cleared, so no interpolation or extrapolation ever spans it; until
+  the next good reference a state has none (``invalid_reference``).
+* A state between two buffered references gets their linear interpolation
+  (slerp for the orientation), stale (``stale_reference``) when the nearer one
+  is more than ``reference_timeout_s`` away.
+* A state older than every reference gets the oldest, stale beyond the timeout.
+* A state newer than every reference gets the linear extrapolation of the last
+  two (the newest alone when there is one): ``extrapolated`` when it is newer
+  than the newest, refused beyond ``max_extrapolation_s``
+  (``beyond_extrapolation``) and beyond the timeout (``stale_reference``).
+* No reference yet: ``no_reference``.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_right
+from collections import deque
+from enum import IntEnum
+
+import numpy as np
+
+from .adapters.fields import Fields
+from .adapters.rotations import slerp, slerp_batch
+
+
+class Loc(IntEnum):
+    """Where a state's stamp falls among the buffered references."""
+
+    INSIDE = 0  # interpolated (or exactly at a reference)
+    BEFORE = 1  # older than every reference: the oldest, held
+    AFTER = 2  # at or after the newest: extrapolated
+    STALE = 3  # the reference is more than reference_timeout_s away
+    BEYOND = 4  # extrapolation further than max_extrapolation_s
+    NONE = 5  # no reference (none yet, or none since a rejected one)
+
+
+_INSIDE, _BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.INSIDE, Loc.BEFORE, Loc.AFTER,
+                                                   Loc.STALE, Loc.BEYOND, Loc.NONE)
+
+
+class ReferenceBuffer:
+    """Buffered references (converted :class:`Fields`), the first rule of the module."""
+
+    def __init__(self, keep_s: float) -> None:
+        self.keep_s = float(keep_s)
+        self.rows: deque[Fields] = deque()
+        self.times: list[float] = []  # the rows' stamps, for bisect
+        self.broken = False  # a rejected reference is the newest message
+
+    def add(self, f: Fields) -> str:
+        """Buffer a good reference; return '' or 'reference_duplicate'/'_backwards'."""
+        what = ""
+        if self.rows:
+            last = self.times[-1]
+            if f.t == last:
+                return "reference_duplicate"
+            if f.t < last:
+                what = "reference_backwards"
+                self.clear()
+        self.rows.append(f)
+        self.times.append(f.t)
+        self.broken = False
+        cut = f.t - self.keep_s
+        while self.times[0] < cut:
+            self.rows.popleft()
+            self.times.pop(0)
+        return what
+
+    def reject(self) -> None:
+        """Take a rejected reference: the history ends here."""
+        self.clear()
+        self.broken = True
+
+    def clear(self) -> None:
+        self.rows.clear()
+        self.times.clear()
+
+
+def locate(times: list[float], t: float, timeout: float, max_extrap: float
+           ) -> tuple[Loc, int, int, float]:
+    """Locate stamp ``t`` among the buffered reference ``times`` (ascending).
+
+    Returns ``(loc, i0, i1, u)``: the reference is ``rows[i0] + u (rows[i1] -
+    rows[i0])`` (slerp for orientations) unless ``loc`` is STALE, BEYOND or NONE.
+    """
+    n = len(times)
+    if n == 0:
+        return _NONE, 0, 0, 0.0
+    i = bisect_right(times, t)
+    if i == 0:
+        return (_STALE if times[0] - t > timeout else _BEFORE), 0, 0, 0.0
+    if i < n:
+        t0, t1 = times[i - 1], times[i]
+        if min(t - t0, t1 - t) > timeout:
+            return _STALE, 0, 0, 0.0
+        return _INSIDE, i - 1, i, (t - t0) / (t1 - t0)
+    age = t - times[-1]
+    if age > timeout:
+        return _STALE, 0, 0, 0.0
+    if age > max_extrap:
+        return _BEYOND, 0, 0, 0.0
+    if n == 1:
+        return _AFTER, 0, 0, 0.0
+    t0, t1 = times[-2], times[-1]
+    return _AFTER, n - 2, n - 1, (t - t0) / (t1 - t0)
+
+
+def locate_batch(T: np.ndarray, lo: np.ndarray, m: np.ndarray, t: np.ndarray,
+                 timeout: float, max_extrap: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batch form of :func:`locate`: each state sees the references ``T[lo:m]``.
+
+    Returns ``(loc, j0, j1, u)`` arrays (indices into ``T``).
+    """
+    N = len(t)
+    has = m > lo
+    if not len(T):
+        z = np.zeros(N, dtype=np.intp)
+        return np.full(N, int(_NONE), dtype=np.int8), z, z, np.zeros(N)
+    i = np.clip(np.searchsorted(T, t, side="right"), lo, m)
+    before = has & (i == lo)
+    after = has & (i == m) & ~before
+    inside = has & ~before & ~after
+    n_buf = m - lo
+    j0 = np.where(inside, i - 1, np.where(after, np.maximum(m - 2, lo), lo))
+    j1 = np.where(inside, i, np.where(after, m - 1, lo))
+    j0 = np.where(has, j0, 0)
+    j1 = np.where(has, j1, 0)
+    t0, t1 = T[j0], T[j1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(j1 > j0, (t - t0) / (t1 - t0), 0.0)
+    single = after & (n_buf == 1)
+    u = np.where(single | before, 0.0, u)
+    loc = np.full(N, int(_NONE), dtype=np.int8)
+    loc[inside] = _INSIDE
+    loc[before] = _BEFORE
+    loc[after] = _AFTER
+    age = t - T[np.maximum(m - 1, 0)]
+    stale = ((before & (t0 - t > timeout)) | (inside & (np.minimum(t - t0, t1 - t) > timeout))
+             | (after & (age > timeout)))
+    beyond = after & ~stale & (age > max_extrap)
+    loc[stale] = _STALE
+    loc[beyond] = _BEYOND
+    return loc, j0, j1, u
+
+
+def _lerp(a, b, u: float):
+    if len(a) == 3:  # the common case, unrolled (the node's hot path)
+        return (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]), a[2] + u * (b[2] - a[2]))
+    return tuple(x + u * (y - x) for x, y in zip(a, b))
+
+
+def interpolate(f0: Fields, f1: Fields, u: float, t: float, want: frozenset[str]) -> Fields:
+    """Return the reference between ``f0`` and ``f1`` at fraction ``u`` (``want`` fields)."""
+    if u == 0.0 or f0 is f1:
+        return f0
+    return Fields(
+        t,
+        _lerp(f0.pos, f1.pos, u) if "pos" in want else None,
+        None if f0.vel is None else _lerp(f0.vel, f1.vel, u),
+        tuple(slerp(f0.quat, f1.quat, u)) if "quat" in want else None,
+        _lerp(f0.rate, f1.rate, u) if "rate" in want else None,
+        _lerp(f0.arr, f1.arr, u) if "arr" in want else None,
+        frame=f1.frame, child=f1.child,
+    )
+
+
+def interpolate_batch(R: dict[str, np.ndarray], j0: np.ndarray, j1: np.ndarray,
+                      u: np.ndarray, want: frozenset[str]) -> dict[str, np.ndarray]:
+    """Batch form of :func:`interpolate` over field arrays ``R`` (rows of ``T``)."""
+    out = {}
+    exact = (u == 0.0) | (j0 == j1)
+    for k, a in R.items():
+        if a is None or (k not in want and k != "vel"):
+            continue
+        a0, a1 = a[j0], a[j1]
+        if k == "quat":
+            out[k] = np.where(exact[:, None], a0, slerp_batch(a0, a1, u))
+        else:
+            out[k] = np.where(exact[:, None], a0, a0 + u[:, None] * (a1 - a0))
+    return out

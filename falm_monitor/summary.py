@@ -1,0 +1,353 @@
+"""What a replay reports: summary.json, the terminal table, the ranking, JUnit XML.
+
+Time base: everything a person reads (terminal, JUnit, HTML, figures) gives
+times in seconds since ``t_start``, the stamp of the run's first sample, which
+is printed once; summary.json keeps ``t_start`` and ``t_end`` as absolute
+stamps, ``alarm_intervals`` in absolute stamps (to match other logs) and
+``alarm_intervals_since_start`` in the same seconds as the rest.
+
+Figures that carry information (theory.md section 3): ``p_bound`` is 1 whenever
+alpha >= 0 and ``J_risk`` is blind to the sign of alpha, so their extremes over a
+run say little. The summary gives them where they mean something, over the
+*stable* valid samples (alpha < 0: the Chernoff bound of contraction), the
+valid time spent growing (alpha > 0), above the amplitude floor too, and the
+worst contiguous growing stretch with its growth factor exp(integral alpha).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+from .config import MonitorConfig
+from .outputs import write_text_atomic
+from .pipeline import MonitorPipeline
+
+
+@dataclass
+class Stats:
+    """Running summary of a replay's samples, O(1) memory, fed chunk by chunk."""
+
+    log_floor: float = -math.inf
+    n: int = 0
+    n_valid: int = 0
+    alpha_max: float = -math.inf
+    alpha_sum: float = 0.0
+    beta_max: float = -math.inf
+    beta_sum: float = 0.0
+    j_risk_min: float = math.inf
+    p_bound_max: float = -math.inf
+    n_stable: int = 0
+    j_stable_sum: float = 0.0
+    p_stable_sum: float = 0.0
+    time_growing: float = 0.0
+    time_growing_above: float = 0.0
+    freq: float = 0.0
+    cum: float = 0.0
+    t_first: float | None = None
+    t_last: float | None = None
+    intervals: list = field(default_factory=list)
+    open_interval: list | None = None
+    run: list | None = None  # current growing stretch: [start, last, integral]
+    worst: list | None = None  # [start, end, integral]
+    ref_steps: list = field(default_factory=list)  # a sample of reference periods
+
+    def add(self, res, events) -> None:
+        t = res["t"]
+        if not len(t):
+            return
+        self.n += len(t)
+        v = np.asarray(res["valid"], dtype=bool)
+        prev = self.t_last
+        if self.t_first is None:
+            self.t_first = float(t[0])
+        self.t_last = float(t[-1])
+        a = res["alpha"]
+        if v.any():
+            av, b, j, pb = a[v], res["beta"][v], res["j_risk"][v], res["p_bound"][v]
+            self.n_valid += int(v.sum())
+            self.alpha_max = max(self.alpha_max, float(av.max()))
+            self.alpha_sum += float(av.sum())
+            self.beta_max = max(self.beta_max, float(b.max()))
+            self.beta_sum += float(b.sum())
+            self.j_risk_min = min(self.j_risk_min, float(j.min()))
+            self.p_bound_max = max(self.p_bound_max, float(pb.max()))
+            stable = av < 0.0
+            self.n_stable += int(stable.sum())
+            self.j_stable_sum += float(j[stable].sum())
+            self.p_stable_sum += float(pb[stable].sum())
+        self._growth(t, a, v, res["log_norm"], prev)
+        self.freq = float(res["instability_frequency"][-1])
+        self.cum = float(res["cumulative_instability"][-1])
+        for ev in events:
+            if ev.kind == "raised":
+                self.open_interval = [ev.t, None, ev.cause]
+            elif self.open_interval is not None:
+                self.open_interval[1] = ev.t
+                self.intervals.append(self.open_interval)
+                self.open_interval = None
+
+    def _growth(self, t, a, v, lv, prev: float | None) -> None:
+        """Add the valid time growing, and track the longest contiguous growing stretch."""
+        grow = v & (a > 0.0)
+        d = np.empty(len(t))
+        d[1:] = np.diff(t)
+        d[0] = t[0] - prev if prev is not None else 0.0
+        dg = np.where(grow, d, 0.0)
+        self.time_growing += float(dg.sum())
+        self.time_growing_above += float(dg[lv > self.log_floor].sum())
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], grow.astype(np.int8), [0]])))
+        starts, ends = edges[::2], edges[1::2]  # runs [s, e) of growing rows
+        if self.run is not None and not (len(starts) and starts[0] == 0):
+            self._close_run()  # the open stretch ended with the last chunk
+        for s, e in zip(starts.tolist(), ends.tolist()):
+            integ = float((a[s:e] * d[s:e]).sum())
+            if s == 0 and self.run is not None:  # continues from the last chunk
+                self.run = [self.run[0], float(t[e - 1]), self.run[2] + integ]
+            else:
+                self._close_run()
+                self.run = [float(t[s]), float(t[e - 1]), integ]
+            if e < len(t):
+                self._close_run()
+
+    def _close_run(self) -> None:
+        if self.run is None:
+            return
+        if self.worst is None or self.run[1] - self.run[0] > self.worst[1] - self.worst[0]:
+            self.worst = list(self.run)
+        self.run = None
+
+
+def _num(x: float) -> float | None:
+    return x if isinstance(x, float) and math.isfinite(x) else (x if isinstance(x, int)
+                                                                  else None)
+
+
+def _mean(total: float, n: int) -> float | None:
+    return total / n if n else None
+
+
+def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
+                  extra: dict) -> dict:
+    """Return the summary.json content of one replay (module docstring: the fields)."""
+    s = stats
+    s._close_run()
+    intervals = list(s.intervals)
+    if s.open_interval is not None:  # still raised at the end of the log
+        intervals.append([s.open_interval[0], s.t_last, s.open_interval[2]])
+    est = pipe.estimator.counters.as_dict()
+    pc = pipe.counters.as_dict()
+    rejected = dict(pipe.counters.unmatched())
+    rejected.update({k: est[k] for k in ("nonfinite_t", "nonfinite_dx", "bad_length",
+                                         "duplicate_t")})
+    events = {k: pc[k] for k in ("bad_reference", "absent_reference", "reference_duplicate",
+                                 "reference_backwards", "extrapolated")}
+    events.update({k: est[k] for k in ("time_backwards", "gap", "floored", "nonfinite_speed",
+                                       "nonfinite_indicator")})
+    t0 = s.t_first
+    dur = (s.t_last - s.t_first) if t0 is not None else 0.0
+    worst = None
+    if s.worst is not None:
+        a, b, integ = s.worst
+        worst = {"start_s": a - t0, "duration_s": b - a, "growth_factor": math.exp(min(integ,
+                                                                                        700.0))}
+    out = {
+        "log": str(log),
+        "bag": str(log),
+        "status": "ok",
+        "complete": True,
+        "alpha_max": _num(s.alpha_max),
+        "alpha_mean": _mean(s.alpha_sum, s.n_valid),
+        "beta_max": _num(s.beta_max),
+        "beta_mean": _mean(s.beta_sum, s.n_valid),
+        "j_risk_min": _num(s.j_risk_min),
+        "p_bound_max": _num(s.p_bound_max),
+        "j_risk_mean_stable": _mean(s.j_stable_sum, s.n_stable),
+        "p_bound_mean_stable": _mean(s.p_stable_sum, s.n_stable),
+        "stable_fraction": s.n_stable / s.n_valid if s.n_valid else None,
+        "time_growing_s": s.time_growing,
+        "time_growing_above_floor_s": s.time_growing_above,
+        "worst_growing_stretch": worst,
+        "instability_frequency": s.freq,
+        "cumulative_instability": s.cum,
+        "alarm": bool(intervals),
+        "alarm_intervals": intervals,
+        "alarm_intervals_since_start": [[a - t0, b - t0, c] for a, b, c in intervals],
+        "time_base": "seconds since t_start (the first sample's stamp)",
+        "n_state": pc["n_state"],
+        "n_reference": pc["n_reference"],
+        "n_samples": s.n,
+        "n_valid": s.n_valid,
+        "n_rejected": rejected,
+        "rejected_reasons": {"state": pc["bad_state_reasons"],
+                             "reference": pc["bad_reference_reasons"]},
+        "n_events": events,
+        "duration_s": dur,
+        "t_start": t0,
+        "t_end": s.t_last,
+        "topics": topics,
+        "config": pipe.config.to_flat(),
+    }
+    if pipe.tf.edges or pipe.tf.counters.received:
+        out["tf"] = pipe.tf.counters.as_dict()
+    if not pipe.alignment.identity:
+        out["alignment"] = pipe.alignment.as_dict()
+    out.update(extra)
+    return out
+
+
+# -- what went wrong, in words -------------------------------------------------------
+def _period(steps: list[float]) -> float | None:
+    return float(np.median(steps)) if steps else None
+
+
+def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> list[str]:
+    """Return warnings for a run where most states made no sample: the cause, the fix."""
+    n = summary["n_state"]
+    lost = {k: v for k, v in summary["n_rejected"].items() if v}
+    total = sum(lost.values())
+    out = []
+    if not n or total * 2 <= n:
+        return out
+    reason, k = max(lost.items(), key=lambda kv: kv[1])
+    per = f"{ref_period:.3g} s" if ref_period else "irregularly"
+    fixes = {
+        "stale_reference": f"the reference topic publishes every {per} but "
+                           f"reference_timeout_s is {config.reference_timeout_s:g}",
+        "beyond_extrapolation": f"the reference publishes every {per} but a state may only be "
+                                f"{config.max_extrapolation_s:g} s newer "
+                                "(max_extrapolation_s)",
+        "no_reference": "no reference had arrived before them (the reference starts later "
+                        "than the state)",
+        "invalid_reference": "the reference had just been rejected ("
+                             + ", ".join(f"{r}: {c}" for r, c in
+                                         summary["rejected_reasons"]["reference"].items())
+                             + "); NaN on an uncontrolled axis? leave that component out "
+                             "(--components)",
+        "bad_state": "the state messages were rejected ("
+                     + ", ".join(f"{r}: {c}" for r, c in
+                                 summary["rejected_reasons"]["state"].items()) + ")",
+        "duplicate_t": f"their stamps were closer than min_dt_s = "
+                       f"{config.estimator.min_dt_s:g} to the previous one",
+        "no_transform": "TF had no transform between the frames at their stamps "
+                        f"(tf_tolerance_s = {config.tf_tolerance_s:g})",
+        "frame_mismatch": "state and reference frames differ and nothing relates them",
+        "absent_state": f"the TF messages did not hold child frame '{config.state_tf_child}'",
+        "aligning": "they were used to fit the alignment",
+    }
+    out.append(f"{k} of {n} states had no usable sample because {fixes.get(reason, reason)}")
+    return out
+
+
+# -- the terminal ------------------------------------------------------------------
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def format_summary(s: dict) -> str:
+    """Return a terminal table of one log's summary (times in seconds since t_start)."""
+    keys = ["alpha_max", "alpha_mean", "beta_max", "j_risk_mean_stable", "p_bound_mean_stable",
+            "time_growing_above_floor_s", "instability_frequency", "cumulative_instability",
+            "alarm", "n_state", "n_reference", "n_samples", "n_valid", "duration_s"]
+    t0 = s.get("t_start")
+    lines = [f"{s['log']}  ({s['topics']['state']} vs {s['topics']['reference']})",
+             f"  {'t_start':<26} {t0!r} (times below: seconds since t_start)"]
+    lines += [f"  {k:<26} {_fmt(s.get(k))}" for k in keys]
+    w = s.get("worst_growing_stretch")
+    if w:
+        lines.append(f"  {'worst growing stretch':<26} {w['start_s']:.3f} s, lasting "
+                     f"{w['duration_s']:.3f} s, growth x{w['growth_factor']:.3g}")
+    for a, b, cause in s["alarm_intervals_since_start"]:
+        lines.append(f"  alarm {a:.3f} s .. {b:.3f} s  ({cause})")
+    rej = {k: v for k, v in s["n_rejected"].items() if v}
+    if rej:
+        lines.append("  no sample from: " + ", ".join(f"{k}={v}" for k, v in rej.items()))
+    for w in s.get("warnings", []):
+        lines.append(f"  warning: {w}")
+    if not s.get("complete", True):
+        lines.append(f"  INCOMPLETE: {s.get('incomplete_reason', '')}")
+    return "\n".join(lines)
+
+
+def rank_runs(summaries: Sequence[dict], horizon: float) -> str:
+    """Rank replayed runs by transient risk, the sign rule of theory.md s.3 applied.
+
+    Alarmed runs last; then by the Chernoff bound of (mean alpha, mean beta) over
+    ``horizon``, with every growing run (mean alpha > 0) below every contracting
+    one (:func:`falm_monitor.measure.rank_designs`), so a large J_risk with
+    growing alpha never reads as safe.
+    """
+    from .measure import rank_designs
+
+    named = {}
+    for s in summaries:
+        a = s["alpha_mean"] if s["alpha_mean"] is not None else 0.0
+        b = s["beta_mean"] if s["beta_mean"] is not None else 0.0
+        named[s["log"]] = (a, max(b, 1e-300))
+    rows = rank_designs(named, horizon)
+    by = {s["log"]: s for s in summaries}
+    rows.sort(key=lambda r: by[r.name]["alarm"])  # stable: alarmed runs last
+    head = (f"{'rank':>4}  {'log':<28} {'alarm':>5} {'sign':>4} {'alpha_mean':>11} "
+            f"{'beta_mean':>10} {'J_risk':>9} {'p_bound':>8} {'alpha_max':>10}")
+    lines = [f"runs ranked by transient risk, lowest first: key = (alarm raised, mean alpha > 0,"
+             f" Chernoff bound p_bound = exp(-J_risk H/2) over H = {horizon:g} s)", head,
+             "-" * len(head)]
+    for i, r in enumerate(rows, 1):
+        s = by[r.name]
+        sign = "+" if r.alpha > 0 else "-"
+        lines.append(f"{i:>4}  {Path(r.name).name[:28]:<28} {_fmt(s['alarm']):>5} {sign:>4} "
+                     f"{r.alpha:>11.4g} {r.beta:>10.4g} {r.j_risk:>9.3g} {r.p_bound:>8.3g} "
+                     f"{_fmt(s['alpha_max']):>10}")
+    lines.append("J_risk = alpha^2/beta ignores the sign: a large J_risk with alpha > 0 (sign +) "
+                 "is confident growth, so growing runs rank below every contracting one.")
+    return "\n".join(lines)
+
+
+def write_junit(path: Path, results: Sequence[tuple[str, dict | None, str | None]]) -> None:
+    """JUnit XML: a test case per log; failure when alarmed; error when unusable or partial.
+
+    ``time`` is the wall time of each replay; the log's duration is a property.
+    """
+    def q(text: str) -> str:
+        return escape(text, {'"': "&quot;"})
+
+    fails = errors = 0
+    cases = []
+    for log, s, err in results:
+        wall = (s or {}).get("wall_time_s", 0.0)
+        lines = [f'  <testcase classname="falm.replay" name="{q(str(log))}" time="{wall:.3f}">']
+        if s is not None:
+            lines.append("    <properties>")
+            for k in ("duration_s", "t_start", "n_samples", "n_valid"):
+                lines.append(f'      <property name="{k}" value="{q(str(s.get(k)))}"/>')
+            lines.append("    </properties>")
+        if err is not None:
+            errors += 1
+            lines.append(f'    <error message="{q(err)}"/>')
+        else:
+            if not s.get("complete", True):
+                errors += 1
+                lines.append(f'    <error message="incomplete: '
+                             f'{q(s.get("incomplete_reason", ""))}"/>')
+            if s["alarm"]:
+                fails += 1
+                msg = "; ".join(f"{a:.3f}-{b:.3f} s {c}"
+                                for a, b, c in s["alarm_intervals_since_start"])
+                lines.append(f'    <failure message="transient-instability alarm (seconds since '
+                             f't_start): {q(msg)}"/>')
+        lines.append("  </testcase>")
+        cases += lines
+    head = (f'<?xml version="1.0" encoding="UTF-8"?>\n<testsuite name="falm replay" '
+            f'tests="{len(results)}" failures="{fails}" errors="{errors}">')
+    write_text_atomic(path, "\n".join([head, *cases, "</testsuite>\n"]))

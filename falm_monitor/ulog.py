@@ -1,0 +1,165 @@
+"""PX4 flight logs (ULog) as the monitor's input, read with pyulog.
+
+PX4 logs uORB topics, not ROS messages. The pairs the monitor compares, all in
+PX4's local NED frame (position, velocity) or as the body FRD attitude in it:
+
+* position / velocity: state ``vehicle_local_position`` (x, y, z, vx, vy, vz)
+  against reference ``vehicle_local_position_setpoint`` (the same fields);
+* attitude: state ``vehicle_attitude`` (q) against ``vehicle_attitude_setpoint``
+  (q_d); PX4 orders quaternions (w, x, y, z), ROS (x, y, z, w): converted;
+* angular_rate: state ``vehicle_angular_velocity`` (xyz) against
+  ``vehicle_rates_setpoint`` (roll, pitch, yaw), both body FRD.
+
+Position/velocity and attitude come from different topics at different rates,
+so one replay compares one group; ``--state-topic``/``--reference-topic`` pick
+other topics with the same fields. Stamps are the log's ``timestamp`` (us since
+boot). Setpoints are NaN on uncontrolled axes and before take-off: those
+messages are rejected by the conversion rule (never extrapolated over). A
+reference and a state at the same stamp are ordered reference first. Only the
+first instance (multi_id 0) of a topic is read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .adapters.cdr import FrameTable
+from .bags import one_line
+from .config import MonitorConfig
+from .conversion import FieldArrays
+from .errors import InputError
+
+LOCAL_FRAME = "px4_local_ned"
+ULOG_TYPE = "px4/ulog"  # the type shown for a ULog topic
+
+# group -> (state topic, reference topic, {field: (state columns, reference columns)})
+PAIRS = {
+    "kinematics": ("vehicle_local_position", "vehicle_local_position_setpoint",
+                   {"pos": (("x", "y", "z"), ("x", "y", "z")),
+                    "vel": (("vx", "vy", "vz"), ("vx", "vy", "vz"))}),
+    "attitude": ("vehicle_attitude", "vehicle_attitude_setpoint",
+                 {"quat": (("q[1]", "q[2]", "q[3]", "q[0]"),
+                           ("q_d[1]", "q_d[2]", "q_d[3]", "q_d[0]"))}),
+    "rates": ("vehicle_angular_velocity", "vehicle_rates_setpoint",
+              {"rate": (("xyz[0]", "xyz[1]", "xyz[2]"), ("roll", "pitch", "yaw"))}),
+}
+_GROUP = {"position": "kinematics", "velocity": "kinematics", "attitude": "attitude",
+          "angular_rate": "rates"}
+
+
+def _pyulog():
+    try:
+        from pyulog import ULog
+    except ImportError:
+        raise InputError("reading PX4 ULog files needs pyulog: pip install 'falm_monitor[ulog]' "
+                         "(or pip install pyulog)") from None
+    return ULog
+
+
+@dataclass
+class UlogSource:
+    """An opened ULog file: its topics (first instances) and whether it is damaged."""
+
+    path: Path
+    data: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    kind: str = "ulog"
+    notes: list[str] = field(default_factory=list)
+    damaged: str = ""
+
+    @property
+    def topics(self) -> dict[str, int]:
+        return {name: len(d["timestamp"]) for name, d in self.data.items()}
+
+    def __enter__(self) -> UlogSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.data = {}
+
+
+def open_ulog(path: Path) -> UlogSource:
+    """Read a ULog file.
+
+    Raises:
+        InputError: pyulog missing, or the file is not a readable ULog.
+    """
+    ULog = _pyulog()
+    try:
+        log = ULog(str(path))
+    except Exception as err:  # pyulog raises several types on a bad file
+        raise InputError(f"{path}: not a readable ULog file ({one_line(err, 100)})") from None
+    src = UlogSource(Path(path))
+    for d in log.data_list:
+        if d.multi_id == 0 and "timestamp" in d.data:
+            src.data[d.name] = d.data
+    if getattr(log, "file_corruption", False):
+        src.damaged = "pyulog found corrupted data in the file; results cover what it could read"
+    return src
+
+
+def group_of(components: list[str]) -> str:
+    """Return the one topic group the components belong to.
+
+    Raises:
+        InputError: components from several groups (different topics and rates).
+    """
+    groups = {_GROUP.get(c) for c in components}
+    if None in groups:
+        raise InputError(f"a ULog has no topic for components {components}: use position, "
+                         "velocity, attitude or angular_rate")
+    if len(groups) > 1:
+        raise InputError("in a ULog, position/velocity, attitude and angular_rate are logged by "
+                         "different topics at different rates: compare one group per replay "
+                         f"(components {components})")
+    return groups.pop()
+
+
+def ulog_topics(config: MonitorConfig, explicit: set[str]) -> tuple[str, str]:
+    """Return the state and reference topics of a ULog replay (default: by components)."""
+    st, rf, _ = PAIRS[group_of(list(config.components))]
+    return (config.state_topic if "state_topic" in explicit else st,
+            config.reference_topic if "reference_topic" in explicit else rf)
+
+
+def ulog_arrays(src: UlogSource, config: MonitorConfig, state_topic: str, ref_topic: str,
+                frames: FrameTable) -> tuple[FieldArrays, FieldArrays]:
+    """Return the state and reference topics as field arrays in arrival (stamp) order.
+
+    Raises:
+        InputError: a topic absent from the log, or without the needed fields.
+    """
+    group = group_of(list(config.components))
+    cols = PAIRS[group][2]
+    out = []
+    for k, (role, topic) in enumerate((("state", state_topic), ("reference", ref_topic))):
+        d = src.data.get(topic)
+        if d is None:
+            have = ", ".join(sorted(src.data)) or "none"
+            raise InputError(f"{role} topic '{topic}' is not in the ULog; topics: {have}")
+        fields = {}
+        for name, pair in cols.items():
+            missing = [c for c in pair[k] if c not in d]
+            if missing:
+                raise InputError(f"ULog topic '{topic}' has no field {', '.join(missing)} "
+                                 f"(needed for {name})")
+            fields[name] = np.stack([np.asarray(d[c], dtype=float) for c in pair[k]], axis=1)
+        t = np.asarray(d["timestamp"], dtype=np.float64) * 1e-6
+        order = np.argsort(t, kind="stable")  # log order is stamp order; make sure
+        t = t[order]
+        fields = {name: a[order] for name, a in fields.items()}
+        n = len(t)
+        out.append(FieldArrays(seq=np.zeros(n, np.int64), t=t, ok=np.ones(n, bool),
+                               recv=t.copy(), frame=np.full(n, frames.code(LOCAL_FRAME),
+                                                            np.int32), **fields))
+    st, rf = out
+    # arrival order: by stamp, a reference before a state at the same stamp
+    stamps = np.concatenate([rf.t, st.t])
+    role = np.concatenate([np.zeros(len(rf.t), np.int8), np.ones(len(st.t), np.int8)])
+    order = np.lexsort((role, stamps))
+    seq = np.empty(len(order), np.int64)
+    seq[order] = np.arange(len(order))
+    rf.seq, st.seq = seq[:len(rf.t)], seq[len(rf.t):]
+    return st, rf
