@@ -262,9 +262,9 @@ def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9
     nav_msgs/Odometry as REP 105 has it: pose in the ``moon`` frame, twist in the
     body (child) frame, so the velocity is rotated into the body by the attitude.
     """
-    from .bagio import OdometrySeries, write_odometry_bag
-
     from scipy.spatial.transform import Rotation
+
+    from .bagio import OdometrySeries, write_odometry_bag
 
     t = epoch + tel.t
     q = quaternions(tel.thrust_dir)
