@@ -81,10 +81,10 @@ class PipelineCounters:
         d[reason] = d.get(reason, 0) + n
 
     def unmatched(self) -> dict[str, int]:
-        """Return the state messages that made no sample, by reason (zeros left out)."""
+        """Return the state messages that made no sample, by reason."""
         keys = ("bad_state", "absent_state", "aligning", "no_reference", "invalid_reference",
                 "stale_reference", "beyond_extrapolation", "no_transform", "frame_mismatch")
-        return {k: getattr(self, k) for k in keys if getattr(self, k)}
+        return {k: getattr(self, k) for k in keys}
 
 
 _LOC_COUNTER = {_STALE: "stale_reference", _BEYOND: "beyond_extrapolation"}

@@ -97,6 +97,10 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
                   _match(src.data, rf, "reference", "ULog"))
         if st == rf:
             raise InputError(f"state and reference are the same ULog topic '{st}'")
+        # a ULog topic reads like an Odometry whose velocity is in the pose frame (NED)
+        config = config.with_values(state_type="nav_msgs/msg/Odometry",
+                                    reference_type="nav_msgs/msg/Odometry",
+                                    twist_frame="header")
         return config, Plan(st, rf)
     topics = src.topics
     names = {}
@@ -109,12 +113,12 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
             raise InputError(f"{role} topic '{name}' has type {info.msgtype}, but the "
                              f"configuration expects {getattr(config, key)} (set {key}, or "
                              f"--{role}-type)")
-        if info.msgtype not in TYPES:
-            raise InputError(f"{role} topic '{name}' has type {info.msgtype}, which the "
-                             f"monitor cannot read; supported: {', '.join(MESSAGE_TYPES)}")
         if info.serialization not in ("cdr", "ros1"):
             raise InputError(f"{role} topic '{name}' has serialization format "
                              f"'{info.serialization}'; only cdr (and ROS 1 bags) are supported")
+        if info.msgtype not in TYPES:
+            raise InputError(f"{role} topic '{name}' has type {info.msgtype}, which the "
+                             f"monitor cannot read; supported: {', '.join(MESSAGE_TYPES)}")
         if not info.count:
             claimed = src.claimed.get(name, 0)
             if claimed:
@@ -262,19 +266,27 @@ def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
             r, rc = raws[topic_role[conn.topic]]
             r.append(raw)
             rc.append(ts)
-            if n >= 4 * limit and all(len(v[0]) >= limit for v in raws.values()):
-                break
-            if n > 50 * limit:
-                break
+            if start_ns is None and (n >= 50 * limit or n >= 4 * limit and all(
+                    len(v[0]) >= limit for v in raws.values())):
+                break  # the head: enough of both (the tail is read to the end)
         arrays = {}
         for role, ext in (("state", st_ext), ("reference", rf_ext)):
             r, rc = raws[role]
             arrays[role] = _arrays(ext, r, rc, np.arange(len(r), dtype=np.int64))
     for role, fa in arrays.items():
-        good, _, _ = convert_batch(fa, RoleSpec.of(config, role), EnuOrigin(), frames)
+        spec = RoleSpec.of(config, role)
+        good, _, _ = convert_batch(fa, spec, EnuOrigin(), frames)
         t = good.t[np.isfinite(good.t)]
-        fr = (frames.names[int(good.frame[0])] if good.frame is not None and len(good)
-              and good.frame[0] >= 0 else ("" if len(good) else None))
+        # the frame of the first readable message (a NaN payload still names its frame)
+        readable = np.flatnonzero(fa.ok & (fa.present if fa.present is not None else True))
+        fr = None
+        if spec.navsat and len(good):
+            fr = frames.names[int(good.frame[0])]
+        elif len(readable) and fa.frame is not None:
+            code = int(fa.frame[readable[0]])
+            fr = frames.names[code] if code >= 0 else ""
+        elif len(readable):
+            fr = ""
         out[role] = (t, fr)
     return out
 
@@ -286,7 +298,7 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
     head = _stamps_frames(src, config, plan, frames, None, limit, indices)
     tail = head
     if isinstance(src, BagSource) and src.end_ns > src.start_ns:
-        span = 5_000_000_000
+        span = 1_000_000_000
         while True:
             tail = _stamps_frames(src, config, plan, frames, max(src.end_ns - span,
                                                                  src.start_ns), limit, indices)
@@ -318,14 +330,15 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
 def check_overlap(p: Probe, config: MonitorConfig) -> None:
     """Refuse a pairing whose stamps never come near each other (one line, the fix).
 
+    Nothing to compare when the first and last messages of a topic were all
+    rejected: the replay then counts the rejections and says why.
+
     Raises:
         InputError: the two topics' stamp ranges do not overlap.
     """
     a, b = p.state_range, p.reference_range
-    if a is None or b is None:
-        role = "state" if a is None else "reference"
-        raise InputError(f"no {role} message could be used (every one was rejected or "
-                         "unreadable); see --list")
+    if a is None or b is None:  # the first and last were all rejected: the replay says why
+        return
     slack = config.reference_timeout_s
     if a[0] <= b[1] + slack and b[0] <= a[1] + slack:
         return

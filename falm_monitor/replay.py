@@ -140,16 +140,17 @@ def _claimed(src, plan: Plan) -> int:
 def _nothing_computed(summary: dict, config: MonitorConfig, warnings: list[str]) -> str:
     """Return one line on why a run has no valid sample."""
     n, s = summary["n_state"], summary["n_samples"]
+    also = f"; {warnings[-1]}" if warnings else ""
     if s and not summary["n_valid"]:
         dur = summary["duration_s"]
         w = config.estimator.window_s
         if dur < w:
             return (f"no valid sample: the {s} samples span {dur:.3g} s but window_s is "
-                    f"{w:g} s (a valid sample needs a filled window)")
+                    f"{w:g} s (a valid sample needs a filled window){also}")
         return (f"no valid sample: {s} samples, but the window never held min_samples = "
-                f"{config.estimator.min_samples} (or max_gap_s = {config.estimator.max_gap_s:g} "
-                "kept resetting it)")
-    why = warnings[0] if warnings else "every state was rejected"
+                f"{config.estimator.min_samples} over window_s = {w:g} s (or max_gap_s = "
+                f"{config.estimator.max_gap_s:g} kept resetting it){also}")
+    why = warnings[-1] if warnings else "every state was rejected"
     return f"no valid sample from {n} state messages: {why}"
 
 
@@ -181,7 +182,8 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         pipe = MonitorPipeline(config)
         pr = probe(src, config, plan, pipe.perturbation.indices)
         check_overlap(pr, config)
-        check_frames(config, pr.state_frame or "", pr.reference_frame or "", pr.tf)
+        if pr.state_frame is not None and pr.reference_frame is not None:
+            check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
         alignment = NO_ALIGNMENT
         if config.align != "none":
             alignment = _fit_offline(src, config, plan)

@@ -52,8 +52,16 @@ class Run:
 
 
 def load_run(path: Path) -> Run:
-    """Read one replay output folder."""
+    """Read one replay output folder.
+
+    Raises:
+        ReportError: not a replay output, a failed run, or a run with no valid sample
+            (nothing to draw).
+    """
     csv_path, js = path / "indicators.csv", path / "summary.json"
+    marker = _failed(js)
+    if marker is not None:
+        raise ReportError(f"{path}: the replay failed ({marker}): nothing to draw")
     if not csv_path.exists() or not js.exists():
         raise ReportError(f"{path}: not a replay output (needs indicators.csv and "
                           "summary.json; run `falm replay` first)")
@@ -70,7 +78,21 @@ def load_run(path: Path) -> Run:
         summary = json.loads(js.read_text())
     except json.JSONDecodeError as err:
         raise ReportError(f"{js}: invalid JSON ({err.msg})") from None
-    return Run(path.name, path, {h: arr[:, i] for i, h in enumerate(head)}, summary)
+    data = {h: arr[:, i] for i, h in enumerate(head)}
+    if not len(arr) or not (data.get("valid", np.ones(1)) > 0.5).any():
+        raise ReportError(f"{path}: no valid sample in indicators.csv: nothing to draw")
+    return Run(path.name, path, data, summary)
+
+
+def _failed(js: Path) -> str | None:
+    """Return the error of a failed run's marker summary.json, or None."""
+    try:
+        s = json.loads(js.read_text())
+    except (OSError, ValueError):
+        return None
+    if isinstance(s, dict) and s.get("status") == "failed":
+        return str(s.get("error", "no reason given"))[:200]
+    return None
 
 
 def find_runs(paths: list[Path]) -> list[Run]:
@@ -79,7 +101,7 @@ def find_runs(paths: list[Path]) -> list[Run]:
     for p in paths:
         if not p.is_dir():
             raise ReportError(f"{p}: no such folder")
-        if (p / "indicators.csv").exists():
+        if (p / "indicators.csv").exists() or _failed(p / "summary.json") is not None:
             runs.append(load_run(p))
         else:
             subs = sorted(d for d in p.iterdir() if (d / "indicators.csv").exists())

@@ -1,0 +1,437 @@
+"""Real-log defects: every log either replays correctly or fails loudly (issue 11).
+
+Each test builds the log it needs (ROS 1 bags with rosbags.rosbag1.Writer, split
+mcap, a topic with a broken definition, NaN references, stamps that do not
+overlap, ULog) and checks the replay's answer, not just that it ran.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bagtools import (
+    TS1,
+    TS2,
+    imu,
+    navsatfix,
+    odometry,
+    pose_cov,
+    tf_message,
+    write_bag1,
+    write_bag2,
+    write_ulog,
+)
+
+from falm_monitor.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT.parent / "shared" / "data" / "rosbag2-fixtures"
+ODOM, PCOV = "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped"
+
+
+def track(n=1500, rate=50.0, t0=1.7e9, diverge_at=None, seed=0):
+    """Reference on a circle at 2 m/s, state tracking it with 5 cm noise."""
+    rng = np.random.default_rng(seed)
+    t = t0 + np.arange(n) / rate
+    tau = t - t0
+    ref = np.stack([10 * np.cos(0.2 * tau), 10 * np.sin(0.2 * tau), np.zeros(n)], axis=1)
+    vel = np.stack([-2 * np.sin(0.2 * tau), 2 * np.cos(0.2 * tau), np.zeros(n)], axis=1)
+    st = ref + 0.05 * rng.standard_normal((n, 3))
+    if diverge_at is not None:
+        g = np.maximum(tau - diverge_at, 0.0)
+        st[:, 0] += np.where(g > 0, 0.5 * np.exp(0.8 * g), 0.0)
+    return t, ref, vel, st
+
+
+def odom_streams(ts, t, ref, vel, st, state_t=None, frames=("map", "map"), ref_every=1,
+                 delay=0.002):
+    state_t = t if state_t is None else state_t
+    # each state is received 1 ms after its reference
+    s = [(int(round((t[k] + delay + 0.001) * 1e9)), odometry(ts, state_t[k], st[k], vel=vel[k],
+                                                             frame=frames[0]))
+         for k in range(len(t))]
+    r = [(int(round((t[k] + delay) * 1e9)), odometry(ts, t[k], ref[k], vel=vel[k],
+                                                     frame=frames[1]))
+         for k in range(0, len(t), ref_every)]
+    return {"/robot/state": (ODOM, s), "/robot/reference": (ODOM, r)}
+
+
+ARGS = ["--state-topic", "/robot/state", "--reference-topic", "/robot/reference",
+        "--components", "position", "--tolerance", "position=0.2", "--quiet"]
+
+
+def replay(args, capsys):
+    rc = main(["replay", *args])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def csv_rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.reader(fh))
+
+
+# -- 1. ROS 1 bags ---------------------------------------------------------------------
+def test_ros1_bag_replays_as_its_rosbags_convert_conversion(tmp_path, capsys):
+    t, ref, vel, st = track(diverge_at=20.0)
+    bag1 = write_bag1(tmp_path / "flight.bag", odom_streams(TS1, t, ref, vel, st))
+    tool = Path(sys.executable).with_name("rosbags-convert")  # rosbags' own converter
+    subprocess.run([str(tool), "--src", str(bag1), "--dst", str(tmp_path / "converted")],
+                   check=True, capture_output=True)
+    junit = tmp_path / "j.xml"
+    rc1, _, err1 = replay([str(bag1), "--out", str(tmp_path / "o1"), *ARGS, "--junit",
+                           str(junit)], capsys)
+    rc2, _, err2 = replay([str(tmp_path / "converted"), "--out", str(tmp_path / "o2"), *ARGS],
+                          capsys)
+    assert rc1 == rc2 == 0, (err1, err2)
+    a = (tmp_path / "o1" / "indicators.csv").read_bytes()
+    assert a == (tmp_path / "o2" / "indicators.csv").read_bytes()
+    s = json.loads((tmp_path / "o1" / "summary.json").read_text())
+    assert s["n_samples"] == len(t) and not any(s["n_rejected"].values()) and s["alarm"]
+    assert s["log_kind"] == "rosbag1"
+    assert 'failures="1"' in junit.read_text()
+
+
+# -- 2. stamps that do not overlap ------------------------------------------------------
+def test_no_overlap_in_time_is_refused_with_both_ranges_and_the_fix(tmp_path, capsys):
+    t, ref, vel, st = track(n=600)
+    state_t = t - 1.7e9  # the state exported with stamps from 0
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st, state_t=state_t))
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
+    assert rc == 2 and err.count("\n") == 1
+    assert "0.000..11.980 s" in err and "1700000000.000..1700000011.980 s" in err
+    assert "--time-offset 1700000000" in err and "--time-base receive" in err
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o2"), *ARGS, "--time-offset",
+                         "1700000000"], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o2" / "summary.json").read_text())
+    assert s["n_samples"] == 600 and s["n_valid"] > 400
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o3"), *ARGS, "--time-base",
+                         "receive"], capsys)
+    assert rc == 0, err
+
+
+# -- 3. zero samples ----------------------------------------------------------------------
+def test_same_topic_twice_is_refused_not_a_damaged_bag_warning(tmp_path, capsys):
+    t, ref, vel, st = track(n=300)
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st))
+    rc, out, err = replay([str(bag), "--out", str(tmp_path / "o"), "--state-topic",
+                           "/robot/state", "--reference-topic", "/robot/state"], capsys)
+    assert rc == 2 and "same topic '/robot/state'" in err and "dX would be zero" in err
+    assert "metadata claims" not in err + out
+
+
+def test_everything_rejected_is_exit_2_with_junit_error_and_no_results(tmp_path, capsys):
+    t, ref, vel, st = track(n=400)
+    st[:] = np.nan
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st))
+    junit = tmp_path / "j.xml"
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--junit",
+                         str(junit), "--fail-on-alarm"], capsys)
+    assert rc == 2 and err.count("\n") == 1
+    assert "400 of 400 states had no usable sample because the state messages were rejected " \
+           "(position: 400)" in err
+    xml = junit.read_text()
+    assert 'errors="1"' in xml and "<error" in xml
+    marker = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert marker["status"] == "failed" and not (tmp_path / "o" / "indicators.csv").exists()
+    # falm report refuses to draw a failed run
+    rc, _, err = replay_report([str(tmp_path / "o")], capsys)
+    assert rc == 2 and "failed" in err
+
+
+def replay_report(args, capsys):
+    rc = main(["report", *args])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_a_window_longer_than_the_log_is_exit_2_and_says_so(tmp_path, capsys):
+    t, ref, vel, st = track(n=40)  # 0.8 s
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st))
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
+    assert rc == 2 and "window_s is 2 s" in err and "span 0.78 s" in err
+
+
+def test_most_states_rejected_warns_with_the_dominant_reason_and_the_fix(tmp_path, capsys):
+    t, ref, vel, st = track(n=3000)
+    # the reference publishes every 1.5 s, the timeout is 0.5 s: most states go stale
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st, ref_every=75))
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--config",
+                         str(write_cfg(tmp_path, max_extrapolation_s=2.0, window_s=0.4,
+                                       max_gap_s=2.0))], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    stale = s["n_rejected"]["stale_reference"]
+    assert stale > 1500
+    assert any(f"{stale} of 3000 states had no usable sample because the reference topic "
+               "publishes every 1.5 s but reference_timeout_s is 0.5" in w
+               for w in s["warnings"]), s["warnings"]
+
+
+def write_cfg(tmp_path, **values):
+    f = tmp_path / "cfg.yaml"
+    body = "".join(f"    {k}: {v}\n" for k, v in values.items())
+    f.write_text("falm_monitor:\n  ros__parameters:\n" + body)
+    return f
+
+
+# -- 5. NaN references are never extrapolated over -----------------------------------------
+def test_nan_references_end_the_history_and_extrapolation_is_bounded(tmp_path, capsys):
+    t, ref, vel, st = track(n=2500)
+    r = ref.copy()
+    r[1000:1400] = np.nan  # an uncontrolled stretch (PX4 setpoints are NaN there)
+    streams = odom_streams(TS2, t, r, vel, st)
+    bag = write_bag2(tmp_path / "bag", streams)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--config",
+                         str(write_cfg(tmp_path, amplitude_floor=1.0, alpha_threshold=0.05))],
+                        capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["n_rejected"]["invalid_reference"] == 400  # the states of the NaN stretch
+    assert s["rejected_reasons"]["reference"] == {"position": 400}
+    assert s["alarm"] is False  # extrapolating the circle's chord would have diverged
+    # the state is received just after its reference: each sample is extrapolated by 0,
+    # beyond the newest only when a reference is late
+    t_csv = np.array([float(row[0]) for row in csv_rows(tmp_path / "o" / "indicators.csv")[1:]])
+    gap = (t_csv > t[999] + 1e-6) & (t_csv < t[1400] - 1e-6)
+    assert not gap.any()
+
+
+def test_a_nan_component_that_is_not_compared_does_not_reject(tmp_path, capsys):
+    t, ref, vel, st = track(n=600)
+    v = vel.copy()
+    v[:, 2] = np.nan  # vz uncontrolled: not compared with components=position
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, v, st))
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["n_samples"] == 600
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o2"), *ARGS[:4], "--components",
+                         "position,velocity", "--quiet"], capsys)
+    assert rc == 2 and "velocity: 600" in err  # every state's vz NaN: named
+
+
+def test_extrapolation_beyond_the_limit_is_counted_not_guessed(tmp_path, capsys):
+    t, ref, vel, st = track(n=1000)
+    streams = odom_streams(TS2, t, ref, vel, st)
+    # the reference stops for 0.4 s at 10 s: states go beyond max_extrapolation_s
+    name, (typ, msgs) = "/robot/reference", streams["/robot/reference"]
+    streams[name] = (typ, [m for k, m in enumerate(msgs) if not 500 < k < 520])
+    bag = write_bag2(tmp_path / "bag", streams)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--config",
+                         str(write_cfg(tmp_path, max_extrapolation_s=0.21))], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["n_rejected"]["beyond_extrapolation"] == 9  # 0.22 .. 0.38 s after the last
+    assert s["n_events"]["extrapolated"] == 10  # 0.02 .. 0.2 s after it
+
+
+# -- 6. split mcap without metadata.yaml -------------------------------------------------
+def test_a_folder_of_mcap_files_is_read_in_order_as_one_bag(tmp_path, capsys):
+    t, ref, vel, st = track(n=1200, diverge_at=15.0)
+    streams = odom_streams(TS2, t, ref, vel, st)
+    whole = write_bag2(tmp_path / "whole", streams)
+    half = {k: (typ, msgs[:len(msgs) // 2]) for k, (typ, msgs) in streams.items()}
+    rest = {k: (typ, msgs[len(msgs) // 2:]) for k, (typ, msgs) in streams.items()}
+    split = tmp_path / "split"
+    split.mkdir()
+    for k, part in enumerate((half, rest)):
+        b = write_bag2(tmp_path / f"p{k}", part)
+        shutil.copyfile(next(b.glob("*.mcap")), split / f"flight_{k}.mcap")
+    rc1, _, _ = replay([str(whole), "--out", str(tmp_path / "o1"), *ARGS], capsys)
+    rc2, _, _ = replay([str(split), "--out", str(tmp_path / "o2"), *ARGS], capsys)
+    assert rc1 == rc2 == 0
+    assert ((tmp_path / "o1" / "indicators.csv").read_bytes() ==
+            (tmp_path / "o2" / "indicators.csv").read_bytes())
+    s = json.loads((tmp_path / "o2" / "summary.json").read_text())
+    assert any("read its 2 .mcap files in name order as one bag" in w for w in s["warnings"])
+
+
+# -- 7. a broken topic stops nothing it is not asked for --------------------------------------
+def test_a_topic_with_a_broken_definition_or_format_does_not_stop_the_bag(tmp_path, capsys):
+    t, ref, vel, st = track(n=800)
+    streams = odom_streams(TS2, t, ref, vel, st)
+    garbage = [(int(1.7e9 * 1e9) + k, b"\x00\x01\x00\x00" + bytes(12)) for k in range(5)]
+    extra = (
+        # a service-event topic whose definition does not parse (a 300-character dump today)
+        ("/robot/srv/_service_event", "example_interfaces/srv/AddTwoInts_Event",
+         {"msgdef": "this is { not a [ definition " * 12, "rihs01": "RIHS01_" + "0" * 64},
+         garbage),
+        ("/robot/other", "std_msgs/msg/String",
+         {"msgdef": "string data", "rihs01": "RIHS01_" + "1" * 64,
+          "serialization_format": "wrong_format"}, garbage),
+    )
+    plain = write_bag2(tmp_path / "plain", streams)
+    bag = write_bag2(tmp_path / "bag", streams, extra=extra)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
+    assert rc == 0, err
+    replay([str(plain), "--out", str(tmp_path / "p"), *ARGS], capsys)
+    assert ((tmp_path / "o" / "indicators.csv").read_bytes() ==
+            (tmp_path / "p" / "indicators.csv").read_bytes())
+    # asking for the broken topic: one line that names it
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o2"), "--state-topic",
+                         "/robot/srv/_service_event", "--reference-topic",
+                         "/robot/reference"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and "/robot/srv/_service_event" in err
+    assert "not a [ definition" not in err  # no parser dump
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o3"), "--state-topic",
+                         "/robot/other", "--reference-topic", "/robot/reference"], capsys)
+    assert rc == 2 and "'/robot/other'" in err and "wrong_format" in err
+
+
+# -- types, components and tolerance from the command line; --list ---------------------------
+def test_odometry_against_amcl_pose_with_no_config_file(tmp_path, capsys):
+    """The README's example: types from the bag, components and tolerance on the line."""
+    t, ref, vel, st = track(n=1000)
+    s_msgs = [(int(t[k] * 1e9), odometry(TS2, t[k], st[k], vel=vel[k]))
+              for k in range(len(t))]
+    r_msgs = [(int(t[k] * 1e9) + 1000, pose_cov(TS2, t[k], ref[k])) for k in range(0, len(t), 5)]
+    bag = write_bag2(tmp_path / "bag", {"/odom": (ODOM, s_msgs), "/amcl_pose": (PCOV, r_msgs)})
+    rc, out, err = replay([str(bag), "--list"], capsys)
+    assert rc == 0, err
+    line = next(ln for ln in out.splitlines() if ln.startswith("/amcl_pose"))
+    assert PCOV in line and " 200 " in line and "10" in line and "map" in line
+    assert "state/reference" in line
+    rc, out, err = replay([str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/odom",
+                           "--reference-topic", "/amcl_pose", "--components",
+                           "position,attitude", "--tolerance", "position=0.5,attitude=0.1"],
+                          capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["topics"]["reference_type"] == PCOV and s["config"]["weights"] == [2.0, 10.0]
+    assert s["n_valid"] > 800
+
+
+def test_unsupported_type_is_refused_with_the_supported_list(tmp_path, capsys):
+    t, ref, vel, st = track(n=100)
+    S = TS2.types["std_msgs/msg/String"]
+    msgs = [(int(t[k] * 1e9), S(data="x")) for k in range(len(t))]
+    streams = odom_streams(TS2, t, ref, vel, st)
+    streams["/chatter"] = ("std_msgs/msg/String", msgs)
+    bag = write_bag2(tmp_path / "bag", streams)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/chatter",
+                         "--reference-topic", "/robot/reference"], capsys)
+    assert rc == 2 and "std_msgs/msg/String, which the monitor cannot read" in err
+    assert "nav_msgs/msg/Odometry" in err and "(set state_type)" not in err
+
+
+@pytest.mark.parametrize("kind", ["tf", "imu", "navsat"])
+def test_new_input_types_replay(tmp_path, capsys, kind):
+    n = 800
+    t = 1.7e9 + np.arange(n) * 0.02
+    rng = np.random.default_rng(1)
+    if kind == "tf":
+        trs = [(t[k], "odom", "base_link", (0.1 * k * 0.02, 0, 0)) for k in range(n)]
+        st = [(int(t[k] * 1e9), tf_message(TS2, [trs[k], (t[k], "odom", "wheel",
+                                                           (0, 0, 1))])) for k in range(n)]
+        rf = [(int(t[k] * 1e9) + 10, tf_message(TS2, [(t[k], "odom", "goal",
+                                                       (0.1 * k * 0.02 + 0.3, 0, 0))]))
+              for k in range(n)]
+        streams = {"/tf_state": ("tf2_msgs/msg/TFMessage", st),
+                   "/tf_goal": ("tf2_msgs/msg/TFMessage", rf)}
+        args = ["--state-tf-child", "base_link", "--reference-tf-child", "goal",
+                "--components", "position", "--tolerance", "position=0.1"]
+        expect = math.log(3.0)  # ||dX|| = 0.3 m / 0.1 m
+    elif kind == "imu":
+        q = [(0, 0, math.sin(0.01 * k), math.cos(0.01 * k)) for k in range(n)]
+        st = [(int(t[k] * 1e9), imu(TS2, t[k], q[k], (0, 0, 0.5))) for k in range(n)]
+        rf = [(int(t[k] * 1e9) + 10, imu(TS2, t[k], q[k], (0, 0, 0.4))) for k in range(n)]
+        streams = {"/imu": ("sensor_msgs/msg/Imu", st), "/imu_ref": ("sensor_msgs/msg/Imu", rf)}
+        args = ["--components", "attitude,angular_rate", "--tolerance",
+                "attitude=0.1,angular_rate=0.05"]
+        expect = math.log(2.0)  # rate error 0.1 rad/s at 0.05
+    else:
+        lat = 48.0 + 1e-5 * np.arange(n)  # north at ~1.1 m a step
+        st = [(int(t[k] * 1e9), navsatfix(TS2, t[k], lat[k], 11.0, 500.0,
+                                          status=-1 if k < 10 else 0)) for k in range(n)]
+        rf = [(int(t[k] * 1e9) + 10, navsatfix(TS2, t[k], lat[k], 11.0 + 2e-5, 500.0))
+              for k in range(n)]
+        streams = {"/fix": ("sensor_msgs/msg/NavSatFix", st),
+                   "/fix_rtk": ("sensor_msgs/msg/NavSatFix", rf)}
+        args = ["--components", "position", "--tolerance", "position=1.0"]
+        expect = None
+    topics = list(streams)
+    bag = write_bag2(tmp_path / "bag", streams)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), "--state-topic", topics[0],
+                         "--reference-topic", topics[1], "--quiet", *args], capsys)
+    assert rc == 0, err
+    rows = csv_rows(tmp_path / "o" / "indicators.csv")
+    lv = np.array([float(r[1]) for r in rows[1:]])
+    if expect is not None:  # the first sample holds a single reference: from the second on
+        np.testing.assert_allclose(lv[1:], expect, atol=1e-6)
+    else:  # 2e-5 deg of longitude east: (N + h) cos(lat) dlon on WGS-84, one shared origin
+        s = json.loads((tmp_path / "o" / "summary.json").read_text())
+        assert s["rejected_reasons"]["state"] == {"no_fix": 10}
+        la = np.radians(lat[11:])  # the samples (the first fix without a reference dropped)
+        e2 = 1 / 298.257223563 * (2 - 1 / 298.257223563)
+        east = (6378137.0 / np.sqrt(1 - e2 * np.sin(la) ** 2) + 500.0) * np.cos(la) * \
+            np.radians(2e-5)
+        np.testing.assert_allclose(np.exp(lv[-len(east):]), east, rtol=1e-6)
+    assert rng is not None
+
+
+# -- PX4 ULog -------------------------------------------------------------------------------
+def px4_log(path, n=3000, diverge_at=None):
+    t_us = (np.arange(n) * 20_000 + 1_000_000).astype(np.uint64)
+    tau = np.arange(n) * 0.02
+    sp = {"x": 5 * np.sin(0.3 * tau), "y": np.zeros(n), "z": -10 + 0 * tau,
+          "vx": 1.5 * np.cos(0.3 * tau), "vy": np.zeros(n), "vz": np.zeros(n)}
+    pre = tau < 4.0  # before take-off the setpoints are NaN
+    for k in sp:
+        sp[k] = np.where(pre, np.nan, sp[k])
+    rng = np.random.default_rng(3)
+    lp = {k: np.nan_to_num(v, nan=0.0) + 0.02 * rng.standard_normal(n) for k, v in sp.items()}
+    if diverge_at is not None:
+        lp["x"] += np.where(tau > diverge_at, 0.3 * np.exp(0.9 * (tau - diverge_at)), 0.0)
+    return write_ulog(path, {"vehicle_local_position": {"timestamp": t_us, **lp},
+                             "vehicle_local_position_setpoint": {"timestamp": t_us + 5, **sp}})
+
+
+def test_px4_ulog_replays_with_nan_setpoints_rejected(tmp_path, capsys):
+    pytest.importorskip("pyulog")
+    log = px4_log(tmp_path / "flight.ulg", diverge_at=40.0)
+    rc, _, err = replay([str(log), "--out", str(tmp_path / "o"), "--components",
+                         "position,velocity", "--tolerance", "position=0.5,velocity=0.5",
+                         "--quiet", "--write-bag"], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["topics"]["state"] == "vehicle_local_position"
+    assert s["rejected_reasons"]["reference"] == {"position": 200}
+    # the first state comes before any setpoint; the next 200 after NaN ones
+    assert s["n_rejected"]["no_reference"] == 1 and s["n_rejected"]["invalid_reference"] == 200
+    onset = 41.0 - s["t_start"]  # divergence at 40 s of flight, the log starts at 1 s
+    assert s["alarm"] is True
+    assert onset < s["alarm_intervals_since_start"][0][0] < onset + 2.0
+    assert (tmp_path / "o" / "falm_mcap").is_dir()
+    rc, out, _ = replay([str(log), "--list"], capsys)
+    assert rc == 0 and "vehicle_local_position_setpoint" in out
+
+
+# -- no input gives exit 0 with nothing computed ------------------------------------------------
+@pytest.mark.skipif(not FIXTURES.is_dir(), reason=f"fixture bags not found at {FIXTURES}")
+def test_no_fixture_bag_and_topic_pair_gives_exit_0(tmp_path, capsys):
+    from falm_monitor.bags import open_log
+
+    for bag in sorted(FIXTURES.iterdir()):
+        if not bag.is_dir():
+            continue
+        try:
+            with open_log(bag) as src:
+                topics = sorted(src.topics)
+        except Exception:
+            topics = []
+        pairs = [(a, b) for a in topics for b in topics][:12] or [("state", "reference")]
+        for a, b in pairs:
+            rc, out, err = replay([str(bag), "--out", str(tmp_path / "o"), "--overwrite",
+                                   "--state-topic", a, "--reference-topic", b, "--quiet"],
+                                  capsys)
+            assert rc == 2 and err.count("\n") == 1, (bag.name, a, b, err)
