@@ -66,6 +66,10 @@ def write_text_atomic(path: Path, text: str) -> None:
         raise OutputError(f"cannot write {path}: {os_problem(err)}") from None
 
 
+RUN_MARK = ".falm-run"  # in every run folder: --overwrite replaces only folders that have it
+_MARK_TEXT = "results of `falm replay`; --overwrite may replace this folder\n"
+
+
 def _remove(path: Path) -> None:
     if path.is_symlink() or path.is_file():
         path.unlink()
@@ -93,14 +97,19 @@ class RunOutput:
 
     def __enter__(self) -> RunOutput:
         f = self.final
-        if f.exists() and not f.is_dir():
+        if f.is_symlink() or (f.exists() and not f.is_dir()):
             raise OutputError(f"output {f} exists and is not a folder; give a folder")
-        if f.is_dir() and any(f.iterdir()) and not self.overwrite:
-            raise OutputError(f"output folder {f} is not empty: give --overwrite to replace "
-                              "its results, or another --out")
+        if f.is_dir() and any(f.iterdir()):
+            if not self.overwrite:
+                raise OutputError(f"output folder {f} is not empty: give --overwrite to "
+                                  "replace its results, or another --out")
+            if not (f / RUN_MARK).is_file():
+                raise OutputError(f"output folder {f} holds files that are not the results "
+                                  "of a falm run: refusing to replace it; give another --out")
         try:
             f.parent.mkdir(parents=True, exist_ok=True)
             self.path = Path(tempfile.mkdtemp(prefix=f".{f.name}.part-", dir=f.parent))
+            (self.path / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
         except OSError as err:
             raise OutputError(f"cannot create output folder {f}: {os_problem(err)}") from None
         return self
@@ -132,21 +141,29 @@ class RunOutput:
             _remove(old)
 
     def fail(self, message: str) -> None:
-        """Leave ``final`` holding only a summary.json that says the run failed, and why."""
+        """Leave ``final`` holding only a summary.json that says the run failed, and why.
+
+        A folder that is not a falm run's (refused in ``__enter__``) is never touched.
+        """
         self.done = True
-        if self.path is not None:
-            with suppress(OSError):
-                _remove(self.path)
+        if self.path is None:
+            return
+        with suppress(OSError):
+            _remove(self.path)
         marker = {"status": "failed", "complete": False, "error": message}
+        tmp = None
         try:
             tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.part-",
                                         dir=self.final.parent))
+            (tmp / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
             (tmp / "summary.json").write_text(json.dumps(marker, indent=2) + "\n",
                                               encoding="utf-8")
             self._swap(tmp)
         except OSError:
             # cannot even write the marker (a full disk): at least leave no old result
             with suppress(OSError):
+                if tmp is not None:
+                    _remove(tmp)
                 if self.final.exists() or self.final.is_symlink():
                     _remove(self.final)
 
@@ -268,6 +285,8 @@ class CsvSink:
                 self._proc = proc
                 err = self._worker_failed()
                 self._proc = None
+                self._queue.cancel_join_thread()  # nobody reads what is left in it
+                self._queue.close()
                 raise err
         if self._fh is not None:
             fh, self._fh = self._fh, None
@@ -277,11 +296,15 @@ class CsvSink:
                 raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
 
     def abort(self) -> None:
-        """Stop without finishing (the run failed): no process is left behind."""
+        """Stop without finishing (the run failed): no process or thread is left behind."""
         if self._proc is not None:
             self._proc.kill()
             self._proc.join()
             self._proc = None
+        if self._parallel and hasattr(self, "_queue"):
+            # the queue's feeder thread would wait at exit for a reader that is gone
+            self._queue.cancel_join_thread()
+            self._queue.close()
         if self._fh is not None:
             with suppress(OSError):
                 self._fh.close()

@@ -1,0 +1,300 @@
+"""Output integrity under faults (issue 13): kill -9, full disk, reruns, odd paths, damage.
+
+A replay's result folder is complete (summary.json status ok) or says it is not
+(status failed / incomplete); never an old summary beside new results, never an
+I/O failure read as an alarm.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from falm_monitor.bagio import OdometrySeries, write_odometry_bag
+from falm_monitor.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def flight_bag(path, n=2000, storage="mcap", diverge_at=None):
+    rng = np.random.default_rng(0)
+    t = 1.7e9 + np.arange(n) * 0.02
+    tau = t - t[0]
+    pos = np.stack([3 * tau, np.zeros(n), 100 - 0.1 * tau], axis=1)
+    vel = np.tile([3.0, 0.0, -0.1], (n, 1))
+    st = pos + 0.2 * rng.standard_normal((n, 3))
+    if diverge_at is not None:
+        st[:, 0] += np.where(tau > diverge_at, 2 * np.exp(0.7 * np.maximum(tau - diverge_at, 0)),
+                             0.0)
+    return write_odometry_bag(path, {"/lander/reference": OdometrySeries(t, pos, vel),
+                                     "/lander/state": OdometrySeries(t, st, vel)},
+                              storage=storage, receive_delay_s=0.002)
+
+
+CFG_ARGS = ["--state-topic", "/lander/state", "--reference-topic", "/lander/reference",
+            "--tolerance", "position=1.0,velocity=1.0", "--quiet"]
+
+
+def cli(args, capsys):
+    rc = main(["replay", *args])
+    cap = capsys.readouterr()
+    return rc, cap.err
+
+
+def status(folder):
+    f = Path(folder) / "summary.json"
+    return json.loads(f.read_text()).get("status") if f.exists() else None
+
+
+# -- kill -9 -----------------------------------------------------------------------------
+def _children(pid: int) -> set[int]:
+    out = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out |= {int(x) for x in (task / "children").read_text().split()}
+        except OSError:
+            continue
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_sigkill_leaves_no_orphan_and_nothing_that_claims_to_be_complete(tmp_path):
+    # long enough for the CSV worker process (more than 400k messages)
+    bag = flight_bag(tmp_path / "big", n=230_000)
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "falm_monitor", "replay", str(bag), "--out",
+                             str(out), *CFG_ARGS], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    workers: set[int] = set()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not workers and proc.poll() is None:
+        workers = _children(proc.pid)
+        time.sleep(0.05)
+    assert workers, "the replay finished before a worker started"
+    time.sleep(0.5)  # mid-run
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers), "the CSV worker outlived the replay"
+    assert status(out) != "ok"  # nothing claims to be complete
+    assert not (out / "indicators.csv").exists()
+
+
+# -- a full disk ----------------------------------------------------------------------------
+@pytest.fixture
+def small_disk(tmp_path):
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+                       capture_output=True)
+    if r.returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.mark.parametrize("n", [20_000, 210_000])  # main-process writer; worker process
+def test_full_disk_is_exit_2_within_seconds_with_a_marker(tmp_path, small_disk, n):
+    bag = flight_bag(tmp_path / "bag", n=n)
+    out = small_disk / "out"
+    t0 = time.monotonic()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "falm_monitor", "replay", str(bag), "--out",
+                        str(out), *CFG_ARGS], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "disk full (ENOSPC)" in r.stderr and r.stderr.count("\n") == 1
+    assert "Traceback" not in r.stderr
+    assert time.monotonic() - t0 < 60
+    assert status(out) in ("failed", None)  # a marker, or nothing at all
+    assert not (out / "indicators.csv").exists()
+
+
+# -- no silent clobbering ---------------------------------------------------------------------
+def test_rerun_refuses_without_overwrite_and_replaces_atomically_with_it(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag")
+    out = tmp_path / "o"
+    assert cli([str(bag), "--out", str(out), *CFG_ARGS], capsys)[0] == 0
+    before = (out / "summary.json").read_bytes()
+    rc, err = cli([str(bag), "--out", str(out), *CFG_ARGS], capsys)
+    assert rc == 2 and "not empty" in err and "--overwrite" in err
+    assert (out / "summary.json").read_bytes() == before
+    assert cli([str(bag), "--out", str(out), "--overwrite", *CFG_ARGS], capsys)[0] == 0
+    # a failing rerun with --overwrite leaves no stale results beside its marker
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    rc, err = cli([str(bad), "--out", str(out), "--overwrite", *CFG_ARGS], capsys)
+    assert rc == 2 and status(out) == "failed"
+    assert sorted(p.name for p in out.iterdir()) == [".falm-run", "summary.json"]
+    assert "not a ROS 2 bag" in json.loads((out / "summary.json").read_text())["error"]
+
+
+def test_overwrite_never_replaces_a_folder_that_is_not_a_falm_run(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag")
+    home = tmp_path / "home"
+    (home / "falm_mcap").mkdir(parents=True)
+    (home / "falm_mcap" / "precious.txt").write_text("mine")
+    (home / "notes.txt").write_text("mine too")
+    rc, err = cli([str(bag), "--out", str(home), "--overwrite", "--write-bag", *CFG_ARGS],
+                  capsys)
+    assert rc == 2 and "not the results of a falm run" in err
+    assert (home / "falm_mcap" / "precious.txt").read_text() == "mine"
+    assert (home / "notes.txt").read_text() == "mine too"
+
+
+def test_colliding_names_and_dot_paths_stay_inside_out(tmp_path, capsys, monkeypatch):
+    a = flight_bag(tmp_path / "a" / "bag")
+    b = flight_bag(tmp_path / "b" / "bag", diverge_at=20.0)
+    out = tmp_path / "out"
+    rc, err = cli([str(a), str(b), "--out", str(out), *CFG_ARGS], capsys)
+    assert rc == 0, err
+    assert sorted(p.name for p in out.iterdir()) == ["bag", "bag-1"]
+    assert status(out / "bag") == status(out / "bag-1") == "ok"
+    # '.' and '..' as logs: folders inside --out, never the cwd or its parent
+    monkeypatch.chdir(tmp_path / "a" / "bag")
+    out2 = tmp_path / "out2"
+    rc, err = cli([".", str(b), "--out", str(out2), *CFG_ARGS], capsys)
+    assert rc == 0, err
+    assert {p.parent for p in out2.iterdir()} == {out2}
+    assert sorted(p.name for p in out2.iterdir()) == ["bag", "bag-1"]
+    monkeypatch.chdir(tmp_path / "a" / "bag")
+    rc, err = cli(["..", str(b), "--out", str(tmp_path / "out3"), *CFG_ARGS], capsys)
+    assert rc == 2  # '..' is not a bag, said; and its folder is inside out3
+    assert {p.parent for p in (tmp_path / "out3").iterdir()} == {tmp_path / "out3"}
+
+
+def test_a_symlink_planted_in_out_is_not_followed(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag")
+    out = tmp_path / "o"
+    assert cli([str(bag), "--out", str(out), *CFG_ARGS], capsys)[0] == 0
+    victim = tmp_path / "victim.txt"
+    victim.write_text("do not touch")
+    (out / "indicators.csv").unlink()
+    (out / "indicators.csv").symlink_to(victim)
+    (out / "summary.json").unlink()
+    (out / "summary.json").symlink_to(victim)
+    assert cli([str(bag), "--out", str(out), "--overwrite", *CFG_ARGS], capsys)[0] == 0
+    assert victim.read_text() == "do not touch"
+    assert not (out / "indicators.csv").is_symlink() and status(out) == "ok"
+
+
+# -- damage part-way ---------------------------------------------------------------------------
+def _mcap_with_crcs(path: Path) -> list[tuple[int, int]]:
+    """Give every chunk of an uncompressed mcap its CRC; return (data start, size) of each."""
+    data = bytearray(path.read_bytes())
+    pos, chunks = 8, []
+    while pos < len(data) - 8:
+        op = data[pos]
+        (ln,) = struct.unpack_from("<Q", data, pos + 1)
+        body = pos + 9
+        if op == 0x06:
+            (usize,) = struct.unpack_from("<Q", data, body + 16)
+            (slen,) = struct.unpack_from("<I", data, body + 28)
+            comp = bytes(data[body + 32:body + 32 + slen])
+            assert comp == b""  # uncompressed: the records are the data
+            d0 = body + 32 + slen + 8
+            struct.pack_into("<I", data, body + 24, zlib.crc32(data[d0:d0 + usize]))
+            chunks.append((d0, usize))
+        if op == 0x02:  # footer
+            break
+        pos = body + ln
+    path.write_bytes(bytes(data))
+    return chunks
+
+
+def test_damage_at_60_percent_keeps_the_prefix_marked_incomplete(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag", n=30_000)
+    f = next(bag.glob("*.mcap"))
+    chunks = _mcap_with_crcs(f)
+    assert len(chunks) >= 5
+    d0, size = chunks[int(0.6 * len(chunks))]
+    raw = bytearray(f.read_bytes())
+    raw[d0 + size // 2] ^= 0xFF  # one flipped byte in a chunk at 60 %
+    f.write_bytes(bytes(raw))
+    junit = tmp_path / "j.xml"
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS, "--junit", str(junit)],
+                  capsys)
+    assert rc == 3, err
+    assert "incomplete" in err and "CRC check failed" in err and err.count("\n") == 1
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["status"] == "incomplete" and s["complete"] is False
+    assert "CRC" in s["incomplete_reason"]
+    assert 0.5 * 30_000 < s["n_state"] < 0.7 * 30_000  # the prefix, not nothing
+    assert "<error" in junit.read_text()
+
+
+def test_a_corrupted_sqlite3_page_keeps_the_prefix(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag", n=20_000, storage="sqlite3")
+    f = next(bag.glob("*.db3"))
+    raw = bytearray(f.read_bytes())
+    k = int(0.6 * len(raw)) // 4096 * 4096
+    raw[k:k + 4096] = b"\xa5" * 4096  # one page of garbage at 60 %
+    f.write_bytes(bytes(raw))
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc in (2, 3), err
+    assert "Traceback" not in err and err.count("\n") == 1
+    if rc == 3:
+        s = json.loads((tmp_path / "o" / "summary.json").read_text())
+        assert not s["complete"] and s["n_state"] > 0
+
+
+# -- exit codes: I/O failures are 2, never the alarm's 1 ------------------------------------------
+def test_io_failures_are_exit_2_with_one_line(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag", diverge_at=10.0)
+    afile = tmp_path / "file.txt"
+    afile.write_text("x")
+    rc, err = cli([str(bag), "--out", str(afile), "--fail-on-alarm", *CFG_ARGS], capsys)
+    assert rc == 2 and "is not a folder" in err and err.count("\n") == 1
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), "--junit", str(tmp_path),
+                   "--fail-on-alarm", *CFG_ARGS], capsys)
+    assert rc == 2 and "is a folder" in err and "Traceback" not in err
+    # the alarm alone is 1
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o2"), "--fail-on-alarm", *CFG_ARGS],
+                  capsys)
+    assert rc == 1
+
+
+def test_read_only_out_is_exit_2(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)],
+                       capture_output=True)
+    if r.returncode != 0:
+        if os.geteuid() == 0:
+            pytest.skip("cannot mount a read-only tmpfs here")
+        ro.chmod(0o555)
+    try:
+        bag = flight_bag(tmp_path / "bag")
+        rc, err = cli([str(bag), "--out", str(ro / "o"), "--fail-on-alarm", *CFG_ARGS], capsys)
+        assert rc == 2 and "read-only" in err and err.count("\n") == 1
+    finally:
+        subprocess.run(["umount", "-l", str(ro)], capture_output=True)
+
+
+def test_help_lists_the_exit_codes():
+    r = subprocess.run([sys.executable, "-m", "falm_monitor", "replay", "--help"],
+                       capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    text = " ".join(r.stdout.split())
+    for code in ("0 every log replayed", "1 an alarm was raised", "2 bad usage",
+                 "3 a log was damaged part-way"):
+        assert code in text
