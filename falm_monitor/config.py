@@ -42,9 +42,10 @@ _INF_WORDS = {"inf": math.inf, "+inf": math.inf, ".inf": math.inf, "infinity": m
               "-inf": -math.inf, "-.inf": -math.inf, "-infinity": -math.inf}
 
 
-def shown(value: Any) -> str:
+def shown(value: Any, limit: int = 60) -> str:
     """Return a value as an error message shows it: its repr, a few dozen characters."""
-    return _REPR.repr(value)
+    text = _REPR.repr(value)  # bounded work: reprlib stops at a depth and a length
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 class ConfigError(FalmError, ValueError):

@@ -92,3 +92,68 @@ def test_overrides_win_over_file(tmp_path):
     cfg = load_config(ROOT / "config" / "monitor.yaml", {"window_s": 0.25, "state_topic": None})
     assert cfg.estimator.window_s == 0.25
     assert cfg.state_topic == load_config(ROOT / "config" / "monitor.yaml").state_topic
+
+
+# -- values that make monitoring impossible; types; hostile YAML (issue 13) ------------------
+def yaml_params(tmp_path, body: str) -> Path:
+    f = tmp_path / "c.yaml"
+    f.write_text("falm_monitor:\n  ros__parameters:\n" + body)
+    return f
+
+
+@pytest.mark.parametrize("line, name", [
+    ("window_s: .inf", "window_s"), ("window_s: 1e400", "window_s"),
+    ("window_s: 5e-324", "window_s"), ("weights: [.inf]", "weights"),
+    ("eps: 1e308", "eps"), ("min_samples: 1e23", "min_samples"),
+    ("min_dt_s: 1e300", "min_dt_s"), ("hold_s: .inf", "hold_s"),
+    ("alpha_threshold: -.inf", "alpha_threshold"), ("weights: [0.0, 0.0]", "weights"),
+    ("window_s: true", "window_s"), ("weights: [true]", "weights"),
+    ("window_s: '5'", "window_s"), ("min_dt_s: 0.5", "min_dt_s"),
+])
+def test_values_that_make_monitoring_impossible_are_refused(tmp_path, line, name):
+    with pytest.raises(ConfigError) as err:
+        load_config(yaml_params(tmp_path, f"    {line}\n"))
+    msg = str(err.value)
+    assert f"'{name}'" in msg and "\n" not in msg and len(msg) < 300
+
+
+def test_meaningful_infinities_and_the_ros_cli_spelling_are_accepted():
+    assert EstimatorConfig(clear_s=math.inf).clear_s == math.inf  # a latched alarm
+    assert EstimatorConfig(max_gap_s="inf").max_gap_s == math.inf  # `ros2 param set ... inf`
+    assert MonitorConfig(reference_timeout_s=math.inf).reference_timeout_s == math.inf
+    with pytest.raises(ConfigError, match="'window_s'.*text"):
+        EstimatorConfig(window_s="2.0")
+
+
+def test_duplicate_key_and_empty_file(tmp_path):
+    with pytest.raises(ConfigError, match="line 4: key 'window_s' appears twice"):
+        load_config(yaml_params(tmp_path, "    window_s: 1.0\n    window_s: 3.0\n"))
+    f = tmp_path / "empty.yaml"
+    f.write_text("")
+    notes: list[str] = []
+    assert load_config(f, notes=notes) == MonitorConfig()
+    assert notes and "empty" in notes[0] and "default" in notes[0]
+
+
+def test_hostile_yaml_gives_one_short_line_quickly(tmp_path):
+    import time
+
+    # a 1.3 KB 'billion laughs' file: the echoed value must stay short
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    for k in range(1, 9):
+        lines.append(f"a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 9) + "]")
+    lines.append("falm_monitor:\n  ros__parameters:\n    weights: *a8")
+    f = tmp_path / "bomb.yaml"
+    f.write_text("\n".join(lines) + "\n")
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError) as err:
+        load_config(f)
+    assert time.monotonic() - t0 < 2.0
+    assert len(str(err.value)) < 200 and "'weights'" in str(err.value)
+    # 100 000 levels of nesting: one line, not a RecursionError
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("falm_monitor:\n  ros__parameters:\n    x: " + "[" * 100_000 +
+                    "]" * 100_000 + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(deep)
+    assert "\n" not in str(err.value) and len(str(err.value)) < 200
