@@ -18,7 +18,6 @@ setup(
     ],
     python_requires=">=3.10",
     install_requires=[
-        "setuptools",
         "numpy>=1.26",
         "scipy>=1.11",
         "rosbags>=0.10",
@@ -27,10 +26,15 @@ setup(
         "tqdm>=4.64",
     ],
     extras_require={
-        "test": ["pytest>=7", "hypothesis>=6.80"],
-        # what `make test` installs: tests, lint, and colcon to prove the ament layout
-        "dev": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5", "colcon-core",
-                "colcon-ros", "colcon-python-setup-py", "catkin_pkg"],
+        # PX4 ULog logs (falm replay flight.ulg)
+        "ulog": ["pyulog>=1.0"],
+        # fleet replay on a Dask cluster (falm fleet --dask)
+        "fleet": ["dask[distributed]>=2024.1"],
+        # what `make test` installs: tests, lint, the optional readers, colcon to build
+        # the ament package the node tests launch
+        "test": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5", "pyulog>=1.0",
+                 "dask[distributed]>=2024.1", "colcon-core", "colcon-ros",
+                 "colcon-python-setup-py", "catkin_pkg"],
     },
     zip_safe=True,
     maintainer="falm_monitor maintainers",
@@ -42,6 +46,7 @@ setup(
         "console_scripts": [
             "falm = falm_monitor.cli:main",
             "monitor_node = falm_monitor.node:main",
+            "monitor_lifecycle_node = falm_monitor.node:lifecycle_main",
         ],
     },
 )

@@ -8,8 +8,9 @@ Applied to every state and reference message, by the node one at a time
    not finite: rejected ('stamp');
 2. a tf2_msgs/TFMessage without the configured child frame carries nothing
    for this topic: skipped, not rejected ('absent');
-3. NavSatFix: no fix (status < 0) is rejected ('no_fix'); a fix becomes East,
-   North, Up about the first fix of either topic (frame ``enu``);
+3. NavSatFix: no fix (status STATUS_NO_FIX, -1) is rejected ('no_fix'; Jazzy's
+   STATUS_UNKNOWN, -2, "not set", is accepted: a finite fix is a position); a fix
+   becomes East, North, Up about the first fix of either topic (frame ``enu``);
 4. the orientation, where it is needed (attitude compared, or an Odometry
    twist to rotate), must be a non-zero finite quaternion ('quaternion'); it is
    normalised;
@@ -43,6 +44,7 @@ from .interfaces import TYPES
 FIELD_OF = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr",
             "attitude": "quat"}
 ABSENT = "absent"
+NO_FIX = -1  # sensor_msgs/NavSatStatus.STATUS_NO_FIX
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,7 @@ def convert(f: Fields | None, recv_t: float, spec: RoleSpec, origin: EnuOrigin
     f.t = t
     f.frame, f.child = frame_name(f.frame), frame_name(f.child)
     if spec.navsat:
-        if f.status < 0:
+        if f.status == NO_FIX:
             return None, "no_fix"
         if not _finite(f.pos):
             return None, "position"

@@ -1,10 +1,21 @@
 """The rclpy monitor node: thin wiring around :class:`~falm_monitor.pipeline.MonitorPipeline`.
 
-Subscribes to ``state`` and ``reference`` (relative, remappable), publishes under
-``falm/`` (``alpha``, ``beta``, ``j_risk``, ``p_bound``, ``log_norm`` as
-std_msgs/Float64, ``alarm`` as a latched std_msgs/Bool, ``indicators`` as a
-labelled std_msgs/Float64MultiArray) and ``/diagnostics``. Parameters are
-declared from the one schema in :mod:`falm_monitor.config`.
+Subscribes to ``state`` and ``reference`` (relative, remappable) and to /tf and
+/tf_static, publishes under ``falm/`` (:data:`~falm_monitor.interfaces.OUTPUT_TOPICS`)
+and ``/diagnostics``. Parameters are declared from the one schema in
+:mod:`falm_monitor.config`; a change is checked in the set-parameters callback
+and applied in the post-set callback (the pattern of ROS 2's demo_nodes_py
+parameter demo), which builds the new pipeline once.
+
+What is published when: ``falm/indicators`` (a labelled Float64MultiArray whose
+``valid`` element says whether the window is filled) and ``falm/log_norm`` for
+every sample; ``falm/alpha``, ``beta``, ``j_risk`` and ``p_bound`` only for
+valid samples (never NaN); ``falm/alarm`` and ``falm/level`` (reliable,
+transient_local: a late subscriber gets the current value) when they change.
+
+Two nodes: :class:`MonitorNode` (``monitor_node``) starts monitoring at once;
+:class:`LifecycleMonitorNode` (``monitor_lifecycle_node``) is a managed node
+that reads its parameters on configure and monitors only while active.
 
 Run: ``ros2 run falm_monitor monitor_node --ros-args --params-file monitor.yaml``
 or ``ros2 launch falm_monitor monitor.launch.py``.
@@ -14,6 +25,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import signal
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -26,30 +38,39 @@ from rcl_interfaces.msg import (
 from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
-from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    QoSProfile,
-    ReliabilityPolicy,
-)
-from std_msgs.msg import Bool, Float64, Float64MultiArray, MultiArrayDimension
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Bool, Float64, Float64MultiArray, MultiArrayDimension, UInt8
+from tf2_msgs.msg import TFMessage
 
 try:  # Jazzy
-    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 except ImportError:  # Humble and older
-    from rclpy.qos_event import SubscriptionEventCallbacks
+    from rclpy.qos_event import SubscriptionEventCallbacks, UnsupportedEventTypeError
 
 from .config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
+from .frames import OnlineAligner
+from .interfaces import SCALAR_TOPICS
 from .pipeline import MonitorPipeline
 from .status import (
     INDICATOR_LABELS,
     LEVEL_NAMES,
+    InputRate,
+    alarm_level,
     indicator_vector,
     monitor_status,
     ros_default,
     ros_parameter_kind,
 )
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+TF_STATIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                       history=HistoryPolicy.KEEP_LAST)
+TF_DYNAMIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
+                        history=HistoryPolicy.KEEP_LAST)
 
 
 def _msg_class(name: str):
@@ -59,10 +80,12 @@ def _msg_class(name: str):
 
 def _descriptor(spec) -> ParameterDescriptor:
     # dynamic typing: a YAML `window_s: 2` (an integer) must not stop the node; the
-    # schema coerces and validates every value in _on_set_parameters instead
+    # schema coerces and validates every value in _check_parameters instead
     d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
                             dynamic_typing=True)
     d.additional_constraints = f"type: {ros_parameter_kind(spec)}"
+    if spec.unit:
+        d.additional_constraints += f"; unit: {spec.unit}"
     if spec.choices:
         d.additional_constraints += "; one of: " + ", ".join(spec.choices)
     finite = (spec.lo is not None and math.isfinite(spec.lo) and spec.hi is not None
@@ -76,88 +99,133 @@ def _descriptor(spec) -> ParameterDescriptor:
     return d
 
 
-class MonitorNode(Node):
-    """Transient-stability monitor beside a GNC stack (module docstring)."""
+class _Monitor:
+    """The wiring both nodes share (a mixin over rclpy's Node or LifecycleNode)."""
 
-    def __init__(self) -> None:
-        super().__init__(NODE_NAME)
+    _active = True  # a lifecycle node is active only between activate and deactivate
+
+    # -- parameters -------------------------------------------------------------------
+    def _setup_parameters(self) -> None:
         self._specs = {s.name: s for s in parameter_specs()}
         for spec in self._specs.values():
             self.declare_parameter(spec.name, ros_default(spec), _descriptor(spec))
-        try:
-            self.config = self._read_config()
-        except ConfigError as err:
-            raise SystemExit(f"{NODE_NAME}: {err}") from None
-        self.pipeline = MonitorPipeline(self.config)
-        for w in self.pipeline.warnings:
-            self.get_logger().warning(w)  # once, at start: e.g. no header on a topic
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._last = None
-        self._last_state_rx = None
-        self._last_ref_rx = None
+        self._pending: MonitorConfig | None = None
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
 
-        out = "falm/"
-        self._pubs = {n: self.create_publisher(Float64, out + n, 10)
-                      for n in ("alpha", "beta", "j_risk", "p_bound", "log_norm")}
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                             history=HistoryPolicy.KEEP_LAST)
-        self._alarm_pub = self.create_publisher(Bool, out + "alarm", latched)
-        self._ind_pub = self.create_publisher(Float64MultiArray, out + "indicators", 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._alarm_pub.publish(Bool(data=False))
-        self._published_alarm = False
-        self._layout_dims = [MultiArrayDimension(label=label, size=1, stride=1)
-                             for label in INDICATOR_LABELS]
-
-        qos = QoSProfile(
-            depth=self.config.qos_depth,
-            reliability=(ReliabilityPolicy.BEST_EFFORT
-                         if self.config.qos_reliability == "best_effort"
-                         else ReliabilityPolicy.RELIABLE),
-            history=HistoryPolicy.KEEP_LAST,
-        )
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
-        self.create_subscription(_msg_class(self.config.state_type), "state", self._on_state,
-                                 qos, event_callbacks=events)
-        self.create_subscription(_msg_class(self.config.reference_type), "reference",
-                                 self._on_reference, qos, event_callbacks=events)
-        self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
-        # sim time going backwards (bag loop, simulator reset): start over cleanly
-        self._jump = self.get_clock().create_jump_callback(
-            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
-                          on_clock_change=True),
-            post_callback=self._on_time_jump)
-        self.get_logger().info(
-            f"monitoring {self.resolve_topic_name('state')} against "
-            f"{self.resolve_topic_name('reference')}: dX = {self.pipeline.perturbation.labels}")
-
-    # -- parameters -------------------------------------------------------------------
     def _read_config(self, changed: dict | None = None) -> MonitorConfig:
         values = {n: self.get_parameter(n).value for n in self._specs}
         values.update(changed or {})
-        return MonitorConfig.from_flat(values)
+        cfg = MonitorConfig.from_flat(values)
+        if cfg.align != "none" and not cfg.align_s > 0:
+            raise ConfigError("parameter 'align_s' must be > 0 in the node: it fits the "
+                              "alignment over the first align_s seconds, then freezes it")
+        return cfg
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
+    def _check_parameters(self, params) -> SetParametersResult:
+        """Check a change (set-parameters callback): the whole new configuration must hold."""
         changed = {p.name: p.value for p in params if p.name in self._specs}
         if not changed:
             return SetParametersResult(successful=True)
         try:
             cfg = self._read_config(changed)
-            MonitorPipeline(cfg)  # components/weights/types must fit together too
+            MonitorPipeline(cfg)  # components, weights and types must fit together too
         except ConfigError as err:
             return SetParametersResult(successful=False, reason=str(err))
-        self.config = cfg
-        # a new window length, norm or alarm setting starts the window afresh
-        self.pipeline = MonitorPipeline(cfg)
-        self.get_logger().info(f"parameters changed ({', '.join(changed)}): window reset")
+        self._pending = cfg
         return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params) -> None:
+        """Apply a checked change (post-set callback): a new pipeline, the window afresh."""
+        cfg, self._pending = self._pending, None
+        if cfg is None or not hasattr(self, "pipeline"):
+            return
+        self.config = cfg
+        self.pipeline = self._make_pipeline(cfg)
+        names = ", ".join(p.name for p in params)
+        self.get_logger().info(f"parameters changed ({names}): window reset")
+
+    def _make_pipeline(self, cfg: MonitorConfig) -> MonitorPipeline:
+        pipe = MonitorPipeline(cfg)
+        if cfg.align != "none":
+            pipe.aligner = OnlineAligner(cfg)
+        self._last = None
+        self._aligned_logged = False
+        return pipe
+
+    # -- entities ---------------------------------------------------------------------
+    def _create_publishers(self, make) -> None:
+        self._pubs = {n: make(Float64, "falm/" + n, 10) for n in SCALAR_TOPICS}
+        self._alarm_pub = make(Bool, "falm/alarm", LATCHED)
+        self._level_pub = make(UInt8, "falm/level", LATCHED)
+        self._ind_pub = make(Float64MultiArray, "falm/indicators", 10)
+        self._diag_pub = make(DiagnosticArray, "/diagnostics", 10)
+        self._layout_dims = [MultiArrayDimension(label=label, size=1, stride=1)
+                             for label in INDICATOR_LABELS]
+        self._published = None  # (alarm, level) last published
+
+    def _create_inputs(self) -> None:
+        c = self.config
+        qos = QoSProfile(
+            depth=c.qos_depth,
+            reliability=(ReliabilityPolicy.BEST_EFFORT if c.qos_reliability == "best_effort"
+                         else ReliabilityPolicy.RELIABLE),
+            history=HistoryPolicy.KEEP_LAST)
+        self._rates = {"state": InputRate(), "reference": InputRate()}
+        self._lost = {"state": 0, "reference": 0}
+        self._subs = [
+            self._subscribe(_msg_class(c.state_type), "state", self._on_state, qos),
+            self._subscribe(_msg_class(c.reference_type), "reference", self._on_reference, qos),
+        ]
+        if self.pipeline.frames.active:  # transforms only where frames are compared
+            self._subs.append(self.create_subscription(
+                TFMessage, "/tf", lambda m: self.pipeline.on_tf(m, False), TF_DYNAMIC))
+            self._subs.append(self.create_subscription(
+                TFMessage, "/tf_static", lambda m: self.pipeline.on_tf(m, True), TF_STATIC))
+        self._timer = self.create_timer(c.diagnostics_period_s, self._publish_diagnostics)
+        # sim time going backwards (bag loop, simulator reset): start over cleanly
+        self._jump = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
+                          on_clock_change=True),
+            post_callback=self._on_time_jump)
+        self._last_rx = {"state": None, "reference": None}
+
+    def _subscribe(self, cls, topic: str, callback, qos):
+        def lost(event, role=topic):
+            self._lost[role] = event.total_count
+
+        try:
+            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+                                                message_lost=lost)
+            return self.create_subscription(cls, topic, callback, qos, event_callbacks=events)
+        except UnsupportedEventTypeError:  # the rmw does not report lost messages
+            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
+            return self.create_subscription(cls, topic, callback, qos, event_callbacks=events)
+
+    def _destroy_inputs(self) -> None:
+        for s in getattr(self, "_subs", []):
+            self.destroy_subscription(s)
+        self._subs = []
+        if getattr(self, "_timer", None) is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+        if getattr(self, "_jump", None) is not None:
+            self._jump.unregister()
+            self._jump = None
+
+    def _announce(self) -> None:
+        for w in self.pipeline.warnings:
+            self.get_logger().warning(w)  # once, at start: e.g. no header on a topic
+        self.get_logger().info(
+            f"monitoring {self.resolve_topic_name('state')} against "
+            f"{self.resolve_topic_name('reference')}: dX = {self.pipeline.perturbation.labels}")
 
     # -- callbacks --------------------------------------------------------------------
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _on_incompatible_qos(self, event) -> None:
+        self.incompatible_qos_events = getattr(self, "incompatible_qos_events", 0) + 1
         self.get_logger().warning(
             f"incompatible QoS with a publisher (policy {event.last_policy_kind}); set "
             "qos_reliability to match it")
@@ -167,64 +235,168 @@ class MonitorNode(Node):
         self.get_logger().info("time jumped backwards: monitor reset")
 
     def _on_reference(self, msg) -> None:
+        if not self._active:
+            return
         now = self._now_s()
-        self._last_ref_rx = now
+        self._last_rx["reference"] = now
+        self._rates["reference"].add(msg)
         self.pipeline.on_reference(msg, now)
 
     def _on_state(self, msg) -> None:
+        if not self._active:
+            return
         now = self._now_s()
-        self._last_state_rx = now
-        ind = self.pipeline.on_state(msg, now)
+        self._last_rx["state"] = now
+        self._rates["state"].add(msg)
+        pipe = self.pipeline
+        ind = pipe.on_state(msg, now)
+        if pipe.aligner is not None and pipe.aligner.ready and not self._aligned_logged:
+            self._aligned_logged = True
+            self.get_logger().info(pipe.alignment.describe())
         if ind is None:
             return
         self._last = ind
-        for name, pub in self._pubs.items():
-            pub.publish(Float64(data=float(getattr(ind, name))))
+        if ind.valid:
+            for name, pub in self._pubs.items():
+                if name != "log_norm":
+                    pub.publish(Float64(data=float(getattr(ind, name))))
+        self._pubs["log_norm"].publish(Float64(data=float(ind.log_norm)))
         arr = Float64MultiArray(data=indicator_vector(ind))
         arr.layout.dim = self._layout_dims
         self._ind_pub.publish(arr)
-        for ev in self.pipeline.estimator.pop_events():
-            log = self.get_logger().error if ev.kind == "raised" else self.get_logger().info
-            log(f"alarm {ev.kind} at t={ev.t:.3f} s (cause: {ev.cause})")
-        if ind.alarm != self._published_alarm:
-            self._alarm_pub.publish(Bool(data=ind.alarm))
-            self._published_alarm = ind.alarm
+        for ev in pipe.estimator.pop_events():
+            text = f"alarm {ev.kind} at t={ev.t:.3f} s (cause: {ev.cause})"
+            if ev.kind == "raised":  # one severity per call site: rclpy requires it
+                self.get_logger().error(text)
+            else:
+                self.get_logger().info(text)
+        now_pub = (ind.alarm, alarm_level(ind))
+        if now_pub != self._published:
+            if self._published is None or now_pub[0] != self._published[0]:
+                self._alarm_pub.publish(Bool(data=ind.alarm))
+            if self._published is None or now_pub[1] != self._published[1]:
+                self._level_pub.publish(UInt8(data=now_pub[1]))
+            self._published = now_pub
 
     def _publish_diagnostics(self) -> None:
+        if not self._active:
+            return
         now = self._now_s()
-        st = monitor_status(
-            self.config, self._last, self.pipeline.estimator.alarm,
-            None if self._last_state_rx is None else now - self._last_state_rx,
-            None if self._last_ref_rx is None else now - self._last_ref_rx)
-        status = DiagnosticStatus(level=bytes([st.level]), name=f"{self.get_name()}: transient",
+        pipe = self.pipeline
+        ages = {k: None if v is None else now - v for k, v in self._last_rx.items()}
+        dropped = {k: self._rates[k].dropped for k in self._rates}
+        st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
+                            ages["reference"], pipe.last_reason, pipe.aligner)
+        status = DiagnosticStatus(level=bytes([st.level]),
+                                  name=f"{self.get_name()}: transient",
                                   message=st.message, hardware_id=self.get_fully_qualified_name())
         values = {"level": LEVEL_NAMES[st.level]}
         if self._last is not None:
-            for k, v in self._last.as_dict().items():
-                values[k] = f"{v}"
-        values.update({f"pipeline.{k}": str(v)
-                       for k, v in self.pipeline.counters.as_dict().items()})
+            values.update({k: f"{v}" for k, v in self._last.as_dict().items()})
+        for role in ("state", "reference"):
+            values[f"input.{role}.dropped_estimated"] = str(dropped[role])
+            values[f"input.{role}.message_lost"] = str(self._lost[role])
+        values.update({f"pipeline.{k}": str(v) for k, v in pipe.counters.as_dict().items()})
         values.update({f"estimator.{k}": str(v)
-                       for k, v in self.pipeline.estimator.counters.as_dict().items()})
+                       for k, v in pipe.estimator.counters.as_dict().items()})
+        if not pipe.alignment.identity:
+            values["alignment"] = pipe.alignment.describe()
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(arr)
 
 
-def main(args=None) -> None:
-    """Entry point of ``ros2 run falm_monitor monitor_node`` (Jazzy shutdown pattern)."""
+class MonitorNode(_Monitor, Node):
+    """Transient-stability monitor beside a GNC stack (module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._setup_parameters()
+        try:
+            self.config = self._read_config()
+            self.pipeline = self._make_pipeline(self.config)
+        except ConfigError as err:
+            raise SystemExit(f"{NODE_NAME}: {err}") from None
+        self._create_publishers(self.create_publisher)
+        self._alarm_pub.publish(Bool(data=False))
+        self._level_pub.publish(UInt8(data=0))
+        self._create_inputs()
+        self._announce()
+
+
+class LifecycleMonitorNode(_Monitor, LifecycleNode):
+    """The managed variant: configure reads the parameters, activate starts monitoring."""
+
+    _active = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._setup_parameters()
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self.config = self._read_config()
+            self.pipeline = self._make_pipeline(self.config)
+        except ConfigError as err:
+            self.get_logger().error(str(err))
+            return TransitionCallbackReturn.FAILURE
+        self._create_publishers(self.create_lifecycle_publisher)
+        self._create_inputs()
+        self._announce()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)  # activates the lifecycle publishers
+        self._active = True
+        self._alarm_pub.publish(Bool(data=self.pipeline.estimator.alarm))
+        return ret
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        self._destroy_inputs()
+        for p in (*self._pubs.values(), self._alarm_pub, self._level_pub, self._ind_pub,
+                  self._diag_pub):
+            self.destroy_publisher(p)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        self._destroy_inputs()
+        return TransitionCallbackReturn.SUCCESS
+
+
+def _spin(make, args=None) -> None:
+    """Jazzy's shutdown pattern: SIGINT and SIGTERM end the spin without a traceback."""
     rclpy.init(args=args)
     node = None
     try:
-        node = MonitorNode()
+        node = make()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # a second Ctrl-C (the terminal's to the group, then launch's forwarded one)
+        # must not interrupt the clean-up with a traceback
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def main(args=None) -> None:
+    """Entry point of ``ros2 run falm_monitor monitor_node``."""
+    _spin(MonitorNode, args)
+
+
+def lifecycle_main(args=None) -> None:
+    """Entry point of ``ros2 run falm_monitor monitor_lifecycle_node``."""
+    _spin(LifecycleMonitorNode, args)
 
 
 if __name__ == "__main__":

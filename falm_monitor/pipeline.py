@@ -27,7 +27,15 @@ from .adapters import AdapterError, FrameTable, Perturbation, fields_from_msg
 from .adapters.fields import Fields
 from .align import NO_ALIGNMENT, Alignment
 from .config import MonitorConfig
-from .conversion import FIELD_OF, EnuOrigin, FieldArrays, RoleSpec, convert, convert_batch
+from .conversion import (
+    FIELD_OF,
+    NO_FIX,
+    EnuOrigin,
+    FieldArrays,
+    RoleSpec,
+    convert,
+    convert_batch,
+)
 from .estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators, TransientEstimator
 from .frames import FrameRule
 from .reference import Loc, ReferenceBuffer, interpolate, interpolate_batch, locate, locate_batch
@@ -115,6 +123,7 @@ class MonitorPipeline:
         self.frames = FrameRule(c, self.tf)
         self.alignment = alignment
         self.aligner = None  # the node's OnlineAligner, when it fits one
+        self.last_reason = ""  # why the last state made no sample ('' if it made one)
         self._idx = self.perturbation.indices
         for role, spec in self.specs.items():
             if c.time_source == "header" and not spec.use_header:
@@ -171,9 +180,11 @@ class MonitorPipeline:
             c = self.counters
             if reason == "absent":
                 c.absent_state += 1
+                self.last_reason = "absent_state"
             else:
                 c.bad_state += 1
                 c.count_reason("state", reason)
+                self.last_reason = f"bad_state ({reason})"
             return None
         return self.add_state(f)
 
@@ -193,26 +204,20 @@ class MonitorPipeline:
         r, loc = self.reference_at(f.t)
         if r is None:
             if loc is _NONE:
-                if self.references.broken:
-                    c.invalid_reference += 1
-                else:
-                    c.no_reference += 1
+                name = "invalid_reference" if self.references.broken else "no_reference"
             else:
                 name = _LOC_COUNTER[loc]
-                setattr(c, name, getattr(c, name) + 1)
-            return None
+            return self._unmatched(name)
         if self.aligner is not None and not self.aligner.ready:
             self.aligner.add(f, r)
-            c.aligning += 1
             if self.aligner.ready:
                 self.alignment = self.aligner.alignment
-            return None
+            return self._unmatched("aligning")
         if not self.alignment.identity:
             f.pos, f.vel, f.quat = self.alignment.apply(f.pos, f.vel, f.quat)
         pair = self.frames.express(f, r)
         if isinstance(pair, str):
-            setattr(c, pair, getattr(c, pair) + 1)
-            return None
+            return self._unmatched(pair)
         s_f, r_f = pair
         if loc is _AFTER and f.t > self.references.times[-1]:
             c.extrapolated += 1
@@ -222,7 +227,13 @@ class MonitorPipeline:
             v = r.vel
             speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         c.samples += 1
+        self.last_reason = ""
         return self.estimator.update(f.t, dx, speed)
+
+    def _unmatched(self, name: str) -> None:
+        setattr(self.counters, name, getattr(self.counters, name) + 1)
+        self.last_reason = name
+        return None
 
     def reset(self) -> None:
         """Forget references, transforms and the window (time jumped: sim reset, bag loop)."""
@@ -380,7 +391,7 @@ def _claim_enu(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays) -> N
     for fa, role in ((state, "state"), (ref, "reference")):
         if pipe.specs[role].navsat and len(fa):
             t = fa.t if pipe.specs[role].use_header else fa.recv
-            good = np.flatnonzero(fa.ok & (fa.status >= 0) & np.isfinite(t)
+            good = np.flatnonzero(fa.ok & (fa.status != NO_FIX) & np.isfinite(t)
                                   & np.isfinite(fa.pos).all(axis=1))
             cands.append((fa.seq[good], fa.pos[good]))
     pipe.enu.claim_first(cands)

@@ -1,6 +1,7 @@
-"""ROS-free logic behind the node's outputs: diagnostics level, indicator layout.
+"""ROS-free logic behind the node's outputs: diagnostics level, indicator layout, inputs.
 
-Kept apart from :mod:`falm_monitor.node` so it is tested without ROS.
+Kept apart from :mod:`falm_monitor.node` so it is tested without ROS. The output
+topics themselves are listed once in :data:`falm_monitor.interfaces.OUTPUT_TOPICS`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ from .estimator import INDICATOR_NAMES, Indicators
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 
-#: Labels of the ``falm/indicators`` Float64MultiArray, in order (bools as 0/1).
+#: Labels of the ``falm/indicators`` Float64MultiArray, in order (flags as 0/1); also
+#: the columns of the replay's indicators.csv.
 INDICATOR_LABELS: tuple[str, ...] = ("t", *INDICATOR_NAMES)
 
 
@@ -26,20 +28,35 @@ def indicator_vector(ind: Indicators) -> list[float]:
             1.0 if ind.alarm else 0.0, 1.0 if ind.valid else 0.0]
 
 
+def alarm_level(ind: Indicators) -> int:
+    """Return the ``falm/level`` of a sample: 0 nominal, 2 alarm (alarm is level >= 2)."""
+    return 2 if ind.alarm else 0
+
+
 @dataclass(frozen=True)
 class Status:
     level: int
     message: str
 
 
+# why the last state made no sample -> the diagnostics it calls for
+_FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothing relates "
+                                    "them: publish TF, or set frame_policy / align",
+                  "no_transform": "TF cannot relate the state and reference frames at the "
+                                  "state's stamp (tf_tolerance_s)"}
+
+
 def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
-                   state_age_s: float | None, reference_age_s: float | None) -> Status:
+                   state_age_s: float | None, reference_age_s: float | None,
+                   last_reason: str = "", aligner=None) -> Status:
     """Return the /diagnostics level of the monitor.
 
     STALE: no state or no reference within ``stale_timeout_s`` (ages in seconds
-    since the last message; None: never received). ERROR: the alarm is raised.
-    WARN: the last valid sample is above the amplitude floor with ``p_bound``
-    above ``warn_p_bound`` (elevated risk, not yet an alarm). OK otherwise.
+    since the last message; None: never received). ERROR: the alarm is raised,
+    or the frames cannot be related (no indicators are computed). WARN: the
+    last valid sample is above the amplitude floor with ``p_bound`` above
+    ``warn_p_bound`` (elevated risk, not yet an alarm), or the last state made
+    no sample for another reason (named). OK otherwise.
     """
     tmo = config.stale_timeout_s
     for name, age in (("state", state_age_s), ("reference", reference_age_s)):
@@ -49,6 +66,13 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
             return Status(STALE, f"{name} silent for {age:.1f} s")
     if alarm:
         return Status(ERROR, "transient-instability alarm raised")
+    if last_reason in _FRAME_REASONS:
+        return Status(ERROR, _FRAME_REASONS[last_reason])
+    if last_reason == "aligning" and aligner is not None:
+        extra = f" ({aligner.error})" if aligner.error else ""
+        return Status(OK, f"fitting the alignment over align_s{extra}")
+    if last_reason:
+        return Status(WARN, f"the last state made no sample: {last_reason}")
     if last is not None and last.valid:
         floor = config.estimator.amplitude_floor
         above = floor <= 0 or last.log_norm > math.log(floor)
@@ -57,6 +81,39 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
                                 f"alpha {last.alpha:.3g} 1/s")
         return Status(OK, "nominal")
     return Status(OK, "window filling")
+
+
+class InputRate:
+    """Counts messages an input probably lost: gaps in its header stamps.
+
+    The period is the median of the last 32 stamp steps; a step longer than 1.5
+    periods counts ``round(step / period) - 1`` lost messages. Cheap, and it
+    sees what the middleware's own message-lost event (where the rmw has one)
+    does not: messages dropped from a full subscription queue.
+    """
+
+    def __init__(self) -> None:
+        self.last: float | None = None
+        self.steps: list[float] = []
+        self.dropped = 0
+
+    def add(self, msg) -> None:
+        header = getattr(msg, "header", None)
+        if header is None:
+            return
+        s = header.stamp
+        t = s.sec + s.nanosec * 1e-9
+        if self.last is not None:
+            d = t - self.last
+            if d > 0.0:
+                if len(self.steps) >= 8:
+                    period = sorted(self.steps)[len(self.steps) // 2]
+                    if d > 1.5 * period:
+                        self.dropped += max(int(round(d / period)) - 1, 0)
+                self.steps.append(d)
+                if len(self.steps) > 32:
+                    del self.steps[0]
+        self.last = t
 
 
 def ros_parameter_kind(spec: ParamSpec) -> str:

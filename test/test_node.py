@@ -1,75 +1,358 @@
-"""The rclpy node on a real ROS 2 install (skipped where rclpy is absent).
+"""The node under a real ROS 2 (issue 17): topics, alarm, parameters, frames, parity.
 
-Runs in the Jazzy workflow (.github/workflows/ros.yml). The node's logic is
-tested without ROS in test_pipeline.py; this checks the wiring: topics, latched
-alarm, parameters.
+Runs against ../shared/ros (``make test`` activates it) or a sourced Jazzy; skips
+without ROS, and fails instead under FALM_REQUIRE_ROS=1 (CI). The ROS-free logic
+behind the node is tested in test_pipeline.py.
 """
 
 from __future__ import annotations
 
+import json
 import math
-import threading
-import time
 
+import numpy as np
 import pytest
+from conftest import import_rclpy
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2) is not installed here")
+rclpy = import_rclpy()
 
 from nav_msgs.msg import Odometry  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from std_msgs.msg import Bool, Float64  # noqa: E402
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
+from rcl_interfaces.srv import DescribeParameters, SetParameters  # noqa: E402
+from rostools import Harness, message, odom, play_bag  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
-from falm_monitor.node import MonitorNode  # noqa: E402
+from falm_monitor.node import LifecycleMonitorNode, MonitorNode  # noqa: E402
+from falm_monitor.status import INDICATOR_LABELS  # noqa: E402
 
-
-def odom(t, x):
-    m = Odometry()
-    m.header.stamp.sec = int(t)
-    m.header.stamp.nanosec = int(round((t - int(t)) * 1e9))
-    m.pose.pose.position.x = x
-    m.pose.pose.orientation.w = 1.0
-    return m
+pytestmark = pytest.mark.ros
+FAST = ["-p", "window_s:=0.5", "-p", "amplitude_floor:=0.5", "-p", "hold_s:=0.1",
+        "-p", "clear_s:=0.3", "-p", "min_samples:=5", "-p", "stale_timeout_s:=0.5",
+        "-p", "diagnostics_period_s:=0.1", "-p", "max_gap_s:=1.0"]
 
 
 @pytest.fixture
-def ros():
-    rclpy.init(args=["--ros-args", "-p", "window_s:=0.5", "-p", "amplitude_floor:=0.5",
-                     "-p", "hold_s:=0.1", "-p", "qos_reliability:=reliable"])
-    yield
-    rclpy.try_shutdown()
+def harness(request):
+    made = []
+
+    def make(*args, **kw):
+        h = Harness(MonitorNode, args=(*FAST, *args), **kw)
+        made.append(h)
+        return h
+
+    yield make
+    for h in made:
+        h.close()
 
 
-def test_node_publishes_alpha_and_latched_alarm(ros):
-    monitor = MonitorNode()
-    io = rclpy.create_node("falm_test_io")
-    st = io.create_publisher(Odometry, "state", 10)
-    rf = io.create_publisher(Odometry, "reference", 10)
-    alphas = []
-    io.create_subscription(Float64, "falm/alpha", lambda m: alphas.append(m.data), 10)
-    ex = MultiThreadedExecutor()
-    ex.add_node(monitor)
-    ex.add_node(io)
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
-    time.sleep(1.0)  # discovery
+def drive(h, rate, n, t0=100.0, dt=0.01, x=lambda t: 0.0):
+    for k in range(n):
+        t = t0 + dt * k
+        h.send(h.ref_pub, odom(t))
+        h.send(h.state_pub, odom(t, (x(t), 0.0, 0.0)))
+
+
+def test_alpha_converges_alarm_latches_layout_and_diagnostics_go_stale(harness):
+    h = harness()
     rate = 0.8
-    for k in range(300):
+    drive(h, rate, 300, x=lambda t: math.exp(rate * (t - 100.0)))  # ||dX|| = e^{0.8 t}
+    h.spin_for(0.3)
+    alphas = h.got["alpha"]
+    assert alphas and all(math.isfinite(a) for a in alphas)  # never NaN on falm/alpha
+    assert alphas[-1] == pytest.approx(rate, rel=1e-6)
+    assert h.got["alarm"][-1] is True and h.got["level"][-1] == 2
+    ind = h.got["indicators"][-1]
+    assert [d.label for d in ind.layout.dim] == list(INDICATOR_LABELS)
+    assert ind.data[INDICATOR_LABELS.index("alpha")] == pytest.approx(rate, rel=1e-6)
+    # a late subscriber (transient_local) gets the current alarm
+    got = []
+    from std_msgs.msg import Bool
+
+    late = rclpy.create_node("falm_late", context=h.ctx)
+    from rostools import LATCHED
+
+    late.create_subscription(Bool, "falm/alarm", lambda m: got.append(m.data), LATCHED)
+    h.ex.add_node(late)
+    assert h.wait(lambda: bool(got), 5.0) and got[-1] is True
+    levels = [d.level for d in h.got["diagnostics"]]
+    assert bytes([2]) in levels  # ERROR while alarmed
+    h.got["diagnostics"].clear()
+    h.spin_for(1.0)  # inputs stop
+    assert h.got["diagnostics"][-1].level == bytes([3])  # STALE
+    late.destroy_node()
+
+
+def test_alarm_raises_and_clears_without_crashing(harness):
+    """rclpy refuses two severities from one logging call site: the clear used to crash."""
+    h = harness()
+    drive(h, 0.0, 150, x=lambda t: math.exp(2.0 * (t - 100.0)))
+    drive(h, 0.0, 200, t0=101.5, x=lambda t: math.exp(3.0 - 2.0 * (t - 101.5)))
+    h.spin_for(0.2)
+    assert True in h.got["alarm"] and h.got["alarm"][-1] is False
+    events = h.monitor.pipeline.estimator.state.alarm
+    assert events.raised is False
+
+
+def test_no_indicator_publication_until_the_window_is_valid(harness):
+    h = harness()
+    drive(h, 0.0, 80, x=lambda t: 2.0)
+    h.spin_for(0.2)
+    valid = [m.data[-1] for m in h.got["indicators"]]
+    assert valid[0] == 0.0 and valid[-1] == 1.0
+    assert len(h.got["alpha"]) == valid.count(1.0)  # falm/alpha only for valid samples
+    assert len(h.got["log_norm"]) == len(valid)
+
+
+@pytest.mark.parametrize("msgtype", [
+    "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TwistStamped",
+    "geometry_msgs/msg/TransformStamped", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Imu",
+    "sensor_msgs/msg/NavSatFix", "std_msgs/msg/Float64MultiArray"])
+def test_every_supported_input_type(harness, msgtype):
+    from falm_monitor.interfaces import TYPES
+    from falm_monitor.node import _msg_class
+
+    comp = {"geometry_msgs/msg/TwistStamped": "velocity", "sensor_msgs/msg/Imu": "angular_rate",
+            "std_msgs/msg/Float64MultiArray": "array"}.get(msgtype, "position")
+    assert comp in TYPES[msgtype].provides
+    args = ["-p", f"state_type:={msgtype}", "-p", f"reference_type:={msgtype}",
+            "-p", f"components:=[{comp}]"]
+    if msgtype == "tf2_msgs/msg/TFMessage":
+        args += ["-p", "state_tf_child:=base_link", "-p", "reference_tf_child:=base_link"]
+    cls = _msg_class(msgtype)
+    h = harness(*args, state_type=cls, reference_type=cls)
+    for k in range(60):
+        t = 10.0 + 0.02 * k
+        h.send(h.ref_pub, message(msgtype, t, 0.0))
+        h.send(h.state_pub, message(msgtype, t, 1.0 + 0.01 * k))
+    h.spin_for(0.1)
+    c = h.monitor.pipeline.counters
+    assert c.samples >= 58 and c.bad_state == 0, c
+    assert h.got["indicators"]
+
+
+def test_remapping_and_namespace(harness):
+    h = harness("-r", "state:=/nav/odom", "-r", "reference:=/guidance/odom",
+                namespace="/robot1", state_topic="/nav/odom", reference_topic="/guidance/odom")
+    assert h.monitor.resolve_topic_name("state") == "/nav/odom"
+    assert h.monitor.get_fully_qualified_name() == "/robot1/falm_monitor"
+    drive(h, 0.0, 80, x=lambda t: 1.0)
+    h.spin_for(0.2)
+    assert h.got["indicators"]  # on /robot1/falm/indicators
+
+
+def test_sim_time_and_a_clock_jump_backwards_reset_the_window(harness):
+    h = harness(sim_time=True)
+    h.clock(100.0)
+    assert h.wait(lambda: h.monitor.get_clock().now().nanoseconds >= 100e9)
+    for k in range(100):
         t = 100.0 + 0.01 * k
-        rf.publish(odom(t, 0.0))
-        st.publish(odom(t, math.exp(rate * (t - 100.0))))  # ||dX|| = e^{0.8 t}
-        time.sleep(0.002)
-    time.sleep(0.5)
-    latched = []
-    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    late = rclpy.create_node("falm_late_subscriber")  # joins after the alarm was raised
-    late.create_subscription(Bool, "falm/alarm", lambda m: latched.append(m.data), qos)
-    ex.add_node(late)
-    time.sleep(1.0)
-    ex.shutdown()
-    finite = [a for a in alphas if math.isfinite(a)]
-    assert finite and finite[-1] == pytest.approx(rate, rel=1e-6)
-    assert latched and latched[-1] is True
-    for n in (monitor, io, late):
-        n.destroy_node()
+        h.clock(t)
+        h.send(h.ref_pub, odom(t))
+        h.send(h.state_pub, odom(t, (1.0 + 0.01 * k, 0, 0)))
+    assert h.monitor.pipeline.estimator.window_len > 10
+    h.clock(50.0)  # a bag loop
+    assert h.wait(lambda: h.monitor.pipeline.estimator.window_len == 0)
+    h.send(h.ref_pub, odom(50.0))
+    h.send(h.state_pub, odom(50.0, (1.0, 0, 0)))
+    assert h.monitor.pipeline.estimator.window_len == 1
+
+
+def test_qos_mismatch_warns(harness):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    # a best-effort publisher against the node's reliable subscriptions
+    h = harness(qos=QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
+                match=False)
+    assert h.wait(lambda: getattr(h.monitor, "incompatible_qos_events", 0) >= 2, 10.0)
+
+
+def _set(h, name, value: ParameterValue):
+    cli = h.io.create_client(SetParameters, "/falm_monitor/set_parameters")
+    assert cli.wait_for_service(timeout_sec=5.0)
+    fut = cli.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=value)]))
+    assert h.wait(fut.done, 5.0)
+    return fut.result().results[0]
+
+
+def test_parameters_through_the_services(harness):
+    h = harness()
+    drive(h, 0.0, 80, x=lambda t: 1.0)
+    assert h.monitor.pipeline.estimator.window_len > 10
+    r = _set(h, "window_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                            double_value=1.5))
+    assert r.successful
+    assert h.monitor.config.estimator.window_s == 1.5
+    assert h.monitor.pipeline.estimator.window_len == 0  # the window afresh
+    r = _set(h, "window_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                            double_value=-1.0))
+    assert not r.successful and "window_s" in r.reason and "range" in r.reason
+    # a rule between parameters, which only the schema knows
+    r = _set(h, "amplitude_limit", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                   double_value=0.2))
+    assert not r.successful and "'amplitude_limit'" in r.reason and "amplitude_floor" in r.reason
+    r = _set(h, "state_type", ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                              string_value="geometry_msgs/msg/PoseStamped"))
+    assert not r.successful  # read-only: needs a restart
+    assert h.monitor.config.estimator.window_s == 1.5
+    # ros2 param describe shows the unit and the range
+    cli = h.io.create_client(DescribeParameters, "/falm_monitor/describe_parameters")
+    assert cli.wait_for_service(timeout_sec=5.0)
+    fut = cli.call_async(DescribeParameters.Request(names=["window_s", "p_max"]))
+    assert h.wait(fut.done, 5.0)
+    w, pm = fut.result().descriptors
+    assert "[s]" in w.description and "range [0.001, 1e+06]" in w.description
+    assert "unit: s" in w.additional_constraints
+    assert pm.floating_point_range[0].from_value == 0.0 and \
+        pm.floating_point_range[0].to_value == 1.0
+
+
+def test_the_shipped_params_file():
+    from pathlib import Path
+
+    yaml = Path(__file__).resolve().parents[1] / "config" / "monitor.yaml"
+    text = yaml.read_text().replace("window_s: 2.0", "window_s: 3.0")
+    import tempfile
+
+    f = Path(tempfile.mkdtemp()) / "monitor.yaml"
+    f.write_text(text)
+    h = Harness(MonitorNode, args=("--params-file", str(f)))
+    try:
+        assert h.monitor.config.estimator.window_s == 3.0
+        assert h.monitor.config.components == ["position", "velocity"]
+        drive(h, 0.0, 20, x=lambda t: 1.0)
+        assert h.monitor.pipeline.counters.samples == 20
+    finally:
+        h.close()
+
+
+def test_dropped_inputs_are_counted(harness):
+    h = harness()
+    for k in range(200):
+        if 100 <= k < 110:
+            continue  # ten state messages that never arrive
+        t = 100.0 + 0.01 * k
+        h.send(h.ref_pub, odom(t))
+        h.send(h.state_pub, odom(t, (1.0, 0, 0)))
+    h.spin_for(0.3)
+    d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
+    assert d["input.state.dropped_estimated"] == "10"
+
+
+def test_frames_from_tf_static_and_mismatch_is_an_error(harness):
+    from rostools import LATCHED  # noqa: F401
+    from tf2_msgs.msg import TFMessage
+
+    h = harness("-p", "components:=[position]")
+    tr = message("geometry_msgs/msg/TransformStamped", 0.0, 0.0, "map")
+    tr.child_frame_id = "odom"
+    tr.transform.translation.x, tr.transform.translation.y = 5.0, -2.0
+    tr.transform.rotation.z, tr.transform.rotation.w = math.sin(0.3), math.cos(0.3)
+    rot = Rotation.from_rotvec([0, 0, 0.6])
+    for k in range(80):  # before the transform: frames differ, nothing relates them
+        t = 100.0 + 0.01 * k
+        h.send(h.ref_pub, odom(t, (1.0, 0, 0), frame="odom"))
+        h.send(h.state_pub, odom(t, (0.0, 0, 0), frame="map"))
+    h.spin_for(0.25)
+    assert h.monitor.pipeline.counters.frame_mismatch == 80
+    assert not h.got["indicators"]
+    assert h.got["diagnostics"][-1].level == bytes([2])
+    assert "frames differ" in h.got["diagnostics"][-1].message
+    h.tf_static_pub.publish(TFMessage(transforms=[tr]))
+    assert h.wait(lambda: bool(h.monitor.pipeline.tf.edges), 5.0)
+    for k in range(80):
+        t = 101.0 + 0.01 * k
+        p_odom = (1.0, 0.0, 0.0)
+        p_map = rot.apply(p_odom) + [5.0, -2.0, 0.0]
+        h.send(h.ref_pub, odom(t, p_odom, frame="odom"))
+        h.send(h.state_pub, odom(t, tuple(p_map + [0.3, 0.0, 0.0]), frame="map"))
+    h.spin_for(0.1)
+    lv = [m.data[1] for m in h.got["indicators"]]
+    np.testing.assert_allclose(lv, math.log(0.3), atol=1e-9)
+
+
+def test_lifecycle_node_monitors_only_while_active():
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    h = Harness(LifecycleMonitorNode, args=FAST)
+    try:
+        cli = h.io.create_client(ChangeState, "/falm_monitor/change_state")
+        assert cli.wait_for_service(timeout_sec=5.0)
+
+        def change(tid):
+            fut = cli.call_async(ChangeState.Request(transition=Transition(id=tid)))
+            assert h.wait(fut.done, 5.0) and fut.result().success
+
+        change(Transition.TRANSITION_CONFIGURE)
+        h.wait(lambda: h.state_pub.get_subscription_count() > 0, 5.0)
+        for k in range(20):
+            h.ref_pub.publish(odom(100 + 0.01 * k))
+            h.state_pub.publish(odom(100 + 0.01 * k, (1.0, 0, 0)))
+        h.spin_for(0.3)
+        assert h.monitor.pipeline.counters.n_state == 0  # configured, not active
+        change(Transition.TRANSITION_ACTIVATE)
+        drive(h, 0.0, 60, t0=101.0, x=lambda t: 1.0)
+        h.spin_for(0.2)
+        assert h.got["indicators"] and h.monitor.pipeline.counters.samples == 60
+        change(Transition.TRANSITION_DEACTIVATE)
+        change(Transition.TRANSITION_CLEANUP)
+    finally:
+        h.close()
+
+
+# -- node = replay ----------------------------------------------------------------------------
+def test_node_equals_replay_on_the_same_bag(tmp_path):
+    """The README's claim "the node and the replay run the same core", checked."""
+    from bagtools import TS2, write_bag2
+    from bagtools import odometry as odometry2
+
+    from falm_monitor.cli import main
+
+    rng = np.random.default_rng(5)
+    n = 900
+    t = 1.7e9 + np.arange(n) * 0.02
+    tau = t - t[0]
+    ref = np.stack([2 * tau, np.sin(tau), np.zeros(n)], axis=1)
+    st = ref + 0.05 * rng.standard_normal((n, 3))
+    st[:, 0] += np.where(tau > 8, 0.3 * np.exp(0.8 * np.maximum(tau - 8, 0)), 0)
+    s_msgs = [(int(t[k] * 1e9) + 3_000_000 + int(rng.integers(0, 2_000_000)),
+               odometry2(TS2, t[k], st[k], vel=(2.0, math.cos(tau[k]), 0)))
+              for k in range(n)]
+    r_msgs = [(int(t[k] * 1e9) + 1_000_000, odometry2(TS2, t[k], ref[k],
+                                                      vel=(2.0, math.cos(tau[k]), 0)))
+              for k in range(0, n, 2)]  # the reference at half the rate: interpolated
+    bag = write_bag2(tmp_path / "bag", {"/s": ("nav_msgs/msg/Odometry", s_msgs),
+                                        "/r": ("nav_msgs/msg/Odometry", r_msgs)})
+    cfg_args = ["-p", "window_s:=1.0", "-p", "amplitude_floor:=1.0", "-p", "hold_s:=0.2",
+                "-p", "components:=[position,velocity]", "-p", "weights:=[5.0,2.0]"]
+    assert main(["replay", str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/s",
+                 "--reference-topic", "/r", "--quiet", "--config", str(_yaml(tmp_path))]) == 0
+    h = Harness(MonitorNode, args=cfg_args, sim_time=True)
+    try:
+        play_bag(h, bag, "/s", "/r", Odometry, Odometry)
+        h.spin_for(0.2)
+        node = np.array([list(m.data) for m in h.got["indicators"]])
+    finally:
+        h.close()
+    rep = np.loadtxt(tmp_path / "o" / "indicators.csv", delimiter=",", skiprows=1)
+    assert node.shape == rep.shape and len(rep) > 800
+    np.testing.assert_array_equal(node[:, 0], rep[:, 0])
+    np.testing.assert_array_equal(node[:, -2:], rep[:, -2:])  # alarm, valid
+    for j in range(1, rep.shape[1] - 2):
+        a, b = node[:, j], rep[:, j]
+        m = np.isfinite(a)
+        np.testing.assert_array_equal(m, np.isfinite(b))
+        scale = np.abs(a[m]).max() if m.any() else 1.0
+        assert np.all(np.abs(a[m] - b[m]) <= 1e-9 * (np.abs(a[m]) + scale)), INDICATOR_LABELS[j]
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    raised = np.flatnonzero(np.diff(node[:, -2]) > 0)
+    assert s["alarm_intervals"] and node[raised[0] + 1, 0] == s["alarm_intervals"][0][0]
+
+
+def _yaml(tmp_path):
+    f = tmp_path / "cfg.yaml"
+    f.write_text("falm_monitor:\n  ros__parameters:\n    window_s: 1.0\n    amplitude_floor: 1.0\n"
+                 "    hold_s: 0.2\n    components: [position, velocity]\n"
+                 "    weights: [5.0, 2.0]\n")
+    return f

@@ -1,0 +1,133 @@
+"""The node as a user runs it: ``ros2 run`` and ``ros2 launch`` from a colcon build.
+
+Clean shutdown on SIGINT and SIGTERM (no traceback), the launch file's
+arguments, ``ros2 param describe`` and ``ros2 node info``. Every ros2 CLI call
+uses ``--no-daemon``, so no daemon outlives the tests.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import import_rclpy
+
+import_rclpy()
+pytestmark = pytest.mark.ros
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ros_env(tmp_path_factory):
+    """The package built with colcon into a workspace; the environment that sources it."""
+    ws = tmp_path_factory.mktemp("ws")
+    shutil.copytree(ROOT, ws / "src" / "falm_monitor",
+                    ignore=shutil.ignore_patterns(".venv", ".git", "build", "install", "log",
+                                                  "*.egg-info", "__pycache__", "falm-demo"))
+    colcon = shutil.which("colcon", path=str(Path(sys.executable).parent)) or \
+        shutil.which("colcon")
+    if colcon is None:
+        pytest.skip("colcon is not installed (make test installs it)")
+    r = subprocess.run([colcon, "build"], cwd=ws, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    out = subprocess.run(["bash", "-c", f". {ws}/install/setup.sh && env -0"],
+                         capture_output=True, check=True).stdout
+    env = dict(kv.split("=", 1) for kv in out.decode().split("\0") if "=" in kv)
+    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"  # python3 = this venv
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def start(env, *cmd):
+    return subprocess.Popen(list(cmd), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def ros2(env, *args, timeout=30):
+    return subprocess.run(["ros2", *args], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def wait_for_node(env, name, timeout=20.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        r = ros2(env, "node", "list", "--no-daemon")
+        if name in r.stdout.split():
+            return True
+        time.sleep(0.3)
+    return False
+
+
+def stop(proc, sig, timeout=15):
+    # to the process group, as a terminal (Ctrl-C) or a service manager (stop) sends it
+    os.killpg(proc.pid, sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+        pytest.fail(f"did not stop on {sig!r}: {out[-2000:]}")
+    return proc.returncode, out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ros2_run_starts_shows_and_stops_cleanly(ros_env, sig):
+    p = start(ros_env, "ros2", "run", "falm_monitor", "monitor_node", "--ros-args",
+              "-r", "state:=/nav/odom", "-p", "window_s:=3.0")
+    try:
+        assert wait_for_node(ros_env, "/falm_monitor")
+        info = ros2(ros_env, "node", "info", "/falm_monitor", "--no-daemon").stdout
+        assert "/nav/odom: nav_msgs/msg/Odometry" in info
+        assert "/falm/alarm: std_msgs/msg/Bool" in info and "/diagnostics" in info
+        d = ros2(ros_env, "param", "describe", "/falm_monitor", "window_s", "--no-daemon")
+        assert "[s]" in d.stdout and "range [0.001, 1e+06]" in d.stdout, d.stdout
+        g = ros2(ros_env, "param", "get", "/falm_monitor", "window_s", "--no-daemon")
+        assert "3.0" in g.stdout
+    finally:
+        rc, out = stop(p, sig)
+    assert "Traceback" not in out, out
+    assert rc in (0, -signal.SIGINT, 130, -signal.SIGTERM), (rc, out)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ros2_launch_with_its_arguments_stops_cleanly(ros_env, tmp_path, sig):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("/**:\n  ros__parameters:\n    window_s: 4.0\n")
+    p = start(ros_env, "ros2", "launch", "falm_monitor", "monitor.launch.py",
+              f"config:={cfg}", "namespace:=robot7", "state_topic:=/nav/state",
+              "reference_topic:=/guidance/ref", "use_sim_time:=true")
+    try:
+        assert wait_for_node(ros_env, "/robot7/falm_monitor")
+        info = ros2(ros_env, "node", "info", "/robot7/falm_monitor", "--no-daemon").stdout
+        assert "/nav/state" in info and "/guidance/ref" in info
+        assert "/robot7/falm/alpha" in info
+        g = ros2(ros_env, "param", "get", "/robot7/falm_monitor", "window_s", "--no-daemon")
+        assert "4.0" in g.stdout
+        g = ros2(ros_env, "param", "get", "/robot7/falm_monitor", "use_sim_time",
+                 "--no-daemon")
+        assert "True" in g.stdout
+    finally:
+        rc, out = stop(p, sig)
+    assert "Traceback" not in out, out[-3000:]
+    if sig == signal.SIGINT:  # launch reports its process; on SIGTERM it exits at once
+        assert "process has finished cleanly" in out, out[-3000:]
+    import re
+
+    pid = int(re.search(r"process started with pid \[(\d+)\]", out).group(1))
+    end = time.monotonic() + 10
+    while time.monotonic() < end and Path(f"/proc/{pid}").exists() and \
+            Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z":
+        time.sleep(0.1)
+    assert not Path(f"/proc/{pid}").exists() or \
+        Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z", "the node outlived launch"
+
+
+def test_lifecycle_executable_is_installed(ros_env):
+    r = ros2(ros_env, "pkg", "executables", "falm_monitor")
+    assert "monitor_lifecycle_node" in r.stdout and "monitor_node" in r.stdout
