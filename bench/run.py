@@ -9,6 +9,7 @@ in this VM would otherwise dominate the first pass).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -23,8 +24,22 @@ def section(fn: Callable[[], None]) -> Callable[[], None]:
     return fn
 
 
+MISSED: list[str] = []
+
+
 def report(name: str, value: float, unit: str, target: str = "") -> None:
-    tgt = f"  (target {target})" if target else ""
+    """Print one figure; a target ``">= 250,000"`` or ``"<= 1.3"`` is checked, and a miss
+    is marked MISSED and counted at the end."""
+    tgt = ""
+    if target:
+        m = re.match(r"\s*(>=|<=)\s*([-+0-9.,e]+)", target)
+        ok = True
+        if m:
+            bound = float(m.group(2).replace(",", ""))
+            ok = value >= bound if m.group(1) == ">=" else value <= bound
+        tgt = f"  (target {target}{'' if ok else ': MISSED'})"
+        if not ok:
+            MISSED.append(name)
     print(f"  {name}: {value:,.4g} {unit}{tgt}", flush=True)
 
 
@@ -269,6 +284,109 @@ def mc() -> None:
     report("  same for the solve_ivp loop", max_err(lp), "", "fixed-step <= loop")
 
 
+def _proc_cpu(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    from pathlib import Path
+
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    import os
+
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@section
+def live() -> None:
+    """The node under real ROS 2: publish-to-falm/indicators latency, CPU, drops."""
+    print("live node (issue 17)")
+    try:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float64MultiArray
+    except ImportError:
+        print("  skipped: rclpy is not importable (make bench activates ../shared/ros)")
+        return
+    import os
+    import subprocess
+
+    for rate in (100.0, 1000.0):
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        node = subprocess.Popen(
+            [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-p",
+             "components:=[position]", "-p", "window_s:=0.5", "-p", "reference_timeout_s:=0.5",
+             "-p", "diagnostics_period_s:=0.5", "-p", "stale_timeout_s:=5.0"],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx)
+        io = rclpy.create_node("falm_bench_io", context=ctx)
+        st = io.create_publisher(Odometry, "state", 10)
+        rf = io.create_publisher(Odometry, "reference", 10)
+        sent: dict[float, int] = {}
+        lat: list[float] = []
+        diag: list = []
+
+        def on_ind(m, sent=sent, lat=lat):
+            t0 = sent.get(m.data[0])
+            if t0 is not None:
+                lat.append((time.perf_counter_ns() - t0) * 1e-6)
+
+        io.create_subscription(Float64MultiArray, "falm/indicators", on_ind, 1000)
+        io.create_subscription(DiagnosticArray, "/diagnostics", diag.append, 10)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(io)
+        end = time.monotonic() + 15
+        while time.monotonic() < end and (st.get_subscription_count() == 0
+                                          or rf.get_subscription_count() == 0):
+            ex.spin_once(timeout_sec=0.05)
+        dur = 6.0
+        n = int(rate * dur)
+        period = 1.0 / rate
+        cpu0, wall0 = _proc_cpu(node.pid), time.monotonic()
+        next_t = time.perf_counter()
+        for k in range(n):
+            t = 1000.0 + k * period
+            m = Odometry()
+            m.header.stamp.sec = int(t)
+            m.header.stamp.nanosec = int(round((t - int(t)) * 1e9))
+            m.pose.pose.orientation.w = 1.0
+            rf.publish(m)
+            m.pose.pose.position.x = 1.0 + 0.001 * k
+            sent[m.header.stamp.sec + m.header.stamp.nanosec * 1e-9] = time.perf_counter_ns()
+            st.publish(m)
+            next_t += period
+            while True:  # keep the rate, taking what comes back without a busy loop
+                left = next_t - time.perf_counter()
+                if left <= 0:
+                    break
+                ex.spin_once(timeout_sec=left)
+        cpu1, wall1 = _proc_cpu(node.pid), time.monotonic()
+        drain = time.monotonic() + 2.0
+        while time.monotonic() < drain:
+            ex.spin_once(timeout_sec=0.05)
+        n_state = None
+        for d in reversed(diag):
+            kv = {x.key: x.value for x in d.status[0].values}
+            if "pipeline.n_state" in kv:
+                n_state = int(kv["pipeline.n_state"])
+                break
+        node.send_signal(2)
+        node.wait(timeout=10)
+        ex.shutdown()
+        io.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        a = np.array(lat)
+        tag = f"{rate:g} Hz"
+        report(f"{tag}: state publish -> falm/indicators latency p50", float(np.median(a)),
+               "ms")
+        report(f"{tag}: latency p99", float(np.percentile(a, 99)), "ms",
+               "<= 2.0" if rate == 1000.0 else "")
+        report(f"{tag}: node CPU share (of one core)", 100 * (cpu1 - cpu0) / (wall1 - wall0),
+               "%")
+        report(f"{tag}: state messages the node did not take (of {n})",
+               float(n - (n_state or 0)), "", "<= 0" if rate == 1000.0 else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
         _replay_child(sys.argv[2], sys.argv[3])
@@ -279,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
     names = args.sections or list(SECTIONS)
     for name in names:
         SECTIONS[name]()
+    if MISSED:
+        print(f"{len(MISSED)} target(s) MISSED: {'; '.join(MISSED)}")
+        return 1
+    print("every target met")
     return 0
 
 

@@ -51,8 +51,8 @@ falm_monitor:
     time_source: header
     # reliability of the two subscriptions (best_effort accepts both) one of best_effort, reliable
     qos_reliability: best_effort
-    # history depth of the two subscriptions range [1, 100000]
-    qos_depth: 10
+    # history depth of the two subscriptions (100 ms of a 1 kHz input) range [1, 100000]
+    qos_depth: 100
     # period of /diagnostics [s] range [0.01, 3600]
     diagnostics_period_s: 1.0
     # inputs silent this long make /diagnostics STALE [s] range (0, inf]

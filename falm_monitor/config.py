@@ -420,8 +420,8 @@ class MonitorConfig(_Validated):
         "best_effort", "reliability of the two subscriptions (best_effort accepts both)",
         choices=("best_effort", "reliable"), read_only=True,
     )
-    qos_depth: int = param(10, "history depth of the two subscriptions", lo=1, hi=100_000,
-                           read_only=True)
+    qos_depth: int = param(100, "history depth of the two subscriptions (100 ms of a 1 kHz "
+                           "input)", lo=1, hi=100_000, read_only=True)
     diagnostics_period_s: float = param(
         1.0, "period of /diagnostics", unit="s", lo=0.01, hi=3600.0, read_only=True
     )

@@ -1,7 +1,8 @@
 """The rclpy monitor node: thin wiring around :class:`~falm_monitor.pipeline.MonitorPipeline`.
 
-Subscribes to ``state`` and ``reference`` (relative, remappable) and to /tf and
-/tf_static, publishes under ``falm/`` (:data:`~falm_monitor.interfaces.OUTPUT_TOPICS`)
+Subscribes to ``state`` and ``reference`` (relative, remappable), and to /tf and
+/tf_static once it sees their frames differ; publishes under ``falm/``
+(:data:`~falm_monitor.interfaces.OUTPUT_TOPICS`)
 and ``/diagnostics``. Parameters are declared from the one schema in
 :mod:`falm_monitor.config`; a change is checked in the set-parameters callback
 and applied in the post-set callback (the pattern of ROS 2's demo_nodes_py
@@ -173,15 +174,13 @@ class _Monitor:
             history=HistoryPolicy.KEEP_LAST)
         self._rates = {"state": InputRate(), "reference": InputRate()}
         self._lost = {"state": 0, "reference": 0}
+        # raw: the CDR bytes, read with the replay's layouts; no Python message objects
+        # (an Odometry costs ~60 us to build in rclpy, the whole pipeline ~15 us)
         self._subs = [
             self._subscribe(_msg_class(c.state_type), "state", self._on_state, qos),
             self._subscribe(_msg_class(c.reference_type), "reference", self._on_reference, qos),
         ]
-        if self.pipeline.frames.active:  # transforms only where frames are compared
-            self._subs.append(self.create_subscription(
-                TFMessage, "/tf", lambda m: self.pipeline.on_tf(m, False), TF_DYNAMIC))
-            self._subs.append(self.create_subscription(
-                TFMessage, "/tf_static", lambda m: self.pipeline.on_tf(m, True), TF_STATIC))
+        self._tf_subs = []  # made when the frames first differ (_want_tf)
         self._timer = self.create_timer(c.diagnostics_period_s, self._publish_diagnostics)
         # sim time going backwards (bag loop, simulator reset): start over cleanly
         self._jump = self.get_clock().create_jump_callback(
@@ -194,18 +193,41 @@ class _Monitor:
         def lost(event, role=topic):
             self._lost[role] = event.total_count
 
+        # only the events used: every event handler is one more entity in each wait of
+        # the executor, and the executor's wait is the node's cost per message
         try:
             events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
-                                                message_lost=lost)
-            return self.create_subscription(cls, topic, callback, qos, event_callbacks=events)
+                                                message_lost=lost, use_default_callbacks=False)
+            return self.create_subscription(cls, topic, callback, qos, event_callbacks=events,
+                                            raw=True)
         except UnsupportedEventTypeError:  # the rmw does not report lost messages
-            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
-            return self.create_subscription(cls, topic, callback, qos, event_callbacks=events)
+            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+                                                use_default_callbacks=False)
+            return self.create_subscription(cls, topic, callback, qos, event_callbacks=events,
+                                            raw=True)
+
+    def _want_tf(self) -> None:
+        """Subscribe to /tf and /tf_static once the frames are seen to differ.
+
+        /tf_static is transient_local, so a late subscriber still gets every static
+        transform; two fewer subscriptions (and their waits) where the frames agree.
+        """
+        if self._tf_subs or not self.pipeline.frames.active:
+            return
+        none = SubscriptionEventCallbacks(use_default_callbacks=False)
+        self._tf_subs = [
+            self.create_subscription(TFMessage, "/tf", lambda m: self.pipeline.on_tf(m, False),
+                                     TF_DYNAMIC, event_callbacks=none),
+            self.create_subscription(TFMessage, "/tf_static",
+                                     lambda m: self.pipeline.on_tf(m, True), TF_STATIC,
+                                     event_callbacks=none)]
+        self.get_logger().info("state and reference frames differ: subscribed to /tf and "
+                               "/tf_static")
 
     def _destroy_inputs(self) -> None:
-        for s in getattr(self, "_subs", []):
+        for s in getattr(self, "_subs", []) + getattr(self, "_tf_subs", []):
             self.destroy_subscription(s)
-        self._subs = []
+        self._subs, self._tf_subs = [], []
         if getattr(self, "_timer", None) is not None:
             self.destroy_timer(self._timer)
             self._timer = None
@@ -234,26 +256,29 @@ class _Monitor:
         self.pipeline.reset()
         self.get_logger().info("time jumped backwards: monitor reset")
 
-    def _on_reference(self, msg) -> None:
+    def _on_reference(self, raw: bytes) -> None:
         if not self._active:
             return
         now = self._now_s()
         self._last_rx["reference"] = now
-        self._rates["reference"].add(msg)
-        self.pipeline.on_reference(msg, now)
+        pipe = self.pipeline
+        pipe.on_reference_raw(raw, now)
+        self._rates["reference"].add(pipe.last_stamp["reference"])
 
-    def _on_state(self, msg) -> None:
+    def _on_state(self, raw: bytes) -> None:
         if not self._active:
             return
         now = self._now_s()
         self._last_rx["state"] = now
-        self._rates["state"].add(msg)
         pipe = self.pipeline
-        ind = pipe.on_state(msg, now)
+        ind = pipe.on_state_raw(raw, now)
+        self._rates["state"].add(pipe.last_stamp["state"])
         if pipe.aligner is not None and pipe.aligner.ready and not self._aligned_logged:
             self._aligned_logged = True
             self.get_logger().info(pipe.alignment.describe())
         if ind is None:
+            if pipe.last_reason in ("frame_mismatch", "no_transform") and not self._tf_subs:
+                self._want_tf()
             return
         self._last = ind
         if ind.valid:

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .adapters import AdapterError, FrameTable, Perturbation, fields_from_msg
+from .adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
+from .adapters.cdr import ABSENT_FIELDS
 from .adapters.fields import Fields
 from .align import NO_ALIGNMENT, Alignment
 from .config import MonitorConfig
@@ -124,6 +125,10 @@ class MonitorPipeline:
         self.alignment = alignment
         self.aligner = None  # the node's OnlineAligner, when it fits one
         self.last_reason = ""  # why the last state made no sample ('' if it made one)
+        self.last_stamp: dict[str, float | None] = {"state": None, "reference": None}
+        # the node's raw subscriptions read CDR bytes with the replay's own layouts
+        self.extractors = {r: CdrExtractor(sp.msgtype, self.perturbation.indices, sp.tf_child,
+                                           self.frames_table) for r, sp in self.specs.items()}
         self._idx = self.perturbation.indices
         for role, spec in self.specs.items():
             if c.time_source == "header" and not spec.use_header:
@@ -142,10 +147,24 @@ class MonitorPipeline:
             return None, "malformed"
         return convert(f, recv_t, spec, self.enu)
 
+    def _convert_raw(self, raw, role: str, recv_t: float) -> tuple[Fields | None, str]:
+        f = self.extractors[role].extract_one(raw)
+        if f is None:
+            return None, "malformed"
+        if f is ABSENT_FIELDS:
+            return None, "absent"
+        self.last_stamp[role] = f.t
+        return convert(f, recv_t, self.specs[role], self.enu)
+
     def on_reference(self, msg, recv_t: float) -> None:
         """Convert and buffer one reference message received at ``recv_t`` (s)."""
         self.counters.n_reference += 1
         self.add_reference(*self._convert(msg, "reference", recv_t))
+
+    def on_reference_raw(self, raw: bytes, recv_t: float) -> None:
+        """:meth:`on_reference` for a CDR-serialised message (the node's raw subscription)."""
+        self.counters.n_reference += 1
+        self.add_reference(*self._convert_raw(raw, "reference", recv_t))
 
     def add_reference(self, f: Fields | None, reason: str = "") -> None:
         """Buffer converted reference fields, or a rejection (``f`` None with its reason)."""
@@ -175,7 +194,14 @@ class MonitorPipeline:
     def on_state(self, msg, recv_t: float) -> Indicators | None:
         """Process one state message; return its indicators, or None (counted)."""
         self.counters.n_state += 1
-        f, reason = self._convert(msg, "state", recv_t)
+        return self._state(*self._convert(msg, "state", recv_t))
+
+    def on_state_raw(self, raw: bytes, recv_t: float) -> Indicators | None:
+        """:meth:`on_state` for a CDR-serialised message (the node's raw subscription)."""
+        self.counters.n_state += 1
+        return self._state(*self._convert_raw(raw, "state", recv_t))
+
+    def _state(self, f: Fields | None, reason: str) -> Indicators | None:
         if f is None:
             c = self.counters
             if reason == "absent":

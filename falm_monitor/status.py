@@ -97,12 +97,10 @@ class InputRate:
         self.steps: list[float] = []
         self.dropped = 0
 
-    def add(self, msg) -> None:
-        header = getattr(msg, "header", None)
-        if header is None:
+    def add(self, t: float | None) -> None:
+        """Take a message's header stamp (None: the type has none)."""
+        if t is None:
             return
-        s = header.stamp
-        t = s.sec + s.nanosec * 1e-9
         if self.last is not None:
             d = t - self.last
             if d > 0.0:

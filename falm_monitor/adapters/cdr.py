@@ -29,6 +29,7 @@ from .fields import (
     TRANSFORM_STAMPED,
     TWIST_STAMPED,
     AdapterError,
+    Fields,
     frame_name,
 )
 
@@ -62,6 +63,9 @@ _LAYOUTS = {
     NAVSATFIX: _Layout(("frame",), {"pos": (0, 3)}, 3 + 9, (("status", "b"), ("service", "H"))),
 }
 _ALIGN = {"b": 1, "B": 1, "H": 2, "h": 2, "I": 4, "i": 4}
+_STAMP = {"<": struct.Struct("<iI"), ">": struct.Struct(">iI")}
+#: what :meth:`CdrExtractor.extract_one` gives for a TFMessage without the child frame
+ABSENT_FIELDS = Fields(None)
 
 
 def _string(raw, o: int, endian: str, ln: int) -> tuple[str, int] | None:
@@ -169,6 +173,49 @@ class CdrExtractor:
                 len(idx), info.length)
             self._fill(out, arr, np.asarray(idx, dtype=np.intp), info, lay)
         return out
+
+    def extract_one(self, raw) -> Fields | None:
+        """Read one message into :class:`~.fields.Fields`: the scalar twin of :meth:`extract`.
+
+        The same layout table, the same bytes, so the node (raw subscriptions, one
+        message at a time) and the replay (arrays) read bit-identical values. None
+        for a malformed message; for a TFMessage without ``tf_child`` a Fields with
+        ``t`` None and nothing else (see ``absent``).
+        """
+        typ = self.msgtype
+        if typ == FLOAT64_ARRAY:
+            vals = _f64_array_from_cdr(raw)
+            need = int(self.indices.max()) + 1 if len(self.indices) else 0
+            if vals is None or len(vals) < need:
+                return None
+            return Fields(None, arr=tuple(vals[self.indices].tolist()))
+        if typ == TF_MESSAGE:
+            trs = parse_tf_message(raw)
+            if trs is None:
+                return None
+            for t, parent, child, tr, q in trs:
+                if child == self.tf_child:
+                    return Fields(t, tuple(tr), None, tuple(q), frame=frame_name(parent),
+                                  child=frame_name(child))
+            return ABSENT_FIELDS
+        lay = _LAYOUTS[typ]
+        info = self._layout(raw, lay)
+        if info is None:
+            return None
+        e = info.endian
+        sec, nsec = _STAMP[e].unpack_from(raw, 4)
+        vals = {}
+        for name, (fo, cnt) in lay.floats.items():
+            vals[name] = struct.unpack_from(f"{e}{cnt}d", raw, info.block + 8 * fo)
+        f = Fields(sec + nsec * 1e-9, vals.get("pos"), vals.get("vel"), vals.get("quat"),
+                   vals.get("rate"))
+        names = dict(zip(lay.strings, info.names))
+        f.frame = frame_name(names.get("frame", ""))
+        f.child = frame_name(names.get("child", ""))
+        for (name, code), off in zip(lay.pre, info.pre):
+            if name == "status":
+                f.status = struct.unpack_from(e + code, raw, off)[0]
+        return f
 
     def _fill(self, out: dict[str, np.ndarray], arr: np.ndarray, ii: np.ndarray,
               info: _Info, lay: _Layout) -> None:
