@@ -19,3 +19,5 @@ falm_monitor:
     horizon_s: 10.0
     v_min: 1.0
     max_gap_s: 1.0
+    # the guidance phase topic: a gain step at the gate is a transient, not instability
+    phase_topic: /lander/phase

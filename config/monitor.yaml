@@ -25,6 +25,10 @@ falm_monitor:
     array_indices: [0]
     # compare in the x-y plane only: x, y, vx, vy, heading, yaw rate (wheeled robots); alignment fits a planar transform
     planar: false
+    # optional topic that marks guidance phase changes (gain steps, re-targeting): a message whose payload differs from the last one's is a change (any type)
+    phase_topic: ''
+    # message type of phase_topic (the node subscribes to it; the replay compares payloads, whatever the type)
+    phase_type: std_msgs/msg/String
     # frame of nav_msgs/Odometry's twist: child (REP 105: child_frame_id, rotated into the pose frame before comparing) or header (publishers that put it in the pose frame) one of child, header
     twist_frame: child
     # check: never compare state and reference given in different frames without a transform or an alignment; ignore: compare them as they are one of check, ignore
@@ -81,8 +85,10 @@ falm_monitor:
     min_dt_s: 1.0e-09
     # ||dX|| at or below this never alarms (tracking-noise gate) [dX units] range [0, 1e+09]
     amplitude_floor: 1.0
-    # ||dX|| above this alarms whatever the growth (0 disables) [dX units] range [0, 1e+09]
+    # ||dX|| above this has diverged: alarm whatever the growth (0: divergence_factor times amplitude_floor) [dX units] range [0, 1e+09]
     amplitude_limit: 0.0
+    # with amplitude_limit 0, the divergence limit in amplitude floors (with weights 1/tolerance: three tolerances); 0: no divergence alarm range [0, 1e+06]
+    divergence_factor: 3.0
     # growth condition: alpha above this [1/s] range [-1e+06, 1e+06]
     alpha_threshold: 0.05
     # growth condition: p_bound above this range [0, 1]
@@ -91,5 +97,13 @@ falm_monitor:
     growth_condition: alpha
     # the alarm condition must hold this long before the alarm is raised [s] range [0, 1e+06]
     hold_s: 0.2
-    # the condition must be absent this long before the alarm clears (inf: latch) [s] range [0, inf]
+    # the alarm clears once ||dX|| has been back within amplitude_floor and not growing this long (inf: latch) [s] range [0, inf]
     clear_s: 1.0
+    # early warning: alpha more than this many standard errors of its window slope above 0 (0: no warning) range [0, 1000]
+    warning_sigma: 4.0
+    # early warning: only with ||dX|| above this (below amplitude_floor, so it warns first) [dX units] range [0, 1e+09]
+    warning_floor: 0.25
+    # correlation time of the navigation error (a filter's error wanders, it is not white): the early warning's standard error counts the window's samples as this correlated at least (0: only what the window itself shows) [s] range [0, 1e+06]
+    noise_corr_s: 1.0
+    # after a guidance phase change (phase_topic) nothing raises the alarm this long (its transient is not instability): what would alarm warns [s] range [0, 1e+06]
+    phase_settle_s: 5.0

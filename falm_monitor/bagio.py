@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 ODOMETRY = "nav_msgs/msg/Odometry"
+STRING = "std_msgs/msg/String"
 
 
 def _cdr_string(s: str, offset: int) -> tuple[bytes, int]:
@@ -71,14 +72,22 @@ class OdometrySeries:
                    rate.tolist())
 
 
+def encode_string(text: str) -> bytes:
+    """CDR (little-endian) std_msgs/String."""
+    return b"\x00\x01\x00\x00" + _cdr_string(text, 0)[0]
+
+
 def write_odometry_bag(path: Path, topics: dict[str, OdometrySeries], *,
                        storage: str = "mcap", receive_delay_s: float = 0.0,
                        frame_id: str = "moon", child_frame_id: str = "lander",
-                       overwrite: bool = True) -> Path:
+                       overwrite: bool = True,
+                       strings: dict[str, list[tuple[float, str]]] | None = None) -> Path:
     """Write Odometry series to a rosbag2 folder, messages in receive-time order.
 
     ``topics`` maps topic names to series; each message's bag (receive) time is
-    its header stamp plus ``receive_delay_s``.
+    its header stamp plus ``receive_delay_s``. ``strings`` maps topic names to
+    ``(time [s], text)`` std_msgs/String messages (a mode or phase topic), written
+    at their time plus ``receive_delay_s``.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -93,18 +102,20 @@ def write_odometry_bag(path: Path, topics: dict[str, OdometrySeries], *,
     writer = Writer(path, version=9, storage_plugin=plugin)
     writer.open()
     enc = OdometryEncoder(frame_id, child_frame_id)
+    strings = strings or {}
     conns = {name: writer.add_connection(name, ODOMETRY, typestore=ts) for name in topics}
+    conns.update({name: writer.add_connection(name, STRING, typestore=ts) for name in strings})
     # merge by receive time (stable: topic order breaks ties)
-    stamps = []
-    for k, (name, s) in enumerate(topics.items()):
-        ns = np.round((np.asarray(s.t) + receive_delay_s) * 1e9).astype(np.int64)
-        stamps.append((ns, k, name))
-    allns = np.concatenate([ns for ns, _, _ in stamps])
-    which = np.concatenate([np.full(len(ns), k) for ns, k, _ in stamps])
-    idx = np.concatenate([np.arange(len(ns)) for ns, _, _ in stamps])
+    times = [np.asarray(s.t, dtype=float) for s in topics.values()]
+    times += [np.array([t for t, _ in msgs], dtype=float) for msgs in strings.values()]
+    stamps = [np.round((t + receive_delay_s) * 1e9).astype(np.int64) for t in times]
+    allns = np.concatenate(stamps)
+    which = np.concatenate([np.full(len(ns), k) for k, ns in enumerate(stamps)])
+    idx = np.concatenate([np.arange(len(ns)) for ns in stamps])
     order = np.lexsort((which, allns))
     encoded = [[enc.encode(*row) for row in s.rows()] for s in topics.values()]
-    names = list(topics)
+    encoded += [[encode_string(text) for _, text in msgs] for msgs in strings.values()]
+    names = list(topics) + list(strings)
     for o in order.tolist():
         k = int(which[o])
         writer.write(conns[names[k]], int(allns[o]), encoded[k][int(idx[o])])

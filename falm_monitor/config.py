@@ -298,8 +298,12 @@ class EstimatorConfig(_Validated):
         lo=0.0, hi=1e9,
     )
     amplitude_limit: float = param(
-        0.0, "||dX|| above this alarms whatever the growth (0 disables)", unit="dX units",
-        lo=0.0, hi=1e9,
+        0.0, "||dX|| above this has diverged: alarm whatever the growth (0: "
+        "divergence_factor times amplitude_floor)", unit="dX units", lo=0.0, hi=1e9,
+    )
+    divergence_factor: float = param(
+        3.0, "with amplitude_limit 0, the divergence limit in amplitude floors (with weights "
+        "1/tolerance: three tolerances); 0: no divergence alarm", lo=0.0, hi=1e6,
     )
     alpha_threshold: float = param(
         0.05, "growth condition: alpha above this", unit="1/s", lo=-1e6, hi=1e6
@@ -315,11 +319,34 @@ class EstimatorConfig(_Validated):
         lo=0.0, hi=1e6,
     )
     clear_s: float = param(
-        1.0, "the condition must be absent this long before the alarm clears (inf: latch)",
-        unit="s", lo=0.0, hi=math.inf,
+        1.0, "the alarm clears once ||dX|| has been back within amplitude_floor and not "
+        "growing this long (inf: latch)", unit="s", lo=0.0, hi=math.inf,
+    )
+    warning_sigma: float = param(
+        4.0, "early warning: alpha more than this many standard errors of its window slope "
+        "above 0 (0: no warning)", lo=0.0, hi=1e3,
+    )
+    warning_floor: float = param(
+        0.25, "early warning: only with ||dX|| above this (below amplitude_floor, so it "
+        "warns first)", unit="dX units", lo=0.0, hi=1e9,
+    )
+    noise_corr_s: float = param(
+        1.0, "correlation time of the navigation error (a filter's error wanders, it is not "
+        "white): the early warning's standard error counts the window's samples as this "
+        "correlated at least (0: only what the window itself shows)", unit="s", lo=0.0,
+        hi=1e6,
+    )
+    phase_settle_s: float = param(
+        5.0, "after a guidance phase change (phase_topic) nothing raises the alarm this "
+        "long (its transient is not instability): what would alarm warns", unit="s",
+        lo=0.0, hi=1e6,
     )
 
     def _check_relations(self) -> None:
+        if 0 < self.divergence_factor <= 1.0:
+            raise ConfigError(
+                f"parameter 'divergence_factor' = {self.divergence_factor!r} must exceed 1 "
+                "(the limit lies beyond the amplitude floor) or be 0 to disable")
         if self.amplitude_limit and self.amplitude_limit <= self.amplitude_floor:
             raise ConfigError(
                 f"parameter 'amplitude_limit' = {self.amplitude_limit!r} must exceed "
@@ -375,6 +402,13 @@ class MonitorConfig(_Validated):
     planar: bool = param(
         False, "compare in the x-y plane only: x, y, vx, vy, heading, yaw rate (wheeled "
         "robots); alignment fits a planar transform")
+    phase_topic: str = param(
+        "", "optional topic that marks guidance phase changes (gain steps, re-targeting): a "
+        "message whose payload differs from the last one's is a change (any type)",
+        read_only=True)
+    phase_type: str = param(
+        "std_msgs/msg/String", "message type of phase_topic (the node subscribes to it; the "
+        "replay compares payloads, whatever the type)", read_only=True)
     twist_frame: str = param(
         "child", "frame of nav_msgs/Odometry's twist: child (REP 105: child_frame_id, rotated "
         "into the pose frame before comparing) or header (publishers that put it in the pose "

@@ -1,11 +1,21 @@
 """The whole pipeline on the embedded default: simulated lunar descents, end to end.
 
-``falm demo [--out DIR]`` simulates a successful and a failed powered descent
-(:mod:`falm_monitor.sim`), writes them as ROS 2 bags (mcap), replays both with
+``falm demo [--out DIR]`` simulates three powered descents
+(:mod:`falm_monitor.sim`), writes them as ROS 2 bags (mcap), replays each with
 the shipped ``config/demo.yaml`` exactly as ``falm replay`` would, prints Table
 ``tab:lunar_metrics`` for failed vs successful with the paper's values beside
-ours, states when the alarm rose against the simulated touchdown failure, and
-writes the six telemetry figures and an HTML report.
+ours, checks the demo's claims and writes the six telemetry figures and an HTML
+report. Each scenario isolates one mechanism:
+
+* ``successful``: nominal dispersions; lands. Any alarm is false.
+* ``biased``: a 3 % thrust shortfall and no fault; lands. Its tracking error at
+  the guidance gate (a gain step with a 15 m error) is a transient, not an
+  instability: the phase topic tells the monitor, and it must not alarm.
+* ``failed``: the terminal fault alone (engine lag and an over-correcting gain
+  from 690 s) and no bias; crashes. An alarm before the fault's onset is false;
+  the lead time is stated from the onset and from the crash.
+
+The exit status is 1 when a claim does not hold (the lines say which).
 
 The simulator is not tuned to the paper's numbers (its telemetry is not public):
 the table shows the same *kind* of separation, not the same values.
@@ -14,7 +24,9 @@ the table shows the same *kind* of separation, not the same values.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from .config import load_config
@@ -29,6 +41,7 @@ PAPER_LUNAR = {
     "beta_max": ("Peak Variability beta_max", 0.6559, 1e-6),
 }
 PAPER_NOTE = {"beta_max": "< 1e-6"}
+EPOCH = 1.7e9  # the bags' clock: simulated time t is stamped EPOCH + t
 
 
 def demo_config_path() -> Path:
@@ -60,6 +73,57 @@ def lunar_table(failed: dict, success: dict) -> str:
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class Claim:
+    """One statement the demo makes, and whether it held."""
+
+    text: str
+    held: bool
+
+
+def detection(summary: dict, onset: float | None, end: float) -> dict:
+    """Alarm timing of a run against the event it names (times: simulated seconds).
+
+    Alarms raised before ``onset`` (all of them without a fault) are false; the
+    first alarm at or after it is the detection: its delay from the onset and
+    its lead before ``end`` (the crash or the touchdown).
+    """
+    raised = [a - EPOCH for a, _, _ in summary["alarm_intervals"]]
+    cut = math.inf if onset is None else onset
+    false = [a for a in raised if a < cut]
+    hits = [a for a in raised if a >= cut]
+    first = hits[0] if hits else None
+    return {"false_alarms": len(false), "first_false": false[0] if false else None,
+            "detected_at": first,
+            "delay_from_onset": None if first is None else first - onset,
+            "lead_before_end": None if first is None else end - first}
+
+
+def claims(results: dict) -> list[Claim]:
+    """Return the demo's claims, each about the mechanism its scenario isolates."""
+    (tel_s, s_s, d_s), (tel_b, s_b, d_b), (tel_f, s_f, d_f) = (
+        results[k] for k in ("successful", "biased", "failed"))
+    out = [Claim(f"successful descent {tel_s.outcome}, no alarm "
+                 f"({d_s['false_alarms']} false)",
+                 tel_s.outcome == "landed" and d_s["false_alarms"] == 0),
+           Claim(f"biased descent (thrust -3 %, no fault) {tel_b.outcome}, no alarm at its "
+                 f"gate transient ({d_b['false_alarms']} false; "
+                 f"{len(s_b['warning_intervals_since_start'])} warnings)",
+                 tel_b.outcome == "landed" and d_b["false_alarms"] == 0),
+           Claim(f"failed descent {tel_f.outcome}; no alarm before the fault "
+                 f"({d_f['false_alarms']} false)",
+                 tel_f.outcome == "crashed" and d_f["false_alarms"] == 0)]
+    if d_f["detected_at"] is not None:
+        out.append(Claim(
+            f"failed descent alarmed {d_f['delay_from_onset']:.1f} s after the fault's onset "
+            f"({tel_f.events['fault']:.0f} s), {d_f['lead_before_end']:.1f} s before the crash "
+            f"({tel_f.touchdown_speed:.1f} m/s at {tel_f.touchdown_t:.1f} s)",
+            d_f["lead_before_end"] > 0.0))
+    else:
+        out.append(Claim("failed descent: the fault was never alarmed", False))
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("falm-demo"),
                    help="output folder (default ./falm-demo)")
@@ -70,55 +134,62 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from .replay import replay_bag
     from .report import make_report
-    from .sim import FAILED, SUCCESS, simulate, write_bags
+    from .sim import BIASED, FAILED, SUCCESS, T_GATE, simulate_many, write_bags
 
     cfg_path = args.config or demo_config_path()
     config = load_config(cfg_path)
     out: Path = args.out
+    scenarios = (SUCCESS, BIASED, FAILED)
     results = {}
-    for sc in (SUCCESS, FAILED):
-        tel = simulate(sc)
-        bag = write_bags(tel, out / "bags" / sc.name, storage=args.storage)
+    for sc, tel in zip(scenarios, simulate_many(list(scenarios))):
+        bag = write_bags(tel, out / "bags" / sc.name, storage=args.storage, epoch=EPOCH)
         summary = replay_bag(bag, config, out / "replay" / sc.name)
-        results[sc.name] = (tel, summary)
+        onset = tel.events.get("fault")
+        results[sc.name] = (tel, summary, detection(summary, onset, tel.touchdown_t))
         print(f"simulated {sc.name} descent: {tel.outcome} at t = {tel.touchdown_t:.1f} s, "
               f"{tel.touchdown_speed:.2f} m/s; bag {bag}")
-    (tel_f, s_f), (tel_s, s_s) = results["failed"], results["successful"]
+    (_, s_s, _), (_, s_f, _) = results["successful"], results["failed"]
     print()
     print(lunar_table(s_f, s_s))
-    print()
     beats = [k for k in PAPER_LUNAR if s_f[k] > s_s[k]]
     print(f"failed above successful on {len(beats)} of {len(PAPER_LUNAR)} metrics"
           + ("" if len(beats) == len(PAPER_LUNAR) else
              f" (not on: {', '.join(k for k in PAPER_LUNAR if k not in beats)})"))
-    epoch = s_f["t_start"]
-    for name, (_tel, s) in results.items():
-        t0 = s["t_start"]
-        iv = [f"{a - t0:.1f}-{b - t0:.1f} s ({c})" for a, b, c in s["alarm_intervals"]]
-        print(f"alarm, {name}: {', '.join(iv) if iv else 'never raised'}")
-    if tel_f.outcome != "landed" and s_f["alarm_intervals"]:
-        terminal = [a - epoch for a, _, _ in s_f["alarm_intervals"]
-                    if a - epoch >= (tel_f.events.get("anomaly_end") or 0.0)]
-        if terminal:
-            lead = tel_f.touchdown_t - terminal[0]
-            print(f"lead time: the terminal alarm rose at {terminal[0]:.1f} s, "
-                  f"{lead:.1f} s before the failed touchdown ({tel_f.touchdown_speed:.1f} m/s "
-                  f"at {tel_f.touchdown_t:.1f} s)")
-    events = {
-        "failed": {"anomaly": tel_f.events.get("anomaly_start", float("nan")),
-                   "fault": tel_f.events.get("terminal_fault", float("nan")),
-                   "crash": tel_f.touchdown_t},
-        "successful": {"touchdown": tel_s.touchdown_t},
-    }
-    extra = ("<p>Simulated successful and failed powered lunar descents "
-             "(falm_monitor.sim): state = navigation estimate, reference = guidance "
-             "plan. Failed: thrust dispersion, a guidance-engine interaction at 290-318 s, "
-             "and a terminal engine-lag fault with an over-correcting gain from 690 s.</p>")
-    rep = make_report([out / "replay" / "failed", out / "replay" / "successful"],
-                      out / "report", "falm_monitor demo: simulated lunar descents", events,
+    print()
+    print("times below: simulated seconds from powered-descent initiation; guidance "
+          f"gate (phase change) at {T_GATE:.0f} s")
+    for name, (_tel, s, _d) in results.items():
+        iv = [f"{a - EPOCH:.1f}-{b - EPOCH:.1f} s ({c})" for a, b, c in s["alarm_intervals"]]
+        t0 = s["t_start"] - EPOCH
+        wr = [f"{a + t0:.1f}-{b + t0:.1f} s" for a, b in s["warning_intervals_since_start"]]
+        print(f"  {name:<11} alarm: {', '.join(iv) if iv else 'never raised'}; "
+              f"warning: {', '.join(wr[:4]) + (' ...' if len(wr) > 4 else '') or 'none'}")
+    checks = claims(results)
+    print()
+    for c in checks:
+        print(f"  [{'ok' if c.held else 'FAILED'}] {c.text}")
+    rel = {}  # the report's time base: seconds since each run's first sample
+    for name, (tel, s, _d) in results.items():
+        shift = EPOCH - s["t_start"]
+        ev = {"gate": T_GATE + shift, "touchdown" if tel.outcome == "landed" else "crash":
+              tel.touchdown_t + shift}
+        if "fault" in tel.events:
+            ev["fault"] = tel.events["fault"] + shift
+        rel[name] = ev
+    extra = ("<p>Simulated powered lunar descents (falm_monitor.sim): state = navigation "
+             "estimate, reference = guidance plan, phase = guidance phase. successful: "
+             "nominal; biased: 3 % thrust shortfall, no fault, lands; failed: engine-lag "
+             "fault with an over-correcting terminal gain from 690 s, no bias.</p><ul>"
+             + "".join(f"<li>{'ok' if c.held else 'FAILED'}: {c.text}</li>" for c in checks)
+             + "</ul>")
+    rep = make_report([out / "replay" / n for n in ("failed", "biased", "successful")],
+                      out / "report", "falm_monitor demo: simulated lunar descents", rel,
                       extra)
     print()
     print(f"outputs in {out}/: bags/ (ROS 2 bags), replay/ (indicators.csv, summary.json), "
           f"report/ (figures, {rep['html'].name})")
     print(f"open {rep['html']} in a browser")
+    if not all(c.held for c in checks):
+        print("the demo's claims did not all hold (FAILED above)", file=sys.stderr)
+        return 1
     return 0

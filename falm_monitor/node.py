@@ -74,6 +74,10 @@ TF_DYNAMIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                         history=HistoryPolicy.KEEP_LAST)
 
 
+_EVENT_TEXT = {"raised": "alarm raised", "cleared": "alarm cleared",
+               "warning": "growth warning", "warning_cleared": "growth warning cleared"}
+
+
 def _msg_class(name: str):
     pkg, _, cls = name.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), cls)
@@ -148,6 +152,10 @@ class _Monitor:
 
     def _make_pipeline(self, cfg: MonitorConfig) -> MonitorPipeline:
         pipe = MonitorPipeline(cfg)
+        if cfg.phase_topic:  # a Header's stamp changes every message: not a phase change
+            fields = _msg_class(cfg.phase_type).get_fields_and_field_types()
+            pipe.phase_header = next(iter(fields.items()), ("", ""))[:2] == (
+                "header", "std_msgs/Header")
         if cfg.align != "none":
             pipe.aligner = OnlineAligner(cfg)
         self._last = None
@@ -181,6 +189,10 @@ class _Monitor:
             self._subscribe(_msg_class(c.reference_type), "reference", self._on_reference, qos),
         ]
         self._tf_subs = []  # made when the frames first differ (_want_tf)
+        if c.phase_topic:  # guidance phase changes: compared as payloads, any type
+            self._subs.append(self.create_subscription(
+                _msg_class(c.phase_type), c.phase_topic, self._on_phase, 10, raw=True,
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
         self._timer = self.create_timer(c.diagnostics_period_s, self._publish_diagnostics)
         # sim time going backwards (bag loop, simulator reset): start over cleanly
         self._jump = self.get_clock().create_jump_callback(
@@ -256,6 +268,11 @@ class _Monitor:
         self.pipeline.reset()
         self.get_logger().info("time jumped backwards: monitor reset")
 
+    def _on_phase(self, raw: bytes) -> None:
+        if self._active and self.pipeline.on_phase(raw):
+            self.get_logger().info("guidance phase changed: window restarted, growth quiet "
+                                   f"for {self.config.estimator.phase_settle_s:g} s")
+
     def _on_reference(self, raw: bytes) -> None:
         if not self._active:
             return
@@ -290,9 +307,11 @@ class _Monitor:
         arr.layout.dim = self._layout_dims
         self._ind_pub.publish(arr)
         for ev in pipe.estimator.pop_events():
-            text = f"alarm {ev.kind} at t={ev.t:.3f} s (cause: {ev.cause})"
+            text = f"{_EVENT_TEXT.get(ev.kind, ev.kind)} at t={ev.t:.3f} s (cause: {ev.cause})"
             if ev.kind == "raised":  # one severity per call site: rclpy requires it
                 self.get_logger().error(text)
+            elif ev.kind == "warning":
+                self.get_logger().warning(text)
             else:
                 self.get_logger().info(text)
         now_pub = (ind.alarm, alarm_level(ind))
@@ -322,6 +341,8 @@ class _Monitor:
             values[f"input.{role}.dropped_estimated"] = str(dropped[role])
             values[f"input.{role}.message_lost"] = str(self._lost[role])
         values.update({f"pipeline.{k}": str(v) for k, v in pipe.counters.as_dict().items()})
+        if self.config.phase_topic:
+            values["pipeline.phase_changes"] = str(pipe.phase_changes)
         values.update({f"estimator.{k}": str(v)
                        for k, v in pipe.estimator.counters.as_dict().items()})
         if not pipe.alignment.identity:

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from .adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
-from .adapters.cdr import ABSENT_FIELDS
+from .adapters.cdr import ABSENT_FIELDS, without_header
 from .adapters.fields import Fields
 from .align import NO_ALIGNMENT, Alignment
 from .config import MonitorConfig
@@ -126,6 +126,10 @@ class MonitorPipeline:
         self.aligner = None  # the node's OnlineAligner, when it fits one
         self.last_reason = ""  # why the last state made no sample ('' if it made one)
         self.last_stamp: dict[str, float | None] = {"state": None, "reference": None}
+        self.phase: bytes | None = None  # the last phase message's payload
+        self.phase_header = False  # phase messages start with a Header (left out)
+        self.phase_changes = 0
+        self.phase_messages = 0
         # the node's raw subscriptions read CDR bytes with the replay's own layouts
         self.extractors = {r: CdrExtractor(sp.msgtype, self.perturbation.indices, sp.tf_child,
                                            self.frames_table) for r, sp in self.specs.items()}
@@ -180,6 +184,24 @@ class MonitorPipeline:
         what = self.references.add(f)
         if what:
             setattr(c, what, getattr(c, what) + 1)
+
+    def on_phase(self, payload: bytes) -> bool:
+        """Take a message of the phase topic; return whether it changes the phase.
+
+        A payload that differs from the last one is a guidance phase change (the
+        first message only sets the phase); with ``phase_header`` the header (its
+        stamp changes every message) is left out of the comparison. On a change
+        the estimator restarts its window at the next sample and nothing alarms
+        for ``phase_settle_s``.
+        """
+        self.phase_messages += 1
+        payload = without_header(payload) if self.phase_header else bytes(payload)
+        changed = self.phase is not None and payload != self.phase
+        self.phase = payload
+        if changed:
+            self.phase_changes += 1
+            self.estimator.phase_change()
+        return changed
 
     def on_tf(self, msg, static: bool = False) -> None:
         """Feed the transforms of one tf2_msgs/TFMessage (from /tf or /tf_static)."""
@@ -245,7 +267,7 @@ class MonitorPipeline:
         if isinstance(pair, str):
             return self._unmatched(pair)
         s_f, r_f = pair
-        if loc is _AFTER and f.t > self.references.times[-1]:
+        if loc is _BEFORE or loc is _AFTER and f.t > self.references.times[-1]:
             c.extrapolated += 1
         dx = self.perturbation.vector(s_f, r_f)
         speed = None
@@ -299,7 +321,8 @@ def _feed_tf(pipe: MonitorPipeline, tf: TfArrays | None) -> None:
 
 
 def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
-                   tf: TfArrays | None = None) -> tuple[BatchResult | None, np.ndarray]:
+                   tf: TfArrays | None = None, phase: list | None = None
+                   ) -> tuple[BatchResult | None, np.ndarray]:
     """Run one chunk of messages through ``pipe`` with the vectorised path.
 
     Returns the estimator's batch result over the samples this chunk produced and
@@ -311,14 +334,36 @@ def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     """
     m = match_arrays(pipe, state, ref, tf)
     if m is None:
-        return _process_streaming(pipe, state, ref, tf)
+        return _process_streaming(pipe, state, ref, tf, phase)
     st, rf, idx = m
     if not len(idx):
+        for _, payload in phase or ():
+            pipe.on_phase(payload)
         return None, np.zeros(0, dtype=np.intp)
     dx = pipe.perturbation.vectors(st, rf)
     speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
     pipe.counters.samples += len(idx)
-    return pipe.estimator.update_batch(st["t"], dx, speed), idx
+    if not phase:
+        return pipe.estimator.update_batch(st["t"], dx, speed), idx
+    # phase changes between samples: the estimator takes each before the next sample
+    seq = state.seq[idx]
+    parts, a = [], 0
+    for p_seq, payload in phase:
+        b = int(np.searchsorted(seq, p_seq))
+        if b > a:
+            parts.append(pipe.estimator.update_batch(st["t"][a:b], dx[a:b],
+                                                     None if speed is None else speed[a:b]))
+        a = b
+        pipe.on_phase(payload)
+    if a < len(idx) or not parts:
+        parts.append(pipe.estimator.update_batch(st["t"][a:], dx[a:],
+                                                 None if speed is None else speed[a:]))
+    return _join(parts), idx
+
+
+def _join(parts: list[BatchResult]) -> BatchResult:
+    cols = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+    return BatchResult(cols, [e for p in parts for e in p.events], parts[-1].counters)
 
 
 def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
@@ -399,7 +444,8 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
         st["pos"], st["vel"], st["quat"] = pipe.alignment.apply_batch(
             st.get("pos"), st.get("vel"), st.get("quat"))
         st = {k: v for k, v in st.items() if v is not None}
-    extrap = (loc[use] == _AFTER) & (ts[use] > T[np.maximum(m[use] - 1, 0)])
+    extrap = (loc[use] == _BEFORE) | ((loc[use] == _AFTER)
+                                      & (ts[use] > T[np.maximum(m[use] - 1, 0)]))
     ok, why = pipe.frames.express_batch(st, rf_at, st_g.seq[use], pipe.frames_table.names)
     for name, n in why.items():
         setattr(c, name, getattr(c, name) + n)
@@ -482,7 +528,8 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
 
 
 def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
-                       tf: TfArrays | None) -> tuple[BatchResult | None, np.ndarray]:
+                       tf: TfArrays | None, phase: list | None = None
+                       ) -> tuple[BatchResult | None, np.ndarray]:
     """Fallback of :func:`process_arrays`: interleave by arrival order, one at a time."""
     names = pipe.frames_table.names
     events = []
@@ -493,11 +540,16 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
     if tf is not None:
         for k in range(len(tf.seq)):
             events.append((int(tf.seq[k]), 2, k))
+    for k, (p_seq, _) in enumerate(phase or ()):
+        events.append((int(p_seq), 3, k))
     events.sort()
     rows: list[Indicators] = []
     src: list[int] = []
     c = pipe.counters
     for _, kind, k in events:
+        if kind == 3:
+            pipe.on_phase(phase[k][1])
+            continue
         if kind == 2:
             pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
                         tuple(tf.trans[k].tolist()), tuple(tf.quat[k].tolist()),

@@ -43,6 +43,7 @@ class Plan:
     state_topic: str
     reference_topic: str
     tf_topics: tuple[str, ...] = ()
+    phase_topic: str = ""
 
 
 @dataclass
@@ -54,6 +55,7 @@ class Chunk:
     tf: TfArrays | None
     n_read: int
     state_recv_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    phase: list = field(default_factory=list)  # (arrival number, payload) of phase messages
 
 
 def _match(topics: dict, name: str, role: str, where: str = "bag") -> str:
@@ -92,6 +94,10 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
             is not CDR, a topic with no messages.
     """
     if isinstance(src, UlogSource):
+        if config.phase_topic:
+            raise InputError(f"phase_topic '{config.phase_topic}' is set, but a ULog log has "
+                             "no ROS topics to take guidance phases from; leave phase_topic "
+                             "empty for ULog logs")
         st, rf = ulog_topics(config, explicit)
         st, rf = (_match(src.data, st, "state", "ULog"),
                   _match(src.data, rf, "reference", "ULog"))
@@ -137,7 +143,8 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
         raise InputError(f"the log's types do not fit the configuration: {err}") from None
     tf = tuple(t for t in TF_TOPICS if t in topics and topics[t].msgtype ==
                "tf2_msgs/msg/TFMessage" and t not in names.values())
-    return config, Plan(names["state"], names["reference"], tf)
+    phase = _match(topics, config.phase_topic, "phase") if config.phase_topic else ""
+    return config, Plan(names["state"], names["reference"], tf, phase)
 
 
 # -- reading in chunks --------------------------------------------------------------
@@ -183,6 +190,8 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
     role_of = {plan.state_topic: 0, plan.reference_topic: 1}
     for t in plan.tf_topics:
         role_of[t] = 3 if TF_TOPICS[t] else 2
+    if plan.phase_topic:
+        role_of[plan.phase_topic] = 4
     # the roles by connection identity (the storages yield their own connection objects)
     by_id = {id(c): role_of[name] for name in role_of for c in src.topics[name].connections}
     sc = src.topics[plan.state_topic].connections
@@ -194,6 +203,7 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
         # the per-message loop is the replay's floor: keep it to appends
         s_raw, s_recv, s_seq, r_raw, r_recv, r_seq, t_raw, t_seq, t_static = (
             [], [], [], [], [], [], [], [], [])
+        phase: list = []
         k = read
         try:
             for conn, ts, raw in islice(it, chunk):
@@ -206,6 +216,8 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
                     r_raw.append(raw)
                     r_recv.append(ts)
                     r_seq.append(k)
+                elif role == 4:
+                    phase.append((k, bytes(raw)))
                 else:
                     t_raw.append(raw)
                     t_seq.append(k)
@@ -219,7 +231,7 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
             tf = _tf_arrays(t_raw, np.asarray(t_seq, np.int64), t_static) if t_raw else None
             yield Chunk(_arrays(st_ext, s_raw, s_recv, np.asarray(s_seq, np.int64)),
                         _arrays(rf_ext, r_raw, r_recv, np.asarray(r_seq, np.int64)), tf, n,
-                        np.asarray(s_recv, np.int64))
+                        np.asarray(s_recv, np.int64), phase)
         if damage is None and n < chunk:
             return
     raise damage

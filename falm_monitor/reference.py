@@ -14,11 +14,13 @@ The node applies them message by message (:class:`ReferenceBuffer`,
 * A state between two buffered references gets their linear interpolation
   (slerp for the orientation), stale (``stale_reference``) when the nearer one
   is more than ``reference_timeout_s`` away.
-* A state older than every reference gets the oldest, stale beyond the timeout.
-* A state newer than every reference gets the linear extrapolation of the last
-  two (the newest alone when there is one): ``extrapolated`` when it is newer
-  than the newest, refused beyond ``max_extrapolation_s``
-  (``beyond_extrapolation``) and beyond the timeout (``stale_reference``).
+* A state outside the buffered references gets the linear extrapolation of the
+  two nearest (the newest two after them, the oldest two before them),
+  ``extrapolated``; refused (``beyond_extrapolation``) further than
+  ``max_extrapolation_s`` and when only one reference is buffered: a held
+  reference of a moving vehicle is off by its speed times the age, a silent
+  error. Stale (``stale_reference``) beyond the timeout. A state at exactly
+  a reference's stamp gets that reference.
 * No reference yet: ``no_reference``.
 """
 
@@ -38,8 +40,8 @@ class Loc(IntEnum):
     """Where a state's stamp falls among the buffered references."""
 
     INSIDE = 0  # interpolated (or exactly at a reference)
-    BEFORE = 1  # older than every reference: the oldest, held
-    AFTER = 2  # at or after the newest: extrapolated
+    BEFORE = 1  # older than every reference: extrapolated back from the oldest two
+    AFTER = 2  # at or after the newest: extrapolated from the newest two
     STALE = 3  # the reference is more than reference_timeout_s away
     BEYOND = 4  # extrapolation further than max_extrapolation_s
     NONE = 5  # no reference (none yet, or none since a rejected one)
@@ -98,22 +100,24 @@ def locate(times: list[float], t: float, timeout: float, max_extrap: float
     if n == 0:
         return _NONE, 0, 0, 0.0
     i = bisect_right(times, t)
-    if i == 0:
-        return (_STALE if times[0] - t > timeout else _BEFORE), 0, 0, 0.0
-    if i < n:
+    if 0 < i < n:
         t0, t1 = times[i - 1], times[i]
         if min(t - t0, t1 - t) > timeout:
             return _STALE, 0, 0, 0.0
         return _INSIDE, i - 1, i, (t - t0) / (t1 - t0)
-    age = t - times[-1]
+    if i == 0:
+        loc, age, j0 = _BEFORE, times[0] - t, 0
+    else:
+        loc, age, j0 = _AFTER, t - times[-1], n - 1
+        if age == 0.0:  # exactly at the newest
+            return _AFTER, j0, j0, 0.0
     if age > timeout:
         return _STALE, 0, 0, 0.0
-    if age > max_extrap:
+    if age > max_extrap or n == 1:
         return _BEYOND, 0, 0, 0.0
-    if n == 1:
-        return _AFTER, 0, 0, 0.0
-    t0, t1 = times[-2], times[-1]
-    return _AFTER, n - 2, n - 1, (t - t0) / (t1 - t0)
+    j0 = 0 if i == 0 else n - 2
+    t0, t1 = times[j0], times[j0 + 1]
+    return loc, j0, j0 + 1, (t - t0) / (t1 - t0)
 
 
 def locate_batch(T: np.ndarray, lo: np.ndarray, m: np.ndarray, t: np.ndarray,
@@ -133,23 +137,25 @@ def locate_batch(T: np.ndarray, lo: np.ndarray, m: np.ndarray, t: np.ndarray,
     after = has & (i == m) & ~before
     inside = has & ~before & ~after
     n_buf = m - lo
+    # the pair each state uses: around it, the newest two after, the oldest two before
     j0 = np.where(inside, i - 1, np.where(after, np.maximum(m - 2, lo), lo))
-    j1 = np.where(inside, i, np.where(after, m - 1, lo))
+    j1 = np.where(inside, i, np.where(after, m - 1, np.minimum(lo + 1, m - 1)))
     j0 = np.where(has, j0, 0)
     j1 = np.where(has, j1, 0)
     t0, t1 = T[j0], T[j1]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = np.where(j1 > j0, (t - t0) / (t1 - t0), 0.0)
-    single = after & (n_buf == 1)
-    u = np.where(single | before, 0.0, u)
+    age = np.where(before, T[np.minimum(lo, len(T) - 1)] - t, t - T[np.maximum(m - 1, 0)])
+    at_newest = after & (age == 0.0)
+    j0 = np.where(at_newest, j1, j0)
+    u = np.where(at_newest, 0.0, u)
+    outside = (before | after) & ~at_newest
     loc = np.full(N, int(_NONE), dtype=np.int8)
     loc[inside] = _INSIDE
     loc[before] = _BEFORE
     loc[after] = _AFTER
-    age = t - T[np.maximum(m - 1, 0)]
-    stale = ((before & (t0 - t > timeout)) | (inside & (np.minimum(t - t0, t1 - t) > timeout))
-             | (after & (age > timeout)))
-    beyond = after & ~stale & (age > max_extrap)
+    stale = (inside & (np.minimum(t - t0, t1 - t) > timeout)) | (outside & (age > timeout))
+    beyond = outside & ~stale & ((age > max_extrap) | (n_buf == 1))
     loc[stale] = _STALE
     loc[beyond] = _BEYOND
     return loc, j0, j1, u

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .adapters.cdr import header_first
 from .align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
 from .bags import BagReadError, BagSource, open_log, sniff
 from .config import ConfigError, MonitorConfig, load_values
@@ -48,6 +49,15 @@ def open_source(path: Path) -> BagSource | UlogSource:
     if path.is_file() and sniff(path) == "ulog":
         return open_ulog(path)
     return open_log(path)
+
+
+def _phase_header(info) -> bool:
+    """Whether the phase topic's messages start with a Header (from the log's definition)."""
+    msgdef = getattr(info.connections[0], "msgdef", None) if info.connections else None
+    text = ""
+    if msgdef is not None and getattr(getattr(msgdef, "format", None), "name", "") == "MSG":
+        text = msgdef.data or ""
+    return header_first(info.msgtype, text)
 
 
 def _fit_offline(src, config: MonitorConfig, plan: Plan) -> Alignment:
@@ -106,7 +116,8 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
                             rt = np.concatenate([[ref_last], rt])
                         ref_steps += np.diff(rt)[:1000].tolist()
                         ref_last = float(rt[-1]) if len(rt) else ref_last
-                    res, src_idx = process_arrays(pipe, ch.state, ch.reference, ch.tf)
+                    res, src_idx = process_arrays(pipe, ch.state, ch.reference, ch.tf,
+                                                  ch.phase)
                     if res is not None:
                         acc = res["accepted"]
                         rows = {k: v[acc] for k, v in res.items()}
@@ -188,6 +199,8 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         if config.align != "none":
             alignment = _fit_offline(src, config, plan)
             pipe = MonitorPipeline(config, alignment)
+        if plan.phase_topic:
+            pipe.phase_header = _phase_header(src.topics[plan.phase_topic])
         stats, read, damage = _replay_into(src, config, plan, pipe, run.path, write_bag,
                                            progress)
         claimed = _claimed(src, plan)
@@ -196,11 +209,13 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
                              "reference topics, but none could be read (truncated or "
                              "corrupted?)")
         topics = {"state": plan.state_topic, "reference": plan.reference_topic,
+                  "phase": plan.phase_topic,
                   "state_type": config.state_type, "reference_type": config.reference_type,
                   "tf": list(plan.tf_topics), "frames": {"state": pr.state_frame,
                                                          "reference": pr.reference_frame}}
         summary = build_summary(log, pipe, stats, topics, {
-            "n_read": read, "n_claimed": claimed, "log_kind": src.kind})
+            "n_read": read, "n_claimed": claimed, "log_kind": src.kind,
+            "phase_changes": pipe.phase_changes})
         warnings = list(pipe.warnings) + list(src.notes)
         warnings += diagnose(summary, config, float(np.median(stats.ref_steps))
                              if stats.ref_steps else pr.reference_period)

@@ -1,8 +1,10 @@
-"""Flight-like powered lunar descent: the demo's telemetry source.
+"""Flight-like powered lunar descent: the demo's and the detection campaign's telemetry.
 
 The paper's telemetry is not public; this simulator makes the same kind of data
 (navigation state and guidance reference of a descent), physically, without
-being tuned to the paper's numbers.
+being tuned to the paper's numbers. Many descents run at once
+(:func:`simulate_many`, vectorised across runs); each run's noise comes from
+its own generator, so a run is the same whatever it is simulated with.
 
 Model (SI units, flat Moon, frame: x downrange, y crossrange, z altitude):
 
@@ -11,33 +13,40 @@ Model (SI units, flat Moon, frame: x downrange, y crossrange, z altitude):
   limits), thrust vector lagging the command with a first-order engine lag
   ``tau``, thrust dispersion (a bias and white noise on the delivered thrust).
 * Start near 30 km altitude at 1.69 km/s horizontal speed (PDI of a
-  Chandrayaan-like descent), dispersed by 50 m and 0.3 m/s per axis (1 sigma).
+  Chandrayaan-like descent), dispersed by ``init_pos_sigma`` and
+  ``init_vel_sigma`` per axis (1 sigma); guidance plans from where the vehicle
+  is at powered-descent initiation.
 * Reference (guidance) trajectory: a two-phase ZEM/ZEV optimal-guidance plan
   (zero-effort miss / velocity), braking to a high gate 800 m above and 500 m
   short of the site, then terminal descent to 30 m over the site at 1.5 m/s and a
   constant-rate descent to touchdown, flown open loop on the ideal model. It is
-  what the ``reference`` topic publishes.
+  what the ``reference`` topic publishes; ``phase`` says which phase it is in.
 * Flight: the vehicle tracks the plan with a PD law ``a = a_ref + w^2 (r_ref -
   r_nav) + 2 zeta w (v_ref - v_nav)`` on its navigation estimate ``r_nav``:
-  IMU dead reckoning with drifting accelerometer bias, corrected by a radar
-  altimeter every second (a complementary filter). The ``state`` topic
+  IMU dead reckoning with drifting accelerometer bias, corrected every second
+  by a radar altimeter (altitude) and a Doppler velocimeter (horizontal
+  velocity), a complementary filter; horizontal position is not observed, so it
+  drifts slowly (the site miss, which the monitor cannot see). The ``state`` topic
   publishes the navigation estimate; ``truth`` the simulated truth.
 
-Failure mechanism (documented, physical): with engine lag ``tau`` the tracking
-loop ``tau s^3 + s^2 + 2 zeta w s + w^2`` is stable only while ``w < 2 zeta / tau``
-(Routh). In the failed descent the engine response degrades (``tau`` 0.25 s ->
-1.1 s, a throttle-valve fault) and the terminal guidance gain is scheduled up to
-over-correct the remaining dispersion (``w`` 0.6 -> 1.8 rad/s), so the terminal
-loop is unstable: the perturbation oscillates with growing amplitude, the throttle
-saturates and the vehicle reaches the ground fast. Earlier (about 290-320 s) a
-smaller guidance-engine interaction (a re-targeting gain bump during a lag
-transient) gives a bounded burst of growth that the loop recovers from.
+Faults (:class:`Fault`; ``magnitude`` per kind in :data:`FAULT_KINDS`) act from
+``onset_s`` for ``duration_s``. Failure mechanism of the demo's failed descent
+(documented, physical): with engine lag ``tau`` the tracking loop ``tau s^3 + s^2
++ 2 zeta w s + w^2`` is stable only while ``w < 2 zeta / tau`` (Routh). The
+engine response degrades (``tau`` 0.25 s -> 1.5 s, a throttle-valve fault) while
+the terminal gain over-corrects (``w`` 0.6 -> 1.8 rad/s): the terminal loop is
+unstable, the perturbation oscillates with growing amplitude, the throttle
+saturates and the vehicle reaches the ground fast.
+
+Outcome from the truth (:data:`LANDING`): a touchdown faster than 3 m/s, more
+than 15 degrees off vertical, or more than 100 m from the site is a failure.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from enum import Enum
 
 import numpy as np
 
@@ -53,9 +62,47 @@ class Vehicle:
     isp: float = 315.0  # s
 
 
+class FaultKind(str, Enum):
+    """The fault kinds (their ``magnitude``: :data:`FAULT_KINDS`)."""
+
+    ENGINE_LAG = "engine_lag"
+    THRUST_LOSS = "thrust_loss"
+    ACCEL_BIAS = "accel_bias"
+    ALTIMETER_DROPOUT = "altimeter_dropout"
+    GAIN_OVERCORRECTION = "gain_overcorrection"
+    BENIGN_TRANSIENT = "benign_transient"
+
+
+#: What ``magnitude`` means for each kind.
+FAULT_KINDS = {
+    FaultKind.ENGINE_LAG: "the engine's time constant becomes this [s] (nominal 0.25)",
+    FaultKind.THRUST_LOSS: "the delivered thrust drops by this fraction",
+    FaultKind.ACCEL_BIAS: "an accelerometer bias step of this [m/s^2] on x and z: "
+                          "navigation drift",
+    FaultKind.ALTIMETER_DROPOUT: "unused: the altimeter and velocimeter stop updating "
+                                 "navigation (dead reckoning only)",
+    FaultKind.GAIN_OVERCORRECTION: "the tracking gain w is multiplied by this",
+    FaultKind.BENIGN_TRANSIENT: "for duration_s the engine lag is this [s] and the gain "
+                                "1.25 times: a bounded burst the loop recovers from",
+}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault of a run: ``kind`` from ``onset_s`` for ``duration_s`` (inf: to the end)."""
+
+    kind: str
+    onset_s: float
+    magnitude: float = 0.0
+    duration_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        FaultKind(self.kind)  # a ValueError names an unknown kind
+
+
 @dataclass(frozen=True)
 class Scenario:
-    """One descent: its faults and the guidance gains, all documented in the module."""
+    """One descent: its seed, dispersions, guidance gains and faults."""
 
     name: str
     seed: int
@@ -65,24 +112,32 @@ class Scenario:
     w_brake: float = 0.08  # tracking bandwidth in braking [rad/s]
     w_term: float = 0.6  # terminal [rad/s]
     zeta: float = 0.8
-    fault_time: float | None = None  # terminal fault: tau -> tau_fault, w -> w_fault
-    tau_fault: float = 1.5
-    w_fault: float = 1.8
     # white jitter on the published navigation state; 0: a filter's output is
     # smooth (its errors are correlated), as in flight telemetry
     nav_noise_pos: float = 0.0  # [m]
     nav_noise_vel: float = 0.0  # [m/s]
-    # delivery dispersion at powered-descent initiation (per axis, 1 sigma)
-    init_pos_sigma: float = 50.0  # [m]
+    init_pos_sigma: float = 50.0  # delivery dispersion at PDI, per axis [m]
     init_vel_sigma: float = 0.3  # [m/s]
-    anomaly: tuple[float, float] | None = None  # (start, end) of the early interaction
-    tau_anomaly: float = 2.4
-    w_anomaly: float = 0.75
+    faults: tuple[Fault, ...] = ()
 
 
+TERMINAL_FAULT = (Fault("engine_lag", 690.0, 1.5), Fault("gain_overcorrection", 690.0, 3.0))
 SUCCESS = Scenario("successful", seed=11)
-FAILED = Scenario("failed", seed=12, thrust_bias=-0.03, fault_time=690.0,
-                  anomaly=(290.0, 318.0))
+FAILED = Scenario("failed", seed=12, faults=TERMINAL_FAULT)
+#: a thrust bias alone lands safely: its gate transient must not alarm
+BIASED = Scenario("biased", seed=12, thrust_bias=-0.03)
+
+
+@dataclass(frozen=True)
+class Landing:
+    """Thresholds of a successful touchdown (the truth decides the label)."""
+
+    max_speed: float = 3.0  # m/s
+    max_tilt_deg: float = 15.0  # thrust axis from vertical at touchdown
+    max_miss: float = 100.0  # m from the site
+
+
+LANDING = Landing()
 
 
 @dataclass
@@ -103,20 +158,18 @@ class Telemetry:
     touchdown_speed: float
     outcome: str
     events: dict = field(default_factory=dict)
-
-
-def _zem_zev(r, v, rf, vf, tgo):
-    """ZEM/ZEV optimal control acceleration (gravity compensated through g)."""
-    g = np.array([0.0, 0.0, -G_MOON])
-    zem = rf - (r + v * tgo + 0.5 * g * tgo * tgo)
-    zev = vf - (v + g * tgo)
-    return 6.0 * zem / (tgo * tgo) - 2.0 * zev / tgo
+    phase: np.ndarray | None = None  # guidance phase of each sample: 0, 1, 2
+    tilt_deg: float = math.nan
+    miss: float = math.nan
+    ref_acc: np.ndarray | None = None  # the plan's thrust acceleration (for baselines)
 
 
 R0 = np.array([0.0, 0.0, 30_000.0])
 V0 = np.array([1690.0, 0.0, 0.0])
 T_GATE = 680.0
 T_LAND = 740.0
+T_END = T_LAND + 40.0  # the plan holds the final descent rate after T_LAND
+PHASES = ("braking", "terminal", "final")
 
 
 def _site():
@@ -127,34 +180,43 @@ def _site():
     return gate, land
 
 
-def _quat_from_dir(d: np.ndarray) -> np.ndarray:
-    """Body z-axis along the thrust direction (x, y, z, w)."""
-    z = np.array([0.0, 0.0, 1.0])
-    d = d / (np.linalg.norm(d) or 1.0)
-    axis = np.cross(z, d)
-    s = np.linalg.norm(axis)
-    c = float(np.dot(z, d))
-    if s < 1e-12:
-        return np.array([0.0, 0.0, 0.0, 1.0])
-    ang = math.atan2(s, c)
-    axis = axis / s * math.sin(ang / 2)
-    return np.array([axis[0], axis[1], axis[2], math.cos(ang / 2)])
+def _zem_zev(r, v, rf, vf, tgo):
+    """ZEM/ZEV optimal control acceleration (gravity compensated through g), rows."""
+    g = np.array([0.0, 0.0, -G_MOON])
+    tgo = np.asarray(tgo, dtype=float)
+    zem = rf - (r + v * tgo + 0.5 * g * tgo * tgo)
+    zev = vf - (v + g * tgo)
+    return 6.0 * zem / (tgo * tgo) - 2.0 * zev / tgo
 
 
-T_END = T_LAND + 40.0  # the plan holds the final descent rate after T_LAND
+def _limit(f: np.ndarray, vehicle: Vehicle) -> np.ndarray:
+    """Thrust force rows clipped to the throttle range."""
+    mag = np.linalg.norm(f, axis=-1, keepdims=True)
+    lim = np.clip(mag, vehicle.throttle_min * vehicle.thrust_max, vehicle.thrust_max)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(mag > 0, f * (lim / mag), f)
 
 
-def plan(dt: float = 0.02, vehicle: Vehicle = Vehicle()):
+def _phase_of(t: np.ndarray | float):
+    return np.where(t < T_GATE, 0, np.where(t < T_LAND - 1.0, 1, 2))
+
+
+def plan(dt: float = 0.02, vehicle: Vehicle = Vehicle(), r0=None, v0=None):
     """Return the guidance plan (t, r_ref, v_ref, a_ref): ZEM/ZEV on the ideal model.
 
     Braking to the high gate until ``T_GATE``, terminal descent to the site until
     ``T_LAND``, then a constant 1.5 m/s descent until the flight touches down.
+    ``r0``/``v0`` (3,) or (R, 3): where it starts (default the nominal PDI); with
+    rows, one plan per row (shapes (n,) and (n, R, 3)).
     """
+    r = np.atleast_2d(R0 if r0 is None else np.asarray(r0, float)).copy()
+    v = np.atleast_2d(V0 if v0 is None else np.asarray(v0, float)).copy()
+    one = r0 is None or np.ndim(r0) == 1
     (rg, vg), (rl, vl) = _site()
     n = int(round(T_END / dt)) + 1
     t = np.arange(n) * dt
-    r, v, m = R0.copy(), V0.copy(), vehicle.mass0
-    R, V, A = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    m = np.full((len(r), 1), vehicle.mass0)
+    R, V, A = (np.zeros((n, len(r), 3)) for _ in range(3))
     g = np.array([0.0, 0.0, -G_MOON])
     for k in range(n):
         tk = t[k]
@@ -164,103 +226,190 @@ def plan(dt: float = 0.02, vehicle: Vehicle = Vehicle()):
             a = _zem_zev(r, v, rl, vl, T_LAND - tk)
         else:  # hold the final descent rate: thrust balances gravity, damp the rest
             a = -g + 1.0 * (vl - v)
-        f = m * a  # ZEM/ZEV returns the thrust acceleration; then the throttle limits
-        mag = np.linalg.norm(f)
-        lim = np.clip(mag, vehicle.throttle_min * vehicle.thrust_max, vehicle.thrust_max)
-        f = f * (lim / mag) if mag > 0 else f
+        f = _limit(m * a, vehicle)  # the thrust acceleration, then the throttle limits
         acc = f / m + g
         R[k], V[k], A[k] = r, v, acc - g
         r = r + v * dt + 0.5 * acc * dt * dt
         v = v + acc * dt
-        m -= lim / (vehicle.isp * G0) * dt
+        m = m - np.linalg.norm(f, axis=1, keepdims=True) / (vehicle.isp * G0) * dt
+    if one:
+        return t, R[:, 0], V[:, 0], A[:, 0]
     return t, R, V, A
+
+
+def _schedules(scenarios: list[Scenario], kind: FaultKind):
+    """Per run: onset, end and magnitude of its fault of ``kind`` (inf onset: none)."""
+    on = np.full(len(scenarios), np.inf)
+    end = np.full(len(scenarios), np.inf)
+    mag = np.zeros(len(scenarios))
+    for i, sc in enumerate(scenarios):
+        for f in sc.faults:
+            if FaultKind(f.kind) is kind:
+                on[i], end[i], mag[i] = f.onset_s, f.onset_s + f.duration_s, f.magnitude
+    return on, end, mag
+
+
+def _noise(sc: Scenario, n: int, n_alt: int):
+    """Return a run's own random draws (its generator alone: batching cannot change them)."""
+    rng = np.random.default_rng(sc.seed)
+    return {"r0": rng.normal(0.0, sc.init_pos_sigma, 3),
+            "v0": rng.normal(0.0, sc.init_vel_sigma, 3),
+            "bias0": rng.normal(0.0, 2e-4, 3), "thrust": rng.standard_normal(n),
+            "bias_rw": rng.normal(0.0, 2e-6, (n, 3)), "acc": rng.normal(0.0, 2e-3, (n, 3)),
+            "alt": rng.normal(0.0, 0.5, n_alt), "dop": rng.normal(0.0, 0.05, (n_alt, 3)),
+            "nav_pos": rng.standard_normal((n, 3)),
+            "nav_vel": rng.standard_normal((n, 3))}
+
+
+def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 0.02,
+                  vehicle: Vehicle = Vehicle()) -> list[Telemetry]:
+    """Fly several scenarios at once (vectorised across runs); one Telemetry each."""
+    S = len(scenarios)
+    if S == 0:
+        return []
+    n = int(round(T_END / dt)) + 1
+    alt_every = int(round(1.0 / dt))
+    noise = [_noise(sc, n, n // alt_every + 1) for sc in scenarios]
+    stack = {k: np.stack([z[k] for z in noise]) for k in noise[0]}
+    r = R0 + stack["r0"]
+    v = V0 + stack["v0"]
+    t, Rr, Vr, Ar = plan(dt, vehicle, r, v)  # guidance plans from where it is at PDI
+    par = {k: np.array([getattr(sc, k) for sc in scenarios]) for k in
+           ("tau", "thrust_bias", "thrust_noise", "w_brake", "w_term", "zeta", "nav_noise_pos",
+            "nav_noise_vel")}
+    sch = {k: _schedules(scenarios, k) for k in FaultKind}
+    g = np.array([0.0, 0.0, -G_MOON])
+    m = np.full((S, 1), vehicle.mass0)
+    f = m * Ar[0]
+    r_nav, v_nav = r.copy(), v.copy()
+    acc_bias = stack["bias0"].copy()
+    every = max(1, int(round(1.0 / (rate_hz * dt))))
+    n_out = (n - 1) // every + 1
+    out = {k: np.full((n_out, S, 3), np.nan) for k in ("tp", "tv", "np", "nv", "rp", "rv", "dir")}
+    thr = np.full((n_out, S), np.nan)
+    alive = np.ones(S, dtype=bool)
+    td_t, td_v = np.full(S, np.nan), np.full(S, np.nan)
+    td_pos, td_dir = np.full((S, 3), np.nan), np.full((S, 3), np.nan)
+    idx = np.arange(S)
+    for k in range(n):
+        tk = t[k]
+
+        def active(kind, tk=tk):
+            on, end, mag = sch[kind]
+            return (tk >= on) & (tk < end), mag
+
+        tau = par["tau"].copy()
+        w = par["w_brake"] if tk < T_GATE else par["w_term"]
+        a_b, m_b = active(FaultKind.BENIGN_TRANSIENT)
+        tau = np.where(a_b, m_b, tau)
+        w = np.where(a_b, 1.25 * w, w)
+        a_l, m_l = active(FaultKind.ENGINE_LAG)
+        tau = np.where(a_l, m_l, tau)
+        a_g, m_g = active(FaultKind.GAIN_OVERCORRECTION)
+        w = np.where(a_g, w * m_g, w)
+        a_cmd = (Ar[k] + (w * w)[:, None] * (Rr[k] - r_nav)
+                 + (2.0 * par["zeta"] * w)[:, None] * (Vr[k] - v_nav))
+        f_cmd = _limit(m * a_cmd, vehicle)
+        f = f + (f_cmd - f) * (dt / np.maximum(tau, dt))[:, None]  # engine lag
+        a_t, m_t = active(FaultKind.THRUST_LOSS)
+        gain = (1.0 + par["thrust_bias"] + par["thrust_noise"] * stack["thrust"][:, k]) * \
+            np.where(a_t, 1.0 - m_t, 1.0)
+        delivered = f * gain[:, None]
+        acc = delivered / m + g
+        if k % every == 0:
+            j = k // every
+            live = alive
+            out["tp"][j, live], out["tv"][j, live] = r[live], v[live]
+            out["np"][j, live] = r_nav[live] + par["nav_noise_pos"][live, None] * \
+                stack["nav_pos"][live, k]
+            out["nv"][j, live] = v_nav[live] + par["nav_noise_vel"][live, None] * \
+                stack["nav_vel"][live, k]
+            out["rp"][j, live], out["rv"][j, live] = Rr[k][live], Vr[k][live]
+            out["dir"][j, live] = f[live]
+            thr[j, live] = np.linalg.norm(f[live], axis=1) / vehicle.thrust_max
+        r = r + v * dt + 0.5 * acc * dt * dt
+        v = v + acc * dt
+        m = m - np.linalg.norm(delivered, axis=1, keepdims=True) / (vehicle.isp * G0) * dt
+        # navigation: propagated with the measured (biased) acceleration
+        acc_bias = acc_bias + stack["bias_rw"][:, k] * math.sqrt(dt)
+        a_a, m_a = active(FaultKind.ACCEL_BIAS)
+        step = np.where(a_a, m_a, 0.0)[:, None] * np.array([1.0, 0.0, 1.0])
+        acc_meas = acc - g + acc_bias + step + stack["acc"][:, k]
+        a_nav = acc_meas + g
+        r_nav = r_nav + v_nav * dt + 0.5 * a_nav * dt * dt
+        v_nav = v_nav + a_nav * dt
+        if k % alt_every == 0:  # radar altimeter and Doppler velocimeter, 1 Hz
+            a_d, _ = active(FaultKind.ALTIMETER_DROPOUT)
+            meas = r[:, 2] + stack["alt"][:, k // alt_every]
+            upd = ~a_d
+            r_nav[upd, 2] += 0.3 * (meas[upd] - r_nav[upd, 2])
+            v_nav[upd, 2] += 0.05 * (meas[upd] - r_nav[upd, 2])
+            dop = v + stack["dop"][:, k // alt_every]
+            v_nav[upd, :2] += 0.1 * (dop[upd, :2] - v_nav[upd, :2])
+        down = alive & (r[:, 2] <= 0.0)
+        if down.any():
+            td_t[down] = tk + dt
+            td_v[down] = np.linalg.norm(v[down], axis=1)
+            td_pos[down], td_dir[down] = r[down], f[down]
+            alive &= ~down
+            if not alive.any():
+                break
+    return [_telemetry(sc, i, t, every, out, thr, td_t, td_v, td_pos, td_dir, Ar)
+            for i, sc in zip(idx, scenarios)]
+
+
+def _telemetry(sc, i, t, every, out, thr, td_t, td_v, td_pos, td_dir, Ar) -> Telemetry:
+    ts = t[::every][:len(thr)]
+    keep = np.isfinite(thr[:, i])
+    site = _site()[1][0]
+    miss = float(np.linalg.norm(td_pos[i, :2] - site[:2])) if np.isfinite(td_t[i]) else math.nan
+    d = td_dir[i]
+    tilt = float(np.degrees(np.arccos(np.clip(d[2] / (np.linalg.norm(d) or 1.0), -1, 1)))) \
+        if np.isfinite(td_t[i]) else math.nan
+    speed = float(td_v[i])
+    ok = speed <= LANDING.max_speed and tilt <= LANDING.max_tilt_deg and miss <= LANDING.max_miss
+    outcome = "no touchdown" if math.isnan(td_t[i]) else ("landed" if ok else "crashed")
+    events: dict[str, float] = {"touchdown": float(td_t[i]), "gate": T_GATE}
+    for fl in sc.faults:
+        events.setdefault(f"fault_{fl.kind}", fl.onset_s)
+    if sc.faults:
+        events["fault"] = min(fl.onset_s for fl in sc.faults)
+    tt = ts[keep]
+    return Telemetry(sc.name, tt, out["tp"][keep, i], out["tv"][keep, i], out["np"][keep, i],
+                     out["nv"][keep, i], out["rp"][keep, i], out["rv"][keep, i],
+                     out["dir"][keep, i], thr[keep, i], float(td_t[i]), speed, outcome, events,
+                     _phase_of(tt), tilt, miss, Ar[::every][:len(thr)][keep][:, i] if Ar.ndim == 3
+                     else None)
 
 
 def simulate(sc: Scenario, rate_hz: float = 10.0, dt: float = 0.02,
              vehicle: Vehicle = Vehicle()) -> Telemetry:
-    """Fly one scenario against the plan; sample truth, navigation and reference."""
-    rng = np.random.default_rng(sc.seed)
-    t, Rr, Vr, Ar = plan(dt, vehicle)
-    n = len(t)
-    g = np.array([0.0, 0.0, -G_MOON])
-    # the descent starts from a dispersed state (orbit determination, delivery)
-    r = R0 + rng.normal(0.0, sc.init_pos_sigma, 3)
-    v = V0 + rng.normal(0.0, sc.init_vel_sigma, 3)
-    m = vehicle.mass0
-    f = vehicle.mass0 * (Ar[0])  # engine state: the delivered thrust force
-    # navigation: dead reckoning from biased accelerometers + altimeter updates
-    r_nav, v_nav = r.copy(), v.copy()
-    acc_bias = rng.normal(0.0, 2e-4, 3)
-    every = max(1, int(round(1.0 / (rate_hz * dt))))
-    out = {k: [] for k in ("t", "tp", "tv", "np", "nv", "rp", "rv", "dir", "thr")}
-    touchdown_t, touchdown_speed = math.nan, math.nan
-    events: dict[str, float] = {}
-    for k in range(n):
-        tk = t[k]
-        tau, w = sc.tau, (sc.w_brake if tk < T_GATE else sc.w_term)
-        if sc.anomaly and sc.anomaly[0] <= tk < sc.anomaly[1]:
-            tau, w = sc.tau_anomaly, sc.w_anomaly
-        if sc.fault_time is not None and tk >= sc.fault_time:
-            tau, w = sc.tau_fault, sc.w_fault
-        a_cmd = Ar[k] + w * w * (Rr[k] - r_nav) + 2.0 * sc.zeta * w * (Vr[k] - v_nav)
-        f_cmd = m * a_cmd  # a_cmd is a thrust acceleration (gravity is in the plan)
-        mag = np.linalg.norm(f_cmd)
-        lim = np.clip(mag, vehicle.throttle_min * vehicle.thrust_max, vehicle.thrust_max)
-        f_cmd = f_cmd * (lim / mag) if mag > 0 else f_cmd
-        f = f + (f_cmd - f) * (dt / max(tau, dt))  # engine lag
-        delivered = f * (1.0 + sc.thrust_bias + sc.thrust_noise * rng.standard_normal())
-        acc = delivered / m + g
-        if k % every == 0:
-            out["t"].append(tk)
-            out["tp"].append(r.copy())
-            out["tv"].append(v.copy())
-            out["np"].append(r_nav + rng.normal(0.0, sc.nav_noise_pos, 3))
-            out["nv"].append(v_nav + rng.normal(0.0, sc.nav_noise_vel, 3))
-            out["rp"].append(Rr[k])
-            out["rv"].append(Vr[k])
-            out["dir"].append(f.copy())
-            out["thr"].append(np.linalg.norm(f) / vehicle.thrust_max)
-        r = r + v * dt + 0.5 * acc * dt * dt
-        v = v + acc * dt
-        m -= np.linalg.norm(delivered) / (vehicle.isp * G0) * dt
-        # navigation propagation with the measured (biased) acceleration
-        acc_bias += rng.normal(0.0, 2e-6, 3) * math.sqrt(dt)
-        acc_meas = acc - g + acc_bias + rng.normal(0.0, 2e-3, 3)
-        a_nav = acc_meas + g
-        r_nav = r_nav + v_nav * dt + 0.5 * a_nav * dt * dt
-        v_nav = v_nav + a_nav * dt
-        if k % int(round(1.0 / dt)) == 0:  # radar altimeter, 1 Hz, whole descent
-            meas = r[2] + rng.normal(0.0, 0.5)
-            r_nav[2] += 0.3 * (meas - r_nav[2])
-            v_nav[2] += 0.05 * (meas - r_nav[2])
-        if r[2] <= 0.0:
-            touchdown_t = float(tk + dt)
-            touchdown_speed = float(np.linalg.norm(v))
-            break
-    outcome = "landed" if touchdown_speed <= 3.0 else "crashed"
-    if math.isnan(touchdown_t):
-        outcome = "no touchdown"
-    events["touchdown"] = touchdown_t
-    if sc.fault_time is not None:
-        events["terminal_fault"] = sc.fault_time
-    if sc.anomaly:
-        events["anomaly_start"], events["anomaly_end"] = sc.anomaly
-    arr = {k: np.array(v) for k, v in out.items()}
-    dirs = arr["dir"]
-    return Telemetry(sc.name, arr["t"], arr["tp"], arr["tv"], arr["np"], arr["nv"], arr["rp"],
-                     arr["rv"], dirs, arr["thr"], touchdown_t, touchdown_speed, outcome, events)
+    """Fly one scenario against its plan; sample truth, navigation and reference."""
+    return simulate_many([sc], rate_hz, dt, vehicle)[0]
 
 
 def quaternions(dirs: np.ndarray) -> np.ndarray:
     """Attitude quaternions (N, 4) with the body z-axis along each thrust vector."""
-    return np.array([_quat_from_dir(d) for d in dirs])
+    z = np.array([0.0, 0.0, 1.0])
+    n = np.linalg.norm(dirs, axis=1, keepdims=True)
+    d = np.where(n > 0, dirs / np.where(n > 0, n, 1.0), z)
+    axis = np.cross(z, d)
+    s = np.linalg.norm(axis, axis=1)
+    ang = np.arctan2(s, d[:, 2])
+    k = np.where(s > 1e-12, np.sin(ang / 2) / np.where(s > 1e-12, s, 1.0), 0.0)
+    q = np.concatenate([axis * k[:, None], np.cos(ang / 2)[:, None]], axis=1)
+    q[s <= 1e-12] = (0.0, 0.0, 0.0, 1.0)
+    return q
 
 
 def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9):
-    """Write a descent as a ROS 2 bag: /lander/state, /lander/reference, /lander/truth.
+    """Write a descent as a ROS 2 bag (state, reference, truth and phase topics).
 
-    nav_msgs/Odometry as REP 105 has it: pose in the ``moon`` frame, twist in the
-    body (child) frame, so the velocity is rotated into the body by the attitude.
+    Topics ``/lander/state``, ``/lander/reference``, ``/lander/truth`` and
+    ``/lander/phase``. nav_msgs/Odometry as REP 105 has it: pose in the ``moon``
+    frame, twist in the body (child) frame, so the velocity is rotated into the
+    body by the attitude.
+    ``/lander/phase`` (std_msgs/String) is published at each guidance phase change.
     """
     from scipy.spatial.transform import Rotation
 
@@ -278,4 +427,13 @@ def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9
         "/lander/reference": series(tel.ref_pos, tel.ref_vel),
         "/lander/truth": series(tel.truth_pos, tel.truth_vel),
     }
-    return write_odometry_bag(path, topics, storage=storage, receive_delay_s=0.004)
+    ph = tel.phase if tel.phase is not None else _phase_of(tel.t)
+    change = np.flatnonzero(np.diff(ph, prepend=-1) != 0)
+    phases = [(float(t[i]), PHASES[int(ph[i])]) for i in change]
+    return write_odometry_bag(path, topics, storage=storage, receive_delay_s=0.004,
+                              strings={"/lander/phase": phases})
+
+
+def dispersed(base: Scenario, seed: int, **changes) -> Scenario:
+    """Return ``base`` with another seed and changes (the campaign's runs)."""
+    return replace(base, seed=seed, **changes)

@@ -23,14 +23,15 @@ INDICATOR_LABELS: tuple[str, ...] = ("t", *INDICATOR_NAMES)
 
 def indicator_vector(ind: Indicators) -> list[float]:
     """Return the ``falm/indicators`` data of one sample (labels: :data:`INDICATOR_LABELS`)."""
-    return [ind.t, ind.log_norm, ind.alpha_inst, ind.alpha, ind.alpha_norm, ind.beta,
-            ind.j_risk, ind.p_bound, ind.instability_frequency, ind.cumulative_instability,
-            1.0 if ind.alarm else 0.0, 1.0 if ind.valid else 0.0]
+    return [ind.t, ind.log_norm, ind.alpha_inst, ind.alpha, ind.alpha_se, ind.alpha_norm,
+            ind.beta, ind.j_risk, ind.p_bound, ind.instability_frequency,
+            ind.cumulative_instability, float(ind.level), 1.0 if ind.alarm else 0.0,
+            1.0 if ind.valid else 0.0]
 
 
 def alarm_level(ind: Indicators) -> int:
-    """Return the ``falm/level`` of a sample: 0 nominal, 2 alarm (alarm is level >= 2)."""
-    return 2 if ind.alarm else 0
+    """Return the ``falm/level`` of a sample (:class:`~.estimator.records.Level`)."""
+    return int(ind.level)
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,10 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
             return Status(STALE, f"{name} silent for {age:.1f} s")
     if alarm:
         return Status(ERROR, "transient-instability alarm raised")
+    if last is not None and last.level == 1:
+        return Status(WARN, f"growth warning: alpha {last.alpha:.3g} 1/s, "
+                            f"{last.alpha / last.alpha_se:.1f} standard errors above 0"
+                      if last.alpha_se > 0 else "growth warning")
     if last_reason in _FRAME_REASONS:
         return Status(ERROR, _FRAME_REASONS[last_reason])
     if last_reason == "aligning" and aligner is not None:

@@ -53,6 +53,8 @@ class Stats:
     t_last: float | None = None
     intervals: list = field(default_factory=list)
     open_interval: list | None = None
+    warnings: list = field(default_factory=list)  # growth-warning intervals
+    open_warning: list | None = None
     run: list | None = None  # current growing stretch: [start, last, integral]
     worst: list | None = None  # [start, end, integral]
     ref_steps: list = field(default_factory=list)  # a sample of reference periods
@@ -87,10 +89,16 @@ class Stats:
         for ev in events:
             if ev.kind == "raised":
                 self.open_interval = [ev.t, None, ev.cause]
-            elif self.open_interval is not None:
+            elif ev.kind == "cleared" and self.open_interval is not None:
                 self.open_interval[1] = ev.t
                 self.intervals.append(self.open_interval)
                 self.open_interval = None
+            elif ev.kind == "warning":
+                self.open_warning = [ev.t, None]
+            elif ev.kind == "warning_cleared" and self.open_warning is not None:
+                self.open_warning[1] = ev.t
+                self.warnings.append(self.open_warning)
+                self.open_warning = None
 
     def _growth(self, t, a, v, lv, prev: float | None) -> None:
         """Add the valid time growing, and track the longest contiguous growing stretch."""
@@ -140,6 +148,9 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
     intervals = list(s.intervals)
     if s.open_interval is not None:  # still raised at the end of the log
         intervals.append([s.open_interval[0], s.t_last, s.open_interval[2]])
+    warns = list(s.warnings)
+    if s.open_warning is not None:
+        warns.append([s.open_warning[0], s.t_last])
     est = pipe.estimator.counters.as_dict()
     pc = pipe.counters.as_dict()
     rejected = dict(pipe.counters.unmatched())
@@ -178,6 +189,11 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         "alarm": bool(intervals),
         "alarm_intervals": intervals,
         "alarm_intervals_since_start": [[a - t0, b - t0, c] for a, b, c in intervals],
+        "warning_intervals_since_start": [[a - t0, b - t0] for a, b in warns],
+        "level_max": 2 if intervals else (1 if warns else 0),
+        # an interval still open at the end of the log ends at its last sample
+        "level_at_end": 2 if s.open_interval is not None else (
+            1 if s.open_warning is not None else 0),
         "time_base": "seconds since t_start (the first sample's stamp)",
         "n_state": pc["n_state"],
         "n_reference": pc["n_reference"],

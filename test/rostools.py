@@ -186,23 +186,32 @@ class Harness:
 
 
 def play_bag(h: Harness, bag: Path, state_topic: str, ref_topic: str, state_cls, ref_cls,
-             sim_time: bool = True) -> int:
+             sim_time: bool = True, phase: tuple | None = None) -> int:
     """Publish a bag's state and reference messages into the monitor in bag order.
 
     Under sim time, /clock follows each message's receive time first; each message
-    is published only after the monitor took the one before. Returns the count.
+    is published only after the monitor took the one before. ``phase``: (topic,
+    message class) of a phase topic to play too. Returns the count.
     """
     from falm_monitor.bags import open_log
 
     n = 0
+    topics = [state_topic, ref_topic] + ([phase[0]] if phase else [])
+    phase_pub = h.io.create_publisher(phase[1], phase[0], 10) if phase else None
+    if phase_pub is not None:
+        h.wait(lambda: phase_pub.get_subscription_count() > 0, 10.0)
     with open_log(bag) as src:
-        for conn, ns, raw in src.messages([state_topic, ref_topic]):
+        for conn, ns, raw in src.messages(topics):
             if sim_time:
                 c = Clock()
                 c.clock.sec, c.clock.nanosec = divmod(int(ns), 1_000_000_000)
                 h.clock_pub.publish(c)
                 h.wait(lambda ns=ns: h.monitor.get_clock().now().nanoseconds >= ns, 2.0)
-            if conn.topic == state_topic:
+            if phase and conn.topic == phase[0]:
+                k = h.monitor.pipeline.phase_messages
+                phase_pub.publish(deserialize_message(bytes(raw), phase[1]))
+                assert h.wait(lambda k=k: h.monitor.pipeline.phase_messages > k, 5.0)
+            elif conn.topic == state_topic:
                 h.send(h.state_pub, deserialize_message(bytes(raw), state_cls))
             else:
                 h.send(h.ref_pub, deserialize_message(bytes(raw), ref_cls))

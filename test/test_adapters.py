@@ -185,3 +185,33 @@ def test_perturbation_mixed_types_weights_and_errors():
     assert arr.dim == 2 and arr.labels == ["array[0]", "array[2]"]
     with pytest.raises(AdapterError, match="array_indices"):
         fields_from_msg(make(FLOAT64_ARRAY, 0, data=(1.0,)), FLOAT64_ARRAY, (3,))
+
+
+def test_phase_payloads_are_compared_without_their_header():
+    """A mode message with a Header differs every message by its stamp: not a change."""
+    from bagtools import TS2, pose_stamped
+
+    from falm_monitor.adapters.cdr import header_first, without_header
+    from falm_monitor.pipeline import MonitorPipeline
+
+    assert header_first("geometry_msgs/msg/PoseStamped")  # from the type store
+    assert not header_first("std_msgs/msg/String")
+    assert not header_first("my_pkg/msg/NotKnown")
+    assert header_first("my_pkg/msg/Mode", "# a mode\n\nstd_msgs/Header header\nuint8 mode\n")
+    assert header_first("my_pkg/Mode", "Header header\nuint8 mode\n")  # ROS 1 text
+    assert not header_first("my_pkg/msg/Mode", "uint8 mode\nstd_msgs/Header header\n")
+    PS = "geometry_msgs/msg/PoseStamped"
+
+    def raw(t, x, frame="map"):
+        return bytes(TS2.serialize_cdr(pose_stamped(TS2, t, (x, 0, 0), frame=frame), PS))
+
+    assert without_header(raw(1.0, 2.0)) == without_header(raw(7.5, 2.0))
+    assert without_header(raw(1.0, 2.0)) != without_header(raw(1.0, 3.0))
+    assert without_header(b"\x00\x01\x00\x00") == b"\x00\x01\x00\x00"  # too short: whole
+    pipe = MonitorPipeline()
+    pipe.phase_header = True
+    changes = [pipe.on_phase(raw(t, x)) for t, x in ((1.0, 0.0), (2.0, 0.0), (3.0, 1.0),
+                                                     (4.0, 1.0))]
+    assert changes == [False, False, True, False] and pipe.phase_changes == 1
+    pipe.phase_header = False  # compared whole, every stamp would be a change
+    assert pipe.on_phase(raw(5.0, 1.0))

@@ -10,7 +10,18 @@ import pytest
 
 from falm_monitor.cli import main
 from falm_monitor.report import FIGURES, find_runs, make_report
-from falm_monitor.sim import FAILED, G_MOON, SUCCESS, Vehicle, plan, simulate
+from falm_monitor.sim import (
+    BIASED,
+    FAILED,
+    G_MOON,
+    SUCCESS,
+    Vehicle,
+    dispersed,
+    plan,
+    simulate,
+    simulate_many,
+    write_bags,
+)
 
 
 def test_plan_is_kinematically_consistent_and_feasible():
@@ -48,10 +59,19 @@ def test_reproducible_by_seed_and_seed_matters():
     assert not np.array_equal(a.nav_pos, c.nav_pos)
 
 
-def test_outcomes_of_the_two_scenarios():
-    s, f = simulate(SUCCESS), simulate(FAILED)
-    assert s.outcome == "landed" and f.outcome == "crashed"
+def test_outcomes_of_the_scenarios():
+    s, b, f = simulate_many([SUCCESS, BIASED, FAILED])
+    assert s.outcome == "landed" and b.outcome == "landed" and f.outcome == "crashed"
     assert f.touchdown_t < s.touchdown_t
+    assert f.touchdown_t > FAILED.faults[0].onset_s  # the fault came first
+
+
+def test_batched_runs_equal_single_runs():
+    """A run's noise is its own: simulating it with others changes nothing."""
+    alone = simulate(BIASED)
+    together = simulate_many([SUCCESS, BIASED, FAILED])[1]
+    np.testing.assert_array_equal(alone.nav_pos, together.nav_pos)
+    assert alone.touchdown_t == together.touchdown_t
 
 
 @pytest.fixture(scope="module")
@@ -61,30 +81,76 @@ def demo_dir(tmp_path_factory):
     return out
 
 
-def test_demo_claims(demo_dir, capsys):
+def test_demo_claims(demo_dir):
     import json
 
     fs = json.loads((demo_dir / "replay" / "failed" / "summary.json").read_text())
     ss = json.loads((demo_dir / "replay" / "successful" / "summary.json").read_text())
+    bs = json.loads((demo_dir / "replay" / "biased" / "summary.json").read_text())
     for key in ("alpha_max", "alpha_mean", "instability_frequency", "cumulative_instability",
                 "beta_max"):
         assert fs[key] > ss[key], key
-    assert ss["alarm"] is False and fs["alarm"] is True
+    assert ss["alarm"] is False and bs["alarm"] is False and fs["alarm"] is True
     crash = simulate(FAILED).touchdown_t
-    terminal = [a - fs["t_start"] for a, _, _ in fs["alarm_intervals"]
-                if a - fs["t_start"] > FAILED.anomaly[1]]
-    assert terminal and terminal[0] < crash - 10.0  # raised well before the failure
-    for name in ("failed", "successful"):
+    onset = FAILED.faults[0].onset_s
+    raised = [a - 1.7e9 for a, _, _ in fs["alarm_intervals"]]
+    assert raised[0] >= onset  # nothing before the fault
+    assert raised[0] < crash - 10.0  # raised well before the failure
+    assert bs["phase_changes"] == 2 and fs["phase_changes"] >= 1
+    for name in ("failed", "successful", "biased"):
         assert (demo_dir / "bags" / name / "metadata.yaml").exists()
+
+
+def _replay(tel, tmp_path, name, **changes):
+    from falm_monitor.config import load_config
+    from falm_monitor.demo import demo_config_path
+    from falm_monitor.replay import replay_bag
+
+    cfg = load_config(demo_config_path())
+    if changes:
+        cfg = cfg.with_values(**changes)
+    bag = write_bags(tel, tmp_path / "bags" / name)
+    return replay_bag(bag, cfg, tmp_path / "out" / name)
+
+
+def test_the_phase_topic_is_what_keeps_the_biased_gate_transient_quiet(tmp_path):
+    """Without the phase input the biased descent's gate transient alarms (a false
+    alarm: it lands); with it, no alarm, and the fault-only descent still alarms."""
+    b, f = simulate_many([BIASED, FAILED])
+    blind = _replay(b, tmp_path, "blind", phase_topic="")
+    assert blind["alarm"] and blind["phase_changes"] == 0
+    first = blind["alarm_intervals"][0][0] - 1.7e9
+    assert 680.0 <= first < 690.0  # at the gate
+    told = _replay(b, tmp_path, "told")
+    assert not told["alarm"] and told["level_max"] == 1
+    fault = _replay(f, tmp_path, "fault")
+    assert fault["alarm"] and fault["alarm_intervals"][0][0] - 1.7e9 >= 690.0
+
+
+def test_claims_hold_on_other_seeds(tmp_path):
+    """Nominal and biased descents never alarm, the fault-only one alarms after its
+    onset and before its crash, on seeds the demo does not use."""
+    seeds = (21, 22, 23, 24)
+    scs = [dispersed(base, s) for s in seeds for base in (SUCCESS, BIASED, FAILED)]
+    for sc, tel in zip(scs, simulate_many(scs)):
+        s = _replay(tel, tmp_path, f"{sc.name}{sc.seed}")
+        raised = [a - 1.7e9 for a, _, _ in s["alarm_intervals"]]
+        if sc.faults:
+            assert tel.outcome == "crashed", sc
+            assert raised and raised[0] >= sc.faults[0].onset_s, (sc, raised)
+            assert raised[0] < tel.touchdown_t - 10.0, (sc, raised)
+        else:
+            assert tel.outcome == "landed", sc
+            assert not raised, (sc, raised)
 
 
 def test_report_has_every_figure_and_series(demo_dir, tmp_path):
     res = make_report([demo_dir / "replay"], tmp_path / "rep")
-    assert sorted(res["runs"]) == ["failed", "successful"]
+    assert sorted(res["runs"]) == ["biased", "failed", "successful"]
     assert set(res["figures"]) == {stem for stem, *_ in FIGURES}
     for f in res["figures"].values():
         assert f["path"].stat().st_size > 10_000
-        assert sorted(f["series"]) == ["failed", "successful"]
+        assert sorted(f["series"]) == ["biased", "failed", "successful"]
     page = res["html"].read_text()
     assert page.count("data:image/png;base64,") == 6 and "Summary" in page
     assert "<script" not in page  # self-contained, static

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from parity import tolerance
 
 from falm_monitor.config import EstimatorConfig
 from falm_monitor.estimator import (
@@ -50,8 +51,7 @@ def assert_parity(rows, batch, rtol=1e-9, half_h=None):
         m = np.isfinite(a)
         if not m.any():
             continue
-        scale = np.max(np.abs(a[m]))
-        tol = rtol * (np.abs(a[m]) + scale) + 1e-300
+        tol = tolerance(name, a[m], rtol)
         if name == "p_bound" and half_h is not None:
             j_s = np.array([r.j_risk for r in rr])[m]
             tol += a[m] * half_h * np.abs(j_s - batch["j_risk"][acc][m]) * (1 + 1e-6)
@@ -315,7 +315,9 @@ def test_alarm_raised_on_divergence_within_hold_plus_window(rate):
     dx = 0.2 * rng.standard_normal((len(t), 6))
     g = t >= onset
     dx[g, 0] += 1.5 * np.exp(rate * (t[g] - onset))  # above the floor from the onset
-    cfg = EstimatorConfig(window_s=1.0, amplitude_floor=1.0, alpha_threshold=0.1, hold_s=0.3)
+    # the growth test alone (the divergence limit, on by default, would trip first at 3.0)
+    cfg = EstimatorConfig(window_s=1.0, amplitude_floor=1.0, alpha_threshold=0.1, hold_s=0.3,
+                          divergence_factor=0.0)
     est, rows = run_stream(t, dx, cfg)
     events = est.pop_events()
     raised = [e for e in events if e.kind == "raised"]
@@ -325,21 +327,23 @@ def test_alarm_raised_on_divergence_within_hold_plus_window(rate):
 
 
 def test_alarm_hysteresis_clear_and_amplitude_limit():
-    t = np.arange(0, 20, 0.01)
-    lg = np.where(t < 10, 0.5 * t, 5.0 - 0.5 * (t - 10))  # grow then decay
+    t = np.arange(0, 25, 0.01)
+    lg = np.where(t < 10, 0.5 * t, 5.0 - 0.5 * (t - 10))  # grow, then decay back by t = 20
     dx = np.exp(lg)[:, None]
     cfg = EstimatorConfig(window_s=0.5, amplitude_floor=1.0, hold_s=0.2, clear_s=1.0,
                           min_samples=5)
     est, rows = run_stream(t, dx, cfg)
-    ev = est.pop_events()
+    ev = [e for e in est.pop_events() if e.kind in ("raised", "cleared")]
     assert [e.kind for e in ev] == ["raised", "cleared"]
     assert ev[0].t == pytest.approx(0.5 + 0.2, abs=0.02)  # window fills, then hold
-    # the condition goes when alpha turns negative (~10.25 s), the alarm after clear_s
-    assert 10.0 + cfg.clear_s <= ev[1].t <= 10.0 + cfg.window_s + cfg.clear_s
+    # the alarm stays on while ||dX|| is beyond the floor, though alpha turned negative at
+    # 10 s: it clears once the perturbation is back within the floor (20 s) for clear_s
+    assert ev[1].t == pytest.approx(20.0 + cfg.clear_s, abs=0.02)
+    assert all(r.alarm for r in rows if 1.0 < r.t < 20.0)
     cfg2 = EstimatorConfig(window_s=0.5, amplitude_floor=1.0, amplitude_limit=50.0,
                            alpha_threshold=100.0, hold_s=0.0)
     est2, rows2 = run_stream(t, dx, cfg2)
-    ev2 = est2.pop_events()
+    ev2 = [e for e in est2.pop_events() if e.kind == "raised"]
     assert ev2[0].cause == "amplitude"
     assert ev2[0].t == pytest.approx(math.log(50.0) / 0.5, abs=0.011)
 

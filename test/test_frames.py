@@ -10,12 +10,14 @@ import pytest
 from bagtools import TS2, odometry, tf_message, write_bag2
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from parity import close
 from scipy.spatial.transform import Rotation
 
 from falm_monitor.align import AlignmentError, fit_alignment, umeyama
 from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
 from falm_monitor.pipeline import MonitorPipeline
+from falm_monitor.replay import CSV_COLUMNS
 from falm_monitor.tf import TfBuffer
 
 ODOM = "nav_msgs/msg/Odometry"
@@ -77,8 +79,7 @@ def assert_same(a, b, rtol=1e-9):
     for j in range(1, a.shape[1] - 2):
         fa, fb = np.isfinite(a[:, j]), np.isfinite(b[:, j])
         np.testing.assert_array_equal(fa, fb)
-        scale = np.abs(a[fa, j]).max() if fa.any() else 1.0
-        assert np.all(np.abs(a[fa, j] - b[fa, j]) <= rtol * (np.abs(a[fa, j]) + scale)), j
+        assert close(CSV_COLUMNS[j], a[fa, j], b[fa, j], rtol), CSV_COLUMNS[j]
 
 
 # a rigid transform map <- odom

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 from conftest import import_rclpy
+from parity import close
 
 rclpy = import_rclpy()
 
@@ -86,7 +87,8 @@ def test_alarm_raises_and_clears_without_crashing(harness):
     """rclpy refuses two severities from one logging call site: the clear used to crash."""
     h = harness()
     drive(h, 0.0, 150, x=lambda t: math.exp(2.0 * (t - 100.0)))
-    drive(h, 0.0, 200, t0=101.5, x=lambda t: math.exp(3.0 - 2.0 * (t - 101.5)))
+    # back within the floor after 1.84 s, and held there beyond clear_s
+    drive(h, 0.0, 300, t0=101.5, x=lambda t: math.exp(3.0 - 2.0 * (t - 101.5)))
     h.spin_for(0.2)
     assert True in h.got["alarm"] and h.got["alarm"][-1] is False
     events = h.monitor.pipeline.estimator.state.alarm
@@ -322,17 +324,26 @@ def test_node_equals_replay_on_the_same_bag(tmp_path):
     r_msgs = [(int(t[k] * 1e9) + 1_000_000, odometry2(TS2, t[k], ref[k],
                                                       vel=(2.0, math.cos(tau[k]), 0)))
               for k in range(0, n, 2)]  # the reference at half the rate: interpolated
+    # guidance phases: a change at 5 s (window restarted, quiet), a repeat (no change)
+    String = TS2.types["std_msgs/msg/String"]
+    p_msgs = [(int((t[0] + a) * 1e9) + 500_000, String(data=d))
+              for a, d in ((0.0, "braking"), (5.0, "terminal"), (6.0, "terminal"))]
     bag = write_bag2(tmp_path / "bag", {"/s": ("nav_msgs/msg/Odometry", s_msgs),
-                                        "/r": ("nav_msgs/msg/Odometry", r_msgs)})
+                                        "/r": ("nav_msgs/msg/Odometry", r_msgs),
+                                        "/phase": ("std_msgs/msg/String", p_msgs)})
     cfg_args = ["-p", "window_s:=1.0", "-p", "amplitude_floor:=1.0", "-p", "hold_s:=0.2",
-                "-p", "components:=[position,velocity]", "-p", "weights:=[5.0,2.0]"]
+                "-p", "components:=[position,velocity]", "-p", "weights:=[5.0,2.0]",
+                "-p", "phase_topic:=/phase", "-p", "phase_settle_s:=1.0"]
     assert main(["replay", str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/s",
                  "--reference-topic", "/r", "--quiet", "--config", str(_yaml(tmp_path))]) == 0
     h = Harness(MonitorNode, args=cfg_args, sim_time=True)
     try:
-        play_bag(h, bag, "/s", "/r", Odometry, Odometry)
+        from std_msgs.msg import String as RosString
+
+        play_bag(h, bag, "/s", "/r", Odometry, Odometry, phase=("/phase", RosString))
         h.spin_for(0.2)
         node = np.array([list(m.data) for m in h.got["indicators"]])
+        assert h.monitor.pipeline.phase_changes == 1
     finally:
         h.close()
     rep = np.loadtxt(tmp_path / "o" / "indicators.csv", delimiter=",", skiprows=1)
@@ -343,9 +354,9 @@ def test_node_equals_replay_on_the_same_bag(tmp_path):
         a, b = node[:, j], rep[:, j]
         m = np.isfinite(a)
         np.testing.assert_array_equal(m, np.isfinite(b))
-        scale = np.abs(a[m]).max() if m.any() else 1.0
-        assert np.all(np.abs(a[m] - b[m]) <= 1e-9 * (np.abs(a[m]) + scale)), INDICATOR_LABELS[j]
+        assert close(INDICATOR_LABELS[j], a[m], b[m]), INDICATOR_LABELS[j]
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["phase_changes"] == 1
     raised = np.flatnonzero(np.diff(node[:, -2]) > 0)
     assert s["alarm_intervals"] and node[raised[0] + 1, 0] == s["alarm_intervals"][0][0]
 
@@ -354,5 +365,5 @@ def _yaml(tmp_path):
     f = tmp_path / "cfg.yaml"
     f.write_text("falm_monitor:\n  ros__parameters:\n    window_s: 1.0\n    amplitude_floor: 1.0\n"
                  "    hold_s: 0.2\n    components: [position, velocity]\n"
-                 "    weights: [5.0, 2.0]\n")
+                 "    weights: [5.0, 2.0]\n    phase_topic: /phase\n    phase_settle_s: 1.0\n")
     return f

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from parity import tolerance
 from rosbags.typesys import Stores, get_typestore
 
 from falm_monitor.adapters import CdrExtractor
@@ -92,7 +93,7 @@ def run_vectorised(msgs, cfg=CFG, chunk=1000):
         for n in cols:
             cols[n].append(res[n][acc])
         events += res.events
-    return pipe, {n: np.concatenate(v) for n, v in cols.items()}, events
+    return pipe, {n: np.concatenate(v) if v else np.zeros(0) for n, v in cols.items()}, events
 
 
 def compare(rows, cols):
@@ -107,11 +108,9 @@ def compare(rows, cols):
         b = cols[n]
         np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b), n)
         m = np.isfinite(a)
-        scale = np.abs(a[m]).max() if m.any() else 1.0
         # j_risk = alpha^2 / beta carries alpha's relative error twice and beta's once
         rtol = 3e-9 if n == "j_risk" else 1e-9
-        np.testing.assert_array_less(np.abs(a[m] - b[m]), rtol * (np.abs(a[m]) + scale) + 1e-300,
-                                     err_msg=n)
+        np.testing.assert_array_less(np.abs(a[m] - b[m]), tolerance(n, a[m], rtol), err_msg=n)
 
 
 @pytest.mark.parametrize("chunk", [97, 1000, 100000])
@@ -168,12 +167,19 @@ def test_status_levels_and_indicator_vector():
     assert monitor_status(cfg, None, True, 0.1, 0.1).level == ERROR
     from falm_monitor.estimator import Indicators
 
-    ind = Indicators(1.0, math.log(5.0), 0.1, 0.2, math.nan, 0.01, 4.0, 1.0, 0.5, 0.1, False,
-                     True)
-    assert monitor_status(cfg, ind, False, 0.1, 0.1).level == WARN
-    quiet = Indicators(1.0, math.log(0.5), 0.1, 0.2, math.nan, 0.01, 4.0, 1.0, 0.5, 0.1, False,
-                       True)
-    assert monitor_status(cfg, quiet, False, 0.1, 0.1).level == OK  # below the floor
-    v = indicator_vector(ind)
-    assert len(v) == 12 and v[0] == 1.0 and v[-2:] == [0.0, 1.0]
+    def ind(log_norm, p_bound=1.0, level=0, alarm=False):
+        return Indicators(t=1.0, log_norm=log_norm, alpha_inst=0.1, alpha=0.2, alpha_se=0.04,
+                          alpha_norm=math.nan, beta=0.01, j_risk=4.0, p_bound=p_bound,
+                          instability_frequency=0.5, cumulative_instability=0.1, level=level,
+                          alarm=alarm, valid=True)
+
+    high = ind(math.log(5.0))
+    assert monitor_status(cfg, high, False, 0.1, 0.1).level == WARN  # elevated p_bound
+    assert monitor_status(cfg, ind(math.log(0.5)), False, 0.1, 0.1).level == OK  # below floor
+    warned = monitor_status(cfg, ind(math.log(0.5), level=1), False, 0.1, 0.1)
+    assert warned.level == WARN and "5.0 standard errors" in warned.message
+    assert monitor_status(cfg, ind(math.log(5.0), level=2, alarm=True), True, 0.1,
+                          0.1).level == ERROR
+    v = indicator_vector(high)
+    assert len(v) == 14 and v[0] == 1.0 and v[4] == 0.04 and v[-3:] == [0.0, 0.0, 1.0]
     assert pipe.warnings == []

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from parity import close
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
@@ -93,8 +94,7 @@ def test_replay_equals_node_pipeline(tmp_path, storage):
     for j in range(1, len(CSV_COLUMNS) - 2):
         m = fin[:, j - 1]
         a, b = ref[m, j], got[m, j]
-        scale = np.abs(a).max()
-        assert np.all(np.abs(a - b) <= 1e-9 * (np.abs(a) + scale)), CSV_COLUMNS[j]
+        assert close(CSV_COLUMNS[j], a, b), CSV_COLUMNS[j]
     assert s["n_state"] == 4000 and s["n_reference"] == 4000
     assert s["n_rejected"]["bad_state"] == 2
     assert s["alarm"] is True and s["alarm_intervals"][0][2] == "growth"

@@ -1,5 +1,6 @@
-# Builds and tests falm_monitor on a real ROS 2 Jazzy install (Ubuntu 24.04), so the
-# node tests that skip elsewhere (test/test_node.py) run against rclpy for real.
+# Builds and tests falm_monitor on a real ROS 2 Jazzy install (Ubuntu 24.04, Python
+# 3.12, numpy 1.26, scipy 1.11): the same tests as `make test`, the node's included
+# (FALM_REQUIRE_ROS=1: a ROS test that skips fails the job).
 name: ros2-jazzy
 on:
   push:
@@ -22,7 +23,8 @@ jobs:
           apt-get install -y python3-pip python3-numpy python3-scipy python3-yaml \
             python3-matplotlib python3-tqdm python3-pytest python3-hypothesis \
             ros-jazzy-diagnostic-msgs ros-jazzy-launch-ros
-          pip3 install --break-system-packages rosbags
+          pip3 install --break-system-packages rosbags pyulog "dask[distributed]" \
+            colcon-core colcon-python-setup-py
           rosdep update
           rosdep install --from-paths src --ignore-src -y --rosdistro jazzy \
             --skip-keys python3-rosbags-pip
@@ -34,7 +36,8 @@ jobs:
         run: |
           source /opt/ros/jazzy/setup.bash
           source install/setup.bash
-          colcon test --event-handlers console_direct+ --pytest-args -q
+          FALM_REQUIRE_ROS=1 colcon test --event-handlers console_direct+ \
+            --pytest-args -q -p no:launch_testing -p no:launch_ros
           colcon test-result --verbose
       - name: Node smoke test (ros2 run, topics)
         run: |

@@ -361,3 +361,46 @@ def _f64_array_from_cdr(raw) -> np.ndarray | None:
         return np.frombuffer(bytes(raw), dtype=e + "f8", count=count, offset=4 + o)
     except struct.error:
         return None
+
+
+# -- mode and phase topics: compared as payloads, their header left out ------------------
+_HEADER_TYPES = ("Header", "std_msgs/Header", "std_msgs/msg/Header")
+
+
+def header_first(msgtype: str, msgdef: str = "") -> bool:
+    """Whether messages of ``msgtype`` start with a ``std_msgs/Header header`` field.
+
+    From the definition text the log carries (``msgdef``, ROS 1 or ROS 2 form)
+    when there is one, else from the Jazzy type store; False for a type known to
+    neither (its payload is then compared whole).
+    """
+    for line in msgdef.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split()
+        return len(parts) >= 2 and parts[0] in _HEADER_TYPES and parts[1] == "header"
+    try:
+        from rosbags.typesys import Stores, get_typestore
+
+        fields = get_typestore(Stores.ROS2_JAZZY).fielddefs[msgtype][1]
+    except (KeyError, ImportError):
+        return False
+    if not fields:
+        return False
+    name, (_kind, sub) = fields[0]
+    return name == "header" and sub == "std_msgs/msg/Header"
+
+
+def without_header(raw: bytes) -> bytes:
+    """CDR bytes of a message with its leading std_msgs/Header cut off.
+
+    Layout: 4 bytes of encapsulation, the stamp (8), frame_id (a uint32 length
+    with its NUL, then the bytes). A message too short to hold one is returned
+    whole.
+    """
+    raw = bytes(raw)
+    if len(raw) < 16:
+        return raw
+    n = int.from_bytes(raw[12:16], "little" if raw[1] == 1 else "big")
+    return raw[16 + n:] if 16 + n <= len(raw) else raw

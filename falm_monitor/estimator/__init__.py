@@ -11,6 +11,8 @@ quantities over a sliding *time* window of ``window_s`` seconds:
   for an exactly linear log norm whatever the sampling; the observable
   counterpart of ``eq:alpha`` (``eq:mean_Y_new``: E[Y] <= alpha dt). A slope
   smaller than ``alpha_resolution`` reads as 0;
+* ``alpha_se``: alpha's standard error over the window, inflated for correlated
+  residuals (``noise_corr_s``), what the early warning compares alpha with;
 * ``beta``: estimate of ``b`` in ``Var(Y_i) = b dt_i`` for the increments
   ``Y_i = l_i - l_{i-1}`` in the window (``eq:var_Y_new``);
 * ``alpha_norm`` ``alpha / max(speed, v_min)`` when a speed is supplied;
@@ -19,13 +21,15 @@ quantities over a sliding *time* window of ``window_s`` seconds:
   ``H = horizon_s`` for ``alpha <= 0`` and 1 for ``alpha > 0``
   (``eq:final_probability_bound`` and the sign rule of theory.md section 3);
 * ``instability_frequency`` and ``cumulative_instability``;
-* ``alarm`` and ``valid``.
+* ``level`` (0 nominal, 1 warning, 2 alarm), ``alarm`` (level 2) and ``valid``:
+  :mod:`.alarm` and ``doc/alarm.md``.
 
 Window membership: sample ``i`` is in the window of sample ``k`` when
 ``t_i >= t_k - window_s`` (and no reset lies between them).
 
 Layout: :mod:`.records` (names, records, enums), :mod:`.lognorm`, :mod:`.rules`
-(every rule once, scalar and batch side by side), :mod:`.state` (the explicit
+(every rule once, scalar and batch side by side), :mod:`.alarm` (the alarm's
+conditions and state machines, likewise), :mod:`.state` (the explicit
 state both paths take), :mod:`.streaming` (the O(1) step and
 :class:`TransientEstimator`), :mod:`.sums` (the batch window sums) and
 :mod:`.batch` (the batch path). Bad input is never an exception from

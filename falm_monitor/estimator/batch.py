@@ -14,14 +14,15 @@ from collections import deque
 
 import numpy as np
 
-from . import rules
+from . import alarm, rules
 from .lognorm import log_norm_batch
-from .records import FLAG_NAMES, INDICATOR_NAMES, BatchResult
+from .records import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Cause
 from .state import EstimatorState, Params
 from .streaming import recompute
 from .sums import prefix_chunks, window_starts, window_sums
 
 _BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
+_SIGNIFICANT = Cause.SIGNIFICANT
 
 _Hist = tuple[np.ndarray, np.ndarray]  # the window's stamps and log norms
 
@@ -177,6 +178,10 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
         _fill_empty(s, out)
         return hist
     cand, tc, lv, n_ok = _candidates(s, k, t, dx, out)
+    if s.phase_pending and len(tc):  # a guidance phase change starts at the first candidate
+        s.phase_pending = False
+        s.new_phase(float(tc[0]), k.settle_s)
+        hist = None
     keep = rules.accepted_stamps(tc, s.t_prev, k.min_dt)
     if keep is not None:
         cand = np.flatnonzero(keep) if cand is None else cand[keep]
@@ -211,18 +216,33 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     alpha_inst[reset] = np.nan
 
     starts, t_seg, t_r0 = _windows(s, k, T, seg_starts, H, M)
-    n, dxx, dxy, bnum = window_sums(T, L, seg_starts, starts, H)
-    alpha, beta, j_risk, p_bound = rules.indicators_batch(
-        n, dxy, dxx, bnum, k.alpha_res, k.beta_min, k.half_h,
-        (dest("alpha"), dest("beta"), dest("j_risk"), dest("p_bound")))
+    n, dxx, dxy, dyy, bnum, span = window_sums(T, L, seg_starts, starts, H)
+    alpha, alpha_se, beta, j_risk, p_bound = rules.indicators_batch(
+        n, dxy, dxx, dyy, bnum, span, k.alpha_res, k.beta_min, k.half_h,
+        (dest("alpha"), dest("alpha_se"), dest("beta"), dest("j_risk"), dest("p_bound")),
+        k.corr_s)
     valid, n_bad = rules.is_valid_batch(n, tc - t_seg, j_risk, alpha_inst, k.min_samples,
                                         k.window_s)
     cnt.nonfinite_indicator += n_bad
     d[reset] = 0.0  # never valid; their steps may be NaN or negative
     freq = dest("instability_frequency")
     cumi = rules.accumulate_batch(s.cum, d, alpha, valid, freq, prefix_chunks)
-    code = rules.alarm_cause_batch(lv, valid, alpha, p_bound, k.alarm)
-    alarm = rules.alarm_batch(s.alarm, tc, code, k.alarm.hold_s, k.alarm.clear_s, events)
+    th = k.alarm
+    quiet = tc < s.quiet_until if tc[0] < s.quiet_until else None
+    code, clear_ok, warn = alarm.conditions_batch(lv, valid, alpha, alpha_se, p_bound, quiet,
+                                                  th)
+    ev_a: list = []
+    ev_w: list = []
+    rows_a: list[int] = []
+    rows_w: list[int] = []
+    raised = alarm.machine_batch(s.alarm, tc, code, clear_ok, th.hold_s, th.clear_s, ev_a,
+                                 alarm.ALARM_KINDS, rows_a)
+    warned = alarm.machine_batch(s.warning, tc, warn.astype(np.int8) * np.int8(_SIGNIFICANT),
+                                 ~warn, th.hold_s, th.clear_s, ev_w, alarm.WARNING_KINDS, rows_w)
+    # the streaming path's order: by row, on one row the alarm's transition first
+    merged = sorted([(r, 0, e) for r, e in zip(rows_a, ev_a)]
+                    + [(r, 1, e) for r, e in zip(rows_w, ev_w)], key=lambda x: x[:2])
+    events.extend(e for _, _, e in merged)
 
     # carry the state over as the streaming path would have left it
     hist = (T[int(starts[-1]):].copy(), L[int(starts[-1]):].copy())
@@ -230,10 +250,11 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     s.t_prev = float(tc[-1])
     s.l_prev = float(lv[-1])
 
-    cols = {"cumulative_instability": cumi}
+    cols = {"cumulative_instability": cumi, "level": alarm.level_batch(raised, warned)}
     if not direct:
-        cols.update({"log_norm": lv, "alpha_inst": alpha_inst, "alpha": alpha, "beta": beta,
-                     "j_risk": j_risk, "p_bound": p_bound, "instability_frequency": freq})
+        cols.update({"log_norm": lv, "alpha_inst": alpha_inst, "alpha": alpha,
+                     "alpha_se": alpha_se, "beta": beta, "j_risk": j_risk, "p_bound": p_bound,
+                     "instability_frequency": freq})
     if "alpha_norm" in out:
         if sp is None:
             cols["alpha_norm"] = np.full(M, np.nan)
@@ -241,7 +262,7 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
             cols["alpha_norm"], n_bad = rules.normalised_alpha_batch(
                 alpha, sp if cand is None else sp[cand], k.v_min)
             cnt.nonfinite_speed += n_bad
-    _write(out, cols, alarm, valid, cand, N, alarm_before)
+    _write(out, cols, raised, valid, cand, N, alarm_before)
     return hist
 
 

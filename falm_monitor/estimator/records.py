@@ -31,13 +31,15 @@ INDICATORS: tuple[IndicatorSpec, ...] = (
     IndicatorSpec("log_norm", "ln(dX units)", "ln max(||dX||_p, eps)"),
     IndicatorSpec("alpha_inst", "1/s", "finite difference of the log norm"),
     IndicatorSpec("alpha", "1/s", "least-squares slope of the log norm over the window"),
+    IndicatorSpec("alpha_se", "1/s", "standard error of alpha (the early warning's yardstick)"),
     IndicatorSpec("alpha_norm", "1/m", "alpha / max(reference speed, v_min)"),
     IndicatorSpec("beta", "1/s", "diffusion variability of the log-norm increments"),
     IndicatorSpec("j_risk", "1/s", "alpha^2 / max(beta, beta_min) (eq:risk_metric)"),
     IndicatorSpec("p_bound", "", "Chernoff bound over horizon_s (eq:final_probability_bound)"),
     IndicatorSpec("instability_frequency", "", "fraction of valid time with alpha > 0"),
     IndicatorSpec("cumulative_instability", "", "integral of max(alpha, 0) dt"),
-    IndicatorSpec("alarm", "", "the alarm is raised", flag=True),
+    IndicatorSpec("level", "", "0 nominal, 1 growth warning, 2 alarm (Level)"),
+    IndicatorSpec("alarm", "", "the alarm is raised (level 2)", flag=True),
     IndicatorSpec("valid", "", "the window is filled and the indicators finite", flag=True),
 )
 INDICATOR_NAMES: tuple[str, ...] = tuple(s.name for s in INDICATORS)
@@ -57,9 +59,10 @@ class Cause(IntEnum):
     """
 
     NONE = 0
-    AMPLITUDE = 1  # ||dX|| above amplitude_limit
+    AMPLITUDE = 1  # ||dX|| above the divergence limit: diverged, whatever the growth
     GROWTH = 2  # alpha above alpha_threshold (above the amplitude floor)
     RISK = 3  # p_bound above p_max (above the amplitude floor)
+    SIGNIFICANT = 4  # the early warning: alpha significantly positive (warning level only)
 
     @property
     def label(self) -> str:
@@ -70,11 +73,21 @@ class Cause(IntEnum):
 class Transition(str, Enum):
     """Kind of an :class:`AlarmEvent` (compares equal to its value)."""
 
-    RAISED = "raised"
+    RAISED = "raised"  # the alarm (level 2)
     CLEARED = "cleared"
+    WARNING = "warning"  # the growth warning (level 1)
+    WARNING_CLEARED = "warning_cleared"
 
     def __str__(self) -> str:
         return self.value
+
+
+class Level(IntEnum):
+    """How bad it is (``falm/level``; ``falm/alarm`` is ``level >= ALARM``)."""
+
+    NOMINAL = 0
+    WARNING = 1  # growth that is significant, not (yet) an alarm
+    ALARM = 2  # growth above the amplitude floor, or divergence beyond the limit
 
 
 @dataclass(slots=True)
@@ -89,12 +102,14 @@ class Indicators:
     log_norm: float
     alpha_inst: float
     alpha: float
+    alpha_se: float
     alpha_norm: float
     beta: float
     j_risk: float
     p_bound: float
     instability_frequency: float
     cumulative_instability: float
+    level: int
     alarm: bool
     valid: bool
 
@@ -107,9 +122,10 @@ class Indicators:
 class AlarmEvent:
     """A transition of the alarm at stamp ``t``.
 
-    ``kind`` is a :class:`Transition` (equal to 'raised' or 'cleared'); ``cause``
-    the label of the :class:`Cause` that raised it ('amplitude', 'growth' or
-    'risk'); a 'cleared' event repeats the cause it ends.
+    ``kind`` is a :class:`Transition` (equal to 'raised', 'cleared', 'warning' or
+    'warning_cleared'); ``cause`` the label of the :class:`Cause` that raised it
+    ('amplitude', 'growth', 'risk', 'significant'); a clearing event repeats the
+    cause it ends.
     """
 
     t: float

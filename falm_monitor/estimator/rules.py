@@ -14,8 +14,7 @@ Rules (theory.md section 4; the paper's labels in each docstring):
 3. validity: :func:`is_valid`;
 4. running totals: :func:`accumulate`;
 5. the velocity-normalised alpha: :func:`normalised_alpha`;
-6. the alarm condition and its cause: :func:`alarm_cause`;
-7. the alarm state machine: :func:`alarm_step`.
+and, in :mod:`.alarm`, the alarm's conditions and its state machines.
 """
 
 from __future__ import annotations
@@ -25,9 +24,6 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
-
-from ..interfaces import GrowthCondition
-from .records import AlarmEvent, Cause, Transition
 
 
 # -- 1. acceptance and reset ---------------------------------------------------------------
@@ -45,10 +41,6 @@ class Step(IntEnum):
 # CPython 3.11, more than the rest of a rule, and the streaming step is per message.
 NEXT, FIRST, BACKWARDS, GAP, DUPLICATE = (Step.NEXT, Step.FIRST, Step.BACKWARDS, Step.GAP,
                                           Step.DUPLICATE)
-_NONE, _AMPLITUDE, _GROWTH, _RISK = Cause.NONE, Cause.AMPLITUDE, Cause.GROWTH, Cause.RISK
-_ALPHA, _P_BOUND = GrowthCondition.ALPHA, GrowthCondition.P_BOUND
-_OR, _AND = GrowthCondition.ALPHA_OR_P_BOUND, GrowthCondition.ALPHA_AND_P_BOUND
-_RAISED, _CLEARED = Transition.RAISED, Transition.CLEARED
 
 
 def step_kind(d: float | None, min_dt: float, max_gap: float) -> Step:
@@ -116,9 +108,10 @@ def resets(d: np.ndarray, max_gap: float) -> tuple[np.ndarray, int, int]:
 
 
 # -- 2. indicators from the window ---------------------------------------------------------
-def indicators(n: int, dxy: float, dxx: float, bnum: float, resolution: float,
-               beta_min: float, half_h: float) -> tuple[float, float, float, float]:
-    """Return ``(alpha, beta, J_risk, p_bound)`` from centred window sums (the formulas).
+def indicators(n: int, dxy: float, dxx: float, dyy: float, bnum: float, span: float,
+               resolution: float, beta_min: float, half_h: float, corr_s: float = 0.0
+               ) -> tuple[float, float, float, float, float]:
+    """Return ``(alpha, alpha_se, beta, J_risk, p_bound)`` from centred window sums.
 
     * ``alpha``: least-squares slope of ``l`` on ``t``, ``dxy / dxx`` with ``dxx =
       sum (x - mean)^2`` and ``dxy = sum (x - mean)(y - mean)`` over the window's
@@ -130,6 +123,19 @@ def indicators(n: int, dxy: float, dxx: float, bnum: float, resolution: float,
       window's mean rate, divided by ``m - 1 = n - 2`` for the ``m`` increments
       (unbiased for a Brownian log norm with drift); 0 when rounding makes it
       negative; NaN for fewer than 3 samples.
+    * ``alpha_se``: the standard error of alpha, what the early warning compares it
+      with: the least-squares ``sqrt(s2 / dxx)`` with the residual variance ``s2 =
+      (dyy - dxy^2 / dxx) / (n - 2)`` (``dyy = sum (y - mean)^2``), inflated for
+      the residuals' lag-1 correlation by ``sqrt(f)``, ``f = (1 + rho) / (1 -
+      rho)`` at most ``n`` (all samples one), with ``rho`` the larger of the
+      window's own ``1 - beta dt / (2 s2)`` (the increments' variance against the
+      residuals', ``dt = span / (n - 1)``) and ``exp(-dt / corr_s)``, an AR(1)
+      error of correlation time ``corr_s`` (``noise_corr_s``; 0: the window's own
+      only). A window a few correlation times long cannot see its noise's
+      long-run variance (the line absorbs the wander): the window's own rho is
+      then far too small and ``corr_s`` states what the navigation error's
+      correlation time is. 0 when beta is not above beta_min: no variability, an
+      exact line whose residual is only rounding. NaN for fewer than 3 samples.
     * ``J_risk = alpha^2 / max(beta, beta_min)`` (``eq:risk_metric``); with a
       zero denominator its limit (inf, or NaN for alpha = 0).
     * ``p_bound = exp(-J_risk H / 2)`` with ``half_h = H / 2`` for ``alpha < 0``
@@ -148,29 +154,76 @@ def indicators(n: int, dxy: float, dxx: float, bnum: float, resolution: float,
         if -resolution < alpha < resolution:
             alpha = 0.0
     if n < 3:
-        return alpha, math.nan, math.nan, math.nan
+        return alpha, math.nan, math.nan, math.nan, math.nan
     beta = (bnum if not bnum < 0.0 else 0.0) / (n - 2)  # NaN stays NaN
+    se = math.nan
+    if beta == beta and not beta > beta_min:
+        se = 0.0  # no variability: an exact line (its residual is only rounding)
+    elif dxx > 0.0:
+        res = dyy - dxy * dxy / dxx
+        s2 = (res if not res < 0.0 else 0.0) / (n - 2)  # NaN stays NaN
+        if s2 > 0.0:
+            dt = span / (n - 1)
+            rho = 1.0 - beta * dt / (2.0 * s2)
+            if corr_s > 0.0:
+                rc = math.exp(-dt / corr_s)
+                rho = rc if rc > rho or rho != rho else rho
+            rho = rho if rho > 0.0 else 0.0  # NaN -> 0: no inflation
+            f = (1.0 + rho) / (1.0 - rho) if rho < 1.0 else math.inf
+            f = n if f > n else f
+            se = math.sqrt(s2 / dxx * f)
+        elif s2 == 0.0:
+            se = 0.0
     if beta != beta or alpha != alpha:
-        return alpha, beta, math.nan, math.nan
+        return alpha, se, beta, math.nan, math.nan
     bf = beta if beta > beta_min else beta_min
     if bf > 0.0:
         j = alpha * alpha / bf
     else:
         j = math.inf if alpha != 0.0 else math.nan
     if alpha >= 0.0:
-        return alpha, beta, j, 1.0
-    return alpha, beta, j, math.exp(-j * half_h) if half_h > 0.0 else 1.0
+        return alpha, se, beta, j, 1.0
+    return alpha, se, beta, j, math.exp(-j * half_h) if half_h > 0.0 else 1.0
 
 
-def indicators_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, bnum: np.ndarray,
-                     resolution: float, beta_min: float, half_h: float,
-                     out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Batch form of :func:`indicators` (into the four arrays of ``out``; bnum overwritten)."""
+def indicators_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, dyy: np.ndarray,
+                     bnum: np.ndarray, span: np.ndarray, resolution: float, beta_min: float,
+                     half_h: float, out: tuple[np.ndarray, ...], corr_s: float = 0.0
+                     ) -> tuple[np.ndarray, ...]:
+    """Batch form of :func:`indicators` (into the five arrays of ``out``; bnum overwritten)."""
     alpha = slope_batch(n, dxy, dxx, resolution, out[0])
-    beta = diffusion_batch(n, bnum, out[1])
-    j, p = risk_batch(alpha, beta, beta_min, half_h, out[2], out[3])
-    return alpha, beta, j, p
+    beta = diffusion_batch(n, bnum, out[2])
+    se = out[1]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        np.multiply(dxy, dxy, out=se)
+        se /= dxx
+        np.subtract(dyy, se, out=se)
+        np.maximum(se, 0.0, out=se)  # NaN stays NaN
+        se /= n - 2.0  # s2
+        dt = span / (n - 1.0)
+        rho = beta * dt
+        rho /= 2.0 * se
+        np.subtract(1.0, rho, out=rho)
+        if corr_s > 0.0:
+            rc = np.exp(-dt / corr_s)
+            rho = np.where((rc > rho) | np.isnan(rho), rc, rho)
+        rho = np.where(rho > 0.0, rho, 0.0)  # NaN -> 0, as the scalar
+        f = np.where(rho < 1.0, (1.0 + rho) / (1.0 - rho), np.inf)
+        np.minimum(f, n, out=f)
+        zero = se == 0.0
+        se /= dxx
+        se *= f
+        np.sqrt(se, out=se)
+    if zero.any():
+        se[zero] = 0.0
+    bad = (n < 3) | ~(dxx > 0.0)
+    if bad.any():
+        se[bad] = np.nan
+    flat = beta <= beta_min  # no variability: an exact line (NaN beta compares False)
+    if flat.any():
+        se[flat] = 0.0
+    j, p = risk_batch(alpha, beta, beta_min, half_h, out[3], out[4])
+    return alpha, se, beta, j, p
 
 
 def slope_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, resolution: float,
@@ -317,196 +370,3 @@ def normalised_alpha_batch(alpha: np.ndarray, speed: np.ndarray, v_min: float
     with np.errstate(invalid="ignore"):
         np.divide(alpha, np.maximum(speed, v_min), out=out, where=fin)
     return out, len(alpha) - int(fin.sum())
-
-
-# -- 6. the alarm condition -----------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class AlarmThresholds:
-    """What the alarm condition compares with (from the estimator's configuration)."""
-
-    log_floor: float  # ln amplitude_floor (-inf: no floor)
-    log_limit: float  # ln amplitude_limit (inf: disabled)
-    alpha_threshold: float
-    p_max: float
-    mode: GrowthCondition
-    hold_s: float
-    clear_s: float
-
-
-def alarm_cause(lv: float, valid: bool, alpha: float, p_bound: float,
-                th: AlarmThresholds) -> Cause:
-    """Return the cause of the alarm condition on one sample (NONE: no condition).
-
-    AMPLITUDE when ``ln||dX|| > ln amplitude_limit``; otherwise, for a valid
-    sample above the amplitude floor, the growth test of ``growth_condition``:
-    GROWTH for ``alpha > alpha_threshold`` (with ``p_bound > p_max`` too in
-    ALPHA_AND_P_BOUND), RISK for ``p_bound > p_max`` (P_BOUND, or
-    ALPHA_OR_P_BOUND when alpha is not above its threshold).
-    """
-    if lv > th.log_limit:
-        return _AMPLITUDE
-    if not (valid and lv > th.log_floor):
-        return _NONE
-    mode = th.mode
-    g = alpha > th.alpha_threshold
-    if mode is _ALPHA:
-        return _GROWTH if g else _NONE
-    r = p_bound > th.p_max
-    if mode is _AND:
-        return _GROWTH if g and r else _NONE
-    if mode is _OR and g:
-        return _GROWTH
-    return _RISK if r else _NONE
-
-
-def alarm_cause_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
-                      p_bound: np.ndarray, th: AlarmThresholds) -> np.ndarray:
-    """Batch form of :func:`alarm_cause`: the :class:`Cause` codes as int8."""
-    gate = valid & (lv > th.log_floor)
-    mode = th.mode
-    none = np.zeros(len(lv), dtype=bool)
-    g = alpha > th.alpha_threshold if mode is not GrowthCondition.P_BOUND else none
-    r = p_bound > th.p_max if mode is not GrowthCondition.ALPHA else none
-    growth = {GrowthCondition.ALPHA: g, GrowthCondition.P_BOUND: none,
-              GrowthCondition.ALPHA_OR_P_BOUND: g,
-              GrowthCondition.ALPHA_AND_P_BOUND: g & r}[mode]
-    risky = r if mode in (GrowthCondition.P_BOUND, GrowthCondition.ALPHA_OR_P_BOUND) else none
-    # priority written out: amplitude, then growth, then risk
-    return np.select([lv > th.log_limit, gate & growth, gate & risky],
-                     [np.int8(Cause.AMPLITUDE), np.int8(Cause.GROWTH), np.int8(Cause.RISK)],
-                     np.int8(Cause.NONE)).astype(np.int8, copy=False)
-
-
-# -- 7. the alarm state machine -------------------------------------------------------------
-@dataclass(slots=True)
-class AlarmState:
-    """State of the alarm machine between samples."""
-
-    raised: bool = False
-    cause: Cause = Cause.NONE
-    cond_since: float | None = None  # start of the current run of the condition
-    clear_since: float | None = None  # start of the current run without it
-
-
-def alarm_step(al: AlarmState, cause: Cause, t: float, hold_s: float, clear_s: float
-               ) -> AlarmEvent | None:
-    """Advance the alarm by one sample with condition ``cause`` at stamp ``t``.
-
-    CLEAR -> RAISED when the condition has held on every sample for at least
-    ``hold_s`` (a run's first sample counts from its own stamp); RAISED -> CLEAR
-    when it has been absent on every sample for ``clear_s``. Returns the
-    transition, if any.
-    """
-    if al.raised:
-        if cause:
-            al.clear_since = None
-            return None
-        if al.clear_since is None:
-            al.clear_since = t
-        if t - al.clear_since >= clear_s:
-            al.raised = False
-            al.clear_since = None
-            return AlarmEvent(t, _CLEARED, al.cause.label)
-        return None
-    if not cause:
-        al.cond_since = None
-        return None
-    if al.cond_since is None:
-        al.cond_since = t
-    if t - al.cond_since >= hold_s:
-        al.raised = True
-        al.cause = cause
-        al.cond_since = None
-        return AlarmEvent(t, _RAISED, cause.label)
-    return None
-
-
-def _first_qualifying(tc: np.ndarray, rs: np.ndarray, re: np.ndarray, start_t: np.ndarray,
-                      thr: np.ndarray) -> np.ndarray:
-    """First row of each run ``rs[k]..re[k]-1`` with ``t - start_t[k] >= thr[k]`` (-1: none).
-
-    The float test is the streaming path's own; a search finds the candidate and
-    the rows either side of it are checked with that test.
-    """
-    first = np.full(len(rs), -1, dtype=np.intp)
-    if len(tc) < 2 or bool((tc[1:] > tc[:-1]).all()):
-        with np.errstate(invalid="ignore"):
-            i = np.searchsorted(tc, start_t + thr, side="left")
-        i = np.maximum(np.minimum(i, re - 1), rs)
-        ok = (tc[i] - start_t) >= thr
-        prev_i = np.maximum(i - 1, rs)
-        back = (prev_i < i) & ((tc[prev_i] - start_t) >= thr)
-        i = np.where(back, prev_i, i)
-        nxt = np.minimum(i + 1, re - 1)
-        fwd = ~ok & (nxt > i) & ((tc[nxt] - start_t) >= thr)
-        i = np.where(fwd, nxt, i)
-        ok = ok | fwd | back
-        first[ok] = i[ok]
-        return first
-    run_id = np.repeat(np.arange(len(rs)), re - rs)
-    ok_idx = np.flatnonzero((tc - start_t[run_id]) >= thr[run_id])
-    if len(ok_idx):
-        rid = run_id[ok_idx]  # non-decreasing: a run's first row is where rid changes
-        pos = np.flatnonzero(np.diff(rid, prepend=-1) != 0)
-        first[rid[pos]] = ok_idx[pos]
-    return first
-
-
-def alarm_batch(al: AlarmState, tc: np.ndarray, code: np.ndarray, hold_s: float,
-                clear_s: float, events: list[AlarmEvent]) -> np.ndarray:
-    """Batch form of :func:`alarm_step` over rows with stamps ``tc`` and cause codes.
-
-    Works on runs of the condition (or of its absence): a run raises (clears) at
-    its first row ``hold_s`` (``clear_s``) after the run's start; runs that never
-    get there change nothing, so only qualifying runs are visited. Appends the
-    transitions to ``events``; returns the alarm state of each row and leaves
-    ``al`` as :func:`alarm_step` would have.
-    """
-    M = len(tc)
-    on = code > 0
-    change = np.flatnonzero(on[1:] != on[:-1]) + 1
-    rs = np.concatenate([[0], change])
-    re = np.append(change, M)
-    run_on = on[rs]
-    start_t = tc[rs].copy()
-    # a run continuing from before this batch started when the state says
-    if run_on[0] and not al.raised and al.cond_since is not None:
-        start_t[0] = al.cond_since
-    if not run_on[0] and al.raised and al.clear_since is not None:
-        start_t[0] = al.clear_since
-    thr = np.where(run_on, hold_s, clear_s)
-    first_ok = _first_qualifying(tc, rs, re, start_t, thr)
-    # A qualifying run toggles the state iff its kind differs from the state, which
-    # is the kind of the last toggling run: so the toggles are where the kinds of
-    # the qualifying runs change (the state before counts as a kind).
-    qual = np.flatnonzero(first_ok >= 0)
-    kind = run_on[qual]
-    before = np.empty(len(kind), dtype=bool)
-    before[:1] = al.raised
-    before[1:] = kind[:-1]
-    toggles = qual[kind != before]
-    state = np.empty(M, dtype=bool)
-    raised, cause = al.raised, al.cause
-    since = 0  # the state is `raised` from row `since` on, until the next toggle
-    for ri in toggles.tolist():
-        i = int(first_ok[ri])
-        state[since:i] = raised
-        since, raised = i, not raised
-        if raised:
-            cause = Cause(int(code[i]))
-        events.append(AlarmEvent(float(tc[i]), Transition.RAISED if raised
-                                 else Transition.CLEARED, cause.label))
-    state[since:] = raised
-    last = len(rs) - 1
-    toggled_in_last = bool(len(toggles)) and int(toggles[-1]) == last
-    # the streaming state after the last row: which run timer is pending
-    al.raised, al.cause = raised, cause
-    last_on = bool(run_on[last])
-    lr_start = float(start_t[last])
-    if raised:
-        al.cond_since = None
-        al.clear_since = None if (last_on or toggled_in_last) else lr_start
-    else:
-        al.clear_since = None
-        al.cond_since = None if (not last_on or toggled_in_last) else lr_start
-    return state

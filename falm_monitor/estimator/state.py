@@ -8,7 +8,7 @@ sample by sample, the batch path chunk by chunk, so the two can be mixed.
 Window notation (the streaming running sums): each window sample is ``(t, l, q)``
 with ``q = (Y - c dt)^2 / dt`` of the increment ending at it (the oldest sample's
 ``q`` is unused); ``x = t - t0``, ``y = l - l0`` are centred on the origin
-``(t0, l0)``; ``sx, sy, sxx, sxy`` are sums of ``x, y, x^2, x y`` and ``sq`` the sum
+``(t0, l0)``; ``sx, sy, sxx, sxy, syy`` are sums of ``x, y, x^2, x y, y^2`` and ``sq`` the sum
 of ``q`` over the window's increments, shifted by the rate ``c``.
 """
 
@@ -20,9 +20,10 @@ from dataclasses import dataclass, field
 
 from ..config import EstimatorConfig
 from ..interfaces import GrowthCondition
+from .alarm import AlarmState, AlarmThresholds
 from .lognorm import log_norm_fn
 from .records import AlarmEvent, Counters
-from .rules import AlarmState, AlarmThresholds, Cumulative
+from .rules import Cumulative
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,6 +42,8 @@ class Params:
     max_gap: float
     min_samples: int
     v_min: float
+    settle_s: float  # after a phase change nothing alarms this long
+    corr_s: float  # the navigation error's correlation time (alpha_se)
     alarm: AlarmThresholds
 
     @classmethod
@@ -51,13 +54,23 @@ class Params:
             alpha_res=float(c.alpha_resolution), half_h=0.5 * float(c.horizon_s),
             min_dt=float(c.min_dt_s), max_gap=float(c.max_gap_s),
             min_samples=int(c.min_samples), v_min=float(c.v_min),
+            settle_s=float(c.phase_settle_s), corr_s=float(c.noise_corr_s),
             alarm=AlarmThresholds(
                 log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
-                log_limit=math.log(c.amplitude_limit) if c.amplitude_limit > 0 else math.inf,
-                alpha_threshold=float(c.alpha_threshold), p_max=float(c.p_max),
-                mode=GrowthCondition(c.growth_condition), hold_s=float(c.hold_s),
-                clear_s=float(c.clear_s)),
+                log_limit=_log_limit(c), alpha_threshold=float(c.alpha_threshold),
+                p_max=float(c.p_max), mode=GrowthCondition(c.growth_condition),
+                hold_s=float(c.hold_s), clear_s=float(c.clear_s),
+                log_warn=(math.log(c.warning_floor) if c.warning_sigma > 0
+                          and c.warning_floor > 0 else (-math.inf if c.warning_sigma > 0
+                                                        else math.inf)),
+                warn_sigma=float(c.warning_sigma)),
         )
+
+
+def _log_limit(c: EstimatorConfig) -> float:
+    """Ln of the divergence limit: amplitude_limit, else divergence_factor floors."""
+    limit = c.amplitude_limit or c.divergence_factor * c.amplitude_floor
+    return math.log(limit) if limit > 0 else math.inf
 
 
 @dataclass
@@ -70,6 +83,9 @@ class EstimatorState:
     t_prev: float | None = None  # the previous accepted stamp
     l_prev: float = 0.0  # its log norm
     alarm: AlarmState = field(default_factory=AlarmState)
+    warning: AlarmState = field(default_factory=AlarmState)
+    quiet_until: float = -math.inf  # growth ignored before this stamp (a phase change)
+    phase_pending: bool = False  # a phase change arrived: the next sample takes it
     cum: Cumulative = field(default_factory=Cumulative)
     win: deque = field(default_factory=deque)  # (t, l, q) of the window's samples
     c: float = 0.0  # shift rate of the increment sum
@@ -79,6 +95,7 @@ class EstimatorState:
     sy: float = 0.0
     sxx: float = 0.0
     sxy: float = 0.0
+    syy: float = 0.0
     sq: float = 0.0
     t_r: float = 0.0  # first stamp since the last reset
     since: int = 0  # updates since the last exact recomputation
@@ -87,9 +104,15 @@ class EstimatorState:
         """Empty the window and its sums (a reset keeps the alarm and the totals)."""
         self.win = deque()
         self.c = self.t0 = self.l0 = 0.0
-        self.sx = self.sy = self.sxx = self.sxy = self.sq = 0.0
+        self.sx = self.sy = self.sxx = self.sxy = self.syy = self.sq = 0.0
         self.t_r = 0.0
         self.since = 0
+
+    def new_phase(self, t: float, settle_s: float) -> None:
+        """Start a guidance phase at ``t``: the window restarts, growth is quiet a while."""
+        self.clear_window()
+        self.t_prev = None
+        self.quiet_until = t + settle_s
 
     def reset(self) -> None:
         """Forget everything but the counters: window, cumulative indicators, alarm."""
@@ -97,3 +120,5 @@ class EstimatorState:
         self.t_prev = None
         self.cum = Cumulative()
         self.alarm = AlarmState()
+        self.warning = AlarmState()
+        self.quiet_until = -math.inf

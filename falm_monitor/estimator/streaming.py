@@ -23,21 +23,22 @@ from itertools import islice
 import numpy as np
 
 from ..config import EstimatorConfig
-from .records import AlarmEvent, BatchResult, Indicators
+from .alarm import ALARM_KINDS, WARNING_KINDS, conditions, level_of, machine_step
+from .records import AlarmEvent, BatchResult, Cause, Indicators
 from .rules import (
     BACKWARDS,
     DUPLICATE,
     GAP,
     NEXT,
     accumulate,
-    alarm_cause,
-    alarm_step,
     indicators,
     is_valid,
     normalised_alpha,
     step_kind,
 )
 from .state import EstimatorState, Params
+
+_NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
 
 _RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
 # a difference of sums whose terms exceed its value by this much is recomputed: its
@@ -56,7 +57,7 @@ def recompute(s: EstimatorState) -> None:
     win = s.win
     s.since = 0
     if not win:
-        s.sx = s.sy = s.sxx = s.sxy = s.sq = 0.0
+        s.sx = s.sy = s.sxx = s.sxy = s.syy = s.sq = 0.0
         return
     t0, l0, _ = win[0]
     s.t0, s.l0 = t0, l0
@@ -64,7 +65,7 @@ def recompute(s: EstimatorState) -> None:
     c = (win[-1][1] - l0) / span if span > 0 else 0.0
     c = c if math.isfinite(c) else 0.0
     s.c = c
-    sx = sy = sxx = sxy = sq = 0.0
+    sx = sy = sxx = sxy = syy = sq = 0.0
     rows = [win[0]]
     ta, la = t0, l0
     for tb, lb, _ in islice(win, 1, None):
@@ -78,10 +79,11 @@ def recompute(s: EstimatorState) -> None:
         sy += y
         sxx += x * x
         sxy += x * y
+        syy += y * y
         sq += q
         ta, la = tb, lb
     s.win = deque(rows)
-    s.sx, s.sy, s.sxx, s.sxy, s.sq = sx, sy, sxx, sxy, sq
+    s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq = sx, sy, sxx, sxy, syy, sq
 
 
 def _slide(s: EstimatorState, t: float, lv: float, q: float, w: float) -> bool:
@@ -98,6 +100,7 @@ def _slide(s: EstimatorState, t: float, lv: float, q: float, w: float) -> bool:
     s.sy += y
     s.sxx += x * x
     s.sxy += x * y
+    s.syy += y * y
     cut = t - w
     if not win[0][0] < cut:
         return False
@@ -111,6 +114,7 @@ def _slide(s: EstimatorState, t: float, lv: float, q: float, w: float) -> bool:
         s.sy -= yo
         s.sxx -= xo * xo
         s.sxy -= xo * yo
+        s.syy -= yo * yo
         qo = win[0][2]
         s.sq -= qo
         if qo > q_out:
@@ -156,6 +160,9 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     if lv is None:
         cnt.nonfinite_dx += 1
         return None
+    if s.phase_pending:  # a guidance phase change: it starts at this sample
+        s.phase_pending = False
+        s.new_phase(t, k.settle_s)
     t_prev = s.t_prev
     d = None if t_prev is None else t - t_prev
     kind = step_kind(d, k.min_dt, k.max_gap)
@@ -200,9 +207,11 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         s_r = (lv - l_old) - s.c * span
         bnum = s.sq - s_r * s_r / span
     else:
-        bnum = math.nan
-    alpha, beta, j_risk, p_bound = indicators(n, s.sxy - sx * s.sy / n, s.sxx - sx * sx / n,
-                                              bnum, k.alpha_res, k.beta_min, k.half_h)
+        bnum = span = math.nan
+    sy = s.sy
+    alpha, alpha_se, beta, j_risk, p_bound = indicators(
+        n, s.sxy - sx * sy / n, s.sxx - sx * sx / n, s.syy - sy * sy / n, bnum, span,
+        k.alpha_res, k.beta_min, k.half_h, k.corr_s)
     valid = is_valid(n, t - s.t_r, j_risk, alpha_inst, k.min_samples, k.window_s)
     if valid is not True:
         if valid is False:
@@ -218,12 +227,19 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         else:
             alpha_norm = normalised_alpha(alpha, sp, k.v_min)
 
-    cause = alarm_cause(lv, valid, alpha, p_bound, k.alarm)
-    ev = alarm_step(s.alarm, cause, t, k.alarm.hold_s, k.alarm.clear_s)
+    th = k.alarm
+    cause, clear_ok, warn = conditions(lv, valid, alpha, alpha_se, p_bound, t < s.quiet_until,
+                                       th)
+    ev = machine_step(s.alarm, cause, clear_ok, t, th.hold_s, th.clear_s, ALARM_KINDS)
     if ev is not None:
         s.events.append(ev)
-    return Indicators(t, lv, alpha_inst, alpha, alpha_norm, beta, j_risk, p_bound, freq,
-                      s.cum.cum, s.alarm.raised, valid)
+    ev = machine_step(s.warning, _SIGNIFICANT if warn else _NONE, not warn, t, th.hold_s,
+                      th.clear_s, WARNING_KINDS)
+    if ev is not None:
+        s.events.append(ev)
+    raised = s.alarm.raised
+    return Indicators(t, lv, alpha_inst, alpha, alpha_se, alpha_norm, beta, j_risk, p_bound,
+                      freq, s.cum.cum, level_of(raised, s.warning.raised), raised, valid)
 
 
 class TransientEstimator:
@@ -235,10 +251,9 @@ class TransientEstimator:
     vectorised twin and leaves the estimator in the state the streaming path
     would have reached, so the two can be mixed (the replay feeds chunks).
 
-    The alarm state machine is :func:`.rules.alarm_step` on the condition of
-    :func:`.rules.alarm_cause`. A window reset (time backwards, gap) does not
-    clear the alarm by itself: the window must refill and show the condition
-    gone for ``clear_s``.
+    The alarm and the warning are the state machines of :mod:`.alarm`. A window
+    reset (time backwards, gap) does not clear the alarm by itself: the window
+    must refill and show the perturbation back within the floor for ``clear_s``.
     """
 
     def __init__(self, config: EstimatorConfig | None = None) -> None:
@@ -292,6 +307,14 @@ class TransientEstimator:
     def reset(self) -> None:
         """Forget everything but the counters: window, cumulative indicators, alarm."""
         self.state.reset()
+
+    def phase_change(self) -> None:
+        """Take a guidance phase change, effective from the next sample.
+
+        The window restarts there, and growth neither warns nor alarms for
+        ``phase_settle_s``.
+        """
+        self.state.phase_pending = True
 
     @property
     def alarm(self) -> bool:

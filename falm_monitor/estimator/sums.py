@@ -166,9 +166,9 @@ def _chunks(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, dT: np.ndarray
 
 
 def _centred_prefix(T: np.ndarray, L: np.ndarray, ch: _Chunks) -> np.ndarray:
-    """Prefix sums of X, Y, XX, XY within each chunk, as a (4, F) array."""
+    """Prefix sums of X, Y, XX, XY, YY within each chunk, as a (5, F) array."""
     N, K = ch.N, ch.K
-    W = np.empty((4, len(ch.starts) * K))
+    W = np.empty((5, len(ch.starts) * K))
     W[:, N:] = 0.0
     X, Y = W[0, :N], W[1, :N]
     if ch.oi is None:
@@ -179,6 +179,7 @@ def _centred_prefix(T: np.ndarray, L: np.ndarray, ch: _Chunks) -> np.ndarray:
         np.subtract(L, L.take(ch.oi), out=Y)
     np.multiply(X, X, out=W[2, :N])
     np.multiply(X, Y, out=W[3, :N])
+    np.multiply(Y, Y, out=W[4, :N])
     prefix_chunks(W, K)
     return W
 
@@ -234,7 +235,7 @@ def _increment_sums(dT: np.ndarray, dL: np.ndarray, seg_starts: np.ndarray, ch: 
 
 def _window_prefix_sums(W: np.ndarray, ch: _Chunks, s: np.ndarray, k0: int,
                         T: np.ndarray, L: np.ndarray, sq: np.ndarray) -> np.ndarray:
-    """Return sums of X, Y, XX, XY over rows ``s..k`` of each window, (4, M), in k's origin.
+    """Return sums of X, Y, XX, XY, YY over rows ``s..k`` of each window, (5, M), k's origin.
 
     The difference of the prefix at ``k`` and the one before ``s`` (0 where ``s``
     starts a chunk). A window spans at most two chunks; for one that starts in
@@ -258,14 +259,14 @@ def _window_prefix_sums(W: np.ndarray, ch: _Chunks, s: np.ndarray, k0: int,
     sums = np.subtract(W[:, k0:N], G, out=G)
     if not len(ci):
         return sums
-    sx, sy, sxx, sxy = sums
+    sx, sy, sxx, sxy, syy = sums
     kc = ci + k0
     sc = s[ci]
     ck = kc // K
     cs = sc // K
     a_end = (cs + 1) * K - 1  # last row of the older chunk
-    ax, ay, axx, axy = W[:, a_end] - Gc
-    bx, by, bxx, bxy = W[:, kc]
+    ax, ay, axx, axy, ayy = W[:, a_end] - Gc
+    bx, by, bxx, bxy, byy = W[:, kc]
     na = (a_end - sc + 1).astype(float)
     if ch.oi is None:  # older origin in the newer one
         dt = ch.c_t[cs] - ch.c_t[ck]
@@ -278,13 +279,14 @@ def _window_prefix_sums(W: np.ndarray, ch: _Chunks, s: np.ndarray, k0: int,
     sy[ci] = by + ay + na * dl
     sxx[ci] = bxx + axx + 2.0 * dt * ax + na * dt * dt
     sxy[ci] = bxy + axy + dt * ay + dl * ax + na * dt * dl
+    syy[ci] = byy + ayy + 2.0 * dl * ay + na * dl * dl
     ca, cb = ch.rate[cs], ch.rate[ck]
     sq[ci] += (ca - cb) * (2.0 * (L[a_end] - L[sc]) - (ca + cb) * (T[a_end] - T[sc]))
     return sums
 
 
 def _short_windows(T: np.ndarray, L: np.ndarray, s: np.ndarray, n: np.ndarray, k0: int,
-                   short: np.ndarray, dxx: np.ndarray, dxy: np.ndarray,
+                   short: np.ndarray, dxx: np.ndarray, dxy: np.ndarray, dyy: np.ndarray,
                    bnum: np.ndarray) -> None:
     """Sum windows far shorter than a chunk directly about their newest row.
 
@@ -296,7 +298,7 @@ def _short_windows(T: np.ndarray, L: np.ndarray, s: np.ndarray, n: np.ndarray, k
     with np.errstate(divide="ignore", invalid="ignore"):
         a_rate = (lk - L[s[short]]) / (tk - T[s[short]])
     zx = np.zeros(len(short))
-    zy, zxx, zxy, zq = zx.copy(), zx.copy(), zx.copy(), zx.copy()
+    zy, zxx, zxy, zyy, zq = zx.copy(), zx.copy(), zx.copy(), zx.copy(), zx.copy()
     for j in range(1, int(ns.max())):
         m = j < ns
         idx = np.where(m, ks - j, ks)
@@ -306,6 +308,7 @@ def _short_windows(T: np.ndarray, L: np.ndarray, s: np.ndarray, n: np.ndarray, k
         zy += yj
         zxx += xj * xj
         zxy += xj * yj
+        zyy += yj * yj
         nxt = np.minimum(idx + 1, N - 1)  # the increment idx -> idx + 1
         dtj = T[nxt] - T[idx]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -315,17 +318,19 @@ def _short_windows(T: np.ndarray, L: np.ndarray, s: np.ndarray, n: np.ndarray, k
     with np.errstate(divide="ignore", invalid="ignore"):
         dxx[short] = zxx - zx * zx / nsf
         dxy[short] = zxy - zx * zy / nsf
+        dyy[short] = zyy - zy * zy / nsf
     bnum[short] = zq
 
 
 def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndarray,
-                k0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                k0: int) -> tuple[np.ndarray, ...]:
     """Centred window sums over rows ``s[j]..k0+j`` (inclusive) for each new row j.
 
-    Returns (n, dxx, dxy, bnum): window counts, centred ``sum (x - mean)^2`` and
-    ``sum (x - mean)(y - mean)``, and ``bnum = sum over the window's increments
-    of (Y - a dt)^2 / dt`` with ``a`` the window's mean rate (the numerator of
-    :func:`.rules.diffusion`). A segment's first row has no increment.
+    Returns (n, dxx, dxy, dyy, bnum, span): window counts, centred ``sum (x -
+    mean)^2``, ``sum (x - mean)(y - mean)`` and ``sum (y - mean)^2``, ``bnum =
+    sum over the window's increments of (Y - a dt)^2 / dt`` with ``a`` the
+    window's mean rate (the numerator of beta in :func:`.rules.indicators`), and
+    the window's time span. A segment's first row has no increment.
     """
     N = len(T)
     n = np.arange(k0 + 1, N + 1)
@@ -340,7 +345,7 @@ def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndar
     ch = _chunks(T, L, seg_starts, dT, dL, nmax)
     W = _centred_prefix(T, L, ch)
     sq = _increment_sums(dT, dL, seg_starts, ch, s, k0, nmax)
-    sx, sy, sxx, sxy = _window_prefix_sums(W, ch, s, k0, T, L, sq)
+    sx, sy, sxx, sxy, syy = _window_prefix_sums(W, ch, s, k0, T, L, sq)
     nf = n.astype(float)
     with np.errstate(divide="ignore", invalid="ignore"):
         dxx = sx * sx
@@ -349,6 +354,9 @@ def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndar
         dxy = sx * sy
         dxy /= nf
         np.subtract(sxy, dxy, out=dxy)
+        dyy = sy * sy
+        dyy /= nf
+        np.subtract(syy, dyy, out=dyy)
         # (sum Y - c T)^2 / T over the window, c the shift of the newest row's chunk
         span = T.take(s)
         np.subtract(T[k0:], span, out=span)
@@ -371,5 +379,5 @@ def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndar
         short |= ill
     rows = np.flatnonzero(short) if short.any() else ()
     if len(rows):
-        _short_windows(T, L, s, n, k0, rows, dxx, dxy, bnum)
-    return n, dxx, dxy, bnum
+        _short_windows(T, L, s, n, k0, rows, dxx, dxy, dyy, bnum)
+    return n, dxx, dxy, dyy, bnum, span
