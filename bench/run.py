@@ -284,6 +284,22 @@ def mc() -> None:
     report("  same for the solve_ivp loop", max_err(lp), "", "fixed-step <= loop")
 
 
+@section
+def campaign() -> None:
+    """The default detection campaign (300 descents, all cores), end to end."""
+    import os
+    import subprocess
+    import tempfile
+
+    print("campaign (issue 14)")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "falm_monitor", "campaign", "--out",
+                        f"{tmp}/c", "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+    report(f"default campaign (300 runs, {os.cpu_count()} jobs), wall", wall, "s", "<= 300")
+
+
 def _proc_cpu(pid: int) -> float:
     """User + system CPU seconds of a process (Linux /proc)."""
     from pathlib import Path

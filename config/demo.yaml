@@ -19,5 +19,10 @@ falm_monitor:
     horizon_s: 10.0
     v_min: 1.0
     max_gap_s: 1.0
+    # the correlation time of the tracking error (what the early warning's standard
+    # error must allow for): 1 / (zeta w) is 16 s in braking, 2 s in the terminal
+    # phase (sim.py); a 5 s window cannot resolve the braking one, so the warning
+    # is conservative only where the error decorrelates within the window
+    noise_corr_s: 10.0
     # the guidance phase topic: a gain step at the gate is a transient, not instability
     phase_topic: /lander/phase

@@ -320,45 +320,91 @@ def _feed_tf(pipe: MonitorPipeline, tf: TfArrays | None) -> None:
                     prune=False)
 
 
+@dataclass
+class Perturbations:
+    """The dX stage of a chunk: each sample's stamp, dX, reference speed, source row.
+
+    ``t`` (N,), ``dx`` (N, D) weighted perturbation vectors, ``speed`` (N,) the
+    reference speed (None without a velocity), ``idx`` the state message behind
+    each sample (index into the chunk's state arrays) and ``seq`` its arrival
+    number (where phase changes fall).
+    """
+
+    t: np.ndarray
+    dx: np.ndarray
+    speed: np.ndarray | None
+    idx: np.ndarray
+    seq: np.ndarray
+
+
+def perturbations(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
+                  tf: TfArrays | None = None) -> Perturbations | None:
+    """Run a chunk up to dX with the vectorised path (counters updated).
+
+    Returns None when the chunk must take the streaming path instead (references
+    out of stamp order, the node's online alignment still fitting): nothing has
+    been counted then.
+    """
+    m = match_arrays(pipe, state, ref, tf)
+    if m is None:
+        return None
+    st, rf, idx = m
+    if not len(idx):
+        z = np.zeros(0)
+        return Perturbations(z, np.zeros((0, pipe.perturbation.dim)), None,
+                             np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64))
+    dx = pipe.perturbation.vectors(st, rf)
+    speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
+    pipe.counters.samples += len(idx)
+    return Perturbations(st["t"], dx, speed, idx, state.seq[idx])
+
+
+def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
+             ) -> BatchResult | None:
+    """Run the estimator over a chunk's perturbations, phase changes in their places.
+
+    ``phase``: (arrival number, payload) of the chunk's phase messages; each is
+    taken before the first sample that arrived after it. None when the chunk
+    made no sample (the phase messages are still taken).
+    """
+    if not len(p.idx):
+        for _, payload in phase or ():
+            pipe.on_phase(payload)
+        return None
+    est = pipe.estimator
+    if not phase:
+        return est.update_batch(p.t, p.dx, p.speed)
+    parts, a = [], 0
+    for p_seq, payload in phase:
+        b = int(np.searchsorted(p.seq, p_seq))
+        if b > a:
+            parts.append(est.update_batch(p.t[a:b], p.dx[a:b],
+                                          None if p.speed is None else p.speed[a:b]))
+        a = b
+        pipe.on_phase(payload)
+    if a < len(p.idx) or not parts:
+        parts.append(est.update_batch(p.t[a:], p.dx[a:],
+                                      None if p.speed is None else p.speed[a:]))
+    return _join(parts)
+
+
 def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
                    tf: TfArrays | None = None, phase: list | None = None
                    ) -> tuple[BatchResult | None, np.ndarray]:
     """Run one chunk of messages through ``pipe`` with the vectorised path.
 
-    Returns the estimator's batch result over the samples this chunk produced and
-    the index (into ``state``) of the state message behind each sample. The
-    pipeline's streaming state (references, transforms, estimator, counters) is
-    left as the streaming path would have left it, so chunks can follow each
-    other. References out of stamp order (a bag loop) and the node's online
-    alignment take the streaming path for the chunk: same rules, just slower.
+    :func:`perturbations` then :func:`estimate`. Returns the estimator's batch
+    result over the samples this chunk produced and the index (into ``state``)
+    of the state message behind each sample. The pipeline's streaming state
+    (references, transforms, estimator, counters) is left as the streaming path
+    would have left it, so chunks can follow each other. References out of stamp
+    order (a bag loop) and the node's online alignment take the streaming path
+    for the chunk: same rules, just slower.
     """
-    m = match_arrays(pipe, state, ref, tf)
-    if m is None:
+    p = perturbations(pipe, state, ref, tf)
+    if p is None:
         return _process_streaming(pipe, state, ref, tf, phase)
-    st, rf, idx = m
-    if not len(idx):
-        for _, payload in phase or ():
-            pipe.on_phase(payload)
-        return None, np.zeros(0, dtype=np.intp)
-    dx = pipe.perturbation.vectors(st, rf)
-    speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
-    pipe.counters.samples += len(idx)
-    if not phase:
-        return pipe.estimator.update_batch(st["t"], dx, speed), idx
-    # phase changes between samples: the estimator takes each before the next sample
-    seq = state.seq[idx]
-    parts, a = [], 0
-    for p_seq, payload in phase:
-        b = int(np.searchsorted(seq, p_seq))
-        if b > a:
-            parts.append(pipe.estimator.update_batch(st["t"][a:b], dx[a:b],
-                                                     None if speed is None else speed[a:b]))
-        a = b
-        pipe.on_phase(payload)
-    if a < len(idx) or not parts:
-        parts.append(pipe.estimator.update_batch(st["t"][a:], dx[a:],
-                                                 None if speed is None else speed[a:]))
-    return _join(parts), idx
+    return estimate(pipe, p, phase), p.idx
 
 
 def _join(parts: list[BatchResult]) -> BatchResult:
@@ -588,5 +634,5 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
     return res, np.asarray(src, dtype=np.intp)
 
 
-__all__ = ["FieldArrays", "MonitorPipeline", "PipelineCounters", "TfArrays", "match_arrays",
-           "process_arrays"]
+__all__ = ["FieldArrays", "MonitorPipeline", "Perturbations", "PipelineCounters", "TfArrays",
+           "estimate", "match_arrays", "perturbations", "process_arrays"]

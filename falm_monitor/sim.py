@@ -29,24 +29,29 @@ Model (SI units, flat Moon, frame: x downrange, y crossrange, z altitude):
   drifts slowly (the site miss, which the monitor cannot see). The ``state`` topic
   publishes the navigation estimate; ``truth`` the simulated truth.
 
-Faults (:class:`Fault`; ``magnitude`` per kind in :data:`FAULT_KINDS`) act from
-``onset_s`` for ``duration_s``. Failure mechanism of the demo's failed descent
-(documented, physical): with engine lag ``tau`` the tracking loop ``tau s^3 + s^2
-+ 2 zeta w s + w^2`` is stable only while ``w < 2 zeta / tau`` (Routh). The
+Faults (:class:`Fault`) act from ``onset_s`` for ``duration_s``; each kind is a
+:class:`FaultEffect` in :data:`FAULT_EFFECTS` (what ``magnitude`` means, and how
+it changes the step's :class:`Effects`), and :func:`register_fault` adds kinds.
+
+Failure mechanism of the demo's failed descent (documented, physical): with
+engine lag ``tau`` the tracking loop ``tau s^3 + s^2 + 2 zeta w s + w^2`` is
+stable only while ``w < 2 zeta / tau`` (Routh). The
 engine response degrades (``tau`` 0.25 s -> 1.5 s, a throttle-valve fault) while
 the terminal gain over-corrects (``w`` 0.6 -> 1.8 rad/s): the terminal loop is
 unstable, the perturbation oscillates with growing amplitude, the throttle
 saturates and the vehicle reaches the ground fast.
 
-Outcome from the truth (:data:`LANDING`): a touchdown faster than 3 m/s, more
-than 15 degrees off vertical, or more than 100 m from the site is a failure.
+Outcome from the truth (:data:`LANDING`): a touchdown faster than 3 m/s or more
+than 15 degrees off vertical is ``crashed``; one more than 100 m from the site
+``missed``; none by the end of the simulation ``no touchdown``. Anything but
+``landed`` is a failure, at the touchdown (or the end).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from enum import Enum
 
 import numpy as np
 
@@ -62,29 +67,83 @@ class Vehicle:
     isp: float = 315.0  # s
 
 
-class FaultKind(str, Enum):
-    """The fault kinds (their ``magnitude``: :data:`FAULT_KINDS`)."""
+@dataclass
+class Effects:
+    """What the faults act on at one integration step, arrays over the runs.
 
-    ENGINE_LAG = "engine_lag"
-    THRUST_LOSS = "thrust_loss"
-    ACCEL_BIAS = "accel_bias"
-    ALTIMETER_DROPOUT = "altimeter_dropout"
-    GAIN_OVERCORRECTION = "gain_overcorrection"
-    BENIGN_TRANSIENT = "benign_transient"
+    Each starts nominal (the run's own value) at every step; an active fault
+    changes it where its mask is true. ``tau`` engine lag [s], ``w`` tracking
+    bandwidth [rad/s], ``thrust_gain`` delivered / commanded thrust (a factor on
+    the run's dispersion), ``accel_bias`` (S, 3) added to the measured
+    acceleration [m/s^2], ``aiding`` whether the altimeter and velocimeter update
+    the navigation this step.
+    """
+
+    tau: np.ndarray
+    w: np.ndarray
+    thrust_gain: np.ndarray
+    accel_bias: np.ndarray
+    aiding: np.ndarray
 
 
-#: What ``magnitude`` means for each kind.
-FAULT_KINDS = {
-    FaultKind.ENGINE_LAG: "the engine's time constant becomes this [s] (nominal 0.25)",
-    FaultKind.THRUST_LOSS: "the delivered thrust drops by this fraction",
-    FaultKind.ACCEL_BIAS: "an accelerometer bias step of this [m/s^2] on x and z: "
-                          "navigation drift",
-    FaultKind.ALTIMETER_DROPOUT: "unused: the altimeter and velocimeter stop updating "
-                                 "navigation (dead reckoning only)",
-    FaultKind.GAIN_OVERCORRECTION: "the tracking gain w is multiplied by this",
-    FaultKind.BENIGN_TRANSIENT: "for duration_s the engine lag is this [s] and the gain "
-                                "1.25 times: a bounded burst the loop recovers from",
-}
+@dataclass(frozen=True)
+class FaultEffect:
+    """A kind of fault: its name, what ``magnitude`` means, and how it acts.
+
+    ``apply(effects, active, magnitude)`` changes :class:`Effects` in place where
+    the boolean array ``active`` is true (``magnitude`` is an array over runs).
+    Register new kinds with :func:`register_fault`; they apply after the built-in
+    ones, in registration order.
+    """
+
+    kind: str
+    meaning: str
+    apply: Callable[[Effects, np.ndarray, np.ndarray], None]
+
+
+def _lag(e: Effects, on: np.ndarray, m: np.ndarray) -> None:
+    e.tau = np.where(on, m, e.tau)
+
+
+def _thrust_loss(e: Effects, on: np.ndarray, m: np.ndarray) -> None:
+    e.thrust_gain = np.where(on, e.thrust_gain * (1.0 - m), e.thrust_gain)
+
+
+def _accel_bias(e: Effects, on: np.ndarray, m: np.ndarray) -> None:
+    e.accel_bias = e.accel_bias + np.where(on, m, 0.0)[:, None] * np.array([1.0, 0.0, 1.0])
+
+
+def _dropout(e: Effects, on: np.ndarray, m: np.ndarray) -> None:
+    e.aiding = e.aiding & ~on
+
+
+def _gain(e: Effects, on: np.ndarray, m: np.ndarray) -> None:
+    e.w = np.where(on, e.w * m, e.w)
+
+
+def _benign(e: Effects, on: np.ndarray, m: np.ndarray) -> None:
+    e.tau = np.where(on, m, e.tau)
+    e.w = np.where(on, 1.25 * e.w, e.w)
+
+
+#: The fault kinds, by name (:func:`register_fault` adds to it).
+FAULT_EFFECTS: dict[str, FaultEffect] = {f.kind: f for f in (
+    FaultEffect("benign_transient", "for duration_s the engine lag is this [s] and the "
+                "gain 1.25 times: a bounded burst the loop recovers from", _benign),
+    FaultEffect("engine_lag", "the engine's time constant becomes this [s] (nominal 0.25)",
+                _lag),
+    FaultEffect("gain_overcorrection", "the tracking gain w is multiplied by this", _gain),
+    FaultEffect("thrust_loss", "the delivered thrust drops by this fraction", _thrust_loss),
+    FaultEffect("accel_bias", "an accelerometer bias step of this [m/s^2] on x and z: "
+                "navigation drift", _accel_bias),
+    FaultEffect("altimeter_dropout", "unused: the altimeter and velocimeter stop updating "
+                "navigation (dead reckoning only)", _dropout),
+)}
+
+
+def register_fault(effect: FaultEffect) -> None:
+    """Add a fault kind (or replace one of the same name) for :func:`simulate_many`."""
+    FAULT_EFFECTS[effect.kind] = effect
 
 
 @dataclass(frozen=True)
@@ -97,7 +156,9 @@ class Fault:
     duration_s: float = math.inf
 
     def __post_init__(self) -> None:
-        FaultKind(self.kind)  # a ValueError names an unknown kind
+        if self.kind not in FAULT_EFFECTS:
+            raise ValueError(f"unknown fault kind '{self.kind}'; known: "
+                             f"{', '.join(FAULT_EFFECTS)} (register_fault adds one)")
 
 
 @dataclass(frozen=True)
@@ -162,6 +223,8 @@ class Telemetry:
     tilt_deg: float = math.nan
     miss: float = math.nan
     ref_acc: np.ndarray | None = None  # the plan's thrust acceleration (for baselines)
+    mass: np.ndarray | None = None  # the vehicle's mass [kg] (known on board: baselines)
+    scenario: Scenario | None = None  # what was flown
 
 
 R0 = np.array([0.0, 0.0, 30_000.0])
@@ -237,14 +300,14 @@ def plan(dt: float = 0.02, vehicle: Vehicle = Vehicle(), r0=None, v0=None):
     return t, R, V, A
 
 
-def _schedules(scenarios: list[Scenario], kind: FaultKind):
+def _schedules(scenarios: list[Scenario], kind: str):
     """Per run: onset, end and magnitude of its fault of ``kind`` (inf onset: none)."""
     on = np.full(len(scenarios), np.inf)
     end = np.full(len(scenarios), np.inf)
     mag = np.zeros(len(scenarios))
     for i, sc in enumerate(scenarios):
         for f in sc.faults:
-            if FaultKind(f.kind) is kind:
+            if f.kind == kind:
                 on[i], end[i], mag[i] = f.onset_s, f.onset_s + f.duration_s, f.magnitude
     return on, end, mag
 
@@ -277,7 +340,9 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
     par = {k: np.array([getattr(sc, k) for sc in scenarios]) for k in
            ("tau", "thrust_bias", "thrust_noise", "w_brake", "w_term", "zeta", "nav_noise_pos",
             "nav_noise_vel")}
-    sch = {k: _schedules(scenarios, k) for k in FaultKind}
+    kinds = sorted({f.kind for sc in scenarios for f in sc.faults},
+                   key=list(FAULT_EFFECTS).index)
+    sch = {k: _schedules(scenarios, k) for k in kinds}
     g = np.array([0.0, 0.0, -G_MOON])
     m = np.full((S, 1), vehicle.mass0)
     f = m * Ar[0]
@@ -287,33 +352,27 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
     n_out = (n - 1) // every + 1
     out = {k: np.full((n_out, S, 3), np.nan) for k in ("tp", "tv", "np", "nv", "rp", "rv", "dir")}
     thr = np.full((n_out, S), np.nan)
+    mass = np.full((n_out, S), np.nan)
     alive = np.ones(S, dtype=bool)
+    zero3, aiding = np.zeros((S, 3)), np.ones(S, dtype=bool)
     td_t, td_v = np.full(S, np.nan), np.full(S, np.nan)
     td_pos, td_dir = np.full((S, 3), np.nan), np.full((S, 3), np.nan)
     idx = np.arange(S)
     for k in range(n):
         tk = t[k]
 
-        def active(kind, tk=tk):
+        eff = Effects(par["tau"], par["w_brake"] if tk < T_GATE else par["w_term"],
+                      np.ones(S), zero3, aiding)
+        for kind in kinds:
             on, end, mag = sch[kind]
-            return (tk >= on) & (tk < end), mag
-
-        tau = par["tau"].copy()
-        w = par["w_brake"] if tk < T_GATE else par["w_term"]
-        a_b, m_b = active(FaultKind.BENIGN_TRANSIENT)
-        tau = np.where(a_b, m_b, tau)
-        w = np.where(a_b, 1.25 * w, w)
-        a_l, m_l = active(FaultKind.ENGINE_LAG)
-        tau = np.where(a_l, m_l, tau)
-        a_g, m_g = active(FaultKind.GAIN_OVERCORRECTION)
-        w = np.where(a_g, w * m_g, w)
+            FAULT_EFFECTS[kind].apply(eff, (tk >= on) & (tk < end), mag)
+        w = eff.w
         a_cmd = (Ar[k] + (w * w)[:, None] * (Rr[k] - r_nav)
                  + (2.0 * par["zeta"] * w)[:, None] * (Vr[k] - v_nav))
         f_cmd = _limit(m * a_cmd, vehicle)
-        f = f + (f_cmd - f) * (dt / np.maximum(tau, dt))[:, None]  # engine lag
-        a_t, m_t = active(FaultKind.THRUST_LOSS)
+        f = f + (f_cmd - f) * (dt / np.maximum(eff.tau, dt))[:, None]  # engine lag
         gain = (1.0 + par["thrust_bias"] + par["thrust_noise"] * stack["thrust"][:, k]) * \
-            np.where(a_t, 1.0 - m_t, 1.0)
+            eff.thrust_gain
         delivered = f * gain[:, None]
         acc = delivered / m + g
         if k % every == 0:
@@ -327,21 +386,19 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
             out["rp"][j, live], out["rv"][j, live] = Rr[k][live], Vr[k][live]
             out["dir"][j, live] = f[live]
             thr[j, live] = np.linalg.norm(f[live], axis=1) / vehicle.thrust_max
+            mass[j, live] = m[live, 0]
         r = r + v * dt + 0.5 * acc * dt * dt
         v = v + acc * dt
         m = m - np.linalg.norm(delivered, axis=1, keepdims=True) / (vehicle.isp * G0) * dt
         # navigation: propagated with the measured (biased) acceleration
         acc_bias = acc_bias + stack["bias_rw"][:, k] * math.sqrt(dt)
-        a_a, m_a = active(FaultKind.ACCEL_BIAS)
-        step = np.where(a_a, m_a, 0.0)[:, None] * np.array([1.0, 0.0, 1.0])
-        acc_meas = acc - g + acc_bias + step + stack["acc"][:, k]
+        acc_meas = acc - g + acc_bias + eff.accel_bias + stack["acc"][:, k]
         a_nav = acc_meas + g
         r_nav = r_nav + v_nav * dt + 0.5 * a_nav * dt * dt
         v_nav = v_nav + a_nav * dt
         if k % alt_every == 0:  # radar altimeter and Doppler velocimeter, 1 Hz
-            a_d, _ = active(FaultKind.ALTIMETER_DROPOUT)
             meas = r[:, 2] + stack["alt"][:, k // alt_every]
-            upd = ~a_d
+            upd = eff.aiding
             r_nav[upd, 2] += 0.3 * (meas[upd] - r_nav[upd, 2])
             v_nav[upd, 2] += 0.05 * (meas[upd] - r_nav[upd, 2])
             dop = v + stack["dop"][:, k // alt_every]
@@ -354,11 +411,13 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
             alive &= ~down
             if not alive.any():
                 break
-    return [_telemetry(sc, i, t, every, out, thr, td_t, td_v, td_pos, td_dir, Ar)
+    out["mass"], out["thr"] = mass, thr
+    return [_telemetry(sc, i, t, every, out, td_t, td_v, td_pos, td_dir, Ar)
             for i, sc in zip(idx, scenarios)]
 
 
-def _telemetry(sc, i, t, every, out, thr, td_t, td_v, td_pos, td_dir, Ar) -> Telemetry:
+def _telemetry(sc, i, t, every, out, td_t, td_v, td_pos, td_dir, Ar) -> Telemetry:
+    thr = out["thr"]
     ts = t[::every][:len(thr)]
     keep = np.isfinite(thr[:, i])
     site = _site()[1][0]
@@ -367,8 +426,11 @@ def _telemetry(sc, i, t, every, out, thr, td_t, td_v, td_pos, td_dir, Ar) -> Tel
     tilt = float(np.degrees(np.arccos(np.clip(d[2] / (np.linalg.norm(d) or 1.0), -1, 1)))) \
         if np.isfinite(td_t[i]) else math.nan
     speed = float(td_v[i])
-    ok = speed <= LANDING.max_speed and tilt <= LANDING.max_tilt_deg and miss <= LANDING.max_miss
-    outcome = "no touchdown" if math.isnan(td_t[i]) else ("landed" if ok else "crashed")
+    hard = not (speed <= LANDING.max_speed and tilt <= LANDING.max_tilt_deg)
+    if math.isnan(td_t[i]):
+        outcome = "no touchdown"
+    else:
+        outcome = "crashed" if hard else ("missed" if not miss <= LANDING.max_miss else "landed")
     events: dict[str, float] = {"touchdown": float(td_t[i]), "gate": T_GATE}
     for fl in sc.faults:
         events.setdefault(f"fault_{fl.kind}", fl.onset_s)
@@ -378,8 +440,8 @@ def _telemetry(sc, i, t, every, out, thr, td_t, td_v, td_pos, td_dir, Ar) -> Tel
     return Telemetry(sc.name, tt, out["tp"][keep, i], out["tv"][keep, i], out["np"][keep, i],
                      out["nv"][keep, i], out["rp"][keep, i], out["rv"][keep, i],
                      out["dir"][keep, i], thr[keep, i], float(td_t[i]), speed, outcome, events,
-                     _phase_of(tt), tilt, miss, Ar[::every][:len(thr)][keep][:, i] if Ar.ndim == 3
-                     else None)
+                     _phase_of(tt), tilt, miss, Ar[::every][:len(thr)][keep][:, i],
+                     out["mass"][keep, i], sc)
 
 
 def simulate(sc: Scenario, rate_hz: float = 10.0, dt: float = 0.02,

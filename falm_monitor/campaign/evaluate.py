@@ -1,0 +1,134 @@
+"""One run through the monitor's pipeline, then every detector at every threshold.
+
+The telemetry goes in as the replay would read it from the demo's bags
+(:func:`telemetry_arrays` makes the same messages, stamps and arrival order as
+:func:`falm_monitor.sim.write_bags`; ``test/test_campaign.py`` checks the two
+give the same samples), through :func:`falm_monitor.pipeline.perturbations`
+and the batch estimator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..conversion import FieldArrays
+from ..detectors import Detector, Nis, RunData, default_detectors
+from ..pipeline import MonitorPipeline, estimate, perturbations
+from ..sim import PHASES, T_GATE, Telemetry, Vehicle, quaternions, simulate_many
+from .runs import Label, Run, label_of
+
+EPOCH = 1.7e9  # stamps of the simulated messages: EPOCH + t, as the demo's bags
+RECEIVE_DELAY = 0.004  # s, as the demo's bags
+
+
+def _stamps(t: np.ndarray) -> np.ndarray:
+    """Header stamps as the bags carry them: (int32 sec, uint32 nanosec) read back."""
+    sec = np.floor(t)
+    nsec = np.round((t - sec) * 1e9)
+    carry = nsec >= 1e9
+    sec, nsec = np.where(carry, sec + 1, sec), np.where(carry, nsec - 1e9, nsec)
+    return sec.astype(np.int32) + nsec.astype(np.uint32) * 1e-9
+
+
+def telemetry_arrays(tel: Telemetry, pipe: MonitorPipeline
+                     ) -> tuple[FieldArrays, FieldArrays, list]:
+    """Return the state and reference messages of a run, and its phase messages.
+
+    As :func:`~falm_monitor.sim.write_bags` writes them: nav_msgs/Odometry in
+    frame ``moon`` with child ``lander`` (twist in the body frame), received
+    4 ms after their stamps, state before reference at equal times, a phase
+    message after both. Returns (state, reference, [(arrival number,
+    payload)]).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from ..bagio import encode_string
+
+    n = len(tel.t)
+    t = EPOCH + tel.t
+    q = quaternions(tel.thrust_dir)
+    body = Rotation.from_quat(q).inv()
+    ph = tel.phase
+    change = np.flatnonzero(np.diff(ph, prepend=-1) != 0)
+    recv = np.round((t + RECEIVE_DELAY) * 1e9).astype(np.int64)
+    # arrival order: by receive time, then state (0), reference (1), phase (3)
+    ns = np.concatenate([recv, recv, recv[change]])
+    which = np.concatenate([np.zeros(n, int), np.ones(n, int), np.full(len(change), 3)])
+    order = np.lexsort((which, ns))
+    seq = np.empty(len(ns), dtype=np.int64)
+    seq[order] = np.arange(len(ns))
+    stamps = _stamps(t)
+    moon, lander = pipe.frames_table.code("moon"), pipe.frames_table.code("lander")
+
+    def role(pos, vel, rows):
+        return FieldArrays(seq[rows], stamps, np.ones(n, dtype=bool), pos=pos,
+                           vel=body.apply(vel), quat=q, rate=np.zeros((n, 3)),
+                           recv=recv * 1e-9, frame=np.full(n, moon),
+                           child=np.full(n, lander))
+
+    state = role(tel.nav_pos, tel.nav_vel, np.arange(n))
+    ref = role(tel.ref_pos, tel.ref_vel, np.arange(n, 2 * n))
+    phase = [(int(seq[2 * n + k]), encode_string(PHASES[int(ph[i])]))
+             for k, i in enumerate(change)]
+    return state, ref, phase
+
+
+def model_arrays(tel: Telemetry, rows: np.ndarray, vehicle: Vehicle | None = None) -> dict:
+    """Return what the Jacobian baseline linearises with at the telemetry ``rows``.
+
+    The nominal closed loop (the run's nominal gains by phase, the nominal engine
+    lag; the fault unknown), at the navigation state against the reference, with
+    the mass known on board: ``u = m a_cmd``, the commanded force.
+    """
+    vehicle = vehicle or Vehicle()
+    sc = tel.scenario
+    w = np.where(tel.t[rows] < T_GATE, sc.w_brake, sc.w_term)
+    a_cmd = (tel.ref_acc[rows] + (w * w)[:, None] * (tel.ref_pos[rows] - tel.nav_pos[rows])
+             + (2.0 * sc.zeta * w)[:, None] * (tel.ref_vel[rows] - tel.nav_vel[rows]))
+    weights = np.array([0.1] * 3 + [1.0] * 6)
+    return {"u": tel.mass[rows][:, None] * a_cmd, "w": w, "tau": 0.25, "zeta": sc.zeta,
+            "f_min": vehicle.throttle_min * vehicle.thrust_max, "f_max": vehicle.thrust_max,
+            "weights": weights}
+
+
+def run_data(tel: Telemetry, config) -> RunData:
+    """Run one telemetry through a fresh pipeline (the replay's vectorised path)."""
+    pipe = MonitorPipeline(config)
+    state, ref, phase = telemetry_arrays(tel, pipe)
+    p = perturbations(pipe, state, ref)
+    if p is None:  # the simulated references are in stamp order: never
+        raise RuntimeError("the simulated telemetry took the streaming path")
+    res = estimate(pipe, p, phase)
+    if res is None:
+        raise RuntimeError(f"{tel.name}: no sample")
+    return RunData(p, phase, res, config, model_arrays(tel, p.idx))
+
+
+def nominal_covariance(scenarios, config) -> np.ndarray:
+    """Covariance of dX over nominal training runs (for the chi-square baseline)."""
+    dx = [run_data(tel, config).p.dx for tel in simulate_many(list(scenarios))]
+    return Nis.fit(np.concatenate(dx))
+
+
+def evaluate_runs(runs: list[Run], config, cov: np.ndarray,
+                  detectors: list[Detector] | None = None) -> list[dict]:
+    """Simulate runs and return one record each: label and every detector's alarms.
+
+    A record's ``alarms`` maps a detector's name to one array of rise times per
+    threshold of its grid (simulated seconds). A process-pool worker runs this.
+    """
+    dets = detectors if detectors is not None else default_detectors(config, cov)
+    out = []
+    for run, tel in zip(runs, simulate_many([r.scenario for r in runs])):
+        lab: Label = label_of(run, tel)
+        data = run_data(tel, config)
+        alarms = {d.name: [d.alarms(data, float(th)) - EPOCH for th in d.grid]
+                  for d in dets}
+        out.append({"run": run.index, "kind": run.kind, "harmful": run.harmful,
+                    "seed": run.scenario.seed,
+                    "faults": [(f.kind, f.onset_s, f.magnitude, f.duration_s)
+                               for f in run.scenario.faults],
+                    "label": lab, "touchdown_speed": tel.touchdown_speed,
+                    "tilt_deg": tel.tilt_deg, "miss_m": tel.miss, "alarms": alarms,
+                    "n_samples": int(len(data.t))})
+    return out
