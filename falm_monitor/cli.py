@@ -27,6 +27,18 @@ _SUBCOMMANDS: list[tuple[str, str, str]] = [
 ]
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default when it has one worth showing (not None, not False)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "%(default)" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse exits 2 already; keep one line
         self.print_usage(sys.stderr)
@@ -44,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, module, help_text in _SUBCOMMANDS:
         mod = importlib.import_module(module)
-        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or "").split("\n")[0])
+        # the module's first docstring line, without its reST markup
+        desc = (mod.__doc__ or "").split("\n")[0].replace("``", "")
+        p = sub.add_parser(name, help=help_text, description=desc)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser

@@ -29,6 +29,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from .cli import HelpFormatter
 from .config import load_config
 from .errors import FalmError
 
@@ -73,6 +74,19 @@ def lunar_table(failed: dict, success: dict) -> str:
     return "\n".join(lines)
 
 
+def lunar_table_html(failed: dict, success: dict) -> str:
+    """Return the paper-comparison table of :func:`lunar_table`, for the report page."""
+    rows = "".join(
+        f"<tr><td>{label}</td><td>{pf:.4g}</td><td>{failed[key]:.4g}</td>"
+        f"<td>{PAPER_NOTE.get(key, format(ps, '.4g'))}</td><td>{success[key]:.4g}</td></tr>"
+        for key, (label, pf, ps) in PAPER_LUNAR.items())
+    return ("<h2>Table tab:lunar_metrics</h2><p>The paper's values beside ours (simulated "
+            "descents; the paper's flight-like telemetry is not public: the same kind of "
+            "separation, not the same numbers).</p><table><tr><th>metric</th>"
+            "<th>paper failed</th><th>ours failed</th><th>paper successful</th>"
+            f"<th>ours successful</th></tr>{rows}</table>")
+
+
 @dataclass(frozen=True)
 class Claim:
     """One statement the demo makes, and whether it held."""
@@ -88,7 +102,8 @@ def detection(summary: dict, onset: float | None, end: float) -> dict:
     first alarm at or after it is the detection: its delay from the onset and
     its lead before ``end`` (the crash or the touchdown).
     """
-    raised = [a - EPOCH for a, _, _ in summary["alarm_intervals"]]
+    shift = summary["t_start"] - EPOCH  # 0: the log starts with the simulation
+    raised = [a + shift for a, _, _ in summary["alarm_intervals_since_start"]]
     cut = math.inf if onset is None else onset
     false = [a for a in raised if a < cut]
     hits = [a for a in raised if a >= cut]
@@ -125,10 +140,14 @@ def claims(results: dict) -> list[Claim]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = HelpFormatter
+    p.epilog = "exit codes: 0 every claim held; 1 a claim did not (named); 2 an error"
     p.add_argument("--out", type=Path, default=Path("falm-demo"),
-                   help="output folder (default ./falm-demo)")
-    p.add_argument("--config", type=Path, help="monitor configuration (default: demo.yaml)")
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+                   help="output folder: bags/, replay/, report/")
+    p.add_argument("--config", type=Path,
+                   help="monitor configuration (default: the shipped config/demo.yaml)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
+                   help="rosbag2 storage of the bags the demo writes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -156,12 +175,12 @@ def run(args: argparse.Namespace) -> int:
           + ("" if len(beats) == len(PAPER_LUNAR) else
              f" (not on: {', '.join(k for k in PAPER_LUNAR if k not in beats)})"))
     print()
-    print("times below: simulated seconds from powered-descent initiation; guidance "
-          f"gate (phase change) at {T_GATE:.0f} s")
+    print("times below: seconds since each log's start (its first state message, "
+          f"t_start = {EPOCH:.1f}), the simulator's clock; guidance gate (phase change) at "
+          f"{T_GATE:.0f} s")
     for name, (_tel, s, _d) in results.items():
-        iv = [f"{a - EPOCH:.1f}-{b - EPOCH:.1f} s ({c})" for a, b, c in s["alarm_intervals"]]
-        t0 = s["t_start"] - EPOCH
-        wr = [f"{a + t0:.1f}-{b + t0:.1f} s" for a, b in s["warning_intervals_since_start"]]
+        iv = [f"{a:.1f}-{b:.1f} s ({c})" for a, b, c in s["alarm_intervals_since_start"]]
+        wr = [f"{a:.1f}-{b:.1f} s" for a, b in s["warning_intervals_since_start"]]
         print(f"  {name:<11} alarm: {', '.join(iv) if iv else 'never raised'}; "
               f"warning: {', '.join(wr[:4]) + (' ...' if len(wr) > 4 else '') or 'none'}")
     checks = claims(results)
@@ -176,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
         if "fault" in tel.events:
             ev["fault"] = tel.events["fault"] + shift
         rel[name] = ev
-    extra = ("<p>Simulated powered lunar descents (falm_monitor.sim): state = navigation "
+    extra = (lunar_table_html(s_f, s_s) +
+             "<p>Simulated powered lunar descents (falm_monitor.sim): state = navigation "
              "estimate, reference = guidance plan, phase = guidance phase. successful: "
              "nominal; biased: 3 % thrust shortfall, no fault, lands; failed: engine-lag "
              "fault with an over-correcting terminal gain from 690 s, no bias.</p><ul>"

@@ -28,6 +28,7 @@ import numpy as np
 from .adapters.cdr import header_first
 from .align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
 from .bags import BagReadError, BagSource, open_log, sniff
+from .cli import HelpFormatter
 from .config import ConfigError, MonitorConfig, load_values
 from .errors import ExitCode, FalmError, InputError
 from .frames import check_frames
@@ -110,6 +111,8 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
                 for ch in read_chunks(src, config, plan, pipe.frames_table,
                                       pipe.perturbation.indices):
                     read += ch.n_read
+                    if stats.t_log is None and len(ch.state):
+                        stats.t_log = _first_stamp(ch.state, config)
                     if len(ref_steps) < 1000 and len(ch.reference):
                         rt = ch.reference.t[np.isfinite(ch.reference.t)]
                         if ref_last is not None and len(rt):
@@ -139,6 +142,16 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
     steps = [s for s in ref_steps if s > 0]
     stats.ref_steps = steps
     return stats, read, damage
+
+
+def _first_stamp(state, config: MonitorConfig) -> float | None:
+    """Return the log's start in the monitor's time base (its first state message)."""
+    t = state.t if config.time_source == "header" else state.recv
+    if t is None:
+        return None
+    t = np.asarray(t, dtype=float)
+    t = t[np.isfinite(t)]
+    return float(t[0]) + config.state_time_offset_s if len(t) else None
 
 
 def _claimed(src, plan: Plan) -> int:
@@ -266,7 +279,7 @@ EXIT_CODES = ("exit codes: 0 every log replayed, results complete; 1 an alarm wa
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    p.formatter_class = HelpFormatter
     p.epilog = EXIT_CODES
     p.add_argument("logs", nargs="+", metavar="LOG", type=Path,
                    help="rosbag2 folders (sqlite3 or mcap), folders of .mcap files, single "

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli import HelpFormatter
 from .errors import FalmError
 
 FIGURES = [  # (file stem, column, y label, paper figure)
@@ -44,11 +45,18 @@ class Run:
     path: Path
     data: dict[str, np.ndarray]
     summary: dict
+    events: dict | None = None  # {label: seconds since t_start} drawn on its figures
+
+    @property
+    def t0(self) -> float:
+        """The run's t_start (the time base of everything drawn), from its summary."""
+        t = self.data["t"]
+        start = self.summary.get("t_start")
+        return float(start) if start is not None else (float(t[0]) if len(t) else 0.0)
 
     @property
     def t_rel(self) -> np.ndarray:
-        t = self.data["t"]
-        return t - t[0] if len(t) else t
+        return self.data["t"] - self.t0
 
 
 def load_run(path: Path) -> Run:
@@ -111,62 +119,165 @@ def find_runs(paths: list[Path]) -> list[Run]:
     return runs
 
 
+#: what to look for in each figure (the HTML's captions)
+CAPTIONS = {
+    "perturbation": "ln ||dX||: the weighted perturbation's size. Straight rising stretches "
+                    "are exponential growth (slope = alpha). Dashed: the amplitude floor "
+                    "(the growth test acts above it) and the divergence limit (alarms "
+                    "whatever the growth); dotted: ln eps, where the log norm is floored "
+                    "(a flat line there is a perturbation below resolution, not stability).",
+    "alpha": "alpha(t), the window's least-squares growth rate of ln ||dX|| (eq:alpha). "
+             "Dashed: alpha_threshold; the growth test raises the alarm when alpha stays "
+             "above it for hold_s with ||dX|| above the floor.",
+    "alpha_norm": "alpha divided by the reference speed: growth per metre travelled, to "
+                  "compare runs flown at different speeds.",
+    "instability_frequency": "Share of the valid time so far with alpha > 0 "
+                             "(instability frequency); steady tracking hovers near 0.5.",
+    "cumulative_instability": "Integral of max(alpha, 0) dt: the log of the growth "
+                              "accumulated so far; a step is a growth episode, its height "
+                              "the log of its growth factor.",
+    "beta": "beta(t), the diffusion of the log-norm increments (eq:var_Y_new): noise in "
+            "the growth; with alpha it sets J_risk = alpha^2 / beta and the Chernoff bound.",
+}
+
+
+def _thresholds(ax, col: str, runs: list[Run]) -> list:
+    """Draw the configured thresholds that apply to a column; return their lines."""
+    seen, drawn = set(), []
+    for run in runs:
+        c = run.summary.get("config") or {}
+        lines = []
+        if col == "alpha" and c.get("alpha_threshold") is not None:
+            lines.append((c["alpha_threshold"], "--", f"alpha_threshold {c['alpha_threshold']:g}"))
+        if col == "log_norm":
+            floor = c.get("amplitude_floor") or 0.0
+            limit = c.get("amplitude_limit") or (c.get("divergence_factor") or 0.0) * floor
+            if floor > 0:
+                lines.append((np.log(floor), "--", f"amplitude floor {floor:g}"))
+            if limit > 0:
+                lines.append((np.log(limit), "-.", f"divergence limit {limit:g}"))
+            if c.get("eps"):
+                lines.append((np.log(c["eps"]), ":", f"ln eps (eps {c['eps']:g}): log norm "
+                              "floored"))
+        for y, ls, label in lines:
+            if (round(y, 12), ls) in seen:
+                continue
+            seen.add((round(y, 12), ls))
+            drawn.append(ax.axhline(y, color="0.35", ls=ls, lw=0.9, label=label))
+    return drawn
+
+
+def _events(ax, runs: list[Run]) -> list:
+    """Mark the runs' events as vertical lines named in the legend (never overlapping).
+
+    An event all runs share (same name, same time) is drawn once, in grey.
+    """
+    shared = None
+    for run in runs:
+        ev = set(run_events(run).items())
+        shared = ev if shared is None else shared & ev
+    shared = shared if len(runs) > 1 else set()
+    styles = [":", "--", "-.", (0, (1, 3)), (0, (5, 2, 1, 2))]
+    handles, kinds = [], {}
+    for name, te in sorted(shared, key=lambda kv: kv[1]):
+        ls = styles[kinds.setdefault(name, len(kinds)) % len(styles)]
+        handles.append(ax.axvline(te, color="0.5", ls=ls, lw=1.1,
+                                  label=f"{name} (every run) {te:.0f} s"))
+    for k, run in enumerate(runs):
+        for name, te in sorted(run_events(run).items(), key=lambda kv: kv[1]):
+            if (name, te) in shared:
+                continue
+            ls = styles[kinds.setdefault(name, len(kinds)) % len(styles)]
+            label = f"{name} ({run.name}) {te:.0f} s" if len(runs) > 1 else f"{name} {te:.0f} s"
+            handles.append(ax.axvline(te, color=f"C{k}", ls=ls, lw=1.1, label=label))
+    return handles
+
+
+def run_events(run: Run) -> dict[str, float]:
+    return {k: v for k, v in (run.events or {}).items() if v == v}
+
+
 def make_figures(runs: list[Run], out: Path, events: dict[str, dict] | None = None
                  ) -> dict[str, dict]:
-    """Write the six figures; return {stem: {'path', 'series'}} (series = run names)."""
+    """Write the six figures; return {stem: {'path', 'series', 'caption'}}.
+
+    Every run in its own colour: its line, its alarm intervals (shaded, a legend
+    entry of their own) and its events (vertical lines named in the legend);
+    times in seconds since each run's t_start. ``events`` maps run names to
+    {label: seconds since t_start}.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
+    for run in runs:
+        run.events = (events or {}).get(run.name, {})
     out.mkdir(parents=True, exist_ok=True)
     made = {}
     for stem, col, ylabel, ref in FIGURES:
-        fig, ax = plt.subplots(figsize=(8, 3.6))
-        series = []
+        fig, ax = plt.subplots(figsize=(9, 3.8))
+        series, handles = [], []
         for k, run in enumerate(runs):
-            t0 = run.data["t"][0] if len(run.data["t"]) else 0.0
             y = run.data.get(col)
             if y is None:
                 continue
+            color = f"C{k}"
             valid = run.data.get("valid", np.ones_like(y)) > 0.5
             yy = np.where(valid | (col == "log_norm"), y, np.nan)
-            (line,) = ax.plot(run.t_rel, yy, lw=1.2, color=f"C{k}", label=run.name)
+            (line,) = ax.plot(run.t_rel, yy, lw=1.2, color=color, label=run.name)
+            handles.append(line)
             series.append(run.name)
-            for a, b, _cause in run.summary.get("alarm_intervals", []):
-                ax.axvspan(a - t0, b - t0, color=line.get_color(), alpha=0.15, lw=0)
-            for name, te in (events or {}).get(run.name, {}).items():
-                if te == te:  # not NaN
-                    ax.axvline(te, color=line.get_color(), ls=":", lw=1)
-                    ax.annotate(name, (te, 0.98), xycoords=("data", "axes fraction"),
-                                rotation=90, va="top", ha="right", fontsize=7)
+            shaded = False
+            for a, b, _cause in run.summary.get("alarm_intervals_since_start", []):
+                ax.axvspan(a, b, color=color, alpha=0.15, lw=0)
+                shaded = True
+            if shaded:
+                handles.append(Patch(color=color, alpha=0.3, label=f"alarm: {run.name}"))
+        handles += _events(ax, runs)
         if col in ("alpha", "alpha_norm"):
             ax.axhline(0.0, color="k", lw=0.6)
-        ax.set(xlabel="t [s]", ylabel=ylabel, title=f"{ylabel} ({ref}); shaded: alarm")
-        ax.legend(loc="best", fontsize=8)
+        limits = _thresholds(ax, col, runs)
+        handles += limits
+        ax.set(xlabel="t since t_start [s]", ylabel=ylabel, title=f"{ylabel} ({ref})")
+        ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
         path = out / f"{stem}.png"
         fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
-        made[stem] = {"path": path, "series": series}
+        made[stem] = {"path": path, "series": series, "caption": CAPTIONS[stem],
+                      "thresholds": [h.get_label() for h in limits],
+                      "shaded": [h.get_label() for h in handles if isinstance(h, Patch)]}
     return made
 
 
+#: the summary table (theory.md section 3: J_risk and p_bound where they mean something)
 SUMMARY_ROWS = [("alpha_max", "peak alpha [1/s]"), ("alpha_mean", "mean alpha [1/s]"),
                 ("instability_frequency", "instability frequency"),
                 ("cumulative_instability", "cumulative instability"),
-                ("beta_max", "peak beta [1/s]"), ("j_risk_min", "min J_risk"),
-                ("p_bound_max", "max p_bound"), ("alarm", "alarm"),
-                ("n_samples", "samples"), ("duration_s", "duration [s]")]
+                ("beta_max", "peak beta [1/s]"),
+                ("j_risk_mean_stable", "mean J_risk while contracting (alpha < 0)"),
+                ("p_bound_mean_stable", "mean p_bound while contracting"),
+                ("time_growing_above_floor_s", "time growing above the floor [s]"),
+                ("worst_growing_stretch", "worst growing stretch"),
+                ("level_max", "highest level (0 ok, 1 warning, 2 alarm)"),
+                ("alarm", "alarm"), ("n_samples", "samples"),
+                ("duration_s", "first to last sample [s]"), ("t_start", "t_start (absolute)")]
 
 
 def write_html(runs: list[Run], figures: dict[str, dict], out: Path, title: str,
                extra_html: str = "") -> Path:
     """One self-contained page: summary table and the figures embedded as PNG."""
     def cell(v) -> str:
+        if v is None:
+            return "&ndash;"
         if isinstance(v, bool):
             return "yes" if v else "no"
+        if isinstance(v, dict) and "growth_factor" in v:
+            return (f"{v['start_s']:.1f} s for {v['duration_s']:.1f} s, "
+                    f"x{v['growth_factor']:.3g}")
         if isinstance(v, float):
-            return f"{v:.4g}"
+            return f"{v:.10g}" if abs(v) > 1e6 else f"{v:.4g}"
         return html.escape(str(v))
 
     head = "".join(f"<th>{html.escape(r.name)}</th>" for r in runs)
@@ -174,23 +285,29 @@ def write_html(runs: list[Run], figures: dict[str, dict], out: Path, title: str,
         f"<tr><td>{html.escape(label)}</td>"
         + "".join(f"<td>{cell(r.summary.get(key))}</td>" for r in runs) + "</tr>"
         for key, label in SUMMARY_ROWS)
-    alarms = "".join(
-        f"<li>{html.escape(r.name)}: " + (", ".join(
-            f"{a - r.data['t'][0]:.1f}&ndash;{b - r.data['t'][0]:.1f} s ({html.escape(c)})"
-            for a, b, c in r.summary.get("alarm_intervals", [])) or "none") + "</li>"
-        for r in runs)
+    def intervals(r: Run) -> str:
+        al = [f"{a:.1f}&ndash;{b:.1f} s ({html.escape(c)})"
+              for a, b, c in r.summary.get("alarm_intervals_since_start", [])]
+        wr = [f"{a:.1f}&ndash;{b:.1f} s"
+              for a, b in r.summary.get("warning_intervals_since_start", [])]
+        return (f"<li>{html.escape(r.name)}: alarm {', '.join(al) or 'never'}; warning "
+                f"{', '.join(wr) or 'never'}</li>")
+
+    alarms = "".join(intervals(r) for r in runs)
     imgs = "".join(
         f'<figure><img alt="{stem}" src="data:image/png;base64,'
-        f'{base64.b64encode(Path(f["path"]).read_bytes()).decode()}"/></figure>'
+        f'{base64.b64encode(Path(f["path"]).read_bytes()).decode()}"/>'
+        f'<figcaption>{html.escape(f.get("caption", ""))}</figcaption></figure>'
         for stem, f in figures.items())
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>body{{font-family:sans-serif;max-width:980px;margin:2em auto}}
 table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:4px 10px;text-align:right}}
-td:first-child{{text-align:left}}img{{max-width:100%}}</style></head>
+td:first-child{{text-align:left}}img{{max-width:100%}}
+figcaption{{font-size:90%;color:#444;margin-bottom:1.5em}}</style></head>
 <body><h1>{html.escape(title)}</h1>{extra_html}
 <h2>Summary</h2><table><tr><th>metric</th>{head}</tr>{body}</table>
-<h2>Alarm intervals (from the start of each run)</h2><ul>{alarms}</ul>
+<h2>Alarm and warning intervals (seconds since each run's t_start)</h2><ul>{alarms}</ul>
 <h2>Telemetry indicators</h2>{imgs}</body></html>
 """
     path = out / "report.html"
@@ -207,10 +324,13 @@ def make_report(paths: list[Path], out: Path, title: str = "falm_monitor report"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = HelpFormatter
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
                    help="replay output folders (or a folder of them)")
-    p.add_argument("--out", type=Path, help="where to write (default: DIR/report)")
-    p.add_argument("--title", default="falm_monitor report")
+    p.add_argument("--out", type=Path,
+                   help="where to write the figures and report.html (default: DIR/report, "
+                        "DIR the first folder given)")
+    p.add_argument("--title", default="falm_monitor report", help="the page's title")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,10 +1,13 @@
 """What a replay reports: summary.json, the terminal table, the ranking, JUnit XML.
 
-Time base: everything a person reads (terminal, JUnit, HTML, figures) gives
-times in seconds since ``t_start``, the stamp of the run's first sample, which
-is printed once; summary.json keeps ``t_start`` and ``t_end`` as absolute
-stamps, ``alarm_intervals`` in absolute stamps (to match other logs) and
-``alarm_intervals_since_start`` in the same seconds as the rest.
+Time base: everything a person reads (terminal, JUnit, HTML, figures, the
+demo) gives times in seconds since ``t_start``, the start of the log: the time
+of its first state message in the monitor's time base (header stamps, or
+receive times with ``time_source: receive``, plus ``state_time_offset_s``).
+``t_start`` is printed once; summary.json keeps ``t_start`` and ``t_end`` (the
+last sample) as absolute stamps, ``alarm_intervals`` in absolute stamps (to
+match other logs), ``*_since_start`` fields in the seconds of the rest, and
+indicators.csv's ``t`` column is absolute (subtract ``t_start``).
 
 Figures that carry information (theory.md section 3): ``p_bound`` is 1 whenever
 alpha >= 0 and ``J_risk`` is blind to the sign of alpha, so their extremes over a
@@ -49,7 +52,8 @@ class Stats:
     time_growing_above: float = 0.0
     freq: float = 0.0
     cum: float = 0.0
-    t_first: float | None = None
+    t_first: float | None = None  # the first sample's stamp
+    t_log: float | None = None  # the log's start (its first state message), if known
     t_last: float | None = None
     intervals: list = field(default_factory=list)
     open_interval: list | None = None
@@ -160,8 +164,8 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
                                  "reference_backwards", "extrapolated")}
     events.update({k: est[k] for k in ("time_backwards", "gap", "floored", "nonfinite_speed",
                                        "nonfinite_indicator")})
-    t0 = s.t_first
-    dur = (s.t_last - s.t_first) if t0 is not None else 0.0
+    t0 = s.t_log if s.t_log is not None else s.t_first
+    dur = (s.t_last - s.t_first) if s.t_first is not None else 0.0
     worst = None
     if s.worst is not None:
         a, b, integ = s.worst
@@ -194,7 +198,9 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         # an interval still open at the end of the log ends at its last sample
         "level_at_end": 2 if s.open_interval is not None else (
             1 if s.open_warning is not None else 0),
-        "time_base": "seconds since t_start (the first sample's stamp)",
+        "time_base": "seconds since t_start, the log's first state message (indicators.csv "
+                     "t is absolute: subtract t_start)",
+        "first_sample_s": None if s.t_first is None else s.t_first - t0,
         "n_state": pc["n_state"],
         "n_reference": pc["n_reference"],
         "n_samples": s.n,
@@ -275,7 +281,7 @@ def format_summary(s: dict) -> str:
     """Return a terminal table of one log's summary (times in seconds since t_start)."""
     keys = ["alpha_max", "alpha_mean", "beta_max", "j_risk_mean_stable", "p_bound_mean_stable",
             "time_growing_above_floor_s", "instability_frequency", "cumulative_instability",
-            "alarm", "n_state", "n_reference", "n_samples", "n_valid", "duration_s"]
+            "level_max", "alarm", "first_sample_s", "n_state", "n_reference", "n_samples", "n_valid", "duration_s"]
     t0 = s.get("t_start")
     lines = [f"{s['log']}  ({s['topics']['state']} vs {s['topics']['reference']})",
              f"  {'t_start':<26} {t0!r} (times below: seconds since t_start)"]
@@ -286,6 +292,11 @@ def format_summary(s: dict) -> str:
                      f"{w['duration_s']:.3f} s, growth x{w['growth_factor']:.3g}")
     for a, b, cause in s["alarm_intervals_since_start"]:
         lines.append(f"  alarm {a:.3f} s .. {b:.3f} s  ({cause})")
+    for a, b in s.get("warning_intervals_since_start", []):
+        lines.append(f"  warning {a:.3f} s .. {b:.3f} s")
+    if s.get("level_at_end"):
+        lines.append(f"  still {'alarmed' if s['level_at_end'] == 2 else 'warning'} at the end "
+                     "of the log")
     rej = {k: v for k, v in s["n_rejected"].items() if v}
     if rej:
         lines.append("  no sample from: " + ", ".join(f"{k}={v}" for k, v in rej.items()))

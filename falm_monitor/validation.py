@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli import HelpFormatter
+
 DX0 = (1e-2, 0.0)
 
 #: Table tab:mc_results of the paper: metric -> (Jacobian, Proposed).
@@ -581,7 +583,8 @@ def plots(out: Path, study: Study, rows: dict[str, list[Realisation]]) -> list[P
 
 # -- command line -------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--n", type=int, default=1000, help="realisations (default 1000)")
+    p.formatter_class = HelpFormatter
+    p.add_argument("--n", type=int, default=1000, help="realisations")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial conditions")
     p.add_argument("--protocol", choices=("paper", "exact", "both"), default="paper",
                    help="paper: separate RK45 solves as in the paper; exact: joint, accurate")

@@ -151,9 +151,20 @@ def test_report_has_every_figure_and_series(demo_dir, tmp_path):
     for f in res["figures"].values():
         assert f["path"].stat().st_size > 10_000
         assert sorted(f["series"]) == ["biased", "failed", "successful"]
+        assert f["caption"]
+        assert f["shaded"] == ["alarm: failed"]  # each run's alarms, in its colour
+    figs = res["figures"]
+    assert figs["alpha"]["thresholds"] == ["alpha_threshold 0.05"]
+    assert figs["perturbation"]["thresholds"] == [
+        "amplitude floor 1", "divergence limit 3", "ln eps (eps 0.2): log norm floored"]
     page = res["html"].read_text()
     assert page.count("data:image/png;base64,") == 6 and "Summary" in page
+    assert page.count("<figcaption>") == 6
     assert "<script" not in page  # self-contained, static
     assert main(["report", str(tmp_path / "nothing")]) == 2
     runs = find_runs([demo_dir / "replay" / "failed"])
     assert len(runs) == 1 and math.isfinite(runs[0].data["t"][0])
+    # the demo's own page carries the paper comparison and the claims
+    demo_page = (demo_dir / "report" / "report.html").read_text()
+    assert "Table tab:lunar_metrics" in demo_page and "paper failed" in demo_page
+    assert demo_page.count("<li>ok:") == 4

@@ -324,6 +324,31 @@ def test_unsupported_type_is_refused_with_the_supported_list(tmp_path, capsys):
     assert "nav_msgs/msg/Odometry" in err and "(set state_type)" not in err
 
 
+def test_the_fixture_bags_cases_on_a_bag_the_test_writes(tmp_path, capsys):
+    """What the ../shared fixture tests check, without them: a missing topic lists the
+    bag's topics with their types, a type set by the user must match the bag, and no
+    pair of topics of types the monitor cannot read computes anything."""
+    t, ref, vel, st = track(n=200)
+    S, Int = TS2.types["std_msgs/msg/String"], TS2.types["std_msgs/msg/Int32"]
+    other = write_bag2(tmp_path / "other", {
+        "AAA": ("std_msgs/msg/String", [(int(t[k] * 1e9), S(data="x")) for k in range(50)]),
+        "/count": ("std_msgs/msg/Int32", [(int(t[k] * 1e9), Int(data=k)) for k in range(50)])})
+    rc, _, err = replay([str(other), "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and err.count("\n") == 1
+    assert ("state topic 'state' is not in the bag; topics: /count [std_msgs/msg/Int32], "
+            "AAA [std_msgs/msg/String]") in err
+    for a in ("AAA", "/count"):
+        for b in ("AAA", "/count"):
+            rc, _, err = replay([str(other), "--out", str(tmp_path / "o"), "--overwrite",
+                                 "--state-topic", a, "--reference-topic", b, "--quiet"], capsys)
+            assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, (a, b, err)
+    bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st))
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o2"), *ARGS, "--state-type",
+                         "geometry_msgs/msg/PoseStamped"], capsys)
+    assert rc == 2 and ("has type nav_msgs/msg/Odometry, but the configuration expects "
+                        "geometry_msgs/msg/PoseStamped") in err
+
+
 @pytest.mark.parametrize("kind", ["tf", "imu", "navsat"])
 def test_new_input_types_replay(tmp_path, capsys, kind):
     n = 800

@@ -18,6 +18,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+from ..cli import HelpFormatter
 from ..config import load_config
 from ..detectors import default_detectors
 from ..errors import InputError
@@ -30,7 +31,7 @@ from .runs import DEFAULT_DRAWS, ONSET, draw_scenarios, training_scenarios
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    p.formatter_class = HelpFormatter
     p.epilog = ("exit codes: 0 done; 2 bad usage or an output error (one line on stderr). "
                 "The fault model and labels: falm_monitor/campaign/runs.py; the metrics: "
                 "falm_monitor/campaign/metrics.py")
