@@ -28,12 +28,12 @@ setup(
     extras_require={
         # PX4 ULog logs (falm replay flight.ulg)
         "ulog": ["pyulog>=1.0"],
-        # fleet replay on a Dask cluster (falm fleet --dask)
-        "fleet": ["dask[distributed]>=2024.1"],
+        # fleet replay on a Dask cluster (falm fleet --dask) and fleet.parquet
+        "fleet": ["dask[distributed]>=2024.1", "pyarrow>=14"],
         # what `make test` installs: tests, lint, the optional readers, colcon to build
         # the ament package the node tests launch
         "test": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5", "pyulog>=1.0",
-                 "dask[distributed]>=2024.1", "colcon-core", "colcon-ros",
+                 "dask[distributed]>=2024.1", "pyarrow>=14", "colcon-core", "colcon-ros",
                  "colcon-python-setup-py", "catkin_pkg"],
     },
     zip_safe=True,

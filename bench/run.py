@@ -300,6 +300,66 @@ def campaign() -> None:
     report(f"default campaign (300 runs, {os.cpu_count()} jobs), wall", wall, "s", "<= 300")
 
 
+@section
+def fleet() -> None:
+    """200 small bags: fleet --jobs 1, --jobs 2, a 2-worker Dask LocalCluster."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from distributed import Client, LocalCluster
+
+    from falm_monitor.bagio import OdometrySeries, write_odometry_bag
+    from falm_monitor.config import MonitorConfig
+    from falm_monitor.fleet.cli import run_fleet
+    from falm_monitor.fleet.sources import discover
+
+    print("fleet (issue 16)")
+    cfg = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"])
+    explicit = frozenset({"state_topic", "reference_topic", "components"})
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "logs"
+        n = 2000
+        for i in range(200):
+            rng = np.random.default_rng(i)
+            t = 1.7e9 + np.arange(n) / 50.0
+            pos = np.stack([10 * (t - t[0]), np.zeros(n), np.full(n, 5.0)], axis=1)
+            vel = np.tile([10.0, 0.0, 0.0], (n, 1))
+            write_odometry_bag(root / f"b{i:03d}", {
+                "/s": OdometrySeries(t, pos + 0.05 * rng.standard_normal((n, 3)), vel),
+                "/r": OdometrySeries(t, pos, vel)})
+        logs = discover([root])
+        # warm-up: imports (matplotlib for the fleet page) are not what is measured
+        run_fleet(logs[:2], cfg, explicit, Path(tmp) / "warm", jobs=2)
+        t0 = time.perf_counter()
+        seq, _ = run_fleet([root], cfg, explicit, Path(tmp) / "seq", jobs=1)
+        t_seq = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pool, _ = run_fleet([root], cfg, explicit, Path(tmp) / "pool", jobs=2)
+        t_pool = time.perf_counter() - t0
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            client.run(lambda: None)  # the workers are up before the clock starts
+            t0 = time.perf_counter()
+            dask, _ = run_fleet([root], cfg, explicit, Path(tmp) / "dask", dask=client)
+            t_dask = time.perf_counter() - t0
+        small, _ = run_fleet([root / f"b{i:03d}" for i in range(50)], cfg, explicit,
+                             Path(tmp) / "small", jobs=2)
+    m = len(logs)
+    report(f"{m} bags of {2 * n} messages, fleet --jobs 1 (one after another)", t_seq, "s")
+    report("fleet --jobs 2 (local pool, startup and the fleet page included)", t_pool, "s")
+    report("speed-up of --jobs 2 over --jobs 1", t_seq / t_pool, "x", ">= 1.7")
+    report("fleet on a 2-worker Dask LocalCluster", t_dask, "s")
+    report("Dask overhead per task (against half the sequential time)",
+           1000 * (t_dask - t_seq / 2) / m, "ms")
+    rss = [o.summary["worker_peak_rss_kb"] / 1024 for o in pool]
+    rss_small = [o.summary["worker_peak_rss_kb"] / 1024 for o in small]
+    report("peak memory per pool worker, 50 logs", max(rss_small), "MiB")
+    report("  same, 200 logs (flat: no growth with the number of logs)", max(rss), "MiB",
+           f"<= {1.1 * max(rss_small):.1f}")
+    report("cores here", float(os.cpu_count() or 1), "")
+
+
 def _proc_cpu(pid: int) -> float:
     """User + system CPU seconds of a process (Linux /proc)."""
     from pathlib import Path

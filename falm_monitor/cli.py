@@ -22,6 +22,8 @@ _SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("validate-mc", "falm_monitor.validation", "reproduce the paper's Monte Carlo table"),
     ("report", "falm_monitor.report", "telemetry figures and an HTML page of replay outputs"),
     ("demo", "falm_monitor.demo", "run the whole pipeline on the embedded default"),
+    ("fleet", "falm_monitor.fleet.cli",
+     "replay many logs in parallel (local processes or a Dask cluster), one fleet report"),
     ("campaign", "falm_monitor.campaign.cli",
      "detection campaign: many seeded faulty descents, FALM against baselines"),
 ]

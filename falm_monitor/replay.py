@@ -287,6 +287,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--list", action="store_true",
                    help="print each log's topics (type, count, rate, stamps, frames, which can "
                         "be used) and exit")
+    add_config_arguments(p)
+    p.add_argument("--out", type=Path, default=Path("falm-replay"),
+                   help="output folder; one sub-folder per log when several")
+    add_output_arguments(p)
+
+
+def add_output_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the options of what is written (shared with ``falm fleet``)."""
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the results of an earlier run in --out")
+    p.add_argument("--write-bag", action="store_true",
+                   help="also write the monitor's output topics as an mcap bag")
+    p.add_argument("--fail-on-alarm", action="store_true",
+                   help="exit 1 when any log raised the alarm (CI gating)")
+    p.add_argument("--junit", type=Path, metavar="FILE",
+                   help="write JUnit XML, one test case per log")
+    p.add_argument("--quiet", action="store_true", help="no tables, no progress bar")
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the configuration options: a file, then overrides (shared with ``falm fleet``)."""
     p.add_argument("--config", type=Path,
                    help="ROS 2 parameter file (e.g. config/monitor.yaml); without it every "
                         "parameter has the default of config/monitor.yaml")
@@ -322,17 +343,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds from the start used to fit --align (default 0: the whole run)")
     p.add_argument("--planar", action="store_true", default=None,
                    help="compare x, y, heading only (wheeled robots)")
-    p.add_argument("--out", type=Path, default=Path("falm-replay"),
-                   help="output folder; one sub-folder per log when several")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the results of an earlier run in --out")
-    p.add_argument("--write-bag", action="store_true",
-                   help="also write the monitor's output topics as an mcap bag")
-    p.add_argument("--fail-on-alarm", action="store_true",
-                   help="exit 1 when any log raised the alarm (CI gating)")
-    p.add_argument("--junit", type=Path, metavar="FILE",
-                   help="write JUnit XML, one test case per log")
-    p.add_argument("--quiet", action="store_true", help="no tables, no progress bar")
 
 
 def _tolerances(text: str, components: list[str] | None) -> tuple[list[str], list[float]]:
@@ -388,15 +398,18 @@ def _out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
     return dirs
 
 
-def run(args: argparse.Namespace) -> int:
+def config_of(args: argparse.Namespace) -> tuple[MonitorConfig, frozenset]:
+    """Return the configuration the options give, and the parameters they set."""
     notes: list[str] = []
-    overrides = overrides_of(args)
     values = load_values(args.config, notes)
-    values.update(overrides)
-    explicit = frozenset(values)
-    config = MonitorConfig.from_flat(values)
+    values.update(overrides_of(args))
     for n in notes:
         print(f"falm: note: {n}", file=sys.stderr)
+    return MonitorConfig.from_flat(values), frozenset(values)
+
+
+def run(args: argparse.Namespace) -> int:
+    config, explicit = config_of(args)
     if args.list:
         for log in args.logs:
             with open_source(log) as src:

@@ -281,7 +281,8 @@ def format_summary(s: dict) -> str:
     """Return a terminal table of one log's summary (times in seconds since t_start)."""
     keys = ["alpha_max", "alpha_mean", "beta_max", "j_risk_mean_stable", "p_bound_mean_stable",
             "time_growing_above_floor_s", "instability_frequency", "cumulative_instability",
-            "level_max", "alarm", "first_sample_s", "n_state", "n_reference", "n_samples", "n_valid", "duration_s"]
+            "level_max", "alarm", "first_sample_s", "n_state", "n_reference", "n_samples",
+            "n_valid", "duration_s"]
     t0 = s.get("t_start")
     lines = [f"{s['log']}  ({s['topics']['state']} vs {s['topics']['reference']})",
              f"  {'t_start':<26} {t0!r} (times below: seconds since t_start)"]
@@ -307,37 +308,46 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def rank_runs(summaries: Sequence[dict], horizon: float) -> str:
-    """Rank replayed runs by transient risk, the sign rule of theory.md s.3 applied.
+def rank_order(summaries: Sequence[dict], horizon: float) -> list[tuple[dict, object]]:
+    """Order runs by transient risk, the sign rule (doc/theory.md) applied, lowest first.
 
     Alarmed runs last; then by the Chernoff bound of (mean alpha, mean beta) over
     ``horizon``, with every growing run (mean alpha > 0) below every contracting
     one (:func:`falm_monitor.measure.rank_designs`), so a large J_risk with
-    growing alpha never reads as safe.
+    growing alpha never reads as safe. Returns (summary, DesignRow) pairs; runs
+    of the same name are told apart by their position.
     """
     from .measure import rank_designs
 
-    named = {}
-    for s in summaries:
+    keyed = []
+    for i, s in enumerate(summaries):
         a = s["alpha_mean"] if s["alpha_mean"] is not None else 0.0
         b = s["beta_mean"] if s["beta_mean"] is not None else 0.0
-        named[s["log"]] = (a, max(b, 1e-300))
-    rows = rank_designs(named, horizon)
-    by = {s["log"]: s for s in summaries}
-    rows.sort(key=lambda r: by[r.name]["alarm"])  # stable: alarmed runs last
+        keyed.append((f"{i:09d}", a, max(b, 1e-300)))
+    rows = rank_designs(keyed, horizon)
+    pairs = [(summaries[int(r.name)], r) for r in rows]
+    pairs.sort(key=lambda p: bool(p[0]["alarm"]))  # stable: alarmed runs last
+    return pairs
+
+
+RANK_KEY = ("key = (alarm raised, mean alpha > 0, Chernoff bound p_bound = exp(-J_risk H/2) "
+            "over H = {h:g} s)")
+RANK_NOTE = ("J_risk = alpha^2/beta ignores the sign: a large J_risk with alpha > 0 (sign +) "
+             "is confident growth, so growing runs rank below every contracting one.")
+
+
+def rank_runs(summaries: Sequence[dict], horizon: float) -> str:
+    """Return the ranking of :func:`rank_order` as a terminal table."""
     head = (f"{'rank':>4}  {'log':<28} {'alarm':>5} {'sign':>4} {'alpha_mean':>11} "
             f"{'beta_mean':>10} {'J_risk':>9} {'p_bound':>8} {'alpha_max':>10}")
-    lines = [f"runs ranked by transient risk, lowest first: key = (alarm raised, mean alpha > 0,"
-             f" Chernoff bound p_bound = exp(-J_risk H/2) over H = {horizon:g} s)", head,
-             "-" * len(head)]
-    for i, r in enumerate(rows, 1):
-        s = by[r.name]
+    lines = [f"runs ranked by transient risk, lowest first: {RANK_KEY.format(h=horizon)}",
+             head, "-" * len(head)]
+    for i, (s, r) in enumerate(rank_order(summaries, horizon), 1):
         sign = "+" if r.alpha > 0 else "-"
-        lines.append(f"{i:>4}  {Path(r.name).name[:28]:<28} {_fmt(s['alarm']):>5} {sign:>4} "
-                     f"{r.alpha:>11.4g} {r.beta:>10.4g} {r.j_risk:>9.3g} {r.p_bound:>8.3g} "
-                     f"{_fmt(s['alpha_max']):>10}")
-    lines.append("J_risk = alpha^2/beta ignores the sign: a large J_risk with alpha > 0 (sign +) "
-                 "is confident growth, so growing runs rank below every contracting one.")
+        lines.append(f"{i:>4}  {Path(s['log']).name[:28]:<28} {_fmt(s['alarm']):>5} "
+                     f"{sign:>4} {r.alpha:>11.4g} {r.beta:>10.4g} {r.j_risk:>9.3g} "
+                     f"{r.p_bound:>8.3g} {_fmt(s['alpha_max']):>10}")
+    lines.append(RANK_NOTE)
     return "\n".join(lines)
 
 

@@ -23,7 +23,7 @@ jobs:
           apt-get install -y python3-pip python3-numpy python3-scipy python3-yaml \
             python3-matplotlib python3-tqdm python3-pytest python3-hypothesis \
             ros-jazzy-diagnostic-msgs ros-jazzy-launch-ros
-          pip3 install --break-system-packages rosbags pyulog "dask[distributed]" \
+          pip3 install --break-system-packages rosbags pyulog "dask[distributed]" pyarrow \
             colcon-core colcon-python-setup-py
           rosdep update
           rosdep install --from-paths src --ignore-src -y --rosdistro jazzy \

@@ -1,0 +1,208 @@
+"""Running one replay task per log: a local process pool, or a Dask cluster.
+
+The task (:func:`replay_task`) is exactly :func:`falm_monitor.replay.replay_log`
+on one log, writing that log's folder; it raises on failure. Both engines give
+each log at most two attempts:
+
+* **Local pool** (:func:`run_local`, ``--jobs``): a ``ProcessPoolExecutor``.
+  A task that raises is retried once. A worker that dies (killed, out of
+  memory, a crash in native code) breaks the pool: the tasks it was running
+  are the ones that had started (each task records its start in the fleet's
+  work folder) and are retried once, each alone in a fresh process so a log
+  that kills its worker cannot take others with it; the tasks that had not
+  started go back to a new pool, uncounted.
+* **Dask** (:func:`run_dask`, ``--dask ADDRESS``): ``client.submit(...,
+  retries=1)``: a task that raises is retried once by Dask; a lost worker's
+  tasks are rescheduled on the others by the scheduler (up to its
+  ``allowed-failures``, then ``KilledWorker``, reported).
+
+Either way a log's outcome is its summary, or its one-line error after the
+second failure; attempts are counted from the start records.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+
+LOST = ("the worker running it was lost twice (killed, out of memory, or a crash); "
+        "replay it alone with falm replay to see why")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One log to replay: its position, path and results folder."""
+
+    index: int
+    log: str
+    out: str
+
+
+@dataclass
+class Outcome:
+    """What became of a task: a summary, or the error of its last attempt."""
+
+    task: Task
+    summary: dict | None = None
+    error: str | None = None
+    attempts: int = 0
+
+
+def _mark(work: str, index: int) -> None:
+    """Record an attempt's start (one line per attempt, shared by every engine)."""
+    with open(Path(work) / f"{index}.start", "a", encoding="utf-8") as fh:
+        fh.write(f"{os.getpid()}\n")
+
+
+def attempts_of(work: str, index: int) -> int:
+    """How many attempts of task ``index`` started."""
+    try:
+        return len((Path(work) / f"{index}.start").read_text().splitlines())
+    except FileNotFoundError:
+        return 0
+
+
+def replay_task(task: Task, config, explicit: frozenset, write_bag: bool, work: str) -> dict:
+    """Replay one log into its folder (the worker's whole job); return its summary.
+
+    Raises:
+        Exception: whatever :func:`~falm_monitor.replay.replay_log` raises (a
+            :class:`~falm_monitor.errors.FalmError` with one line for bad input).
+    """
+    import resource
+
+    from ..replay import replay_log
+
+    _mark(work, task.index)
+    s = replay_log(Path(task.log), config, Path(task.out), explicit=explicit,
+                   write_bag=write_bag, overwrite=True)
+    # for the caller only (summary.json is already written): the worker's peak memory
+    s["worker_peak_rss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return s
+
+
+def one_line(err: BaseException) -> str:
+    """Return an exception as one line: a FalmError's message, else type and message."""
+    from ..errors import FalmError
+
+    text = str(err) if isinstance(err, FalmError) else f"{type(err).__name__}: {err}"
+    return " ".join(text.split()) or type(err).__name__
+
+
+def _context():
+    """Return the forkserver context where there is one (fast, no threads), else spawn."""
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" in methods:
+        ctx.set_forkserver_preload(["falm_monitor.replay"])
+    return ctx
+
+
+def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome], None]
+              ) -> list[Outcome]:
+    """Run the tasks on a local pool of ``jobs`` processes (module docstring).
+
+    ``args`` = (config, explicit, write_bag, work); ``done`` is called with each
+    final outcome.
+    """
+    work = args[-1]
+    ctx = _context()
+    outcomes: dict[int, Outcome] = {}
+    todo = list(tasks)
+    retry: list[Task] = []
+    barren = 0  # pools in a row that broke before any task started
+    while todo:
+        started_before = sum(attempts_of(work, t.index) for t in todo)
+        made_before, retry_before = len(outcomes), len(retry)
+        with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo))), mp_context=ctx) \
+                as pool:
+            futs = {}
+            for t in todo:
+                try:
+                    futs[pool.submit(replay_task, t, *args)] = t
+                except BrokenProcessPool:  # broke while submitting: the rest waits
+                    break
+            left = [t for t in todo if t not in futs.values()]
+            todo = []
+            pending = set(futs)
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    t = futs[fut]
+                    err = fut.exception()
+                    if err is None:
+                        outcomes[t.index] = Outcome(t, fut.result(), None, attempts_of(work,
+                                                                                      t.index))
+                        done(outcomes[t.index])
+                    elif isinstance(err, BrokenProcessPool):
+                        if attempts_of(work, t.index):  # it was running: lost with the worker
+                            retry.append(t)
+                        else:  # never started: a new pool takes it
+                            todo.append(t)
+                    else:
+                        retry.append(t)
+            todo += left
+        progress = (sum(attempts_of(work, t.index) for t in todo) > started_before
+                    or len(outcomes) > made_before or len(retry) > retry_before)
+        barren = 0 if progress else barren + 1
+        if todo and barren >= 2:
+            from ..errors import FalmError
+
+            raise FalmError("the local worker processes die before they start a task "
+                            "(twice); run with --jobs 1 to see why")
+    for t in retry:  # each alone: a log that kills its worker hurts no other
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            fut = pool.submit(replay_task, t, *args)
+            err = fut.exception()
+        n = attempts_of(work, t.index)
+        if err is None:
+            outcomes[t.index] = Outcome(t, fut.result(), None, n)
+        else:
+            msg = LOST if isinstance(err, BrokenProcessPool) else one_line(err)
+            outcomes[t.index] = Outcome(t, None, msg, n)
+        done(outcomes[t.index])
+    return [outcomes[t.index] for t in tasks]
+
+
+def run_dask(tasks: list[Task], client, args: tuple, done: Callable[[Outcome], None]
+             ) -> list[Outcome]:
+    """Run the tasks on a Dask cluster through ``client`` (module docstring)."""
+    from distributed import as_completed
+
+    work = args[-1]
+    futs = {client.submit(replay_task, t, *args, pure=False, retries=1): t for t in tasks}
+    outcomes: dict[int, Outcome] = {}
+    for fut in as_completed(list(futs)):
+        t = futs[fut]
+        try:
+            outcomes[t.index] = Outcome(t, fut.result(), None, attempts_of(work, t.index))
+        except Exception as err:  # noqa: BLE001 - every failure is that log's outcome
+            msg = (LOST if type(err).__name__ == "KilledWorker" else one_line(err))
+            outcomes[t.index] = Outcome(t, None, msg, attempts_of(work, t.index))
+        done(outcomes[t.index])
+    return [outcomes[t.index] for t in tasks]
+
+
+def dask_client(address: str):
+    """Connect to a Dask scheduler; a missing install is a one-line error with the fix.
+
+    Raises:
+        InputError: distributed is not installed, or the scheduler cannot be reached.
+    """
+    from ..errors import InputError
+
+    try:
+        from distributed import Client
+    except ImportError:
+        raise InputError("--dask needs dask.distributed: pip install 'falm_monitor[fleet]' "
+                         "(or apt install python3-distributed), on the workers too") from None
+    try:
+        return Client(address, timeout="5s")
+    except (OSError, TimeoutError) as err:
+        raise InputError(f"--dask {address}: cannot reach the scheduler ({one_line(err)})"
+                         ) from None

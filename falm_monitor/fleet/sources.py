@@ -1,0 +1,99 @@
+"""Which logs a fleet run replays, and where each one's results go.
+
+Rules (stated once, tested in ``test/test_fleet.py``):
+
+* A source that is a file is one log (.bag, .mcap, .db3, .ulg, or any file the
+  replay recognises by its first bytes).
+* A folder with a ``metadata.yaml`` is one rosbag2 bag.
+* Any other folder is searched: each log file in it and each bag folder below
+  it is one log. (A split mcap bag without metadata is several files here;
+  ``falm replay FOLDER`` reads such a folder as one bag.)
+* A source with ``*``, ``?`` or ``[`` that is not an existing path is a glob
+  (``**`` recursive), expanded by the same rules.
+* A source that is none of these is an error naming it; a log found twice is
+  replayed once. Logs are replayed and reported in sorted path order.
+"""
+
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+
+from ..bags import sniff
+from ..errors import InputError
+
+LOG_SUFFIXES = (".bag", ".mcap", ".db3", ".ulg")
+
+
+def _is_log_file(p: Path) -> bool:
+    return p.is_file() and (p.suffix.lower() in LOG_SUFFIXES or sniff(p) is not None)
+
+
+def _search(folder: Path) -> list[Path]:
+    if (folder / "metadata.yaml").is_file():
+        return [folder]
+    found = []
+    for child in sorted(folder.iterdir()):
+        if child.name.startswith("."):
+            continue
+        if child.is_dir():
+            found += _search(child)
+        elif child.suffix.lower() in LOG_SUFFIXES and _is_log_file(child):
+            found.append(child)
+    return found
+
+
+def discover(sources: list[str | Path]) -> list[Path]:
+    """Return the logs the sources name (module docstring), sorted, each once.
+
+    Raises:
+        InputError: a source that does not exist (and matches nothing as a glob),
+            or sources that hold no log at all.
+    """
+    logs: set[Path] = set()
+    for src in sources:
+        p = Path(src)
+        if p.is_dir():
+            logs.update(_search(p))
+        elif p.exists():
+            if not _is_log_file(p):
+                raise InputError(f"{p}: not a log (rosbag2, ROS 1 bag, mcap, db3 or ULog)")
+            logs.add(p)
+        elif any(c in str(src) for c in "*?["):
+            hits = [Path(h) for h in sorted(glob.glob(str(src), recursive=True))]
+            for h in hits:
+                if h.is_dir():
+                    logs.update(_search(h))
+                elif _is_log_file(h):
+                    logs.add(h)
+            if not hits:
+                raise InputError(f"{src}: the pattern matches nothing")
+        else:
+            raise InputError(f"{src}: no such file or folder")
+    if not logs:
+        raise InputError("no log found in " + ", ".join(str(s) for s in sources))
+    return sorted({p.resolve(): p for p in logs}.values(), key=lambda q: str(q.resolve()))
+
+
+def out_names(logs: list[Path]) -> list[str]:
+    """One folder name per log: its path below the logs' common folder, '/' as '__'."""
+    if not logs:
+        return []
+    full = [p.resolve() for p in logs]
+    parents = [q.parent for q in full]
+    common = Path(*Path(parents[0]).parts)
+    for q in parents[1:]:
+        while common not in (q, *q.parents):
+            common = common.parent
+    names, seen = [], set()
+    for q in full:
+        rel = q.relative_to(common)
+        name = "__".join(rel.parts) or q.name
+        name = name.lstrip(".") or "log"
+        base, k = name, 1
+        while name in seen:
+            k += 1
+            name = f"{base}-{k}"
+        seen.add(name)
+        names.append(name)
+    return names

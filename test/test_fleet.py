@@ -1,0 +1,217 @@
+"""Fleet replay: discovery, outputs identical for any engine, fault isolation, lost workers."""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from falm_monitor.bagio import OdometrySeries, write_odometry_bag
+from falm_monitor.cli import main
+from falm_monitor.config import MonitorConfig
+from falm_monitor.errors import InputError
+from falm_monitor.fleet.cli import run_fleet
+from falm_monitor.fleet.sources import discover, out_names
+
+ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position"]
+CFG = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"])
+EXPLICIT = frozenset({"state_topic", "reference_topic", "components"})
+
+
+def small_bag(path: Path, seed: int, n: int = 400, diverge: bool = False) -> Path:
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + np.arange(n) / 50.0
+    tau = t - t[0]
+    pos = np.stack([10 * tau, np.zeros(n), np.full(n, 5.0)], axis=1)
+    vel = np.tile([10.0, 0.0, 0.0], (n, 1))
+    st = pos + 0.05 * rng.standard_normal((n, 3))
+    if diverge:
+        st[:, 0] += np.where(tau > 3, 0.5 * np.exp(0.9 * np.maximum(tau - 3, 0)), 0)
+    return write_odometry_bag(path, {"/s": OdometrySeries(t, st, vel),
+                                     "/r": OdometrySeries(t, pos, vel)})
+
+
+@pytest.fixture(scope="module")
+def fleet_dir(tmp_path_factory):
+    """26 small bags in two sites, one of them corrupt (an mcap cut to a third)."""
+    root = tmp_path_factory.mktemp("fleet") / "logs"
+    for i in range(25):
+        small_bag(root / f"site{i % 2}" / f"run{i:02d}", i, diverge=i % 4 == 0)
+    bad = root / "site0" / "zz_broken"
+    shutil.copytree(root / "site0" / "run00", bad)
+    f = next(bad.glob("*.mcap"))
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    return root
+
+
+def tree(path: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def sequential(fleet_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "out"
+    outcomes, _ = run_fleet([fleet_dir], CFG, EXPLICIT, out, jobs=1)
+    return out, outcomes
+
+
+def test_discovery_rules(fleet_dir, tmp_path):
+    logs = discover([fleet_dir])
+    assert len(logs) == 26 and logs == sorted(logs, key=lambda p: str(p.resolve()))
+    assert all((p / "metadata.yaml").is_file() for p in logs)
+    # a bag folder is one log; globs; the same log twice is one
+    one = discover([fleet_dir / "site1" / "run01", str(fleet_dir / "site1" / "run0*"),
+                    fleet_dir / "site1" / "run01"])
+    assert [p.name for p in one] == ["run01", "run03", "run05", "run07", "run09"]
+    # single files: an mcap, and a folder of them (each file a log)
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    for k in (1, 2):
+        shutil.copy(next((fleet_dir / "site1" / f"run0{2 * k - 1}").glob("*.mcap")),
+                    loose / f"f{k}.mcap")
+    (loose / "notes.txt").write_text("not a log")
+    assert [p.name for p in discover([loose])] == ["f1.mcap", "f2.mcap"]
+    with pytest.raises(InputError, match="no such file"):
+        discover([tmp_path / "missing"])
+    with pytest.raises(InputError, match="matches nothing"):
+        discover([str(tmp_path / "nope*")])
+    with pytest.raises(InputError, match="not a log"):
+        discover([loose / "notes.txt"])
+    names = out_names(logs)
+    assert len(set(names)) == 26 and "site0__run00" in names and "site0__zz_broken" in names
+
+
+def test_a_corrupt_log_is_reported_and_the_rest_complete(sequential):
+    out, outcomes = sequential
+    bad = [o for o in outcomes if o.summary is None]
+    assert [Path(o.task.log).name for o in bad] == ["zz_broken"]
+    assert bad[0].attempts == 2 and "mcap" in bad[0].error and "\n" not in bad[0].error
+    assert sum(o.summary is not None for o in outcomes) == 25
+    doc = json.loads((out / "fleet.json").read_text())
+    assert doc["n_error"] == 1 and doc["complete"] is False and doc["n_ok"] == 25
+    failed_marker = json.loads((out / "logs" / "site0__zz_broken" / "summary.json").read_text())
+    assert failed_marker["status"] == "failed"  # never a stale or partial-looking result
+    with open(out / "fleet.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 26 and {r["status"] for r in rows} == {"ok", "error"}
+    by = {r["name"]: r for r in rows}
+    assert by["site0__zz_broken"]["rank"] == "" and by["site0__run00"]["alarm"] == "true"
+    # every summary field is a column; the ranking puts alarmed logs last
+    s = json.loads((out / "logs" / "site1__run01" / "summary.json").read_text())
+    assert {"alpha_max", "topics.state", "config.window_s"} <= set(rows[0])
+    assert float(by["site1__run01"]["alpha_max"]) == s["alpha_max"]
+    ranks = sorted((int(r["rank"]), r["alarm"]) for r in rows if r["rank"])
+    assert [a for _, a in ranks] == sorted(a for _, a in ranks)  # false before true
+    import pyarrow.parquet as pq  # the fleet extra, and make test's
+
+    table = pq.read_table(out / "fleet.parquet")
+    assert table.column_names == list(rows[0]) and table.num_rows == 26
+    assert table.column("name").to_pylist() == [r["name"] for r in rows]
+    page = (out / "fleet.html").read_text()
+    assert "not complete" in page and page.count("data:image/png;base64,") == 3
+    assert 'href="logs/site0__run00/summary.json"' in page
+
+
+def test_the_local_pool_gives_identical_outputs(fleet_dir, sequential, tmp_path):
+    out, _ = sequential
+    par = tmp_path / "par"
+    run_fleet([fleet_dir], CFG, EXPLICIT, par, jobs=2)
+    assert tree(par) == tree(out)
+
+
+def test_a_dask_local_cluster_gives_identical_outputs(fleet_dir, sequential, tmp_path):
+    from distributed import Client, LocalCluster
+
+    out, _ = sequential
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        run_fleet([fleet_dir], CFG, EXPLICIT, tmp_path / "dask", dask=client)
+    assert tree(tmp_path / "dask") == tree(out)
+
+
+def _kill_when_started(out: Path, index: int, stop: threading.Event) -> list[int]:
+    """Kill the worker that starts task ``index`` (its pid is in the start record)."""
+    killed = []
+    while not stop.is_set():
+        for rec in glob.glob(str(out.parent / f".{out.name}.part-*" / ".falm-fleet" /
+                                 f"{index}.start")):
+            pid = int(Path(rec).read_text().split()[0])
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            return killed
+        time.sleep(0.005)
+    return killed
+
+
+def _slow_fleet(root: Path) -> Path:
+    for i in range(3):
+        small_bag(root / f"a{i}", i)
+    small_bag(root / "big", 9, n=120_000)  # long enough to be killed mid-replay
+    return root
+
+
+@pytest.mark.parametrize("engine", ["pool", "dask"])
+def test_a_worker_killed_mid_task_is_retried_elsewhere(tmp_path, engine):
+    root = _slow_fleet(tmp_path / "logs")
+    index = [p.name for p in discover([root])].index("big")
+    out = tmp_path / "out"
+    stop = threading.Event()
+    killer: list[int] = []
+    th = threading.Thread(target=lambda: killer.extend(_kill_when_started(out, index, stop)))
+    th.start()
+    try:
+        if engine == "pool":
+            outcomes, _ = run_fleet([root], CFG, EXPLICIT, out, jobs=2)
+        else:
+            from distributed import Client, LocalCluster
+
+            with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                              dashboard_address=None) as cluster, Client(cluster) as client:
+                outcomes, _ = run_fleet([root], CFG, EXPLICIT, out, dask=client)
+    finally:
+        stop.set()
+        th.join()
+    assert killer, "the big log's worker was never seen"
+    big = outcomes[index]
+    assert big.summary is not None and big.summary["complete"], big.error
+    assert big.attempts == 2  # the killed attempt, and the one that finished
+    assert all(o.summary is not None for o in outcomes)
+    assert big.summary["n_samples"] > 100_000
+
+
+def test_fleet_command_exit_codes_and_junit(fleet_dir, tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = main(["fleet", str(fleet_dir / "site1"), *ARGS, "--out", str(out), "--jobs", "2",
+               "--junit", str(tmp_path / "j.xml"), "--quiet"])
+    assert rc == 0
+    xml = (tmp_path / "j.xml").read_text()
+    assert xml.count("<testcase") == 12
+    rc = main(["fleet", str(fleet_dir), *ARGS, "--out", str(out), "--overwrite", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "zz_broken" in err and "(2 attempts)" in err
+    # an unreachable scheduler: one line, nothing written over the last results
+    before = tree(out)
+    rc = main(["fleet", str(fleet_dir / "site1"), *ARGS, "--out", str(out), "--overwrite",
+               "--dask", "tcp://127.0.0.1:9", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "cannot reach the scheduler" in err
+    assert tree(out) == before
+
+
+def test_dask_local_from_the_command_line(fleet_dir, tmp_path, capsys):
+    site = str(fleet_dir / "site1")
+    assert main(["fleet", site, *ARGS, "--out", str(tmp_path / "a"), "--quiet"]) == 0
+    assert main(["fleet", site, *ARGS, "--out", str(tmp_path / "b"), "--quiet",
+                 "--dask", "local", "--jobs", "2"]) == 0
+    assert tree(tmp_path / "a") == tree(tmp_path / "b")
+    capsys.readouterr()
