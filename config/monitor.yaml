@@ -1,5 +1,5 @@
 # falm_monitor parameters (ROS 2 parameter file; also read by `falm replay`).
-# Every parameter of the schema (falm_monitor/config.py) with its default; this
+# Every parameter of the schema (falm_monitor/config/schema.py) with its default; this
 # file is written by `python -m falm_monitor.config config/monitor.yaml`.
 # Weights: divide each component by its tracking tolerance, so that ||dX|| = 1
 # means 'at tolerance'; amplitude_floor and amplitude_limit are in those units.

@@ -28,7 +28,7 @@ from .config import ConfigError, MonitorConfig
 from .conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
 from .errors import InputError
 from .interfaces import MESSAGE_TYPES, TYPES
-from .pipeline import TfArrays
+from .pipeline_batch import TfArrays
 from .tf import TfBuffer
 from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
 

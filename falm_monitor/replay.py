@@ -34,7 +34,8 @@ from .errors import ExitCode, FalmError, InputError
 from .frames import check_frames
 from .interfaces import COMPONENTS, MESSAGE_TYPES
 from .outputs import CSV_COLUMNS, CsvSink, OutputBag, RunOutput, write_text_atomic
-from .pipeline import MonitorPipeline, match_arrays, process_arrays
+from .pipeline import MonitorPipeline
+from .pipeline_batch import match_arrays, process_arrays
 from .reading import Plan, check_overlap, list_topics, probe, read_chunks, resolve
 from .summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
 from .ulog import UlogSource, open_ulog

@@ -351,8 +351,7 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
     every = max(1, int(round(1.0 / (rate_hz * dt))))
     n_out = (n - 1) // every + 1
     out = {k: np.full((n_out, S, 3), np.nan) for k in ("tp", "tv", "np", "nv", "rp", "rv", "dir")}
-    thr = np.full((n_out, S), np.nan)
-    mass = np.full((n_out, S), np.nan)
+    out["thr"], out["mass"] = np.full((n_out, S), np.nan), np.full((n_out, S), np.nan)
     alive = np.ones(S, dtype=bool)
     zero3, aiding = np.zeros((S, 3)), np.ones(S, dtype=bool)
     td_t, td_v = np.full(S, np.nan), np.full(S, np.nan)
@@ -376,33 +375,16 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
         delivered = f * gain[:, None]
         acc = delivered / m + g
         if k % every == 0:
-            j = k // every
-            live = alive
-            out["tp"][j, live], out["tv"][j, live] = r[live], v[live]
-            out["np"][j, live] = r_nav[live] + par["nav_noise_pos"][live, None] * \
-                stack["nav_pos"][live, k]
-            out["nv"][j, live] = v_nav[live] + par["nav_noise_vel"][live, None] * \
-                stack["nav_vel"][live, k]
-            out["rp"][j, live], out["rv"][j, live] = Rr[k][live], Vr[k][live]
-            out["dir"][j, live] = f[live]
-            thr[j, live] = np.linalg.norm(f[live], axis=1) / vehicle.thrust_max
-            mass[j, live] = m[live, 0]
+            _record(out, k // every, alive, k, r, v, r_nav, v_nav, Rr[k], Vr[k], f, m, par,
+                    stack, vehicle)
         r = r + v * dt + 0.5 * acc * dt * dt
         v = v + acc * dt
         m = m - np.linalg.norm(delivered, axis=1, keepdims=True) / (vehicle.isp * G0) * dt
-        # navigation: propagated with the measured (biased) acceleration
         acc_bias = acc_bias + stack["bias_rw"][:, k] * math.sqrt(dt)
-        acc_meas = acc - g + acc_bias + eff.accel_bias + stack["acc"][:, k]
-        a_nav = acc_meas + g
-        r_nav = r_nav + v_nav * dt + 0.5 * a_nav * dt * dt
-        v_nav = v_nav + a_nav * dt
+        r_nav, v_nav = _navigate(r_nav, v_nav, acc - g + acc_bias + eff.accel_bias
+                                 + stack["acc"][:, k], dt)
         if k % alt_every == 0:  # radar altimeter and Doppler velocimeter, 1 Hz
-            meas = r[:, 2] + stack["alt"][:, k // alt_every]
-            upd = eff.aiding
-            r_nav[upd, 2] += 0.3 * (meas[upd] - r_nav[upd, 2])
-            v_nav[upd, 2] += 0.05 * (meas[upd] - r_nav[upd, 2])
-            dop = v + stack["dop"][:, k // alt_every]
-            v_nav[upd, :2] += 0.1 * (dop[upd, :2] - v_nav[upd, :2])
+            _aid(r_nav, v_nav, r, v, stack, k // alt_every, eff.aiding)
         down = alive & (r[:, 2] <= 0.0)
         if down.any():
             td_t[down] = tk + dt
@@ -411,9 +393,35 @@ def simulate_many(scenarios: list[Scenario], rate_hz: float = 10.0, dt: float = 
             alive &= ~down
             if not alive.any():
                 break
-    out["mass"], out["thr"] = mass, thr
     return [_telemetry(sc, i, t, every, out, td_t, td_v, td_pos, td_dir, Ar)
             for i, sc in zip(idx, scenarios)]
+
+
+def _record(out: dict, j: int, live: np.ndarray, k: int, r, v, r_nav, v_nav, r_ref, v_ref, f,
+            m, par: dict, stack: dict, vehicle: Vehicle) -> None:
+    """Sample step ``k`` into output row ``j`` for the runs still flying."""
+    out["tp"][j, live], out["tv"][j, live] = r[live], v[live]
+    out["np"][j, live] = r_nav[live] + par["nav_noise_pos"][live, None] * stack["nav_pos"][live, k]
+    out["nv"][j, live] = v_nav[live] + par["nav_noise_vel"][live, None] * stack["nav_vel"][live, k]
+    out["rp"][j, live], out["rv"][j, live] = r_ref[live], v_ref[live]
+    out["dir"][j, live] = f[live]
+    out["thr"][j, live] = np.linalg.norm(f[live], axis=1) / vehicle.thrust_max
+    out["mass"][j, live] = m[live, 0]
+
+
+def _navigate(r_nav: np.ndarray, v_nav: np.ndarray, acc_meas: np.ndarray, dt: float):
+    """Dead-reckon one step with the measured (biased) thrust acceleration."""
+    a_nav = acc_meas + np.array([0.0, 0.0, -G_MOON])
+    return r_nav + v_nav * dt + 0.5 * a_nav * dt * dt, v_nav + a_nav * dt
+
+
+def _aid(r_nav, v_nav, r, v, stack: dict, i: int, upd: np.ndarray) -> None:
+    """Apply the 1 Hz aiding in place: altimeter on altitude, Doppler on velocity."""
+    meas = r[:, 2] + stack["alt"][:, i]
+    r_nav[upd, 2] += 0.3 * (meas[upd] - r_nav[upd, 2])
+    v_nav[upd, 2] += 0.05 * (meas[upd] - r_nav[upd, 2])
+    dop = v + stack["dop"][:, i]
+    v_nav[upd, :2] += 0.1 * (dop[upd, :2] - v_nav[upd, :2])
 
 
 def _telemetry(sc, i, t, every, out, td_t, td_v, td_pos, td_dir, Ar) -> Telemetry:

@@ -13,7 +13,8 @@ from falm_monitor.adapters import CdrExtractor
 from falm_monitor.bagio import OdometryEncoder
 from falm_monitor.config import MonitorConfig
 from falm_monitor.estimator import INDICATOR_NAMES
-from falm_monitor.pipeline import FieldArrays, MonitorPipeline, process_arrays
+from falm_monitor.pipeline import MonitorPipeline
+from falm_monitor.pipeline_batch import FieldArrays, process_arrays
 from falm_monitor.status import ERROR, OK, STALE, WARN, indicator_vector, monitor_status
 
 TS = get_typestore(Stores.ROS2_JAZZY)

@@ -13,7 +13,7 @@ import math
 from collections import Counter
 
 import numpy as np
-from hypothesis import HealthCheck, given, note, settings
+from hypothesis import HealthCheck, example, given, note, settings
 from hypothesis import strategies as st
 from test_pipeline import ENC, run_streaming, run_vectorised
 
@@ -47,8 +47,19 @@ def histories(draw):
 SEEN: Counter = Counter()  # what the generated inputs hit (checked by the last test)
 
 
+# Generation meets every rule in practice; these make sure it does on every run (a
+# rule the random draws happened to miss would otherwise go untested, and the check
+# below would fail for the wrong reason).
+_T3 = np.array([5.0, 5.1, 5.2])
+
+
 @SETTINGS
 @given(h=histories())
+@example(h=(_T3, 0, 3, np.array([5.15, 5.05, 4.95, 4.7, 4.0, 5.25, 5.2])))  # every Loc
+@example(h=(_T3, 0, 3, np.array([5.2 + 0.11, 5.0 - 0.11, 5.2 + 0.2, 5.0 - 0.5])))
+@example(h=(_T3[:1], 0, 1, np.array([5.05, 5.0])))  # one reference
+@example(h=(np.array([5.0, 5.5, 6.5]), 0, 3, np.array([6.0])))  # stale inside a gap
+@example(h=(np.zeros(0), 0, 0, np.array([5.0])))  # none
 def test_locate_batch_equals_scalar(h):
     T, lo, m, ts = h
     loc_b, j0, j1, u = locate_batch(T, np.full(len(ts), lo), np.full(len(ts), m), ts,

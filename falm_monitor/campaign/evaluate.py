@@ -3,7 +3,7 @@
 The telemetry goes in as the replay would read it from the demo's bags
 (:func:`telemetry_arrays` makes the same messages, stamps and arrival order as
 :func:`falm_monitor.sim.write_bags`; ``test/test_campaign.py`` checks the two
-give the same samples), through :func:`falm_monitor.pipeline.perturbations`
+give the same samples), through :func:`falm_monitor.pipeline_batch.perturbations`
 and the batch estimator.
 """
 
@@ -13,7 +13,8 @@ import numpy as np
 
 from ..conversion import FieldArrays
 from ..detectors import Detector, Nis, RunData, default_detectors
-from ..pipeline import MonitorPipeline, estimate, perturbations
+from ..pipeline import MonitorPipeline
+from ..pipeline_batch import estimate, perturbations
 from ..sim import PHASES, T_GATE, Telemetry, Vehicle, quaternions, simulate_many
 from .runs import Label, Run, label_of
 

@@ -177,27 +177,13 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
         cnt.bad_length += n_ok
         _fill_empty(s, out)
         return hist
-    cand, tc, lv, n_ok = _candidates(s, k, t, dx, out)
-    if s.phase_pending and len(tc):  # a guidance phase change starts at the first candidate
-        s.phase_pending = False
-        s.new_phase(float(tc[0]), k.settle_s)
-        hist = None
-    keep = rules.accepted_stamps(tc, s.t_prev, k.min_dt)
-    if keep is not None:
-        cand = np.flatnonzero(keep) if cand is None else cand[keep]
-        tc, lv = tc[keep], lv[keep]
+    cand, tc, lv, hist = _accepted(s, k, t, dx, out, hist)
     M = len(tc)
-    cnt.duplicate_t += n_ok - M
     if M == 0:
         _fill_empty(s, out)
         return hist
     if s.dim is None:
         s.dim = ndim
-    cnt.accepted += M
-    if lv.min() < k.log_eps:
-        floored = lv < k.log_eps
-        cnt.floored += int(floored.sum())
-        lv[floored] = k.log_eps
     d = _steps(tc, s.t_prev)
     reset, n_back, n_gap = rules.resets(d, k.max_gap)
     cnt.time_backwards += n_back
@@ -227,22 +213,7 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     d[reset] = 0.0  # never valid; their steps may be NaN or negative
     freq = dest("instability_frequency")
     cumi = rules.accumulate_batch(s.cum, d, alpha, valid, freq, prefix_chunks)
-    th = k.alarm
-    quiet = tc < s.quiet_until if tc[0] < s.quiet_until else None
-    code, clear_ok, warn = alarm.conditions_batch(lv, valid, alpha, alpha_se, p_bound, quiet,
-                                                  th)
-    ev_a: list = []
-    ev_w: list = []
-    rows_a: list[int] = []
-    rows_w: list[int] = []
-    raised = alarm.machine_batch(s.alarm, tc, code, clear_ok, th.hold_s, th.clear_s, ev_a,
-                                 alarm.ALARM_KINDS, rows_a)
-    warned = alarm.machine_batch(s.warning, tc, warn.astype(np.int8) * np.int8(_SIGNIFICANT),
-                                 ~warn, th.hold_s, th.clear_s, ev_w, alarm.WARNING_KINDS, rows_w)
-    # the streaming path's order: by row, on one row the alarm's transition first
-    merged = sorted([(r, 0, e) for r, e in zip(rows_a, ev_a)]
-                    + [(r, 1, e) for r, e in zip(rows_w, ev_w)], key=lambda x: x[:2])
-    events.extend(e for _, _, e in merged)
+    raised, warned = _alarms(s, k, tc, lv, valid, alpha, alpha_se, p_bound, events)
 
     # carry the state over as the streaming path would have left it
     hist = (T[int(starts[-1]):].copy(), L[int(starts[-1]):].copy())
@@ -264,6 +235,63 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
             cnt.nonfinite_speed += n_bad
     _write(out, cols, raised, valid, cand, N, alarm_before)
     return hist
+
+
+def _accepted(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
+              out: dict[str, np.ndarray], hist: _Hist | None):
+    """Return the chunk's accepted rows and the window history to continue from.
+
+    (candidate rows or None for all, stamps, log norms floored at ln eps,
+    history: None after a phase change restarted the window). The acceptance
+    rules in the streaming order: finite stamp and vector (:func:`_candidates`),
+    a phase change at the first candidate, min_dt duplicates
+    (:func:`~.rules.accepted_stamps`); counted as they apply.
+    """
+    cnt = s.counters
+    cand, tc, lv, n_ok = _candidates(s, k, t, dx, out)
+    if s.phase_pending and len(tc):  # a guidance phase change starts at the first candidate
+        s.phase_pending = False
+        s.new_phase(float(tc[0]), k.settle_s)
+        hist = None
+    keep = rules.accepted_stamps(tc, s.t_prev, k.min_dt)
+    if keep is not None:
+        cand = np.flatnonzero(keep) if cand is None else cand[keep]
+        tc, lv = tc[keep], lv[keep]
+    cnt.duplicate_t += n_ok - len(tc)
+    if not len(tc):
+        return cand, tc, lv, hist
+    cnt.accepted += len(tc)
+    if lv.min() < k.log_eps:
+        floored = lv < k.log_eps
+        cnt.floored += int(floored.sum())
+        lv[floored] = k.log_eps
+    return cand, tc, lv, hist
+
+
+def _alarms(s: EstimatorState, k: Params, tc: np.ndarray, lv: np.ndarray, valid: np.ndarray,
+            alpha: np.ndarray, alpha_se: np.ndarray, p_bound: np.ndarray, events: list
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Run both alarm machines over the chunk's rows; return (alarm, warning) states.
+
+    The transitions are appended to ``events`` in the streaming path's order: by
+    row, on one row the alarm's transition first.
+    """
+    th = k.alarm
+    quiet = tc < s.quiet_until if tc[0] < s.quiet_until else None
+    code, clear_ok, warn = alarm.conditions_batch(lv, valid, alpha, alpha_se, p_bound, quiet,
+                                                  th)
+    ev_a: list = []
+    ev_w: list = []
+    rows_a: list[int] = []
+    rows_w: list[int] = []
+    raised = alarm.machine_batch(s.alarm, tc, code, clear_ok, th.hold_s, th.clear_s, ev_a,
+                                 alarm.ALARM_KINDS, rows_a)
+    warned = alarm.machine_batch(s.warning, tc, warn.astype(np.int8) * np.int8(_SIGNIFICANT),
+                                 ~warn, th.hold_s, th.clear_s, ev_w, alarm.WARNING_KINDS, rows_w)
+    merged = sorted([(r, 0, e) for r, e in zip(rows_a, ev_a)]
+                    + [(r, 1, e) for r, e in zip(rows_w, ev_w)], key=lambda x: x[:2])
+    events.extend(e for _, _, e in merged)
+    return raised, warned
 
 
 def _write(out: dict[str, np.ndarray], cols: dict[str, np.ndarray], alarm: np.ndarray,

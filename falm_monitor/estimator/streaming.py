@@ -136,6 +136,12 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
 
     Never raises on data: a stamp or an element that is not a finite real number,
     a wrong length or a duplicate stamp is counted in ``s.counters`` and rejected.
+
+    One function on purpose (about 110 lines): it is the node's per-message hot
+    path, and each helper call costs a Python frame per sample (measured: a
+    4-argument call is about 3 % of an update). The rules it applies are each
+    stated in :mod:`.rules` and :mod:`.alarm` and called from here; what stays
+    inline is their sequencing and the running sums.
     """
     cnt = s.counters
     cnt.received += 1

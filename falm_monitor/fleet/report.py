@@ -24,22 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config.files import flatten
 from ..outputs import write_text_atomic
 from ..summary import RANK_KEY, RANK_NOTE, rank_order
 from .engine import Outcome
 
 LEAD = ["rank", "log", "name", "status", "error", "attempts"]
-
-
-def _flat(d: dict, prefix: str = "") -> dict[str, object]:
-    out: dict[str, object] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flat(v, key + "."))
-        else:
-            out[key] = v
-    return out
 
 
 def _text(v) -> str:
@@ -72,7 +62,7 @@ def rows(outcomes: list[Outcome], names: dict[int, str], horizon: float
          ) -> tuple[list[str], list[list[str]]]:
     """Return the table's header and rows (module docstring), rows in task order."""
     rk = ranks(outcomes, horizon)
-    flat = {o.task.index: _flat({k: v for k, v in o.summary.items()
+    flat = {o.task.index: flatten({k: v for k, v in o.summary.items()
                                  if k not in ("wall_time_s", "worker_peak_rss_kb")})
             if o.summary is not None else {} for o in outcomes}
     keys = sorted({k for f in flat.values() for k in f} - set(LEAD))

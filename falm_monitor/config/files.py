@@ -1,0 +1,188 @@
+"""ROS 2 parameter files: reading them (strictly) and writing documented ones.
+
+``python -m falm_monitor.config config/monitor.yaml`` regenerates the shipped file
+from the schema (every parameter, its unit, range and help).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from .params import NODE_NAME, ConfigError, shown
+from .schema import MonitorConfig, parameter_specs
+
+
+def _yaml_loader():
+    """Return a SafeLoader that refuses duplicate keys (PyYAML keeps the last)."""
+    import yaml  # PyYAML: the format ROS 2 parameter files use; a dependency
+
+    class _Loader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            try:
+                dup = key in seen
+            except TypeError:  # an unhashable key: the constructor below says so
+                break
+            if dup:
+                raise ConfigError(f"line {key_node.start_mark.line + 1}: key {shown(key)} "
+                                  "appears twice in one mapping")
+            seen.add(key)
+        return loader.construct_mapping(node, deep=deep)
+
+    _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return _Loader
+
+
+def _yaml_safe_load(text: str, source: str) -> Any:
+    import yaml
+
+    try:
+        return yaml.load(text, Loader=_yaml_loader())  # noqa: S506 (a SafeLoader)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{source}:{where} is not valid YAML") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: nested too deeply to be a parameter file") from None
+
+
+def params_from_yaml(text: str, source: str = "<yaml>", node_name: str = NODE_NAME,
+                     notes: list[str] | None = None) -> dict[str, Any]:
+    """Return the flat parameter mapping in a ROS 2 parameter file's text.
+
+    Accepts ``falm_monitor:``, ``/falm_monitor:``, ``/<ns>/falm_monitor:`` and the
+    wildcard ``/**:`` as node keys (wildcard values first, the node's own override),
+    each with ``ros__parameters``; a plain mapping of parameters is accepted too.
+    Nested mappings under ``ros__parameters`` are flattened with dots, as ROS does.
+    A key twice in one mapping is an error; an empty file gives no parameters and
+    a line in ``notes``.
+    """
+    data = _yaml_safe_load(text, source)
+    if data is None:
+        if notes is not None:
+            notes.append(f"{source} is empty: every parameter keeps its default")
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    sections = []
+    for key, value in data.items():
+        key_s = str(key)
+        if isinstance(value, Mapping) and "ros__parameters" in value:
+            if key_s in ("/**", "**"):
+                sections.insert(0, value["ros__parameters"])
+            elif key_s.rstrip("/").split("/")[-1] == node_name:
+                sections.append(value["ros__parameters"])
+    if not sections:
+        if any(isinstance(v, Mapping) and "ros__parameters" in v for v in data.values()):
+            raise ConfigError(f"{source}: no section for node '{node_name}' or '/**'")
+        sections = [data]
+    flat: dict[str, Any] = {}
+    for section in sections:
+        if section is None:
+            continue
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"{source}: ros__parameters must be a mapping")
+        try:
+            flat.update(flatten(section))
+        except RecursionError:
+            raise ConfigError(f"{source}: nested too deeply to be a parameter file") from None
+    return flat
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Return nested mappings as one level with dotted keys (``a.b.c``)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def load_values(path: str | Path | None, notes: list[str] | None = None) -> dict[str, Any]:
+    """Return the flat parameters a ROS 2 parameter file sets ({} without a file).
+
+    Raises:
+        ConfigError: file missing or unreadable, bad YAML, a duplicate key.
+    """
+    if path is None:
+        return {}
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {p} is a folder; give a YAML file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read config file {p}: {shown(str(err))}") from None
+    return params_from_yaml(text, str(p), notes=notes)
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
+                notes: list[str] | None = None) -> MonitorConfig:
+    """Read a ROS 2 parameter file into a :class:`MonitorConfig` (no ROS needed).
+
+    Args:
+        path: the YAML file; ``None`` gives the defaults.
+        overrides: flat parameters applied after the file (command-line options;
+            None values are ignored).
+        notes: a list that receives remarks worth a line (an empty file).
+
+    Raises:
+        ConfigError: file missing or unreadable, bad YAML, a duplicate key, an
+            unknown parameter, a bad value.
+    """
+    values = load_values(path, notes)
+    if overrides:
+        values.update({k: v for k, v in overrides.items() if v is not None})
+    return MonitorConfig.from_flat(values)
+
+
+def config_to_yaml(config: MonitorConfig, node_name: str = NODE_NAME) -> str:
+    """Return the ROS 2 parameter file for ``config`` (inf written as YAML's .inf)."""
+    import yaml
+
+    flat = config.to_flat()
+    return yaml.safe_dump({node_name: {"ros__parameters": flat}}, sort_keys=False)
+
+
+def documented_yaml(config: MonitorConfig | None = None, node_name: str = NODE_NAME,
+                    header: str = "") -> str:
+    """Return a parameter file with every parameter, each under its one-line description.
+
+    ``config/monitor.yaml`` is this with the defaults (``python -m falm_monitor.config``
+    writes it), so a user sees every parameter, its unit and range.
+    """
+    import yaml
+
+    config = config or MonitorConfig()
+    flat = config.to_flat()
+    lines = [header.rstrip("\n")] if header else []
+    lines += [f"{node_name}:", "  ros__parameters:"]
+    for spec in parameter_specs():
+        lines.append(f"    # {spec.describe()}")
+        value = yaml.safe_dump({spec.name: flat[spec.name]}, default_flow_style=True,
+                               width=1000).strip()
+        lines.append(f"    {value[1:-1]}")
+    return "\n".join(lines) + "\n"
+
+
+_HEADER = """# falm_monitor parameters (ROS 2 parameter file; also read by `falm replay`).
+# Every parameter of the schema (falm_monitor/config/schema.py) with its default; this
+# file is written by `python -m falm_monitor.config config/monitor.yaml`.
+# Weights: divide each component by its tracking tolerance, so that ||dX|| = 1
+# means 'at tolerance'; amplitude_floor and amplitude_limit are in those units."""
+
+
+HEADER = _HEADER

@@ -1,0 +1,306 @@
+"""The schema: every tunable, with its unit, range and description.
+
+:class:`EstimatorConfig` (the estimator and its alarm) and
+:class:`MonitorConfig` (topics, types, components, frames, QoS: what the node
+and the replay add), and the relations between parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..interfaces import COMPONENTS, MESSAGE_TYPES, GrowthCondition
+from .params import ConfigError, ParamSpec, _specs_of, _Validated, param, shown
+
+GROWTH_CONDITIONS = tuple(g.value for g in GrowthCondition)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig(_Validated):
+    """Parameters of :class:`falm_monitor.estimator.TransientEstimator` (theory.md s.4).
+
+    All fields have defaults: ``EstimatorConfig()`` works and
+    ``EstimatorConfig(window_s=1.0, p=2)`` overrides. Values are checked on
+    construction; a bad one raises :class:`ConfigError` naming the parameter.
+    Ranges exclude values that would make monitoring impossible (an infinite
+    window, a duplicate interval longer than the window, ...).
+    """
+
+    window_s: float = param(
+        2.0, "sliding time window of ln||dX|| for alpha and beta", unit="s", lo=1e-3, hi=1e6
+    )
+    p: float = param(
+        2.0, "order of the l_p norm of dX (1, 2, inf or any p >= 1)", lo=1.0, hi=math.inf
+    )
+    eps: float = param(
+        1e-12, "floor of ||dX|| before the logarithm (counted as 'floored')", unit="dX units",
+        lo=0.0, lo_open=True, hi=1e3,
+    )
+    min_samples: int = param(10, "samples the window needs before indicators are valid",
+                             lo=3, hi=1_000_000)
+    alpha_resolution: float = param(
+        1e-7, "|alpha| below this reads as 0, so rounding noise of a constant log norm "
+        "(a floored or fixed dX) never counts as growth", unit="1/s", lo=0.0, hi=1e3,
+    )
+    beta_min: float = param(
+        1e-9, "floor of beta in j_risk and p_bound", unit="1/s", lo=0.0, lo_open=True, hi=1e6
+    )
+    horizon_s: float = param(
+        1.0, "horizon H of the Chernoff bound p_bound", unit="s", lo=0.0, lo_open=True, hi=1e6
+    )
+    v_min: float = param(
+        0.1, "speed floor of the velocity-normalised alpha_norm", unit="m/s", lo=0.0,
+        lo_open=True, hi=1e6,
+    )
+    max_gap_s: float = param(
+        0.5, "a gap between samples longer than this resets the window (inf: never)",
+        unit="s", lo=0.0, lo_open=True, hi=math.inf,
+    )
+    min_dt_s: float = param(
+        1e-9, "samples closer in time than this to the previous one are duplicates", unit="s",
+        lo=0.0, lo_open=True, hi=1.0,
+    )
+    amplitude_floor: float = param(
+        1.0, "||dX|| at or below this never alarms (tracking-noise gate)", unit="dX units",
+        lo=0.0, hi=1e9,
+    )
+    amplitude_limit: float = param(
+        0.0, "||dX|| above this has diverged: alarm whatever the growth (0: "
+        "divergence_factor times amplitude_floor)", unit="dX units", lo=0.0, hi=1e9,
+    )
+    divergence_factor: float = param(
+        3.0, "with amplitude_limit 0, the divergence limit in amplitude floors (with weights "
+        "1/tolerance: three tolerances); 0: no divergence alarm", lo=0.0, hi=1e6,
+    )
+    alpha_threshold: float = param(
+        0.05, "growth condition: alpha above this", unit="1/s", lo=-1e6, hi=1e6
+    )
+    p_max: float = param(
+        0.5, "growth condition: p_bound above this", lo=0.0, hi=1.0
+    )
+    growth_condition: str = param(
+        "alpha", "which growth test the alarm applies", choices=GROWTH_CONDITIONS
+    )
+    hold_s: float = param(
+        0.2, "the alarm condition must hold this long before the alarm is raised", unit="s",
+        lo=0.0, hi=1e6,
+    )
+    clear_s: float = param(
+        1.0, "the alarm clears once ||dX|| has been back within amplitude_floor and not "
+        "growing this long (inf: latch)", unit="s", lo=0.0, hi=math.inf,
+    )
+    warning_sigma: float = param(
+        4.0, "early warning: alpha more than this many standard errors of its window slope "
+        "above 0 (0: no warning)", lo=0.0, hi=1e3,
+    )
+    warning_floor: float = param(
+        0.25, "early warning: only with ||dX|| above this (below amplitude_floor, so it "
+        "warns first)", unit="dX units", lo=0.0, hi=1e9,
+    )
+    noise_corr_s: float = param(
+        1.0, "correlation time of the navigation error (a filter's error wanders, it is not "
+        "white): the early warning's standard error counts the window's samples as this "
+        "correlated at least (0: only what the window itself shows)", unit="s", lo=0.0,
+        hi=1e6,
+    )
+    phase_settle_s: float = param(
+        5.0, "after a guidance phase change (phase_topic) nothing raises the alarm this "
+        "long (its transient is not instability): what would alarm warns", unit="s",
+        lo=0.0, hi=1e6,
+    )
+
+    def _check_relations(self) -> None:
+        if 0 < self.divergence_factor <= 1.0:
+            raise ConfigError(
+                f"parameter 'divergence_factor' = {self.divergence_factor!r} must exceed 1 "
+                "(the limit lies beyond the amplitude floor) or be 0 to disable")
+        if self.amplitude_limit and self.amplitude_limit <= self.amplitude_floor:
+            raise ConfigError(
+                f"parameter 'amplitude_limit' = {self.amplitude_limit!r} must exceed "
+                f"'amplitude_floor' = {self.amplitude_floor!r} (or be 0 to disable)"
+            )
+        if (self.min_samples - 1) * self.min_dt_s > self.window_s:
+            raise ConfigError(
+                f"parameter 'min_dt_s' = {self.min_dt_s!r}: {self.min_samples} samples at "
+                f"least that far apart never fit in window_s = {self.window_s!r}"
+            )
+
+
+FRAME_POLICIES = ("check", "ignore")
+ALIGNMENTS = ("none", "origin", "se3", "sim3")
+
+
+@dataclass(frozen=True)
+class MonitorConfig(_Validated):
+    """Everything the node and the replay need: topics, types, perturbation, estimator.
+
+    ``estimator`` holds the :class:`EstimatorConfig`; its fields are flattened
+    into the same namespace as the others in ROS parameters and YAML.
+    """
+
+    state_topic: str = param("state", "navigation state topic (relative, remappable)",
+                             read_only=True)
+    reference_topic: str = param("reference", "reference (guidance) topic", read_only=True)
+    state_type: str = param("nav_msgs/msg/Odometry", "message type of the state topic",
+                            choices=MESSAGE_TYPES, read_only=True)
+    reference_type: str = param("nav_msgs/msg/Odometry", "message type of the reference topic",
+                                choices=MESSAGE_TYPES, read_only=True)
+    state_tf_child: str = param(
+        "", "child frame whose pose is the state, when state_type is tf2_msgs/msg/TFMessage",
+        read_only=True)
+    reference_tf_child: str = param(
+        "", "child frame whose pose is the reference, when reference_type is "
+        "tf2_msgs/msg/TFMessage", read_only=True)
+    components: list = param(
+        ["position", "velocity"],
+        "perturbation components, in order: position, velocity, attitude, angular_rate, array",
+        choices=COMPONENTS, item=str,
+    )
+    weights: list = param(
+        [1.0],
+        "weight per component (one value: all), per scalar element (one per element), or "
+        "one per component; dX = W (state - reference); 1/tolerance makes ||dX|| = 1 the "
+        "tolerance", item=float, lo=0.0, hi=1e12,
+    )
+    array_indices: list = param(
+        [0], "Float64MultiArray element indices used by the 'array' component", item=int,
+        lo=0, hi=1_000_000,
+    )
+    planar: bool = param(
+        False, "compare in the x-y plane only: x, y, vx, vy, heading, yaw rate (wheeled "
+        "robots); alignment fits a planar transform")
+    phase_topic: str = param(
+        "", "optional topic that marks guidance phase changes (gain steps, re-targeting): a "
+        "message whose payload differs from the last one's is a change (any type)",
+        read_only=True)
+    phase_type: str = param(
+        "std_msgs/msg/String", "message type of phase_topic (the node subscribes to it; the "
+        "replay compares payloads, whatever the type)", read_only=True)
+    twist_frame: str = param(
+        "child", "frame of nav_msgs/Odometry's twist: child (REP 105: child_frame_id, rotated "
+        "into the pose frame before comparing) or header (publishers that put it in the pose "
+        "frame)", choices=("child", "header"))
+    frame_policy: str = param(
+        "check", "check: never compare state and reference given in different frames without "
+        "a transform or an alignment; ignore: compare them as they are", choices=FRAME_POLICIES)
+    target_frame: str = param(
+        "", "frame in which dX is formed, via TF (empty: the state's frame)")
+    tf_tolerance_s: float = param(
+        0.1, "a transform is used this far beyond its newest (or before its oldest) sample, "
+        "held, never extrapolated", unit="s", lo=0.0, hi=1e6)
+    tf_buffer_s: float = param(
+        10.0, "how much TF history is kept for interpolation", unit="s", lo=0.0,
+        lo_open=True, hi=1e6)
+    align: str = param(
+        "none", "fit the state (an estimate) to the reference (ground truth) before comparing: "
+        "none, origin (first pose), se3 or sim3 (Umeyama)", choices=ALIGNMENTS)
+    align_s: float = param(
+        0.0, "seconds from the start of the overlap used to fit the alignment (0: all of it "
+        "offline; the node needs a positive value)", unit="s", lo=0.0, hi=1e9)
+    state_time_offset_s: float = param(
+        0.0, "added to every state stamp (a state log stamped from 0 against epoch stamps)",
+        unit="s", lo=-1e12, hi=1e12)
+    reference_timeout_s: float = param(
+        0.5, "a reference older than this makes no sample (counted 'stale_reference')",
+        unit="s", lo=0.0, lo_open=True, hi=math.inf,
+    )
+    max_extrapolation_s: float = param(
+        0.2, "a state newer than the newest reference is compared with the reference "
+        "extrapolated at most this far (counted 'extrapolated'; beyond it "
+        "'beyond_extrapolation')", unit="s", lo=0.0, hi=1e6,
+    )
+    reference_buffer_s: float = param(
+        2.0, "how much reference history is kept for interpolation", unit="s", lo=0.0,
+        lo_open=True, hi=1e6,
+    )
+    time_source: str = param(
+        "header", "time stamp of a sample: message header stamp or receive time",
+        choices=("header", "receive"),
+    )
+    qos_reliability: str = param(
+        "best_effort", "reliability of the two subscriptions (best_effort accepts both)",
+        choices=("best_effort", "reliable"), read_only=True,
+    )
+    qos_depth: int = param(100, "history depth of the two subscriptions (100 ms of a 1 kHz "
+                           "input)", lo=1, hi=100_000, read_only=True)
+    diagnostics_period_s: float = param(
+        1.0, "period of /diagnostics", unit="s", lo=0.01, hi=3600.0, read_only=True
+    )
+    stale_timeout_s: float = param(
+        1.0, "inputs silent this long make /diagnostics STALE", unit="s", lo=0.0, lo_open=True,
+        hi=math.inf,
+    )
+    warn_p_bound: float = param(
+        0.9, "/diagnostics WARN when p_bound exceeds this above the amplitude floor",
+        lo=0.0, hi=1.0,
+    )
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    def _check_relations(self) -> None:
+        if not self.components:
+            raise ConfigError("parameter 'components': at least one component is needed")
+        if len(set(self.components)) != len(self.components):
+            raise ConfigError(f"parameter 'components' repeats a component: "
+                              f"{shown(self.components)}")
+        if not self.weights:
+            raise ConfigError("parameter 'weights': at least one weight is needed")
+        if not any(w > 0 for w in self.weights):
+            raise ConfigError("parameter 'weights': at least one weight must be > 0 "
+                              "(dX would be 0 always)")
+        for role in ("state", "reference"):
+            if (getattr(self, f"{role}_type") == "tf2_msgs/msg/TFMessage"
+                    and not getattr(self, f"{role}_tf_child")):
+                raise ConfigError(f"parameter '{role}_tf_child': {role}_type is "
+                                  "tf2_msgs/msg/TFMessage, so name the child frame to read")
+        if self.align != "none" and self.target_frame:
+            raise ConfigError("parameters 'align' and 'target_frame': an alignment compares in "
+                              "the reference's frame; set one of them")
+        if not isinstance(self.estimator, EstimatorConfig):
+            raise ConfigError("parameter 'estimator' must be an EstimatorConfig")
+
+    # -- flat views ---------------------------------------------------------------
+    def to_flat(self) -> dict[str, Any]:
+        """All parameters as one flat mapping (ROS parameter names)."""
+        out = {s.name: getattr(self, s.name) for s in _specs_of(MonitorConfig)}
+        out.update({s.name: getattr(self.estimator, s.name) for s in _specs_of(EstimatorConfig)})
+        return out
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], base: MonitorConfig | None = None
+                  ) -> MonitorConfig:
+        """Build from flat parameter names, over ``base`` (defaults if None).
+
+        Raises:
+            ConfigError: an unknown name (with the nearest known one), or a bad value.
+        """
+        base = base or cls()
+        mon_names = {s.name for s in _specs_of(MonitorConfig)}
+        est_names = {s.name for s in _specs_of(EstimatorConfig)}
+        unknown = [k for k in values if k not in mon_names | est_names]
+        if unknown:
+            k = unknown[0]
+            near = difflib.get_close_matches(k, sorted(mon_names | est_names), n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise ConfigError(f"unknown parameter {shown(str(k))}{hint}")
+        est = dataclasses.replace(
+            base.estimator, **{k: v for k, v in values.items() if k in est_names}
+        )
+        return dataclasses.replace(
+            base, estimator=est, **{k: v for k, v in values.items() if k in mon_names}
+        )
+
+    def with_values(self, **values: Any) -> MonitorConfig:
+        """Return a copy with some flat parameters replaced (validated)."""
+        return MonitorConfig.from_flat(values, base=self)
+
+
+def parameter_specs() -> list[ParamSpec]:
+    """Return the whole schema, flat: monitor parameters first, then the estimator's."""
+    return _specs_of(MonitorConfig) + _specs_of(EstimatorConfig)
+
+
