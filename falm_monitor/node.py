@@ -223,6 +223,10 @@ class _Monitor:
 
         /tf_static is transient_local, so a late subscriber still gets every static
         transform; two fewer subscriptions (and their waits) where the frames agree.
+        The messages feed the pipeline's ROS-free :class:`~falm_monitor.tf.TfBuffer`,
+        not a tf2_ros.Buffer: the replay uses that buffer on the bag's /tf, so the
+        node and the replay interpolate, hold and refuse transforms by the same rules
+        (and give the same indicators on a bag), with no listener thread here.
         """
         if self._tf_subs or not self.pipeline.frames.active:
             return

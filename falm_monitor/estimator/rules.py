@@ -200,15 +200,22 @@ def indicators_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, dyy: np.nd
         np.subtract(dyy, se, out=se)
         np.maximum(se, 0.0, out=se)  # NaN stays NaN
         se /= n - 2.0  # s2
-        dt = span / (n - 1.0)
-        rho = beta * dt
-        rho /= 2.0 * se
+        # three scratch arrays, reused: this runs over every row of every chunk
+        dt = np.subtract(n, 1.0)
+        np.divide(span, dt, out=dt)
+        rho = np.multiply(beta, dt)
+        f = np.multiply(se, 2.0)
+        rho /= f
         np.subtract(1.0, rho, out=rho)
         if corr_s > 0.0:
-            rc = np.exp(-dt / corr_s)
-            rho = np.where((rc > rho) | np.isnan(rho), rc, rho)
-        rho = np.where(rho > 0.0, rho, 0.0)  # NaN -> 0, as the scalar
-        f = np.where(rho < 1.0, (1.0 + rho) / (1.0 - rho), np.inf)
+            dt /= -corr_s
+            np.exp(dt, out=dt)  # rc
+            np.fmax(rho, dt, out=rho)  # rc where rc > rho or rho is NaN, as the scalar
+        np.fmax(rho, 0.0, out=rho)  # NaN -> 0, as the scalar
+        # f = (1 + rho) / (1 - rho), inf at rho = 1 (rho <= 1 here: beta, dt >= 0)
+        np.add(rho, 1.0, out=f)
+        np.subtract(1.0, rho, out=rho)
+        f /= rho
         np.minimum(f, n, out=f)
         zero = se == 0.0
         se /= dxx

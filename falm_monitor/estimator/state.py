@@ -73,7 +73,7 @@ def _log_limit(c: EstimatorConfig) -> float:
     return math.log(limit) if limit > 0 else math.inf
 
 
-@dataclass
+@dataclass(slots=True)
 class EstimatorState:
     """Everything the estimator carries from one sample to the next (module docstring)."""
 

@@ -86,42 +86,6 @@ def recompute(s: EstimatorState) -> None:
     s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq = sx, sy, sxx, sxy, syy, sq
 
 
-def _slide(s: EstimatorState, t: float, lv: float, q: float, w: float) -> bool:
-    """Append a sample to the window and its sums, drop those older than ``t - w``.
-
-    Returns whether an outgoing increment dwarfed the sum that remains (a spike
-    left: the caller recomputes).
-    """
-    win = s.win
-    win.append((t, lv, q))
-    x = t - s.t0
-    y = lv - s.l0
-    s.sx += x
-    s.sy += y
-    s.sxx += x * x
-    s.sxy += x * y
-    s.syy += y * y
-    cut = t - w
-    if not win[0][0] < cut:
-        return False
-    t0, l0 = s.t0, s.l0
-    q_out = 0.0
-    while win[0][0] < cut:
-        to, lo, _ = win.popleft()
-        xo = to - t0
-        yo = lo - l0
-        s.sx -= xo
-        s.sy -= yo
-        s.sxx -= xo * xo
-        s.sxy -= xo * yo
-        s.syy -= yo * yo
-        qo = win[0][2]
-        s.sq -= qo
-        if qo > q_out:
-            q_out = qo
-    return q_out > CANCEL * s.sq
-
-
 def _stamp(t) -> float | None:
     try:
         t = float(t)
@@ -137,9 +101,10 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     Never raises on data: a stamp or an element that is not a finite real number,
     a wrong length or a duplicate stamp is counted in ``s.counters`` and rejected.
 
-    One function on purpose (about 110 lines): it is the node's per-message hot
+    One function on purpose (about 130 lines): it is the node's per-message hot
     path, and each helper call costs a Python frame per sample (measured: a
-    4-argument call is about 3 % of an update). The rules it applies are each
+    5-argument call is about 4 % of an update, and the window slide it once
+    called is now inline for that reason). The rules it applies are each
     stated in :mod:`.rules` and :mod:`.alarm` and called from here; what stays
     inline is their sequencing and the running sums.
     """
@@ -197,10 +162,39 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         s.t0, s.l0, s.t_r = t, lv, t
         q = 0.0
         alpha_inst = math.nan
-    lost = _slide(s, t, lv, q, k.window_s)
+    # the window and its sums: append this sample, drop those older than t - window_s
+    win = s.win
+    win.append((t, lv, q))
+    t0, l0 = s.t0, s.l0
+    x = t - t0
+    y = lv - l0
+    s.sx += x
+    s.sy += y
+    s.sxx += x * x
+    s.sxy += x * y
+    s.syy += y * y
+    cut = t - k.window_s
+    lost = False
+    if win[0][0] < cut:
+        q_out = 0.0
+        while win[0][0] < cut:
+            to, lo, _ = win.popleft()
+            xo = to - t0
+            yo = lo - l0
+            s.sx -= xo
+            s.sy -= yo
+            s.sxx -= xo * xo
+            s.sxy -= xo * yo
+            s.syy -= yo * yo
+            qo = win[0][2]
+            s.sq -= qo
+            if qo > q_out:
+                q_out = qo
+        # an outgoing increment that dwarfed the sum that remains (a spike left)
+        # took the sum's digits with it: recompute
+        lost = q_out > CANCEL * s.sq
     s.t_prev = t
     s.l_prev = lv
-    win = s.win
     n = len(win)
     s.since += 1
     if lost or (s.since >= 2 * n and s.since >= _RECOMPUTE_MIN):
