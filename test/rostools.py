@@ -5,6 +5,7 @@ Only imported by tests that already imported rclpy (conftest.import_rclpy).
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from pathlib import Path
@@ -183,6 +184,11 @@ class Harness:
         self.monitor.destroy_node()
         self.io.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
+        # a destroyed LifecycleNode stays in the ROS graph until it is garbage
+        # collected (rclpy keeps its handle in a reference cycle; cf. ros2/rclpy#1710):
+        # collect now, so no later test sees a node of this one's name
+        self.monitor = self.io = None
+        gc.collect()
 
 
 def play_bag(h: Harness, bag: Path, state_topic: str, ref_topic: str, state_cls, ref_cls,

@@ -78,16 +78,20 @@ def stop(proc, sig, timeout=15):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ros2_run_starts_shows_and_stops_cleanly(ros_env, sig):
+    # a node name of its own: the in-process node tests of this session ran nodes
+    # named falm_monitor in the same DDS domain, and a graph that still lists one of
+    # them (discovery is not instantaneous) would answer `ros2 node info` for it
+    name = f"falm_run_{sig.name.lower()}_{os.getpid()}"
     p = start(ros_env, "ros2", "run", "falm_monitor", "monitor_node", "--ros-args",
-              "-r", "state:=/nav/odom", "-p", "window_s:=3.0")
+              "-r", f"__node:={name}", "-r", "state:=/nav/odom", "-p", "window_s:=3.0")
     try:
-        assert wait_for_node(ros_env, "/falm_monitor")
-        info = ros2(ros_env, "node", "info", "/falm_monitor", "--no-daemon").stdout
-        assert "/nav/odom: nav_msgs/msg/Odometry" in info
+        assert wait_for_node(ros_env, f"/{name}")
+        info = ros2(ros_env, "node", "info", f"/{name}", "--no-daemon").stdout
+        assert "/nav/odom: nav_msgs/msg/Odometry" in info, info
         assert "/falm/alarm: std_msgs/msg/Bool" in info and "/diagnostics" in info
-        d = ros2(ros_env, "param", "describe", "/falm_monitor", "window_s", "--no-daemon")
+        d = ros2(ros_env, "param", "describe", f"/{name}", "window_s", "--no-daemon")
         assert "[s]" in d.stdout and "range [0.001, 1e+06]" in d.stdout, d.stdout
-        g = ros2(ros_env, "param", "get", "/falm_monitor", "window_s", "--no-daemon")
+        g = ros2(ros_env, "param", "get", f"/{name}", "window_s", "--no-daemon")
         assert "3.0" in g.stdout
     finally:
         rc, out = stop(p, sig)
