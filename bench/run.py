@@ -386,12 +386,14 @@ def live() -> None:
     import os
     import subprocess
 
-    for rate in (100.0, 1000.0):
+    # the defaults, then 1 kHz with publish_scalars false (falm/indicators only)
+    for rate, scalars in ((100.0, True), (1000.0, True), (1000.0, False)):
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         node = subprocess.Popen(
             [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-p",
              "components:=[position]", "-p", "window_s:=0.5", "-p", "reference_timeout_s:=0.5",
-             "-p", "diagnostics_period_s:=0.5", "-p", "stale_timeout_s:=5.0"],
+             "-p", "diagnostics_period_s:=0.5", "-p", "stale_timeout_s:=5.0",
+             "-p", f"publish_scalars:={str(scalars).lower()}"],
             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         ctx = rclpy.Context()
         rclpy.init(context=ctx)
@@ -452,7 +454,7 @@ def live() -> None:
         io.destroy_node()
         rclpy.try_shutdown(context=ctx)
         a = np.array(lat)
-        tag = f"{rate:g} Hz"
+        tag = f"{rate:g} Hz" + ("" if scalars else ", publish_scalars false")
         report(f"{tag}: state publish -> falm/indicators latency p50", float(np.median(a)),
                "ms")
         report(f"{tag}: latency p99", float(np.percentile(a, 99)), "ms",

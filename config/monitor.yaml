@@ -57,6 +57,8 @@ falm_monitor:
     qos_reliability: best_effort
     # history depth of the two subscriptions (100 ms of a 1 kHz input) range [1, 100000]
     qos_depth: 100
+    # also publish alpha, beta, j_risk, p_bound and log_norm as Float64 topics of their own; false: only falm/indicators, which carries them all (each publish costs rclpy about 0.1 ms, the node's limit at input rates near 1 kHz; the replay's output bag always has them)
+    publish_scalars: true
     # period of /diagnostics [s] range [0.01, 3600]
     diagnostics_period_s: 1.0
     # inputs silent this long make /diagnostics STALE [s] range (0, inf]

@@ -164,7 +164,11 @@ class _Monitor:
 
     # -- entities ---------------------------------------------------------------------
     def _create_publishers(self, make) -> None:
-        self._pubs = {n: make(Float64, "falm/" + n, 10) for n in SCALAR_TOPICS}
+        # the scalar topics are a convenience (falm/indicators carries the same values);
+        # five publishes per sample are most of the node's cost at high input rates
+        self._pubs = ({n: make(Float64, "falm/" + n, 10) for n in SCALAR_TOPICS}
+                      if self.config.publish_scalars else {})
+        self._log_norm_pub = self._pubs.get("log_norm")
         self._alarm_pub = make(Bool, "falm/alarm", LATCHED)
         self._level_pub = make(UInt8, "falm/level", LATCHED)
         self._ind_pub = make(Float64MultiArray, "falm/indicators", 10)
@@ -306,7 +310,8 @@ class _Monitor:
             for name, pub in self._pubs.items():
                 if name != "log_norm":
                     pub.publish(Float64(data=float(getattr(ind, name))))
-        self._pubs["log_norm"].publish(Float64(data=float(ind.log_norm)))
+        if self._log_norm_pub is not None:
+            self._log_norm_pub.publish(Float64(data=float(ind.log_norm)))
         arr = Float64MultiArray(data=indicator_vector(ind))
         arr.layout.dim = self._layout_dims
         self._ind_pub.publish(arr)

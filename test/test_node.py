@@ -105,6 +105,19 @@ def test_no_indicator_publication_until_the_window_is_valid(harness):
     assert len(h.got["log_norm"]) == len(valid)
 
 
+def test_publish_scalars_false_leaves_only_indicators(harness):
+    """The high-rate option: one publish per sample, the same values in falm/indicators."""
+    h = harness("-p", "publish_scalars:=false")
+    drive(h, 0.0, 80, x=lambda t: 2.0)
+    h.spin_for(0.2)
+    assert len(h.got["indicators"]) == 80 and h.got["indicators"][-1].data[-1] == 1.0
+    assert not h.got["alpha"] and not h.got["log_norm"]
+    names = {n for n, _ in h.monitor.get_publisher_names_and_types_by_node(
+        h.monitor.get_name(), h.monitor.get_namespace())}
+    assert "/falm/alpha" not in names and "/falm/indicators" in names
+    assert h.got["alarm"]  # alarm and level are not scalars: always published
+
+
 @pytest.mark.parametrize("msgtype", [
     "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
     "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TwistStamped",

@@ -228,6 +228,11 @@ class MonitorConfig(_Validated):
     )
     qos_depth: int = param(100, "history depth of the two subscriptions (100 ms of a 1 kHz "
                            "input)", lo=1, hi=100_000, read_only=True)
+    publish_scalars: bool = param(
+        True, "also publish alpha, beta, j_risk, p_bound and log_norm as Float64 topics of "
+        "their own; false: only falm/indicators, which carries them all (each publish costs "
+        "rclpy about 0.1 ms, the node's limit at input rates near 1 kHz; the replay's output "
+        "bag always has them)", read_only=True)
     diagnostics_period_s: float = param(
         1.0, "period of /diagnostics", unit="s", lo=0.01, hi=3600.0, read_only=True
     )
