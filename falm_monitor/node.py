@@ -11,8 +11,10 @@ parameter demo), which builds the new pipeline once.
 What is published when: ``falm/indicators`` (a labelled Float64MultiArray whose
 ``valid`` element says whether the window is filled) and ``falm/log_norm`` for
 every sample; ``falm/alpha``, ``beta``, ``j_risk`` and ``p_bound`` only for
-valid samples (never NaN); ``falm/alarm`` and ``falm/level`` (reliable,
-transient_local: a late subscriber gets the current value) when they change.
+valid samples (never NaN), unless ``publish_scalars`` is false (then only
+``falm/indicators``, for input rates near 1 kHz); ``falm/alarm`` and
+``falm/level`` (reliable, transient_local: a late subscriber gets the current
+value) when they change.
 
 Two nodes: :class:`MonitorNode` (``monitor_node``) starts monitoring at once;
 :class:`LifecycleMonitorNode` (``monitor_lifecycle_node``) is a managed node
@@ -168,7 +170,8 @@ class _Monitor:
         # five publishes per sample are most of the node's cost at high input rates
         self._pubs = ({n: make(Float64, "falm/" + n, 10) for n in SCALAR_TOPICS}
                       if self.config.publish_scalars else {})
-        self._log_norm_pub = self._pubs.get("log_norm")
+        self._log_norm_pub = self._pubs.get("log_norm")  # every sample; the rest when valid
+        self._valid_pubs = [(n, p) for n, p in self._pubs.items() if n != "log_norm"]
         self._alarm_pub = make(Bool, "falm/alarm", LATCHED)
         self._level_pub = make(UInt8, "falm/level", LATCHED)
         self._ind_pub = make(Float64MultiArray, "falm/indicators", 10)
@@ -307,9 +310,8 @@ class _Monitor:
             return
         self._last = ind
         if ind.valid:
-            for name, pub in self._pubs.items():
-                if name != "log_norm":
-                    pub.publish(Float64(data=float(getattr(ind, name))))
+            for name, pub in self._valid_pubs:
+                pub.publish(Float64(data=float(getattr(ind, name))))
         if self._log_norm_pub is not None:
             self._log_norm_pub.publish(Float64(data=float(ind.log_norm)))
         arr = Float64MultiArray(data=indicator_vector(ind))
