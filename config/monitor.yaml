@@ -47,7 +47,9 @@ falm_monitor:
     state_time_offset_s: 0.0
     # a reference older than this makes no sample (counted 'stale_reference') [s] range (0, inf]
     reference_timeout_s: 0.5
-    # a state newer than the newest reference is compared with the reference extrapolated at most this far (counted 'extrapolated'; beyond it 'beyond_extrapolation') [s] range [0, 1e+06]
+    # a state is held until a reference stamped at or after it arrives, then compared with the reference interpolated at its stamp; it waits at most this long (at most window_s), then is extrapolated or rejected; the alarm's extra latency [s] range [0, 3600]
+    reference_wait_s: 1.5
+    # a state whose wait ran out is compared with the reference extrapolated at most this far (counted 'extrapolated'; beyond it 'beyond_extrapolation') [s] range [0, 1e+06]
     max_extrapolation_s: 0.2
     # how much reference history is kept for interpolation [s] range (0, 1e+06]
     reference_buffer_s: 2.0

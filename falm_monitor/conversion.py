@@ -228,10 +228,10 @@ def convert_batch(fa: FieldArrays, spec: RoleSpec, origin: EnuOrigin, frames: Fr
     keep &= ~bad
     out = replace(fa, t=t)
     if spec.navsat:
-        for reason, m in (("no_fix", fa.status < 0),
+        for reason, m in (("no_fix", fa.status == NO_FIX),
                           ("position", ~np.isfinite(fa.pos).all(axis=1))):
             m = keep & m
-            reasons[reason] = int(m.sum())
+            reasons[reason] += int(m.sum())
             keep &= ~m
         good = np.flatnonzero(keep)
         origin.claim_first([(fa.seq[good], fa.pos[good])])
@@ -240,7 +240,8 @@ def convert_batch(fa: FieldArrays, spec: RoleSpec, origin: EnuOrigin, frames: Fr
             pos[good] = geodetic_to_enu(fa.pos[good], np.array(origin.lla))
         out = replace(out, pos=pos, frame=np.full(n, frames.code(ENU_FRAME), np.int32))
     if spec.needs_quat:
-        q, qok = quat_normalise_batch(np.where(np.isfinite(fa.quat), fa.quat, 0.0))
+        # a non-finite element makes the norm non-finite: rejected, as by the scalar rule
+        q, qok = quat_normalise_batch(fa.quat)
         m = keep & ~qok
         reasons["quaternion"] = int(m.sum())
         keep &= ~m
@@ -248,7 +249,7 @@ def convert_batch(fa: FieldArrays, spec: RoleSpec, origin: EnuOrigin, frames: Fr
     for comp in spec.checked:
         a = getattr(fa, FIELD_OF[comp])
         m = keep & ~np.isfinite(a).all(axis=1)
-        reasons[comp] = int(m.sum())
+        reasons[comp] += int(m.sum())  # += : NavSatFix counted 'position' above
         keep &= ~m
     good = np.flatnonzero(keep)
     out = out.take(good)

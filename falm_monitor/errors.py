@@ -19,9 +19,17 @@ class ExitCode(IntEnum):
 
 
 class FalmError(Exception):
-    """Base of the project's expected errors (bad input, bad usage)."""
+    """Base of the project's expected errors (bad input, bad usage).
+
+    ``details``: what was counted before the failure (a replay's message and
+    rejection counts), kept in the failed run's summary.json.
+    """
 
     exit_code = ExitCode.ERROR
+
+    def __init__(self, message: str = "", details: dict | None = None) -> None:
+        super().__init__(message)
+        self.details = details or {}
 
 
 class InputError(FalmError):

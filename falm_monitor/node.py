@@ -276,7 +276,7 @@ class _Monitor:
             "qos_reliability to match it")
 
     def _on_time_jump(self, _info) -> None:
-        self.pipeline.reset()
+        self._emit(self.pipeline.reset())
         self.get_logger().info("time jumped backwards: monitor reset")
 
     def _on_phase(self, raw: bytes) -> None:
@@ -290,8 +290,10 @@ class _Monitor:
         now = self._now_s()
         self._last_rx["reference"] = now
         pipe = self.pipeline
-        pipe.on_reference_raw(raw, now)
+        released = pipe.on_reference_raw(raw, now)  # held states the reference passed
         self._rates["reference"].add(pipe.last_stamp["reference"])
+        if released:
+            self._emit(released)
 
     def _on_state(self, raw: bytes) -> None:
         if not self._active:
@@ -299,15 +301,26 @@ class _Monitor:
         now = self._now_s()
         self._last_rx["state"] = now
         pipe = self.pipeline
-        ind = pipe.on_state_raw(raw, now)
+        released = pipe.on_state_raw(raw, now)
         self._rates["state"].add(pipe.last_stamp["state"])
         if pipe.aligner is not None and pipe.aligner.ready and not self._aligned_logged:
             self._aligned_logged = True
             self.get_logger().info(pipe.alignment.describe())
-        if ind is None:
-            if pipe.last_reason in ("frame_mismatch", "no_transform") and not self._tf_subs:
-                self._want_tf()
-            return
+        if released:
+            self._emit(released)
+        elif pipe.last_reason in ("frame_mismatch", "no_transform") and not self._tf_subs:
+            self._want_tf()
+
+    def _emit(self, released) -> None:
+        """Publish the indicators of released samples, in order.
+
+        The association may release several held states at once.
+        """
+        for ind in released:
+            self._publish(ind)
+
+    def _publish(self, ind) -> None:
+        pipe = self.pipeline
         self._last = ind
         if ind.valid:
             for name, pub in self._valid_pubs:
@@ -338,6 +351,8 @@ class _Monitor:
             return
         now = self._now_s()
         pipe = self.pipeline
+        if pipe.held.queue:  # inputs silent: the held states whose wait ran out
+            self._emit(pipe.tick(now))
         ages = {k: None if v is None else now - v for k, v in self._last_rx.items()}
         dropped = {k: self._rates[k].dropped for k in self._rates}
         st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
@@ -352,6 +367,10 @@ class _Monitor:
             values[f"input.{role}.dropped_estimated"] = str(dropped[role])
             values[f"input.{role}.message_lost"] = str(self._lost[role])
         values.update({f"pipeline.{k}": str(v) for k, v in pipe.counters.as_dict().items()})
+        values.update({"association.wait_s": f"{pipe.wait_s:g}",
+                       "association.held_now": str(len(pipe.held)),
+                       "association.latency_s": f"{pipe.latency_s:.6f}",
+                       "association.latency_max_s": f"{pipe.latency_max_s:.6f}"})
         if self.config.phase_topic:
             values["pipeline.phase_changes"] = str(pipe.phase_changes)
         values.update({f"estimator.{k}": str(v)

@@ -77,6 +77,18 @@ def _remove(path: Path) -> None:
         shutil.rmtree(path)
 
 
+def _only_a_failure(folder: Path) -> bool:
+    """Whether ``folder`` holds just a failed run's marker (no results to protect)."""
+    names = {p.name for p in folder.iterdir()}
+    if names != {RUN_MARK, "summary.json"}:
+        return False
+    try:
+        return json.loads((folder / "summary.json").read_text(encoding="utf-8")).get(
+            "status") == "failed"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 class RunOutput:
     """One run's result folder (module docstring); use as a context manager.
 
@@ -100,7 +112,7 @@ class RunOutput:
         if f.is_symlink() or (f.exists() and not f.is_dir()):
             raise OutputError(f"output {f} exists and is not a folder; give a folder")
         if f.is_dir() and any(f.iterdir()):
-            if not self.overwrite:
+            if not self.overwrite and not _only_a_failure(f):
                 raise OutputError(f"output folder {f} is not empty: give --overwrite to "
                                   "replace its results, or another --out")
             if not (f / RUN_MARK).is_file():
@@ -118,7 +130,7 @@ class RunOutput:
                  tb: TracebackType | None) -> None:
         if not self.done:
             self.fail(str(exc) if exc is not None else "the run stopped before its results "
-                      "were complete")
+                      "were complete", getattr(exc, "details", None))
 
     def commit(self) -> None:
         """Swap the finished folder in place of ``final``."""
@@ -140,23 +152,25 @@ class RunOutput:
         if old is not None:
             _remove(old)
 
-    def fail(self, message: str) -> None:
+    def fail(self, message: str, details: dict | None = None) -> None:
         """Leave ``final`` holding only a summary.json that says the run failed, and why.
 
-        A folder that is not a falm run's (refused in ``__enter__``) is never touched.
+        ``details`` (what was counted before the failure: messages, rejections by
+        reason) is kept in it. A folder that is not a falm run's (refused in
+        ``__enter__``) is never touched.
         """
         self.done = True
         if self.path is None:
             return
         with suppress(OSError):
             _remove(self.path)
-        marker = {"status": "failed", "complete": False, "error": message}
+        marker = {**(details or {}), "status": "failed", "complete": False, "error": message}
         tmp = None
         try:
             tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.part-",
                                         dir=self.final.parent))
             (tmp / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
-            (tmp / "summary.json").write_text(json.dumps(marker, indent=2) + "\n",
+            (tmp / "summary.json").write_text(json.dumps(marker, indent=2, default=str) + "\n",
                                               encoding="utf-8")
             self._swap(tmp)
         except OSError:

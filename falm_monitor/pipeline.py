@@ -4,13 +4,19 @@ The node and the replay both run this; neither holds math of its own.
 
 Streaming (:class:`MonitorPipeline`, the node): ``on_reference`` converts and
 buffers a reference; ``on_tf`` feeds the transform buffer; ``on_state``
-converts the state, finds its reference (:mod:`falm_monitor.reference`),
-expresses both in one frame (:mod:`falm_monitor.frames`), forms ``dX``
-(:class:`~falm_monitor.adapters.Perturbation`) and feeds the
-:class:`~falm_monitor.estimator.TransientEstimator`.
+converts the state and holds it until the reference has passed its stamp (the
+time-association rule, :mod:`falm_monitor.association`); a state that is
+released finds its reference (:mod:`falm_monitor.reference`), both are
+expressed in one frame (:mod:`falm_monitor.frames`), ``dX`` is formed
+(:class:`~falm_monitor.adapters.Perturbation`) and fed to the
+:class:`~falm_monitor.estimator.TransientEstimator`. Every input returns the
+indicators of the samples it released (none, one, or several held ones at
+once), in arrival order; :meth:`MonitorPipeline.tick` releases the states
+whose wait ran out while no message came, :meth:`MonitorPipeline.flush`
+decides every held one (the end of a log).
 
 Its vectorised twin, the replay's path, is :mod:`falm_monitor.pipeline_batch`:
-the same rules on arrays of fields in arrival order.
+the same rules on arrays of fields in arrival order, on the stamp clock.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from .adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fiel
 from .adapters.cdr import ABSENT_FIELDS, without_header
 from .adapters.fields import Fields
 from .align import NO_ALIGNMENT, Alignment
+from .association import Clock, HeldStates, is_expired, is_ready, wait_of
 from .config import MonitorConfig
 from .conversion import (
     FIELD_OF,
@@ -50,7 +57,13 @@ class PipelineCounters:
     (none since a rejected reference), ``stale_reference``,
     ``beyond_extrapolation``, ``no_transform`` (TF could not relate the frames
     at that stamp) or ``frame_mismatch`` (different frames, nothing relates
-    them). ``extrapolated`` counts the samples whose reference was extrapolated.
+    them); or is still ``held`` (waiting for the reference) when counted.
+
+    How each sample was associated (:mod:`falm_monitor.association`):
+    ``interpolated`` (the reference at its stamp, between two references or at
+    one) or ``extrapolated``; ``held`` counts the states that had to wait for
+    the reference, ``wait_expired`` those decided without a reference past
+    their stamp (the wait ran out, the history or the log ended).
     """
 
     n_state: int = 0
@@ -65,7 +78,10 @@ class PipelineCounters:
     beyond_extrapolation: int = 0
     no_transform: int = 0
     frame_mismatch: int = 0
+    interpolated: int = 0
     extrapolated: int = 0
+    held: int = 0
+    wait_expired: int = 0
     bad_reference: int = 0
     absent_reference: int = 0
     reference_duplicate: int = 0
@@ -91,6 +107,9 @@ class PipelineCounters:
 _LOC_COUNTER = {_STALE: "stale_reference", _BEYOND: "beyond_extrapolation"}
 
 
+_NONE_RELEASED: tuple = ()  # what an input that released no sample returns (no allocation)
+
+
 class MonitorPipeline:
     """Streaming pipeline of one monitor (see the module docstring for the rules).
 
@@ -99,10 +118,13 @@ class MonitorPipeline:
             frames, estimator parameters).
         alignment: a fitted transform applied to every state (the replay fits it
             beforehand; the node fits it online, :class:`falm_monitor.frames.OnlineAligner`).
+        clock: what the association's wait is measured on: the node's receive
+            time (default) or, for the replay, the reference's stamps
+            (:class:`~falm_monitor.association.Clock`).
     """
 
     def __init__(self, config: MonitorConfig | None = None,
-                 alignment: Alignment = NO_ALIGNMENT) -> None:
+                 alignment: Alignment = NO_ALIGNMENT, clock: Clock = Clock.RECEIVE) -> None:
         self.config = c = config if config is not None else MonitorConfig()
         self.perturbation = Perturbation(c)
         self.estimator = TransientEstimator(c.estimator)
@@ -110,6 +132,14 @@ class MonitorPipeline:
         self.warnings: list[str] = []
         self.specs = {r: RoleSpec.of(c, r) for r in ("state", "reference")}
         self.references = ReferenceBuffer(c.reference_buffer_s)
+        self.clock = Clock(clock)
+        self.wait_s = wait_of(c.reference_wait_s, c.estimator.window_s)
+        self.held = HeldStates(self.wait_s, self.clock)
+        self.t_state = -math.inf  # the newest state stamp so far (reference trimming)
+        self.now = -math.inf  # the association's clock (the newest value seen)
+        self.latency_s = 0.0  # how long the last sample was held (the clock's units)
+        self.latency_max_s = 0.0
+        self.sample_recv: list[float] | None = None  # if a list: each sample's receive time
         self.tf = TfBuffer(c.tf_tolerance_s, c.tf_buffer_s)
         self.frames_table = FrameTable()
         self.enu = EnuOrigin()
@@ -152,30 +182,52 @@ class MonitorPipeline:
         self.last_stamp[role] = f.t
         return convert(f, recv_t, self.specs[role], self.enu)
 
-    def on_reference(self, msg, recv_t: float) -> None:
-        """Convert and buffer one reference message received at ``recv_t`` (s)."""
-        self.counters.n_reference += 1
-        self.add_reference(*self._convert(msg, "reference", recv_t))
+    def on_reference(self, msg, recv_t: float) -> list[Indicators] | tuple:
+        """Convert and buffer one reference message received at ``recv_t`` (s).
 
-    def on_reference_raw(self, raw: bytes, recv_t: float) -> None:
+        Returns the indicators of the held states it released (arrival order).
+        """
+        self.counters.n_reference += 1
+        return self.add_reference(*self._convert(msg, "reference", recv_t), recv_t=recv_t)
+
+    def on_reference_raw(self, raw: bytes, recv_t: float) -> list[Indicators] | tuple:
         """:meth:`on_reference` for a CDR-serialised message (the node's raw subscription)."""
         self.counters.n_reference += 1
-        self.add_reference(*self._convert_raw(raw, "reference", recv_t))
+        return self.add_reference(*self._convert_raw(raw, "reference", recv_t), recv_t=recv_t)
 
-    def add_reference(self, f: Fields | None, reason: str = "") -> None:
-        """Buffer converted reference fields, or a rejection (``f`` None with its reason)."""
+    def add_reference(self, f: Fields | None, reason: str = "", recv_t: float | None = None
+                      ) -> list[Indicators] | tuple:
+        """Buffer converted reference fields, or a rejection (``f`` None with its reason).
+
+        ``recv_t`` is its receive time (the node's clock; None: the clock stays).
+        Returns the indicators of the held states it released.
+        """
         c = self.counters
+        out: list = []
+        if self.clock is Clock.RECEIVE and recv_t is not None:
+            self._advance(recv_t, out)
         if f is None:
             if reason == "absent":
                 c.absent_reference += 1
-                return
+                return out or _NONE_RELEASED
             c.bad_reference += 1
             c.count_reason("reference", reason)
+            self._release_all(out)  # rule 4: the history ends here
             self.references.reject()
-            return
-        what = self.references.add(f)
+            return out or _NONE_RELEASED
+        buf = self.references
+        if buf.times and f.t < buf.times[-1]:
+            self._release_all(out)  # rule 4: a loop ends the history
+            if self.clock is Clock.STAMP:
+                self.now = f.t  # the stamp clock starts over with the new history
+        elif self.clock is Clock.STAMP:
+            self._advance(f.t, out)
+        what = buf.add(f, self.t_state)
         if what:
             setattr(c, what, getattr(c, what) + 1)
+        if self.held.queue:
+            self._release_ready(out)
+        return out or _NONE_RELEASED
 
     def on_phase(self, payload: bytes) -> bool:
         """Take a message of the phase topic; return whether it changes the phase.
@@ -205,17 +257,26 @@ class MonitorPipeline:
                         (x.translation.x, x.translation.y, x.translation.z),
                         (x.rotation.x, x.rotation.y, x.rotation.z, x.rotation.w), static)
 
-    def on_state(self, msg, recv_t: float) -> Indicators | None:
-        """Process one state message; return its indicators, or None (counted)."""
-        self.counters.n_state += 1
-        return self._state(*self._convert(msg, "state", recv_t))
+    def on_state(self, msg, recv_t: float) -> list[Indicators] | tuple:
+        """Process one state message; return the indicators of the samples it released.
 
-    def on_state_raw(self, raw: bytes, recv_t: float) -> Indicators | None:
+        Usually its own sample, once the reference has passed its stamp; nothing
+        while it is held; every rejection is counted.
+        """
+        self.counters.n_state += 1
+        return self.add_state(*self._convert(msg, "state", recv_t), recv_t=recv_t)
+
+    def on_state_raw(self, raw: bytes, recv_t: float) -> list[Indicators] | tuple:
         """:meth:`on_state` for a CDR-serialised message (the node's raw subscription)."""
         self.counters.n_state += 1
-        return self._state(*self._convert_raw(raw, "state", recv_t))
+        return self.add_state(*self._convert_raw(raw, "state", recv_t), recv_t=recv_t)
 
-    def _state(self, f: Fields | None, reason: str) -> Indicators | None:
+    def add_state(self, f: Fields | None, reason: str = "", recv_t: float = 0.0
+                  ) -> list[Indicators] | tuple:
+        """Take converted state fields (or a rejection, ``f`` None with its reason)."""
+        out: list = []
+        if self.clock is Clock.RECEIVE:
+            self._advance(recv_t, out)
         if f is None:
             c = self.counters
             if reason == "absent":
@@ -225,8 +286,71 @@ class MonitorPipeline:
                 c.bad_state += 1
                 c.count_reason("state", reason)
                 self.last_reason = f"bad_state ({reason})"
-            return None
-        return self.add_state(f)
+            return out or _NONE_RELEASED
+        if f.t > self.t_state:
+            self.t_state = f.t
+        q = self.held.queue
+        if not q and is_ready(f.t, self.references.newest):  # the common case: no wait
+            self.latency_s = 0.0
+            ind = self._decide(f)
+            if ind is not None:
+                out.append(ind)
+                if self.sample_recv is not None:
+                    self.sample_recv.append(recv_t)
+            return out or _NONE_RELEASED
+        self.held.hold(f, recv_t)
+        self.counters.held += 1
+        self._release_ready(out)
+        return out or _NONE_RELEASED
+
+    # -- the association (rules 1-4 of falm_monitor.association) ---------------------
+    def tick(self, now: float) -> list[Indicators] | tuple:
+        """Advance the clock to ``now`` with no message (the node's timer): release expired."""
+        out: list = []
+        self._advance(now, out)
+        return out or _NONE_RELEASED
+
+    def flush(self) -> list[Indicators] | tuple:
+        """Decide every held state with the references there are (the end of a log)."""
+        out: list = []
+        self._release_all(out)
+        return out or _NONE_RELEASED
+
+    def _advance(self, now: float, out: list) -> None:
+        """Move the clock to ``now``; release the head while it is ready or expired."""
+        if now > self.now:
+            self.now = now
+        q = self.held.queue
+        if not q:
+            return
+        newest = self.references.newest
+        while q and (is_expired(self.now, q[0][2]) or is_ready(q[0][0].t, newest)):
+            self._release(q.popleft(), out)
+
+    def _release_ready(self, out: list) -> None:
+        q = self.held.queue
+        newest = self.references.newest
+        while q and is_ready(q[0][0].t, newest):
+            self._release(q.popleft(), out)
+
+    def _release_all(self, out: list) -> None:
+        q = self.held.queue
+        while q:
+            self._release(q.popleft(), out)
+
+    def _release(self, entry: tuple, out: list) -> None:
+        f, recv, _ = entry
+        lat = (self.now - recv) if self.clock is Clock.RECEIVE else (self.now - f.t)
+        self.latency_s = lat = max(lat, 0.0)
+        if lat > self.latency_max_s:
+            self.latency_max_s = lat
+        if not is_ready(f.t, self.references.newest):
+            self.counters.wait_expired += 1
+        ind = self._decide(f)
+        if ind is not None:
+            out.append(ind)
+            if self.sample_recv is not None:
+                self.sample_recv.append(recv)
 
     def reference_at(self, t: float) -> tuple[Fields | None, Loc]:
         """Return the reference at ``t`` by the rules of :mod:`falm_monitor.reference`."""
@@ -238,13 +362,17 @@ class MonitorPipeline:
         rows = buf.rows
         return interpolate(rows[i0], rows[i1], u, t, self.want), loc
 
-    def add_state(self, f: Fields) -> Indicators | None:
-        """Process converted state fields (used by on_state and the replay's fallback)."""
+    def _decide(self, f: Fields) -> Indicators | None:
+        """Compare a released state with its reference, feed the estimator (or count why)."""
         c = self.counters
-        r, loc = self.reference_at(f.t)
+        if f.t < self.references.floor_t:  # back across a rejected reference: there is none
+            r, loc = None, _NONE
+        else:
+            r, loc = self.reference_at(f.t)
         if r is None:
             if loc is _NONE:
-                name = "invalid_reference" if self.references.broken else "no_reference"
+                name = ("invalid_reference" if self.references.broken
+                        or f.t < self.references.floor_t else "no_reference")
             else:
                 name = _LOC_COUNTER[loc]
             return self._unmatched(name)
@@ -261,6 +389,8 @@ class MonitorPipeline:
         s_f, r_f = pair
         if loc is _BEFORE or loc is _AFTER and f.t > self.references.times[-1]:
             c.extrapolated += 1
+        else:
+            c.interpolated += 1
         dx = self.perturbation.vector(s_f, r_f)
         speed = None
         if r.vel is not None:
@@ -275,13 +405,22 @@ class MonitorPipeline:
         self.last_reason = name
         return None
 
-    def reset(self) -> None:
-        """Forget references, transforms and the window (time jumped: sim reset, bag loop)."""
+    def reset(self) -> list[Indicators] | tuple:
+        """Forget references, transforms and the window (time jumped: sim reset, bag loop).
+
+        The held states are decided first, with the references before the jump
+        (rule 4); their indicators are returned.
+        """
+        out = self.flush()
         self.references.clear()
         self.references.broken = False
+        self.references.floor_t = -math.inf
+        self.t_state = -math.inf
+        self.now = -math.inf
         self.tf = TfBuffer(self.config.tf_tolerance_s, self.config.tf_buffer_s)
         self.frames = FrameRule(self.config, self.tf)
         self.estimator.reset()
+        return out
 
 
 __all__ = ["MonitorPipeline", "PipelineCounters"]

@@ -3,13 +3,16 @@
 :func:`process_arrays` takes one chunk of messages in arrival order (state and
 reference :class:`~falm_monitor.conversion.FieldArrays`, transforms as
 :class:`TfArrays`, phase messages) and gives the indicator sequence the
-streaming :class:`~falm_monitor.pipeline.MonitorPipeline` would have given
-message by message; the pipeline's state (references, transforms, estimator,
-counters) is left as the streaming path would have left it, so chunks can
-follow each other, and a chunk the vectorised rules cannot take (references
-out of stamp order, an online alignment still fitting) goes through the
-streaming path. :func:`perturbations` (up to dX) and :func:`estimate` (the
-estimator, phase changes in their places) are its two stages.
+streaming :class:`~falm_monitor.pipeline.MonitorPipeline` (on the stamp clock
+of :mod:`falm_monitor.association`) would have given message by message; the
+pipeline's state (references, held states, transforms, estimator, counters) is
+left as the streaming path would have left it, so chunks can follow each
+other (states still held at the end of a chunk wait in the pipeline's queue
+for the next; ``final=True`` decides them, the end of a log), and a chunk the
+vectorised rules cannot take (references out of stamp order, an online
+alignment still fitting, the receive clock) goes through the streaming path.
+:func:`perturbations` (up to dX) and :func:`estimate` (the estimator, phase
+changes in their places) are its two stages.
 """
 
 from __future__ import annotations
@@ -21,10 +24,19 @@ import numpy as np
 
 from .adapters import FrameTable
 from .adapters.fields import Fields
+from .association import Clock, release_positions
 from .conversion import NO_FIX, FieldArrays, convert, convert_batch
 from .estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators
-from .pipeline import _AFTER, _BEFORE, _BEYOND, _NONE, _STALE, MonitorPipeline, PipelineCounters
-from .reference import interpolate_batch, locate_batch
+from .pipeline import (
+    _AFTER,
+    _BEFORE,
+    _BEYOND,
+    _NONE,
+    _STALE,
+    MonitorPipeline,
+    PipelineCounters,
+)
+from .reference import MAX_REFERENCES, interpolate_batch, locate_batch
 
 
 @dataclass
@@ -60,8 +72,9 @@ class Perturbations:
 
     ``t`` (N,), ``dx`` (N, D) weighted perturbation vectors, ``speed`` (N,) the
     reference speed (None without a velocity), ``idx`` the state message behind
-    each sample (index into the chunk's state arrays) and ``seq`` its arrival
-    number (where phase changes fall).
+    each sample (index into the chunk's state arrays; -1 for a state held over
+    from an earlier chunk), ``seq`` the position it was released at (where phase
+    changes fall) and ``recv`` its state message's receive time (s).
     """
 
     t: np.ndarray
@@ -69,28 +82,30 @@ class Perturbations:
     speed: np.ndarray | None
     idx: np.ndarray
     seq: np.ndarray
+    recv: np.ndarray
 
 
 def perturbations(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
-                  tf: TfArrays | None = None) -> Perturbations | None:
+                  tf: TfArrays | None = None, final: bool = False) -> Perturbations | None:
     """Run a chunk up to dX with the vectorised path (counters updated).
 
+    ``final``: the log ends with this chunk (the held states are decided).
     Returns None when the chunk must take the streaming path instead (references
-    out of stamp order, the node's online alignment still fitting): nothing has
-    been counted then.
+    out of stamp order, the node's online alignment still fitting, the receive
+    clock): nothing has been counted then.
     """
-    m = match_arrays(pipe, state, ref, tf)
+    m = match_arrays(pipe, state, ref, tf, final)
     if m is None:
         return None
-    st, rf, idx = m
-    if not len(idx):
+    if not len(m.idx):
         z = np.zeros(0)
         return Perturbations(z, np.zeros((0, pipe.perturbation.dim)), None,
-                             np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64))
+                             np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64), z)
+    st, rf = m.state, m.reference
     dx = pipe.perturbation.vectors(st, rf)
     speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
-    pipe.counters.samples += len(idx)
-    return Perturbations(st["t"], dx, speed, idx, state.seq[idx])
+    pipe.counters.samples += len(m.idx)
+    return Perturbations(st["t"], dx, speed, m.idx, m.pos, m.recv)
 
 
 def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
@@ -123,22 +138,23 @@ def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
 
 
 def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
-                   tf: TfArrays | None = None, phase: list | None = None
+                   tf: TfArrays | None = None, phase: list | None = None, final: bool = False
                    ) -> tuple[BatchResult | None, np.ndarray]:
     """Run one chunk of messages through ``pipe`` with the vectorised path.
 
     :func:`perturbations` then :func:`estimate`. Returns the estimator's batch
-    result over the samples this chunk produced and the index (into ``state``)
-    of the state message behind each sample. The pipeline's streaming state
-    (references, transforms, estimator, counters) is left as the streaming path
-    would have left it, so chunks can follow each other. References out of stamp
-    order (a bag loop) and the node's online alignment take the streaming path
-    for the chunk: same rules, just slower.
+    result over the samples this chunk released and the receive time (s) of the
+    state message behind each sample. The pipeline's streaming state
+    (references, held states, transforms, estimator, counters) is left as the
+    streaming path would have left it, so chunks can follow each other; with
+    ``final`` the states still held are decided (the log ends). References out
+    of stamp order (a bag loop), the node's online alignment and the receive
+    clock take the streaming path for the chunk: same rules, just slower.
     """
-    p = perturbations(pipe, state, ref, tf)
+    p = perturbations(pipe, state, ref, tf, final)
     if p is None:
-        return _process_streaming(pipe, state, ref, tf, phase)
-    return estimate(pipe, p, phase), p.idx
+        return _process_streaming(pipe, state, ref, tf, phase, final)
+    return estimate(pipe, p, phase), p.recv
 
 
 def _join(parts: list[BatchResult]) -> BatchResult:
@@ -174,89 +190,202 @@ def _history(ref: FieldArrays, rf_g: FieldArrays, rf_idx: np.ndarray, carried: l
     return bad_seq, H, T, R, keys
 
 
-def _available(pipe: MonitorPipeline, T: np.ndarray, H: int, rf_g: FieldArrays,
-               st_g: FieldArrays, bad_seq: np.ndarray) -> tuple:
-    """Each state's references ``T[lo:m]`` (the rule of :mod:`falm_monitor.reference`).
+@dataclass
+class Matched:
+    """The vectorised path up to dX: the released states with their references, one frame.
 
-    Those earlier in arrival order (below ``m``), after the last rejected one
-    before it (``k_bad``: its position in ``bad_seq``, -1 for none), within
-    ``reference_buffer_s`` of the newest. Returns (m, k_bad, lo).
+    ``state`` and ``reference`` map field names to arrays (one row per sample),
+    ``idx`` the state message behind each sample (index into the chunk's state
+    arrays, -1 for a state held over from an earlier chunk), ``pos`` the
+    position it was released at, ``recv`` its receive time (s).
     """
-    ts = st_g.t
-    m = H + np.searchsorted(rf_g.seq, st_g.seq, side="left")
-    k_bad = np.searchsorted(bad_seq, st_g.seq, side="left") - 1
-    b = (np.where(k_bad >= 0, H + np.searchsorted(rf_g.seq, bad_seq[np.maximum(k_bad, 0)],
-                                                  side="left"), 0) if len(bad_seq)
-         else np.zeros(len(st_g.seq), dtype=np.intp))
-    keep = pipe.config.reference_buffer_s
-    newest = T[np.maximum(m - 1, 0)] if len(T) else np.zeros(len(ts))
-    lo = np.searchsorted(T, newest - keep, side="left") if len(T) else np.zeros(len(ts), int)
-    lo = np.maximum(np.minimum(lo, np.maximum(m - 1, 0)), b)
-    return m, k_bad, lo
+
+    state: dict
+    reference: dict
+    idx: np.ndarray
+    pos: np.ndarray
+    recv: np.ndarray
+
+
+def _queue(pipe: MonitorPipeline, st_g: FieldArrays, keys) -> tuple:
+    """Return the association queue of a chunk: the states held over, then the chunk's.
+
+    Returns (stamps, arrival positions, deadlines, receive times, field arrays,
+    frame codes, chunk index, number carried).
+    """
+    held = list(pipe.held.queue)
+    n_h = len(held)
+    t = st_g.t
+    arrival = st_g.seq + 1  # a state is in the queue from the position after it
+    due = t + pipe.wait_s  # association.deadline on the stamp clock, as the streaming path
+    recv = st_g.recv if st_g.recv is not None else np.zeros(len(t))
+    fields = {k: getattr(st_g, k) for k in keys if getattr(st_g, k) is not None}
+    frame = st_g.frame
+    idx = np.arange(len(t), dtype=np.intp)
+    if not n_h:
+        return t, arrival, due, recv, fields, frame, idx, 0
+    names = pipe.frames_table
+    ht = np.array([f.t for f, _, _ in held])
+    fields = {k: np.concatenate([np.array([getattr(f, k) for f, _, _ in held],
+                                          dtype=float).reshape(n_h, -1), v])
+              for k, v in fields.items()}
+    hframe = np.array([names.code(f.frame) for f, _, _ in held], dtype=np.int32)
+    return (np.concatenate([ht, t]),
+            np.concatenate([np.full(n_h, -1, np.int64), arrival]),
+            np.concatenate([np.array([d for _, _, d in held]), due]),
+            np.concatenate([np.array([r for _, r, _ in held]), recv]),
+            fields,
+            np.concatenate([hframe, frame]) if frame is not None else None,
+            np.concatenate([np.full(n_h, -1, np.intp), idx]), n_h)
+
+
+def _segment_start(pos: np.ndarray, bad_seq: np.ndarray, ref_seq: np.ndarray, H: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """First reference index of the history current at each position, and its rejection.
+
+    Returns (start index into the stamps, position in ``bad_seq`` of the last
+    rejection before the position, -1 for none).
+    """
+    k_bad = np.searchsorted(bad_seq, pos, side="left") - 1
+    if not len(bad_seq):
+        return np.zeros(len(pos), dtype=np.intp), k_bad
+    start = np.where(k_bad >= 0, H + np.searchsorted(ref_seq, bad_seq[np.maximum(k_bad, 0)],
+                                                     side="left"), 0)
+    return start, k_bad
+
+
+def _trim_cuts(pipe: MonitorPipeline, T: np.ndarray, H: int, rf_g: FieldArrays,
+               st_g: FieldArrays) -> np.ndarray:
+    """Return the running trim stamp after each of the chunk's references (trim_cut)."""
+    if not len(rf_g):
+        return np.zeros(0)
+    t_prev = pipe.t_state
+    if len(st_g):
+        cm = np.maximum(np.maximum.accumulate(st_g.t), t_prev)
+        k = np.searchsorted(st_g.seq, rf_g.seq, side="left") - 1
+        s_t = np.where(k >= 0, cm[np.maximum(k, 0)], t_prev)
+    else:
+        s_t = np.full(len(rf_g), t_prev)
+    tr = T[H:]
+    use_ref = (s_t == -np.inf) | (s_t > tr)
+    cut = np.where(use_ref, tr, s_t) - pipe.config.reference_buffer_s
+    return np.maximum.accumulate(cut)
 
 
 def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
-                 tf: TfArrays | None = None):
-    """Run the vectorised path up to dX: each usable state and its reference, one frame.
+                 tf: TfArrays | None = None, final: bool = False) -> Matched | None:
+    """Run the vectorised path up to dX: each released state and its reference, one frame.
 
-    Returns ``(state fields, reference fields, index into state)`` for the
-    states that make a sample, with the counters updated; or None when this
-    chunk must take the streaming path (the caller then does).
+    Returns the samples this chunk released (:class:`Matched`), with the
+    counters updated and the states still held left in the pipeline's queue
+    (decided when ``final``); or None when this chunk must take the streaming
+    path instead (the caller then does; nothing was counted).
     """
     c = pipe.counters
-    _claim_enu(pipe, state, ref)
+    buf = pipe.references
+    if (pipe.clock is not Clock.STAMP or pipe.aligner is not None and not pipe.aligner.ready):
+        return None
     st_g, st_idx, st_why = convert_batch(state, pipe.specs["state"], pipe.enu, pipe.frames_table)
     rf_g, rf_idx, rf_why = convert_batch(ref, pipe.specs["reference"], pipe.enu,
                                          pipe.frames_table)
     tr = rf_g.t
-    buf = pipe.references
     carried = list(buf.rows)
     monotone = len(tr) < 2 or bool(np.all(tr[1:] > tr[:-1]))
     if carried and len(tr) and not tr[0] > buf.times[-1]:
         monotone = False
-    if not monotone or pipe.aligner is not None and not pipe.aligner.ready:
+    if not monotone:
         return None
+    _claim_enu(pipe, state, ref)
     _feed_tf(pipe, tf)
     c.n_state += len(state)
     c.n_reference += len(ref)
     _count_reasons(c, "state", st_why)
     _count_reasons(c, "reference", rf_why)
     bad_seq, H, T, R, keys = _history(ref, rf_g, rf_idx, carried, buf)
-    ts = st_g.t
-    m, k_bad, lo = _available(pipe, T, H, rf_g, st_g, bad_seq)
+    was_broken = buf.broken  # before this chunk (the buffer is carried on below)
+    floor0 = buf.floor_t
+    # the association (falm_monitor.association): where each queued state is released
+    qt, arrival, due, recv, qf, qframe, qidx, n_h = _queue(pipe, st_g, keys)
+    seg_a, _ = _segment_start(arrival, bad_seq, rf_g.seq, H)
+    pos, held = release_positions(qt, arrival, due, T, rf_g.seq, H, bad_seq, seg_a, final)
+    c.held += int(held[n_h:].sum())
+    cuts = _trim_cuts(pipe, T, H, rf_g, st_g)
+    if len(st_g):
+        pipe.t_state = max(pipe.t_state, float(st_g.t.max()))
+    dec = np.flatnonzero(pos >= 0)
+    _hold_rest(pipe, np.flatnonzero(pos < 0), qt, recv, due, qf, qframe, keys)
+    _carry_references(pipe, T, R, rf_g, bad_seq, H, keys, cuts)
+    empty = Matched({}, {}, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64),
+                    np.zeros(0))
+    if not len(dec):
+        return empty
+    p = pos[dec]
+    ts = qt[dec]
+    m = H + np.searchsorted(rf_g.seq, p, side="left")  # the references that had arrived
+    seg, k_bad = _segment_start(p, bad_seq, rf_g.seq, H)
+    lo_trim = np.zeros(len(p), dtype=np.intp)
+    new = m > H
+    if len(cuts) and new.any():
+        lo_trim[new] = np.searchsorted(T, cuts[m[new] - 1 - H], side="left")
+    lo_trim = np.maximum(lo_trim, m - MAX_REFERENCES)
+    lo = np.maximum(seg, np.minimum(lo_trim, np.maximum(m - 1, 0)))
     loc, j0, j1, u = locate_batch(T, lo, m, ts, pipe.config.reference_timeout_s,
                                   pipe.config.max_extrapolation_s)
+    # never back across a rejected reference (reference.py): older than its history's start
+    fresh = (k_bad >= 0) | (was_broken and not H)
+    floor = np.where(fresh, T[np.minimum(seg, len(T) - 1)] if len(T) else np.inf, floor0)
+    back = ts < floor
+    loc = np.where(back, np.int8(_NONE), loc)
+    newest = T[np.maximum(m - 1, 0)] if len(T) else np.full(len(p), -np.inf)
+    ready = (m > lo) & (newest >= ts)
+    c.wait_expired += int((~ready).sum())
     none = loc == _NONE
-    broken = (k_bad >= 0) | (buf.broken and not H)
+    broken = (k_bad >= 0) | (was_broken and not H) | back
     c.invalid_reference += int((none & broken).sum())
     c.no_reference += int((none & ~broken).sum())
     c.stale_reference += int((loc == _STALE).sum())
     c.beyond_extrapolation += int((loc == _BEYOND).sum())
     use = np.flatnonzero(loc < _STALE)
-    _carry_references(pipe, T, R, rf_g, bad_seq, H, keys)
     if not len(use):
-        return {}, {}, np.zeros(0, dtype=np.intp)
+        return empty
     rf_at = interpolate_batch(R, j0[use], j1[use], u[use], pipe.want)
     rf_at["t"] = ts[use]
     rf_at["frame"] = _frame_codes(rf_g.frame, j1[use] - H, carried, pipe.frames_table)
-    st = {k: getattr(st_g, k)[use] for k in (*keys, "frame")
-          if getattr(st_g, k) is not None}
+    d_use = dec[use]
+    st = {k: v[d_use] for k, v in qf.items()}
+    if qframe is not None:
+        st["frame"] = qframe[d_use]
     st["t"] = ts[use]
     if not pipe.alignment.identity:
         st["pos"], st["vel"], st["quat"] = pipe.alignment.apply_batch(
             st.get("pos"), st.get("vel"), st.get("quat"))
         st = {k: v for k, v in st.items() if v is not None}
-    extrap = (loc[use] == _BEFORE) | ((loc[use] == _AFTER)
-                                      & (ts[use] > T[np.maximum(m[use] - 1, 0)]))
-    ok, why = pipe.frames.express_batch(st, rf_at, st_g.seq[use], pipe.frames_table.names)
+    lu = loc[use]
+    extrap = (lu == _BEFORE) | ((lu == _AFTER) & (ts[use] > newest[use]))
+    ok, why = pipe.frames.express_batch(st, rf_at, p[use], pipe.frames_table.names)
     for name, n in why.items():
         setattr(c, name, getattr(c, name) + n)
     c.extrapolated += int((extrap & ok).sum())
+    c.interpolated += int((~extrap & ok).sum())
     sel = np.flatnonzero(ok)
     pipe.tf.prune()
     st = {k: v[sel] for k, v in st.items()}
     rf_at = {k: v[sel] for k, v in rf_at.items()}
-    return st, rf_at, st_idx[use[sel]]
+    rows = d_use[sel]
+    return Matched(st, rf_at, qidx[rows], p[use][sel], recv[rows])
+
+
+def _hold_rest(pipe: MonitorPipeline, rest: np.ndarray, qt, recv, due, qf: dict, qframe,
+               keys) -> None:
+    """Leave the states still held in the pipeline's queue (as the streaming path would)."""
+    q = pipe.held.queue
+    q.clear()
+    names = pipe.frames_table.names
+    for r in rest.tolist():
+        code = int(qframe[r]) if qframe is not None else -1
+        f = Fields(float(qt[r]), *(None if k not in qf else tuple(qf[k][r].tolist())
+                                   for k in keys), frame=names[code] if code >= 0 else "")
+        q.append((f, float(recv[r]), float(due[r])))
 
 
 def _claim_enu(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays) -> None:
@@ -301,7 +430,7 @@ def _frame_codes(new_frames, rows: np.ndarray, carried: list[Fields], table: Fra
 
 
 def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: FieldArrays,
-                      bad_seq: np.ndarray, H: int, keys) -> None:
+                      bad_seq: np.ndarray, H: int, keys, cuts: np.ndarray) -> None:
     """Leave the reference buffer as the streaming path would after this chunk."""
     buf = pipe.references
     last_good = int(rf_g.seq[-1]) if len(rf_g.seq) else -1
@@ -310,10 +439,11 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
         buf.reject()
         return
     start = H + int(np.searchsorted(rf_g.seq, last_bad, side="right")) if last_bad >= 0 else 0
-    if start >= len(T):
+    if start >= len(T) or not len(cuts):
         return
-    lo = max(int(np.searchsorted(T, T[-1] - pipe.config.reference_buffer_s, side="left")),
-             start)
+    lo = max(int(np.searchsorted(T, cuts[-1], side="left")), len(T) - MAX_REFERENCES, start)
+    if last_bad >= 0 or buf.broken:  # the history after a rejection starts at T[start]
+        buf.floor_t = float(T[start])
     names = pipe.frames_table.names
     carried = list(buf.rows)
     buf.clear()
@@ -327,10 +457,12 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
                                               for k in keys), frame=fr))
         buf.times.append(float(T[r]))
     buf.broken = False
+    if pipe.clock is Clock.STAMP:
+        pipe.now = float(T[-1])
 
 
 def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
-                       tf: TfArrays | None, phase: list | None = None
+                       tf: TfArrays | None, phase: list | None = None, final: bool = False
                        ) -> tuple[BatchResult | None, np.ndarray]:
     """Fallback of :func:`process_arrays`: interleave by arrival order, one at a time."""
     names = pipe.frames_table.names
@@ -346,8 +478,8 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
         events.append((int(p_seq), 3, k))
     events.sort()
     rows: list[Indicators] = []
-    src: list[int] = []
     c = pipe.counters
+    pipe.sample_recv = recvs = []  # the receive time of each released sample's state
     for _, kind, k in events:
         if kind == 3:
             pipe.on_phase(phase[k][1])
@@ -366,30 +498,22 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
             f, reason = convert(f, recv, pipe.specs[role], pipe.enu)
         if kind == 1:
             c.n_reference += 1
-            pipe.add_reference(f, reason)
+            rows += pipe.add_reference(f, reason, recv)
             continue
         c.n_state += 1
-        if f is None:
-            if reason == "absent":
-                c.absent_state += 1
-            else:
-                c.bad_state += 1
-                c.count_reason("state", reason)
-            continue
-        ind = pipe.add_state(f)
-        if ind is not None:
-            rows.append(ind)
-            src.append(k)
+        rows += pipe.add_state(f, reason, recv)
+    if final:
+        rows += pipe.flush()
+    pipe.sample_recv = None
     if not rows:
-        return None, np.zeros(0, dtype=np.intp)
+        return None, np.zeros(0)
     cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}
     for name in INDICATOR_NAMES:
         cols[name] = np.array([getattr(r, name) for r in rows],
                               dtype=bool if name in FLAG_NAMES else float)
     res = BatchResult(cols, pipe.estimator.pop_events(), pipe.estimator.counters.copy())
-    return res, np.asarray(src, dtype=np.intp)
+    return res, np.array(recvs)
 
 
-
-__all__ = ["FieldArrays", "Perturbations", "TfArrays", "estimate", "match_arrays",
+__all__ = ["FieldArrays", "Matched", "Perturbations", "TfArrays", "estimate", "match_arrays",
            "perturbations", "process_arrays"]

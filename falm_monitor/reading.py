@@ -261,12 +261,14 @@ class Probe:
     reference_frame: str | None
     tf: TfBuffer
     reference_period: float | None = None
+    #: per role, the receive-time lags (receive - header stamp, s) of the head's messages
+    lags: dict = field(default_factory=dict)
 
 
 def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
                    start_ns: int | None, limit: int, indices) -> dict:
     """Return converted stamps and the first frame of each role, from a stretch of the log."""
-    out = {"state": ([], None), "reference": ([], None)}
+    out = {"state": ([], None, np.zeros(0)), "reference": ([], None, np.zeros(0))}
     if isinstance(src, UlogSource):
         st, rf = ulog_arrays(src, config, plan.state_topic, plan.reference_topic, frames)
         arrays = {"state": st, "reference": rf}
@@ -299,7 +301,11 @@ def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
             fr = frames.names[code] if code >= 0 else ""
         elif len(readable):
             fr = ""
-        out[role] = (t, fr)
+        lag = np.zeros(0)
+        if fa.recv is not None and len(readable):
+            lag = (fa.recv - fa.t)[readable]
+            lag = lag[np.isfinite(lag)]
+        out[role] = (t, fr, lag)
     return out
 
 
@@ -335,8 +341,28 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
                 break
     ref_t = np.sort(head["reference"][0])
     period = float(np.median(np.diff(ref_t))) if len(ref_t) > 2 else None
+    lags = {} if isinstance(src, UlogSource) else {r: head[r][2] for r in head}
     return Probe(rng("state"), rng("reference"), head["state"][1], head["reference"][1], tf,
-                 period)
+                 period, lags)
+
+
+def offset_estimate(p: Probe) -> tuple[float, float] | None:
+    """Estimate the ``--time-offset`` that puts the state's stamps on the reference's clock.
+
+    In a recording both topics' receive times share one clock, so the offset is
+    the difference of their median receive-time lags (receive - header stamp);
+    the uncertainty is the scatter of those lags (1.4826 MAD of each, combined).
+    Returns (offset, uncertainty) in seconds, or None without lags for both.
+    """
+    ls, lr = p.lags.get("state"), p.lags.get("reference")
+    if ls is None or lr is None or not len(ls) or not len(lr):
+        return None
+    ms, mr = float(np.median(ls)), float(np.median(lr))
+
+    def mad(x, m):
+        return 1.4826 * float(np.median(np.abs(x - m)))
+
+    return ms - mr, math.hypot(mad(ls, ms), mad(lr, mr))
 
 
 def check_overlap(p: Probe, config: MonitorConfig) -> None:
@@ -354,11 +380,17 @@ def check_overlap(p: Probe, config: MonitorConfig) -> None:
     slack = config.reference_timeout_s
     if a[0] <= b[1] + slack and b[0] <= a[1] + slack:
         return
-    off = b[0] - a[0]
+    est = offset_estimate(p) if config.time_source == "header" else None
+    given = config.state_time_offset_s
+    if est is not None:
+        off, unc = est
+        fix = (f"--time-offset {off:.3f} (+-{max(unc, 5e-4):.3f} s"
+               + (f", instead of {given:g}" if given else ", from receive lags") + ")")
+    else:
+        fix = f"--time-offset {b[0] - a[0] + given:.3f} (the first stamps' difference)"
     raise InputError(
-        f"the state's stamps ({a[0]:.3f}..{a[1]:.3f} s) and the reference's "
-        f"({b[0]:.3f}..{b[1]:.3f} s) do not overlap: they are {off:.6g} s apart; add "
-        f"--time-offset {off:.6f} (added to the state stamps), or use --time-base receive")
+        f"no overlap: state stamps {a[0]:.3f}..{a[1]:.3f} s, reference {b[0]:.3f}..{b[1]:.3f} "
+        f"s; give {fix}, or --time-base receive")
 
 
 # -- --list --------------------------------------------------------------------------

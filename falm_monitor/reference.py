@@ -6,11 +6,15 @@ The node applies them message by message (:class:`ReferenceBuffer`,
 
 * References are kept in stamp order. A stamp equal to the newest is ignored
   (``reference_duplicate``); an older one clears the buffer
-  (``reference_backwards``, as after a bag loop); references more than
-  ``reference_buffer_s`` before the newest drop out.
+  (``reference_backwards``, as after a bag loop). References more than
+  ``reference_buffer_s`` before the newest reference, or before the newest
+  state when the states lag the reference (a state log stamped behind it), drop
+  out; at most :data:`MAX_REFERENCES` are kept.
 * A rejected reference (NaN, bad quaternion, no fix) ends the history: the
   buffer is cleared, so no interpolation or extrapolation ever spans it; until
-  the next good reference a state has none (``invalid_reference``).
+  the next good reference a state has none, and a state older than the first
+  reference after it is never extrapolated back across it
+  (``invalid_reference``).
 * A state between two buffered references gets their linear interpolation
   (slerp for the orientation), stale (``stale_reference``) when the nearer one
   is more than ``reference_timeout_s`` away.
@@ -26,7 +30,8 @@ The node applies them message by message (:class:`ReferenceBuffer`,
 
 from __future__ import annotations
 
-from bisect import bisect_right
+import math
+from bisect import bisect_left, bisect_right
 from collections import deque
 from enum import IntEnum
 
@@ -51,6 +56,19 @@ _INSIDE, _BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.INSIDE, Loc.BEFORE, Loc.
                                                    Loc.STALE, Loc.BEYOND, Loc.NONE)
 
 
+#: the most references the buffer keeps (65 s of a 1 kHz reference), whatever the states do
+MAX_REFERENCES = 1 << 16
+
+
+def trim_cut(t_ref: float, t_state: float, keep_s: float) -> float:
+    """Return the stamp below which references drop out when one stamped ``t_ref`` arrives.
+
+    ``t_state`` is the newest state stamp so far (-inf before the first state):
+    a reference is kept while a state could still need it.
+    """
+    return (t_ref if t_state == -math.inf or t_state > t_ref else t_state) - keep_s
+
+
 class ReferenceBuffer:
     """Buffered references (converted :class:`Fields`), the first rule of the module."""
 
@@ -59,9 +77,15 @@ class ReferenceBuffer:
         self.rows: deque[Fields] = deque()
         self.times: list[float] = []  # the rows' stamps, for bisect
         self.broken = False  # a rejected reference is the newest message
+        # the first stamp after the last rejection (-inf: none): nothing older is
+        # extrapolated back to, it would cross the rejected reference
+        self.floor_t = -math.inf
 
-    def add(self, f: Fields) -> str:
-        """Buffer a good reference; return '' or 'reference_duplicate'/'_backwards'."""
+    def add(self, f: Fields, t_state: float = -math.inf) -> str:
+        """Buffer a good reference; return '' or 'reference_duplicate'/'_backwards'.
+
+        ``t_state``: the newest state stamp so far (:func:`trim_cut`).
+        """
         what = ""
         if self.rows:
             last = self.times[-1]
@@ -70,14 +94,24 @@ class ReferenceBuffer:
             if f.t < last:
                 what = "reference_backwards"
                 self.clear()
+        if self.broken:
+            self.floor_t = f.t
         self.rows.append(f)
         self.times.append(f.t)
         self.broken = False
-        cut = f.t - self.keep_s
-        while self.times[0] < cut:
-            self.rows.popleft()
-            self.times.pop(0)
+        cut = trim_cut(f.t, t_state, self.keep_s)
+        times = self.times
+        if times[0] < cut or len(times) > MAX_REFERENCES:
+            k = max(bisect_left(times, cut), len(times) - MAX_REFERENCES)
+            del times[:k]
+            for _ in range(k):
+                self.rows.popleft()
         return what
+
+    @property
+    def newest(self) -> float:
+        """The newest buffered stamp (-inf when empty)."""
+        return self.times[-1] if self.times else -math.inf
 
     def reject(self) -> None:
         """Take a rejected reference: the history ends here."""

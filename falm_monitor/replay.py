@@ -27,9 +27,10 @@ import numpy as np
 
 from .adapters.cdr import header_first
 from .align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
+from .association import Clock
 from .bags import BagReadError, BagSource, open_log, sniff
 from .cli import HelpFormatter
-from .config import ConfigError, MonitorConfig, load_values
+from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, shown
 from .errors import ExitCode, FalmError, InputError
 from .frames import check_frames
 from .interfaces import COMPONENTS, MESSAGE_TYPES
@@ -64,14 +65,14 @@ def _phase_header(info) -> bool:
 
 def _fit_offline(src, config: MonitorConfig, plan: Plan) -> Alignment:
     """Fit ``align`` on the matched positions of the fit window (the whole overlap: 0)."""
-    pipe = MonitorPipeline(config)
+    pipe = MonitorPipeline(config, clock=Clock.STAMP)
     pos_s, pos_r, q0 = [], [], None
     t_end = None
     for ch in read_chunks(src, config, plan, pipe.frames_table, pipe.perturbation.indices):
         m = match_arrays(pipe, ch.state, ch.reference, ch.tf)
-        if m is None or not len(m[2]):
+        if m is None or not len(m.idx):
             continue
-        st, rf, _ = m
+        st, rf = m.state, m.reference
         t = st["t"]
         if t_end is None:
             t_end = t[0] + config.align_s if config.align_s > 0 else np.inf
@@ -105,13 +106,26 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
     read, damage = 0, None
     ref_last, ref_steps = None, []
     obag_cm = OutputBag(out / "falm_mcap") if write_bag else None
+
+    def emit(res, recv) -> None:
+        if res is None:
+            return
+        acc = res["accepted"]
+        rows = {k: v[acc] for k, v in res.items()}
+        stats.add(rows, res.events)
+        sink.write(np.column_stack([rows[c].astype(float) for c in CSV_COLUMNS]))
+        if obag is not None:
+            obag.write(np.round(recv[acc] * 1e9).astype(np.int64), rows)
+
     try:
         with CsvSink(out / "indicators.csv", parallel=claimed > 400_000) as sink:
             obag = obag_cm.__enter__() if obag_cm is not None else None
+            last = None
             try:
                 for ch in read_chunks(src, config, plan, pipe.frames_table,
                                       pipe.perturbation.indices):
                     read += ch.n_read
+                    last = ch
                     if stats.t_log is None and len(ch.state):
                         stats.t_log = _first_stamp(ch.state, config)
                     if len(ref_steps) < 1000 and len(ch.reference):
@@ -120,20 +134,19 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
                             rt = np.concatenate([[ref_last], rt])
                         ref_steps += np.diff(rt)[:1000].tolist()
                         ref_last = float(rt[-1]) if len(rt) else ref_last
-                    res, src_idx = process_arrays(pipe, ch.state, ch.reference, ch.tf,
-                                                  ch.phase)
-                    if res is not None:
-                        acc = res["accepted"]
-                        rows = {k: v[acc] for k, v in res.items()}
-                        stats.add(rows, res.events)
-                        sink.write(np.column_stack([rows[c].astype(float)
-                                                    for c in CSV_COLUMNS]))
-                        if obag is not None:
-                            obag.write(ch.state_recv_ns[src_idx[acc]], rows)
+                    emit(*process_arrays(pipe, ch.state, ch.reference, ch.tf, ch.phase))
                     if bar is not None:
                         bar.update(ch.n_read)
+                if last is not None:  # the end of the log: decide the states still held
+                    none = np.zeros(0, dtype=np.intp)
+                    emit(*process_arrays(pipe, last.state.take(none),
+                                         last.reference.take(none), final=True))
             except BagReadError as err:
                 damage = err
+                if last is not None:  # the readable prefix ends here: decide what is held
+                    none = np.zeros(0, dtype=np.intp)
+                    emit(*process_arrays(pipe, last.state.take(none),
+                                         last.reference.take(none), final=True))
             finally:
                 if obag_cm is not None:
                     obag_cm.__exit__(*sys.exc_info())
@@ -143,6 +156,12 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
     steps = [s for s in ref_steps if s > 0]
     stats.ref_steps = steps
     return stats, read, damage
+
+
+#: what a run with nothing computed keeps in its summary.json, beside the error
+FAILED_KEEPS = ("log", "topics", "n_state", "n_reference", "n_samples", "n_valid",
+                "n_rejected", "rejected_reasons", "n_events", "association", "warnings",
+                "n_read", "n_claimed", "duration_s")
 
 
 def _first_stamp(state, config: MonitorConfig) -> float | None:
@@ -204,7 +223,7 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
     wall = time.perf_counter()
     with RunOutput(out, overwrite) as run, open_source(log) as src:
         config, plan = resolve(src, config, set(explicit))
-        pipe = MonitorPipeline(config)
+        pipe = MonitorPipeline(config, clock=Clock.STAMP)
         pr = probe(src, config, plan, pipe.perturbation.indices)
         check_overlap(pr, config)
         if pr.state_frame is not None and pr.reference_frame is not None:
@@ -212,7 +231,7 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         alignment = NO_ALIGNMENT
         if config.align != "none":
             alignment = _fit_offline(src, config, plan)
-            pipe = MonitorPipeline(config, alignment)
+            pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP)
         if plan.phase_topic:
             pipe.phase_header = _phase_header(src.topics[plan.phase_topic])
         stats, read, damage = _replay_into(src, config, plan, pipe, run.path, write_bag,
@@ -247,7 +266,9 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
             warnings.insert(0, alignment.describe())
         summary["warnings"] = warnings
         if not summary["n_valid"]:
-            raise InputError(f"{log}: " + _nothing_computed(summary, config, warnings))
+            kept = {k: summary[k] for k in FAILED_KEEPS if k in summary}
+            raise InputError(f"{log}: " + _nothing_computed(summary, config, warnings),
+                             details=kept)
         import json
 
         # byte-identical across runs: the wall time goes to the caller (JUnit), not here
@@ -344,6 +365,10 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds from the start used to fit --align (default 0: the whole run)")
     p.add_argument("--planar", action="store_true", default=None,
                    help="compare x, y, heading only (wheeled robots)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="set any parameter of config/monitor.yaml (e.g. reference_wait_s=3, "
+                        "window_s=10, components=[position]); checked like the file; "
+                        "repeatable, after --config and the options above")
 
 
 def _tolerances(text: str, components: list[str] | None) -> tuple[list[str], list[float]]:
@@ -399,11 +424,27 @@ def _out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
     return dirs
 
 
+def settings_of(items: Sequence[str]) -> dict:
+    """Return the parameters of ``--set NAME=VALUE`` options (values read as YAML scalars)."""
+    out: dict = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ConfigError(f"--set {shown(item)}: give NAME=VALUE, e.g. --set "
+                              "reference_wait_s=3")
+        if name in out:
+            raise ConfigError(f"--set: parameter '{name}' is given twice")
+        out[name] = params_from_yaml(f"{name}: {text}", f"--set {name}")[name]
+    return out
+
+
 def config_of(args: argparse.Namespace) -> tuple[MonitorConfig, frozenset]:
     """Return the configuration the options give, and the parameters they set."""
     notes: list[str] = []
     values = load_values(args.config, notes)
     values.update(overrides_of(args))
+    values.update(settings_of(getattr(args, "set", None) or ()))
     for n in notes:
         print(f"falm: note: {n}", file=sys.stderr)
     return MonitorConfig.from_flat(values), frozenset(values)

@@ -161,7 +161,8 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
     rejected.update({k: est[k] for k in ("nonfinite_t", "nonfinite_dx", "bad_length",
                                          "duplicate_t")})
     events = {k: pc[k] for k in ("bad_reference", "absent_reference", "reference_duplicate",
-                                 "reference_backwards", "extrapolated")}
+                                 "reference_backwards", "extrapolated", "interpolated", "held",
+                                 "wait_expired")}
     events.update({k: est[k] for k in ("time_backwards", "gap", "floored", "nonfinite_speed",
                                        "nonfinite_indicator")})
     t0 = s.t_log if s.t_log is not None else s.t_first
@@ -209,6 +210,10 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         "rejected_reasons": {"state": pc["bad_state_reasons"],
                              "reference": pc["bad_reference_reasons"]},
         "n_events": events,
+        "association": {"rule": ASSOCIATION_RULE, "clock": pipe.clock.value,
+                        "wait_s": pipe.wait_s,
+                        **{k: pc[k] for k in ("interpolated", "extrapolated", "held",
+                                              "wait_expired")}},
         "duration_s": dur,
         "t_start": t0,
         "t_end": s.t_last,
@@ -223,29 +228,45 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
     return out
 
 
-# -- what went wrong, in words -------------------------------------------------------
-def _period(steps: list[float]) -> float | None:
-    return float(np.median(steps)) if steps else None
+ASSOCIATION_RULE = ("each state compared with the reference interpolated at its stamp once a "
+                    "reference at or after it arrived, waiting at most wait_s on the clock, "
+                    "then extrapolated within max_extrapolation_s or rejected")
+#: more than this share of samples compared with an extrapolated reference is said
+EXTRAPOLATED_SHARE = 0.05
+
+
+def _set(name: str, value: float) -> str:
+    return f"--set {name}={value:.3g}"
 
 
 def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> list[str]:
-    """Return warnings for a run where most states made no sample: the cause, the fix."""
+    """Return warnings: most states made no sample (the cause, the fix); many extrapolated."""
     n = summary["n_state"]
     lost = {k: v for k, v in summary["n_rejected"].items() if v}
     total = sum(lost.values())
     out = []
+    assoc = summary.get("association") or {}
+    samples = assoc.get("interpolated", 0) + assoc.get("extrapolated", 0)
+    wait = assoc.get("wait_s", config.reference_wait_s)
+    per = f"{ref_period:.3g} s" if ref_period else "irregularly"
+    longer = max(2.0 * (ref_period or wait), wait + 0.5)
+    if samples and assoc.get("extrapolated", 0) > EXTRAPOLATED_SHARE * samples:
+        k = assoc["extrapolated"]
+        out.append(f"{k} of {samples} samples ({100.0 * k / samples:.0f} %) used an "
+                   f"extrapolated reference: none came within reference_wait_s = {wait:g} s "
+                   f"after their stamps; {_set('reference_wait_s', longer)} waits longer")
     if not n or total * 2 <= n:
         return out
     reason, k = max(lost.items(), key=lambda kv: kv[1])
-    per = f"{ref_period:.3g} s" if ref_period else "irregularly"
+    timeout = config.reference_timeout_s
     fixes = {
-        "stale_reference": f"the reference topic publishes every {per} but "
-                           f"reference_timeout_s is {config.reference_timeout_s:g}",
-        "beyond_extrapolation": f"the reference publishes every {per} but a state may only be "
-                                f"{config.max_extrapolation_s:g} s newer "
-                                "(max_extrapolation_s)",
-        "no_reference": "no reference had arrived before them (the reference starts later "
-                        "than the state)",
+        "stale_reference": f"the reference was over reference_timeout_s = {timeout:g} s away "
+                           f"(period {per}): "
+                           f"{_set('reference_timeout_s', max(ref_period or 0, 2 * timeout))}",
+        "beyond_extrapolation": f"no reference within reference_wait_s = {wait:g} s after "
+                                f"them (period {per}): {_set('reference_wait_s', longer)}",
+        "no_reference": "there was no reference yet at their stamps (it starts later, or the "
+                        "clocks differ: --list shows both ranges; --time-offset)",
         "invalid_reference": "the reference had just been rejected ("
                              + ", ".join(f"{r}: {c}" for r, c in
                                          summary["rejected_reasons"]["reference"].items())
@@ -298,9 +319,19 @@ def format_summary(s: dict) -> str:
     if s.get("level_at_end"):
         lines.append(f"  still {'alarmed' if s['level_at_end'] == 2 else 'warning'} at the end "
                      "of the log")
+    a = s.get("association")
+    if a:
+        lines.append(f"  {'association':<26} {a['interpolated']} interpolated, "
+                     f"{a['extrapolated']} extrapolated ({a['held']} held for the reference, "
+                     f"wait <= {a['wait_s']:g} s on the {a['clock']} clock)")
     rej = {k: v for k, v in s["n_rejected"].items() if v}
     if rej:
         lines.append("  no sample from: " + ", ".join(f"{k}={v}" for k, v in rej.items()))
+    for role in ("state", "reference"):
+        reasons = s.get("rejected_reasons", {}).get(role, {})
+        if reasons:
+            lines.append(f"  rejected {role} messages: "
+                         + ", ".join(f"{k}={v}" for k, v in reasons.items()))
     for w in s.get("warnings", []):
         lines.append(f"  warning: {w}")
     if not s.get("complete", True):

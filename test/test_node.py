@@ -354,6 +354,10 @@ def test_node_equals_replay_on_the_same_bag(tmp_path):
         from std_msgs.msg import String as RosString
 
         play_bag(h, bag, "/s", "/r", Odometry, Odometry, phase=("/phase", RosString))
+        # the log ends: the last state waits for a reference that never comes; time goes
+        # on past its wait and /diagnostics' timer decides it (the replay: the log's end)
+        h.clock(t[-1] + 3.0)
+        assert h.wait(lambda: not h.monitor.pipeline.held.queue, 5.0)
         h.spin_for(0.2)
         node = np.array([list(m.data) for m in h.got["indicators"]])
         assert h.monitor.pipeline.phase_changes == 1

@@ -10,6 +10,7 @@ from parity import tolerance
 from rosbags.typesys import Stores, get_typestore
 
 from falm_monitor.adapters import CdrExtractor
+from falm_monitor.association import Clock
 from falm_monitor.bagio import OdometryEncoder
 from falm_monitor.config import MonitorConfig
 from falm_monitor.estimator import INDICATOR_NAMES
@@ -60,26 +61,28 @@ CFG = MonitorConfig(components=["position", "velocity", "attitude"],
     window_s=1.0, amplitude_floor=1.5, hold_s=0.2)
 
 
-def run_streaming(msgs, cfg=CFG):
-    pipe = MonitorPipeline(cfg)
+def run_streaming(msgs, cfg=CFG, clock=Clock.STAMP):
+    """The node's path, message by message (on the replay's clock unless told), then flushed."""
+    pipe = MonitorPipeline(cfg, clock=clock)
     rows = []
     for role, t, raw in msgs:
         m = TS.deserialize_cdr(raw, "nav_msgs/msg/Odometry")
         if role == "ref":
-            pipe.on_reference(m, t)
+            rows += pipe.on_reference(m, t)
         else:
-            r = pipe.on_state(m, t)
-            if r is not None:
-                rows.append(r)
+            rows += pipe.on_state(m, t)
+    rows += pipe.flush()
     return pipe, rows
 
 
 def run_vectorised(msgs, cfg=CFG, chunk=1000):
-    pipe = MonitorPipeline(cfg)
+    """The replay's path, in chunks, with the end of the log as a last empty chunk."""
+    pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
     ext = CdrExtractor("nav_msgs/msg/Odometry", frames=pipe.frames_table)
     cols = {n: [] for n in ("t", *INDICATOR_NAMES)}
     events = []
-    for a in range(0, len(msgs), chunk):
+    starts = list(range(0, len(msgs), chunk)) + [len(msgs)]
+    for a in starts:
         part = msgs[a:a + chunk]
         arrays = {}
         for role in ("state", "ref"):
@@ -87,7 +90,8 @@ def run_vectorised(msgs, cfg=CFG, chunk=1000):
             d = ext.extract([m[2] for _, m in sel])
             arrays[role] = FieldArrays.from_extract(
                 d, [i for i, _ in sel], [round(m[1] * 1e9) for _, m in sel])
-        res, _src = process_arrays(pipe, arrays["state"], arrays["ref"])
+        res, _src = process_arrays(pipe, arrays["state"], arrays["ref"],
+                                   final=a == len(msgs))
         if res is None:
             continue
         acc = res["accepted"]
@@ -148,16 +152,22 @@ def test_interpolation_is_exact_on_a_linear_reference():
         if k == 0:
             continue
         t = k * 0.1 - 0.037  # between the last two references
-        r = pipe.on_state(TS.deserialize_cdr(ENC.encode(t, (3.0 * t, -t, 2.0), (0, 0, 0, 1),
-                                                        (3.0, -1.0, 0.0), (0, 0, 0)),
-                                             "nav_msgs/msg/Odometry"), t)
+        (r,) = pipe.on_state(TS.deserialize_cdr(ENC.encode(t, (3.0 * t, -t, 2.0),
+                                                           (0, 0, 0, 1), (3.0, -1.0, 0.0),
+                                                           (0, 0, 0)),
+                                                "nav_msgs/msg/Odometry"), t)
         assert r.log_norm < math.log(1e-8)  # dX = 0 up to rounding of 3 t
-    # a state 1 s after the newest reference is stale (timeout 0.5 s)
-    t = 5.9 + 1.0
+    # a state 1 s after the newest reference is held, then stale (timeout 0.5 s) once its
+    # wait has run out
+    t = 4.9 + 1.0
     assert pipe.on_state(TS.deserialize_cdr(ENC.encode(t, (0, 0, 0), (0, 0, 0, 1), (0, 0, 0),
                                                        (0, 0, 0)), "nav_msgs/msg/Odometry"),
-                         t) is None
-    assert pipe.counters.stale_reference == 1
+                         t) == ()
+    assert len(pipe.held) == 1
+    assert pipe.tick(t + pipe.wait_s) == () and len(pipe.held) == 1  # not yet
+    assert pipe.tick(t + pipe.wait_s + 1e-6) == ()
+    assert len(pipe.held) == 0
+    assert pipe.counters.stale_reference == 1 and pipe.counters.wait_expired == 1
 
 
 def test_status_levels_and_indicator_vector():

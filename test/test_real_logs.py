@@ -163,18 +163,30 @@ def test_a_window_longer_than_the_log_is_exit_2_and_says_so(tmp_path, capsys):
 
 def test_most_states_rejected_warns_with_the_dominant_reason_and_the_fix(tmp_path, capsys):
     t, ref, vel, st = track(n=3000)
-    # the reference publishes every 1.5 s, the timeout is 0.5 s: most states go stale
+    # the reference publishes every 1.5 s, the timeout is 0.29 s, the wait 0.39 s: most
+    # states go stale
     bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st, ref_every=75))
     rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--config",
                          str(write_cfg(tmp_path, max_extrapolation_s=2.0, window_s=0.4,
-                                       max_gap_s=2.0))], capsys)
+                                       max_gap_s=2.0, reference_timeout_s=0.29,
+                                       reference_wait_s=0.39))], capsys)
     assert rc == 0, err
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     stale = s["n_rejected"]["stale_reference"]
-    assert stale > 1500
-    assert any(f"{stale} of 3000 states had no usable sample because the reference topic "
-               "publishes every 1.5 s but reference_timeout_s is 0.5" in w
-               for w in s["warnings"]), s["warnings"]
+    # the rule, computed here: a state more than the wait before the next reference is
+    # decided without it, stale when the previous one is over the timeout away; one
+    # within the wait is interpolated, stale when both are over the timeout away
+    tr = t[::75]
+    j = np.searchsorted(tr, t, side="left")
+    exact = (j < len(tr)) & (tr[np.minimum(j, len(tr) - 1)] == t)
+    nxt = np.where(j < len(tr), tr[np.minimum(j, len(tr) - 1)], np.inf)
+    prev = np.where(j > 0, tr[np.maximum(j - 1, 0)], -np.inf)
+    waited = nxt - t > 0.39
+    want = ~exact & np.where(waited, t - prev > 0.29, np.minimum(t - prev, nxt - t) > 0.29)
+    assert stale == int(want.sum()) > 1500
+    assert any(f"{stale} of 3000 states had no usable sample because the reference was over "
+               "reference_timeout_s = 0.29 s away (period 1.5 s): --set reference_timeout_s=1.5"
+               in w for w in s["warnings"]), s["warnings"]
 
 
 def write_cfg(tmp_path, **values):
@@ -223,16 +235,32 @@ def test_a_nan_component_that_is_not_compared_does_not_reject(tmp_path, capsys):
 def test_extrapolation_beyond_the_limit_is_counted_not_guessed(tmp_path, capsys):
     t, ref, vel, st = track(n=1000)
     streams = odom_streams(TS2, t, ref, vel, st)
-    # the reference stops for 0.4 s at 10 s: states go beyond max_extrapolation_s
+    # the reference stops for good at 10 s: the states after it wait, then are compared
+    # with the reference extrapolated at most max_extrapolation_s, then counted
     name, (typ, msgs) = "/robot/reference", streams["/robot/reference"]
-    streams[name] = (typ, [m for k, m in enumerate(msgs) if not 500 < k < 520])
+    streams[name] = (typ, msgs[:501])
     bag = write_bag2(tmp_path / "bag", streams)
     rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--config",
                          str(write_cfg(tmp_path, max_extrapolation_s=0.21))], capsys)
     assert rc == 0, err
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
-    assert s["n_rejected"]["beyond_extrapolation"] == 9  # 0.22 .. 0.38 s after the last
-    assert s["n_events"]["extrapolated"] == 10  # 0.02 .. 0.2 s after it
+    assert s["n_events"]["extrapolated"] == 10  # 0.02 .. 0.2 s after the last
+    assert s["n_rejected"]["beyond_extrapolation"] == 15  # 0.22 .. 0.5 s after it
+    assert s["n_rejected"]["stale_reference"] == 499 - 25  # beyond reference_timeout_s
+    assert s["association"]["wait_expired"] == 499
+
+
+def test_a_gap_in_the_reference_within_the_wait_is_interpolated_across(tmp_path, capsys):
+    t, ref, vel, st = track(n=1000)
+    streams = odom_streams(TS2, t, ref, vel, st)
+    name, (typ, msgs) = "/robot/reference", streams["/robot/reference"]
+    streams[name] = (typ, [m for k, m in enumerate(msgs) if not 500 < k < 520])  # 0.4 s
+    bag = write_bag2(tmp_path / "bag", streams)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["n_samples"] == 1000 and s["association"]["interpolated"] == 1000
+    assert s["association"]["held"] == 1000 - 981  # the states in the gap waited
 
 
 # -- 6. split mcap without metadata.yaml -------------------------------------------------

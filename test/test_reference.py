@@ -133,17 +133,20 @@ def test_extrapolation_is_exact_on_a_linear_reference():
 def message_streams(draw):
     """(role, receive time, raw) of a reference and a state on a moving vehicle.
 
-    The reference has gaps, duplicate stamps, a step back, NaN messages (rejected:
-    they end the history); states land inside, before, after and beyond it.
+    The reference has gaps (shorter and longer than the wait), duplicate stamps, a
+    step back, NaN messages (rejected: they end the history) and arrives late (after
+    the states it passes, or not); states land inside, before, after and beyond it.
     """
     msgs = []
     t = 10.0
+    lag = draw(st.sampled_from([0.0, 0.3, 0.9]))  # the reference's transport lag
     for k in range(draw(st.integers(2, 40))):
-        kind = draw(st.sampled_from(["ok"] * 6 + ["gap", "dup", "back", "nan"]))
-        t += {"gap": 0.4, "back": -0.15}.get(kind, 0.0) + (0.0 if kind == "dup" else 0.05)
+        kind = draw(st.sampled_from(["ok"] * 6 + ["gap", "long", "dup", "back", "nan"]))
+        t += ({"gap": 0.4, "long": 0.9, "back": -0.15}.get(kind, 0.0)
+              + (0.0 if kind == "dup" else 0.05))
         pos = (float("nan"),) * 3 if kind == "nan" else (20.0 * t, 2.0 * t, 5.0)
         # arrival in the order published (a stamp may go back, the arrival does not)
-        msgs.append(("ref", max(t, 10.0 + 0.05 * k) + draw(st.floats(0.0, 0.02)),
+        msgs.append(("ref", max(t, 10.0 + 0.05 * k) + lag + draw(st.floats(0.0, 0.02)),
                      ENC.encode(t, pos, (0, 0, 0, 1), (20.0, 2.0, 0.0), (0, 0, 0))))
     t_ref_end = t
     for _ in range(draw(st.integers(1, 60))):
@@ -157,6 +160,11 @@ def message_streams(draw):
 
 CFG = MonitorConfig(components=["position"], reference_timeout_s=TIMEOUT,
                     max_extrapolation_s=MAX_EXTRAP).with_values(window_s=0.5, min_samples=3)
+#: what the message streams must hit (the association's rules among them: held states,
+#: waits that ran out, interpolated and extrapolated samples)
+RULES = ("no_reference", "invalid_reference", "stale_reference", "beyond_extrapolation",
+         "extrapolated", "interpolated", "held", "wait_expired", "reference_duplicate",
+         "reference_backwards", "bad_reference")
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -167,8 +175,7 @@ def test_reference_rules_node_path_equals_replay_path(msgs, chunk):
     assert pipe_s.counters == pipe_v.counters
     c = pipe_s.counters
     note(str(c.as_dict()))
-    for name in ("no_reference", "invalid_reference", "stale_reference", "beyond_extrapolation",
-                 "extrapolated", "reference_duplicate", "reference_backwards", "bad_reference"):
+    for name in RULES:
         SEEN[name] += bool(getattr(c, name))
     assert len(rows) == len(cols["t"])
     np.testing.assert_array_equal([r.t for r in rows], cols["t"])
@@ -178,8 +185,5 @@ def test_reference_rules_node_path_equals_replay_path(msgs, chunk):
 
 def test_generated_inputs_hit_every_rule():
     """The property tests above were not vacuous: each rule was met (runs after them)."""
-    for name in [loc.name for loc in Loc] + ["no_reference", "invalid_reference",
-                                             "stale_reference", "beyond_extrapolation",
-                                             "extrapolated", "reference_duplicate",
-                                             "reference_backwards", "bad_reference"]:
+    for name in [loc.name for loc in Loc] + list(RULES):
         assert SEEN[name] > 0, name

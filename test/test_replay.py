@@ -78,11 +78,11 @@ def test_replay_equals_node_pipeline(tmp_path, storage):
         for conn, ts, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic.endswith("reference"):
-                pipe.on_reference(msg, ts * 1e-9)
+                out = pipe.on_reference(msg, ts * 1e-9)
             else:
-                r = pipe.on_state(msg, ts * 1e-9)
-                if r is not None:
-                    rows.append([r.t] + [float(getattr(r, c)) for c in CSV_COLUMNS[1:]])
+                out = pipe.on_state(msg, ts * 1e-9)
+            rows += [[r.t] + [float(getattr(r, c)) for c in CSV_COLUMNS[1:]] for r in out]
+    rows += [[r.t] + [float(getattr(r, c)) for c in CSV_COLUMNS[1:]] for r in pipe.flush()]
     ref = np.array(rows)
     assert got.shape == ref.shape
     np.testing.assert_array_equal(got[:, 0], ref[:, 0])  # %.17g round-trips exactly

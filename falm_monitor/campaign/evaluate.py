@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..association import Clock
 from ..conversion import FieldArrays
 from ..detectors import Detector, Nis, RunData, default_detectors
 from ..pipeline import MonitorPipeline
@@ -94,9 +95,9 @@ def model_arrays(tel: Telemetry, rows: np.ndarray, vehicle: Vehicle | None = Non
 
 def run_data(tel: Telemetry, config) -> RunData:
     """Run one telemetry through a fresh pipeline (the replay's vectorised path)."""
-    pipe = MonitorPipeline(config)
+    pipe = MonitorPipeline(config, clock=Clock.STAMP)
     state, ref, phase = telemetry_arrays(tel, pipe)
-    p = perturbations(pipe, state, ref)
+    p = perturbations(pipe, state, ref, final=True)
     if p is None:  # the simulated references are in stamp order: never
         raise RuntimeError("the simulated telemetry took the streaming path")
     res = estimate(pipe, p, phase)

@@ -209,10 +209,16 @@ class MonitorConfig(_Validated):
         0.5, "a reference older than this makes no sample (counted 'stale_reference')",
         unit="s", lo=0.0, lo_open=True, hi=math.inf,
     )
+    reference_wait_s: float = param(
+        1.5, "a state is held until a reference stamped at or after it arrives, then "
+        "compared with the reference interpolated at its stamp; it waits at most this long "
+        "(at most window_s), then is extrapolated or rejected; the alarm's extra latency",
+        unit="s", lo=0.0, hi=3600.0,
+    )
     max_extrapolation_s: float = param(
-        0.2, "a state newer than the newest reference is compared with the reference "
-        "extrapolated at most this far (counted 'extrapolated'; beyond it "
-        "'beyond_extrapolation')", unit="s", lo=0.0, hi=1e6,
+        0.2, "a state whose wait ran out is compared with the reference extrapolated at "
+        "most this far (counted 'extrapolated'; beyond it 'beyond_extrapolation')",
+        unit="s", lo=0.0, hi=1e6,
     )
     reference_buffer_s: float = param(
         2.0, "how much reference history is kept for interpolation", unit="s", lo=0.0,

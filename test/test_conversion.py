@@ -1,0 +1,120 @@
+"""The conversion rule: the node's scalar ``convert`` == the replay's ``convert_batch``.
+
+Hypothesis draws messages of every supported type with NaN, inf and huge values
+in every field, zero and non-finite quaternions, and every NavSatFix status; the
+two forms must keep the same messages, give the same fields, and reject the rest
+with the same reason. A non-finite quaternion element is rejected, never read as
+the identity; NavSatFix STATUS_UNKNOWN (-2, "not set") is a fix on both paths.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from falm_monitor.adapters.cdr import FrameTable
+from falm_monitor.adapters.fields import Fields
+from falm_monitor.config import MonitorConfig
+from falm_monitor.conversion import EnuOrigin, FieldArrays, RoleSpec, convert, convert_batch
+from falm_monitor.interfaces import MESSAGE_TYPES, TYPES
+
+BAD = [math.nan, math.inf, -math.inf, 1e308, 0.0]
+SEEN: Counter = Counter()
+
+
+def value():
+    return st.one_of(st.floats(-100.0, 100.0), st.sampled_from(BAD))
+
+
+@st.composite
+def messages(draw):
+    """A type, components it provides, and a batch of messages with bad values in them."""
+    msgtype = draw(st.sampled_from([m for m in MESSAGE_TYPES
+                                    if m != "tf2_msgs/msg/TFMessage"]))
+    provides = sorted(TYPES[msgtype].provides)
+    comps = draw(st.lists(st.sampled_from(provides), min_size=1, max_size=len(provides),
+                          unique=True))
+    n = draw(st.integers(1, 12))
+    rows = []
+    for _ in range(n):
+        def vec(k):
+            return tuple(draw(value()) for _ in range(k)) if draw(st.booleans()) else \
+                tuple(draw(st.floats(-10.0, 10.0)) for _ in range(k))
+        quat = draw(st.one_of(st.just((0.0, 0.0, 0.0, 1.0)), st.just((0.0, 0.0, 0.0, 0.0)),
+                              st.tuples(value(), value(), value(), value())))
+        rows.append(dict(t=draw(st.one_of(st.floats(1.0, 1e4), st.sampled_from(BAD[:3]))),
+                         pos=vec(3), vel=vec(3), quat=quat, rate=vec(3), arr=vec(1),
+                         status=draw(st.sampled_from([-2, -1, 0, 1, 2]))))
+    return msgtype, comps, rows
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(m=messages(), header=st.booleans())
+def test_scalar_convert_equals_convert_batch_on_bad_input(m, header):
+    msgtype, comps, rows = m
+    if msgtype == "sensor_msgs/msg/NavSatFix":
+        comps = ["position"]
+    cfg = MonitorConfig(components=comps, state_type=msgtype,
+                        time_source="header" if header else "receive")
+    spec = RoleSpec.of(cfg, "state")
+    n = len(rows)
+    fa = FieldArrays(np.arange(n, dtype=np.int64), np.array([r["t"] for r in rows]),
+                     np.ones(n, bool), *(np.array([r[k] for r in rows], dtype=float)
+                                         for k in ("pos", "vel", "quat", "rate", "arr")),
+                     recv=np.arange(n) * 0.1 + 5.0, frame=np.zeros(n, np.int32),
+                     child=np.zeros(n, np.int32),
+                     status=np.array([r["status"] for r in rows], np.int8))
+    table = FrameTable()
+    table.code("map")
+    good, idx, why = convert_batch(fa, spec, EnuOrigin(), table)
+    origin = EnuOrigin()
+    kept, reasons = [], Counter()
+    for k, r in enumerate(rows):
+        f = Fields(r["t"], r["pos"], r["vel"], r["quat"], r["rate"], r["arr"], frame="map",
+                   status=r["status"])
+        out, reason = convert(f, float(fa.recv[k]), spec, origin)
+        if out is None:
+            reasons[reason] += 1
+        else:
+            kept.append((k, out))
+    assert [k for k, _ in kept] == idx.tolist()
+    assert +reasons == +why
+    for j, (_, f) in enumerate(kept):
+        assert f.t == good.t[j]
+        for name in ("pos", "vel", "quat", "rate"):
+            a = getattr(f, name)
+            if a is not None and getattr(good, name) is not None and (
+                    name != "quat" or spec.needs_quat):
+                np.testing.assert_allclose(a, getattr(good, name)[j], rtol=1e-12, atol=1e-12)
+    for reason in reasons:
+        SEEN[reason] += 1
+    SEEN["kept"] += bool(kept)
+    if msgtype == "sensor_msgs/msg/NavSatFix":
+        SEEN["status_unknown_kept"] += any(rows[k]["status"] == -2 for k, _ in kept)
+
+
+def test_non_finite_quaternion_elements_are_rejected_on_both_paths():
+    cfg = MonitorConfig(components=["position", "attitude"],
+                        state_type="geometry_msgs/msg/PoseStamped")
+    spec = RoleSpec.of(cfg, "state")
+    quats = [(math.nan, math.nan, math.nan, 1.0), (math.inf, 0.0, 0.0, 1.0),
+             (0.0, 0.0, 0.0, 1.0)]
+    n = len(quats)
+    fa = FieldArrays(np.arange(n), np.full(n, 1.0), np.ones(n, bool), np.zeros((n, 3)),
+                     None, np.array(quats), recv=np.zeros(n), frame=np.zeros(n, np.int32))
+    good, idx, why = convert_batch(fa, spec, EnuOrigin(), FrameTable())
+    assert idx.tolist() == [2] and why == Counter({"quaternion": 2})
+    for q in quats[:2]:
+        assert convert(Fields(1.0, (0, 0, 0), None, q), 0.0, spec, EnuOrigin()) == (
+            None, "quaternion")
+
+
+def test_generated_inputs_hit_every_check():
+    """The property test above met each rejection and each kept case (runs after it)."""
+    for name in ("stamp", "quaternion", "position", "velocity", "angular_rate", "no_fix",
+                 "kept", "status_unknown_kept"):
+        assert SEEN[name] > 0, name
