@@ -156,6 +156,18 @@ def pipeline() -> None:
         label = "+".join(comps)
         report(f"on_state ({label}) median", float(np.median(arr)), "us")
         report(f"on_state ({label}) p99", float(np.percentile(arr, 99)), "us", "<= 50 us")
+    # the state before its reference: held, then released by the reference (the
+    # association's queue on the hot path); the cost of both callbacks per pair
+    pipe = MonitorPipeline(MonitorConfig(components=["position", "velocity"]))
+    per = []
+    for t, ref, st in msgs:
+        t0 = clock()
+        pipe.on_state(st, t)
+        pipe.on_reference(ref, t + 1e-3)
+        per.append(clock() - t0)
+    arr = np.array(per[1000:]) * 1e-3
+    report("state held until its reference: on_state + on_reference median",
+           float(np.median(arr)), "us")
 
 
 def _replay_child(bag: str, out: str) -> None:
@@ -465,16 +477,50 @@ def live() -> None:
                float(n - (n_state or 0)), "", "<= 0" if rate == 1000.0 else "")
 
 
+def _baseline_tree(rev: str):
+    """Check out ``rev`` into a worktree under bench/out (kept for the next run)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", rev], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    tree = root / "bench" / "out" / f"baseline-{sha}"
+    if not tree.is_dir():
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "-f",
+                        str(tree), sha], check=True, capture_output=True)
+    return tree
+
+
+def _run_baseline(tree, rev: str, name: str) -> None:
+    """Run one section of the baseline's own bench on its own package (not counted)."""
+    import os
+    import subprocess
+
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, str(tree / "bench" / "run.py"), name], cwd=tree,
+                         env=env, capture_output=True, text=True)
+    for line in out.stdout.splitlines():
+        if line.startswith("  "):
+            print(f"  [baseline {rev}] {line.strip().replace(': MISSED', '')}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
         _replay_child(sys.argv[2], sys.argv[3])
         return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sections", nargs="*", choices=[*SECTIONS, []], help="sections to run")
+    ap.add_argument("--baseline", metavar="REV",
+                    help="also run each section on git revision REV (a worktree), right "
+                         "after this version's, so the two are measured in the same run")
     args = ap.parse_args(argv)
     names = args.sections or list(SECTIONS)
+    base = _baseline_tree(args.baseline) if args.baseline else None
     for name in names:
         SECTIONS[name]()
+        if base is not None:
+            _run_baseline(base, args.baseline, name)
     if MISSED:
         print(f"{len(MISSED)} target(s) MISSED: {'; '.join(MISSED)}")
         return 1

@@ -384,3 +384,42 @@ def _yaml(tmp_path):
                  "    hold_s: 0.2\n    components: [position, velocity]\n"
                  "    weights: [5.0, 2.0]\n    phase_topic: /phase\n    phase_settle_s: 1.0\n")
     return f
+
+
+def test_node_equals_replay_on_a_slow_late_reference(tmp_path):
+    """A localiser at 1.4 Hz arriving 0.4 s after its stamp: the node holds each state
+    until the reference passes it (receive clock), the replay on the reference's stamps;
+    both interpolate every state, and the node says how long it held them."""
+    from test_association import SLOW, slow_late_bag
+
+    from falm_monitor.cli import main
+
+    slow_late_bag(tmp_path / "bag", n_state=300)
+    assert main(["replay", str(tmp_path / "bag"), "--out", str(tmp_path / "o"), *SLOW]) == 0
+    h = Harness(MonitorNode, args=["-p", "components:=[position,velocity]",
+                                   "-p", "weights:=[2.0]", "-p", "diagnostics_period_s:=0.2"],
+                sim_time=True)
+    try:
+        play_bag(h, tmp_path / "bag", "/odom", "/localisation", Odometry, Odometry)
+        h.clock(1.7e9 + 20.0)
+        assert h.wait(lambda: not h.monitor.pipeline.held.queue, 5.0)
+        h.spin_for(0.5)
+        node = np.array([list(m.data) for m in h.got["indicators"]])
+        c = h.monitor.pipeline.counters
+        assert c.interpolated == 300 and c.extrapolated == 0 and c.held > 270
+        d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
+        # held from the state's arrival until the reference after it arrived: up to the
+        # reference's period plus its lag, never more than the wait
+        assert 0.4 < float(d["association.latency_max_s"]) <= float(d["association.wait_s"])
+        assert d["pipeline.interpolated"] == "300" and d["association.held_now"] == "0"
+    finally:
+        h.close()
+    rep = np.loadtxt(tmp_path / "o" / "indicators.csv", delimiter=",", skiprows=1)
+    assert node.shape == rep.shape == (300, len(INDICATOR_LABELS))
+    np.testing.assert_array_equal(node[:, 0], rep[:, 0])
+    np.testing.assert_array_equal(node[:, -2:], rep[:, -2:])
+    for j in range(1, rep.shape[1] - 2):
+        a, b = node[:, j], rep[:, j]
+        m = np.isfinite(a)
+        np.testing.assert_array_equal(m, np.isfinite(b))
+        assert close(INDICATOR_LABELS[j], a[m], b[m]), INDICATOR_LABELS[j]
