@@ -382,57 +382,50 @@ def _proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-@section
-def live() -> None:
-    """The node under real ROS 2: publish-to-falm/indicators latency, CPU, drops."""
-    print("live node (issue 17)")
-    try:
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from nav_msgs.msg import Odometry
-        from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import Float64MultiArray
-    except ImportError:
-        print("  skipped: rclpy is not importable (make bench activates ../shared/ros)")
-        return
+def _drive(cmd: list[str], rate: float, dur: float) -> dict:
+    """Start ``cmd`` (a node), feed it state + reference at ``rate`` for ``dur`` s.
+
+    Returns its CPU share of one core, the state-publish -> falm/indicators
+    latencies (ms) and the number of states sent and answered. With ``rate`` 0 it
+    measures the idle CPU over ``dur`` s.
+    """
     import os
     import subprocess
 
-    # the defaults, then 1 kHz with publish_scalars false (falm/indicators only)
-    for rate, scalars in ((100.0, True), (1000.0, True), (1000.0, False)):
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        node = subprocess.Popen(
-            [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-p",
-             "components:=[position]", "-p", "window_s:=0.5", "-p", "reference_timeout_s:=0.5",
-             "-p", "diagnostics_period_s:=0.5", "-p", "stale_timeout_s:=5.0",
-             "-p", f"publish_scalars:={str(scalars).lower()}"],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        ctx = rclpy.Context()
-        rclpy.init(context=ctx)
-        io = rclpy.create_node("falm_bench_io", context=ctx)
-        st = io.create_publisher(Odometry, "state", 10)
-        rf = io.create_publisher(Odometry, "reference", 10)
-        sent: dict[float, int] = {}
-        lat: list[float] = []
-        diag: list = []
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64MultiArray
 
-        def on_ind(m, sent=sent, lat=lat):
-            t0 = sent.get(m.data[0])
-            if t0 is not None:
-                lat.append((time.perf_counter_ns() - t0) * 1e-6)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    node = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    io = rclpy.create_node("falm_bench_io", context=ctx)
+    st = io.create_publisher(Odometry, "state", 10)
+    rf = io.create_publisher(Odometry, "reference", 10)
+    sent: dict[float, int] = {}
+    lat: list[float] = []
 
-        io.create_subscription(Float64MultiArray, "falm/indicators", on_ind, 1000)
-        io.create_subscription(DiagnosticArray, "/diagnostics", diag.append, 10)
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(io)
-        end = time.monotonic() + 15
+    def on_ind(m) -> None:
+        t0 = sent.pop(m.data[0], None)
+        if t0 is not None:
+            lat.append((time.perf_counter_ns() - t0) * 1e-6)
+
+    io.create_subscription(Float64MultiArray, "falm/indicators", on_ind, 1000)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(io)
+    try:
+        end = time.monotonic() + 20
         while time.monotonic() < end and (st.get_subscription_count() == 0
                                           or rf.get_subscription_count() == 0):
             ex.spin_once(timeout_sec=0.05)
-        dur = 6.0
-        n = int(rate * dur)
-        period = 1.0 / rate
+        time.sleep(1.0)  # the node's start-up is not what is measured
         cpu0, wall0 = _proc_cpu(node.pid), time.monotonic()
+        n = int(rate * dur)
+        if not n:
+            time.sleep(dur)
+        period = 1.0 / rate if rate else 0.0
         next_t = time.perf_counter()
         for k in range(n):
             t = 1000.0 + k * period
@@ -454,27 +447,64 @@ def live() -> None:
         drain = time.monotonic() + 2.0
         while time.monotonic() < drain:
             ex.spin_once(timeout_sec=0.05)
-        n_state = None
-        for d in reversed(diag):
-            kv = {x.key: x.value for x in d.status[0].values}
-            if "pipeline.n_state" in kv:
-                n_state = int(kv["pipeline.n_state"])
-                break
+    finally:
         node.send_signal(2)
-        node.wait(timeout=10)
+        try:
+            node.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            node.kill()
         ex.shutdown()
         io.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        a = np.array(lat)
-        tag = f"{rate:g} Hz" + ("" if scalars else ", publish_scalars false")
-        report(f"{tag}: state publish -> falm/indicators latency p50", float(np.median(a)),
-               "ms")
-        report(f"{tag}: latency p99", float(np.percentile(a, 99)), "ms",
-               "<= 2.0" if rate == 1000.0 else "")
-        report(f"{tag}: node CPU share (of one core)", 100 * (cpu1 - cpu0) / (wall1 - wall0),
-               "%")
-        report(f"{tag}: state messages the node did not take (of {n})",
-               float(n - (n_state or 0)), "", "<= 0" if rate == 1000.0 else "")
+    return {"cpu": 100 * (cpu1 - cpu0) / (wall1 - wall0), "lat": np.array(lat), "n": n,
+            "answered": len(lat)}
+
+
+@section
+def live() -> None:
+    """The node against a floor node (same inputs, one array out, nothing computed)."""
+    print("live node against the floor node (issue 24)")
+    try:
+        import rclpy  # noqa: F401
+        from nav_msgs.msg import Odometry  # noqa: F401
+    except ImportError:
+        print("  skipped: rclpy is not importable (make bench installs it from PyPI)")
+        return
+    from pathlib import Path
+
+    floor = [sys.executable, str(Path(__file__).with_name("floor_node.py"))]
+    node = [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-p",
+            "components:=[position]", "-p", "window_s:=0.5", "-p", "stale_timeout_s:=5.0"]
+    kinds = [k for k in ("events", "single_threaded") if _has_executor(k)]
+    for kind in kinds:
+        for rate in (100.0, 1000.0):
+            f = _drive([*floor, kind], rate, 6.0)
+            m = _drive([*node, "-p", f"executor:={kind}"], rate, 6.0)
+            tag = f"{kind}, {rate:g} Hz"
+            for who, r in (("floor", f), ("node", m)):
+                a = r["lat"] if len(r["lat"]) else np.array([np.nan])
+                report(f"{tag}: {who} CPU (of one core)", r["cpu"], "%")
+                report(f"{tag}: {who} latency p50", float(np.median(a)), "ms")
+                report(f"{tag}: {who} latency p99", float(np.percentile(a, 99)), "ms")
+            report(f"{tag}: node CPU / floor CPU", m["cpu"] / max(f["cpu"], 1e-9), "x",
+                   "<= 1.5")
+            fa = f["lat"] if len(f["lat"]) else np.array([np.inf])
+            ma = m["lat"] if len(m["lat"]) else np.array([np.inf])
+            report(f"{tag}: node p99 - floor p99", float(np.percentile(ma, 99)
+                                                         - np.percentile(fa, 99)), "ms",
+                   "<= 1.0")
+            report(f"{tag}: states the node did not answer (of {m['n']})",
+                   float(m["n"] - m["answered"]), "", "<= 0")
+        idle = _drive([*node, "-p", f"executor:={kind}"], 0.0, 10.0)
+        report(f"{kind}: node idle 10 s, no inputs (of one core)", idle["cpu"], "%", "<= 1.0")
+
+
+def _has_executor(kind: str) -> bool:
+    if kind != "events":
+        return True
+    import rclpy.experimental
+
+    return hasattr(rclpy.experimental, "EventsExecutor")
 
 
 def _baseline_tree(rev: str):

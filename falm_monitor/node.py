@@ -9,12 +9,17 @@ and applied in the post-set callback (the pattern of ROS 2's demo_nodes_py
 parameter demo), which builds the new pipeline once.
 
 What is published when: ``falm/indicators`` (a labelled Float64MultiArray whose
-``valid`` element says whether the window is filled) and ``falm/log_norm`` for
-every sample; ``falm/alpha``, ``beta``, ``j_risk`` and ``p_bound`` only for
-valid samples (never NaN), unless ``publish_scalars`` is false (then only
-``falm/indicators``, for input rates near 1 kHz); ``falm/alarm`` and
-``falm/level`` (reliable, transient_local: a late subscriber gets the current
-value) when they change.
+``valid`` element says whether the window is filled) for every sample, once the
+time-association rule released it (:mod:`falm_monitor.association`: a state
+waits until the reference has passed its stamp); ``falm/log_norm`` and, for
+valid samples only (never NaN), ``falm/alpha``, ``beta``, ``j_risk`` and
+``p_bound`` at most ``publish_rate_hz`` (none with ``publish_scalars`` false);
+``falm/alarm`` and ``falm/level`` (reliable, transient_local: a late subscriber
+gets the current value) on the sample that changes them.
+
+Runs on rclpy's EventsExecutor where rclpy has it (``executor`` parameter), and
+on the card's PyPI rclpy: tf2_msgs, which PyPI lacks, is imported only when the
+frames differ and TF is needed (without it /diagnostics says so, ERROR).
 
 Two nodes: :class:`MonitorNode` (``monitor_node``) starts monitoring at once;
 :class:`LifecycleMonitorNode` (``monitor_lifecycle_node``) is a managed node
@@ -26,6 +31,7 @@ or ``ros2 launch falm_monitor monitor.launch.py``.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import math
 import signal
@@ -45,7 +51,6 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool, Float64, Float64MultiArray, MultiArrayDimension, UInt8
-from tf2_msgs.msg import TFMessage
 
 try:  # Jazzy
     from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
@@ -57,6 +62,7 @@ from .frames import OnlineAligner
 from .interfaces import SCALAR_TOPICS
 from .pipeline import MonitorPipeline
 from .status import (
+    _FRAME_REASONS,
     INDICATOR_LABELS,
     LEVEL_NAMES,
     InputRate,
@@ -81,8 +87,15 @@ _EVENT_TEXT = {"raised": "alarm raised", "cleared": "alarm cleared",
 
 
 def _msg_class(name: str):
+    """Return the message class of a type name (ConfigError, one line, if not installed)."""
     pkg, _, cls = name.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), cls)
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), cls)
+    except ImportError:
+        apt = "ros-jazzy-" + pkg.replace("_", "-")
+        raise ConfigError(f"type {name} needs the ROS package {pkg}, which is not installed "
+                          f"here (pip-only ROS has none): install {apt}, or use another "
+                          "type") from None
 
 
 def _descriptor(spec) -> ParameterDescriptor:
@@ -113,9 +126,16 @@ class _Monitor:
 
     # -- parameters -------------------------------------------------------------------
     def _setup_parameters(self) -> None:
+        from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
         self._specs = {s.name: s for s in parameter_specs()}
         for spec in self._specs.values():
-            self.declare_parameter(spec.name, ros_default(spec), _descriptor(spec))
+            try:
+                self.declare_parameter(spec.name, ros_default(spec), _descriptor(spec))
+            except (InvalidParameterValueException, InvalidParameterTypeException):
+                # an override out of the descriptor's range (-p window_s:=0.0): one line
+                raise ConfigError(f"parameter '{spec.name}': the value given is outside "
+                                  f"{spec.describe()[:120]}") from None
         self._pending: MonitorConfig | None = None
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -172,6 +192,10 @@ class _Monitor:
                       if self.config.publish_scalars else {})
         self._log_norm_pub = self._pubs.get("log_norm")  # every sample; the rest when valid
         self._valid_pubs = [(n, p) for n, p in self._pubs.items() if n != "log_norm"]
+        rate = self.config.publish_rate_hz
+        # a hair under the period: stamps 0.01 s apart must give 10 Hz, not 9.09
+        self._scalar_period = (1.0 - 1e-6) / rate if rate > 0 else 0.0
+        self._scalar_t = -math.inf  # stamp of the last scalar publish
         self._alarm_pub = make(Bool, "falm/alarm", LATCHED)
         self._level_pub = make(UInt8, "falm/level", LATCHED)
         self._ind_pub = make(Float64MultiArray, "falm/indicators", 10)
@@ -196,6 +220,7 @@ class _Monitor:
             self._subscribe(_msg_class(c.reference_type), "reference", self._on_reference, qos),
         ]
         self._tf_subs = []  # made when the frames first differ (_want_tf)
+        self._no_tf2 = False  # TF is needed but tf2_msgs is not installed
         if c.phase_topic:  # guidance phase changes: compared as payloads, any type
             self._subs.append(self.create_subscription(
                 _msg_class(c.phase_type), c.phase_topic, self._on_phase, 10, raw=True,
@@ -235,7 +260,13 @@ class _Monitor:
         node and the replay interpolate, hold and refuse transforms by the same rules
         (and give the same indicators on a bag), with no listener thread here.
         """
-        if self._tf_subs or not self.pipeline.frames.active:
+        if self._tf_subs or not self.pipeline.frames.active or self._no_tf2:
+            return
+        try:
+            TFMessage = _msg_class("tf2_msgs/msg/TFMessage")  # noqa: N806 (a class)
+        except ConfigError:  # pip-only ROS: no tf2_msgs; /diagnostics says so (ERROR)
+            self._no_tf2 = True
+            self.get_logger().error(_FRAME_REASONS["no_tf2_msgs"])
             return
         none = SubscriptionEventCallbacks(use_default_callbacks=False)
         self._tf_subs = [
@@ -322,11 +353,16 @@ class _Monitor:
     def _publish(self, ind) -> None:
         pipe = self.pipeline
         self._last = ind
-        if ind.valid:
-            for name, pub in self._valid_pubs:
-                pub.publish(Float64(data=float(getattr(ind, name))))
-        if self._log_norm_pub is not None:
-            self._log_norm_pub.publish(Float64(data=float(ind.log_norm)))
+        t = ind.t
+        # the scalar topics at most publish_rate_hz (a dashboard's rate): one Python
+        # publish each costs about as much as the whole monitor's work per sample
+        if self._pubs and (t - self._scalar_t >= self._scalar_period or t < self._scalar_t):
+            self._scalar_t = t
+            if ind.valid:
+                for name, pub in self._valid_pubs:
+                    pub.publish(Float64(data=float(getattr(ind, name))))
+            if self._log_norm_pub is not None:
+                self._log_norm_pub.publish(Float64(data=float(ind.log_norm)))
         arr = Float64MultiArray(data=indicator_vector(ind))
         arr.layout.dim = self._layout_dims
         self._ind_pub.publish(arr)
@@ -355,8 +391,10 @@ class _Monitor:
             self._emit(pipe.tick(now))
         ages = {k: None if v is None else now - v for k, v in self._last_rx.items()}
         dropped = {k: self._rates[k].dropped for k in self._rates}
+        reason = ("no_tf2_msgs" if self._no_tf2 and pipe.last_reason in
+                  ("frame_mismatch", "no_transform") else pipe.last_reason)
         st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
-                            ages["reference"], pipe.last_reason, pipe.aligner)
+                            ages["reference"], reason, pipe.aligner)
         status = DiagnosticStatus(level=bytes([st.level]),
                                   name=f"{self.get_name()}: transient",
                                   message=st.message, hardware_id=self.get_fully_qualified_name())
@@ -377,6 +415,7 @@ class _Monitor:
                        for k, v in pipe.estimator.counters.as_dict().items()})
         if not pipe.alignment.identity:
             values["alignment"] = pipe.alignment.describe()
+        values["executor"] = getattr(self, "executor_name", "external")
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
@@ -388,16 +427,17 @@ class MonitorNode(_Monitor, Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._setup_parameters()
         try:
+            self._setup_parameters()
             self.config = self._read_config()
             self.pipeline = self._make_pipeline(self.config)
+            self._create_publishers(self.create_publisher)
+            self._alarm_pub.publish(Bool(data=False))
+            self._level_pub.publish(UInt8(data=0))
+            self._create_inputs()
         except ConfigError as err:
+            self.destroy_node()
             raise SystemExit(f"{NODE_NAME}: {err}") from None
-        self._create_publishers(self.create_publisher)
-        self._alarm_pub.publish(Bool(data=False))
-        self._level_pub.publish(UInt8(data=0))
-        self._create_inputs()
         self._announce()
 
 
@@ -408,17 +448,22 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._setup_parameters()
+        try:
+            self._setup_parameters()
+        except ConfigError as err:
+            self.destroy_node()
+            raise SystemExit(f"{NODE_NAME}: {err}") from None
 
     def on_configure(self, state) -> TransitionCallbackReturn:
         try:
             self.config = self._read_config()
             self.pipeline = self._make_pipeline(self.config)
+            self._create_publishers(self.create_lifecycle_publisher)
+            self._create_inputs()
         except ConfigError as err:
             self.get_logger().error(str(err))
+            self._destroy_inputs()
             return TransitionCallbackReturn.FAILURE
-        self._create_publishers(self.create_lifecycle_publisher)
-        self._create_inputs()
         self._announce()
         return TransitionCallbackReturn.SUCCESS
 
@@ -446,23 +491,71 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
 
+def make_executor(kind: str):
+    """Return ``(executor, name)`` for the ``executor`` parameter.
+
+    ``events``: rclpy.experimental.EventsExecutor (rclpy >= 7.1.4), far cheaper per
+    message than the SingleThreadedExecutor's wait sets; ``auto`` takes it where
+    rclpy has it.
+    """
+    if kind in ("auto", "events"):
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            if kind == "events":
+                raise ConfigError("parameter 'executor' = 'events': this rclpy has no "
+                                  "rclpy.experimental.EventsExecutor (rclpy >= 7.1.4 has); "
+                                  "use auto or single_threaded") from None
+        else:
+            return EventsExecutor(), "events"
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor(), "single_threaded"
+
+
 def _spin(make, args=None) -> None:
-    """Jazzy's shutdown pattern: SIGINT and SIGTERM end the spin without a traceback."""
-    rclpy.init(args=args)
-    node = None
+    """Jazzy's shutdown pattern: SIGINT and SIGTERM end the spin without a traceback.
+
+    The signals only set a flag (rclpy's own handler is off): the loop ends at its
+    next turn, then the node leaves the executor, which gets one turn to let go of
+    its callbacks, before anything is destroyed; in another order the
+    EventsExecutor aborts the process (it refuses to be destroyed with callbacks
+    registered). The loop of ``spin_once`` with a timeout, not ``spin()``: with no
+    traffic the EventsExecutor's ``spin()`` holds a core, its ``spin_once`` loop
+    idles at 0 %.
+    """
+    from rclpy.signals import SignalHandlerOptions
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = None
     try:
         node = make()
-        rclpy.spin(node)
+        executor, name = make_executor(node.get_parameter("executor").value)
+        node.executor_name = name
+        node.get_logger().info(f"executor: {name}")
+        executor.add_node(node)
+        while not stop and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except ConfigError as err:
+        raise SystemExit(f"{NODE_NAME}: {err}") from None
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # a second Ctrl-C (the terminal's to the group, then launch's forwarded one)
-        # must not interrupt the clean-up with a traceback
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second one must not interrupt this
+            signal.signal(sig, signal.SIG_IGN)
+        if executor is not None and node is not None:
+            executor.remove_node(node)
+            with contextlib.suppress(Exception):  # a context already shut down: nothing to do
+                executor.spin_once(timeout_sec=0.0)
         if node is not None:
             node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
         rclpy.try_shutdown()
+        del executor
 
 
 def main(args=None) -> None:

@@ -44,7 +44,10 @@ class Status:
 _FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothing relates "
                                     "them: publish TF, or set frame_policy / align",
                   "no_transform": "TF cannot relate the state and reference frames at the "
-                                  "state's stamp (tf_tolerance_s)"}
+                                  "state's stamp (tf_tolerance_s)",
+                  "no_tf2_msgs": "frames differ and TF is needed, but the tf2_msgs package is "
+                                 "not installed: install ros-jazzy-tf2-msgs, or set "
+                                 "frame_policy / align"}
 
 
 def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,

@@ -1,9 +1,16 @@
-"""Shared test set-up: the test helpers on the path, and the real ROS 2 when it is there.
+"""Shared test set-up: the test helpers on the path, the real ROS 2, no process left.
 
-``make test`` activates ``../shared/ros`` when it exists and sets
-``FALM_REQUIRE_ROS=1``: then a ROS test that cannot import rclpy fails instead of
-skipping, so CI cannot pass with the node untested. Without it (a user's clone
-with no ROS) the ROS tests skip, saying why.
+Two ROS 2 environments, never mixed: ``make test`` runs the suite with the card's
+PyPI packages in ``.venv`` (rclpy, the common messages, lifecycle_msgs) and
+``FALM_REQUIRE_ROS=1``: a ROS test that cannot import rclpy fails instead of
+skipping. What PyPI lacks (tf2_msgs for live TF, launch, ros2cli) marks a test
+``fullros``; it skips there naming the package, and runs where a full Jazzy is
+sourced (``make test-fullros``: ``../shared/ros`` in CI, a separate venv), where
+``FALM_REQUIRE_FULLROS=1`` makes a skip a failure.
+
+Processes the tests start (:func:`spawn`) die with the test session: on SIGTERM
+(a CI time-out) the session ends through its teardown, and each child gets
+SIGTERM from Linux when the session dies, even by SIGKILL.
 """
 
 from __future__ import annotations
@@ -17,21 +24,107 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))  # bagtools, rostools
 
 REQUIRE_ROS = os.environ.get("FALM_REQUIRE_ROS") == "1"
-# a DDS domain of this test session's own: no cross-talk with other ROS on the machine
+REQUIRE_FULLROS = os.environ.get("FALM_REQUIRE_FULLROS") == "1"
+# a DDS domain of this test session's own, on loopback: no cross-talk with other ROS
 os.environ.setdefault("ROS_DOMAIN_ID", str(30 + os.getpid() % 150))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+#: what a test needs beyond the card's PyPI packages, and the module that shows it
+FULLROS = {"tf2_msgs": "tf2_msgs.msg", "launch": "launch_ros", "ros2cli": "ros2cli"}
 
 
 def import_rclpy():
     """Import rclpy, or skip (fail under FALM_REQUIRE_ROS) with the reason."""
     try:
         import rclpy  # noqa: F401
-        import tf2_msgs.msg  # noqa: F401
     except ImportError as err:
-        if REQUIRE_ROS:
-            pytest.fail(f"FALM_REQUIRE_ROS=1 but ROS 2 does not import here ({err}); "
-                        "activate ../shared/ros or a Jazzy install", pytrace=False)
-        pytest.skip(f"rclpy (ROS 2) is not installed here: {err}", allow_module_level=True)
+        if REQUIRE_ROS or REQUIRE_FULLROS:
+            pytest.fail(f"FALM_REQUIRE_ROS=1 but rclpy does not import here ({err}); make test "
+                        "installs it from PyPI (the 'ros' extra)", pytrace=False)
+        pytest.skip(f"rclpy (ROS 2) is not installed here: {err}; pip install "
+                    "'falm_monitor[ros]'", allow_module_level=True)
     return sys.modules["rclpy"]
+
+
+def have(package: str) -> bool:
+    """Whether a ROS package PyPI lacks (a key of :data:`FULLROS`) imports here."""
+    import importlib
+
+    try:
+        importlib.import_module(FULLROS[package])
+    except ImportError:
+        return False
+    return True
+
+
+def needs(*packages: str):
+    """Mark a test that needs ROS packages PyPI lacks: skip without them, saying which."""
+    missing = [p for p in packages if not have(p)]
+    reason = (f"needs {', '.join(missing)}, not on PyPI: runs where a full ROS 2 Jazzy is "
+              "sourced (make test-fullros)")
+    return [pytest.mark.fullros, pytest.mark.skipif(bool(missing) and not REQUIRE_FULLROS,
+                                                    reason=reason)]
+
+
+def needs_or_fail(*packages: str) -> None:
+    """Inside a test or fixture: fail under FALM_REQUIRE_FULLROS when a package is missing."""
+    missing = [p for p in packages if not have(p)]
+    if missing:
+        msg = f"needs {', '.join(missing)}, not on PyPI: runs where a full Jazzy is sourced"
+        if REQUIRE_FULLROS:
+            pytest.fail(f"FALM_REQUIRE_FULLROS=1 but {msg}", pytrace=False)
+        pytest.skip(msg)
+
+
+# -- processes the tests start ------------------------------------------------------------
+_CHILDREN: list = []
+
+
+def _parent_death_sigterm() -> None:  # runs in the child, before exec
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+def spawn(cmd, **kw):
+    """Start a process that cannot outlive the test session (module docstring)."""
+    import subprocess
+
+    kw.setdefault("start_new_session", True)
+    if sys.platform.startswith("linux"):
+        kw.setdefault("preexec_fn", _parent_death_sigterm)
+    p = subprocess.Popen(cmd, **kw)
+    _CHILDREN.append(p)
+    return p
+
+
+def _end_children() -> None:
+    import signal
+
+    for p in _CHILDREN:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+                p.wait(timeout=5)
+            except Exception:  # noqa: BLE001 (whatever it is, the next line ends it)
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except OSError:
+                    pass
+
+
+def pytest_sessionstart(session):
+    """SIGTERM (a CI time-out) ends the session through its teardown, not mid-air."""
+    import atexit
+    import signal
+
+    def on_term(signum, frame):
+        _end_children()
+        raise KeyboardInterrupt("SIGTERM")
+
+    signal.signal(signal.SIGTERM, on_term)
+    atexit.register(_end_children)
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -39,7 +132,9 @@ def pytest_runtest_makereport(item, call):
     """Under FALM_REQUIRE_ROS a skipped ROS test is a failure."""
     outcome = yield
     rep = outcome.get_result()
-    if REQUIRE_ROS and rep.skipped and item.get_closest_marker("ros") is not None:
+    ros = item.get_closest_marker("ros") is not None
+    full = item.get_closest_marker("fullros") is not None
+    if rep.skipped and ((REQUIRE_ROS and ros and not full) or (REQUIRE_FULLROS and full)):
         rep.outcome = "failed"
         rep.longrepr = f"a ROS test skipped under FALM_REQUIRE_ROS=1: {rep.longrepr}"
 
@@ -47,3 +142,8 @@ def pytest_runtest_makereport(item, call):
 def pytest_configure(config):
     config.addinivalue_line("markers", "ros: needs a real ROS 2 (rclpy); fails under "
                                        "FALM_REQUIRE_ROS=1 instead of skipping")
+    config.addinivalue_line("markers", "slow: a slow case (make test-fast leaves it out; "
+                                       "make test and CI run it)")
+    config.addinivalue_line("markers", "fullros: needs what PyPI lacks (tf2_msgs, launch, "
+                                       "ros2cli); fails under FALM_REQUIRE_FULLROS=1 instead "
+                                       "of skipping")

@@ -25,7 +25,11 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, NavSatFix
 from std_msgs.msg import Bool, Float64, Float64MultiArray, UInt8
-from tf2_msgs.msg import TFMessage
+
+try:  # not on PyPI: the tests that need it are marked (conftest.needs)
+    from tf2_msgs.msg import TFMessage
+except ImportError:
+    TFMessage = None
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -129,7 +133,8 @@ class Harness:
         self.state_pub = self.io.create_publisher(state_type, full(state_topic), qos)
         self.ref_pub = self.io.create_publisher(reference_type, full(reference_topic), qos)
         self.clock_pub = self.io.create_publisher(Clock, "/clock", 10)
-        self.tf_static_pub = self.io.create_publisher(TFMessage, "/tf_static", LATCHED)
+        self.tf_static_pub = (self.io.create_publisher(TFMessage, "/tf_static", LATCHED)
+                              if TFMessage is not None else None)
         self.got: dict[str, list] = {k: [] for k in ("alpha", "beta", "j_risk", "p_bound",
                                                      "log_norm", "indicators", "alarm",
                                                      "level", "diagnostics")}

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import import_rclpy
+from conftest import have, import_rclpy, needs
 from parity import close
 
 rclpy = import_rclpy()
@@ -29,7 +29,7 @@ from falm_monitor.status import INDICATOR_LABELS  # noqa: E402
 pytestmark = pytest.mark.ros
 FAST = ["-p", "window_s:=0.5", "-p", "amplitude_floor:=0.5", "-p", "hold_s:=0.1",
         "-p", "clear_s:=0.3", "-p", "min_samples:=5", "-p", "stale_timeout_s:=0.5",
-        "-p", "diagnostics_period_s:=0.1", "-p", "max_gap_s:=1.0"]
+        "-p", "diagnostics_period_s:=0.1", "-p", "max_gap_s:=1.0", "-p", "publish_rate_hz:=0.0"]
 
 
 @pytest.fixture
@@ -105,6 +105,22 @@ def test_no_indicator_publication_until_the_window_is_valid(harness):
     assert len(h.got["log_norm"]) == len(valid)
 
 
+def test_scalar_topics_at_publish_rate_hz_indicators_and_alarm_at_every_sample(harness):
+    """The scalars at a dashboard's rate; falm/indicators and the alarm miss no sample."""
+    h = harness("-p", "publish_rate_hz:=10.0")
+    drive(h, 0.0, 150, x=lambda t: 2.0 if t < 101.0 else 0.0)  # 100 Hz for 1.5 s
+    h.spin_for(0.2)
+    assert len(h.got["indicators"]) == 150
+    stamps = [m.data[0] for m in h.got["indicators"]]
+    # at most 10 Hz on the state stamps: 15 of the 150 samples, 0.1 s apart
+    assert len(h.got["log_norm"]) == 15
+    # falm/alarm follows every sample's alarm flag (not decimated): one True per rise
+    flags = [m.data[-2] for m in h.got["indicators"]]
+    rises = sum(1 for a, b in zip([0.0, *flags], flags) if b > a)
+    assert rises >= 1 and h.got["alarm"].count(True) == rises
+    assert stamps[flags.index(1.0)] < 100.0 + 0.5 and h.got["alarm"][-1] is False
+
+
 def test_publish_scalars_false_leaves_only_indicators(harness):
     """The high-rate option: one publish per sample, the same values in falm/indicators."""
     h = harness("-p", "publish_scalars:=false")
@@ -121,7 +137,8 @@ def test_publish_scalars_false_leaves_only_indicators(harness):
 @pytest.mark.parametrize("msgtype", [
     "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
     "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TwistStamped",
-    "geometry_msgs/msg/TransformStamped", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Imu",
+    "geometry_msgs/msg/TransformStamped",
+    pytest.param("tf2_msgs/msg/TFMessage", marks=needs("tf2_msgs")), "sensor_msgs/msg/Imu",
     "sensor_msgs/msg/NavSatFix", "std_msgs/msg/Float64MultiArray"])
 def test_every_supported_input_type(harness, msgtype):
     from falm_monitor.interfaces import TYPES
@@ -254,7 +271,23 @@ def test_dropped_inputs_are_counted(harness):
     assert d["input.state.dropped_estimated"] == "10"
 
 
-def test_frames_from_tf_static_and_mismatch_is_an_error(harness):
+def test_frames_differ_without_tf2_msgs_is_an_error_naming_the_package(harness):
+    """A pip-only ROS has no tf2_msgs: when TF is needed the node says so, never guesses."""
+    if have("tf2_msgs"):
+        pytest.skip("tf2_msgs is installed here: the node subscribes to TF (tested below)")
+    h = harness("-p", "components:=[position]")
+    for k in range(40):
+        t = 100.0 + 0.01 * k
+        h.send(h.ref_pub, odom(t, (1.0, 0, 0), frame="odom"))
+        h.send(h.state_pub, odom(t, (0.0, 0, 0), frame="map"))
+    h.spin_for(0.25)
+    assert h.monitor.pipeline.counters.frame_mismatch == 40 and not h.got["indicators"]
+    d = h.got["diagnostics"][-1]
+    assert d.level == bytes([2]) and "ros-jazzy-tf2-msgs" in d.message, d.message
+
+
+@pytest.mark.parametrize("_", [pytest.param(0, marks=needs("tf2_msgs"))])
+def test_frames_from_tf_static_and_mismatch_is_an_error(harness, _):
     from rostools import LATCHED  # noqa: F401
     from tf2_msgs.msg import TFMessage
 

@@ -16,10 +16,10 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import import_rclpy
+from conftest import import_rclpy, needs, spawn
 
 import_rclpy()
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, *needs("launch", "ros2cli")]
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -45,8 +45,8 @@ def ros_env(tmp_path_factory):
 
 
 def start(env, *cmd):
-    return subprocess.Popen(list(cmd), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    return spawn(list(cmd), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                 text=True)
 
 
 def ros2(env, *args, timeout=30):

@@ -54,3 +54,48 @@ def test_style_ruff_with_ament_rules():
     r = subprocess.run([ruff, "check", "falm_monitor", "launch", "setup.py"], cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stdout[-3000:]
+
+
+#: Python modules of ROS packages (the rosdep key is the package's name)
+ROS_MODULES = {"rclpy", "std_msgs", "nav_msgs", "geometry_msgs", "sensor_msgs", "tf2_msgs",
+               "diagnostic_msgs", "rcl_interfaces", "lifecycle_msgs", "builtin_interfaces",
+               "rosgraph_msgs", "launch", "launch_ros", "ament_index_python"}
+#: third-party modules the package imports at run time, and their rosdep keys
+PYTHON_KEYS = {"numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml",
+               "rosbags": "python3-rosbags-pip", "matplotlib": "python3-matplotlib",
+               "tqdm": "python3-tqdm"}
+#: optional extras, imported only by the features that need them (setup.py extras), and
+#: zstd (Python 3.14's compression.zstd, or the backport rosbags itself depends on)
+OPTIONAL = {"pyulog", "dask", "distributed", "pyarrow", "compression", "backports"}
+
+
+def _imports(paths) -> set[str]:
+    import ast
+
+    out = set()
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                out |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                out.add(node.module.split(".")[0])
+    return out
+
+
+def test_package_xml_names_every_ros_and_python_package_the_code_imports():
+    """rosdep installs what package.xml names: every import, and every message type read."""
+    import xml.etree.ElementTree as ET
+
+    from falm_monitor.interfaces import MESSAGE_TYPES
+
+    root = ET.parse(ROOT / "package.xml").getroot()
+    exec_deps = {e.text for e in root.iter("exec_depend")}
+    files = list((ROOT / "falm_monitor").rglob("*.py")) + list((ROOT / "launch").glob("*.py"))
+    stdlib = set(sys.stdlib_module_names) | {"falm_monitor", "__future__"}
+    used = _imports(files) - stdlib
+    unknown = used - ROS_MODULES - set(PYTHON_KEYS) - OPTIONAL
+    assert not unknown, f"imported, with no rosdep key known to this test: {unknown}"
+    ros = (used & ROS_MODULES) | {t.split("/")[0] for t in MESSAGE_TYPES}  # node: _msg_class
+    ros |= {"lifecycle_msgs"}  # rclpy.lifecycle's services
+    missing = sorted((ros | {PYTHON_KEYS[m] for m in used & set(PYTHON_KEYS)}) - exec_deps)
+    assert not missing, f"package.xml lacks <exec_depend> for {missing}"

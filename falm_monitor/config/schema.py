@@ -239,8 +239,18 @@ class MonitorConfig(_Validated):
         "their own; false: only falm/indicators, which carries them all (each publish costs "
         "rclpy about 0.1 ms, the node's limit at input rates near 1 kHz; the replay's output "
         "bag always has them)", read_only=True)
+    publish_rate_hz: float = param(
+        20.0, "the scalar topics (alpha, beta, j_risk, p_bound, log_norm) are published at "
+        "most this often, on the state stamps (0: every sample); every sample is still "
+        "computed, falm/indicators carries each one, falm/level and falm/alarm publish at "
+        "once on a change", unit="Hz", lo=0.0, hi=1e6, read_only=True)
+    executor: str = param(
+        "auto", "the rclpy executor of monitor_node: events (rclpy.experimental."
+        "EventsExecutor, far cheaper per message), single_threaded, or auto (events where "
+        "rclpy has it)", choices=("auto", "events", "single_threaded"), read_only=True)
     diagnostics_period_s: float = param(
-        1.0, "period of /diagnostics", unit="s", lo=0.01, hi=3600.0, read_only=True
+        1.0, "period of /diagnostics (also when held states whose wait ran out are decided "
+        "while every input is silent)", unit="s", lo=0.01, hi=3600.0, read_only=True
     )
     stale_timeout_s: float = param(
         1.0, "inputs silent this long make /diagnostics STALE", unit="s", lo=0.0, lo_open=True,

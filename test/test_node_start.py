@@ -1,0 +1,123 @@
+"""The node as a process, on whatever rclpy is installed (the card's PyPI wheels too).
+
+``python -m falm_monitor.node`` (what the ``monitor_node`` console script runs):
+it starts, says which executor it runs, stops cleanly on SIGINT and SIGTERM; a
+bad parameter or a type whose package is missing is one line, never a
+traceback; a test session stopped by SIGTERM leaves no node behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from conftest import have, import_rclpy, spawn
+
+import_rclpy()
+pytestmark = pytest.mark.ros
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def node_cmd(*ros_args):
+    name = f"falm_start_{os.getpid()}_{time.monotonic_ns() % 100000}"
+    return [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-r",
+            f"__node:={name}", *ros_args]
+
+
+def read_until(p, text, timeout=20.0):
+    """Read the process's output until ``text`` appears (or it ends); return what came."""
+    import selectors
+
+    out = ""
+    sel = selectors.DefaultSelector()
+    sel.register(p.stdout, selectors.EVENT_READ)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and text not in out:
+        if not sel.select(timeout=0.2):
+            if p.poll() is not None:
+                break
+            continue
+        line = p.stdout.readline()
+        if not line:
+            break
+        out += line
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_the_node_starts_says_its_executor_and_stops_cleanly(sig):
+    p = spawn(node_cmd(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+              cwd=ROOT)
+    out = read_until(p, "executor: ")
+    assert "executor: events" in out or "executor: single_threaded" in out, out
+    os.killpg(p.pid, sig)
+    rest, _ = p.communicate(timeout=15)
+    assert "Traceback" not in out + rest, out + rest
+    assert p.returncode in (0, -sig, 130), (p.returncode, out + rest)
+
+
+@pytest.mark.parametrize("args, words", [
+    (("-p", "window_s:=0.0"), "parameter 'window_s'"),
+    (("-p", "executor:=fast"), "parameter 'executor'"),
+])
+def test_a_bad_parameter_at_start_is_one_line(args, words):
+    r = subprocess.run(node_cmd(*args), capture_output=True, text=True, timeout=60, cwd=ROOT)
+    err = r.stdout + r.stderr
+    assert r.returncode != 0 and "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if words in ln]
+    assert lines and all(len(ln) <= 200 for ln in lines), err
+
+
+@pytest.mark.skipif(have("tf2_msgs"), reason="tf2_msgs is installed here: nothing is missing")
+def test_a_tf_message_state_without_tf2_msgs_is_one_line_naming_the_package():
+    r = subprocess.run(node_cmd("-p", "state_type:=tf2_msgs/msg/TFMessage",
+                                "-p", "state_tf_child:=base_link", "-p", "components:=[position]"),
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    err = r.stdout + r.stderr
+    assert r.returncode != 0 and "Traceback" not in err, err
+    assert "ros-jazzy-tf2-msgs" in err and "tf2_msgs" in err, err
+
+
+def test_a_test_session_stopped_by_sigterm_leaves_no_node(tmp_path):
+    """A CI time-out sends SIGTERM to pytest: the node it started must not survive it."""
+    pid_file = tmp_path / "pid"
+    (tmp_path / "test_child.py").write_text(textwrap.dedent(f"""
+        import subprocess, sys, time
+        from conftest import spawn
+
+        def test_sleeps():
+            p = spawn({node_cmd()!r}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            open({str(pid_file)!r}, "w").write(str(p.pid))
+            time.sleep(120)
+    """))
+    (tmp_path / "conftest.py").write_text((ROOT / "test" / "conftest.py").read_text())
+    child = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-p", "no:launch_testing",
+                              "-p", "no:launch_ros", "-p", "no:cacheprovider",
+                              str(tmp_path / "test_child.py")], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    end = time.monotonic() + 60
+    while time.monotonic() < end and not pid_file.exists():
+        time.sleep(0.2)
+    assert pid_file.exists(), child.stdout.read() if child.poll() is not None else "no pid"
+    pid = int(pid_file.read_text())
+    time.sleep(1.0)
+    child.send_signal(signal.SIGTERM)
+    child.communicate(timeout=30)
+    end = time.monotonic() + 15
+    while time.monotonic() < end and _alive(pid):
+        time.sleep(0.2)
+    assert not _alive(pid), "the node outlived the test session"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
