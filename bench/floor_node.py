@@ -31,13 +31,14 @@ def main() -> None:
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                      history=HistoryPolicy.KEEP_LAST)
     pub = node.create_publisher(Float64MultiArray, "falm/indicators", 10)
-    dims = [MultiArrayDimension(label=label, size=1, stride=1) for label in INDICATOR_LABELS]
-    zeros = [0.0] * len(INDICATOR_LABELS)
+    arr = Float64MultiArray()  # one message, refilled: the cheapest way rclpy has
+    arr.layout.dim = [MultiArrayDimension(label=label, size=1, stride=1)
+                      for label in INDICATOR_LABELS]
+    zeros = [0.0] * (len(INDICATOR_LABELS) - 1)
 
     def on_state(raw: bytes) -> None:
         sec, nsec = struct.unpack_from("<iI", raw, 4)  # CDR header stamp
-        arr = Float64MultiArray(data=[sec + nsec * 1e-9, *zeros[1:]])
-        arr.layout.dim = dims
+        arr.data = [sec + nsec * 1e-9, *zeros]
         pub.publish(arr)
 
     node.create_subscription(Odometry, "state", on_state, qos, raw=True)
@@ -46,7 +47,7 @@ def main() -> None:
     executor.add_node(node)
     try:
         while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -62,7 +62,7 @@ falm_monitor:
     # also publish alpha, beta, j_risk, p_bound and log_norm as Float64 topics of their own; false: only falm/indicators, which carries them all (each publish costs rclpy about 0.1 ms, the node's limit at input rates near 1 kHz; the replay's output bag always has them)
     publish_scalars: true
     # the scalar topics (alpha, beta, j_risk, p_bound, log_norm) are published at most this often, on the state stamps (0: every sample); every sample is still computed, falm/indicators carries each one, falm/level and falm/alarm publish at once on a change [Hz] range [0, 1e+06]
-    publish_rate_hz: 20.0
+    publish_rate_hz: 10.0
     # the rclpy executor of monitor_node: events (rclpy.experimental.EventsExecutor, far cheaper per message), single_threaded, or auto (events where rclpy has it) one of auto, events, single_threaded
     executor: auto
     # period of /diagnostics (also when held states whose wait ran out are decided while every input is silent) [s] range [0.01, 3600]

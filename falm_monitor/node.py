@@ -202,6 +202,11 @@ class _Monitor:
         self._diag_pub = make(DiagnosticArray, "/diagnostics", 10)
         self._layout_dims = [MultiArrayDimension(label=label, size=1, stride=1)
                              for label in INDICATOR_LABELS]
+        # one message, refilled per sample: building one and checking its layout costs
+        # 6 us, refilling 1 us (publish serialises it at once)
+        self._ind_msg = Float64MultiArray()
+        self._ind_msg.layout.dim = self._layout_dims
+        self._clock_handle = self.get_clock().handle
         self._published = None  # (alarm, level) last published
 
     def _create_inputs(self) -> None:
@@ -298,7 +303,9 @@ class _Monitor:
 
     # -- callbacks --------------------------------------------------------------------
     def _now_s(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        # the clock's handle: 1.7 us against 7.5 us for Clock.now(), which builds a Time
+        # (the ROS time override, sim time, is on the handle: the same value)
+        return self._clock_handle.get_now().nanoseconds * 1e-9
 
     def _on_incompatible_qos(self, event) -> None:
         self.incompatible_qos_events = getattr(self, "incompatible_qos_events", 0) + 1
@@ -363,8 +370,8 @@ class _Monitor:
                     pub.publish(Float64(data=float(getattr(ind, name))))
             if self._log_norm_pub is not None:
                 self._log_norm_pub.publish(Float64(data=float(ind.log_norm)))
-        arr = Float64MultiArray(data=indicator_vector(ind))
-        arr.layout.dim = self._layout_dims
+        arr = self._ind_msg
+        arr.data = indicator_vector(ind)
         self._ind_pub.publish(arr)
         for ev in pipe.estimator.pop_events():
             text = f"{_EVENT_TEXT.get(ev.kind, ev.kind)} at t={ev.t:.3f} s (cause: {ev.cause})"
@@ -538,7 +545,7 @@ def _spin(make, args=None) -> None:
         node.get_logger().info(f"executor: {name}")
         executor.add_node(node)
         while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.5)
     except ConfigError as err:
         raise SystemExit(f"{NODE_NAME}: {err}") from None
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -121,6 +121,9 @@ class CdrExtractor:
         self.indices = np.asarray(list(indices), dtype=np.intp)
         self.tf_child = tf_child
         self.frames = frames if frames is not None else FrameTable()
+        # extract_one's last layout: (info, encapsulation header, end of its strings, the
+        # bytes after the stamp up to there, frame, child)
+        self._last: tuple | None = None
 
     def _empty(self, n: int) -> dict[str, np.ndarray]:
         out = {"t": np.full(n, np.nan), "ok": np.zeros(n, dtype=bool),
@@ -199,9 +202,21 @@ class CdrExtractor:
                                   child=frame_name(child))
             return ABSENT_FIELDS
         lay = _LAYOUTS[typ]
-        info = self._layout(raw, lay)
-        if info is None:
-            return None
+        last = self._last
+        # a stream from one publisher repeats its frame strings: the same bytes up to the
+        # end of them (and the same length) is the same layout, found once
+        if (last is not None and len(raw) == last[0].length and raw[:4] == last[1]
+                and raw[12:last[2]] == last[3]):
+            info, frame, child = last[0], last[4], last[5]
+        else:
+            info = self._layout(raw, lay)
+            if info is None:
+                return None
+            names = dict(zip(lay.strings, info.names))
+            frame = frame_name(names.get("frame", ""))
+            child = frame_name(names.get("child", ""))
+            end = info.key_ranges[-1][1] if len(info.key_ranges) > 1 else 12
+            self._last = (info, bytes(raw[:4]), end, bytes(raw[12:end]), frame, child)
         e = info.endian
         sec, nsec = _STAMP[e].unpack_from(raw, 4)
         vals = {}
@@ -209,9 +224,8 @@ class CdrExtractor:
             vals[name] = struct.unpack_from(f"{e}{cnt}d", raw, info.block + 8 * fo)
         f = Fields(sec + nsec * 1e-9, vals.get("pos"), vals.get("vel"), vals.get("quat"),
                    vals.get("rate"))
-        names = dict(zip(lay.strings, info.names))
-        f.frame = frame_name(names.get("frame", ""))
-        f.child = frame_name(names.get("child", ""))
+        f.frame = frame
+        f.child = child
         for (name, code), off in zip(lay.pre, info.pre):
             if name == "status":
                 f.status = struct.unpack_from(e + code, raw, off)[0]

@@ -240,7 +240,7 @@ class MonitorConfig(_Validated):
         "rclpy about 0.1 ms, the node's limit at input rates near 1 kHz; the replay's output "
         "bag always has them)", read_only=True)
     publish_rate_hz: float = param(
-        20.0, "the scalar topics (alpha, beta, j_risk, p_bound, log_norm) are published at "
+        10.0, "the scalar topics (alpha, beta, j_risk, p_bound, log_norm) are published at "
         "most this often, on the state stamps (0: every sample); every sample is still "
         "computed, falm/indicators carries each one, falm/level and falm/alarm publish at "
         "once on a change", unit="Hz", lo=0.0, hi=1e6, read_only=True)
