@@ -532,7 +532,8 @@ def _run_baseline(tree, rev: str, name: str) -> None:
                          env=env, capture_output=True, text=True)
     for line in out.stdout.splitlines():
         if line.startswith("  "):
-            print(f"  [baseline {rev}] {line.strip().replace(': MISSED', ': missed, not counted')}", flush=True)
+            shown = line.strip().replace(": MISSED", ": missed, not counted")
+            print(f"  [baseline {rev}] {shown}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
