@@ -157,3 +157,14 @@ def test_hostile_yaml_gives_one_short_line_quickly(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_config(deep)
     assert "\n" not in str(err.value) and len(str(err.value)) < 200
+
+
+@pytest.mark.parametrize("text, value", [("1e-12", 1e-12), ("2E1", 20.0), ("-5e-2", -0.05),
+                                         ("+3e0", 3.0), (".5e1", 5.0), ("1.0e-12", 1e-12)])
+def test_floats_read_as_yaml_1_2_reads_them_the_node_and_the_replay_alike(text, value):
+    """rcl reads `eps: 1e-12` as a double (YAML 1.2); PyYAML alone reads it as text."""
+    assert params_from_yaml(f"falm_monitor:\n  ros__parameters:\n    x: {text}\n") == {
+        "x": value}
+    assert params_from_yaml("x: '1e-12'\nn: 12\n") == {"x": "1e-12", "n": 12}  # quoted: text
+    cfg = MonitorConfig.from_flat(params_from_yaml(f"alpha_resolution: {abs(value)}"))
+    assert cfg.estimator.alpha_resolution == abs(value)

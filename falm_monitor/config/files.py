@@ -6,6 +6,7 @@ from the schema (every parameter, its unit, range and help).
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,13 @@ def _yaml_loader():
         return loader.construct_mapping(node, deep=deep)
 
     _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    # YAML 1.2 floats, as rcl reads a parameter file: PyYAML (YAML 1.1) takes `1e-12`
+    # and `1E9` (no dot) for strings, so the node and the replay would read one file
+    # two ways; after the int and 1.1 float forms, which keep their meaning
+    _Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)[eE][-+]?[0-9]+$"),
+        list("-+0123456789."))
     return _Loader
 
 
