@@ -63,8 +63,11 @@ def wait_of(reference_wait_s: float, window_s: float) -> float:
     return min(float(reference_wait_s), float(window_s))
 
 
-def deadline(clock: Clock, t: float, recv: float, wait: float) -> float:
-    """Return the clock value after which a state stamped ``t``, received at ``recv``, expires."""
+def deadline(clock: Clock, t, recv, wait: float):
+    """Return the clock value after which a state stamped ``t``, received at ``recv``, expires.
+
+    Scalars or arrays alike (the streaming queue and the batch form share it).
+    """
     return (t if clock is Clock.STAMP else recv) + wait
 
 
@@ -127,23 +130,26 @@ def release_positions(t: np.ndarray, arrival: np.ndarray, due: np.ndarray, T: np
         decided on arrival).
     """
     n_t = len(T)
+    big = np.int64(END)
+    ref_seq = ref_seq.astype(np.int64)
+
+    def seq_of(idx: np.ndarray) -> np.ndarray:  # arrival number of reference idx, or END
+        if not len(ref_seq):
+            return np.full(len(idx), big)
+        return np.where(idx < n_t, ref_seq[np.clip(idx - H, 0, len(ref_seq) - 1)], big)
+
     m_a = H + np.searchsorted(ref_seq, arrival, side="left")  # references at arrival
     j = np.searchsorted(T, t, side="left")  # the first reference at or after the stamp
     ready_now = (j < m_a) & (m_a > seg_start)
-    # rule 1: ready when the first reference at or after the stamp (that arrives after it)
-    jr = np.maximum(j, m_a)
-    big = np.int64(END)
-    chunk_ref = ref_seq.astype(np.int64)
-    p_ready = np.where(jr < n_t, chunk_ref[np.clip(jr - H, 0, max(len(ref_seq) - 1, 0))] + 1
-                       if len(ref_seq) else big, big)
+    # rule 1: after the first reference at or after the stamp that arrives after it
+    ready = seq_of(np.maximum(j, m_a))
+    p_ready = np.where(ready < big, ready + 1, big)
     # rule 2 (stamp clock): before the first reference stamped after the deadline
-    je = np.maximum(np.searchsorted(T, due, side="right"), m_a)
-    p_exp = np.where(je < n_t, chunk_ref[np.clip(je - H, 0, max(len(ref_seq) - 1, 0))]
-                     if len(ref_seq) else big, big)
+    p_exp = seq_of(np.maximum(np.searchsorted(T, due, side="right"), m_a))
     # rule 4: before the next reference that ends the history
     k = np.searchsorted(bad_seq, arrival, side="left")
-    p_bad = np.where(k < len(bad_seq), bad_seq[np.minimum(k, max(len(bad_seq) - 1, 0))]
-                     if len(bad_seq) else big, big)
+    p_bad = (np.where(k < len(bad_seq), bad_seq[np.minimum(k, len(bad_seq) - 1)], big)
+             if len(bad_seq) else np.full(len(t), big))
     own = np.where(ready_now, arrival, np.minimum(np.minimum(p_ready, p_exp), p_bad))
     pos = np.maximum.accumulate(own) if len(own) else own.astype(np.int64)
     pos = pos.astype(np.int64)

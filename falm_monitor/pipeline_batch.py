@@ -24,7 +24,7 @@ import numpy as np
 
 from .adapters import FrameTable
 from .adapters.fields import Fields
-from .association import Clock, release_positions
+from .association import Clock, deadline, release_positions
 from .conversion import NO_FIX, FieldArrays, convert, convert_batch
 from .estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators
 from .pipeline import (
@@ -217,7 +217,7 @@ def _queue(pipe: MonitorPipeline, st_g: FieldArrays, keys) -> tuple:
     n_h = len(held)
     t = st_g.t
     arrival = st_g.seq + 1  # a state is in the queue from the position after it
-    due = t + pipe.wait_s  # association.deadline on the stamp clock, as the streaming path
+    due = deadline(Clock.STAMP, t, None, pipe.wait_s)  # as the streaming path
     recv = st_g.recv if st_g.recv is not None else np.zeros(len(t))
     fields = {k: getattr(st_g, k) for k in keys if getattr(st_g, k) is not None}
     frame = st_g.frame
