@@ -23,7 +23,7 @@ NO_ROS_ENV := env -u PYTHONPATH -u LD_LIBRARY_PATH -u AMENT_PREFIX_PATH -u CMAKE
 	-u RMW_IMPLEMENTATION ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 PYTEST := -m pytest -p no:launch_testing -p no:launch_ros
 
-.PHONY: demo test test-fast test-fullros bench lint clean
+.PHONY: demo test test-fast test-fullros fuzz bench lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -57,6 +57,12 @@ test: $(TEST_STAMP)
 test-fast: $(TEST_STAMP)
 	@$(NO_ROS_ENV) PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) -q -x \
 		-m "not slow and not fullros" test
+
+# the property tests with fresh random draws and 25x their examples (FALM_FUZZ_FACTOR)
+# a failure prints the example and a @reproduce_failure blob to paste into the test
+fuzz: $(TEST_STAMP)
+	@$(NO_ROS_ENV) HYPOTHESIS_PROFILE=fuzz PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python \
+		$(PYTEST) -q -p no:cacheprovider $$(grep -l "from props import" test/test_*.py)
 
 test-fullros: $(FULL_STAMP)
 	@if [ -z "$(ROS_SETUP)" ]; then echo "make test-fullros: give ROS_SETUP=/opt/ros/jazzy/setup.bash (a full ROS 2 Jazzy)"; exit 2; fi

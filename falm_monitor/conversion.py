@@ -19,7 +19,8 @@ Applied to every state and reference message, by the node one at a time
    an uncontrolled axis: the whole message is rejected, never a part of it,
    because dropping one component would change ||dX|| discontinuously);
 6. an Odometry twist (REP 105: in the child frame) is rotated by the pose's
-   orientation into the pose frame, unless ``twist_frame: header``.
+   orientation into the pose frame, unless ``twist_frame: header``; a twist
+   so large that the rotation overflows (not finite) is rejected ('velocity').
 
 Frame names lose a leading '/' (ROS 1 style). doc/frames.md says what each
 type's fields mean.
@@ -140,6 +141,8 @@ def convert(f: Fields | None, recv_t: float, spec: RoleSpec, origin: EnuOrigin
             return None, comp
     if spec.rotate_twist:
         f.vel = quat_rotate(f.quat, f.vel)
+        if not _finite(f.vel):
+            return None, "velocity"
     return f, ""
 
 
@@ -254,5 +257,9 @@ def convert_batch(fa: FieldArrays, spec: RoleSpec, origin: EnuOrigin, frames: Fr
     good = np.flatnonzero(keep)
     out = out.take(good)
     if spec.rotate_twist and len(good):
-        out = replace(out, vel=rotate_batch(out.quat, out.vel))
+        vel = rotate_batch(out.quat, out.vel)
+        fin = np.isfinite(vel).all(axis=1)
+        reasons["velocity"] += int((~fin).sum())
+        good, vel = good[fin], vel[fin]
+        out = replace(out.take(np.flatnonzero(fin)), vel=vel)
     return out, good, +reasons

@@ -8,6 +8,11 @@ skipping. What PyPI lacks (tf2_msgs for live TF, launch, ros2cli) marks a test
 sourced (``make test-fullros``: ``../shared/ros`` in CI, a separate venv), where
 ``FALM_REQUIRE_FULLROS=1`` makes a skip a failure.
 
+Property tests (hypothesis) run a fixed set of generated examples under ``make
+test`` (the ``ci`` profile, derandomised: a run on main passes or fails the same
+way every time); ``make fuzz`` runs them with fresh random draws and many more
+examples (the ``fuzz`` profile) to look for new failures.
+
 Processes the tests start (:func:`spawn`) die with the test session: on SIGTERM
 (a CI time-out) the session ends through its teardown, and each child gets
 SIGTERM from Linux when the session dies, even by SIGKILL.
@@ -22,6 +27,15 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # bagtools, rostools
+
+try:
+    from hypothesis import settings as _hyp
+
+    _hyp.register_profile("ci", derandomize=True, print_blob=True)
+    _hyp.register_profile("fuzz", print_blob=True)  # counts: props.examples
+    _hyp.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+except ImportError:  # the test extra not installed: the property tests skip by import
+    pass
 
 REQUIRE_ROS = os.environ.get("FALM_REQUIRE_ROS") == "1"
 REQUIRE_FULLROS = os.environ.get("FALM_REQUIRE_FULLROS") == "1"

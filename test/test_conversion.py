@@ -15,6 +15,7 @@ from collections import Counter
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from props import examples
 
 from falm_monitor.adapters.cdr import FrameTable
 from falm_monitor.adapters.fields import Fields
@@ -52,7 +53,7 @@ def messages(draw):
     return msgtype, comps, rows
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(400), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(m=messages(), header=st.booleans())
 def test_scalar_convert_equals_convert_batch_on_bad_input(m, header):
     msgtype, comps, rows = m
@@ -89,7 +90,10 @@ def test_scalar_convert_equals_convert_batch_on_bad_input(m, header):
             a = getattr(f, name)
             if a is not None and getattr(good, name) is not None and (
                     name != "quat" or spec.needs_quat):
-                np.testing.assert_allclose(a, getattr(good, name)[j], rtol=1e-12, atol=1e-12)
+                # rounding is relative to the vector's size (1e308 components are drawn)
+                scale = max(1.0, float(np.max(np.abs(a), where=np.isfinite(a), initial=0.0)))
+                np.testing.assert_allclose(a, getattr(good, name)[j], rtol=1e-12,
+                                           atol=1e-12 * scale)
     for reason in reasons:
         SEEN[reason] += 1
     SEEN["kept"] += bool(kept)
@@ -111,6 +115,23 @@ def test_non_finite_quaternion_elements_are_rejected_on_both_paths():
     for q in quats[:2]:
         assert convert(Fields(1.0, (0, 0, 0), None, q), 0.0, spec, EnuOrigin()) == (
             None, "quaternion")
+
+
+def test_a_twist_that_overflows_in_rotation_is_rejected_on_both_paths():
+    """Finite, but so large that rotating it into the pose frame overflows: 'velocity'."""
+    cfg = MonitorConfig(components=["velocity"], state_type="nav_msgs/msg/Odometry")
+    spec = RoleSpec.of(cfg, "state")
+    q = (0.0, 1.0, 0.0, 0.0)                     # half turn about y: 2 q x v overflows
+    vels = [(0.0, 0.0, 1e308), (0.0, 0.0, 1.0)]
+    n = len(vels)
+    fa = FieldArrays(np.arange(n), np.full(n, 1.0), np.ones(n, bool), np.zeros((n, 3)),
+                     np.array(vels), np.array([q] * n), recv=np.zeros(n),
+                     frame=np.zeros(n, np.int32))
+    good, idx, why = convert_batch(fa, spec, EnuOrigin(), FrameTable())
+    assert idx.tolist() == [1] and why == Counter({"velocity": 1})
+    np.testing.assert_allclose(good.vel[0], (0.0, 0.0, -1.0), atol=1e-15)
+    assert convert(Fields(1.0, (0, 0, 0), vels[0], q), 0.0, spec, EnuOrigin()) == (
+        None, "velocity")
 
 
 def test_generated_inputs_hit_every_check():

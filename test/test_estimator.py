@@ -9,6 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from parity import tolerance
+from props import examples
 
 from falm_monitor.config import EstimatorConfig
 from falm_monitor.estimator import (
@@ -378,7 +379,7 @@ finite_or_not = st.one_of(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(150), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     steps=st.lists(
         st.tuples(
@@ -497,7 +498,7 @@ def rule_series(draw):
     return t, dx, kinds
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                   HealthCheck.data_too_large])
 @given(series=rule_series(), cut=st.floats(0.0, 1.0),
        mode=st.sampled_from(["alpha", "p_bound", "alpha_or_p_bound", "alpha_and_p_bound"]))

@@ -11,6 +11,7 @@ from bagtools import TS2, odometry, tf_message, write_bag2
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from parity import close
+from props import examples
 from scipy.spatial.transform import Rotation
 
 from falm_monitor.align import AlignmentError, fit_alignment, umeyama
@@ -220,7 +221,7 @@ def test_planar_compares_x_y_and_heading_only():
 
 
 # -- the shared ROS-free TF buffer: scalar (node) == batch (replay) ----------------------------
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10**6), tol=st.sampled_from([0.0, 0.05, 0.3]))
 def test_tf_buffer_scalar_equals_batch_and_obeys_its_rules(seed, tol):
     rng = np.random.default_rng(seed)

@@ -15,13 +15,14 @@ from collections import Counter
 import numpy as np
 from hypothesis import HealthCheck, example, given, note, settings
 from hypothesis import strategies as st
+from props import examples
 from test_pipeline import ENC, run_streaming, run_vectorised
 
 from falm_monitor.adapters.fields import Fields
 from falm_monitor.config import MonitorConfig
 from falm_monitor.reference import Loc, interpolate, interpolate_batch, locate, locate_batch
 
-SETTINGS = settings(max_examples=300, deadline=None,
+SETTINGS = settings(max_examples=examples(300), deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
 TIMEOUT, MAX_EXTRAP = 0.3, 0.12
 
@@ -167,7 +168,7 @@ RULES = ("no_reference", "invalid_reference", "stale_reference", "beyond_extrapo
          "reference_backwards", "bad_reference")
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(150), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(msgs=message_streams(), chunk=st.sampled_from([3, 17, 1000]))
 def test_reference_rules_node_path_equals_replay_path(msgs, chunk):
     pipe_s, rows = run_streaming(msgs, CFG)

@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from props import examples
 
 from falm_monitor.estimator import alarm, rules
 from falm_monitor.estimator.records import Cause
 from falm_monitor.estimator.sums import prefix_chunks
 from falm_monitor.interfaces import GrowthCondition
 
-SETTINGS = settings(max_examples=200, deadline=None,
+SETTINGS = settings(max_examples=examples(200), deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
 MIN_DT, MAX_GAP = 0.01, 0.5
 

@@ -27,8 +27,10 @@ def quat_normalise(q: Sequence[float]) -> Quat | None:
 
 def quat_normalise_batch(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return unit quaternions (N, 4) and a mask of the valid (non-zero, finite) ones."""
+    # summed in the scalar form's order (not einsum's): both paths give the same bits
     with np.errstate(invalid="ignore", over="ignore"):
-        n = np.sqrt(np.einsum("ij,ij->i", q, q))
+        n = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
+                    + q[:, 3] * q[:, 3])
     ok = np.isfinite(n) & (n > 1e-12)
     safe = np.where(ok, n, 1.0)
     return q / safe[:, None], ok
@@ -57,10 +59,25 @@ def quat_rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, f
 
 
 def rotate_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Row-wise :func:`quat_rotate` of (N, 4) unit quaternions and (N, 3) vectors."""
+    """Row-wise :func:`quat_rotate` of (N, 4) unit quaternions and (N, 3) vectors.
+
+    The same expression as the scalar form, vectorised (rather than scipy's
+    matrix product): both paths give the same bits, so a vector that overflows
+    on one overflows on the other and the conversion rule rejects it on both.
+    """
     if not len(q):
         return np.zeros((0, 3))
-    return Rotation.from_quat(q).apply(v)
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        tx = 2.0 * (y * v2 - z * v1)
+        ty = 2.0 * (z * v0 - x * v2)
+        tz = 2.0 * (x * v1 - y * v0)
+        return np.stack([v0 + w * tx + (y * tz - z * ty),
+                         v1 + w * ty + (z * tx - x * tz),
+                         v2 + w * tz + (x * ty - y * tx)], axis=1)
 
 
 def compose_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
