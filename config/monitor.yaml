@@ -89,6 +89,8 @@ falm_monitor:
     v_min: 0.1
     # a gap between samples longer than this resets the window (inf: never) [s] range (0, inf]
     max_gap_s: 0.5
+    # a state stamped at most this long before the previous one is late: dropped and counted (late_t); further back the window resets (bag loop, sim reset) [s] range [0, inf]
+    late_tolerance_s: 0.5
     # samples closer in time than this to the previous one are duplicates [s] range (0, 1]
     min_dt_s: 1.0e-09
     # ||dX|| at or below this never alarms (tracking-noise gate) [dX units] range [0, 1e+09]

@@ -36,6 +36,7 @@ The two agree whenever the node's wait covers the reference's lag.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from enum import Enum
 
@@ -63,12 +64,34 @@ def wait_of(reference_wait_s: float, window_s: float) -> float:
     return min(float(reference_wait_s), float(window_s))
 
 
-def deadline(clock: Clock, t, recv, wait: float):
+def lead_of(state_time_offset_s: float, window_s: float) -> float:
+    """Return how far ahead of the reference a state may be stamped and still be waited for.
+
+    The stamp clock's bound on rule 1: a state stamped more than this after the
+    newest reference when it arrives (``window_s`` plus the configured
+    ``state_time_offset_s``, which moves every state stamp on purpose) is not
+    one the reference will reach while the window lasts: an outlier stamp or a
+    clock error. It is decided at the next reference instead of holding every
+    state behind it (rule 3) until the reference reaches its stamp.
+    """
+    return abs(float(state_time_offset_s)) + float(window_s)
+
+
+def deadline(clock: Clock, t, recv, wait: float, newest=-math.inf, lead: float = math.inf):
     """Return the clock value after which a state stamped ``t``, received at ``recv``, expires.
 
-    Scalars or arrays alike (the streaming queue and the batch form share it).
+    ``newest``: the newest reference stamp when it arrived (-inf: none in the
+    current history); on the stamp clock a state more than ``lead``
+    (:func:`lead_of`) ahead of it is due at once (-inf). Scalars or arrays
+    alike (the streaming queue and the batch form share it).
     """
-    return (t if clock is Clock.STAMP else recv) + wait
+    if clock is Clock.RECEIVE:
+        return recv + wait
+    if isinstance(t, np.ndarray):
+        with np.errstate(invalid="ignore"):
+            ahead = (newest > -np.inf) & (t - newest > lead)
+        return np.where(ahead, -np.inf, t + wait)
+    return -math.inf if newest > -math.inf and t - newest > lead else t + wait
 
 
 def is_ready(t: float, newest: float) -> bool:
@@ -88,15 +111,18 @@ class HeldStates:
     the pipeline decides (it owns the reference buffer the decision needs).
     """
 
-    __slots__ = ("clock", "queue", "wait")
+    __slots__ = ("clock", "lead", "queue", "wait")
 
-    def __init__(self, wait: float, clock: Clock) -> None:
+    def __init__(self, wait: float, clock: Clock, lead: float = math.inf) -> None:
         self.wait = float(wait)
+        self.lead = float(lead)
         self.clock = clock
         self.queue: deque[tuple[Fields, float, float]] = deque()
 
-    def hold(self, f: Fields, recv: float) -> None:
-        self.queue.append((f, recv, deadline(self.clock, f.t, recv, self.wait)))
+    def hold(self, f: Fields, recv: float, newest: float) -> None:
+        """Queue a state; ``newest``: the newest reference stamp now (see :func:`deadline`)."""
+        self.queue.append((f, recv, deadline(self.clock, f.t, recv, self.wait, newest,
+                                             self.lead)))
 
     def __len__(self) -> int:
         return len(self.queue)
@@ -163,5 +189,5 @@ def release_positions(t: np.ndarray, arrival: np.ndarray, due: np.ndarray, T: np
     return pos, held
 
 
-__all__ = ["END", "Clock", "HeldStates", "deadline", "is_expired", "is_ready",
+__all__ = ["END", "Clock", "HeldStates", "deadline", "is_expired", "is_ready", "lead_of",
            "release_positions", "wait_of"]

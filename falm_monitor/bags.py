@@ -23,6 +23,7 @@ topic's serialization format, so the metadata is read here.
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import tempfile
@@ -266,6 +267,7 @@ def _open_folder(src: BagSource, path: Path) -> None:
 def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
     import yaml
 
+    _sweep_decompressed()
     try:
         info = yaml.safe_load(meta.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
         version = int(info["version"])
@@ -280,6 +282,11 @@ def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
     if version > 9:
         raise InputError(f"{meta}: rosbag2 metadata version {version} is newer than this "
                          "reader knows (4-9)")
+    unique = list(dict.fromkeys(files))
+    if len(unique) < len(files):  # read once: a file listed twice would replay its messages twice
+        twice = sorted({f.name for f in files if files.count(f) > 1})
+        src.notes.append(f"{meta}: lists {', '.join(twice[:3])} more than once; read once")
+        files = unique
     missing = [str(f.name) for f in files if not f.exists()]
     if missing:
         raise InputError(f"{path}: storage files listed in metadata.yaml are missing: "
@@ -292,12 +299,16 @@ def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
         raise InputError(f"{path}: compression format '{fmt}' is not supported (zstd)")
     for t in topics:
         try:
-            src.claimed[t["topic_metadata"]["name"]] = int(t["message_count"])
+            name, count = t["topic_metadata"]["name"], int(t["message_count"])
         except (KeyError, TypeError, ValueError):
             continue
+        if count < 0:
+            src.notes.append(f"{meta}: message_count {count} on {name} is negative; ignored")
+            continue
+        src.claimed[name] = count
     if mode == "file":
         zstd = _zstd()
-        src._tmp = tempfile.TemporaryDirectory(prefix="falm-bag-")
+        src._tmp = tempfile.TemporaryDirectory(prefix=f"{TMP_PREFIX}{os.getpid()}-")
         plain = []
         for f in files:
             out = Path(src._tmp.name) / f.stem
@@ -310,6 +321,30 @@ def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
         files = plain
     src._compressed_messages = mode == "message"
     _open_storages(src, files, storage)
+    if src._tmp is not None:
+        # the storages hold the files open: unlinked now, their space is freed when this
+        # process ends however it ends (kill -9 included), not left in $TMPDIR
+        src._tmp.cleanup()
+        src._tmp = None
+
+
+#: decompressed copies of file-compressed bags live in $TMPDIR/falm-bag-<pid>-*
+TMP_PREFIX = "falm-bag-"
+
+
+def _sweep_decompressed() -> None:
+    """Remove the decompressed copies a replay killed while decompressing left behind."""
+    root = Path(tempfile.gettempdir())
+    for d in root.glob(f"{TMP_PREFIX}*-*"):
+        pid = d.name[len(TMP_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except OSError:  # alive, another user's: not ours to remove
+            continue
 
 
 def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:

@@ -28,7 +28,7 @@ from .adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fiel
 from .adapters.cdr import ABSENT_FIELDS, without_header
 from .adapters.fields import Fields
 from .align import NO_ALIGNMENT, Alignment
-from .association import Clock, HeldStates, is_expired, is_ready, wait_of
+from .association import Clock, HeldStates, is_expired, is_ready, lead_of, wait_of
 from .config import MonitorConfig
 from .conversion import (
     FIELD_OF,
@@ -134,7 +134,8 @@ class MonitorPipeline:
         self.references = ReferenceBuffer(c.reference_buffer_s)
         self.clock = Clock(clock)
         self.wait_s = wait_of(c.reference_wait_s, c.estimator.window_s)
-        self.held = HeldStates(self.wait_s, self.clock)
+        self.lead_s = lead_of(c.state_time_offset_s, c.estimator.window_s)
+        self.held = HeldStates(self.wait_s, self.clock, self.lead_s)
         self.t_state = -math.inf  # the newest state stamp so far (reference trimming)
         self.now = -math.inf  # the association's clock (the newest value seen)
         self.latency_s = 0.0  # how long the last sample was held (the clock's units)
@@ -298,7 +299,7 @@ class MonitorPipeline:
                 if self.sample_recv is not None:
                     self.sample_recv.append(recv_t)
             return out or _NONE_RELEASED
-        self.held.hold(f, recv_t)
+        self.held.hold(f, recv_t, self.references.newest)
         self.counters.held += 1
         self._release_ready(out)
         return out or _NONE_RELEASED

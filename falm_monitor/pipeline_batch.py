@@ -207,17 +207,34 @@ class Matched:
     recv: np.ndarray
 
 
+def _deadlines(pipe: MonitorPipeline, due: np.ndarray, t: np.ndarray, arrival: np.ndarray,
+               seg_a: np.ndarray, T: np.ndarray, ref_seq: np.ndarray, H: int, n_h: int) -> None:
+    """Set the chunk's states' deadlines in ``due``; the carried ones keep theirs.
+
+    As the streaming queue does: from the newest reference of the current
+    history at each state's arrival.
+    """
+    if n_h == len(due):
+        return
+    a = arrival[n_h:]
+    m_a = H + np.searchsorted(ref_seq, a, side="left")  # references that had arrived
+    have = m_a > seg_a[n_h:]
+    newest = np.where(have, T[np.maximum(m_a - 1, 0)] if len(T) else -np.inf, -np.inf)
+    due[n_h:] = deadline(Clock.STAMP, t[n_h:], None, pipe.wait_s, newest, pipe.lead_s)
+
+
 def _queue(pipe: MonitorPipeline, st_g: FieldArrays, keys) -> tuple:
     """Return the association queue of a chunk: the states held over, then the chunk's.
 
     Returns (stamps, arrival positions, deadlines, receive times, field arrays,
-    frame codes, chunk index, number carried).
+    frame codes, chunk index, number carried); the chunk's deadlines are NaN
+    here, set by :func:`_deadlines` once the references are known.
     """
     held = list(pipe.held.queue)
     n_h = len(held)
     t = st_g.t
     arrival = st_g.seq + 1  # a state is in the queue from the position after it
-    due = deadline(Clock.STAMP, t, None, pipe.wait_s)  # as the streaming path
+    due = np.full(len(t), np.nan)
     recv = st_g.recv if st_g.recv is not None else np.zeros(len(t))
     fields = {k: getattr(st_g, k) for k in keys if getattr(st_g, k) is not None}
     frame = st_g.frame
@@ -307,6 +324,7 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     # the association (falm_monitor.association): where each queued state is released
     qt, arrival, due, recv, qf, qframe, qidx, n_h = _queue(pipe, st_g, keys)
     seg_a, _ = _segment_start(arrival, bad_seq, rf_g.seq, H)
+    _deadlines(pipe, due, qt, arrival, seg_a, T, rf_g.seq, H, n_h)
     pos, held = release_positions(qt, arrival, due, T, rf_g.seq, H, bad_seq, seg_a, final)
     c.held += int(held[n_h:].sum())
     cuts = _trim_cuts(pipe, T, H, rf_g, st_g)

@@ -165,13 +165,20 @@ FAILED_KEEPS = ("log", "topics", "n_state", "n_reference", "n_samples", "n_valid
 
 
 def _first_stamp(state, config: MonitorConfig) -> float | None:
-    """Return the log's start in the monitor's time base (its first state message)."""
+    """Return the log's start in the monitor's time base: its first plausible state stamp.
+
+    The first state message whose next one follows it by a step of 0 to
+    ``max_gap_s``: one outlier stamp at the start (2.1e9 among 1.7e9, or 0)
+    must not shift every "since start" time. None while no such pair is seen.
+    """
     t = state.t if config.time_source == "header" else state.recv
     if t is None:
         return None
     t = np.asarray(t, dtype=float)
     t = t[np.isfinite(t)]
-    return float(t[0]) + config.state_time_offset_s if len(t) else None
+    d = np.diff(t)
+    ok = np.flatnonzero((d >= 0.0) & (d <= config.estimator.max_gap_s))
+    return float(t[ok[0]]) + config.state_time_offset_s if len(ok) else None
 
 
 def _claimed(src, plan: Plan) -> int:
@@ -256,9 +263,10 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
             summary.update(status="incomplete", complete=False,
                            incomplete_reason=f"{damage}; results cover the {read} messages "
                            "before it")
-        elif read < claimed:
+        elif read != claimed and claimed:
             warnings.append(f"the metadata claims {claimed} messages on these topics; the "
-                            f"storage held {read}")
+                            f"storage held {read}" + (" (more: files that overlap?)"
+                                                      if read > claimed else ""))
         if getattr(src, "damaged", ""):
             summary.update(status="incomplete", complete=False,
                            incomplete_reason=src.damaged)

@@ -3,7 +3,9 @@
 Time base: everything a person reads (terminal, JUnit, HTML, figures, the
 demo) gives times in seconds since ``t_start``, the start of the log: the time
 of its first state message in the monitor's time base (header stamps, or
-receive times with ``time_source: receive``, plus ``state_time_offset_s``).
+receive times with ``time_source: receive``, plus ``state_time_offset_s``),
+skipping a first stamp that its successor does not follow within ``max_gap_s``
+(an outlier), and never later than the first sample.
 ``t_start`` is printed once; summary.json keeps ``t_start`` and ``t_end`` (the
 last sample) as absolute stamps, ``alarm_intervals`` in absolute stamps (to
 match other logs), ``*_since_start`` fields in the seconds of the rest, and
@@ -28,6 +30,7 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from .config import MonitorConfig
+from .estimator.records import REJECT_REASONS
 from .outputs import write_text_atomic
 from .pipeline import MonitorPipeline
 
@@ -62,6 +65,8 @@ class Stats:
     run: list | None = None  # current growing stretch: [start, last, integral]
     worst: list | None = None  # [start, end, integral]
     ref_steps: list = field(default_factory=list)  # a sample of reference periods
+    n_jumps: int = 0  # times the samples' stamps went back
+    t_last_event: float = -math.inf
 
     def add(self, res, events) -> None:
         t = res["t"]
@@ -90,7 +95,16 @@ class Stats:
         self._growth(t, a, v, res["log_norm"], prev)
         self.freq = float(res["instability_frequency"][-1])
         self.cum = float(res["cumulative_instability"][-1])
+        segments = self._segments(t, prev)
+        seg, last_ev = 0, self.t_last_event
         for ev in events:
+            # the part of the log (between jumps back in time) this event is in: the
+            # first from here that spans its stamp without going back from the last event
+            while seg + 1 < len(segments) and not (
+                    segments[seg][0] <= ev.t <= segments[seg][1] and ev.t >= last_ev):
+                self._jump(segments[seg][1], segments[seg + 1][0])
+                seg, last_ev = seg + 1, -math.inf
+            last_ev = ev.t
             if ev.kind == "raised":
                 self.open_interval = [ev.t, None, ev.cause]
             elif ev.kind == "cleared" and self.open_interval is not None:
@@ -103,13 +117,52 @@ class Stats:
                 self.open_warning[1] = ev.t
                 self.warnings.append(self.open_warning)
                 self.open_warning = None
+        for k in range(seg, len(segments) - 1):
+            self._jump(segments[k][1], segments[k + 1][0])
+            last_ev = -math.inf
+        self.t_last_event = last_ev
+
+    def _segments(self, t: np.ndarray, prev: float | None) -> list[tuple[float, float]]:
+        """Return the chunk's stretches between jumps back in time, as (first, last) stamps.
+
+        The first continues the chunk before (it starts at -inf); it holds only
+        ``prev`` when the chunk starts with a jump.
+        """
+        d = np.diff(t)
+        cuts = np.flatnonzero(d < 0.0) + 1
+        if prev is not None and t[0] < prev:
+            cuts = np.concatenate([[0], cuts])
+        bounds = [0, *cuts.tolist(), len(t)]
+        out = []
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+            if a == b:  # the chunk starts with a jump: the first stretch ended at prev
+                out.append((-math.inf, float(prev)))
+            else:
+                out.append((-math.inf if k == 0 else float(t[a]), float(t[b - 1])))
+        self.n_jumps += len(out) - 1
+        return out
+
+    def _jump(self, end: float, start: float) -> None:
+        """Split the open intervals where time went back.
+
+        A log recorded twice, split files that overlap: an interval still raised
+        ends at the last stamp before the jump and goes on after it, so none
+        ends before it starts.
+        """
+        if self.open_interval is not None:
+            self.intervals.append([self.open_interval[0], end, self.open_interval[2]])
+            self.open_interval = [start, None, self.open_interval[2]]
+        if self.open_warning is not None:
+            self.warnings.append([self.open_warning[0], end])
+            self.open_warning = [start, None]
 
     def _growth(self, t, a, v, lv, prev: float | None) -> None:
         """Add the valid time growing, and track the longest contiguous growing stretch."""
-        grow = v & (a > 0.0)
         d = np.empty(len(t))
         d[1:] = np.diff(t)
         d[0] = t[0] - prev if prev is not None else 0.0
+        grow = v & (a > 0.0) & (d >= 0.0)  # a jump back in time ends a growing stretch
+        np.maximum(d, 0.0, out=d)  # and is no time growing
         dg = np.where(grow, d, 0.0)
         self.time_growing += float(dg.sum())
         self.time_growing_above += float(dg[lv > self.log_floor].sum())
@@ -158,14 +211,15 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
     est = pipe.estimator.counters.as_dict()
     pc = pipe.counters.as_dict()
     rejected = dict(pipe.counters.unmatched())
-    rejected.update({k: est[k] for k in ("nonfinite_t", "nonfinite_dx", "bad_length",
-                                         "duplicate_t")})
+    rejected.update({k: est[k] for k in REJECT_REASONS})
     events = {k: pc[k] for k in ("bad_reference", "absent_reference", "reference_duplicate",
                                  "reference_backwards", "extrapolated", "interpolated", "held",
                                  "wait_expired")}
     events.update({k: est[k] for k in ("time_backwards", "gap", "floored", "nonfinite_speed",
                                        "nonfinite_indicator")})
-    t0 = s.t_log if s.t_log is not None else s.t_first
+    # the log's start, never after its first sample (times since start are >= 0 from there)
+    t0 = s.t_log if s.t_log is not None and (s.t_first is None or s.t_log <= s.t_first) \
+        else s.t_first
     dur = (s.t_last - s.t_first) if s.t_first is not None else 0.0
     worst = None
     if s.worst is not None:
@@ -217,6 +271,7 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         "duration_s": dur,
         "t_start": t0,
         "t_end": s.t_last,
+        "time_jumps_back": s.n_jumps,
         "topics": topics,
         "config": pipe.config.to_flat(),
     }
@@ -246,6 +301,10 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
     total = sum(lost.values())
     out = []
     assoc = summary.get("association") or {}
+    if summary.get("time_jumps_back"):
+        out.append(f"the samples' stamps went back {summary['time_jumps_back']} time(s) (a log "
+                   "recorded twice? split files that overlap?): alarm intervals are split at "
+                   "each jump; replay the parts apart")
     samples = assoc.get("interpolated", 0) + assoc.get("extrapolated", 0)
     wait = assoc.get("wait_s", config.reference_wait_s)
     per = f"{ref_period:.3g} s" if ref_period else "irregularly"
@@ -259,12 +318,18 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
         return out
     reason, k = max(lost.items(), key=lambda kv: kv[1])
     timeout = config.reference_timeout_s
+    # a wait shorter than the reference's period decides states before the next one comes:
+    # waiting (interpolation) is the fix, not a longer timeout (extrapolation)
+    short_wait = bool(ref_period) and wait < ref_period and assoc.get("wait_expired", 0)
     fixes = {
-        "stale_reference": f"the reference was over reference_timeout_s = {timeout:g} s away "
-                           f"(period {per}): "
-                           f"{_set('reference_timeout_s', max(ref_period or 0, 2 * timeout))}",
-        "beyond_extrapolation": f"no reference within reference_wait_s = {wait:g} s after "
-                                f"them (period {per}): {_set('reference_wait_s', longer)}",
+        "stale_reference": (f"no reference came within reference_wait_s = {wait:g} s after "
+                            f"them (period {per}): {_set('reference_wait_s', longer)}"
+                            if short_wait else
+                            f"the reference was over reference_timeout_s = {timeout:g} s away "
+                            f"(period {per}): "
+                            f"{_set('reference_timeout_s', max(ref_period or 0, 2 * timeout))}"),
+        "beyond_extrapolation": f"no reference came within reference_wait_s = {wait:g} s "
+                                f"after them (period {per}): {_set('reference_wait_s', longer)}",
         "no_reference": "there was no reference yet at their stamps (it starts later, or the "
                         "clocks differ: --list shows both ranges; --time-offset)",
         "invalid_reference": "the reference had just been rejected ("
@@ -277,6 +342,8 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
                                  summary["rejected_reasons"]["state"].items()) + ")",
         "duplicate_t": f"their stamps were closer than min_dt_s = "
                        f"{config.estimator.min_dt_s:g} to the previous one",
+        "late_t": "they were stamped before the previous state (out of order, within "
+                  f"late_tolerance_s = {config.estimator.late_tolerance_s:g})",
         "no_transform": "TF had no transform between the frames at their stamps "
                         f"(tf_tolerance_s = {config.tf_tolerance_s:g})",
         "frame_mismatch": "state and reference frames differ and nothing relates them",

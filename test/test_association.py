@@ -95,7 +95,7 @@ def test_slow_late_reference_the_old_rule_would_have_dropped_most(tmp_path, caps
     rc, _, err = replay([str(tmp_path / "bag"), "--out", str(tmp_path / "o"), *SLOW,
                          "--set", "reference_wait_s=0"], capsys)
     assert rc == 2 and err.count("\n") == 1
-    assert "no reference within reference_wait_s = 0 s" in err
+    assert "no reference came within reference_wait_s = 0 s" in err
     fix = re.search(r"--set (reference_wait_s=[0-9.]+)", err).group(1)  # the fix named
     # the failed run keeps its counts, every reason
     s = json.loads((tmp_path / "o" / "summary.json").read_text())

@@ -363,14 +363,16 @@ def test_each_fault_has_its_counter():
     r = est.update(0.1, [0.0, 0.0])  # zero perturbation: floored, not rejected
     assert r is not None and r.log_norm == pytest.approx(math.log(est.config.eps))
     assert est.update(0.2, [1.0, 1.0], speed=float("nan")) is not None
-    est.update(0.05, [1.0, 1.0])  # backwards: reset
+    assert est.update(0.15, [1.0, 1.0]) is None  # late (within late_tolerance_s): dropped
+    assert est.window_len == 3
+    est.update(-0.5, [1.0, 1.0])  # further back than late_tolerance_s: reset
     assert est.window_len == 1
     est.update(2.0, [1.0, 1.0])  # gap: reset
     assert est.window_len == 1
     c = est.counters
     assert (c.nonfinite_t, c.nonfinite_dx, c.bad_length, c.duplicate_t) == (2, 2, 2, 1)
-    assert (c.floored, c.nonfinite_speed, c.time_backwards, c.gap) == (1, 1, 1, 1)
-    assert c.received == c.accepted + c.rejected == 12
+    assert (c.late_t, c.floored, c.nonfinite_speed, c.time_backwards, c.gap) == (1, 1, 1, 1, 1)
+    assert c.received == c.accepted + c.rejected == 13
 
 
 finite_or_not = st.one_of(
@@ -458,7 +460,9 @@ def test_streaming_equals_batch_on_glitchy_telemetry():
 
 
 # -- parity on every rule -------------------------------------------------------------------
-RULE_KINDS = ("regular", "close", "duplicate", "backwards", "gap", "floor", "grow", "decay")
+RULE_KINDS = ("regular", "close", "duplicate", "late", "backwards", "gap", "floor", "grow",
+              "decay")
+LATE_S = 0.04  # late_tolerance_s of the parity test
 
 
 @st.composite
@@ -475,8 +479,11 @@ def rule_series(draw):
             dts = rng.uniform(0.0005, 0.0024, m)
         elif kind == "duplicate":
             dts = np.zeros(m // 5 + 1)
-        elif kind == "backwards":
+        elif kind == "backwards":  # further back than LATE_S: a reset
             dts = np.concatenate([[-rng.uniform(0.05, 3.0)], rng.uniform(0.01, 0.03, m)])
+        elif kind == "late":  # one stamp back by at most LATE_S, then on from before it
+            back = rng.uniform(0.001, LATE_S)
+            dts = np.concatenate([[-back, back + 0.01], rng.uniform(0.01, 0.03, m)])
         elif kind == "gap":
             dts = np.concatenate([[rng.uniform(0.6, 3.0)], rng.uniform(0.01, 0.03, m)])
         else:
@@ -507,7 +514,8 @@ def test_property_parity_on_every_rule(series, cut, mode):
     t, dx, kinds = series
     cfg = EstimatorConfig(window_s=0.25, min_samples=4, min_dt_s=2.5e-3, max_gap_s=0.5,
                           eps=1e-3, amplitude_floor=1.2, alpha_threshold=0.5, hold_s=0.05,
-                          clear_s=0.1, growth_condition=mode, p_max=0.6)
+                          clear_s=0.1, growth_condition=mode, p_max=0.6,
+                          late_tolerance_s=LATE_S)
     est, rows = run_stream(t, dx, cfg)
     batch = estimate_batch(t, dx, cfg)
     # steep growth next to flat stretches puts alpha at its column's rounding floor
@@ -518,6 +526,7 @@ def test_property_parity_on_every_rule(series, cut, mode):
     c = est.counters
     # every rule was hit by this example
     assert c.duplicate_t > 0 and c.time_backwards > 0 and c.gap > 0 and c.floored > 0
+    assert c.late_t > 0
     assert mode == "p_bound" or any(e.kind == "raised" for e in batch.events)
     # the same in two batches cut anywhere
     k = int(cut * len(t))

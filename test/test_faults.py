@@ -298,3 +298,80 @@ def test_help_lists_the_exit_codes():
     for code in ("0 every log replayed", "1 an alarm was raised", "2 bad usage",
                  "3 a log was damaged part-way"):
         assert code in text
+
+
+# -- stamps: an outlier at the start, a log recorded twice, a file listed twice ---------------
+def _odometry_streams(t_state, t_ref, recv_state, recv_ref, diverge_at=None):
+    """Odometry state and reference messages with the stamps and receive times given."""
+    from bagtools import TS2, odometry
+
+    def pos(t):
+        tau = np.asarray(t) - 1.7e9
+        return np.stack([3 * tau, np.zeros(len(tau)), 100 - 0.1 * tau], axis=1)
+
+    rng = np.random.default_rng(1)
+    ps = pos(t_state) + 0.2 * rng.standard_normal((len(t_state), 3))
+    if diverge_at is not None:
+        tau = np.asarray(t_state) - 1.7e9
+        ps[:, 0] += np.where(tau > diverge_at, np.exp(np.minimum(tau - diverge_at, 10.0)), 0.0)
+    vel = (3.0, 0.0, -0.1)
+    return {"/lander/state": ("nav_msgs/msg/Odometry", [
+                (round(r * 1e9), odometry(TS2, t, p, vel=vel))
+                for t, r, p in zip(t_state, recv_state, ps.tolist())]),
+            "/lander/reference": ("nav_msgs/msg/Odometry", [
+                (round(r * 1e9), odometry(TS2, t, p, vel=vel))
+                for t, r, p in zip(t_ref, recv_ref, pos(t_ref).tolist())])}
+
+
+def test_an_outlier_first_stamp_does_not_shift_the_time_base(tmp_path, capsys):
+    from bagtools import write_bag2
+
+    t = 1.7e9 + np.arange(1500) * 0.02
+    ts = t.copy()
+    ts[0] = 2.1e9  # one garbage stamp on the first state message
+    bag = write_bag2(tmp_path / "bag", _odometry_streams(ts, t, t + 0.002, t + 0.001,
+                                                         diverge_at=20.0))
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["t_start"] == pytest.approx(1.7e9 + 0.02, abs=1e-3)
+    assert 0.0 <= s["first_sample_s"] < 1.0
+    (a, _b, _c), = s["alarm_intervals_since_start"][:1]
+    assert 20.0 < a < 25.0
+
+
+def test_a_log_recorded_twice_splits_intervals_at_the_jump_and_says_so(tmp_path, capsys):
+    from bagtools import write_bag2
+
+    t1 = 1.7e9 + np.arange(1500) * 0.02  # 30 s, diverging from 20 s, raised at the end
+    t = np.concatenate([t1, t1])  # the same stamps again, received after the first pass
+    recv = np.concatenate([t1, t1 + 40.0])
+    bag = write_bag2(tmp_path / "bag", _odometry_streams(t, t, recv + 0.002, recv + 0.001,
+                                                         diverge_at=20.0))
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["time_jumps_back"] == 1
+    assert any("went back 1 time" in w for w in s["warnings"])
+    for a, b, _c in s["alarm_intervals"]:
+        assert b >= a
+    assert all(b >= a for a, b in s["warning_intervals_since_start"])
+    assert len(s["alarm_intervals"]) >= 2  # one in each pass
+    g = s["worst_growing_stretch"]
+    assert g is None or g["duration_s"] >= 0.0
+
+
+def test_a_metadata_file_listed_twice_is_read_once(tmp_path, capsys):
+    import yaml
+
+    bag = flight_bag(tmp_path / "bag", n=500)
+    meta = bag / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text())
+    files = info["rosbag2_bagfile_information"]["relative_file_paths"]
+    info["rosbag2_bagfile_information"]["relative_file_paths"] = files + files
+    meta.write_text(yaml.safe_dump(info))
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["n_read"] == s["n_claimed"] == 1000
+    assert any("more than once" in w for w in s["warnings"])

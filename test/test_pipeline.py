@@ -26,8 +26,13 @@ def quat_z(a):
     return (0.0, 0.0, math.sin(a / 2), math.cos(a / 2))
 
 
-def scenario(seed=0, loop=False):
-    """Interleaved (role, recv_time, raw) of a reference at 20 Hz and a state at 50 Hz."""
+def scenario(seed=0, loop=False, late=0.0, late_s=0.15, outlier=False):
+    """Interleaved (role, recv_time, raw) of a reference at 20 Hz and a state at 50 Hz.
+
+    A fraction ``late`` of the states carry a stamp ``late_s`` before their slot
+    (a delayed message: it arrives in its place, stamped earlier than the one before).
+    ``outlier``: one state in the middle stamped 1e8 s ahead (a clock error).
+    """
     rng = np.random.default_rng(seed)
     msgs = []
     for k in range(1200):  # reference, 60 s
@@ -37,15 +42,19 @@ def scenario(seed=0, loop=False):
         pos = (100.0 * t, 5.0 * t, 1000.0 - 2.0 * t)
         msgs.append(("ref", t + 0.003, ENC.encode(t, pos, quat_z(0.05 * t), (100.0, 5.0, -2.0),
                                                    (0, 0, 0.05))))
+    is_late = rng.random(3000) < late
     for k in range(3000):  # state
-        t = 10.0 + k * 0.02 + 0.004
-        grow = math.exp(0.6 * (t - 50.0)) if t > 50 else 0.0
+        slot = 10.0 + k * 0.02 + 0.004
+        t = slot - late_s if is_late[k] and k > 10 else slot
+        if outlier and k == 1500:
+            t = slot + 1e8
+        grow = math.exp(0.6 * (slot - 50.0)) if slot > 50 else 0.0
         d = rng.normal(size=3) * 0.3 + np.array([grow, 0, 0])
         pos = (100.0 * t + d[0], 5.0 * t + d[1], 1000.0 - 2.0 * t + d[2])
         q = quat_z(0.05 * t + 0.01 * rng.normal())
         if k == 700:
             q = (0.0, 0.0, 0.0, 0.0)  # bad quaternion
-        msgs.append(("state", t + rng.uniform(0.0, 0.015),
+        msgs.append(("state", slot + rng.uniform(0.0, 0.015),
                      ENC.encode(t, pos, q, (100.0 + d[0], 5.0, -2.0), (0, 0, 0.05))))
     if loop:  # the bag loops: a second copy with stamps going back
         msgs += [(r, t + 70.0, raw) for r, t, raw in msgs[:400]]
@@ -130,6 +139,41 @@ def test_streaming_pipeline_equals_vectorised(chunk):
     c = pipe_s.counters
     assert c.stale_reference > 0 and c.bad_state == 1
     assert any(e.kind == "raised" for e in events)
+
+
+@pytest.mark.parametrize("late", [0.01, 0.05])
+def test_late_states_are_dropped_and_counted_the_window_goes_on(late):
+    """A state stamped 0.15 s before the one before it is out of order, not a clock reset."""
+    clean_s, clean_rows = run_streaming(scenario())
+    msgs = scenario(late=late)
+    pipe_s, rows = run_streaming(msgs)
+    pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
+    compare(rows, cols)
+    assert pipe_s.estimator.counters == pipe_v.estimator.counters
+    c, c0 = pipe_s.estimator.counters, clean_s.estimator.counters
+    n_late = c.late_t
+    assert n_late > 0 and c.time_backwards == 0
+    # each late state costs itself only (those in an outage were never compared)
+    assert c.accepted == c0.accepted - n_late
+    n_valid = sum(r.valid for r in rows)
+    assert n_valid >= sum(r.valid for r in clean_rows) - 3 * n_late
+    # the node's clock gives the same rule
+    node, _ = run_streaming(msgs, clock=Clock.RECEIVE)
+    assert node.estimator.counters.late_t == n_late
+
+
+def test_a_state_stamped_far_ahead_does_not_hold_the_states_behind_it():
+    """Decided at the next reference (beyond the lead a window could reach), not at the end."""
+    msgs = scenario(outlier=True)
+    pipe_s, rows = run_streaming(msgs)
+    pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
+    compare(rows, cols)
+    assert pipe_s.counters == pipe_v.counters
+    clean, clean_rows = run_streaming(scenario())
+    assert len(rows) >= len(clean_rows) - 3  # itself, and the reset it causes
+    assert pipe_s.counters.samples == clean.counters.samples - 1
+    lost, lost0 = (sum(p.counters.unmatched().values()) for p in (pipe_s, clean))
+    assert lost == lost0 + 1
 
 
 def test_reference_loop_takes_streaming_rules_too():

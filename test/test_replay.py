@@ -239,7 +239,19 @@ def test_bad_config_is_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("mode", ["file", "message"])
-def test_zstd_compressed_bags(tmp_path, mode):
+def test_zstd_compressed_bags(tmp_path, mode, monkeypatch):
+    """Both modes read alike; a file-compressed bag's decompressed copy never outlives the
+    process (unlinked once open), and copies a killed replay left are swept."""
+    import tempfile
+
+    from falm_monitor.replay import open_source
+
+    tmpd = tmp_path / "tmp"
+    tmpd.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmpd))
+    stale = tmpd / "falm-bag-4194305-x"  # beyond Linux's pid_max: a process long gone
+    stale.mkdir()
+    (stale / "big.db3").write_bytes(b"0" * 1000)
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
     from falm_monitor.bagio import OdometryEncoder
@@ -260,6 +272,8 @@ def test_zstd_compressed_bags(tmp_path, mode):
         w.write(cs, ns + 1000, enc.encode(ts_, ps, qs, vs, ws))
     w.close()
     plain = make_bag(tmp_path / "plain", n=600, diverge_at=5.0)
+    with open_source(path) as src:
+        assert len(src.topics) == 2 and not list(tmpd.iterdir())
     a = replay_bag(path, CFG, tmp_path / "oa")
     b = replay_bag(plain, CFG, tmp_path / "ob")
     assert a["n_samples"] == b["n_samples"] == 600 and a["alarm"] and b["alarm"]

@@ -21,41 +21,47 @@ from falm_monitor.interfaces import GrowthCondition
 
 SETTINGS = settings(max_examples=examples(200), deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
-MIN_DT, MAX_GAP = 0.01, 0.5
+MIN_DT, MAX_GAP, LATE = 0.01, 0.5, 0.3
+REJECTED = (rules.Step.DUPLICATE, rules.Step.LATE)
+SEEN: set = set()
 
 # steps that hit each branch of step_kind: duplicates (0 and below min_dt), normal,
-# backwards, gaps
+# late (back by at most LATE), backwards (further back), gaps
 steps = st.lists(st.one_of(st.just(0.0), st.floats(0.0, MIN_DT, exclude_max=True),
                            st.floats(MIN_DT, MAX_GAP), st.floats(-2.0, -1e-6),
+                           st.just(-LATE), st.floats(-LATE, -1e-6),
                            st.floats(MAX_GAP, 3.0, exclude_min=True)),
                  min_size=1, max_size=120)
 
 
-def sequential_steps(t, t_prev):
+def sequential_steps(t, t_prev, late=LATE):
     """The scalar rule applied in order: kind of each stamp, and the kept stamps."""
     kinds, last = [], t_prev
     for x in t:
-        k = rules.step_kind(None if last is None else x - last, MIN_DT, MAX_GAP)
+        k = rules.step_kind(None if last is None else x - last, MIN_DT, MAX_GAP, late)
         kinds.append(k)
-        if k is not rules.Step.DUPLICATE:
+        if k not in REJECTED:
             last = x
     return kinds
 
 
 @SETTINGS
-@given(d=steps, t_prev=st.one_of(st.none(), st.floats(-1.0, 1.0)))
-def test_step_rule_batch_equals_scalar(d, t_prev):
+@given(d=steps, t_prev=st.one_of(st.none(), st.floats(-1.0, 1.0)),
+       late=st.sampled_from([0.0, LATE]))
+def test_step_rule_batch_equals_scalar(d, t_prev, late):
     t = np.cumsum(d) + 10.0
-    kinds = sequential_steps(t.tolist(), t_prev)
-    keep = rules.accepted_stamps(t, t_prev, MIN_DT)
-    want_keep = np.array([k is not rules.Step.DUPLICATE for k in kinds])
+    kinds = sequential_steps(t.tolist(), t_prev, late)
+    SEEN.update(kinds)
+    keep, n_late = rules.accepted_stamps(t, t_prev, MIN_DT, late)
+    want_keep = np.array([k not in REJECTED for k in kinds])
     np.testing.assert_array_equal(np.ones(len(t), bool) if keep is None else keep, want_keep)
+    assert n_late == kinds.count(rules.Step.LATE)
     tk = t[want_keep]
     dd = np.empty(len(tk))
     dd[1:] = np.diff(tk)
     dd[0] = tk[0] - t_prev if t_prev is not None else np.nan
     rows, n_back, n_gap = rules.resets(dd, MAX_GAP)
-    kept = [k for k in kinds if k is not rules.Step.DUPLICATE]
+    kept = [k for k in kinds if k not in REJECTED]
     starts = [i for i, k in enumerate(kept) if k in (rules.Step.FIRST, rules.Step.BACKWARDS,
                                                      rules.Step.GAP)]
     np.testing.assert_array_equal(rows, starts)
@@ -63,11 +69,25 @@ def test_step_rule_batch_equals_scalar(d, t_prev):
     assert n_gap == kept.count(rules.Step.GAP)
 
 
+def test_step_rule_generated_steps_hit_every_kind():
+    """The property test above met every kind of step (runs after it)."""
+    assert SEEN == set(rules.Step)
+
+
+def test_one_late_stamp_is_dropped_not_a_reset_and_a_jump_back_still_resets():
+    t = [0.0, 0.1, 0.2, 0.15, 0.3, 0.4, -5.0, -4.9]
+    kinds = sequential_steps(t, None, late=0.1)
+    S = rules.Step
+    assert kinds == [S.FIRST, S.NEXT, S.NEXT, S.LATE, S.NEXT, S.NEXT, S.BACKWARDS, S.NEXT]
+    # late_tolerance_s 0: every step back is a reset, as before the late rule
+    assert sequential_steps(t, None, late=0.0)[3] is S.BACKWARDS
+
+
 def test_step_rule_keeps_every_min_dt_in_a_run_of_close_stamps():
     """The reported bug: 1 ms stamps with min_dt 2.5 ms keep every third, not only the first."""
     t = np.arange(5000) * 1e-3
-    keep = rules.accepted_stamps(t, None, 2.5e-3)
-    assert keep.sum() == 1667
+    keep, n_late = rules.accepted_stamps(t, None, 2.5e-3)
+    assert keep.sum() == 1667 and n_late == 0
     np.testing.assert_array_equal(np.flatnonzero(keep), np.arange(0, 5000, 3))
 
 

@@ -61,6 +61,11 @@ class EstimatorConfig(_Validated):
         0.5, "a gap between samples longer than this resets the window (inf: never)",
         unit="s", lo=0.0, lo_open=True, hi=math.inf,
     )
+    late_tolerance_s: float = param(
+        0.5, "a state stamped at most this long before the previous one is late: dropped "
+        "and counted (late_t); further back the window resets (bag loop, sim reset)",
+        unit="s", lo=0.0, hi=math.inf,
+    )
     min_dt_s: float = param(
         1e-9, "samples closer in time than this to the previous one are duplicates", unit="s",
         lo=0.0, lo_open=True, hi=1.0,

@@ -244,7 +244,7 @@ def _accepted(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     (candidate rows or None for all, stamps, log norms floored at ln eps,
     history: None after a phase change restarted the window). The acceptance
     rules in the streaming order: finite stamp and vector (:func:`_candidates`),
-    a phase change at the first candidate, min_dt duplicates
+    a phase change at the first candidate, late stamps and min_dt duplicates
     (:func:`~.rules.accepted_stamps`); counted as they apply.
     """
     cnt = s.counters
@@ -253,11 +253,12 @@ def _accepted(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
         s.phase_pending = False
         s.new_phase(float(tc[0]), k.settle_s)
         hist = None
-    keep = rules.accepted_stamps(tc, s.t_prev, k.min_dt)
+    keep, n_late = rules.accepted_stamps(tc, s.t_prev, k.min_dt, k.late)
     if keep is not None:
         cand = np.flatnonzero(keep) if cand is None else cand[keep]
         tc, lv = tc[keep], lv[keep]
-    cnt.duplicate_t += n_ok - len(tc)
+    cnt.late_t += n_late
+    cnt.duplicate_t += n_ok - len(tc) - n_late
     if not len(tc):
         return cand, tc, lv, hist
     cnt.accepted += len(tc)

@@ -48,7 +48,8 @@ FLAG_NAMES: frozenset[str] = frozenset(s.name for s in INDICATORS if s.flag)
 FLOAT_NAMES: tuple[str, ...] = tuple(s.name for s in INDICATORS if not s.flag)
 
 #: Counters of :class:`Counters` that reject a sample (it makes no output).
-REJECT_REASONS: tuple[str, ...] = ("nonfinite_t", "nonfinite_dx", "bad_length", "duplicate_t")
+REJECT_REASONS: tuple[str, ...] = ("nonfinite_t", "nonfinite_dx", "bad_length", "duplicate_t",
+                                   "late_t")
 
 
 class Cause(IntEnum):
@@ -142,10 +143,13 @@ class Counters:
     * ``nonfinite_t``: time stamp NaN, infinite or not a real number;
     * ``nonfinite_dx``: an element of ``dx`` NaN, infinite or not a real number;
     * ``bad_length``: ``dx`` not of the length of the first accepted sample;
-    * ``duplicate_t``: closer than ``min_dt_s`` after the previous accepted stamp.
+    * ``duplicate_t``: closer than ``min_dt_s`` after the previous accepted stamp;
+    * ``late_t``: stamped before the previous accepted stamp, by at most
+      ``late_tolerance_s`` (a message out of order).
 
     Counted on accepted samples: ``time_backwards`` and ``gap`` (the window was
-    reset, as after a bag loop or a simulation reset, or a pause longer than
+    reset: a stamp further back than ``late_tolerance_s``, as after a bag loop
+    or a simulation reset, or a pause longer than
     ``max_gap_s``), ``floored`` (``||dX|| < eps``, logged at ``ln eps``),
     ``nonfinite_speed`` (speed ignored, ``alpha_norm`` NaN) and
     ``nonfinite_indicator`` (an indicator overflowed; the sample is not valid).
@@ -157,6 +161,7 @@ class Counters:
     nonfinite_dx: int = 0
     bad_length: int = 0
     duplicate_t: int = 0
+    late_t: int = 0
     time_backwards: int = 0
     gap: int = 0
     floored: int = 0
@@ -166,7 +171,8 @@ class Counters:
     @property
     def rejected(self) -> int:
         """Samples that made no output."""
-        return self.nonfinite_t + self.nonfinite_dx + self.bad_length + self.duplicate_t
+        return (self.nonfinite_t + self.nonfinite_dx + self.bad_length + self.duplicate_t
+                + self.late_t)
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

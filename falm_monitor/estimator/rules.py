@@ -32,28 +32,35 @@ class Step(IntEnum):
 
     NEXT = 0  # accepted, continues the window
     FIRST = 1  # accepted, the first sample ever: starts a window
-    BACKWARDS = 2  # accepted, stamp went back (bag loop, sim reset): resets the window
+    BACKWARDS = 2  # accepted, stamp went back further than late_s (bag loop, sim reset):
+    #                resets the window
     GAP = 3  # accepted, pause longer than max_gap_s: resets the window
     DUPLICATE = 4  # rejected: closer than min_dt_s after the previous accepted stamp
+    LATE = 5  # rejected: at most late_s before the previous accepted stamp (out of order)
 
 
 # Members as module constants: an Enum attribute lookup costs about 100 ns on
 # CPython 3.11, more than the rest of a rule, and the streaming step is per message.
-NEXT, FIRST, BACKWARDS, GAP, DUPLICATE = (Step.NEXT, Step.FIRST, Step.BACKWARDS, Step.GAP,
-                                          Step.DUPLICATE)
+NEXT, FIRST, BACKWARDS, GAP, DUPLICATE, LATE = (Step.NEXT, Step.FIRST, Step.BACKWARDS, Step.GAP,
+                                                Step.DUPLICATE, Step.LATE)
 
 
-def step_kind(d: float | None, min_dt: float, max_gap: float) -> Step:
+def step_kind(d: float | None, min_dt: float, max_gap: float, late: float = 0.0) -> Step:
     """Classify a stamp ``d`` seconds after the previous accepted one (None: none yet).
 
-    Backwards first, then duplicates (``0 <= d < min_dt``), then gaps
-    (``d > max_gap``). A duplicate is compared with the previous *accepted*
+    A stamp at most ``late`` (``late_tolerance_s``) before the previous accepted
+    one is one message out of order: rejected as LATE, the window goes on. Only
+    a step back further than that is a clock reset (BACKWARDS: a bag loop, a
+    simulator reset), so one late message never empties the window; the price
+    of the rule is bounded, at most ``late`` seconds of samples after a real
+    reset that small. Then duplicates (``0 <= d < min_dt``), then gaps
+    (``d > max_gap``). Both rejections compare with the previous *accepted*
     stamp, so in a run of close stamps every ``min_dt`` one is kept.
     """
     if d is None:
         return FIRST
     if d < 0.0:
-        return BACKWARDS
+        return LATE if d >= -late else BACKWARDS
     if d < min_dt:
         return DUPLICATE
     if d > max_gap:
@@ -61,35 +68,51 @@ def step_kind(d: float | None, min_dt: float, max_gap: float) -> Step:
     return NEXT
 
 
-def accepted_stamps(t: np.ndarray, t_prev: float | None, min_dt: float) -> np.ndarray | None:
-    """Batch form of the duplicate rule of :func:`step_kind` over finite stamps ``t``.
+def accepted_stamps(t: np.ndarray, t_prev: float | None, min_dt: float, late: float = 0.0
+                    ) -> tuple[np.ndarray | None, int]:
+    """Batch form of the late and duplicate rules of :func:`step_kind` over finite stamps ``t``.
 
-    Returns the mask of the stamps that are kept, or None when all are. A stamp
-    whose step from the row before is at least ``min_dt`` is always kept: the
-    previous accepted stamp is that row or, when that row was a duplicate, one
-    at most ``min_dt`` before it and not after it. Only the other rows (steps
-    below ``min_dt``, backwards included) need the previous accepted stamp, so
-    only they are visited, in order.
+    Returns the mask of the stamps that are kept (None when all are) and the
+    number of LATE ones among the rejected (the rest are duplicates). A row
+    after a kept row is compared with that row, so where the step from the row
+    before is at least ``min_dt`` the row is kept without a look; only rows with
+    a smaller step (backwards included) and the rows right after a rejected one
+    (whose previous accepted stamp is further back) are visited, in order.
     """
     n = len(t)
     if n == 0:
-        return None
+        return None, 0
     d = np.empty(n)
     np.subtract(t[1:], t[:-1], out=d[1:])
     d[0] = t[0] - t_prev if t_prev is not None else math.inf
     if not d.min() < min_dt:
-        return None
+        return None, 0
     close = np.flatnonzero(d < min_dt).tolist()
     tl = t.tolist()
     keep = bytearray(b"\x01") * n
-    last = t_prev  # the previous accepted stamp, while a run of close rows lasts
-    for i in close:
+    n_late = 0
+    last = t_prev  # the previous accepted stamp
+    c, i = 0, close[0]
+    while True:
         if i > 0 and keep[i - 1]:
             last = tl[i - 1]
         step = tl[i] - last if last is not None else math.inf
-        if 0.0 <= step < min_dt:
+        if -late <= step < min_dt:
             keep[i] = 0
-    return np.frombuffer(bytes(keep), dtype=bool)
+            n_late += step < 0.0
+            nxt = i + 1  # its successor compares with `last`, not with this row
+        else:
+            nxt = -1
+        while c < len(close) and close[c] <= i:
+            c += 1
+        if nxt < 0 or (c < len(close) and close[c] == nxt):
+            if c == len(close):
+                break
+            nxt = close[c]
+        if nxt >= n:
+            break
+        i = nxt
+    return np.frombuffer(bytes(keep), dtype=bool), n_late
 
 
 def resets(d: np.ndarray, max_gap: float) -> tuple[np.ndarray, int, int]:

@@ -40,6 +40,7 @@ class Params:
     half_h: float
     min_dt: float
     max_gap: float
+    late: float  # late_tolerance_s
     min_samples: int
     v_min: float
     settle_s: float  # after a phase change nothing alarms this long
@@ -53,6 +54,7 @@ class Params:
             log_eps=math.log(c.eps), beta_min=float(c.beta_min),
             alpha_res=float(c.alpha_resolution), half_h=0.5 * float(c.horizon_s),
             min_dt=float(c.min_dt_s), max_gap=float(c.max_gap_s),
+            late=float(c.late_tolerance_s),
             min_samples=int(c.min_samples), v_min=float(c.v_min),
             settle_s=float(c.phase_settle_s), corr_s=float(c.noise_corr_s),
             alarm=AlarmThresholds(

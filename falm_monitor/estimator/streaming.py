@@ -29,6 +29,7 @@ from .rules import (
     BACKWARDS,
     DUPLICATE,
     GAP,
+    LATE,
     NEXT,
     accumulate,
     indicators,
@@ -136,9 +137,12 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         s.new_phase(t, k.settle_s)
     t_prev = s.t_prev
     d = None if t_prev is None else t - t_prev
-    kind = step_kind(d, k.min_dt, k.max_gap)
+    kind = step_kind(d, k.min_dt, k.max_gap, k.late)
     if kind is DUPLICATE:
         cnt.duplicate_t += 1
+        return None
+    if kind is LATE:
+        cnt.late_t += 1
         return None
     if s.dim is None:
         s.dim = n
