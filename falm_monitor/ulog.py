@@ -59,6 +59,57 @@ def _pyulog():
     return ULog
 
 
+class _Reads:
+    """A file whose reads are watched: did a ULog message end before its size said?
+
+    pyulog stops quietly at a message cut short (the file was truncated: a
+    logger killed, a copy cut off) and reports nothing. Its data loop reads a
+    3-byte header, then the message's payload; a file that ends cleanly ends
+    at a header read that gets nothing. Any other short read there is a cut.
+    """
+
+    def __init__(self, fh) -> None:
+        self._fh = fh
+        self.cut_at: int | None = None  # the offset of the message cut short
+        self._after_header = False
+
+    def read(self, n: int = -1) -> bytes:
+        pos = self._fh.tell()
+        data = self._fh.read(n)
+        if n == 3 and not self._after_header:
+            if 0 < len(data) < 3:
+                self.cut_at = pos
+            self._after_header = len(data) == 3
+        else:
+            if self._after_header and 0 <= len(data) < n:
+                self.cut_at = pos - 3
+            self._after_header = False
+        return data
+
+    def __getattr__(self, name: str):
+        return getattr(self._fh, name)
+
+
+def _reader():
+    """pyulog's ULog, told to say where a file is cut short (``cut_at``, None if not)."""
+    ULog = _pyulog()
+
+    class WatchedULog(ULog):
+        cut_at: int | None = None
+
+        def _read_file_data(self, *args, **kwargs):
+            fh = self._file_handle
+            self._file_handle = watched = _Reads(fh)
+            try:
+                return super()._read_file_data(*args, **kwargs)
+            finally:
+                self._file_handle = fh
+                if watched.cut_at is not None and self.cut_at is None:
+                    self.cut_at = watched.cut_at
+
+    return WatchedULog
+
+
 @dataclass
 class UlogSource:
     """An opened ULog file: its topics (first instances) and whether it is damaged."""
@@ -86,7 +137,7 @@ def open_ulog(path: Path) -> UlogSource:
     Raises:
         InputError: pyulog missing, or the file is not a readable ULog.
     """
-    ULog = _pyulog()
+    ULog = _reader()
     try:
         log = ULog(str(path))
     except Exception as err:  # pyulog raises several types on a bad file
@@ -95,7 +146,11 @@ def open_ulog(path: Path) -> UlogSource:
     for d in log.data_list:
         if d.multi_id == 0 and "timestamp" in d.data:
             src.data[d.name] = d.data
-    if getattr(log, "file_corruption", False):
+    if log.cut_at is not None:
+        size = Path(path).stat().st_size
+        src.damaged = (f"the file ends inside a message at byte {log.cut_at} of {size} "
+                       "(truncated); results cover the messages before it")
+    elif getattr(log, "file_corruption", False):
         src.damaged = "pyulog found corrupted data in the file; results cover what it could read"
     return src
 

@@ -488,3 +488,28 @@ def test_no_fixture_bag_and_topic_pair_gives_exit_0(tmp_path, capsys):
                                    "--state-topic", a, "--reference-topic", b, "--quiet"],
                                   capsys)
             assert rc == 2 and err.count("\n") == 1, (bag.name, a, b, err)
+
+
+@pytest.mark.parametrize("cut", [0.25, 0.5, 0.75, -3])
+def test_a_truncated_ulog_keeps_its_prefix_and_says_incomplete(tmp_path, capsys, cut):
+    """Cut at a fraction of its size or a few bytes short: exit 3, complete false, the prefix."""
+    pytest.importorskip("pyulog")
+    log = px4_log(tmp_path / "flight.ulg")
+    raw = log.read_bytes()
+    k = len(raw) + cut if cut < 0 else int(cut * len(raw))
+    cutlog = tmp_path / "cut.ulg"
+    cutlog.write_bytes(raw[:k])
+    args = ["--components", "position,velocity", "--tolerance", "position=0.5,velocity=0.5",
+            "--quiet"]
+    rc, _, err = replay([str(log), "--out", str(tmp_path / "full"), *args], capsys)
+    assert rc == 0, err
+    full = json.loads((tmp_path / "full" / "summary.json").read_text())
+    assert full["complete"] is True
+    rc, _, err = replay([str(cutlog), "--out", str(tmp_path / "o"), *args], capsys)
+    assert rc == 3 and err.count("\n") == 1 and "truncated" in err, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["status"] == "incomplete" and s["complete"] is False
+    n, n_full = (x["n_state"] + x["n_reference"] for x in (s, full))
+    assert 0 < n < n_full  # a few bytes short: the last message lost
+    if cut > 0:
+        assert abs(s["n_state"] / full["n_state"] - cut) < 0.1
