@@ -101,6 +101,7 @@ class BagSource:
         self._compressed_messages = False
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._converters: dict[str, object] = {}
+        self.damaged = ""  # why only a prefix of the log could be read ('' if whole)
 
     # -- context manager ------------------------------------------------------------
     def __enter__(self) -> BagSource:
@@ -348,11 +349,12 @@ def _sweep_decompressed() -> None:
 
 
 def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
-    from rosbags.rosbag2.storage_mcap import McapReader
     from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
-    plugin = McapReader if kind == "mcap" else Sqlite3Reader
-    for f in files:
+    from .salvage import SalvageMcapReader
+
+    plugin = SalvageMcapReader if kind == "mcap" else Sqlite3Reader
+    for k, f in enumerate(files):
         st = plugin(f)
         try:
             st.open()
@@ -360,6 +362,11 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
             raise InputError(f"{f}: cannot open {kind} storage ({describe_damage(err)})") \
                 from None
         src._storages.append(st)
+        if getattr(st, "cut_at", None) is not None and not src.damaged:
+            later = len(files) - k - 1
+            src.damaged = (f"{f.name} is truncated (its records end at byte {st.cut_at} of "
+                           f"{st.size}, no summary)" + (f" and {later} later file(s) are read "
+                                                        "after the cut" if later else ""))
     _collect_topics(src, lambda c: getattr(c.ext, "serialization_format", "cdr") or "cdr")
 
 

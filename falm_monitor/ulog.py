@@ -60,7 +60,7 @@ def _pyulog():
 
 
 class _Reads:
-    """A file whose reads are watched: did a ULog message end before its size said?
+    """A file whose reads are watched, to tell whether a ULog message was cut short.
 
     pyulog stops quietly at a message cut short (the file was truncated: a
     logger killed, a copy cut off) and reports nothing. Its data loop reads a
@@ -91,7 +91,7 @@ class _Reads:
 
 
 def _reader():
-    """pyulog's ULog, told to say where a file is cut short (``cut_at``, None if not)."""
+    """Return a ULog class (pyulog) that says where a file is cut short (``cut_at``)."""
     ULog = _pyulog()
 
     class WatchedULog(ULog):

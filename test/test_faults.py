@@ -375,3 +375,20 @@ def test_a_metadata_file_listed_twice_is_read_once(tmp_path, capsys):
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["n_read"] == s["n_claimed"] == 1000
     assert any("more than once" in w for w in s["warnings"])
+
+
+@pytest.mark.parametrize("cut", [0.3, 0.6, 0.9, -1])
+def test_a_truncated_mcap_keeps_its_prefix_marked_incomplete(tmp_path, capsys, cut):
+    """A recorder killed, a copy cut off: no footer, no summary. The whole records are read."""
+    bag = flight_bag(tmp_path / "bag", n=20_000)
+    f = next(bag.glob("*.mcap"))
+    raw = f.read_bytes()
+    f.write_bytes(raw[:len(raw) + cut if cut < 0 else int(cut * len(raw))])
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc == 3 and err.count("\n") == 1 and "truncated" in err, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["status"] == "incomplete" and s["complete"] is False
+    if cut > 0:  # the prefix up to the last whole chunk, not nothing
+        assert cut - 0.1 < s["n_state"] / 20_000 <= cut
+    else:  # only the summary was cut: every message is there
+        assert s["n_state"] == 20_000
