@@ -64,17 +64,19 @@ def wait_of(reference_wait_s: float, window_s: float) -> float:
     return min(float(reference_wait_s), float(window_s))
 
 
-def lead_of(state_time_offset_s: float, window_s: float) -> float:
+def lead_of(state_time_offset_s: float, reference_buffer_s: float) -> float:
     """Return how far ahead of the reference a state may be stamped and still be waited for.
 
     The stamp clock's bound on rule 1: a state stamped more than this after the
-    newest reference when it arrives (``window_s`` plus the configured
-    ``state_time_offset_s``, which moves every state stamp on purpose) is not
-    one the reference will reach while the window lasts: an outlier stamp or a
-    clock error. It is decided at the next reference instead of holding every
-    state behind it (rule 3) until the reference reaches its stamp.
+    newest reference when it arrives (``reference_buffer_s`` plus the configured
+    ``state_time_offset_s``, which moves every state stamp on purpose) is an
+    outlier stamp or a clock error. It is decided at the next reference instead
+    of holding every state behind it (rule 3) until the reference reaches its
+    stamp. The bound is the reference history kept: the states held behind such
+    a state, up to that long, still find their references in the buffer, and a
+    reference slower than that could not be interpolated anyway.
     """
-    return abs(float(state_time_offset_s)) + float(window_s)
+    return abs(float(state_time_offset_s)) + float(reference_buffer_s)
 
 
 def deadline(clock: Clock, t, recv, wait: float, newest=-math.inf, lead: float = math.inf):

@@ -362,6 +362,9 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
             raise InputError(f"{f}: cannot open {kind} storage ({describe_damage(err)})") \
                 from None
         src._storages.append(st)
+        if getattr(st, "cut_at", None) is not None and not st.metadata.message_count:
+            raise InputError(f"{f}: cannot open {kind} storage (truncated at byte {st.cut_at} "
+                             f"of {st.size}, before its first whole chunk: nothing to read)")
         if getattr(st, "cut_at", None) is not None and not src.damaged:
             later = len(files) - k - 1
             src.damaged = (f"{f.name} is truncated (its records end at byte {st.cut_at} of "

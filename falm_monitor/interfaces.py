@@ -80,6 +80,15 @@ TYPES: dict[str, TypeInfo] = {
 MESSAGE_TYPES: tuple[str, ...] = tuple(TYPES)
 COMPONENTS: tuple[str, ...] = tuple(c.value for c in Component)
 SIZES = {P: 3, V: 3, A: 3, R: 3}
+#: Elements of each component with ``planar: true`` (x, y; heading; yaw rate).
+PLANAR_SIZES = {P: 2, V: 2, A: 1, R: 1}
+#: The largest difference of one element a monitor could ever see, in SI units: a
+#: configuration whose amplitude floor lies beyond ||W * REACH|| can never alarm.
+#: Position 4e8 m (the Moon's distance: no vehicle strays further from its own
+#: reference), velocity 1e5 m/s (faster than any spacecraft), attitude pi rad (the
+#: largest rotation angle), angular rate 1e4 rad/s (beyond any gyro's range),
+#: array elements, of unknown units, 1e12.
+REACH = {P: 4e8, V: 1e5, A: 3.141592653589793, R: 1e4, ARR: 1e12}
 
 #: The node's output topics under its namespace (``falm/<name>``) and their types;
 #: the replay's output bag writes the same.

@@ -134,7 +134,7 @@ class MonitorPipeline:
         self.references = ReferenceBuffer(c.reference_buffer_s)
         self.clock = Clock(clock)
         self.wait_s = wait_of(c.reference_wait_s, c.estimator.window_s)
-        self.lead_s = lead_of(c.state_time_offset_s, c.estimator.window_s)
+        self.lead_s = lead_of(c.state_time_offset_s, c.reference_buffer_s)
         self.held = HeldStates(self.wait_s, self.clock, self.lead_s)
         self.t_state = -math.inf  # the newest state stamp so far (reference trimming)
         self.now = -math.inf  # the association's clock (the newest value seen)

@@ -391,6 +391,9 @@ def _tolerances(text: str, components: list[str] | None) -> tuple[list[str], lis
         if not sep or name not in COMPONENTS or not v > 0 or v == float("inf"):
             raise ConfigError(f"--tolerance: '{part.strip()}' is not COMPONENT=TOLERANCE with a "
                               f"component of {', '.join(COMPONENTS)} and a tolerance > 0")
+        if name in tol:
+            raise ConfigError(f"--tolerance: {name} is given twice ({tol[name]:g} and {v:g}); "
+                              "give each component once")
         tol[name] = v
     comps = components or list(tol)
     missing = [c for c in comps if c not in tol]

@@ -309,11 +309,14 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
     wait = assoc.get("wait_s", config.reference_wait_s)
     per = f"{ref_period:.3g} s" if ref_period else "irregularly"
     longer = max(2.0 * (ref_period or wait), wait + 0.5)
+    # the wait in force is at most window_s (association.wait_of): a longer one needs both
+    wait_fix = _set("reference_wait_s", longer) + (
+        f" {_set('window_s', longer)}" if longer > config.estimator.window_s else "")
     if samples and assoc.get("extrapolated", 0) > EXTRAPOLATED_SHARE * samples:
         k = assoc["extrapolated"]
         out.append(f"{k} of {samples} samples ({100.0 * k / samples:.0f} %) used an "
                    f"extrapolated reference: none came within reference_wait_s = {wait:g} s "
-                   f"after their stamps; {_set('reference_wait_s', longer)} waits longer")
+                   f"after their stamps; {wait_fix} waits longer")
     if not n or total * 2 <= n:
         return out
     reason, k = max(lost.items(), key=lambda kv: kv[1])
@@ -323,13 +326,13 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
     short_wait = bool(ref_period) and wait < ref_period and assoc.get("wait_expired", 0)
     fixes = {
         "stale_reference": (f"no reference came within reference_wait_s = {wait:g} s after "
-                            f"them (period {per}): {_set('reference_wait_s', longer)}"
+                            f"them (period {per}): {wait_fix}"
                             if short_wait else
                             f"the reference was over reference_timeout_s = {timeout:g} s away "
                             f"(period {per}): "
                             f"{_set('reference_timeout_s', max(ref_period or 0, 2 * timeout))}"),
         "beyond_extrapolation": f"no reference came within reference_wait_s = {wait:g} s "
-                                f"after them (period {per}): {_set('reference_wait_s', longer)}",
+                                f"after them (period {per}): {wait_fix}",
         "no_reference": "there was no reference yet at their stamps (it starts later, or the "
                         "clocks differ: --list shows both ranges; --time-offset)",
         "invalid_reference": "the reference had just been rejected ("

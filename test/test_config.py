@@ -15,9 +15,11 @@ from falm_monitor.config import (
     load_config,
     parameter_specs,
     params_from_yaml,
+    reach_of,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
+POSE = "geometry_msgs/msg/PoseStamped"
 
 
 def test_defaults_and_overrides():
@@ -168,3 +170,51 @@ def test_floats_read_as_yaml_1_2_reads_them_the_node_and_the_replay_alike(text, 
     assert params_from_yaml("x: '1e-12'\nn: 12\n") == {"x": "1e-12", "n": 12}  # quoted: text
     cfg = MonitorConfig.from_flat(params_from_yaml(f"alpha_resolution: {abs(value)}"))
     assert cfg.estimator.alpha_resolution == abs(value)
+
+
+# -- configurations that can never alarm -----------------------------------------------------
+NEVER = [  # (flat parameters, words of the one-line refusal)
+    ({"growth_condition": "p_bound", "p_max": 1.0}, "p_bound never exceeds"),
+    ({"growth_condition": "alpha_and_p_bound", "p_max": 1.0}, "p_bound never exceeds"),
+    ({"alpha_threshold": 1e6, "divergence_factor": 0.0}, "can never alarm"),
+    ({"alpha_resolution": 1000.0, "divergence_factor": 0.0}, "can never alarm"),
+    ({"hold_s": 1e6}, "hold_s"),
+    ({"eps": 1000.0}, "'eps'"),
+    ({"amplitude_floor": 1e9}, "can never alarm"),
+    ({"weights": [1e-300]}, "can never alarm"),
+    ({"min_samples": 1_000_000}, "never fills"),
+]
+
+
+@pytest.mark.parametrize("values, words", NEVER)
+def test_a_configuration_that_can_never_alarm_is_refused_in_one_line(values, words):
+    with pytest.raises(ConfigError) as e:
+        MonitorConfig().with_values(**values)
+    msg = str(e.value)
+    assert words in msg and "\n" not in msg and len("falm: error: " + msg) <= 200, msg
+
+
+def test_what_can_still_alarm_is_accepted():
+    """Near the bounds, but reachable: accepted (the rule refuses only the impossible)."""
+    MonitorConfig().with_values(growth_condition="alpha_or_p_bound", p_max=1.0)  # alpha can
+    MonitorConfig().with_values(amplitude_floor=1e8)  # 1e8 m of error is reachable
+    MonitorConfig(components=["attitude"], weights=[1.0], state_type=POSE,
+                  reference_type=POSE)  # pi rad > 1
+    MonitorConfig().with_values(min_samples=10_000, window_s=2.0)  # 5 kHz
+
+
+def test_the_reach_rule_against_its_closed_form():
+    """||W * REACH||_p: position 4e8 m, velocity 1e5 m/s per element, weights applied."""
+    cfg = MonitorConfig(weights=[2.0, 0.5])
+    want = math.sqrt(3 * (2.0 * 4e8) ** 2 + 3 * (0.5 * 1e5) ** 2)
+    assert reach_of(cfg) == pytest.approx(want, rel=1e-12)
+    inf = MonitorConfig(weights=[2.0, 0.5]).with_values(p=math.inf)
+    assert reach_of(inf) == pytest.approx(8e8, rel=1e-12)
+
+
+def test_duplicate_tolerance_keys_are_refused(tmp_path, capsys):
+    from falm_monitor.cli import main
+
+    rc = main(["replay", str(tmp_path), "--tolerance", "position=1,position=2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "given twice" in err and err.count("\n") == 1, err

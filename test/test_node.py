@@ -223,6 +223,13 @@ def test_parameters_through_the_services(harness):
     r = _set(h, "amplitude_limit", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
                                                    double_value=0.2))
     assert not r.successful and "'amplitude_limit'" in r.reason and "amplitude_floor" in r.reason
+    # a configuration that could never alarm, refused by the same rule as the replay's
+    r = _set(h, "amplitude_floor", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                   double_value=1e9))
+    assert not r.successful and "can never alarm" in r.reason, r.reason
+    r = _set(h, "min_samples", ParameterValue(type=ParameterType.PARAMETER_INTEGER,
+                                               integer_value=1_000_000))
+    assert not r.successful and "never fills" in r.reason, r.reason
     r = _set(h, "state_type", ParameterValue(type=ParameterType.PARAMETER_STRING,
                                               string_value="geometry_msgs/msg/PoseStamped"))
     assert not r.successful  # read-only: needs a restart

@@ -65,6 +65,7 @@ def test_the_node_starts_says_its_executor_and_stops_cleanly(sig):
 @pytest.mark.parametrize("args, words", [
     (("-p", "window_s:=0.0"), "parameter 'window_s'"),
     (("-p", "executor:=fast"), "parameter 'executor'"),
+    (("-p", "amplitude_floor:=1e9"), "can never alarm"),
 ])
 def test_a_bad_parameter_at_start_is_one_line(args, words):
     r = subprocess.run(node_cmd(*args), capture_output=True, text=True, timeout=60, cwd=ROOT)

@@ -184,9 +184,11 @@ def test_most_states_rejected_warns_with_the_dominant_reason_and_the_fix(tmp_pat
     waited = nxt - t > 0.39
     want = ~exact & np.where(waited, t - prev > 0.29, np.minimum(t - prev, nxt - t) > 0.29)
     assert stale == int(want.sum()) > 1500
-    assert any(f"{stale} of 3000 states had no usable sample because the reference was over "
-               "reference_timeout_s = 0.29 s away (period 1.5 s): --set reference_timeout_s=1.5"
-               in w for w in s["warnings"]), s["warnings"]
+    # the wait is shorter than the reference's period: waiting is the fix (interpolation),
+    # not a longer timeout (extrapolation over a slow reference)
+    assert any(f"{stale} of 3000 states had no usable sample because no reference came "
+               "within reference_wait_s = 0.39 s after them (period 1.5 s): --set "
+               "reference_wait_s=3 --set window_s=3" in w for w in s["warnings"]), s["warnings"]
 
 
 def write_cfg(tmp_path, **values):

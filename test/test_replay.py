@@ -196,13 +196,18 @@ def test_not_a_bag_truncated_corrupted_and_empty(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, err = run_cli(["replay", str(tmp_path / "empty"), "--out", str(tmp_path / "o")], capsys)
     assert rc == 2 and "not a ROS 2 bag" in err
-    # truncated mcap: half the file
+    # truncated mcap: half the file is its prefix (exit 3); cut inside its first chunk,
+    # nothing to read (exit 2)
     bag = make_bag(tmp_path / "trunc", n=3000)
     f = next(bag.glob("*.mcap"))
     data = f.read_bytes()
     f.write_bytes(data[: len(data) // 2])
     rc, err = run_cli(["replay", str(bag), "--out", str(tmp_path / "o1")], capsys)
+    assert rc == 3 and "truncated" in err and err.count("\n") == 1
+    f.write_bytes(data[:400])
+    rc, err = run_cli(["replay", str(bag), "--out", str(tmp_path / "o1b")], capsys)
     assert rc == 2 and err.startswith("falm: error:") and err.count("\n") == 1
+    assert "before its first whole chunk" in err
     # corrupted sqlite3: garbage over the database
     bag = make_bag(tmp_path / "corrupt", storage="sqlite3", n=1000)
     f = next(bag.glob("*.db3"))

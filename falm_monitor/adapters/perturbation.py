@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import ConfigError, MonitorConfig
-from ..interfaces import SIZES, TYPES
+from ..config import ConfigError, MonitorConfig, element_weights
+from ..interfaces import TYPES
 from .fields import Fields
 from .rotations import (
     attitude_error,
@@ -24,7 +24,6 @@ from .rotations import (
 from .rotations import yaw as yaw_of
 
 _KEY = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr"}
-_PLANAR_SIZES = {"position": 2, "velocity": 2, "attitude": 1, "angular_rate": 1}
 _AXES = {"position": "xyz", "velocity": "xyz", "attitude": "xyz", "angular_rate": "xyz"}
 _PLANAR_AXES = {"position": "xy", "velocity": "xy", "attitude": ("yaw",),
                 "angular_rate": "z"}
@@ -49,21 +48,8 @@ class Perturbation:
         self.components = comps
         self.planar = bool(config.planar)
         self.indices = tuple(int(i) for i in config.array_indices)
-        sizes_of = _PLANAR_SIZES if self.planar else SIZES
-        sizes = [len(self.indices) if c == "array" else sizes_of[c] for c in comps]
-        self.dim = sum(sizes)
-        w = [float(v) for v in config.weights]
-        if len(w) == 1:
-            full = w * self.dim
-        elif len(w) == len(comps):
-            full = [wi for wi, n in zip(w, sizes) for _ in range(n)]
-        elif len(w) == self.dim:
-            full = w
-        else:
-            raise ConfigError(
-                f"parameter 'weights': {len(w)} values fit neither 1, the {len(comps)} "
-                f"components nor the {self.dim} elements of dX"
-            )
+        full = element_weights(config)
+        self.dim = len(full)
         self.weights = tuple(full)
         self.weight_array = np.array(full)
         axes = _PLANAR_AXES if self.planar else _AXES

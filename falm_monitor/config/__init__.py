@@ -36,10 +36,12 @@ from .schema import (
     GROWTH_CONDITIONS,
     EstimatorConfig,
     MonitorConfig,
+    element_weights,
     parameter_specs,
+    reach_of,
 )
 
 __all__ = ["ALIGNMENTS", "FRAME_POLICIES", "GROWTH_CONDITIONS", "NODE_NAME", "ConfigError",
            "EstimatorConfig", "MonitorConfig", "ParamSpec", "check_value", "config_to_yaml",
-           "documented_yaml", "load_config", "load_values", "param", "parameter_specs",
-           "params_from_yaml", "shown"]
+           "documented_yaml", "element_weights", "load_config", "load_values", "param",
+           "parameter_specs", "params_from_yaml", "reach_of", "shown"]

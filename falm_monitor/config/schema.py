@@ -14,10 +14,58 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..interfaces import COMPONENTS, MESSAGE_TYPES, GrowthCondition
+from ..interfaces import (
+    ARR,
+    COMPONENTS,
+    MESSAGE_TYPES,
+    PLANAR_SIZES,
+    REACH,
+    SIZES,
+    GrowthCondition,
+)
 from .params import ConfigError, ParamSpec, _specs_of, _Validated, param, shown
 
 GROWTH_CONDITIONS = tuple(g.value for g in GrowthCondition)
+LN_DBL_MAX = math.log(1.7976931348623157e308)
+#: No navigation state comes faster: a window that needs more never fills.
+MAX_RATE_HZ = 1e4
+
+
+def element_weights(config: MonitorConfig) -> list[float]:
+    """Return the weight of each element of dX, from ``weights`` (the one expansion rule).
+
+    One value weighs every element, one per component weighs its elements, or one
+    per element. Raises ConfigError when the count fits none of them.
+    """
+    comps = list(config.components)
+    sizes_of = PLANAR_SIZES if config.planar else SIZES
+    sizes = [len(config.array_indices) if c == ARR else sizes_of[c] for c in comps]
+    dim = sum(sizes)
+    w = [float(v) for v in config.weights]
+    if len(w) == 1:
+        return w * dim
+    if len(w) == len(comps):
+        return [wi for wi, n in zip(w, sizes) for _ in range(n)]
+    if len(w) == dim:
+        return w
+    raise ConfigError(f"parameter 'weights': {len(w)} values fit neither 1, the {len(comps)} "
+                      f"components nor the {dim} elements of dX")
+
+
+def reach_of(config: MonitorConfig) -> float:
+    """Return the largest ||dX||_p any data could give: the weights times :data:`REACH`."""
+    comps = list(config.components)
+    sizes_of = PLANAR_SIZES if config.planar else SIZES
+    bounds = [REACH[c] for c in comps
+              for _ in range(len(config.array_indices) if c == ARR else sizes_of[c])]
+    v = [w * b for w, b in zip(element_weights(config), bounds)]
+    p = float(config.estimator.p)
+    if math.isinf(p):
+        return max(v)
+    top = max(v)
+    if top <= 0.0:
+        return 0.0
+    return top * sum((x / top) ** p for x in v) ** (1.0 / p)
 
 
 @dataclass(frozen=True)
@@ -119,7 +167,49 @@ class EstimatorConfig(_Validated):
         lo=0.0, hi=1e6,
     )
 
+    @property
+    def log_limit(self) -> float:
+        """Ln of the divergence limit (+inf: no divergence alarm)."""
+        if self.amplitude_limit > 0:
+            return math.log(self.amplitude_limit)
+        if self.divergence_factor > 0 and self.amplitude_floor > 0:
+            return math.log(self.divergence_factor * self.amplitude_floor)
+        return math.inf
+
+    def never_grows(self) -> str:
+        """Why the growth condition can never hold ('' if it can): one line.
+
+        The rule "can never alarm" (doc/configuration.md): with ``p_bound`` in
+        the condition, ``p_max`` 1 is never exceeded (p_bound <= 1); a growth
+        rate at the threshold (or at ``alpha_resolution``, below which alpha
+        reads 0) sustained over the window and the hold raises ln||dX|| by
+        ``alpha (window_s + hold_s)``; from the amplitude floor that must stay
+        below the largest double's logarithm.
+        """
+        mode = GrowthCondition(self.growth_condition)
+        p_dead = (f"p_bound never exceeds p_max = {self.p_max:g}; p_max below 1"
+                  if self.p_max >= 1.0 else "")
+        rate = max(self.alpha_threshold, self.alpha_resolution)
+        rise = rate * (self.window_s + self.hold_s)
+        room = LN_DBL_MAX - math.log(max(self.amplitude_floor, self.eps))
+        a_dead = (f"alpha > {rate:g}/s for window_s + hold_s = {self.window_s + self.hold_s:g}"
+                  f" s is ||dX|| x e^{rise:.3g}; lower alpha_threshold, alpha_resolution, "
+                  "hold_s" if rise > room else "")
+        dead = {GrowthCondition.ALPHA: a_dead, GrowthCondition.P_BOUND: p_dead,
+                GrowthCondition.ALPHA_OR_P_BOUND: a_dead and p_dead and f"{a_dead}; {p_dead}",
+                GrowthCondition.ALPHA_AND_P_BOUND: a_dead or p_dead}[mode]
+        return f"'{mode.value}' growth: {dead}" if dead else ""
+
     def _check_relations(self) -> None:
+        if self.amplitude_floor > 0 and self.eps >= self.amplitude_floor:
+            raise ConfigError(
+                f"parameter 'eps' = {self.eps!r} must be below 'amplitude_floor' = "
+                f"{self.amplitude_floor!r}: below eps ||dX|| reads as eps, growth there is "
+                "invisible")
+        why = self.never_grows()
+        if why:
+            raise ConfigError(("can never alarm (no divergence limit): " if self.log_limit ==
+                               math.inf else "the growth alarm can never rise: ") + why)
         if 0 < self.divergence_factor <= 1.0:
             raise ConfigError(
                 f"parameter 'divergence_factor' = {self.divergence_factor!r} must exceed 1 "
@@ -129,6 +219,10 @@ class EstimatorConfig(_Validated):
                 f"parameter 'amplitude_limit' = {self.amplitude_limit!r} must exceed "
                 f"'amplitude_floor' = {self.amplitude_floor!r} (or be 0 to disable)"
             )
+        if (self.min_samples - 1) / self.window_s > MAX_RATE_HZ:
+            raise ConfigError(
+                f"parameter 'min_samples' = {self.min_samples}: that many samples in window_s = "
+                f"{self.window_s:g} s need over {MAX_RATE_HZ:g} Hz, so the window never fills")
         if (self.min_samples - 1) * self.min_dt_s > self.window_s:
             raise ConfigError(
                 f"parameter 'min_dt_s' = {self.min_dt_s!r}: {self.min_samples} samples at "
@@ -288,6 +382,14 @@ class MonitorConfig(_Validated):
                               "the reference's frame; set one of them")
         if not isinstance(self.estimator, EstimatorConfig):
             raise ConfigError("parameter 'estimator' must be an EstimatorConfig")
+        element_weights(self)
+        est = self.estimator
+        reach = reach_of(self)
+        if reach <= max(est.amplitude_floor, est.eps):
+            raise ConfigError(
+                f"can never alarm: with these weights ||dX|| reaches at most {reach:.3g} (errors "
+                f"of 4e8 m, 1e5 m/s, pi rad), not amplitude_floor = {est.amplitude_floor:g}; "
+                "raise the weights (lower the tolerances)")
 
     # -- flat views ---------------------------------------------------------------
     def to_flat(self) -> dict[str, Any]:

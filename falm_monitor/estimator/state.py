@@ -59,7 +59,7 @@ class Params:
             settle_s=float(c.phase_settle_s), corr_s=float(c.noise_corr_s),
             alarm=AlarmThresholds(
                 log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
-                log_limit=_log_limit(c), alpha_threshold=float(c.alpha_threshold),
+                log_limit=c.log_limit, alpha_threshold=float(c.alpha_threshold),
                 p_max=float(c.p_max), mode=GrowthCondition(c.growth_condition),
                 hold_s=float(c.hold_s), clear_s=float(c.clear_s),
                 log_warn=(math.log(c.warning_floor) if c.warning_sigma > 0
@@ -67,12 +67,6 @@ class Params:
                                                         else math.inf)),
                 warn_sigma=float(c.warning_sigma)),
         )
-
-
-def _log_limit(c: EstimatorConfig) -> float:
-    """Ln of the divergence limit: amplitude_limit, else divergence_factor floors."""
-    limit = c.amplitude_limit or c.divergence_factor * c.amplitude_floor
-    return math.log(limit) if limit > 0 else math.inf
 
 
 @dataclass(slots=True)
