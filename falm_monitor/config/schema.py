@@ -179,7 +179,7 @@ class EstimatorConfig(_Validated):
     def never_grows(self) -> str:
         """Why the growth condition can never hold ('' if it can): one line.
 
-        The rule "can never alarm" (doc/configuration.md): with ``p_bound`` in
+        The rule "can never alarm" (doc/alarm.md): with ``p_bound`` in
         the condition, ``p_max`` 1 is never exceeded (p_bound <= 1); a growth
         rate at the threshold (or at ``alpha_resolution``, below which alpha
         reads 0) sustained over the window and the hold raises ln||dX|| by
