@@ -77,6 +77,67 @@ def _remove(path: Path) -> None:
         shutil.rmtree(path)
 
 
+def _manifest(folder: Path) -> set[str] | None:
+    """Return the names a falm run wrote into ``folder`` (None: its mark lists none)."""
+    try:
+        text = (folder / RUN_MARK).read_text(encoding="utf-8")
+    except OSError:
+        return None
+    names = [ln[2:] for ln in text.splitlines() if ln.startswith("- ")]
+    return set(names) if names else None
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """Return what ``path`` is now (device, inode; None when absent), to see a change."""
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+#: a run's temporary siblings: .NAME.part-PID-xxxx (results being written) and
+#: .NAME.old-PID-xxxx (the folder it replaces, while it is removed)
+_TEMP_KINDS = ("part", "old")
+
+
+def sweep_stale(folder: Path) -> int:
+    """Remove the temporary siblings a run killed part-way left in ``folder``.
+
+    Only those whose process is gone (the PID in the name); returns how many.
+    """
+    n = 0
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return 0
+    for p in entries:
+        name = p.name
+        if not name.startswith("."):
+            continue
+        for kind in _TEMP_KINDS:
+            tag = f".{kind}-"
+            if tag not in name:
+                continue
+            pid = name.rsplit(tag, 1)[1].split("-", 1)[0]
+            if not pid.isdigit() or int(pid) == os.getpid():
+                continue
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                with suppress(OSError):
+                    _remove(p)
+                    n += 1
+            except OSError:  # alive under another user: not ours
+                pass
+    return n
+
+
+def _temp_dir(final: Path, kind: str) -> Path:
+    return Path(tempfile.mkdtemp(prefix=f".{final.name}.{kind}-{os.getpid()}-",
+                                 dir=final.parent))
+
+
 def _only_a_failure(folder: Path) -> bool:
     """Whether ``folder`` holds just a failed run's marker (no results to protect)."""
     names = {p.name for p in folder.iterdir()}
@@ -102,13 +163,19 @@ class RunOutput:
     """
 
     def __init__(self, final: Path, overwrite: bool = False) -> None:
-        self.final = Path(final)
+        self.given = Path(final)
+        self.final = Path(os.path.abspath(final))  # '.', 'a/..': a name to swap
         self.overwrite = overwrite
         self.path: Path | None = None
         self.done = False
+        self._seen: tuple[int, int] | None = None
 
     def __enter__(self) -> RunOutput:
         f = self.final
+        here = Path(os.getcwd())
+        if f == here or f in here.parents:
+            raise OutputError(f"output folder {self.given} is the folder you are in (or holds "
+                              "it): give a new folder, e.g. --out results")
         if f.is_symlink() or (f.exists() and not f.is_dir()):
             raise OutputError(f"output {f} exists and is not a folder; give a folder")
         if f.is_dir() and any(f.iterdir()):
@@ -118,9 +185,18 @@ class RunOutput:
             if not (f / RUN_MARK).is_file():
                 raise OutputError(f"output folder {f} holds files that are not the results "
                                   "of a falm run: refusing to replace it; give another --out")
+            wrote = _manifest(f)
+            foreign = sorted({p.name for p in f.iterdir()} - (wrote or set()) - {RUN_MARK}
+                             ) if wrote is not None else []
+            if foreign:
+                raise OutputError(f"output folder {f} holds files no falm run wrote there "
+                                  f"({', '.join(foreign[:3])}): move them, or give another "
+                                  "--out")
         try:
             f.parent.mkdir(parents=True, exist_ok=True)
-            self.path = Path(tempfile.mkdtemp(prefix=f".{f.name}.part-", dir=f.parent))
+            sweep_stale(f.parent)
+            self._seen = _identity(f)
+            self.path = _temp_dir(f, "part")
             (self.path / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
         except OSError as err:
             raise OutputError(f"cannot create output folder {f}: {os_problem(err)}") from None
@@ -133,19 +209,35 @@ class RunOutput:
                       "were complete", getattr(exc, "details", None))
 
     def commit(self) -> None:
-        """Swap the finished folder in place of ``final``."""
+        """Swap the finished folder in place of ``final``.
+
+        Refused when ``final`` changed since this run began (another run wrote it
+        meanwhile) and ``overwrite`` was not given: never one run's results
+        silently replaced by another's.
+        """
+        if self._taken():
+            raise OutputError(f"output folder {self.final} was written by another run while "
+                              "this one ran; give each run its own --out (or --overwrite)")
         try:
+            names = sorted(p.name for p in self.path.iterdir() if p.name != RUN_MARK)
+            (self.path / RUN_MARK).write_text(
+                _MARK_TEXT + "".join(f"- {n}\n" for n in names), encoding="utf-8")
             self._swap(self.path)
         except OSError as err:
             raise OutputError(f"cannot move the results into {self.final}: "
                               f"{os_problem(err)}") from None
         self.done = True
 
+    def _taken(self) -> bool:
+        """Whether another run wrote ``final`` since this one began (without overwrite)."""
+        return not self.overwrite and _identity(self.final) != self._seen and not (
+            self.final.is_dir() and _only_a_failure(self.final))
+
     def _swap(self, new: Path) -> None:
         f = self.final
         old = None
         if f.exists() or f.is_symlink():
-            old = Path(tempfile.mkdtemp(prefix=f".{f.name}.old-", dir=f.parent))
+            old = _temp_dir(f, "old")
             os.rmdir(old)
             os.rename(f, old)
         os.rename(new, f)
@@ -164,11 +256,12 @@ class RunOutput:
             return
         with suppress(OSError):
             _remove(self.path)
+        if self._taken():  # another run's results are there now: not ours to mark
+            return
         marker = {**(details or {}), "status": "failed", "complete": False, "error": message}
         tmp = None
         try:
-            tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.part-",
-                                        dir=self.final.parent))
+            tmp = _temp_dir(self.final, "part")
             (tmp / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
             (tmp / "summary.json").write_text(json.dumps(marker, indent=2, default=str) + "\n",
                                               encoding="utf-8")
@@ -396,3 +489,32 @@ class OutputBag:
                 if exc_type is None:
                     raise OutputError(f"cannot write the output bag: {os_problem(err)}") \
                         from None
+
+
+def out_names(logs: list[Path]) -> list[str]:
+    """One folder name per log: its path below the logs' common folder, '/' as '__'.
+
+    The rule of every command that writes several logs' results (``falm replay A B``,
+    ``falm fleet``): distinct names, never '.', '..' or hidden; a name already taken
+    (a log named like another's numbered name) takes the next free number.
+    """
+    if not logs:
+        return []
+    full = [p.resolve() for p in logs]
+    parents = [q.parent for q in full]
+    common = Path(*Path(parents[0]).parts)
+    for q in parents[1:]:
+        while common not in (q, *q.parents):
+            common = common.parent
+    names, seen = [], set()
+    for q in full:
+        rel = q.relative_to(common)
+        name = "__".join(rel.parts) or q.name
+        name = name.lstrip(".") or "log"
+        base, k = name, 1
+        while name in seen:
+            k += 1
+            name = f"{base}-{k}"
+        seen.add(name)
+        names.append(name)
+    return names

@@ -34,7 +34,7 @@ from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, s
 from .errors import ExitCode, FalmError, InputError
 from .frames import check_frames
 from .interfaces import COMPONENTS, MESSAGE_TYPES
-from .outputs import CSV_COLUMNS, CsvSink, OutputBag, RunOutput, write_text_atomic
+from .outputs import CSV_COLUMNS, CsvSink, OutputBag, RunOutput, out_names, write_text_atomic
 from .pipeline import MonitorPipeline
 from .pipeline_batch import match_arrays, process_arrays
 from .reading import Plan, check_overlap, list_topics, probe, read_chunks, resolve
@@ -420,19 +420,10 @@ def overrides_of(args: argparse.Namespace) -> dict:
 
 
 def _out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
-    """One folder per log, distinct, always inside ``out`` (never '..' or '.')."""
+    """One folder per log, distinct, always inside ``out`` (:func:`~.outputs.out_names`)."""
     if len(logs) == 1:
         return [out]
-    seen: dict[str, int] = {}
-    dirs = []
-    for b in logs:
-        name = Path(b).resolve().name
-        if name in ("", ".", "..") or name.startswith("."):
-            name = "log" + name.replace(".", "_")
-        k = seen.get(name, 0)
-        seen[name] = k + 1
-        dirs.append(out / (name if k == 0 else f"{name}-{k}"))
-    return dirs
+    return [out / name for name in out_names([Path(b) for b in logs])]
 
 
 def settings_of(items: Sequence[str]) -> dict:

@@ -168,19 +168,76 @@ def test_colliding_names_and_dot_paths_stay_inside_out(tmp_path, capsys, monkeyp
     out = tmp_path / "out"
     rc, err = cli([str(a), str(b), "--out", str(out), *CFG_ARGS], capsys)
     assert rc == 0, err
-    assert sorted(p.name for p in out.iterdir()) == ["bag", "bag-1"]
-    assert status(out / "bag") == status(out / "bag-1") == "ok"
+    # named by their paths below the common folder, as the fleet names them
+    assert sorted(p.name for p in out.iterdir()) == ["a__bag", "b__bag"]
+    assert status(out / "a__bag") == status(out / "b__bag") == "ok"
     # '.' and '..' as logs: folders inside --out, never the cwd or its parent
     monkeypatch.chdir(tmp_path / "a" / "bag")
     out2 = tmp_path / "out2"
     rc, err = cli([".", str(b), "--out", str(out2), *CFG_ARGS], capsys)
     assert rc == 0, err
     assert {p.parent for p in out2.iterdir()} == {out2}
-    assert sorted(p.name for p in out2.iterdir()) == ["bag", "bag-1"]
+    assert sorted(p.name for p in out2.iterdir()) == ["a__bag", "b__bag"]
     monkeypatch.chdir(tmp_path / "a" / "bag")
     rc, err = cli(["..", str(b), "--out", str(tmp_path / "out3"), *CFG_ARGS], capsys)
     assert rc == 2  # '..' is not a bag, said; and its folder is inside out3
     assert {p.parent for p in (tmp_path / "out3").iterdir()} == {tmp_path / "out3"}
+
+
+def test_logs_named_alike_and_like_a_numbered_name_never_share_a_folder(tmp_path, capsys):
+    """p/a, q/a and r/a-1: three folders, three results (no numbered name reused)."""
+    logs = [flight_bag(tmp_path / d / n, n=300) for d, n in (("p", "a"), ("q", "a"),
+                                                             ("r", "a-1"))]
+    out = tmp_path / "out"
+    rc, err = cli([*map(str, logs), "--out", str(out), *CFG_ARGS], capsys)
+    assert rc == 0, err
+    folders = sorted(p.name for p in out.iterdir())
+    assert len(folders) == 3 and all(status(out / f) == "ok" for f in folders), folders
+    assert sorted(json.loads((out / f / "summary.json").read_text())["log"]
+                  for f in folders) == sorted(str(p) for p in logs)
+    from falm_monitor.outputs import out_names
+    assert out_names([Path("/x/a"), Path("/y/a"), Path("/x/a-2"), Path("/z/a")]) == [
+        "x__a", "y__a", "x__a-2", "z__a"]
+    assert len(set(out_names([Path("/x/a"), Path("/x/a")]))) == 2  # asked twice: two names
+
+
+def test_out_dot_and_concurrent_runs_and_foreign_files_are_refused(tmp_path, capsys,
+                                                                   monkeypatch):
+    bag = flight_bag(tmp_path / "bag", n=300)
+    res = tmp_path / "res"
+    res.mkdir()
+    monkeypatch.chdir(res)
+    rc, err = cli([str(bag), "--out", ".", *CFG_ARGS], capsys)
+    assert rc == 2 and "the folder you are in" in err and err.count("\n") == 1
+    monkeypatch.chdir(tmp_path)
+    assert cli([str(bag), "--out", str(res), *CFG_ARGS], capsys)[0] == 0
+    (res / "notes.txt").write_text("mine")  # a user's file in an old result folder
+    rc, err = cli([str(bag), "--out", str(res), "--overwrite", *CFG_ARGS], capsys)
+    assert rc == 2 and "notes.txt" in err and (res / "notes.txt").read_text() == "mine"
+    # another run fills the folder while this one runs: refused at the swap, not replaced
+    from falm_monitor.errors import OutputError
+    from falm_monitor.outputs import RunOutput
+
+    late = tmp_path / "late"
+    with pytest.raises(OutputError, match="another run"), RunOutput(late) as run:
+        (run.path / "summary.json").write_text("{}")
+        assert cli([str(bag), "--out", str(late), *CFG_ARGS], capsys)[0] == 0
+        run.commit()
+    assert status(late) == "ok"  # the other run's results stand
+
+
+def test_temporary_folders_of_a_killed_run_are_swept(tmp_path, capsys):
+    bag = flight_bag(tmp_path / "bag", n=300)
+    dead = 4194305  # beyond Linux's pid_max: a process long gone
+    for kind in ("part", "old"):
+        d = tmp_path / f".o.{kind}-{dead}-abc"
+        d.mkdir()
+        (d / "indicators.csv").write_text("1,2\n")
+    alive = tmp_path / f".o.part-{os.getpid()}-abc"  # this process: not swept
+    alive.mkdir()
+    assert cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)[0] == 0
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("."))
+    assert left == [alive.name]
 
 
 def test_a_symlink_planted_in_out_is_not_followed(tmp_path, capsys):

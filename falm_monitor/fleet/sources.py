@@ -21,6 +21,9 @@ from pathlib import Path
 
 from ..bags import sniff
 from ..errors import InputError
+from ..outputs import out_names  # the one naming rule, shared with replay
+
+__all__ = ["LOG_SUFFIXES", "discover", "out_names"]
 
 LOG_SUFFIXES = (".bag", ".mcap", ".db3", ".ulg")
 
@@ -73,27 +76,3 @@ def discover(sources: list[str | Path]) -> list[Path]:
     if not logs:
         raise InputError("no log found in " + ", ".join(str(s) for s in sources))
     return sorted({p.resolve(): p for p in logs}.values(), key=lambda q: str(q.resolve()))
-
-
-def out_names(logs: list[Path]) -> list[str]:
-    """One folder name per log: its path below the logs' common folder, '/' as '__'."""
-    if not logs:
-        return []
-    full = [p.resolve() for p in logs]
-    parents = [q.parent for q in full]
-    common = Path(*Path(parents[0]).parts)
-    for q in parents[1:]:
-        while common not in (q, *q.parents):
-            common = common.parent
-    names, seen = [], set()
-    for q in full:
-        rel = q.relative_to(common)
-        name = "__".join(rel.parts) or q.name
-        name = name.lstrip(".") or "log"
-        base, k = name, 1
-        while name in seen:
-            k += 1
-            name = f"{base}-{k}"
-        seen.add(name)
-        names.append(name)
-    return names
