@@ -282,8 +282,12 @@ def csv_text(block: np.ndarray) -> str:
     return "".join(fmt % r + "\n" for r in map(tuple, block.tolist()))
 
 
-def _die_with_parent() -> None:
-    """Ask Linux for SIGKILL when the parent dies (the replay killed with -9)."""
+def die_with_parent() -> None:
+    """Ask Linux for SIGKILL when the parent dies (the replay or the fleet killed with -9).
+
+    A fleet worker's parent is the forkserver, which exits when the fleet dies: so the
+    workers go, and with them the resource tracker they hold open.
+    """
     if sys.platform.startswith("linux"):
         with suppress(Exception):
             import ctypes
@@ -295,7 +299,7 @@ def _die_with_parent() -> None:
 def _csv_worker(path: str, queue, errors, parent: int) -> None:  # runs in a child process
     import queue as q
 
-    _die_with_parent()
+    die_with_parent()
     try:
         with open(path, "a", encoding="ascii", newline="") as fh:
             while True:

@@ -215,3 +215,83 @@ def test_dask_local_from_the_command_line(fleet_dir, tmp_path, capsys):
                  "--dask", "local", "--jobs", "2"]) == 0
     assert tree(tmp_path / "a") == tree(tmp_path / "b")
     capsys.readouterr()
+
+
+def _descendants(pid: int) -> set[int]:
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = {int(x) for x in (task / "children").read_text().split()}
+            except OSError:
+                continue
+            todo += list(kids - out)
+            out |= kids
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_kill_9_of_the_fleet_leaves_no_process(tmp_path):
+    """Workers, the forkserver and the resource tracker go with the fleet they served."""
+    import subprocess
+    import sys
+
+    for i in range(4):
+        small_bag(tmp_path / "logs" / f"run{i}", i, n=60_000)
+    p = subprocess.Popen([sys.executable, "-m", "falm_monitor", "fleet", str(tmp_path / "logs"),
+                          *ARGS, "--jobs", "2", "--quiet", "--out", str(tmp_path / "o")],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    family: set[int] = set()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(family) < 3:  # forkserver + 2 workers
+        family |= _descendants(p.pid)
+        time.sleep(0.05)
+    assert len(family) >= 3, family
+    time.sleep(0.5)
+    family |= _descendants(p.pid)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(q) for q in family):
+        time.sleep(0.1)
+    left = {q: Path(f"/proc/{q}/cmdline").read_bytes()[:120] for q in family if _alive(q)}
+    for q in left:
+        os.kill(q, signal.SIGKILL)
+    assert not left, left
+
+
+def test_hidden_folders_and_falm_results_are_skipped_and_listed(tmp_path, capsys):
+    """A fleet whose --out is inside its sources never replays its own output bags."""
+    small_bag(tmp_path / "logs" / "run0", 0)
+    small_bag(tmp_path / "logs" / ".cache" / "old", 1)
+    out = tmp_path / "logs" / "falm-out"
+    for _ in range(2):
+        rc = main(["fleet", str(tmp_path / "logs"), *ARGS, "--jobs", "1", "--quiet",
+                   "--write-bag", "--out", str(out), "--overwrite"])
+        err = capsys.readouterr().err
+        assert rc == 0, err
+        doc = json.loads((out / "fleet.json").read_text())
+        assert [r["name"] for r in doc["logs"]] == ["run0"], doc["logs"]
+    assert "skipped 2 folder(s): .cache (hidden), falm-out (a falm result folder)" in err
+    skipped: list = []
+    assert discover([tmp_path / "logs" / ".cache"], skipped)  # named: replayed
+    assert not skipped
+
+
+def test_a_malformed_dask_address_is_one_line(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    small_bag(tmp_path / "logs" / "run0", 0)
+    rc = main(["fleet", str(tmp_path / "logs"), *ARGS, "--dask", "nonsense",
+               "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "not a scheduler address" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and len(err) <= 201, err

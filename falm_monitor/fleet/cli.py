@@ -57,7 +57,13 @@ def run_fleet(sources: list, config, explicit: frozenset, out: Path, *, jobs: in
         InputError: no log in the sources, or a Dask scheduler that cannot be reached.
         OutputError: ``out`` cannot be used.
     """
-    logs = discover(sources)
+    skipped: list = []
+    logs = discover(sources, skipped)
+    if skipped:
+        what = ", ".join(f"{p.name} ({why})" for p, why in skipped[:4])
+        print(f"falm fleet: skipped {len(skipped)} folder(s): {what}"
+              + (" ..." if len(skipped) > 4 else "") + "; name one as a source to replay it",
+              file=sys.stderr)
     names = out_names(logs)
     client = dask_client(dask) if isinstance(dask, str) else dask
     try:

@@ -30,6 +30,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..outputs import die_with_parent
+
 LOST = ("the worker running it was lost twice (killed, out of memory, or a crash); "
         "replay it alone with falm replay to see why")
 
@@ -103,6 +105,30 @@ def _context():
     return ctx
 
 
+def _worker_init() -> None:
+    """Make a pool worker die with the fleet that started it, even by kill -9.
+
+    Its parent is the forkserver, which only exits once no process holds its
+    "alive" pipe, and every worker holds it: so a worker watches the fleet
+    process itself (multiprocessing's parent sentinel, ready when it is gone) and
+    ends then; the forkserver and the resource tracker follow. Linux's parent-death
+    signal covers a forkserver that dies first.
+    """
+    import threading
+    from multiprocessing.connection import wait as wait_ready
+
+    die_with_parent()
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.sentinel is None:
+        return
+
+    def watch() -> None:
+        wait_ready([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="falm-fleet-parent", daemon=True).start()
+
+
 def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome], None]
               ) -> list[Outcome]:
     """Run the tasks on a local pool of ``jobs`` processes (module docstring).
@@ -119,8 +145,8 @@ def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome
     while todo:
         started_before = sum(attempts_of(work, t.index) for t in todo)
         made_before, retry_before = len(outcomes), len(retry)
-        with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo))), mp_context=ctx) \
-                as pool:
+        with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo))), mp_context=ctx,
+                                 initializer=_worker_init) as pool:
             futs = {}
             for t in todo:
                 try:
@@ -206,3 +232,6 @@ def dask_client(address: str):
     except (OSError, TimeoutError) as err:
         raise InputError(f"--dask {address}: cannot reach the scheduler ({one_line(err)})"
                          ) from None
+    except (ValueError, TypeError) as err:  # distributed's parse of the address
+        raise InputError(f"--dask {address}: not a scheduler address ({one_line(err)}); "
+                         "give tcp://HOST:PORT or 'local'") from None

@@ -12,6 +12,10 @@ Rules (stated once, tested in ``test/test_fleet.py``):
   (``**`` recursive), expanded by the same rules.
 * A source that is none of these is an error naming it; a log found twice is
   replayed once. Logs are replayed and reported in sorted path order.
+* A search skips hidden entries (a name starting with '.') and the result folders
+  of falm runs (they hold ``.falm-run``: a fleet's --out inside its sources, with
+  ``--write-bag``, must not replay its own output bags); every folder skipped is
+  listed (``skipped``), and a source named explicitly is never skipped.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from pathlib import Path
 
 from ..bags import sniff
 from ..errors import InputError
-from ..outputs import out_names  # the one naming rule, shared with replay
+from ..outputs import RUN_MARK, out_names  # out_names: the one naming rule, shared with replay
 
 __all__ = ["LOG_SUFFIXES", "discover", "out_names"]
 
@@ -32,32 +36,41 @@ def _is_log_file(p: Path) -> bool:
     return p.is_file() and (p.suffix.lower() in LOG_SUFFIXES or sniff(p) is not None)
 
 
-def _search(folder: Path) -> list[Path]:
+def _search(folder: Path, skipped: list[tuple[Path, str]]) -> list[Path]:
     if (folder / "metadata.yaml").is_file():
         return [folder]
     found = []
     for child in sorted(folder.iterdir()):
         if child.name.startswith("."):
+            if child.is_dir() or _is_log_file(child):
+                skipped.append((child, "hidden"))
+            continue
+        if child.is_dir() and (child / RUN_MARK).exists():
+            skipped.append((child, "a falm result folder"))
             continue
         if child.is_dir():
-            found += _search(child)
+            found += _search(child, skipped)
         elif child.suffix.lower() in LOG_SUFFIXES and _is_log_file(child):
             found.append(child)
     return found
 
 
-def discover(sources: list[str | Path]) -> list[Path]:
+def discover(sources: list[str | Path], skipped: list[tuple[Path, str]] | None = None
+             ) -> list[Path]:
     """Return the logs the sources name (module docstring), sorted, each once.
+
+    ``skipped`` (if given) receives (path, why) of each folder a search passed over.
 
     Raises:
         InputError: a source that does not exist (and matches nothing as a glob),
             or sources that hold no log at all.
     """
     logs: set[Path] = set()
+    skipped = skipped if skipped is not None else []
     for src in sources:
         p = Path(src)
         if p.is_dir():
-            logs.update(_search(p))
+            logs.update(_search(p, skipped))
         elif p.exists():
             if not _is_log_file(p):
                 raise InputError(f"{p}: not a log (rosbag2, ROS 1 bag, mcap, db3 or ULog)")
@@ -66,7 +79,7 @@ def discover(sources: list[str | Path]) -> list[Path]:
             hits = [Path(h) for h in sorted(glob.glob(str(src), recursive=True))]
             for h in hits:
                 if h.is_dir():
-                    logs.update(_search(h))
+                    logs.update(_search(h, skipped))
                 elif _is_log_file(h):
                     logs.add(h)
             if not hits:
