@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
+from .config import ConfigError
 from .errors import InputError
 
 MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
@@ -50,7 +51,12 @@ def one_line(err: BaseException, limit: int = 160) -> str:
 
 
 def sniff(path: Path) -> str | None:
-    """Return the storage format of a file by its first bytes (mcap, sqlite3, ros1, ulog)."""
+    """Return the storage format of a file by its first bytes (mcap, sqlite3, ros1, ulog).
+
+    Only a regular file is opened: a FIFO or a device would block the read.
+    """
+    if not Path(path).is_file():
+        return None
     try:
         with open(path, "rb") as fh:
             head = fh.read(16)
@@ -217,6 +223,8 @@ def open_log(path: Path) -> BagSource:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
+    if not path.is_dir() and not path.is_file():
+        raise InputError(f"{path}: not a regular file nor a folder (a pipe or a device?)")
     src = BagSource(path)
     try:
         if path.is_dir():
@@ -266,18 +274,20 @@ def _open_folder(src: BagSource, path: Path) -> None:
 
 
 def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
-    import yaml
+    from .config.files import load_yaml
 
     _sweep_decompressed()
+    if not meta.is_file():
+        raise InputError(f"{meta}: not a regular file (a pipe or a device?)")
     try:
-        info = yaml.safe_load(meta.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
+        info = load_yaml(meta, "rosbag2 metadata")["rosbag2_bagfile_information"]
         version = int(info["version"])
         files = [path / Path(f).name for f in info["relative_file_paths"]]
         storage = str(info["storage_identifier"])
         topics = info.get("topics_with_message_count") or []
         mode = str(info.get("compression_mode", "") or "").lower()
         fmt = str(info.get("compression_format", "") or "")
-    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError,
+    except (OSError, UnicodeDecodeError, ConfigError, KeyError, TypeError,
             ValueError) as err:
         raise InputError(f"{meta}: not valid rosbag2 metadata ({one_line(err, 80)})") from None
     if version > 9:
@@ -288,6 +298,10 @@ def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
         twice = sorted({f.name for f in files if files.count(f) > 1})
         src.notes.append(f"{meta}: lists {', '.join(twice[:3])} more than once; read once")
         files = unique
+    odd = [f.name for f in files if f.exists() and not f.is_file()]
+    if odd:
+        raise InputError(f"{path}: storage file {odd[0]} is not a regular file (a pipe or a "
+                         "device?)")
     missing = [str(f.name) for f in files if not f.exists()]
     if missing:
         raise InputError(f"{path}: storage files listed in metadata.yaml are missing: "

@@ -22,6 +22,7 @@ worst contiguous growing stretch with its growth factor exp(integral alpha).
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -452,13 +453,21 @@ def rank_runs(summaries: Sequence[dict], horizon: float) -> str:
     return "\n".join(lines)
 
 
+#: characters XML 1.0 cannot hold: controls but tab, newline, return; surrogates; FFFE/FFFF
+_NOT_XML = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
+
+
 def write_junit(path: Path, results: Sequence[tuple[str, dict | None, str | None]]) -> None:
     """JUnit XML: a test case per log; failure when alarmed; error when unusable or partial.
 
     ``time`` is the wall time of each replay; the log's duration is a property.
     """
     def q(text: str) -> str:
-        return escape(text, {'"': "&quot;"})
+        # XML 1.0 has no way to write most control characters (a path may hold them,
+        # and lone surrogates from undecodable names): written as \xNN, the file parses
+        text = _NOT_XML.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256
+                            else f"\\u{ord(m.group()):04x}", text)
+        return escape(text, {'"': "&quot;", "\n": "&#10;", "\r": "&#13;", "\t": "&#9;"})
 
     fails = errors = 0
     cases = []

@@ -449,3 +449,58 @@ def test_a_truncated_mcap_keeps_its_prefix_marked_incomplete(tmp_path, capsys, c
         assert cut - 0.1 < s["n_state"] / 20_000 <= cut
     else:  # only the summary was cut: every message is there
         assert s["n_state"] == 20_000
+
+
+# -- hostile files: an alias bomb, a FIFO ---------------------------------------------------------
+BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{c}: &{c} [{', '.join(['*' + p] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi"))
+
+
+def test_a_yaml_alias_bomb_is_refused_at_once(tmp_path, capsys):
+    from falm_monitor.config import ConfigError, load_config
+
+    cfg = tmp_path / "bomb.yaml"
+    cfg.write_text("falm_monitor:\n  ros__parameters:\n    " + BOMB.replace("\n", "\n    "))
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="aliases"):
+        load_config(cfg)
+    bag = flight_bag(tmp_path / "bag", n=200)
+    meta = bag / "metadata.yaml"
+    meta.write_text(BOMB + meta.read_text())
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc == 2 and "aliases" in err and err.count("\n") == 1, err
+    assert time.monotonic() - t0 < 10.0
+
+
+@pytest.mark.parametrize("where", ["log", "storage", "config"])
+def test_a_fifo_in_place_of_a_file_is_refused_not_waited_on(tmp_path, where):
+    bag = flight_bag(tmp_path / "bag", n=200)
+    args = [str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS]
+    if where == "log":
+        os.mkfifo(tmp_path / "pipe.mcap")
+        args[0] = str(tmp_path / "pipe.mcap")
+    elif where == "storage":
+        f = next(bag.glob("*.mcap"))
+        f.unlink()
+        os.mkfifo(f)
+    else:
+        os.mkfifo(tmp_path / "cfg.yaml")
+        args += ["--config", str(tmp_path / "cfg.yaml")]
+    r = subprocess.run([sys.executable, "-m", "falm_monitor", "replay", *args],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a regular file" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+
+
+def test_junit_stays_well_formed_whatever_a_log_path_holds(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    from falm_monitor.summary import write_junit
+
+    odd = "/logs/a\x01b\x1b[31m\udcff\nc\x7f\ufffe.mcap"
+    j = tmp_path / "j.xml"
+    write_junit(j, [(odd, None, "damaged\x00 at \x07"), ("/logs/ok", None, "x")])
+    root = ET.parse(j).getroot()
+    assert root.get("errors") == "2"
+    names = [c.get("name") for c in root.iter("testcase")]
+    assert names[0] == "/logs/a\\x01b\\x1b[31m\\udcff\nc\x7f\\ufffe.mcap"

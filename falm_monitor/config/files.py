@@ -14,13 +14,26 @@ from typing import Any
 from .params import NODE_NAME, ConfigError, shown
 from .schema import MonitorConfig, parameter_specs
 
+#: largest YAML text read (a parameter file, a bag's metadata): far above any real one
+MAX_YAML_BYTES = 4 << 20
+
 
 def _yaml_loader():
-    """Return a SafeLoader that refuses duplicate keys (PyYAML keeps the last)."""
+    """Return a SafeLoader that refuses duplicate keys (PyYAML keeps the last) and aliases.
+
+    An alias (``*name``) is refused where it is used: a few hundred bytes of
+    nested aliases expand to gigabytes (a "billion laughs"), and neither ROS 2
+    parameter files nor rosbag2 metadata use them.
+    """
     import yaml  # PyYAML: the format ROS 2 parameter files use; a dependency
 
     class _Loader(yaml.SafeLoader):
-        pass
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.events.AliasEvent):
+                event = self.peek_event()
+                raise ConfigError(f"line {event.start_mark.line + 1}: YAML aliases "
+                                  f"(*{event.anchor}) are not supported; write the value out")
+            return super().compose_node(parent, index)
 
     def mapping(loader, node, deep=False):
         seen = set()
@@ -50,6 +63,9 @@ def _yaml_loader():
 def _yaml_safe_load(text: str, source: str) -> Any:
     import yaml
 
+    if len(text) > MAX_YAML_BYTES:
+        raise ConfigError(f"{source}: {len(text)} bytes of YAML, more than any parameter "
+                          f"file ({MAX_YAML_BYTES} at most)")
     try:
         return yaml.load(text, Loader=_yaml_loader())  # noqa: S506 (a SafeLoader)
     except ConfigError as err:
@@ -126,8 +142,11 @@ def load_values(path: str | Path | None, notes: list[str] | None = None) -> dict
     if path is None:
         return {}
     p = Path(path)
+    if p.exists() and not p.is_file() and not p.is_dir():  # a FIFO, a device: would block
+        raise ConfigError(f"config file {p} is not a regular file (a pipe or a device?); "
+                          "give a YAML file")
     try:
-        text = p.read_text(encoding="utf-8")
+        text = read_text_bounded(p)
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {p}") from None
     except IsADirectoryError:
@@ -135,6 +154,23 @@ def load_values(path: str | Path | None, notes: list[str] | None = None) -> dict
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read config file {p}: {shown(str(err))}") from None
     return params_from_yaml(text, str(p), notes=notes)
+
+
+def read_text_bounded(p: Path, limit: int = MAX_YAML_BYTES) -> str:
+    """Read a text file of at most ``limit`` bytes (a bigger one is no parameter file)."""
+    with open(p, "rb") as fh:
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        raise ConfigError(f"{p}: more than {limit} bytes, not a parameter file")
+    return data.decode("utf-8")
+
+
+def load_yaml(path: Path, source: str | None = None) -> Any:
+    """Read a YAML file (a bag's metadata) with the parameter files' safe loader.
+
+    ``source`` names it in errors (default: the path).
+    """
+    return _yaml_safe_load(read_text_bounded(Path(path)), source or str(path))
 
 
 def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
