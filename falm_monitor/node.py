@@ -35,6 +35,7 @@ import contextlib
 import importlib
 import math
 import signal
+import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -65,6 +66,7 @@ from .status import (
     _FRAME_REASONS,
     INDICATOR_LABELS,
     LEVEL_NAMES,
+    WARN,
     InputRate,
     alarm_level,
     indicator_vector,
@@ -168,9 +170,16 @@ class _Monitor:
         if cfg is None or not hasattr(self, "pipeline"):
             return
         self.config = cfg
+        # the counters are totals since start: a change resets the window, not them
+        self._carried = _sum_counts(self._carried, self._counts(self.pipeline))
         self.pipeline = self._make_pipeline(cfg)
         names = ", ".join(p.name for p in params)
         self.get_logger().info(f"parameters changed ({names}): window reset")
+
+    @staticmethod
+    def _counts(pipe: MonitorPipeline) -> dict:
+        return {"pipeline": pipe.counters.as_dict(),
+                "estimator": pipe.estimator.counters.as_dict()}
 
     def _make_pipeline(self, cfg: MonitorConfig) -> MonitorPipeline:
         pipe = MonitorPipeline(cfg)
@@ -217,6 +226,9 @@ class _Monitor:
                          else ReliabilityPolicy.RELIABLE),
             history=HistoryPolicy.KEEP_LAST)
         self._rates = {"state": InputRate(), "reference": InputRate()}
+        self._carried: dict = {}  # counters of the pipelines before a parameter change
+        self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
+        self._busy_since = time.perf_counter()
         self._lost = {"state": 0, "reference": 0}
         # raw: the CDR bytes, read with the replay's layouts; no Python message objects
         # (an Odometry costs ~60 us to build in rclpy, the whole pipeline ~15 us)
@@ -325,6 +337,7 @@ class _Monitor:
     def _on_reference(self, raw: bytes) -> None:
         if not self._active:
             return
+        t0 = time.perf_counter()
         now = self._now_s()
         self._last_rx["reference"] = now
         pipe = self.pipeline
@@ -332,10 +345,12 @@ class _Monitor:
         self._rates["reference"].add(pipe.last_stamp["reference"])
         if released:
             self._emit(released)
+        self._busy_s += time.perf_counter() - t0
 
     def _on_state(self, raw: bytes) -> None:
         if not self._active:
             return
+        t0 = time.perf_counter()
         now = self._now_s()
         self._last_rx["state"] = now
         pipe = self.pipeline
@@ -348,6 +363,7 @@ class _Monitor:
             self._emit(released)
         elif pipe.last_reason in ("frame_mismatch", "no_transform") and not self._tf_subs:
             self._want_tf()
+        self._busy_s += time.perf_counter() - t0
 
     def _emit(self, released) -> None:
         """Publish the indicators of released samples, in order.
@@ -402,24 +418,33 @@ class _Monitor:
                   ("frame_mismatch", "no_transform") else pipe.last_reason)
         st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
                             ages["reference"], reason, pipe.aligner)
-        status = DiagnosticStatus(level=bytes([st.level]),
+        wall = time.perf_counter()
+        busy = self._busy_s / max(wall - self._busy_since, 1e-9)
+        self._busy_s, self._busy_since = 0.0, wall
+        level, message = st.level, st.message
+        if busy > BUSY_WARN and level < WARN:  # its queues overflow: inputs are being lost
+            level, message = WARN, (f"busy {100 * busy:.0f} % of the time in its input "
+                                    "callbacks: messages are dropped from the queues (lower "
+                                    "the input rate, or publish_scalars false)")
+        status = DiagnosticStatus(level=bytes([level]),
                                   name=f"{self.get_name()}: transient",
-                                  message=st.message, hardware_id=self.get_fully_qualified_name())
-        values = {"level": LEVEL_NAMES[st.level]}
+                                  message=message, hardware_id=self.get_fully_qualified_name())
+        values = {"level": LEVEL_NAMES[level], "input.busy_fraction": f"{busy:.3f}"}
         if self._last is not None:
             values.update({k: f"{v}" for k, v in self._last.as_dict().items()})
         for role in ("state", "reference"):
             values[f"input.{role}.dropped_estimated"] = str(dropped[role])
+            values[f"input.{role}.stamp_jumps"] = str(self._rates[role].jumps)
             values[f"input.{role}.message_lost"] = str(self._lost[role])
-        values.update({f"pipeline.{k}": str(v) for k, v in pipe.counters.as_dict().items()})
+        counts = _sum_counts(self._carried, self._counts(pipe))
+        values.update({f"pipeline.{k}": str(v) for k, v in counts["pipeline"].items()})
         values.update({"association.wait_s": f"{pipe.wait_s:g}",
                        "association.held_now": str(len(pipe.held)),
                        "association.latency_s": f"{pipe.latency_s:.6f}",
                        "association.latency_max_s": f"{pipe.latency_max_s:.6f}"})
         if self.config.phase_topic:
             values["pipeline.phase_changes"] = str(pipe.phase_changes)
-        values.update({f"estimator.{k}": str(v)
-                       for k, v in pipe.estimator.counters.as_dict().items()})
+        values.update({f"estimator.{k}": str(v) for k, v in counts["estimator"].items()})
         if not pipe.alignment.identity:
             values["alignment"] = pipe.alignment.describe()
         values["executor"] = getattr(self, "executor_name", "external")
@@ -427,6 +452,24 @@ class _Monitor:
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(arr)
+
+
+#: /diagnostics WARN when the input callbacks take more than this share of the time
+BUSY_WARN = 0.9
+
+
+def _sum_counts(a: dict, b: dict) -> dict:
+    """Add nested counters (ints, and dicts of counts by reason) key by key."""
+    out = dict(b)
+    for k, v in a.items():
+        w = b.get(k)
+        if isinstance(v, dict):
+            out[k] = _sum_counts(v, w if isinstance(w, dict) else {})
+        elif isinstance(v, int) and isinstance(w, int):
+            out[k] = v + w
+        else:
+            out[k] = v if w is None else w
+    return out
 
 
 class MonitorNode(_Monitor, Node):

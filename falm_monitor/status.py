@@ -91,27 +91,39 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
     return Status(OK, "window filling")
 
 
+#: a gap in an input's stamps longer than this is a jump of its clock, not lost messages
+MAX_OUTAGE_S = 60.0
+
+
 class InputRate:
     """Counts messages an input probably lost: gaps in its header stamps.
 
     The period is the median of the last 32 stamp steps; a step longer than 1.5
     periods counts ``round(step / period) - 1`` lost messages. Cheap, and it
     sees what the middleware's own message-lost event (where the rmw has one)
-    does not: messages dropped from a full subscription queue.
+    does not: messages dropped from a full subscription queue. A step longer
+    than :data:`MAX_OUTAGE_S`, or back in time, is a jump of the stamps (one
+    stamp of 0, a clock reset), not a loss: counted in ``jumps``, and the
+    steps next to it are not periods. It cannot see a steady loss (every
+    fourth message kept: the median step is four periods); the node's busy
+    fraction says when its queues overflow.
     """
 
     def __init__(self) -> None:
         self.last: float | None = None
         self.steps: list[float] = []
         self.dropped = 0
+        self.jumps = 0
 
     def add(self, t: float | None) -> None:
         """Take a message's header stamp (None: the type has none)."""
-        if t is None:
+        if t is None or t != t:
             return
         if self.last is not None:
             d = t - self.last
-            if d > 0.0:
+            if d > MAX_OUTAGE_S or d < 0.0:
+                self.jumps += 1
+            elif d > 0.0:
                 if len(self.steps) >= 8:
                     period = sorted(self.steps)[len(self.steps) // 2]
                     if d > 1.5 * period:

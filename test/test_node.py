@@ -276,6 +276,27 @@ def test_dropped_inputs_are_counted(harness):
     h.spin_for(0.3)
     d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
     assert d["input.state.dropped_estimated"] == "10"
+    # one header stamp of 0 (a driver's unset stamp) is a jump there and back, not 8e10
+    # lost messages
+    h.send(h.state_pub, odom(0.0, (1.0, 0, 0)))
+    for k in range(200, 220):
+        t = 100.0 + 0.01 * k
+        h.send(h.ref_pub, odom(t))
+        h.send(h.state_pub, odom(t, (1.0, 0, 0)))
+    h.spin_for(0.3)
+    d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
+    assert d["input.state.dropped_estimated"] == "10" and d["input.state.stamp_jumps"] == "2"
+    assert float(d["input.busy_fraction"]) < 0.9
+    # a parameter change resets the window, not the totals
+    received = int(d["estimator.received"])
+    assert received >= 200
+    r = _set(h, "window_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                            double_value=1.5))
+    assert r.successful
+    h.spin_for(0.3)
+    d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
+    assert int(d["estimator.received"]) == received
+    assert h.monitor.pipeline.estimator.window_len == 0
 
 
 def test_frames_differ_without_tf2_msgs_is_an_error_naming_the_package(harness):
