@@ -58,11 +58,14 @@ test-fast: $(TEST_STAMP)
 	@$(NO_ROS_ENV) PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) -q -x \
 		-m "not slow and not fullros" test
 
-# the property tests with fresh random draws and 25x their examples (FALM_FUZZ_FACTOR)
-# a failure prints the example and a @reproduce_failure blob to paste into the test
+# the property tests with fresh random draws and 25x their examples (FALM_FUZZ_FACTOR),
+# then the fault matrix (test/test_fault_matrix.py: truncation, bad values, stamps,
+# hostile configurations, kill -9), which make test runs too; it ends with the count of
+# cases tried and survived. A failure prints the example and a @reproduce_failure blob
 fuzz: $(TEST_STAMP)
 	@$(NO_ROS_ENV) HYPOTHESIS_PROFILE=fuzz PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python \
-		$(PYTEST) -q -p no:cacheprovider $$(grep -l "from props import" test/test_*.py)
+		$(PYTEST) -q -p no:cacheprovider $$(grep -l "from props import" test/test_*.py) \
+		test/test_fault_matrix.py
 
 test-fullros: $(FULL_STAMP)
 	@if [ -z "$(ROS_SETUP)" ]; then echo "make test-fullros: give ROS_SETUP=/opt/ros/jazzy/setup.bash (a full ROS 2 Jazzy)"; exit 2; fi

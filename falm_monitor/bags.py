@@ -198,9 +198,15 @@ class BagSource:
         return convert
 
 
-def describe_damage(err: BaseException) -> str:
-    """Name a storage error for a user: a checksum failure says so."""
-    text = one_line(err)
+def describe_damage(err: BaseException, path: Path | None = None) -> str:
+    """Name a storage error for a user: a checksum failure says so.
+
+    ``path``: the file the line already names; the reader's own repeat of it is cut.
+    """
+    text = " ".join(str(err).split())
+    if path is not None:
+        text = text.replace(str(path), Path(path).name)
+    text = one_line(text) if text else type(err).__name__
     if "checksum" in text.lower() or "crc" in text.lower():
         return f"CRC check failed: {text}"
     return f"{type(err).__name__}: {text}"
@@ -373,7 +379,7 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
         try:
             st.open()
         except Exception as err:
-            raise InputError(f"{f}: cannot open {kind} storage ({describe_damage(err)})") \
+            raise InputError(f"{f}: cannot open {kind} storage ({describe_damage(err, f)})") \
                 from None
         src._storages.append(st)
         if getattr(st, "cut_at", None) is not None and not st.metadata.message_count:

@@ -161,3 +161,20 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "fullros: needs what PyPI lacks (tf2_msgs, launch, "
                                        "ros2cli); fails under FALM_REQUIRE_FULLROS=1 instead "
                                        "of skipping")
+    config.addinivalue_line("markers", "faultmatrix: a case of the fault matrix "
+                                       "(test/test_fault_matrix.py); counted at the end")
+
+
+MATRIX: dict[str, int] = {"tried": 0, "survived": 0}
+
+
+def pytest_runtest_logreport(report):
+    if report.when == "call" and "faultmatrix" in report.keywords:
+        MATRIX["tried"] += 1
+        MATRIX["survived"] += report.passed
+
+
+def pytest_terminal_summary(terminalreporter):
+    if MATRIX["tried"]:
+        terminalreporter.write_line(f"fault matrix: {MATRIX['tried']} cases tried, "
+                                    f"{MATRIX['survived']} survived")

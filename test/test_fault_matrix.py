@@ -1,0 +1,360 @@
+"""The fault matrix: every way the inputs break, and what the replay must do about each.
+
+Cases (each a test, marked ``faultmatrix``; the terminal summary counts them):
+
+* every log format cut short at several points (and a byte short);
+* NaN and infinity in each field of each message type, on a share of the states;
+* stamps late, duplicated, going back (a log recorded twice), one outlier;
+* configurations that are hostile (can never alarm, aliases, unknown names);
+* the replay killed with SIGKILL at several points, then run again.
+
+What every case asserts: no traceback; an exit code that tells the truth (0 only
+for a complete result, 3 only with a readable prefix marked incomplete, 2 with
+one line of at most 200 characters); nothing written outside ``--out`` (no
+temporary folder left beside it); no process left. ``make test`` runs the
+matrix; ``make fuzz`` runs it with the property tests at many more examples.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bagtools import (
+    TS1,
+    TS2,
+    imu,
+    navsatfix,
+    odometry,
+    pose_cov,
+    pose_stamped,
+    transform,
+    write_bag1,
+    write_bag2,
+    write_ulog,
+)
+
+from falm_monitor.cli import main
+
+pytestmark = pytest.mark.faultmatrix
+N = 300  # states (and references) per log: 6 s at 50 Hz
+T0 = 1.7e9
+ARGS = ["--state-topic", "/state", "--reference-topic", "/ref", "--quiet"]
+
+
+def run(args, capsys):
+    rc = main(["replay", *args])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    return rc, err
+
+
+def words(err: str, tmp: Path) -> int:
+    """The length of a line's own words: the paths it names are the user's."""
+    return len(err.rstrip("\n").replace(str(tmp), ""))
+
+
+def assert_truthful(rc: int, err: str, out: Path, tmp: Path) -> dict | None:
+    """The exit code, the line and the folder agree; nothing left beside --out."""
+    assert rc in (0, 1, 2, 3), (rc, err)
+    s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() \
+        else None
+    if rc == 0:
+        assert s is not None and s["status"] == "ok" and s["complete"] is True, s
+        assert s["n_valid"] > 0
+    elif rc == 3:
+        assert s["status"] == "incomplete" and s["complete"] is False and s["n_state"] > 0
+        assert err.count("\n") == 1 and words(err, tmp) <= 200 and "incomplete" in err
+    elif rc == 2:
+        assert err.count("\n") == 1 and words(err, tmp) <= 200, err
+        assert s is None or s["status"] == "failed"
+    left = [p.name for p in tmp.iterdir() if ".part-" in p.name or ".old-" in p.name]
+    assert not left, left
+    return s
+
+
+# -- logs of every format --------------------------------
+def track(n=N):
+    t = T0 + np.arange(n) * 0.02
+    tau = t - T0
+    pos = np.stack([3 * tau, np.sin(tau), 10 + 0 * tau], axis=1)
+    return t, pos
+
+
+def rosbag2(path: Path, storage="mcap", n=N) -> Path:
+    t, pos = track(n)
+    rng = np.random.default_rng(0)
+    st = pos + 0.05 * rng.standard_normal(pos.shape)
+    return write_bag2(path, {
+        "/ref": ("nav_msgs/msg/Odometry",
+                 [(round((a + 0.001) * 1e9), odometry(TS2, a, p)) for a, p in zip(t, pos)]),
+        "/state": ("nav_msgs/msg/Odometry",
+                   [(round((a + 0.002) * 1e9), odometry(TS2, a, p)) for a, p in zip(t, st)])},
+        storage=storage)
+
+
+def rosbag1(path: Path, n=N) -> Path:
+    t, pos = track(n)
+    st = pos + 0.05
+    return write_bag1(path, {
+        "/ref": ("nav_msgs/msg/Odometry",
+                 [(round((a + 0.001) * 1e9), odometry(TS1, a, p)) for a, p in zip(t, pos)]),
+        "/state": ("nav_msgs/msg/Odometry",
+                   [(round((a + 0.002) * 1e9), odometry(TS1, a, p)) for a, p in zip(t, st)])})
+
+
+def ulog(path: Path, n=N) -> Path:
+    t_us = (np.arange(n) * 20_000 + 1_000_000).astype(np.uint64)
+    f = {"x": np.linspace(0, 5, n), "y": np.zeros(n), "z": np.full(n, -10.0),
+         "vx": np.ones(n), "vy": np.zeros(n), "vz": np.zeros(n)}
+    return write_ulog(path, {"vehicle_local_position": {"timestamp": t_us, **f},
+                             "vehicle_local_position_setpoint": {"timestamp": t_us + 5, **f}})
+
+
+def split_mcap(path: Path, n=N) -> Path:
+    """Two .mcap files without metadata.yaml (a Foxglove export, a split recording)."""
+    a = rosbag2(path.with_name(path.name + "_a"), n=n // 2)
+    path.mkdir()
+    shutil.move(str(next(a.glob("*.mcap"))), path / "part_0.mcap")
+    t, pos = track(n)
+    b = write_bag2(path.with_name(path.name + "_b"), {
+        "/ref": ("nav_msgs/msg/Odometry", [(round((x + 0.001) * 1e9), odometry(TS2, x, p))
+                                           for x, p in zip(t[n // 2:], pos[n // 2:])]),
+        "/state": ("nav_msgs/msg/Odometry", [(round((x + 0.002) * 1e9), odometry(TS2, x, p))
+                                             for x, p in zip(t[n // 2:], pos[n // 2:])])})
+    shutil.move(str(next(b.glob("*.mcap"))), path / "part_1.mcap")
+    return path
+
+
+FORMATS = {
+    "mcap": (lambda p: rosbag2(p), lambda b: next(b.glob("*.mcap")), ARGS),
+    "sqlite3": (lambda p: rosbag2(p, "sqlite3"), lambda b: next(b.glob("*.db3")), ARGS),
+    "ros1": (lambda p: rosbag1(p.with_suffix(".bag")), lambda b: b, ARGS),
+    "ulog": (lambda p: ulog(p.with_suffix(".ulg")), lambda b: b,
+             ["--components", "position,velocity", "--quiet"]),
+    "split_mcap": (split_mcap, lambda b: b / "part_1.mcap", ARGS),
+}
+
+
+@pytest.mark.parametrize("cut", [0.1, 0.5, 0.9, -1])
+@pytest.mark.parametrize("fmt", sorted(FORMATS))
+def test_every_format_cut_short(tmp_path, capsys, fmt, cut):
+    make, storage_of, args = FORMATS[fmt]
+    log = make(tmp_path / "log")
+    f = storage_of(log)
+    raw = f.read_bytes()
+    f.write_bytes(raw[:len(raw) + cut if cut < 0 else int(cut * len(raw))])
+    out = tmp_path / "o"
+    rc, err = run([str(log), "--out", str(out), *args], capsys)
+    s = assert_truthful(rc, err, out, tmp_path)
+    # a log cut short passes for complete only when no message was lost (a byte of an
+    # sqlite3 page's free space); else it is the prefix, marked, or refused
+    assert rc in (2, 3) or s["n_state"] + s["n_reference"] == 2 * N, (rc, err, s)
+
+
+# -- bad values in every field of every type --------------------------------
+def _msgs(kind, t, pos, bad):
+    """Messages of a type; ``bad``: (field, value, rows) to corrupt."""
+    field, value, rows = bad
+    out = []
+    for k, (a, p) in enumerate(zip(t, pos)):
+        p = list(p)
+        q, v, w, stamp, lla = [0.0, 0.0, 0.0, 1.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.1], a, \
+            [45.0 + p[0] * 1e-5, 7.0 + p[1] * 1e-5, 300.0 + p[2]]
+        if k in rows:
+            target = {"position": p, "quaternion": q, "velocity": v, "rate": w,
+                      "lla": lla}.get(field)
+            if target is not None:
+                target[1 if field != "quaternion" else 0] = value
+        if kind == "nav_msgs/msg/Odometry":
+            m = odometry(TS2, stamp, p, q, v, w)
+        elif kind == "geometry_msgs/msg/PoseStamped":
+            m = pose_stamped(TS2, stamp, p, q)
+        elif kind == "geometry_msgs/msg/PoseWithCovarianceStamped":
+            m = pose_cov(TS2, stamp, p, q)
+        elif kind == "geometry_msgs/msg/TransformStamped":
+            m = transform(TS2, stamp, "map", "base_link", p, q)
+        elif kind == "sensor_msgs/msg/Imu":
+            m = imu(TS2, stamp, q, w, frame="map")
+        else:
+            m = navsatfix(TS2, stamp, *lla, frame="map")
+        out.append(m)
+    return out
+
+
+FIELDS = {  # type -> (the fields it carries, the components compared)
+    "nav_msgs/msg/Odometry": (("position", "quaternion", "velocity", "rate"),
+                              "position,velocity,attitude,angular_rate"),
+    "geometry_msgs/msg/PoseStamped": (("position", "quaternion"), "position,attitude"),
+    "geometry_msgs/msg/PoseWithCovarianceStamped": (("position", "quaternion"),
+                                                    "position,attitude"),
+    "geometry_msgs/msg/TransformStamped": (("position", "quaternion"),
+                                           "position,attitude"),
+    "sensor_msgs/msg/Imu": (("quaternion", "rate"), "attitude,angular_rate"),
+    "sensor_msgs/msg/NavSatFix": (("lla",), "position"),
+}
+BAD_CASES = [(k, f, v) for k, (fs, _) in FIELDS.items() for f in fs
+             for v in (math.nan, math.inf)]
+# (a header stamp is two integers: it cannot be NaN; the stamp cases are below)
+REASON = {"position": "position", "quaternion": "quaternion", "velocity": "velocity",
+          "rate": "angular_rate", "lla": "position"}
+
+
+@pytest.mark.parametrize("kind, field, value", BAD_CASES,
+                         ids=[f"{k.split('/')[-1]}-{f}-{v}" for k, f, v in BAD_CASES])
+def test_bad_values_in_every_field_of_every_type_are_counted_rejections(
+        tmp_path, capsys, kind, field, value):
+    t, pos = track()
+    rows = set(range(50, N, 25))  # 10 of the states
+    comps = FIELDS[kind][1]
+    streams = {"/ref": (kind, [(round((a + 0.001) * 1e9), m) for a, m in
+                               zip(t, _msgs(kind, t, pos, ("", 0, set())))]),
+               "/state": (kind, [(round((a + 0.002) * 1e9), m) for a, m in
+                                 zip(t, _msgs(kind, t, pos + 0.05, (field, value, rows)))])}
+    log = write_bag2(tmp_path / "log", streams)
+    out = tmp_path / "o"
+    rc, err = run([str(log), "--out", str(out), *ARGS, "--components", comps,
+                   "--amplitude-floor", "1"], capsys)
+    s = assert_truthful(rc, err, out, tmp_path)
+    assert rc == 0, err
+    # each corrupted state is rejected, for its reason, and counted; the rest compared
+    got = s["rejected_reasons"]["state"]
+    assert got == {REASON[field]: len(rows)}, got
+    assert s["n_samples"] >= N - len(rows) - 5
+
+
+# -- stamps out of order, duplicated, recorded twice, one outlier ---------------------------------
+def _stamp_log(path, shape):
+    t, pos = track()
+    ts = t.copy()
+    recv = t + 0.002
+    if shape == "late":
+        ts[100::40] -= 0.1  # a few states 0.1 s late
+    elif shape == "duplicate":
+        ts[101::40] = ts[100::40]
+    elif shape == "outlier_first":
+        ts[0] = 2.1e9
+    elif shape == "zero_stamp":
+        ts[150] = 0.0
+    streams = {"/ref": ("nav_msgs/msg/Odometry", [(round((a + 0.001) * 1e9), odometry(TS2, a, p))
+                                                 for a, p in zip(t, pos)]),
+               "/state": ("nav_msgs/msg/Odometry", [(round(r * 1e9), odometry(TS2, a, p))
+                                                   for a, r, p in zip(ts, recv, pos + 0.05)])}
+    if shape == "recorded_twice":
+        for topic in streams:
+            msgs = streams[topic][1]
+            msgs += [(ns + round(10e9), m) for ns, m in list(msgs)]
+    return write_bag2(path, streams)
+
+
+@pytest.mark.parametrize("shape", ["late", "duplicate", "recorded_twice", "outlier_first",
+                                   "zero_stamp"])
+def test_stamps_out_of_order_are_rules_not_resets(tmp_path, capsys, shape):
+    log = _stamp_log(tmp_path / "log", shape)
+    out = tmp_path / "o"
+    rc, err = run([str(log), "--out", str(out), *ARGS], capsys)
+    s = assert_truthful(rc, err, out, tmp_path)
+    assert rc == 0, err
+    n = s["n_state"]
+    lost = sum(s["n_rejected"].values())
+    assert lost <= {"late": 8, "duplicate": 8, "recorded_twice": 10, "outlier_first": 3,
+                    "zero_stamp": 3}[shape], s["n_rejected"]
+    assert s["n_samples"] >= n - lost - 2
+    assert 0.0 <= s["first_sample_s"] < 1.0 and abs(s["t_start"] - T0) < 1.0
+    for a, b, _c in s["alarm_intervals"]:
+        assert b >= a
+    if shape == "late":
+        assert s["n_rejected"]["late_t"] == len(range(100, N, 40))
+    if shape == "recorded_twice":
+        assert s["time_jumps_back"] == 1
+
+
+# -- hostile configurations --------------------------------
+HOSTILE = [
+    ["--set", "growth_condition=p_bound", "--set", "p_max=1.0"],
+    ["--set", "alpha_threshold=1e6", "--set", "divergence_factor=0"],
+    ["--set", "hold_s=1e6"],
+    ["--set", "eps=1000"],
+    ["--set", "weights=[1e-300]"],
+    ["--tolerance", "position=1e300,velocity=1"],
+    ["--tolerance", "position=1,position=2"],
+    ["--set", "min_samples=1000000"],
+    ["--set", "window_s=0"],
+    ["--set", "no_such_parameter=1"],
+    ["--set", "components=[position, position]"],
+    ["--set", "weights=*a"],
+]
+
+
+@pytest.mark.parametrize("extra", HOSTILE, ids=[" ".join(h)[:40] for h in HOSTILE])
+def test_hostile_configurations_are_one_line(tmp_path, capsys, extra):
+    log = rosbag2(tmp_path / "log", n=100)
+    out = tmp_path / "o"
+    rc, err = run([str(log), "--out", str(out), *ARGS, *extra], capsys)
+    assert_truthful(rc, err, out, tmp_path)
+    assert rc == 2, err
+
+
+# -- killed part-way --------------------------------
+def _tree(pid: int) -> set[int]:
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = {int(x) for x in (task / "children").read_text().split()}
+            except OSError:
+                continue
+            todo += list(kids - out)
+            out |= kids
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def long_log(tmp_path_factory):
+    return rosbag2(tmp_path_factory.mktemp("long") / "log", n=150_000)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+@pytest.mark.parametrize("after_s", [0.3, 1.0, 2.5])
+def test_killed_part_way_leaves_no_process_and_no_lie(tmp_path, capsys, long_log, after_s):
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "falm_monitor", "replay", str(long_log),
+                          "--out", str(out), *ARGS], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    family: set[int] = set()
+    end = time.monotonic() + after_s
+    while time.monotonic() < end:
+        family |= _tree(p.pid)
+        time.sleep(0.02)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(q) for q in family):
+        time.sleep(0.05)
+    assert not [q for q in family if _alive(q)]
+    # what it left never claims to be a result
+    s = out / "summary.json"
+    assert not s.exists() or json.loads(s.read_text())["status"] != "ok" or \
+        json.loads(s.read_text())["complete"]
+    # and the next run cleans up after it and completes
+    rc, err = run([str(long_log), "--out", str(out), "--overwrite", *ARGS], capsys)
+    assert_truthful(rc, err, out, tmp_path)
+    assert rc == 0, err
