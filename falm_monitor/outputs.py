@@ -29,6 +29,7 @@ from types import TracebackType
 import numpy as np
 
 from .errors import OutputError
+from .estimator.records import INDICATORS
 from .interfaces import OUTPUT_TOPICS, SCALAR_TOPICS
 from .status import INDICATOR_LABELS
 
@@ -276,9 +277,17 @@ class RunOutput:
 
 
 # -- indicators.csv --------------------------------------------------------------------
+#: each column's format, from the indicator table: t with 17 digits (it round-trips),
+#: floats with 12, flags as 0/1
+CSV_FORMATS: tuple[str, ...] = ("%.17g", *("%d" if s.flag else "%.12g" for s in INDICATORS))
+
+
 def csv_text(block: np.ndarray) -> str:
-    """CSV rows of a (n, 12) block: t with 17 digits (round-trips), floats 12, flags 0/1."""
-    fmt = ",".join(["%.17g"] + ["%.12g"] * (block.shape[1] - 3) + ["%d", "%d"])
+    """CSV rows of a block of :data:`CSV_COLUMNS` (formats: :data:`CSV_FORMATS`)."""
+    if block.shape[1] != len(CSV_FORMATS):
+        raise ValueError(f"{block.shape[1]} columns, the indicator table has "
+                         f"{len(CSV_FORMATS)}")
+    fmt = ",".join(CSV_FORMATS)
     return "".join(fmt % r + "\n" for r in map(tuple, block.tolist()))
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import attrgetter
 
 from .config import MonitorConfig, ParamSpec
 from .estimator import INDICATOR_NAMES, Indicators
@@ -21,12 +22,15 @@ LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 INDICATOR_LABELS: tuple[str, ...] = ("t", *INDICATOR_NAMES)
 
 
+_VECTOR = attrgetter(*INDICATOR_LABELS)  # the table's order, read in one C call
+
+
 def indicator_vector(ind: Indicators) -> list[float]:
-    """Return the ``falm/indicators`` data of one sample (labels: :data:`INDICATOR_LABELS`)."""
-    return [ind.t, ind.log_norm, ind.alpha_inst, ind.alpha, ind.alpha_se, ind.alpha_norm,
-            ind.beta, ind.j_risk, ind.p_bound, ind.instability_frequency,
-            ind.cumulative_instability, float(ind.level), 1.0 if ind.alarm else 0.0,
-            1.0 if ind.valid else 0.0]
+    """Return the ``falm/indicators`` data of one sample (labels: :data:`INDICATOR_LABELS`).
+
+    In the order of the indicator table; flags and the level as 0.0/1.0/2.0.
+    """
+    return [float(v) for v in _VECTOR(ind)]
 
 
 def alarm_level(ind: Indicators) -> int:

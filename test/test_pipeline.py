@@ -238,3 +238,29 @@ def test_status_levels_and_indicator_vector():
     v = indicator_vector(high)
     assert len(v) == 14 and v[0] == 1.0 and v[4] == 0.04 and v[-3:] == [0.0, 0.0, 1.0]
     assert pipe.warnings == []
+
+
+def test_the_indicator_table_drives_every_output():
+    """CSV columns and formats, falm/indicators' labels and vector: the table's order."""
+    from falm_monitor.estimator.records import INDICATORS
+    from falm_monitor.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
+    from falm_monitor.status import INDICATOR_LABELS
+
+    names = [s.name for s in INDICATORS]
+    assert list(CSV_COLUMNS) == list(INDICATOR_LABELS) == ["t", *names]
+    assert [f == "%d" for f in CSV_FORMATS[1:]] == [s.flag for s in INDICATORS]
+    _, rows = run_streaming(scenario())
+    ind = next(r for r in rows if r.valid and r.alarm is not None)
+    vec = indicator_vector(ind)
+    assert vec == [float(getattr(ind, n)) for n in INDICATOR_LABELS]
+    # each column written with its format: a float keeps its digits, a flag is 0/1
+    block = np.array([vec])
+    cells = csv_text(block).strip().split(",")
+    assert len(cells) == len(CSV_COLUMNS)
+    for cell, spec, v in zip(cells[1:], INDICATORS, vec[1:]):
+        if spec.flag:
+            assert cell in ("0", "1")
+        elif math.isfinite(v):
+            assert float(cell) == pytest.approx(v, rel=1e-11, abs=1e-300)
+    with pytest.raises(ValueError, match="indicator table"):
+        csv_text(np.zeros((1, len(CSV_COLUMNS) + 1)))
