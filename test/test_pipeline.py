@@ -16,7 +16,15 @@ from falm_monitor.config import MonitorConfig
 from falm_monitor.estimator import INDICATOR_NAMES
 from falm_monitor.pipeline import MonitorPipeline
 from falm_monitor.pipeline_batch import FieldArrays, process_arrays
-from falm_monitor.status import ERROR, OK, STALE, WARN, indicator_vector, monitor_status
+from falm_monitor.status import (
+    ERROR,
+    INDICATOR_LABELS,
+    OK,
+    STALE,
+    WARN,
+    indicator_vector,
+    monitor_status,
+)
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ENC = OdometryEncoder("moon", "lander")
@@ -236,7 +244,8 @@ def test_status_levels_and_indicator_vector():
     assert monitor_status(cfg, ind(math.log(5.0), level=2, alarm=True), True, 0.1,
                           0.1).level == ERROR
     v = indicator_vector(high)
-    assert len(v) == 14 and v[0] == 1.0 and v[4] == 0.04 and v[-3:] == [0.0, 0.0, 1.0]
+    assert len(v) == len(INDICATOR_LABELS) and v[0] == 1.0 and v[4] == 0.04
+    assert v[-3:] == [0.0, 0.0, 1.0]
     assert pipe.warnings == []
 
 
@@ -244,7 +253,6 @@ def test_the_indicator_table_drives_every_output():
     """CSV columns and formats, falm/indicators' labels and vector: the table's order."""
     from falm_monitor.estimator.records import INDICATORS
     from falm_monitor.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
-    from falm_monitor.status import INDICATOR_LABELS
 
     names = [s.name for s in INDICATORS]
     assert list(CSV_COLUMNS) == list(INDICATOR_LABELS) == ["t", *names]
