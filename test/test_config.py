@@ -151,7 +151,8 @@ def test_hostile_yaml_gives_one_short_line_quickly(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_config(f)
     assert time.monotonic() - t0 < 2.0
-    assert len(str(err.value)) < 200 and "'weights'" in str(err.value)
+    # refused at the first alias, before anything expands
+    assert len(str(err.value)) < 200 and "aliases (*a0)" in str(err.value)
     # 100 000 levels of nesting: one line, not a RecursionError
     deep = tmp_path / "deep.yaml"
     deep.write_text("falm_monitor:\n  ros__parameters:\n    x: " + "[" * 100_000 +
