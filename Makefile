@@ -22,6 +22,10 @@ NO_ROS_ENV := env -u PYTHONPATH -u LD_LIBRARY_PATH -u AMENT_PREFIX_PATH -u CMAKE
 	-u COLCON_PREFIX_PATH -u ROS_DISTRO -u ROS_VERSION -u ROS_PYTHON_VERSION \
 	-u RMW_IMPLEMENTATION ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 PYTEST := -m pytest -p no:launch_testing -p no:launch_ros
+# the suite on every core (pytest-xdist), a test file per worker: module fixtures are
+# made once, and a file's tests run in their order (TEST_JOBS=1: one process)
+TEST_JOBS ?= auto
+PARALLEL := $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
 
 .PHONY: demo test test-fast test-fullros fuzz bench lint clean
 
@@ -50,13 +54,13 @@ demo: $(DEMO_STAMP)
 
 test: $(TEST_STAMP)
 	@$(NO_ROS_ENV) FALM_REQUIRE_ROS=1 PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) \
-		-q -rs test
+		-q -rs $(PARALLEL) test
 	@if [ -n "$(ROS_SETUP)" ]; then $(MAKE) --no-print-directory test-fullros; fi
 
 # the inner loop: the suite without the slow cases (process tests, campaigns, fleets)
 test-fast: $(TEST_STAMP)
 	@$(NO_ROS_ENV) PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) -q -x \
-		-m "not slow and not fullros" test
+		$(PARALLEL) -m "not slow and not fullros" test
 
 # the property tests with fresh random draws and 25x their examples (FALM_FUZZ_FACTOR),
 # then the fault matrix (test/test_fault_matrix.py: truncation, bad values, stamps,

@@ -38,7 +38,7 @@ setup(
                 "ros-jazzy-lifecycle-msgs"],
         # what `make test` installs: tests, lint, the optional readers, colcon to build
         # the ament package the node tests launch
-        "test": ["pytest>=7", "hypothesis>=6.80", "ruff>=0.5", "pyulog>=1.0",
+        "test": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6.80", "ruff>=0.5", "pyulog>=1.0",
                  "dask[distributed]>=2024.1", "pyarrow>=14", "colcon-core", "colcon-ros",
                  "colcon-python-setup-py", "catkin_pkg"],
     },
