@@ -51,8 +51,8 @@ setup(
     entry_points={
         "console_scripts": [
             "falm = falm_monitor.cli:main",
-            "monitor_node = falm_monitor.node:main",
-            "monitor_lifecycle_node = falm_monitor.node:lifecycle_main",
+            "monitor_node = falm_monitor.ros.node:main",
+            "monitor_lifecycle_node = falm_monitor.ros.node:lifecycle_main",
         ],
     },
 )

@@ -20,8 +20,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from falm_monitor.node import make_executor
-from falm_monitor.status import INDICATOR_LABELS
+from falm_monitor.core.status import INDICATOR_LABELS
+from falm_monitor.ros.run import make_executor
 
 
 def main() -> None:

@@ -124,9 +124,9 @@ def pipeline() -> None:
     """Node pipeline cost per state message, from a rosbags Odometry object."""
     from rosbags.typesys import Stores, get_typestore
 
-    from falm_monitor.bagio import OdometryEncoder
     from falm_monitor.config import MonitorConfig
-    from falm_monitor.pipeline import MonitorPipeline
+    from falm_monitor.core.pipeline import MonitorPipeline
+    from falm_monitor.io.simbags import OdometryEncoder
 
     print("pipeline (issue 4)")
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -188,7 +188,7 @@ def _replay_child(bag: str, out: str) -> None:
 
 
 def _bench_bag(path, n_msgs: int, storage: str):
-    from falm_monitor.bagio import OdometrySeries, write_odometry_bag
+    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
     n = n_msgs // 2
     rng = np.random.default_rng(1)
@@ -321,10 +321,10 @@ def fleet() -> None:
 
     from distributed import Client, LocalCluster
 
-    from falm_monitor.bagio import OdometrySeries, write_odometry_bag
     from falm_monitor.config import MonitorConfig
     from falm_monitor.fleet.cli import run_fleet
     from falm_monitor.fleet.sources import discover
+    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
     print("fleet (issue 16)")
     cfg = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"])
@@ -473,7 +473,7 @@ def live() -> None:
     from pathlib import Path
 
     floor = [sys.executable, str(Path(__file__).with_name("floor_node.py"))]
-    node = [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-p",
+    node = [sys.executable, "-m", "falm_monitor.ros.node", "--ros-args", "-p",
             "components:=[position]", "-p", "window_s:=0.5", "-p", "stale_timeout_s:=5.0"]
     kinds = [k for k in ("events", "single_threaded") if _has_executor(k)]
     for kind in kinds:

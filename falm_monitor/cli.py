@@ -80,7 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(err.exit_code)
     except OSError as err:  # an I/O failure the command did not name itself
         name = f" {err.filename}" if err.filename else ""
-        from .outputs import os_problem
+        from .io.outputs import os_problem
 
         print(f"falm: error:{name}: {os_problem(err)}", file=sys.stderr)
         return ExitCode.ERROR

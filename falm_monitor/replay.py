@@ -1,7 +1,7 @@
 """Offline replay of recorded logs (``falm replay``), no ROS install needed.
 
 Reads rosbag2 folders and files, split mcap folders, ROS 1 bags and PX4 ULog
-files (:mod:`falm_monitor.bags`, :mod:`falm_monitor.ulog`), runs the same
+files (:mod:`falm_monitor.io.bags`, :mod:`falm_monitor.io.ulog`), runs the same
 pipeline as the node on the state and reference topics, and writes per log:
 
 * ``indicators.csv``: a row per sample, ``t`` and every indicator (node names);
@@ -12,7 +12,7 @@ pipeline as the node on the state and reference topics, and writes per log:
 A log either replays correctly or fails loudly: a pairing whose stamps do not
 overlap, whose frames nothing relates, or that yields no valid sample is an
 error; a log damaged part-way gives the results of its readable prefix, marked
-incomplete. Results are written as a set (:class:`~falm_monitor.outputs.RunOutput`).
+incomplete. Results are written as a set (:class:`~falm_monitor.io.outputs.RunOutput`).
 """
 
 from __future__ import annotations
@@ -26,20 +26,21 @@ from pathlib import Path
 import numpy as np
 
 from .adapters.cdr import header_first
-from .align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
-from .association import Clock
-from .bags import BagReadError, BagSource, open_log, sniff
 from .cli import HelpFormatter
 from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, shown
+from .core.align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
+from .core.association import Clock
+from .core.frames import check_frames
+from .core.pipeline import MonitorPipeline
+from .core.pipeline_batch import match_arrays, process_arrays
 from .errors import ExitCode, FalmError, InputError
-from .frames import check_frames
 from .interfaces import COMPONENTS, MESSAGE_TYPES
-from .outputs import CSV_COLUMNS, CsvSink, OutputBag, RunOutput, out_names, write_text_atomic
-from .pipeline import MonitorPipeline
-from .pipeline_batch import match_arrays, process_arrays
-from .reading import Plan, check_overlap, list_topics, probe, read_chunks, resolve
-from .summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
-from .ulog import UlogSource, open_ulog
+from .io.bags import BagReadError, BagSource, open_log, sniff
+from .io.outbag import OutputBag
+from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
+from .io.reading import Plan, check_overlap, list_topics, probe, read_chunks, resolve
+from .io.summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
+from .io.ulog import UlogSource, open_ulog
 
 __all__ = ["CSV_COLUMNS", "ReplayError", "open_source", "replay_bag", "replay_log", "run"]
 

@@ -55,6 +55,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .adapters.rotations import z_towards
+
 G_MOON = 1.62
 G0 = 9.80665
 
@@ -458,20 +460,6 @@ def simulate(sc: Scenario, rate_hz: float = 10.0, dt: float = 0.02,
     return simulate_many([sc], rate_hz, dt, vehicle)[0]
 
 
-def quaternions(dirs: np.ndarray) -> np.ndarray:
-    """Attitude quaternions (N, 4) with the body z-axis along each thrust vector."""
-    z = np.array([0.0, 0.0, 1.0])
-    n = np.linalg.norm(dirs, axis=1, keepdims=True)
-    d = np.where(n > 0, dirs / np.where(n > 0, n, 1.0), z)
-    axis = np.cross(z, d)
-    s = np.linalg.norm(axis, axis=1)
-    ang = np.arctan2(s, d[:, 2])
-    k = np.where(s > 1e-12, np.sin(ang / 2) / np.where(s > 1e-12, s, 1.0), 0.0)
-    q = np.concatenate([axis * k[:, None], np.cos(ang / 2)[:, None]], axis=1)
-    q[s <= 1e-12] = (0.0, 0.0, 0.0, 1.0)
-    return q
-
-
 def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9):
     """Write a descent as a ROS 2 bag (state, reference, truth and phase topics).
 
@@ -483,10 +471,10 @@ def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9
     """
     from scipy.spatial.transform import Rotation
 
-    from .bagio import OdometrySeries, write_odometry_bag
+    from .io.simbags import OdometrySeries, write_odometry_bag
 
     t = epoch + tel.t
-    q = quaternions(tel.thrust_dir)
+    q = z_towards(tel.thrust_dir)
     body = Rotation.from_quat(q).inv()  # Odometry's twist is in the child (body) frame
 
     def series(pos, vel):

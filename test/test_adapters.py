@@ -23,8 +23,8 @@ from falm_monitor.adapters import (
     slerp,
     slerp_batch,
 )
-from falm_monitor.bagio import OdometryEncoder
 from falm_monitor.config import ConfigError, MonitorConfig
+from falm_monitor.io.simbags import OdometryEncoder
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
@@ -192,7 +192,7 @@ def test_phase_payloads_are_compared_without_their_header():
     from bagtools import TS2, pose_stamped
 
     from falm_monitor.adapters.cdr import header_first, without_header
-    from falm_monitor.pipeline import MonitorPipeline
+    from falm_monitor.core.pipeline import MonitorPipeline
 
     assert header_first("geometry_msgs/msg/PoseStamped")  # from the type store
     assert not header_first("std_msgs/msg/String")

@@ -1,4 +1,4 @@
-"""The time-association rule (falm_monitor.association), against independent truth.
+"""The time-association rule (falm_monitor.core.association), against independent truth.
 
 A state is compared with the reference interpolated at its own stamp, once the
 reference has passed it; the tests compute that interpolation with numpy on the
@@ -21,10 +21,10 @@ import pytest
 from bagtools import TS2, odometry, write_bag2
 from test_pipeline import ENC, TS
 
-from falm_monitor.association import Clock, wait_of
 from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
-from falm_monitor.pipeline import MonitorPipeline
+from falm_monitor.core.association import Clock, wait_of
+from falm_monitor.core.pipeline import MonitorPipeline
 
 ODOM = "nav_msgs/msg/Odometry"
 

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from falm_monitor.campaign.detectors import Falm, Nis, cusum, jacobian_mu, rises
 from falm_monitor.campaign.evaluate import EPOCH, evaluate_runs, run_data, telemetry_arrays
 from falm_monitor.campaign.metrics import matched, point
 from falm_monitor.campaign.runs import Label, Run, draw_scenarios, label_of
 from falm_monitor.cli import main
 from falm_monitor.config import load_config
+from falm_monitor.core.pipeline import MonitorPipeline
 from falm_monitor.demo import demo_config_path
-from falm_monitor.detectors import Falm, Nis, cusum, jacobian_mu, rises
-from falm_monitor.pipeline import MonitorPipeline
 from falm_monitor.sim import SUCCESS, Fault, dispersed, simulate_many
 
 CFG = load_config(demo_config_path())

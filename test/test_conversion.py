@@ -20,7 +20,7 @@ from props import examples
 from falm_monitor.adapters.cdr import FrameTable
 from falm_monitor.adapters.fields import Fields
 from falm_monitor.config import MonitorConfig
-from falm_monitor.conversion import EnuOrigin, FieldArrays, RoleSpec, convert, convert_batch
+from falm_monitor.core.conversion import EnuOrigin, FieldArrays, RoleSpec, convert, convert_batch
 from falm_monitor.interfaces import MESSAGE_TYPES, TYPES
 
 BAD = [math.nan, math.inf, -math.inf, 1e308, 0.0]

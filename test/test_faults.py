@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from falm_monitor.bagio import OdometrySeries, write_odometry_bag
 from falm_monitor.cli import main
+from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -195,7 +195,7 @@ def test_logs_named_alike_and_like_a_numbered_name_never_share_a_folder(tmp_path
     assert len(folders) == 3 and all(status(out / f) == "ok" for f in folders), folders
     assert sorted(json.loads((out / f / "summary.json").read_text())["log"]
                   for f in folders) == sorted(str(p) for p in logs)
-    from falm_monitor.outputs import out_names
+    from falm_monitor.io.outputs import out_names
     assert out_names([Path("/x/a"), Path("/y/a"), Path("/x/a-2"), Path("/z/a")]) == [
         "x__a", "y__a", "x__a-2", "z__a"]
     assert len(set(out_names([Path("/x/a"), Path("/x/a")]))) == 2  # asked twice: two names
@@ -216,7 +216,7 @@ def test_out_dot_and_concurrent_runs_and_foreign_files_are_refused(tmp_path, cap
     assert rc == 2 and "notes.txt" in err and (res / "notes.txt").read_text() == "mine"
     # another run fills the folder while this one runs: refused at the swap, not replaced
     from falm_monitor.errors import OutputError
-    from falm_monitor.outputs import RunOutput
+    from falm_monitor.io.outputs import RunOutput
 
     late = tmp_path / "late"
     with pytest.raises(OutputError, match="another run"), RunOutput(late) as run:
@@ -495,7 +495,7 @@ def test_a_fifo_in_place_of_a_file_is_refused_not_waited_on(tmp_path, where):
 def test_junit_stays_well_formed_whatever_a_log_path_holds(tmp_path):
     import xml.etree.ElementTree as ET
 
-    from falm_monitor.summary import write_junit
+    from falm_monitor.io.summary import write_junit
 
     odd = "/logs/a\x01b\x1b[31m\udcff\nc\x7f\ufffe.mcap"
     j = tmp_path / "j.xml"

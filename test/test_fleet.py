@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from falm_monitor.bagio import OdometrySeries, write_odometry_bag
 from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
 from falm_monitor.errors import InputError
 from falm_monitor.fleet.cli import run_fleet
 from falm_monitor.fleet.sources import discover, out_names
+from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
 ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position"]
 CFG = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"])

@@ -14,12 +14,12 @@ from parity import close
 from props import examples
 from scipy.spatial.transform import Rotation
 
-from falm_monitor.align import AlignmentError, fit_alignment, umeyama
 from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
-from falm_monitor.pipeline import MonitorPipeline
+from falm_monitor.core.align import AlignmentError, fit_alignment, umeyama
+from falm_monitor.core.pipeline import MonitorPipeline
+from falm_monitor.core.tf import TfBuffer
 from falm_monitor.replay import CSV_COLUMNS
-from falm_monitor.tf import TfBuffer
 
 ODOM = "nav_msgs/msg/Odometry"
 

@@ -30,7 +30,7 @@ from falm_monitor.measure import (
     transient_parameters,
     vector_norm,
 )
-from falm_monitor.projected import (
+from falm_monitor.measure.projected import (
     ProjectedModel,
     ProjectionError,
     injection,

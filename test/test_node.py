@@ -23,8 +23,8 @@ from rcl_interfaces.srv import DescribeParameters, SetParameters  # noqa: E402
 from rostools import Harness, message, odom, play_bag  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from falm_monitor.node import LifecycleMonitorNode, MonitorNode  # noqa: E402
-from falm_monitor.status import INDICATOR_LABELS  # noqa: E402
+from falm_monitor.core.status import INDICATOR_LABELS  # noqa: E402
+from falm_monitor.ros.node import LifecycleMonitorNode, MonitorNode  # noqa: E402
 
 pytestmark = pytest.mark.ros
 FAST = ["-p", "window_s:=0.5", "-p", "amplitude_floor:=0.5", "-p", "hold_s:=0.1",
@@ -142,7 +142,7 @@ def test_publish_scalars_false_leaves_only_indicators(harness):
     "sensor_msgs/msg/NavSatFix", "std_msgs/msg/Float64MultiArray"])
 def test_every_supported_input_type(harness, msgtype):
     from falm_monitor.interfaces import TYPES
-    from falm_monitor.node import _msg_class
+    from falm_monitor.ros.interfaces import msg_class
 
     comp = {"geometry_msgs/msg/TwistStamped": "velocity", "sensor_msgs/msg/Imu": "angular_rate",
             "std_msgs/msg/Float64MultiArray": "array"}.get(msgtype, "position")
@@ -151,7 +151,7 @@ def test_every_supported_input_type(harness, msgtype):
             "-p", f"components:=[{comp}]"]
     if msgtype == "tf2_msgs/msg/TFMessage":
         args += ["-p", "state_tf_child:=base_link", "-p", "reference_tf_child:=base_link"]
-    cls = _msg_class(msgtype)
+    cls = msg_class(msgtype)
     h = harness(*args, state_type=cls, reference_type=cls)
     for k in range(60):
         t = 10.0 + 0.02 * k

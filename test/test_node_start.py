@@ -1,6 +1,6 @@
 """The node as a process, on whatever rclpy is installed (the card's PyPI wheels too).
 
-``python -m falm_monitor.node`` (what the ``monitor_node`` console script runs):
+``python -m falm_monitor.ros.node`` (what the ``monitor_node`` console script runs):
 it starts, says which executor it runs, stops cleanly on SIGINT and SIGTERM; a
 bad parameter or a type whose package is missing is one line, never a
 traceback; a test session stopped by SIGTERM leaves no node behind.
@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def node_cmd(*ros_args):
     name = f"falm_start_{os.getpid()}_{time.monotonic_ns() % 100000}"
-    return [sys.executable, "-m", "falm_monitor.node", "--ros-args", "-r",
+    return [sys.executable, "-m", "falm_monitor.ros.node", "--ros-args", "-r",
             f"__node:={name}", *ros_args]
 
 

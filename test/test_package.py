@@ -95,7 +95,7 @@ def test_package_xml_names_every_ros_and_python_package_the_code_imports():
     used = _imports(files) - stdlib
     unknown = used - ROS_MODULES - set(PYTHON_KEYS) - OPTIONAL
     assert not unknown, f"imported, with no rosdep key known to this test: {unknown}"
-    ros = (used & ROS_MODULES) | {t.split("/")[0] for t in MESSAGE_TYPES}  # node: _msg_class
+    ros = (used & ROS_MODULES) | {t.split("/")[0] for t in MESSAGE_TYPES}  # node: msg_class
     ros |= {"lifecycle_msgs"}  # rclpy.lifecycle's services
     missing = sorted((ros | {PYTHON_KEYS[m] for m in used & set(PYTHON_KEYS)}) - exec_deps)
     assert not missing, f"package.xml lacks <exec_depend> for {missing}"

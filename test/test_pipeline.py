@@ -10,13 +10,11 @@ from parity import tolerance
 from rosbags.typesys import Stores, get_typestore
 
 from falm_monitor.adapters import CdrExtractor
-from falm_monitor.association import Clock
-from falm_monitor.bagio import OdometryEncoder
 from falm_monitor.config import MonitorConfig
-from falm_monitor.estimator import INDICATOR_NAMES
-from falm_monitor.pipeline import MonitorPipeline
-from falm_monitor.pipeline_batch import FieldArrays, process_arrays
-from falm_monitor.status import (
+from falm_monitor.core.association import Clock
+from falm_monitor.core.pipeline import MonitorPipeline
+from falm_monitor.core.pipeline_batch import FieldArrays, process_arrays
+from falm_monitor.core.status import (
     ERROR,
     INDICATOR_LABELS,
     OK,
@@ -25,6 +23,8 @@ from falm_monitor.status import (
     indicator_vector,
     monitor_status,
 )
+from falm_monitor.estimator import INDICATOR_NAMES
+from falm_monitor.io.simbags import OdometryEncoder
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ENC = OdometryEncoder("moon", "lander")
@@ -252,7 +252,7 @@ def test_status_levels_and_indicator_vector():
 def test_the_indicator_table_drives_every_output():
     """CSV columns and formats, falm/indicators' labels and vector: the table's order."""
     from falm_monitor.estimator.records import INDICATORS
-    from falm_monitor.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
+    from falm_monitor.io.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
 
     names = [s.name for s in INDICATORS]
     assert list(CSV_COLUMNS) == list(INDICATOR_LABELS) == ["t", *names]

@@ -10,8 +10,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from falm_monitor.bagio import OdometrySeries, write_odometry_bag
 from falm_monitor.cli import _SUBCOMMANDS, build_parser, main
+from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
 
 def diverging_bag(path):

@@ -1,4 +1,4 @@
-"""The reference rules of falm_monitor.reference: scalar == batch, and against truth.
+"""The reference rules of falm_monitor.core.reference: scalar == batch, and against truth.
 
 Hypothesis generates reference histories and state stamps that hit each rule
 (inside, before, after, exactly at a stamp, stale, beyond the extrapolation
@@ -20,7 +20,7 @@ from test_pipeline import ENC, run_streaming, run_vectorised
 
 from falm_monitor.adapters.fields import Fields
 from falm_monitor.config import MonitorConfig
-from falm_monitor.reference import Loc, interpolate, interpolate_batch, locate, locate_batch
+from falm_monitor.core.reference import Loc, interpolate, interpolate_batch, locate, locate_batch
 
 SETTINGS = settings(max_examples=examples(300), deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])

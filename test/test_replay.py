@@ -16,12 +16,12 @@ from parity import close
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from falm_monitor.bagio import OdometrySeries, write_odometry_bag
 from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
-from falm_monitor.pipeline import MonitorPipeline
+from falm_monitor.core.pipeline import MonitorPipeline
+from falm_monitor.core.status import INDICATOR_LABELS
+from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 from falm_monitor.replay import CSV_COLUMNS, replay_bag
-from falm_monitor.status import INDICATOR_LABELS
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT.parent / "shared" / "data" / "rosbag2-fixtures"
@@ -259,7 +259,7 @@ def test_zstd_compressed_bags(tmp_path, mode, monkeypatch):
     (stale / "big.db3").write_bytes(b"0" * 1000)
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-    from falm_monitor.bagio import OdometryEncoder
+    from falm_monitor.io.simbags import OdometryEncoder
 
     ref, st = flight(n=600, diverge_at=5.0)
     path = tmp_path / f"zstd_{mode}"

@@ -3,7 +3,7 @@
 :class:`Fields` holds what one message says, as the message says it: position,
 velocity, orientation, angular rate or array elements, its stamp and frames.
 Expressing them in a common frame (Odometry's twist rotated out of the child
-frame, NavSatFix to local ENU) is the conversion rule of :mod:`falm_monitor.frames`.
+frame, NavSatFix to local ENU) is the conversion rule of :mod:`falm_monitor.core.frames`.
 What each type's fields mean: ``doc/frames.md``.
 """
 

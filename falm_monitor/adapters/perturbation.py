@@ -4,7 +4,7 @@ Position, velocity and angular-rate differences, the attitude error as the
 rotation vector of ``q_ref^-1 q_state``, and selected Float64MultiArray
 elements; with ``planar``, only what lies in the x-y plane: x, y, vx, vy, the
 heading difference and the yaw rate (wheeled robots). Both arguments must be in
-one frame already (:mod:`falm_monitor.frames`).
+one frame already (:mod:`falm_monitor.core.frames`).
 """
 
 from __future__ import annotations

@@ -159,3 +159,17 @@ def wrap_angle(a: float) -> float:
 def wrap_angle_batch(a: np.ndarray) -> np.ndarray:
     """Row-wise :func:`wrap_angle`."""
     return np.remainder(a + np.pi, 2.0 * np.pi) - np.pi
+
+
+def z_towards(dirs: np.ndarray) -> np.ndarray:
+    """Return unit quaternions (N, 4) turning the body z-axis onto each direction (a thrust)."""
+    z = np.array([0.0, 0.0, 1.0])
+    n = np.linalg.norm(dirs, axis=1, keepdims=True)
+    d = np.where(n > 0, dirs / np.where(n > 0, n, 1.0), z)
+    axis = np.cross(z, d)
+    s = np.linalg.norm(axis, axis=1)
+    ang = np.arctan2(s, d[:, 2])
+    k = np.where(s > 1e-12, np.sin(ang / 2) / np.where(s > 1e-12, s, 1.0), 0.0)
+    q = np.concatenate([axis * k[:, None], np.cos(ang / 2)[:, None]], axis=1)
+    q[s <= 1e-12] = (0.0, 0.0, 0.0, 1.0)
+    return q

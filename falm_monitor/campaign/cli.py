@@ -20,10 +20,10 @@ from pathlib import Path
 
 from ..cli import HelpFormatter
 from ..config import load_config
-from ..detectors import default_detectors
 from ..errors import InputError
-from ..outputs import RunOutput
+from ..io.outputs import RunOutput
 from ..sim import LANDING
+from .detectors import default_detectors
 from .evaluate import evaluate_runs, nominal_covariance
 from .metrics import BUDGETS, curves, matched, operating_point
 from .report import figures, write_html, write_json, write_runs_csv

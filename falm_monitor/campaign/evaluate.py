@@ -3,7 +3,7 @@
 The telemetry goes in as the replay would read it from the demo's bags
 (:func:`telemetry_arrays` makes the same messages, stamps and arrival order as
 :func:`falm_monitor.sim.write_bags`; ``test/test_campaign.py`` checks the two
-give the same samples), through :func:`falm_monitor.pipeline_batch.perturbations`
+give the same samples), through :func:`falm_monitor.core.pipeline_batch.perturbations`
 and the batch estimator.
 """
 
@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..association import Clock
-from ..conversion import FieldArrays
-from ..detectors import Detector, Nis, RunData, default_detectors
-from ..pipeline import MonitorPipeline
-from ..pipeline_batch import estimate, perturbations
-from ..sim import PHASES, T_GATE, Telemetry, Vehicle, quaternions, simulate_many
+from ..adapters.rotations import z_towards
+from ..core.association import Clock
+from ..core.conversion import FieldArrays
+from ..core.pipeline import MonitorPipeline
+from ..core.pipeline_batch import estimate, perturbations
+from ..sim import PHASES, T_GATE, Telemetry, Vehicle, simulate_many
+from .detectors import Detector, Nis, RunData, default_detectors
 from .runs import Label, Run, label_of
 
 EPOCH = 1.7e9  # stamps of the simulated messages: EPOCH + t, as the demo's bags
@@ -44,11 +45,11 @@ def telemetry_arrays(tel: Telemetry, pipe: MonitorPipeline
     """
     from scipy.spatial.transform import Rotation
 
-    from ..bagio import encode_string
+    from ..io.simbags import encode_string
 
     n = len(tel.t)
     t = EPOCH + tel.t
-    q = quaternions(tel.thrust_dir)
+    q = z_towards(tel.thrust_dir)
     body = Rotation.from_quat(q).inv()
     ph = tel.phase
     change = np.flatnonzero(np.diff(ph, prepend=-1) != 0)

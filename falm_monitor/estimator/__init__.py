@@ -54,7 +54,8 @@ from .records import (
     Transition,
 )
 from .state import EstimatorState, Params
-from .streaming import TransientEstimator, estimate_batch, step
+from .streaming import step
+from .transient import TransientEstimator, estimate_batch
 
 __all__ = [
     "FLAG_NAMES", "FLOAT_NAMES", "INDICATORS", "INDICATOR_NAMES", "REJECT_REASONS",

@@ -18,8 +18,7 @@ from . import alarm, rules
 from .lognorm import log_norm_batch
 from .records import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Cause
 from .state import EstimatorState, Params
-from .streaming import recompute
-from .sums import prefix_chunks, window_starts, window_sums
+from .sums import prefix_chunks, recompute, window_starts, window_sums
 
 _BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
 _SIGNIFICANT = Cause.SIGNIFICANT

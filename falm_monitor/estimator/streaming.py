@@ -1,8 +1,8 @@
 """The streaming step: one sample in, its indicators out, O(1) work (theory.md s.4).
 
 :func:`step` updates an :class:`~.state.EstimatorState` with one sample by the
-rules of :mod:`.rules`; :class:`TransientEstimator` holds a state and its
-:class:`~.state.Params` and is what the pipeline and the node use.
+rules of :mod:`.rules`; :class:`~.transient.TransientEstimator` holds a state and
+its :class:`~.state.Params` and is what the pipeline and the node use.
 
 Running sums: shifted to the origin ``(t0, l0)`` and updated in O(1) per sample;
 recomputed afresh from the window (centred values, one pass) every
@@ -15,16 +15,12 @@ spike can cause it once).
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Sequence
-from functools import partial
-from itertools import islice
 
 import numpy as np
 
-from ..config import EstimatorConfig
 from .alarm import ALARM_KINDS, WARNING_KINDS, conditions, level_of, machine_step
-from .records import AlarmEvent, BatchResult, Cause, Indicators
+from .records import Cause, Indicators
 from .rules import (
     BACKWARDS,
     DUPLICATE,
@@ -38,54 +34,9 @@ from .rules import (
     step_kind,
 )
 from .state import EstimatorState, Params
+from .sums import _RECOMPUTE_MIN, CANCEL, recompute
 
 _NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
-
-_RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
-# a difference of sums whose terms exceed its value by this much is recomputed: its
-# rounding (eps times the terms) would exceed 1e-12 of the value
-CANCEL = 1e4
-
-
-def recompute(s: EstimatorState) -> None:
-    """Re-centre and recompute the running sums exactly from the window.
-
-    The origin moves to the oldest sample, and the shift rate ``c`` of the
-    increment sum ``sum (Y - c dt)^2 / dt`` to the window's mean rate: beta is the
-    small difference of that sum and ``(sum Y - c T)^2 / T``, which stays well
-    conditioned only while ``c`` is close to the rate itself.
-    """
-    win = s.win
-    s.since = 0
-    if not win:
-        s.sx = s.sy = s.sxx = s.sxy = s.syy = s.sq = 0.0
-        return
-    t0, l0, _ = win[0]
-    s.t0, s.l0 = t0, l0
-    span = win[-1][0] - t0
-    c = (win[-1][1] - l0) / span if span > 0 else 0.0
-    c = c if math.isfinite(c) else 0.0
-    s.c = c
-    sx = sy = sxx = sxy = syy = sq = 0.0
-    rows = [win[0]]
-    ta, la = t0, l0
-    for tb, lb, _ in islice(win, 1, None):
-        d = tb - ta
-        r = (lb - la) - c * d
-        q = r * r / d
-        rows.append((tb, lb, q))
-        x = tb - t0
-        y = lb - l0
-        sx += x
-        sy += y
-        sxx += x * x
-        sxy += x * y
-        syy += y * y
-        sq += q
-        ta, la = tb, lb
-    s.win = deque(rows)
-    s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq = sx, sy, sxx, sxy, syy, sq
-
 
 def _stamp(t) -> float | None:
     try:
@@ -244,118 +195,3 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     raised = s.alarm.raised
     return Indicators(t, lv, alpha_inst, alpha, alpha_se, alpha_norm, beta, j_risk, p_bound,
                       freq, s.cum.cum, level_of(raised, s.warning.raised), raised, valid)
-
-
-class TransientEstimator:
-    """Streaming estimator of the empirical transient indicators (package docstring).
-
-    ``update(t, dx, speed=None)`` costs O(1) per sample and returns an
-    :class:`Indicators` for an accepted sample, or ``None`` for a rejected one
-    (counted in :attr:`counters`). :meth:`update_batch` processes arrays with the
-    vectorised twin and leaves the estimator in the state the streaming path
-    would have reached, so the two can be mixed (the replay feeds chunks).
-
-    The alarm and the warning are the state machines of :mod:`.alarm`. A window
-    reset (time backwards, gap) does not clear the alarm by itself: the window
-    must refill and show the perturbation back within the floor for ``clear_s``.
-    """
-
-    def __init__(self, config: EstimatorConfig | None = None) -> None:
-        self.config = config if config is not None else EstimatorConfig()
-        self.params = Params.of(self.config)
-        self.state = EstimatorState()
-        # the per-message call: step() bound to this state, without a Python frame
-        # in between (the method below documents it)
-        self.update = partial(step, self.state, self.params)
-
-    @property
-    def counters(self):
-        """The :class:`~.records.Counters` of every sample given so far."""
-        return self.state.counters
-
-    def update(self, t: float, dx: Sequence[float], speed: float | None = None
-               ) -> Indicators | None:
-        """Take one sample; return its indicators, or None if it was rejected.
-
-        Args:
-            t: time stamp in seconds.
-            dx: the weighted perturbation vector (any sequence of real numbers).
-            speed: optional reference speed in m/s for ``alpha_norm``.
-
-        Never raises on bad data: every rejection is counted (:class:`Counters`).
-        """
-        return step(self.state, self.params, t, dx, speed)
-
-    def update_batch(self, t: np.ndarray, dx: np.ndarray, speed: np.ndarray | None = None
-                     ) -> BatchResult:
-        """Process arrays at once; same results as :meth:`update` on each row.
-
-        Args:
-            t: shape (N,), seconds.
-            dx: shape (N, n), the weighted perturbations.
-            speed: shape (N,) or None, m/s.
-
-        Returns:
-            A :class:`BatchResult` of arrays of length N. The estimator's state
-            afterwards is what N calls of :meth:`update` would have left; the
-            alarm transitions are in ``result.events`` (not left for
-            :meth:`pop_events`).
-
-        Raises:
-            ValueError: if the arrays' shapes do not fit (a usage error, not data).
-        """
-        from .batch import update_batch
-
-        return update_batch(self.state, self.params, t, dx, speed)
-
-    def reset(self) -> None:
-        """Forget everything but the counters: window, cumulative indicators, alarm."""
-        self.state.reset()
-
-    def phase_change(self) -> None:
-        """Take a guidance phase change, effective from the next sample.
-
-        The window restarts there, and growth neither warns nor alarms for
-        ``phase_settle_s``.
-        """
-        self.state.phase_pending = True
-
-    @property
-    def alarm(self) -> bool:
-        """Whether the alarm is raised now."""
-        return self.state.alarm.raised
-
-    @property
-    def window_len(self) -> int:
-        """Samples in the window now."""
-        return len(self.state.win)
-
-    def pop_events(self) -> list[AlarmEvent]:
-        """Return the alarm transitions since the last call, oldest first."""
-        ev, self.state.events = self.state.events, []
-        return ev
-
-    def running_sums(self) -> tuple[float, float, float, float, float]:
-        """Return the running sums (Sx, Sy, Sxx, Sxy, Sq) in the shifted origin."""
-        s = self.state
-        return s.sx, s.sy, s.sxx, s.sxy, s.sq
-
-    def exact_sums(self) -> tuple[float, float, float, float, float]:
-        """Return the same sums recomputed exactly (``math.fsum``) from the window."""
-        s = self.state
-        xs = [t - s.t0 for t, _, _ in s.win]
-        ys = [lv - s.l0 for _, lv, _ in s.win]
-        qs = [q for _, _, q in s.win]
-        return (math.fsum(xs), math.fsum(ys), math.fsum(x * x for x in xs),
-                math.fsum(x * y for x, y in zip(xs, ys)), math.fsum(qs[1:]))
-
-
-def estimate_batch(t: np.ndarray, dx: np.ndarray, config: EstimatorConfig | None = None,
-                   speed: np.ndarray | None = None) -> BatchResult:
-    """Vectorised twin of :class:`TransientEstimator` over whole arrays.
-
-    ``t`` shape (N,) in s, ``dx`` shape (N, n), ``speed`` shape (N,) in m/s or None.
-    Returns a mapping from indicator name to an array of length N equal to the
-    streaming results within 1e-9 relative (see :class:`BatchResult`).
-    """
-    return TransientEstimator(config).update_batch(t, dx, speed)

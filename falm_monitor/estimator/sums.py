@@ -21,11 +21,14 @@ temporaries. Rare cases are found with one reduction and handled on their rows.
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 
-from .streaming import CANCEL
+from .state import EstimatorState
 
 BLOCK = 8  # rows per block of the blocked prefix sums
 # sum x^2 more than this times the centred sum costs the window's dxx a relative
@@ -381,3 +384,50 @@ def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndar
     if len(rows):
         _short_windows(T, L, s, n, k0, rows, dxx, dxy, dyy, bnum)
     return n, dxx, dxy, dyy, bnum, span
+
+
+# -- the streaming path's exact recomputation (the same sums, one pass) --------------
+_RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
+# a difference of sums whose terms exceed its value by this much is recomputed: its
+# rounding (eps times the terms) would exceed 1e-12 of the value
+CANCEL = 1e4
+
+
+def recompute(s: EstimatorState) -> None:
+    """Re-centre and recompute the running sums exactly from the window.
+
+    The origin moves to the oldest sample, and the shift rate ``c`` of the
+    increment sum ``sum (Y - c dt)^2 / dt`` to the window's mean rate: beta is the
+    small difference of that sum and ``(sum Y - c T)^2 / T``, which stays well
+    conditioned only while ``c`` is close to the rate itself.
+    """
+    win = s.win
+    s.since = 0
+    if not win:
+        s.sx = s.sy = s.sxx = s.sxy = s.syy = s.sq = 0.0
+        return
+    t0, l0, _ = win[0]
+    s.t0, s.l0 = t0, l0
+    span = win[-1][0] - t0
+    c = (win[-1][1] - l0) / span if span > 0 else 0.0
+    c = c if math.isfinite(c) else 0.0
+    s.c = c
+    sx = sy = sxx = sxy = syy = sq = 0.0
+    rows = [win[0]]
+    ta, la = t0, l0
+    for tb, lb, _ in islice(win, 1, None):
+        d = tb - ta
+        r = (lb - la) - c * d
+        q = r * r / d
+        rows.append((tb, lb, q))
+        x = tb - t0
+        y = lb - l0
+        sx += x
+        sy += y
+        sxx += x * x
+        sxy += x * y
+        syy += y * y
+        sq += q
+        ta, la = tb, lb
+    s.win = deque(rows)
+    s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq = sx, sy, sxx, sxy, syy, sq

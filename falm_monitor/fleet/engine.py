@@ -30,7 +30,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..outputs import die_with_parent
+from ..io.outputs import die_with_parent
 
 LOST = ("the worker running it was lost twice (killed, out of memory, or a crash); "
         "replay it alone with falm replay to see why")

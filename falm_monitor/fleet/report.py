@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config.files import flatten
-from ..outputs import write_text_atomic
-from ..summary import RANK_KEY, RANK_NOTE, rank_order
+from ..io.outputs import write_text_atomic
+from ..io.summary import RANK_KEY, RANK_NOTE, rank_order
 from .engine import Outcome
 
 LEAD = ["rank", "log", "name", "status", "error", "attempts"]

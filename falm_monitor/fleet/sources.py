@@ -23,9 +23,9 @@ from __future__ import annotations
 import glob
 from pathlib import Path
 
-from ..bags import sniff
 from ..errors import InputError
-from ..outputs import RUN_MARK, out_names  # out_names: the one naming rule, shared with replay
+from ..io.bags import sniff
+from ..io.outputs import RUN_MARK, out_names  # out_names: the one naming rule, shared with replay
 
 __all__ = ["LOG_SUFFIXES", "discover", "out_names"]
 

@@ -194,7 +194,7 @@ def jacobian(phi: Callable[[np.ndarray], np.ndarray], x, *, step: float | None =
     Returns shape (..., m, n). ``step`` defaults to ``eps^(1/3) max(1, |x_j|)`` per
     coordinate (the step that balances truncation and rounding for central
     differences). Pass an analytic Jacobian instead where one is known (e.g.
-    :class:`falm_monitor.projected.ProjectedModel` ``h_jac``).
+    :class:`falm_monitor.measure.projected.ProjectedModel` ``h_jac``).
     """
     x = _as_finite("x", x)
     n = x.shape[-1]

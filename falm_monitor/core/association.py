@@ -1,7 +1,7 @@
 """The time-association rule: when a state is compared, and with which reference.
 
 Stated once here, applied by the node (one message at a time,
-:class:`HeldStates` inside :class:`~falm_monitor.pipeline.MonitorPipeline`)
+:class:`HeldStates` inside :class:`~falm_monitor.core.pipeline.MonitorPipeline`)
 and by the replay (on arrays, :func:`release_positions`); the pattern of
 tf2's message filter and of message_filters' synchronisers: hold a message
 until the data it needs has arrived.
@@ -9,7 +9,7 @@ until the data it needs has arrived.
 1. **Hold.** A state is held until the reference stream has *passed its
    stamp*: a reference stamped at or after it has arrived. It is then compared
    with the reference interpolated at its own stamp
-   (:func:`falm_monitor.reference.locate`); a causal monitor that compared it
+   (:func:`falm_monitor.core.reference.locate`); a causal monitor that compared it
    at once could only extrapolate the reference from the past, which on a slow
    or late reference (a localiser at 1 Hz, a pose arriving 0.4 s after its
    stamp) is wrong by the vehicle's motion over the lag.
@@ -42,7 +42,7 @@ from enum import Enum
 
 import numpy as np
 
-from .adapters.fields import Fields
+from ..adapters.fields import Fields
 
 #: a release position beyond every message (the end of a log: decide what is held)
 END = np.iinfo(np.int64).max

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
-from .config import ConfigError
-from .errors import InputError
+from ..config import ConfigError
+from ..errors import InputError
 
 MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
          b"ULog\x01\x12\x35": "ulog"}
@@ -244,7 +244,7 @@ def open_log(path: Path) -> BagSource:
                 src.kind = "rosbag1"
                 _open_ros1(src, [path])
             elif kind == "ulog":
-                raise InputError(f"{path}: a PX4 ULog file; open it with falm_monitor.ulog")
+                raise InputError(f"{path}: a PX4 ULog file; open it with falm_monitor.io.ulog")
             else:
                 raise InputError(f"{path}: not a recorded log (expected a rosbag2 folder, or "
                                  ".mcap, .db3, .bag or .ulg file)")
@@ -280,7 +280,7 @@ def _open_folder(src: BagSource, path: Path) -> None:
 
 
 def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
-    from .config.files import load_yaml
+    from ..config.files import load_yaml
 
     _sweep_decompressed()
     if not meta.is_file():

@@ -1,18 +1,11 @@
-"""The pipeline's vectorised twin, the replay's path: the same rules on arrays.
+"""The association on arrays: which reference each state of a chunk is compared with.
 
-:func:`process_arrays` takes one chunk of messages in arrival order (state and
-reference :class:`~falm_monitor.conversion.FieldArrays`, transforms as
-:class:`TfArrays`, phase messages) and gives the indicator sequence the
-streaming :class:`~falm_monitor.pipeline.MonitorPipeline` (on the stamp clock
-of :mod:`falm_monitor.association`) would have given message by message; the
-pipeline's state (references, held states, transforms, estimator, counters) is
-left as the streaming path would have left it, so chunks can follow each
-other (states still held at the end of a chunk wait in the pipeline's queue
-for the next; ``final=True`` decides them, the end of a log), and a chunk the
-vectorised rules cannot take (references out of stamp order, an online
-alignment still fitting, the receive clock) goes through the streaming path.
-:func:`perturbations` (up to dX) and :func:`estimate` (the estimator, phase
-changes in their places) are its two stages.
+:func:`match_arrays` is the batch form of the streaming pipeline's hold, wait and
+decide (:mod:`falm_monitor.core.association`, on the stamp clock): it converts a
+chunk's messages, releases the held states where the streaming queue would, locates
+and interpolates the references, and carries over to the next chunk what the
+streaming path would keep (references, held states, transforms, counters). Used by
+:func:`falm_monitor.core.pipeline_batch.process_arrays`.
 """
 
 from __future__ import annotations
@@ -22,11 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .adapters import FrameTable
-from .adapters.fields import Fields
+from ..adapters import FrameTable
+from ..adapters.fields import Fields
 from .association import Clock, deadline, release_positions
-from .conversion import NO_FIX, FieldArrays, convert, convert_batch
-from .estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators
+from .conversion import NO_FIX, FieldArrays, convert_batch
 from .pipeline import (
     _AFTER,
     _BEFORE,
@@ -64,102 +56,6 @@ def _feed_tf(pipe: MonitorPipeline, tf: TfArrays | None) -> None:
         pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]), tuple(tf.trans[k].tolist()),
                     tuple(tf.quat[k].tolist()), bool(tf.static[k]), int(tf.seq[k]),
                     prune=False)
-
-
-@dataclass
-class Perturbations:
-    """The dX stage of a chunk: each sample's stamp, dX, reference speed, source row.
-
-    ``t`` (N,), ``dx`` (N, D) weighted perturbation vectors, ``speed`` (N,) the
-    reference speed (None without a velocity), ``idx`` the state message behind
-    each sample (index into the chunk's state arrays; -1 for a state held over
-    from an earlier chunk), ``seq`` the position it was released at (where phase
-    changes fall) and ``recv`` its state message's receive time (s).
-    """
-
-    t: np.ndarray
-    dx: np.ndarray
-    speed: np.ndarray | None
-    idx: np.ndarray
-    seq: np.ndarray
-    recv: np.ndarray
-
-
-def perturbations(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
-                  tf: TfArrays | None = None, final: bool = False) -> Perturbations | None:
-    """Run a chunk up to dX with the vectorised path (counters updated).
-
-    ``final``: the log ends with this chunk (the held states are decided).
-    Returns None when the chunk must take the streaming path instead (references
-    out of stamp order, the node's online alignment still fitting, the receive
-    clock): nothing has been counted then.
-    """
-    m = match_arrays(pipe, state, ref, tf, final)
-    if m is None:
-        return None
-    if not len(m.idx):
-        z = np.zeros(0)
-        return Perturbations(z, np.zeros((0, pipe.perturbation.dim)), None,
-                             np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64), z)
-    st, rf = m.state, m.reference
-    dx = pipe.perturbation.vectors(st, rf)
-    speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
-    pipe.counters.samples += len(m.idx)
-    return Perturbations(st["t"], dx, speed, m.idx, m.pos, m.recv)
-
-
-def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
-             ) -> BatchResult | None:
-    """Run the estimator over a chunk's perturbations, phase changes in their places.
-
-    ``phase``: (arrival number, payload) of the chunk's phase messages; each is
-    taken before the first sample that arrived after it. None when the chunk
-    made no sample (the phase messages are still taken).
-    """
-    if not len(p.idx):
-        for _, payload in phase or ():
-            pipe.on_phase(payload)
-        return None
-    est = pipe.estimator
-    if not phase:
-        return est.update_batch(p.t, p.dx, p.speed)
-    parts, a = [], 0
-    for p_seq, payload in phase:
-        b = int(np.searchsorted(p.seq, p_seq))
-        if b > a:
-            parts.append(est.update_batch(p.t[a:b], p.dx[a:b],
-                                          None if p.speed is None else p.speed[a:b]))
-        a = b
-        pipe.on_phase(payload)
-    if a < len(p.idx) or not parts:
-        parts.append(est.update_batch(p.t[a:], p.dx[a:],
-                                      None if p.speed is None else p.speed[a:]))
-    return _join(parts)
-
-
-def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
-                   tf: TfArrays | None = None, phase: list | None = None, final: bool = False
-                   ) -> tuple[BatchResult | None, np.ndarray]:
-    """Run one chunk of messages through ``pipe`` with the vectorised path.
-
-    :func:`perturbations` then :func:`estimate`. Returns the estimator's batch
-    result over the samples this chunk released and the receive time (s) of the
-    state message behind each sample. The pipeline's streaming state
-    (references, held states, transforms, estimator, counters) is left as the
-    streaming path would have left it, so chunks can follow each other; with
-    ``final`` the states still held are decided (the log ends). References out
-    of stamp order (a bag loop), the node's online alignment and the receive
-    clock take the streaming path for the chunk: same rules, just slower.
-    """
-    p = perturbations(pipe, state, ref, tf, final)
-    if p is None:
-        return _process_streaming(pipe, state, ref, tf, phase, final)
-    return estimate(pipe, p, phase), p.recv
-
-
-def _join(parts: list[BatchResult]) -> BatchResult:
-    cols = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
-    return BatchResult(cols, [e for p in parts for e in p.events], parts[-1].counters)
 
 
 def _history(ref: FieldArrays, rf_g: FieldArrays, rf_idx: np.ndarray, carried: list,
@@ -321,7 +217,7 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     bad_seq, H, T, R, keys = _history(ref, rf_g, rf_idx, carried, buf)
     was_broken = buf.broken  # before this chunk (the buffer is carried on below)
     floor0 = buf.floor_t
-    # the association (falm_monitor.association): where each queued state is released
+    # the association (falm_monitor.core.association): where each queued state is released
     qt, arrival, due, recv, qf, qframe, qidx, n_h = _queue(pipe, st_g, keys)
     seg_a, _ = _segment_start(arrival, bad_seq, rf_g.seq, H)
     _deadlines(pipe, due, qt, arrival, seg_a, T, rf_g.seq, H, n_h)
@@ -479,59 +375,4 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
         pipe.now = float(T[-1])
 
 
-def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
-                       tf: TfArrays | None, phase: list | None = None, final: bool = False
-                       ) -> tuple[BatchResult | None, np.ndarray]:
-    """Fallback of :func:`process_arrays`: interleave by arrival order, one at a time."""
-    names = pipe.frames_table.names
-    events = []
-    for k in range(len(st)):
-        events.append((int(st.seq[k]), 0, k))
-    for k in range(len(ref)):
-        events.append((int(ref.seq[k]), 1, k))
-    if tf is not None:
-        for k in range(len(tf.seq)):
-            events.append((int(tf.seq[k]), 2, k))
-    for k, (p_seq, _) in enumerate(phase or ()):
-        events.append((int(p_seq), 3, k))
-    events.sort()
-    rows: list[Indicators] = []
-    c = pipe.counters
-    pipe.sample_recv = recvs = []  # the receive time of each released sample's state
-    for _, kind, k in events:
-        if kind == 3:
-            pipe.on_phase(phase[k][1])
-            continue
-        if kind == 2:
-            pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
-                        tuple(tf.trans[k].tolist()), tuple(tf.quat[k].tolist()),
-                        bool(tf.static[k]), int(tf.seq[k]))
-            continue
-        fa = st if kind == 0 else ref
-        role = "state" if kind == 0 else "reference"
-        f, recv = fa.row(k, names)
-        if not fa.ok[k]:
-            f, reason = None, "malformed"
-        else:
-            f, reason = convert(f, recv, pipe.specs[role], pipe.enu)
-        if kind == 1:
-            c.n_reference += 1
-            rows += pipe.add_reference(f, reason, recv)
-            continue
-        c.n_state += 1
-        rows += pipe.add_state(f, reason, recv)
-    if final:
-        rows += pipe.flush()
-    pipe.sample_recv = None
-    if not rows:
-        return None, np.zeros(0)
-    cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}
-    for name in INDICATOR_NAMES:
-        cols[name] = np.array([getattr(r, name) for r in rows],
-                              dtype=bool if name in FLAG_NAMES else float)
-    res = BatchResult(cols, pipe.estimator.pop_events(), pipe.estimator.counters.copy())
-    return res, np.array(recvs)
-
-
-__all__ = ["FieldArrays", "Matched", "Perturbations", "TfArrays", "estimate", "match_arrays",
-           "perturbations", "process_arrays"]
+__all__ = ["Matched", "TfArrays", "match_arrays"]

@@ -1,6 +1,6 @@
 """ROS-free logic behind the node's outputs: diagnostics level, indicator layout, inputs.
 
-Kept apart from :mod:`falm_monitor.node` so it is tested without ROS. The output
+Kept apart from :mod:`falm_monitor.ros.node` so it is tested without ROS. The output
 topics themselves are listed once in :data:`falm_monitor.interfaces.OUTPUT_TOPICS`.
 """
 
@@ -10,8 +10,8 @@ import math
 from dataclasses import dataclass
 from operator import attrgetter
 
-from .config import MonitorConfig, ParamSpec
-from .estimator import INDICATOR_NAMES, Indicators
+from ..config import MonitorConfig, ParamSpec
+from ..estimator import INDICATOR_NAMES, Indicators
 
 # diagnostic_msgs/msg/DiagnosticStatus levels
 OK, WARN, ERROR, STALE = 0, 1, 2, 3

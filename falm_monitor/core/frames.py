@@ -5,16 +5,16 @@ reference in ``map`` differ by the map->odom offset, not by tracking error. So,
 for those components (angular rates are body quantities and are compared as
 they are; arrays have no frame):
 
-* the same frame (after conversion, :mod:`falm_monitor.conversion`): as they are;
+* the same frame (after conversion, :mod:`falm_monitor.core.conversion`): as they are;
 * different frames: the reference is transformed into the state's frame (or
-  both into ``target_frame``) with TF (:class:`~falm_monitor.tf.TfBuffer`) at
+  both into ``target_frame``) with TF (:class:`~falm_monitor.core.tf.TfBuffer`) at
   the state's stamp; a stamp TF cannot serve is counted ``no_transform``;
 * different frames that nothing relates: ``frame_mismatch``, no sample; the
   replay refuses such a pairing before it starts (:func:`check_frames`), the
   node reports ERROR on /diagnostics;
 * ``frame_policy: ignore`` compares them as they are (the user says the frames
   agree); ``align`` fits the state onto the reference first
-  (:mod:`falm_monitor.align`), so their frames may differ by design.
+  (:mod:`falm_monitor.core.align`), so their frames may differ by design.
 
 A transform moves a position ``p' = R p + t``, rotates a velocity ``v' = R v``
 (the transform's own motion is neglected: exact for static transforms, close
@@ -28,11 +28,11 @@ from collections import Counter
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .adapters.fields import Fields
-from .adapters.rotations import quat_mul, quat_rotate
+from ..adapters.fields import Fields
+from ..adapters.rotations import quat_mul, quat_rotate
+from ..config import MonitorConfig
+from ..errors import FalmError
 from .align import AlignmentError, fit_alignment
-from .config import MonitorConfig
-from .errors import FalmError
 from .tf import TfBuffer
 
 WORLD_COMPONENTS = ("position", "velocity", "attitude")

@@ -34,12 +34,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .adapters.cdr import FrameTable
-from .adapters.fields import NAVSATFIX, ODOMETRY, Fields, frame_name
-from .adapters.geodesy import ENU_FRAME, geodetic_to_enu
-from .adapters.rotations import quat_normalise, quat_normalise_batch, quat_rotate, rotate_batch
-from .config import MonitorConfig
-from .interfaces import TYPES
+from ..adapters.cdr import FrameTable
+from ..adapters.fields import NAVSATFIX, ODOMETRY, Fields, frame_name
+from ..adapters.geodesy import ENU_FRAME, geodetic_to_enu
+from ..adapters.rotations import quat_normalise, quat_normalise_batch, quat_rotate, rotate_batch
+from ..config import MonitorConfig
+from ..interfaces import TYPES
 
 #: which Fields attribute carries each component
 FIELD_OF = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr",

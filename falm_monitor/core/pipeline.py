@@ -5,9 +5,9 @@ The node and the replay both run this; neither holds math of its own.
 Streaming (:class:`MonitorPipeline`, the node): ``on_reference`` converts and
 buffers a reference; ``on_tf`` feeds the transform buffer; ``on_state``
 converts the state and holds it until the reference has passed its stamp (the
-time-association rule, :mod:`falm_monitor.association`); a state that is
-released finds its reference (:mod:`falm_monitor.reference`), both are
-expressed in one frame (:mod:`falm_monitor.frames`), ``dX`` is formed
+time-association rule, :mod:`falm_monitor.core.association`); a state that is
+released finds its reference (:mod:`falm_monitor.core.reference`), both are
+expressed in one frame (:mod:`falm_monitor.core.frames`), ``dX`` is formed
 (:class:`~falm_monitor.adapters.Perturbation`) and fed to the
 :class:`~falm_monitor.estimator.TransientEstimator`. Every input returns the
 indicators of the samples it released (none, one, or several held ones at
@@ -15,7 +15,7 @@ once), in arrival order; :meth:`MonitorPipeline.tick` releases the states
 whose wait ran out while no message came, :meth:`MonitorPipeline.flush`
 decides every held one (the end of a log).
 
-Its vectorised twin, the replay's path, is :mod:`falm_monitor.pipeline_batch`:
+Its vectorised twin, the replay's path, is :mod:`falm_monitor.core.pipeline_batch`:
 the same rules on arrays of fields in arrival order, on the stamp clock.
 """
 
@@ -24,19 +24,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
-from .adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
-from .adapters.cdr import ABSENT_FIELDS, without_header
-from .adapters.fields import Fields
+from ..adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
+from ..adapters.cdr import ABSENT_FIELDS, without_header
+from ..adapters.fields import Fields
+from ..config import MonitorConfig
+from ..estimator import Indicators, TransientEstimator
 from .align import NO_ALIGNMENT, Alignment
 from .association import Clock, HeldStates, is_expired, is_ready, lead_of, wait_of
-from .config import MonitorConfig
 from .conversion import (
     FIELD_OF,
     EnuOrigin,
     RoleSpec,
     convert,
 )
-from .estimator import Indicators, TransientEstimator
 from .frames import FrameRule
 from .reference import Loc, ReferenceBuffer, interpolate, locate
 from .tf import TfBuffer
@@ -59,7 +59,7 @@ class PipelineCounters:
     at that stamp) or ``frame_mismatch`` (different frames, nothing relates
     them); or is still ``held`` (waiting for the reference) when counted.
 
-    How each sample was associated (:mod:`falm_monitor.association`):
+    How each sample was associated (:mod:`falm_monitor.core.association`):
     ``interpolated`` (the reference at its stamp, between two references or at
     one) or ``extrapolated``; ``held`` counts the states that had to wait for
     the reference, ``wait_expired`` those decided without a reference past
@@ -117,10 +117,10 @@ class MonitorPipeline:
         config: the monitor configuration (topics' types, components, weights,
             frames, estimator parameters).
         alignment: a fitted transform applied to every state (the replay fits it
-            beforehand; the node fits it online, :class:`falm_monitor.frames.OnlineAligner`).
+            beforehand; the node fits it online, :class:`falm_monitor.core.frames.OnlineAligner`).
         clock: what the association's wait is measured on: the node's receive
             time (default) or, for the replay, the reference's stamps
-            (:class:`~falm_monitor.association.Clock`).
+            (:class:`~falm_monitor.core.association.Clock`).
     """
 
     def __init__(self, config: MonitorConfig | None = None,
@@ -304,7 +304,7 @@ class MonitorPipeline:
         self._release_ready(out)
         return out or _NONE_RELEASED
 
-    # -- the association (rules 1-4 of falm_monitor.association) ---------------------
+    # -- the association (rules 1-4 of falm_monitor.core.association) ---------------------
     def tick(self, now: float) -> list[Indicators] | tuple:
         """Advance the clock to ``now`` with no message (the node's timer): release expired."""
         out: list = []
@@ -354,7 +354,7 @@ class MonitorPipeline:
                 self.sample_recv.append(recv)
 
     def reference_at(self, t: float) -> tuple[Fields | None, Loc]:
-        """Return the reference at ``t`` by the rules of :mod:`falm_monitor.reference`."""
+        """Return the reference at ``t`` by the rules of :mod:`falm_monitor.core.reference`."""
         buf = self.references
         loc, i0, i1, u = locate(buf.times, t, self.config.reference_timeout_s,
                                 self.config.max_extrapolation_s)

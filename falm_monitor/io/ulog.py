@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .adapters.cdr import FrameTable
+from ..adapters.cdr import FrameTable
+from ..config import MonitorConfig
+from ..core.conversion import FieldArrays
+from ..errors import InputError
 from .bags import one_line
-from .config import MonitorConfig
-from .conversion import FieldArrays
-from .errors import InputError
 
 LOCAL_FRAME = "px4_local_ned"
 ULOG_TYPE = "px4/ulog"  # the type shown for a ULog topic

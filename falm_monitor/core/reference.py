@@ -37,8 +37,8 @@ from enum import IntEnum
 
 import numpy as np
 
-from .adapters.fields import Fields
-from .adapters.rotations import slerp, slerp_batch
+from ..adapters.fields import Fields
+from ..adapters.rotations import slerp, slerp_batch
 
 
 class Loc(IntEnum):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .measure import (
+from . import (
     MeasureError,
     Region,
     VectorField,

@@ -30,10 +30,10 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
-from .config import MonitorConfig
-from .estimator.records import REJECT_REASONS
+from ..config import MonitorConfig
+from ..core.pipeline import MonitorPipeline
+from ..estimator.records import REJECT_REASONS
 from .outputs import write_text_atomic
-from .pipeline import MonitorPipeline
 
 
 @dataclass
@@ -419,7 +419,7 @@ def rank_order(summaries: Sequence[dict], horizon: float) -> list[tuple[dict, ob
     growing alpha never reads as safe. Returns (summary, DesignRow) pairs; runs
     of the same name are told apart by their position.
     """
-    from .measure import rank_designs
+    from ..measure import rank_designs
 
     keyed = []
     for i, s in enumerate(summaries):

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .adapters.rotations import quat_mul, quat_rotate, slerp, slerp_batch
+from ..adapters.rotations import quat_mul, quat_rotate, slerp, slerp_batch
 
 Pose = tuple[tuple[float, float, float], tuple[float, float, float, float]]
 IDENTITY: Pose = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))

@@ -1,4 +1,4 @@
-"""The rclpy monitor node: thin wiring around :class:`~falm_monitor.pipeline.MonitorPipeline`.
+"""The rclpy monitor node: thin wiring around :class:`~falm_monitor.core.pipeline.MonitorPipeline`.
 
 Subscribes to ``state`` and ``reference`` (relative, remappable), and to /tf and
 /tf_static once it sees their frames differ; publishes under ``falm/``
@@ -10,7 +10,7 @@ parameter demo), which builds the new pipeline once.
 
 What is published when: ``falm/indicators`` (a labelled Float64MultiArray whose
 ``valid`` element says whether the window is filled) for every sample, once the
-time-association rule released it (:mod:`falm_monitor.association`: a state
+time-association rule released it (:mod:`falm_monitor.core.association`: a state
 waits until the reference has passed its stamp); ``falm/log_norm`` and, for
 valid samples only (never NaN), ``falm/alpha``, ``beta``, ``j_risk`` and
 ``p_bound`` at most ``publish_rate_hz`` (none with ``publish_scalars`` false);
@@ -31,23 +31,15 @@ or ``ros2 launch falm_monitor monitor.launch.py``.
 
 from __future__ import annotations
 
-import contextlib
-import importlib
 import math
-import signal
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
     SetParametersResult,
 )
 from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -58,11 +50,10 @@ try:  # Jazzy
 except ImportError:  # Humble and older
     from rclpy.qos_event import SubscriptionEventCallbacks, UnsupportedEventTypeError
 
-from .config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
-from .frames import OnlineAligner
-from .interfaces import SCALAR_TOPICS
-from .pipeline import MonitorPipeline
-from .status import (
+from ..config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
+from ..core.frames import OnlineAligner
+from ..core.pipeline import MonitorPipeline
+from ..core.status import (
     _FRAME_REASONS,
     INDICATOR_LABELS,
     LEVEL_NAMES,
@@ -72,8 +63,10 @@ from .status import (
     indicator_vector,
     monitor_status,
     ros_default,
-    ros_parameter_kind,
 )
+from ..interfaces import SCALAR_TOPICS
+from .interfaces import BUSY_WARN, descriptor, msg_class, sum_counts
+from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
@@ -88,39 +81,6 @@ _EVENT_TEXT = {"raised": "alarm raised", "cleared": "alarm cleared",
                "warning": "growth warning", "warning_cleared": "growth warning cleared"}
 
 
-def _msg_class(name: str):
-    """Return the message class of a type name (ConfigError, one line, if not installed)."""
-    pkg, _, cls = name.split("/")
-    try:
-        return getattr(importlib.import_module(f"{pkg}.msg"), cls)
-    except ImportError:
-        apt = "ros-jazzy-" + pkg.replace("_", "-")
-        raise ConfigError(f"type {name} needs the ROS package {pkg}, which is not installed "
-                          f"here (pip-only ROS has none): install {apt}, or use another "
-                          "type") from None
-
-
-def _descriptor(spec) -> ParameterDescriptor:
-    # dynamic typing: a YAML `window_s: 2` (an integer) must not stop the node; the
-    # schema coerces and validates every value in _check_parameters instead
-    d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
-                            dynamic_typing=True)
-    d.additional_constraints = f"type: {ros_parameter_kind(spec)}"
-    if spec.unit:
-        d.additional_constraints += f"; unit: {spec.unit}"
-    if spec.choices:
-        d.additional_constraints += "; one of: " + ", ".join(spec.choices)
-    finite = (spec.lo is not None and math.isfinite(spec.lo) and spec.hi is not None
-              and math.isfinite(spec.hi))
-    if finite and spec.type is float and not spec.lo_open:
-        d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
-                                                     to_value=float(spec.hi), step=0.0)]
-    elif finite and spec.type is int:
-        d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi),
-                                        step=1)]
-    return d
-
-
 class _Monitor:
     """The wiring both nodes share (a mixin over rclpy's Node or LifecycleNode)."""
 
@@ -133,7 +93,7 @@ class _Monitor:
         self._specs = {s.name: s for s in parameter_specs()}
         for spec in self._specs.values():
             try:
-                self.declare_parameter(spec.name, ros_default(spec), _descriptor(spec))
+                self.declare_parameter(spec.name, ros_default(spec), descriptor(spec))
             except (InvalidParameterValueException, InvalidParameterTypeException):
                 # an override out of the descriptor's range (-p window_s:=0.0): one line
                 raise ConfigError(f"parameter '{spec.name}': the value given is outside "
@@ -171,7 +131,7 @@ class _Monitor:
             return
         self.config = cfg
         # the counters are totals since start: a change resets the window, not them
-        self._carried = _sum_counts(self._carried, self._counts(self.pipeline))
+        self._carried = sum_counts(self._carried, self._counts(self.pipeline))
         self.pipeline = self._make_pipeline(cfg)
         names = ", ".join(p.name for p in params)
         self.get_logger().info(f"parameters changed ({names}): window reset")
@@ -184,7 +144,7 @@ class _Monitor:
     def _make_pipeline(self, cfg: MonitorConfig) -> MonitorPipeline:
         pipe = MonitorPipeline(cfg)
         if cfg.phase_topic:  # a Header's stamp changes every message: not a phase change
-            fields = _msg_class(cfg.phase_type).get_fields_and_field_types()
+            fields = msg_class(cfg.phase_type).get_fields_and_field_types()
             pipe.phase_header = next(iter(fields.items()), ("", ""))[:2] == (
                 "header", "std_msgs/Header")
         if cfg.align != "none":
@@ -233,14 +193,14 @@ class _Monitor:
         # raw: the CDR bytes, read with the replay's layouts; no Python message objects
         # (an Odometry costs ~60 us to build in rclpy, the whole pipeline ~15 us)
         self._subs = [
-            self._subscribe(_msg_class(c.state_type), "state", self._on_state, qos),
-            self._subscribe(_msg_class(c.reference_type), "reference", self._on_reference, qos),
+            self._subscribe(msg_class(c.state_type), "state", self._on_state, qos),
+            self._subscribe(msg_class(c.reference_type), "reference", self._on_reference, qos),
         ]
         self._tf_subs = []  # made when the frames first differ (_want_tf)
         self._no_tf2 = False  # TF is needed but tf2_msgs is not installed
         if c.phase_topic:  # guidance phase changes: compared as payloads, any type
             self._subs.append(self.create_subscription(
-                _msg_class(c.phase_type), c.phase_topic, self._on_phase, 10, raw=True,
+                msg_class(c.phase_type), c.phase_topic, self._on_phase, 10, raw=True,
                 event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
         self._timer = self.create_timer(c.diagnostics_period_s, self._publish_diagnostics)
         # sim time going backwards (bag loop, simulator reset): start over cleanly
@@ -272,7 +232,7 @@ class _Monitor:
 
         /tf_static is transient_local, so a late subscriber still gets every static
         transform; two fewer subscriptions (and their waits) where the frames agree.
-        The messages feed the pipeline's ROS-free :class:`~falm_monitor.tf.TfBuffer`,
+        The messages feed the pipeline's ROS-free :class:`~falm_monitor.core.tf.TfBuffer`,
         not a tf2_ros.Buffer: the replay uses that buffer on the bag's /tf, so the
         node and the replay interpolate, hold and refuse transforms by the same rules
         (and give the same indicators on a bag), with no listener thread here.
@@ -280,7 +240,7 @@ class _Monitor:
         if self._tf_subs or not self.pipeline.frames.active or self._no_tf2:
             return
         try:
-            TFMessage = _msg_class("tf2_msgs/msg/TFMessage")  # noqa: N806 (a class)
+            TFMessage = msg_class("tf2_msgs/msg/TFMessage")  # noqa: N806 (a class)
         except ConfigError:  # pip-only ROS: no tf2_msgs; /diagnostics says so (ERROR)
             self._no_tf2 = True
             self.get_logger().error(_FRAME_REASONS["no_tf2_msgs"])
@@ -436,7 +396,7 @@ class _Monitor:
             values[f"input.{role}.dropped_estimated"] = str(dropped[role])
             values[f"input.{role}.stamp_jumps"] = str(self._rates[role].jumps)
             values[f"input.{role}.message_lost"] = str(self._lost[role])
-        counts = _sum_counts(self._carried, self._counts(pipe))
+        counts = sum_counts(self._carried, self._counts(pipe))
         values.update({f"pipeline.{k}": str(v) for k, v in counts["pipeline"].items()})
         values.update({"association.wait_s": f"{pipe.wait_s:g}",
                        "association.held_now": str(len(pipe.held)),
@@ -452,24 +412,6 @@ class _Monitor:
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(arr)
-
-
-#: /diagnostics WARN when the input callbacks take more than this share of the time
-BUSY_WARN = 0.9
-
-
-def _sum_counts(a: dict, b: dict) -> dict:
-    """Add nested counters (ints, and dicts of counts by reason) key by key."""
-    out = dict(b)
-    for k, v in a.items():
-        w = b.get(k)
-        if isinstance(v, dict):
-            out[k] = _sum_counts(v, w if isinstance(w, dict) else {})
-        elif isinstance(v, int) and isinstance(w, int):
-            out[k] = v + w
-        else:
-            out[k] = v if w is None else w
-    return out
 
 
 class MonitorNode(_Monitor, Node):
@@ -541,81 +483,14 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
 
-def make_executor(kind: str):
-    """Return ``(executor, name)`` for the ``executor`` parameter.
-
-    ``events``: rclpy.experimental.EventsExecutor (rclpy >= 7.1.4), far cheaper per
-    message than the SingleThreadedExecutor's wait sets; ``auto`` takes it where
-    rclpy has it.
-    """
-    if kind in ("auto", "events"):
-        try:
-            from rclpy.experimental import EventsExecutor
-        except ImportError:
-            if kind == "events":
-                raise ConfigError("parameter 'executor' = 'events': this rclpy has no "
-                                  "rclpy.experimental.EventsExecutor (rclpy >= 7.1.4 has); "
-                                  "use auto or single_threaded") from None
-        else:
-            return EventsExecutor(), "events"
-    from rclpy.executors import SingleThreadedExecutor
-
-    return SingleThreadedExecutor(), "single_threaded"
-
-
-def _spin(make, args=None) -> None:
-    """Jazzy's shutdown pattern: SIGINT and SIGTERM end the spin without a traceback.
-
-    The signals only set a flag (rclpy's own handler is off): the loop ends at its
-    next turn, then the node leaves the executor, which gets one turn to let go of
-    its callbacks, before anything is destroyed; in another order the
-    EventsExecutor aborts the process (it refuses to be destroyed with callbacks
-    registered). The loop of ``spin_once`` with a timeout, not ``spin()``: with no
-    traffic the EventsExecutor's ``spin()`` holds a core, its ``spin_once`` loop
-    idles at 0 %.
-    """
-    from rclpy.signals import SignalHandlerOptions
-
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = executor = None
-    try:
-        node = make()
-        executor, name = make_executor(node.get_parameter("executor").value)
-        node.executor_name = name
-        node.get_logger().info(f"executor: {name}")
-        executor.add_node(node)
-        while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=0.5)
-    except ConfigError as err:
-        raise SystemExit(f"{NODE_NAME}: {err}") from None
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):  # a second one must not interrupt this
-            signal.signal(sig, signal.SIG_IGN)
-        if executor is not None and node is not None:
-            executor.remove_node(node)
-            with contextlib.suppress(Exception):  # a context already shut down: nothing to do
-                executor.spin_once(timeout_sec=0.0)
-        if node is not None:
-            node.destroy_node()
-        if executor is not None:
-            executor.shutdown()
-        rclpy.try_shutdown()
-        del executor
-
-
 def main(args=None) -> None:
     """Entry point of ``ros2 run falm_monitor monitor_node``."""
-    _spin(MonitorNode, args)
+    spin(MonitorNode, args)
 
 
 def lifecycle_main(args=None) -> None:
     """Entry point of ``ros2 run falm_monitor monitor_lifecycle_node``."""
-    _spin(LifecycleMonitorNode, args)
+    spin(LifecycleMonitorNode, args)
 
 
 if __name__ == "__main__":

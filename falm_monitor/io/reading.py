@@ -21,15 +21,15 @@ from itertools import islice
 
 import numpy as np
 
-from .adapters import CdrExtractor, FrameTable, parse_tf_message
-from .adapters.cdr import _LAYOUTS, _string
+from ..adapters import CdrExtractor, FrameTable, parse_tf_message
+from ..adapters.cdr import _LAYOUTS, _string
+from ..config import ConfigError, MonitorConfig
+from ..core.conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
+from ..core.pipeline_batch import TfArrays
+from ..core.tf import TfBuffer
+from ..errors import InputError
+from ..interfaces import MESSAGE_TYPES, TYPES
 from .bags import BagReadError, BagSource
-from .config import ConfigError, MonitorConfig
-from .conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
-from .errors import InputError
-from .interfaces import MESSAGE_TYPES, TYPES
-from .pipeline_batch import TfArrays
-from .tf import TfBuffer
 from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
 
 CHUNK = 1 << 16  # messages per vectorised chunk

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .adapters.rotations import quat_mul, quat_rotate, rotate_batch
-from .errors import FalmError
+from ..adapters.rotations import quat_mul, quat_rotate, rotate_batch
+from ..errors import FalmError
 
 
 class AlignmentError(FalmError):

@@ -5,7 +5,7 @@ pipeline made of the state and reference topics) and a threshold to the times
 its alarm rises (:meth:`Detector.alarms`). All of them see the same samples.
 
 * ``falm`` (:class:`Falm`): the shipped estimator and alarm, ``alpha_threshold``
-  swept; the estimator itself runs (:func:`falm_monitor.pipeline_batch.estimate`),
+  swept; the estimator itself runs (:func:`falm_monitor.core.pipeline_batch.estimate`),
   with its divergence limit, floor, hysteresis and phase handling. ``falm_growth``
   is the same with the divergence limit off: the growth test alone;
   ``falm_limit`` the shipped growth test with the divergence limit swept (a
@@ -39,11 +39,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import MonitorConfig
-from .estimator import BatchResult, Transition
-from .estimator.alarm import AlarmState, machine_batch
-from .pipeline import MonitorPipeline
-from .pipeline_batch import Perturbations, estimate
+from ..config import MonitorConfig
+from ..core.pipeline import MonitorPipeline
+from ..core.pipeline_batch import Perturbations, estimate
+from ..estimator import BatchResult, Transition
+from ..estimator.alarm import AlarmState, machine_batch
 
 
 @dataclass

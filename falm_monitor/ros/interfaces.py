@@ -1,0 +1,67 @@
+"""What the node asks of ROS: message classes, parameter descriptors, summed counters.
+
+Message classes by type name (a missing package is one line naming it), the
+descriptor of each parameter of the schema, and the counters /diagnostics adds up
+across parameter changes.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+from ..config import ConfigError
+from ..core.status import ros_parameter_kind
+
+
+def msg_class(name: str):
+    """Return the message class of a type name (ConfigError, one line, if not installed)."""
+    pkg, _, cls = name.split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), cls)
+    except ImportError:
+        apt = "ros-jazzy-" + pkg.replace("_", "-")
+        raise ConfigError(f"type {name} needs the ROS package {pkg}, which is not installed "
+                          f"here (pip-only ROS has none): install {apt}, or use another "
+                          "type") from None
+
+
+def descriptor(spec) -> ParameterDescriptor:
+    # dynamic typing: a YAML `window_s: 2` (an integer) must not stop the node; the
+    # schema coerces and validates every value in _check_parameters instead
+    d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
+                            dynamic_typing=True)
+    d.additional_constraints = f"type: {ros_parameter_kind(spec)}"
+    if spec.unit:
+        d.additional_constraints += f"; unit: {spec.unit}"
+    if spec.choices:
+        d.additional_constraints += "; one of: " + ", ".join(spec.choices)
+    finite = (spec.lo is not None and math.isfinite(spec.lo) and spec.hi is not None
+              and math.isfinite(spec.hi))
+    if finite and spec.type is float and not spec.lo_open:
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
+                                                     to_value=float(spec.hi), step=0.0)]
+    elif finite and spec.type is int:
+        d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi),
+                                        step=1)]
+    return d
+
+
+#: /diagnostics WARN when the input callbacks take more than this share of the time
+BUSY_WARN = 0.9
+
+
+def sum_counts(a: dict, b: dict) -> dict:
+    """Add nested counters (ints, and dicts of counts by reason) key by key."""
+    out = dict(b)
+    for k, v in a.items():
+        w = b.get(k)
+        if isinstance(v, dict):
+            out[k] = sum_counts(v, w if isinstance(w, dict) else {})
+        elif isinstance(v, int) and isinstance(w, int):
+            out[k] = v + w
+        else:
+            out[k] = v if w is None else w
+    return out

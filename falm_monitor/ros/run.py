@@ -1,0 +1,81 @@
+"""Running a monitor node: the executor and Jazzy's shutdown pattern."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+
+from ..config import NODE_NAME, ConfigError
+
+
+def make_executor(kind: str):
+    """Return ``(executor, name)`` for the ``executor`` parameter.
+
+    ``events``: rclpy.experimental.EventsExecutor (rclpy >= 7.1.4), far cheaper per
+    message than the SingleThreadedExecutor's wait sets; ``auto`` takes it where
+    rclpy has it.
+    """
+    if kind in ("auto", "events"):
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            if kind == "events":
+                raise ConfigError("parameter 'executor' = 'events': this rclpy has no "
+                                  "rclpy.experimental.EventsExecutor (rclpy >= 7.1.4 has); "
+                                  "use auto or single_threaded") from None
+        else:
+            return EventsExecutor(), "events"
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor(), "single_threaded"
+
+
+def spin(make, args=None) -> None:
+    """Jazzy's shutdown pattern: SIGINT and SIGTERM end the spin without a traceback.
+
+    The signals only set a flag (rclpy's own handler is off): the loop ends at its
+    next turn, then the node leaves the executor, which gets one turn to let go of
+    its callbacks, before anything is destroyed; in another order the
+    EventsExecutor aborts the process (it refuses to be destroyed with callbacks
+    registered). The loop of ``spin_once`` with a timeout, not ``spin()``: with no
+    traffic the EventsExecutor's ``spin()`` holds a core, its ``spin_once`` loop
+    idles at 0 %.
+    """
+    from rclpy.signals import SignalHandlerOptions
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = None
+    try:
+        node = make()
+        executor, name = make_executor(node.get_parameter("executor").value)
+        node.executor_name = name
+        node.get_logger().info(f"executor: {name}")
+        executor.add_node(node)
+        while not stop and rclpy.ok():
+            executor.spin_once(timeout_sec=0.5)
+    except ConfigError as err:
+        raise SystemExit(f"{NODE_NAME}: {err}") from None
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second one must not interrupt this
+            signal.signal(sig, signal.SIG_IGN)
+        if executor is not None and node is not None:
+            executor.remove_node(node)
+            with contextlib.suppress(Exception):  # a context already shut down: nothing to do
+                executor.spin_once(timeout_sec=0.0)
+        if node is not None:
+            node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+        rclpy.try_shutdown()
+        del executor
+
+
+__all__ = ["make_executor", "spin"]

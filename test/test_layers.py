@@ -1,0 +1,112 @@
+"""The layers: the core imports nothing above it, and no module imports itself round a cycle.
+
+Layers, bottom up (doc/architecture.md):
+
+* core: :mod:`falm_monitor.core` with ``estimator``, ``measure``, ``config``,
+  ``adapters``, ``interfaces``, ``errors``; ROS-free, imports only the core;
+* io: :mod:`falm_monitor.io` (logs in, result files out); imports the core and io;
+* ros: :mod:`falm_monitor.ros` (the node); imports the core and ros;
+* commands: everything else (``cli``, ``replay``, ``demo``, ``report``, ``sim``,
+  ``fleet``, ``campaign``, ``validation``); import anything but ``ros``.
+
+Every import counts, also those inside functions. Run
+``python -m pytest test/test_layers.py -q`` (or read :func:`import_graph`).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "falm_monitor"
+CORE = {"core", "estimator", "measure", "config", "adapters", "interfaces", "errors"}
+LAYER_OF = {**{c: "core" for c in CORE}, "io": "io", "ros": "ros"}
+MAY_IMPORT = {"core": {"core"}, "io": {"core", "io"}, "ros": {"core", "ros"},
+              "commands": {"core", "io", "commands"}}
+
+
+def _name(p: Path) -> str:
+    parts = list(p.relative_to(PKG.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the falm_monitor modules it imports (every import, any depth)."""
+    files = {_name(p): p for p in PKG.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for mod, p in files.items():
+        pkg = mod if p.name == "__init__.py" else mod.rsplit(".", 1)[0]
+        out = set()
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            targets = []
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = pkg.split(".")[:len(pkg.split(".")) - node.level + 1]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                # `from pkg import sub` imports the submodule; `from mod import name` the module
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base
+                           for a in node.names]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            for t in targets:
+                while t and t not in files:
+                    t = t.rsplit(".", 1)[0] if "." in t else ""
+                if t and t != mod:
+                    out.add(t)
+        graph[mod] = out
+    return graph
+
+
+def layer(mod: str) -> str:
+    parts = mod.split(".")
+    return LAYER_OF.get(parts[1], "commands") if len(parts) > 1 else "commands"
+
+
+def test_each_layer_imports_only_what_is_below_it():
+    bad = [f"{m} ({layer(m)}) imports {t} ({layer(t)})"
+           for m, ts in sorted(import_graph().items()) for t in sorted(ts)
+           if layer(t) not in MAY_IMPORT[layer(m)] and t != "falm_monitor"]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_import_cycle():
+    """Tarjan's strongly connected components: every one a single module."""
+    graph = import_graph()
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    cycles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert not cycles, cycles
+
+
+def test_no_module_over_500_lines():
+    long = {_name(p): n for p in PKG.rglob("*.py")
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > 500}
+    assert not long, long
