@@ -42,6 +42,7 @@ from bagtools import (
     write_bag2,
     write_ulog,
 )
+from proctools import alive, descendants
 
 from falm_monitor.cli import main
 
@@ -305,25 +306,6 @@ def test_hostile_configurations_are_one_line(tmp_path, capsys, extra):
 
 
 # -- killed part-way --------------------------------
-def _tree(pid: int) -> set[int]:
-    out, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        for task in Path(f"/proc/{p}/task").glob("*"):
-            try:
-                kids = {int(x) for x in (task / "children").read_text().split()}
-            except OSError:
-                continue
-            todo += list(kids - out)
-            out |= kids
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 @pytest.fixture(scope="module")
@@ -342,14 +324,14 @@ def test_killed_part_way_leaves_no_process_and_no_lie(tmp_path, capsys, long_log
     family: set[int] = set()
     end = time.monotonic() + after_s
     while time.monotonic() < end:
-        family |= _tree(p.pid)
+        family |= descendants(p.pid)
         time.sleep(0.02)
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(_alive(q) for q in family):
+    while time.monotonic() < deadline and any(alive(q) for q in family):
         time.sleep(0.05)
-    assert not [q for q in family if _alive(q)]
+    assert not [q for q in family if alive(q)]
     # what it left never claims to be a result
     s = out / "summary.json"
     assert not s.exists() or json.loads(s.read_text())["status"] != "ok" or \

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from proctools import alive, descendants
 
 from falm_monitor.cli import main
 from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
@@ -57,21 +58,6 @@ def status(folder):
 
 
 # -- kill -9 -----------------------------------------------------------------------------
-def _children(pid: int) -> set[int]:
-    out = set()
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            out |= {int(x) for x in (task / "children").read_text().split()}
-        except OSError:
-            continue
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
@@ -86,16 +72,16 @@ def test_sigkill_leaves_no_orphan_and_nothing_that_claims_to_be_complete(tmp_pat
     workers: set[int] = set()
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not workers and proc.poll() is None:
-        workers = _children(proc.pid)
+        workers = descendants(proc.pid)
         time.sleep(0.05)
     assert workers, "the replay finished before a worker started"
     time.sleep(0.5)  # mid-run
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
     deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and any(_alive(w) for w in workers):
+    while time.monotonic() < deadline and any(alive(w) for w in workers):
         time.sleep(0.05)
-    assert not any(_alive(w) for w in workers), "the CSV worker outlived the replay"
+    assert not any(alive(w) for w in workers), "the CSV worker outlived the replay"
     assert status(out) != "ok"  # nothing claims to be complete
     assert not (out / "indicators.csv").exists()
 

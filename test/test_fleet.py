@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from proctools import alive, descendants
 
 from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
@@ -217,25 +218,6 @@ def test_dask_local_from_the_command_line(fleet_dir, tmp_path, capsys):
     capsys.readouterr()
 
 
-def _descendants(pid: int) -> set[int]:
-    out, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        for task in Path(f"/proc/{p}/task").glob("*"):
-            try:
-                kids = {int(x) for x in (task / "children").read_text().split()}
-            except OSError:
-                continue
-            todo += list(kids - out)
-            out |= kids
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 @pytest.mark.slow
@@ -253,17 +235,17 @@ def test_kill_9_of_the_fleet_leaves_no_process(tmp_path):
     family: set[int] = set()
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(family) < 3:  # forkserver + 2 workers
-        family |= _descendants(p.pid)
+        family |= descendants(p.pid)
         time.sleep(0.05)
     assert len(family) >= 3, family
     time.sleep(0.5)
-    family |= _descendants(p.pid)
+    family |= descendants(p.pid)
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     deadline = time.monotonic() + 15
-    while time.monotonic() < deadline and any(_alive(q) for q in family):
+    while time.monotonic() < deadline and any(alive(q) for q in family):
         time.sleep(0.1)
-    left = {q: Path(f"/proc/{q}/cmdline").read_bytes()[:120] for q in family if _alive(q)}
+    left = {q: Path(f"/proc/{q}/cmdline").read_bytes()[:120] for q in family if alive(q)}
     for q in left:
         os.kill(q, signal.SIGKILL)
     assert not left, left
