@@ -54,19 +54,18 @@ class TypeInfo:
 
     ``provides``: the components it can give. ``header``: it has a
     std_msgs/Header (stamp and frame_id). ``child``: it names a child frame
-    (Odometry, TransformStamped, TFMessage). ``vel_frame``: the frame its
-    velocity is expressed in, 'child' (Odometry, REP 105) or 'header'.
+    (Odometry, TransformStamped, TFMessage). Odometry's twist is in the child
+    frame (REP 105): the conversion rule rotates it (``twist_frame``).
     """
 
     provides: frozenset[str]
     header: bool = True
     child: bool = False
-    vel_frame: str = "header"
 
 
 P, V, A, R, ARR = (c.value for c in Component)
 TYPES: dict[str, TypeInfo] = {
-    MsgType.ODOMETRY.value: TypeInfo(frozenset({P, V, A, R}), child=True, vel_frame="child"),
+    MsgType.ODOMETRY.value: TypeInfo(frozenset({P, V, A, R}), child=True),
     MsgType.POSE_STAMPED.value: TypeInfo(frozenset({P, A})),
     MsgType.POSE_COV_STAMPED.value: TypeInfo(frozenset({P, A})),
     MsgType.TWIST_STAMPED.value: TypeInfo(frozenset({V, R})),

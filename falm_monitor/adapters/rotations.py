@@ -80,13 +80,6 @@ def rotate_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
                          v2 + w * tz + (x * ty - y * tx)], axis=1)
 
 
-def compose_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise :func:`quat_mul` of (N, 4) unit quaternions, as unit quaternions."""
-    if not len(a):
-        return np.zeros((0, 4))
-    return (Rotation.from_quat(a) * Rotation.from_quat(b)).as_quat()
-
-
 def slerp(q0: Sequence[float], q1: Sequence[float], u: float) -> tuple[float, ...]:
     """Spherical interpolation (u in [0, 1]; u > 1 extrapolates), shortest path."""
     d = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]

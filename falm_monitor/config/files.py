@@ -222,11 +222,10 @@ def documented_yaml(config: MonitorConfig | None = None, node_name: str = NODE_N
     return "\n".join(lines) + "\n"
 
 
-_HEADER = """# falm_monitor parameters (ROS 2 parameter file; also read by `falm replay`).
+HEADER = """# falm_monitor parameters (ROS 2 parameter file; also read by `falm replay`).
 # Every parameter of the schema (falm_monitor/config/schema.py) with its default; this
 # file is written by `python -m falm_monitor.config config/monitor.yaml`.
 # Weights: divide each component by its tracking tolerance, so that ||dX|| = 1
 # means 'at tolerance'; amplitude_floor and amplitude_limit are in those units."""
 
 
-HEADER = _HEADER

@@ -33,11 +33,6 @@ def indicator_vector(ind: Indicators) -> list[float]:
     return [float(v) for v in _VECTOR(ind)]
 
 
-def alarm_level(ind: Indicators) -> int:
-    """Return the ``falm/level`` of a sample (:class:`~.estimator.records.Level`)."""
-    return int(ind.level)
-
-
 @dataclass(frozen=True)
 class Status:
     level: int

@@ -37,7 +37,6 @@ from ..errors import InputError
 
 MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
          b"ULog\x01\x12\x35": "ulog"}
-SUFFIX = {"mcap": ".mcap", "sqlite3": ".db3", "ros1": ".bag", "ulog": ".ulg"}
 
 
 class BagReadError(InputError):

@@ -59,7 +59,6 @@ from ..core.status import (
     LEVEL_NAMES,
     WARN,
     InputRate,
-    alarm_level,
     indicator_vector,
     monitor_status,
     ros_default,
@@ -357,7 +356,7 @@ class _Monitor:
                 self.get_logger().warning(text)
             else:
                 self.get_logger().info(text)
-        now_pub = (ind.alarm, alarm_level(ind))
+        now_pub = (ind.alarm, int(ind.level))
         if now_pub != self._published:
             if self._published is None or now_pub[0] != self._published[0]:
                 self._alarm_pub.publish(Bool(data=ind.alarm))
