@@ -39,6 +39,56 @@ class Component(str, Enum):
     ARRAY = "array"
 
 
+class AlignMode(str, Enum):
+    """Parameter ``align``: how the state is fitted to the reference before comparing."""
+
+    NONE = "none"
+    ORIGIN = "origin"
+    SE3 = "se3"
+    SIM3 = "sim3"
+
+
+class FramePolicy(str, Enum):
+    """Parameter ``frame_policy``: compare across frames only with a transform (CHECK)."""
+
+    CHECK = "check"
+    IGNORE = "ignore"
+
+
+class TimeSource(str, Enum):
+    """Parameter ``time_source``: a sample's stamp, its header's or its receive time."""
+
+    HEADER = "header"
+    RECEIVE = "receive"
+
+
+class TwistFrame(str, Enum):
+    """Parameter ``twist_frame``: Odometry's twist in the child frame (REP 105) or not."""
+
+    CHILD = "child"
+    HEADER = "header"
+
+
+class Reliability(str, Enum):
+    """Parameter ``qos_reliability`` of the two input subscriptions."""
+
+    BEST_EFFORT = "best_effort"
+    RELIABLE = "reliable"
+
+
+class ExecutorKind(str, Enum):
+    """Parameter ``executor`` of monitor_node."""
+
+    AUTO = "auto"
+    EVENTS = "events"
+    SINGLE_THREADED = "single_threaded"
+
+
+def values_of(enum: type[Enum]) -> tuple[str, ...]:
+    """Return the parameter values of a mode (its members' values, in order)."""
+    return tuple(m.value for m in enum)
+
+
 class GrowthCondition(str, Enum):
     """Which growth test the alarm applies (parameter ``growth_condition``)."""
 

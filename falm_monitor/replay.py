@@ -27,20 +27,24 @@ import numpy as np
 
 from .adapters.cdr import header_first
 from .cli import HelpFormatter
-from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, shown
+from .config import MonitorConfig
 from .core.align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
 from .core.association import Clock
 from .core.frames import check_frames
 from .core.pipeline import MonitorPipeline
 from .core.pipeline_batch import match_arrays, process_arrays
 from .errors import ExitCode, FalmError, InputError
-from .interfaces import COMPONENTS, MESSAGE_TYPES
+from .interfaces import (
+    AlignMode,
+    TimeSource,
+)
 from .io.bags import BagReadError, BagSource, open_log, sniff
 from .io.outbag import OutputBag
 from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
 from .io.reading import Plan, check_overlap, list_topics, probe, read_chunks, resolve
 from .io.summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
 from .io.ulog import UlogSource, open_ulog
+from .options import add_config_arguments, add_output_arguments, config_of
 
 __all__ = ["CSV_COLUMNS", "ReplayError", "open_source", "replay_bag", "replay_log", "run"]
 
@@ -172,7 +176,7 @@ def _first_stamp(state, config: MonitorConfig) -> float | None:
     ``max_gap_s``: one outlier stamp at the start (2.1e9 among 1.7e9, or 0)
     must not shift every "since start" time. None while no such pair is seen.
     """
-    t = state.t if config.time_source == "header" else state.recv
+    t = state.t if config.time_source == TimeSource.HEADER else state.recv
     if t is None:
         return None
     t = np.asarray(t, dtype=float)
@@ -237,7 +241,7 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
         alignment = NO_ALIGNMENT
-        if config.align != "none":
+        if config.align != AlignMode.NONE:
             alignment = _fit_offline(src, config, plan)
             pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP)
         if plan.phase_topic:
@@ -302,7 +306,7 @@ def replay_bag(bag: Path, config: MonitorConfig, out: Path, *, write_bag: bool =
                       progress=progress, overwrite=overwrite)
 
 
-# -- command line -------------------------------------------------------------------------
+# -- command line (the shared options: falm_monitor.options) --------------------------------
 EXIT_CODES = ("exit codes: 0 every log replayed, results complete; 1 an alarm was raised and "
               "--fail-on-alarm was given; 2 bad usage, bad input, nothing computed, or an I/O "
               "error (one line on stderr); 3 a log was damaged part-way: its readable prefix "
@@ -324,133 +328,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_output_arguments(p)
 
 
-def add_output_arguments(p: argparse.ArgumentParser) -> None:
-    """Add the options of what is written (shared with ``falm fleet``)."""
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the results of an earlier run in --out")
-    p.add_argument("--write-bag", action="store_true",
-                   help="also write the monitor's output topics as an mcap bag")
-    p.add_argument("--fail-on-alarm", action="store_true",
-                   help="exit 1 when any log raised the alarm (CI gating)")
-    p.add_argument("--junit", type=Path, metavar="FILE",
-                   help="write JUnit XML, one test case per log")
-    p.add_argument("--quiet", action="store_true", help="no tables, no progress bar")
-
-
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """Add the configuration options: a file, then overrides (shared with ``falm fleet``)."""
-    p.add_argument("--config", type=Path,
-                   help="ROS 2 parameter file (e.g. config/monitor.yaml); without it every "
-                        "parameter has the default of config/monitor.yaml")
-    p.add_argument("--state-topic", help="state topic (overrides the config)")
-    p.add_argument("--reference-topic", help="reference topic (overrides the config)")
-    p.add_argument("--state-type", choices=MESSAGE_TYPES, metavar="TYPE",
-                   help="state message type (default: the type in the log)")
-    p.add_argument("--reference-type", choices=MESSAGE_TYPES, metavar="TYPE",
-                   help="reference message type (default: the type in the log)")
-    p.add_argument("--state-tf-child", help="child frame of a tf2_msgs/TFMessage state topic")
-    p.add_argument("--reference-tf-child",
-                   help="child frame of a tf2_msgs/TFMessage reference topic")
-    p.add_argument("--components", help=f"comma-separated, in order: {', '.join(COMPONENTS)}")
-    p.add_argument("--tolerance", metavar="C=TOL,...",
-                   help="tracking tolerance per component, e.g. position=0.5,velocity=0.2: "
-                        "sets weights = 1/tolerance (so ||dX|| = 1 at tolerance) and, without "
-                        "--components, the components")
-    p.add_argument("--amplitude-floor", type=float, metavar="X",
-                   help="||dX|| at or below this never alarms (dX units)")
-    p.add_argument("--time-base", choices=("header", "receive"),
-                   help="sample time: header stamps (what the node sees) or bag receive time "
-                        "(default: the config's time_source, header)")
-    p.add_argument("--time-offset", type=float, metavar="SECONDS",
-                   help="added to every state stamp (a state stamped from 0 against a "
-                        "reference in epoch time)")
-    p.add_argument("--frame-policy", choices=("check", "ignore"),
-                   help="check: refuse different frames nothing relates; ignore: compare as "
-                        "they are (default: check)")
-    p.add_argument("--target-frame", help="frame in which dX is formed, via the log's TF")
-    p.add_argument("--align", choices=("none", "origin", "se3", "sim3"),
-                   help="fit the state onto the reference first (estimate vs ground truth)")
-    p.add_argument("--align-s", type=float, metavar="SECONDS",
-                   help="seconds from the start used to fit --align (default 0: the whole run)")
-    p.add_argument("--planar", action="store_true", default=None,
-                   help="compare x, y, heading only (wheeled robots)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="set any parameter of config/monitor.yaml (e.g. reference_wait_s=3, "
-                        "window_s=10, components=[position]); checked like the file; "
-                        "repeatable, after --config and the options above")
-
-
-def _tolerances(text: str, components: list[str] | None) -> tuple[list[str], list[float]]:
-    tol: dict[str, float] = {}
-    for part in text.split(","):
-        name, sep, val = part.partition("=")
-        name = name.strip()
-        try:
-            v = float(val)
-        except ValueError:
-            v = float("nan")
-        if not sep or name not in COMPONENTS or not v > 0 or v == float("inf"):
-            raise ConfigError(f"--tolerance: '{part.strip()}' is not COMPONENT=TOLERANCE with a "
-                              f"component of {', '.join(COMPONENTS)} and a tolerance > 0")
-        if name in tol:
-            raise ConfigError(f"--tolerance: {name} is given twice ({tol[name]:g} and {v:g}); "
-                              "give each component once")
-        tol[name] = v
-    comps = components or list(tol)
-    missing = [c for c in comps if c not in tol]
-    if missing:
-        raise ConfigError(f"--tolerance: no tolerance for {', '.join(missing)}")
-    return comps, [1.0 / tol[c] for c in comps]
-
-
-def overrides_of(args: argparse.Namespace) -> dict:
-    """Return the flat parameters the command line sets."""
-    o = {"state_topic": args.state_topic, "reference_topic": args.reference_topic,
-         "state_type": args.state_type, "reference_type": args.reference_type,
-         "state_tf_child": args.state_tf_child, "reference_tf_child": args.reference_tf_child,
-         "time_source": args.time_base, "state_time_offset_s": args.time_offset,
-         "frame_policy": args.frame_policy, "target_frame": args.target_frame,
-         "align": args.align, "align_s": args.align_s, "planar": args.planar,
-         "amplitude_floor": args.amplitude_floor}
-    comps = [c.strip() for c in args.components.split(",")] if args.components else None
-    if args.tolerance:
-        comps, weights = _tolerances(args.tolerance, comps)
-        o["weights"] = weights
-    o["components"] = comps
-    return {k: v for k, v in o.items() if v is not None}
-
-
 def _out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
     """One folder per log, distinct, always inside ``out`` (:func:`~.outputs.out_names`)."""
     if len(logs) == 1:
         return [out]
     return [out / name for name in out_names([Path(b) for b in logs])]
-
-
-def settings_of(items: Sequence[str]) -> dict:
-    """Return the parameters of ``--set NAME=VALUE`` options (values read as YAML scalars)."""
-    out: dict = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise ConfigError(f"--set {shown(item)}: give NAME=VALUE, e.g. --set "
-                              "reference_wait_s=3")
-        if name in out:
-            raise ConfigError(f"--set: parameter '{name}' is given twice")
-        out[name] = params_from_yaml(f"{name}: {text}", f"--set {name}")[name]
-    return out
-
-
-def config_of(args: argparse.Namespace) -> tuple[MonitorConfig, frozenset]:
-    """Return the configuration the options give, and the parameters they set."""
-    notes: list[str] = []
-    values = load_values(args.config, notes)
-    values.update(overrides_of(args))
-    values.update(settings_of(getattr(args, "set", None) or ()))
-    for n in notes:
-        print(f"falm: note: {n}", file=sys.stderr)
-    return MonitorConfig.from_flat(values), frozenset(values)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -21,11 +21,18 @@ from ..interfaces import (
     PLANAR_SIZES,
     REACH,
     SIZES,
+    AlignMode,
+    ExecutorKind,
+    FramePolicy,
     GrowthCondition,
+    Reliability,
+    TimeSource,
+    TwistFrame,
+    values_of,
 )
 from .params import ConfigError, ParamSpec, _specs_of, _Validated, param, shown
 
-GROWTH_CONDITIONS = tuple(g.value for g in GrowthCondition)
+GROWTH_CONDITIONS = values_of(GrowthCondition)
 LN_DBL_MAX = math.log(1.7976931348623157e308)
 #: No navigation state comes faster: a window that needs more never fills.
 MAX_RATE_HZ = 1e4
@@ -230,8 +237,8 @@ class EstimatorConfig(_Validated):
             )
 
 
-FRAME_POLICIES = ("check", "ignore")
-ALIGNMENTS = ("none", "origin", "se3", "sim3")
+FRAME_POLICIES = values_of(FramePolicy)
+ALIGNMENTS = values_of(AlignMode)
 
 
 @dataclass(frozen=True)
@@ -283,7 +290,7 @@ class MonitorConfig(_Validated):
     twist_frame: str = param(
         "child", "frame of nav_msgs/Odometry's twist: child (REP 105: child_frame_id, rotated "
         "into the pose frame before comparing) or header (publishers that put it in the pose "
-        "frame)", choices=("child", "header"))
+        "frame)", choices=values_of(TwistFrame))
     frame_policy: str = param(
         "check", "check: never compare state and reference given in different frames without "
         "a transform or an alignment; ignore: compare them as they are", choices=FRAME_POLICIES)
@@ -325,11 +332,11 @@ class MonitorConfig(_Validated):
     )
     time_source: str = param(
         "header", "time stamp of a sample: message header stamp or receive time",
-        choices=("header", "receive"),
+        choices=values_of(TimeSource),
     )
     qos_reliability: str = param(
         "best_effort", "reliability of the two subscriptions (best_effort accepts both)",
-        choices=("best_effort", "reliable"), read_only=True,
+        choices=values_of(Reliability), read_only=True,
     )
     qos_depth: int = param(100, "history depth of the two subscriptions (100 ms of a 1 kHz "
                            "input)", lo=1, hi=100_000, read_only=True)
@@ -346,7 +353,7 @@ class MonitorConfig(_Validated):
     executor: str = param(
         "auto", "the rclpy executor of monitor_node: events (rclpy.experimental."
         "EventsExecutor, far cheaper per message), single_threaded, or auto (events where "
-        "rclpy has it)", choices=("auto", "events", "single_threaded"), read_only=True)
+        "rclpy has it)", choices=values_of(ExecutorKind), read_only=True)
     diagnostics_period_s: float = param(
         1.0, "period of /diagnostics (also when held states whose wait ran out are decided "
         "while every input is silent)", unit="s", lo=0.01, hi=3600.0, read_only=True
@@ -377,7 +384,7 @@ class MonitorConfig(_Validated):
                     and not getattr(self, f"{role}_tf_child")):
                 raise ConfigError(f"parameter '{role}_tf_child': {role}_type is "
                                   "tf2_msgs/msg/TFMessage, so name the child frame to read")
-        if self.align != "none" and self.target_frame:
+        if self.align != AlignMode.NONE and self.target_frame:
             raise ConfigError("parameters 'align' and 'target_frame': an alignment compares in "
                               "the reference's frame; set one of them")
         if not isinstance(self.estimator, EstimatorConfig):

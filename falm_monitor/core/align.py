@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from ..adapters.rotations import quat_mul, quat_rotate, rotate_batch
 from ..errors import FalmError
+from ..interfaces import AlignMode
 
 
 class AlignmentError(FalmError):
@@ -76,7 +77,7 @@ class Alignment:
 
     @property
     def identity(self) -> bool:
-        return self.mode == "none"
+        return self.mode == AlignMode.NONE
 
     def as_dict(self) -> dict:
         return {"mode": self.mode, "rotation_xyzw": list(self.quat),
@@ -132,7 +133,7 @@ def fit_alignment(mode: str, state_pos: np.ndarray, ref_pos: np.ndarray, *,
     Raises:
         AlignmentError: no pairs, or a degenerate fit (see :func:`umeyama`).
     """
-    if mode == "none":
+    if mode == AlignMode.NONE:
         return NO_ALIGNMENT
     src, dst = np.asarray(state_pos, float), np.asarray(ref_pos, float)
     if not len(src):

@@ -39,7 +39,7 @@ from ..adapters.fields import NAVSATFIX, ODOMETRY, Fields, frame_name
 from ..adapters.geodesy import ENU_FRAME, geodetic_to_enu
 from ..adapters.rotations import quat_normalise, quat_normalise_batch, quat_rotate, rotate_batch
 from ..config import MonitorConfig
-from ..interfaces import TYPES
+from ..interfaces import TYPES, TimeSource, TwistFrame
 
 #: which Fields attribute carries each component
 FIELD_OF = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr",
@@ -67,10 +67,10 @@ class RoleSpec:
         msgtype = getattr(config, f"{role}_type")
         comps = list(config.components)
         info = TYPES[msgtype]
-        rotate = (msgtype == ODOMETRY and config.twist_frame == "child"
+        rotate = (msgtype == ODOMETRY and config.twist_frame == TwistFrame.CHILD
                   and "velocity" in comps)
         return cls(role=role, msgtype=msgtype,
-                   use_header=config.time_source == "header" and info.header,
+                   use_header=config.time_source == TimeSource.HEADER and info.header,
                    offset=config.state_time_offset_s if role == "state" else 0.0,
                    needs_quat="attitude" in comps or rotate,
                    checked=tuple(c for c in comps if c != "attitude"),

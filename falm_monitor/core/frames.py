@@ -32,6 +32,7 @@ from ..adapters.fields import Fields
 from ..adapters.rotations import quat_mul, quat_rotate
 from ..config import MonitorConfig
 from ..errors import FalmError
+from ..interfaces import AlignMode, FramePolicy
 from .align import AlignmentError, fit_alignment
 from .tf import TfBuffer
 
@@ -70,7 +71,7 @@ class FrameRule:
     def __init__(self, config: MonitorConfig, tf: TfBuffer) -> None:
         self.tf = tf
         self.target = config.target_frame.lstrip("/")
-        self.active = (config.frame_policy == "check" and config.align == "none"
+        self.active = (config.frame_policy == FramePolicy.CHECK and config.align == AlignMode.NONE
                        and any(c in WORLD_COMPONENTS for c in config.components))
 
     def _why(self, target: str, source: str) -> str:

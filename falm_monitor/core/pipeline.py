@@ -29,6 +29,7 @@ from ..adapters.cdr import ABSENT_FIELDS, without_header
 from ..adapters.fields import Fields
 from ..config import MonitorConfig
 from ..estimator import Indicators, TransientEstimator
+from ..interfaces import TimeSource
 from .align import NO_ALIGNMENT, Alignment
 from .association import Clock, HeldStates, is_expired, is_ready, lead_of, wait_of
 from .conversion import (
@@ -158,7 +159,7 @@ class MonitorPipeline:
                                            self.frames_table) for r, sp in self.specs.items()}
         self._idx = self.perturbation.indices
         for role, spec in self.specs.items():
-            if c.time_source == "header" and not spec.use_header:
+            if c.time_source == TimeSource.HEADER and not spec.use_header:
                 self.warnings.append(f"{role} type {spec.msgtype} has no header: its samples "
                                      "are stamped with receive time")
         # which reference fields to interpolate: the perturbation's (velocity always,

@@ -12,6 +12,7 @@ from operator import attrgetter
 
 from ..config import MonitorConfig, ParamSpec
 from ..estimator import INDICATOR_NAMES, Indicators
+from ..estimator.records import Level
 
 # diagnostic_msgs/msg/DiagnosticStatus levels
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -69,7 +70,7 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
             return Status(STALE, f"{name} silent for {age:.1f} s")
     if alarm:
         return Status(ERROR, "transient-instability alarm raised")
-    if last is not None and last.level == 1:
+    if last is not None and last.level == Level.WARNING:
         return Status(WARN, f"growth warning: alpha {last.alpha:.3g} 1/s, "
                             f"{last.alpha / last.alpha_se:.1f} standard errors above 0"
                       if last.alpha_se > 0 else "growth warning")

@@ -28,7 +28,7 @@ from ..core.conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
 from ..core.pipeline_batch import TfArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
-from ..interfaces import MESSAGE_TYPES, TYPES
+from ..interfaces import MESSAGE_TYPES, TYPES, TimeSource
 from .bags import BagReadError, BagSource
 from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
 
@@ -380,7 +380,7 @@ def check_overlap(p: Probe, config: MonitorConfig) -> None:
     slack = config.reference_timeout_s
     if a[0] <= b[1] + slack and b[0] <= a[1] + slack:
         return
-    est = offset_estimate(p) if config.time_source == "header" else None
+    est = offset_estimate(p) if config.time_source == TimeSource.HEADER else None
     given = config.state_time_offset_s
     if est is not None:
         off, unc = est

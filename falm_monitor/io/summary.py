@@ -32,7 +32,7 @@ import numpy as np
 
 from ..config import MonitorConfig
 from ..core.pipeline import MonitorPipeline
-from ..estimator.records import REJECT_REASONS
+from ..estimator.records import REJECT_REASONS, Transition
 from .outputs import write_text_atomic
 
 
@@ -106,15 +106,15 @@ class Stats:
                 self._jump(segments[seg][1], segments[seg + 1][0])
                 seg, last_ev = seg + 1, -math.inf
             last_ev = ev.t
-            if ev.kind == "raised":
+            if ev.kind == Transition.RAISED:
                 self.open_interval = [ev.t, None, ev.cause]
-            elif ev.kind == "cleared" and self.open_interval is not None:
+            elif ev.kind == Transition.CLEARED and self.open_interval is not None:
                 self.open_interval[1] = ev.t
                 self.intervals.append(self.open_interval)
                 self.open_interval = None
-            elif ev.kind == "warning":
+            elif ev.kind == Transition.WARNING:
                 self.open_warning = [ev.t, None]
-            elif ev.kind == "warning_cleared" and self.open_warning is not None:
+            elif ev.kind == Transition.WARNING_CLEARED and self.open_warning is not None:
                 self.open_warning[1] = ev.t
                 self.warnings.append(self.open_warning)
                 self.open_warning = None

@@ -63,7 +63,8 @@ from ..core.status import (
     monitor_status,
     ros_default,
 )
-from ..interfaces import SCALAR_TOPICS
+from ..estimator.records import Transition
+from ..interfaces import SCALAR_TOPICS, AlignMode, Reliability
 from .interfaces import BUSY_WARN, descriptor, msg_class, sum_counts
 from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
 
@@ -105,7 +106,7 @@ class _Monitor:
         values = {n: self.get_parameter(n).value for n in self._specs}
         values.update(changed or {})
         cfg = MonitorConfig.from_flat(values)
-        if cfg.align != "none" and not cfg.align_s > 0:
+        if cfg.align != AlignMode.NONE and not cfg.align_s > 0:
             raise ConfigError("parameter 'align_s' must be > 0 in the node: it fits the "
                               "alignment over the first align_s seconds, then freezes it")
         return cfg
@@ -146,7 +147,7 @@ class _Monitor:
             fields = msg_class(cfg.phase_type).get_fields_and_field_types()
             pipe.phase_header = next(iter(fields.items()), ("", ""))[:2] == (
                 "header", "std_msgs/Header")
-        if cfg.align != "none":
+        if cfg.align != AlignMode.NONE:
             pipe.aligner = OnlineAligner(cfg)
         self._last = None
         self._aligned_logged = False
@@ -181,7 +182,8 @@ class _Monitor:
         c = self.config
         qos = QoSProfile(
             depth=c.qos_depth,
-            reliability=(ReliabilityPolicy.BEST_EFFORT if c.qos_reliability == "best_effort"
+            reliability=(ReliabilityPolicy.BEST_EFFORT
+                         if c.qos_reliability == Reliability.BEST_EFFORT
                          else ReliabilityPolicy.RELIABLE),
             history=HistoryPolicy.KEEP_LAST)
         self._rates = {"state": InputRate(), "reference": InputRate()}
@@ -350,9 +352,9 @@ class _Monitor:
         self._ind_pub.publish(arr)
         for ev in pipe.estimator.pop_events():
             text = f"{_EVENT_TEXT.get(ev.kind, ev.kind)} at t={ev.t:.3f} s (cause: {ev.cause})"
-            if ev.kind == "raised":  # one severity per call site: rclpy requires it
+            if ev.kind == Transition.RAISED:  # one severity per call site: rclpy requires it
                 self.get_logger().error(text)
-            elif ev.kind == "warning":
+            elif ev.kind == Transition.WARNING:
                 self.get_logger().warning(text)
             else:
                 self.get_logger().info(text)

@@ -9,6 +9,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 
 from ..config import NODE_NAME, ConfigError
+from ..interfaces import ExecutorKind
 
 
 def make_executor(kind: str):
@@ -18,11 +19,11 @@ def make_executor(kind: str):
     message than the SingleThreadedExecutor's wait sets; ``auto`` takes it where
     rclpy has it.
     """
-    if kind in ("auto", "events"):
+    if kind in (ExecutorKind.AUTO, ExecutorKind.EVENTS):
         try:
             from rclpy.experimental import EventsExecutor
         except ImportError:
-            if kind == "events":
+            if kind == ExecutorKind.EVENTS:
                 raise ConfigError("parameter 'executor' = 'events': this rclpy has no "
                                   "rclpy.experimental.EventsExecutor (rclpy >= 7.1.4 has); "
                                   "use auto or single_threaded") from None
