@@ -151,12 +151,21 @@ def test_write_bag_holds_the_node_topics(tmp_path):
                  reader.messages([c for c in reader.connections if c.topic == "/falm/alpha"])]
         alarm = [reader.deserialize(raw, c.msgtype).data for c, _, raw in
                  reader.messages([c for c in reader.connections if c.topic == "/falm/alarm"])]
+        level = [reader.deserialize(raw, c.msgtype).data for c, _, raw in
+                 reader.messages([c for c in reader.connections if c.topic == "/falm/level"])]
         ind = [reader.deserialize(raw, c.msgtype) for c, _, raw in
                reader.messages([c for c in reader.connections
                                 if c.topic == "/falm/indicators"])][:1]
-    col = list(CSV_COLUMNS).index("alpha")
-    np.testing.assert_allclose(np.array(alpha), csvd[:, col], rtol=1e-11, equal_nan=True)
-    assert np.array(alarm).any() and len(alarm) == len(csvd)
+    names = list(CSV_COLUMNS)
+    valid = csvd[:, names.index("valid")] == 1
+    # what the node publishes: alpha only while the window is valid (never NaN) ...
+    np.testing.assert_allclose(np.array(alpha), csvd[valid, names.index("alpha")], rtol=1e-11)
+    assert np.isfinite(alpha).all() and 0 < len(alpha) < len(csvd)
+    # ... and alarm and level when they change (the level the indicators say, not 0)
+    a, lv = csvd[:, names.index("alarm")], csvd[:, names.index("level")]
+    assert alarm == [bool(a[0])] + [bool(x) for x, y in zip(a[1:], a[:-1]) if x != y]
+    assert level == [int(lv[0])] + [int(x) for x, y in zip(lv[1:], lv[:-1]) if x != y]
+    assert True in alarm and 2 in level
     # the node's falm/indicators layout (t first): one layout for the topic everywhere
     assert [d.label for d in ind[0].layout.dim] == list(INDICATOR_LABELS)
     assert [d.label for d in ind[0].layout.dim][1:4] == ["log_norm", "alpha_inst", "alpha"]

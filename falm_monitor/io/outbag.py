@@ -39,6 +39,7 @@ class OutputBag:
         self.writer = Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP)
         self.namespace = namespace
         self._open = False
+        self._published: tuple[bool, int] | None = None  # (alarm, level) last written
 
     def __enter__(self) -> OutputBag:
         self.writer.open()
@@ -54,15 +55,26 @@ class OutputBag:
                          data_offset=0)
         return self
 
-    def write(self, stamps_ns: np.ndarray, res, level: np.ndarray | None = None) -> None:
+    def write(self, stamps_ns: np.ndarray, res) -> None:
+        """Write the samples as the node publishes them (``ros.node``).
+
+        falm/indicators and log_norm every sample, the other scalars only while the
+        window is valid (never NaN), falm/alarm and falm/level when they change.
+        """
         M = self._array
         cols = {n: res[n] for n in CSV_COLUMNS}
         w = self.writer.write
+        valid = np.asarray(cols["valid"], dtype=bool)
         for i, ts in enumerate(stamps_ns.tolist()):
             for name in SCALAR_TOPICS:
-                w(self.conns[name], ts, _float64_cdr(float(cols[name][i])))
-            w(self.conns["alarm"], ts, _bool_cdr(bool(cols["alarm"][i])))
-            w(self.conns["level"], ts, _uint8_cdr(0 if level is None else int(level[i])))
+                if name == "log_norm" or valid[i]:
+                    w(self.conns[name], ts, _float64_cdr(float(cols[name][i])))
+            now = (bool(cols["alarm"][i]), int(cols["level"][i]))
+            if self._published is None or now[0] != self._published[0]:
+                w(self.conns["alarm"], ts, _bool_cdr(now[0]))
+            if self._published is None or now[1] != self._published[1]:
+                w(self.conns["level"], ts, _uint8_cdr(now[1]))
+            self._published = now
             data = np.array([float(cols[n][i]) for n in CSV_COLUMNS])
             raw = self.ts.serialize_cdr(M(layout=self._layout, data=data), M.__msgtype__)
             w(self.conns["indicators"], ts, bytes(raw))
