@@ -37,7 +37,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-topic", help="state topic (overrides the config)")
     p.add_argument("--reference-topic", help="reference topic (overrides the config)")
     p.add_argument("--state-type", choices=MESSAGE_TYPES, metavar="TYPE",
-                   help="state message type (default: the type in the log)")
+                   help="state message type (default: the type in the log), one of the "
+                        "supported: " + ", ".join(MESSAGE_TYPES))
     p.add_argument("--reference-type", choices=MESSAGE_TYPES, metavar="TYPE",
                    help="reference message type (default: the type in the log)")
     p.add_argument("--state-tf-child", help="child frame of a tf2_msgs/TFMessage state topic")

@@ -24,6 +24,7 @@ from bagtools import (
     navsatfix,
     odometry,
     pose_cov,
+    pose_stamped,
     tf_message,
     write_bag1,
     write_bag2,
@@ -351,7 +352,12 @@ def test_unsupported_type_is_refused_with_the_supported_list(tmp_path, capsys):
     rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/chatter",
                          "--reference-topic", "/robot/reference"], capsys)
     assert rc == 2 and "std_msgs/msg/String, which the monitor cannot read" in err
-    assert "nav_msgs/msg/Odometry" in err and "(set state_type)" not in err
+    assert "falm replay --help" in err and "(set state_type)" not in err
+    # where it sends the user: the help lists every supported type
+    with pytest.raises(SystemExit):
+        main(["replay", "--help"])
+    out = capsys.readouterr().out
+    assert all(t in out for t in ("nav_msgs/msg/Odometry", "sensor_msgs/msg/NavSatFix"))
 
 
 def test_the_fixture_bags_cases_on_a_bag_the_test_writes(tmp_path, capsys):
@@ -515,3 +521,29 @@ def test_a_truncated_ulog_keeps_its_prefix_and_says_incomplete(tmp_path, capsys,
     assert 0 < n < n_full  # a few bytes short: the last message lost
     if cut > 0:
         assert abs(s["n_state"] / full["n_state"] - cut) < 0.1
+
+
+def test_refusals_are_one_short_line_with_the_fix(tmp_path, capsys):
+    """An empty bag, a type without the default components, many topics, an unknown type."""
+    t, ref, vel, st = track(n=100)
+    S = TS2.types["std_msgs/msg/String"]
+    empty = write_bag2(tmp_path / "empty", {})
+    poses = write_bag2(tmp_path / "poses", {
+        "/s": ("geometry_msgs/msg/PoseStamped",
+               [(int(t[k] * 1e9), pose_stamped(TS2, t[k], st[k])) for k in range(100)]),
+        "/r": ("geometry_msgs/msg/PoseStamped",
+               [(int(t[k] * 1e9), pose_stamped(TS2, t[k], ref[k])) for k in range(100)]),
+        **{f"/topic_with_a_long_name_{i:02d}": ("std_msgs/msg/String", [(int(t[0] * 1e9),
+                                                                          S(data="x"))])
+           for i in range(30)}})
+    cases = [([str(empty)], "holds no topics at all"),
+             ([str(poses), "--state-topic", "/s", "--reference-topic", "/r"],
+              "--components position,attitude"),
+             ([str(poses)], "more (--list)"),
+             ([str(poses), "--state-topic", "/s", "--reference-topic",
+               "/topic_with_a_long_name_00"], "supported types: falm replay --help")]
+    for args, words in cases:
+        rc, _, err = replay([*args, "--out", str(tmp_path / "o"), "--overwrite"], capsys)
+        line = err.rstrip("\n").replace(str(tmp_path), "")
+        assert rc == 2 and err.count("\n") == 1 and words in err, err
+        assert len(line) <= 200, (len(line), line)

@@ -183,10 +183,10 @@ def run_cli(args, capsys):
     ("wrong_rmw_test_mcap", [], "wrong_format"),
     ("cdr_test_mcap", [], "state topic 'state' is not in the bag; topics: /array_topic "
                           "[test_msgs/msg/Arrays], /test_topic [test_msgs/msg/BasicTypes]"),
-    # the type comes from the bag: an unsupported one is named with the supported ones
+    # the type comes from the bag: an unsupported one is named, and where the list is
     ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic"],
-     "has type test_msgs/msg/BasicTypes, which the monitor cannot read; supported: "
-     "nav_msgs/msg/Odometry"),
+     "has type test_msgs/msg/BasicTypes, which the monitor cannot read (the supported types: "
+     "falm replay --help"),
     # a type the user sets must match the bag
     ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic",
                           "--state-type", "nav_msgs/msg/Odometry"],

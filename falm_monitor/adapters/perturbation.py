@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import ConfigError, MonitorConfig, element_weights
-from ..interfaces import TYPES
+from ..interfaces import COMPONENTS, TYPES
 from .fields import Fields
 from .rotations import (
     attitude_error,
@@ -41,10 +41,13 @@ class Perturbation:
         for role, typ in (("state", config.state_type), ("reference", config.reference_type)):
             missing = [c for c in comps if c not in TYPES[typ].provides]
             if missing:
+                both = [c for c in COMPONENTS if c in TYPES[config.state_type].provides
+                        and c in TYPES[config.reference_type].provides]
+                fix = f": --components {','.join(both)}" if both else ""
                 raise ConfigError(
-                    f"parameter 'components': {role} type {typ} does not carry "
-                    f"{', '.join(missing)} (it has: {', '.join(sorted(TYPES[typ].provides))})"
-                )
+                    f"parameter 'components': {role} type {typ.rsplit('/', 1)[-1]} does not "
+                    f"carry {', '.join(missing)} (it has: "
+                    f"{', '.join(sorted(TYPES[typ].provides))}){fix}")
         self.components = comps
         self.planar = bool(config.planar)
         self.indices = tuple(int(i) for i in config.array_indices)

@@ -28,7 +28,7 @@ from ..core.conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
 from ..core.pipeline_batch import TfArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
-from ..interfaces import MESSAGE_TYPES, TYPES, TimeSource
+from ..interfaces import TYPES, TimeSource
 from .bags import BagReadError, BagSource
 from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
 
@@ -70,8 +70,22 @@ def _match(topics: dict, name: str, role: str, where: str = "bag") -> str:
                              f"{', '.join(cands)}; give the full name")
         if cands:
             return cands[0]
-    listing = ", ".join(f"{t} [{_type_of(v)}]" for t, v in sorted(topics.items())) or "none"
-    raise InputError(f"{role} topic '{name}' is not in the {where}; topics: {listing}")
+    if not topics:
+        raise InputError(f"the {where} holds no topics at all (empty?): nothing to replay")
+    raise InputError(f"{role} topic '{name}' is not in the {where}; topics: "
+                     f"{_listing(topics, 110)}")
+
+
+def _listing(topics: dict, limit: int) -> str:
+    """Topics and types in at most ``limit`` characters; the rest counted (``--list``)."""
+    parts = [f"{t} [{_type_of(v)}]" for t, v in sorted(topics.items())]
+    out: list[str] = []
+    for k, part in enumerate(parts):
+        rest = len(parts) - k
+        if len(", ".join([*out, part])) > limit and rest:
+            return ", ".join(out) + f", ... {rest} more (--list)"
+        out.append(part)
+    return ", ".join(out)
 
 
 def _type_of(info) -> str:
@@ -124,7 +138,8 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
                              f"'{info.serialization}'; only cdr (and ROS 1 bags) are supported")
         if info.msgtype not in TYPES:
             raise InputError(f"{role} topic '{name}' has type {info.msgtype}, which the "
-                             f"monitor cannot read; supported: {', '.join(MESSAGE_TYPES)}")
+                             "monitor cannot read (the supported types: falm replay --help; "
+                             "which topics can be used: --list)")
         if not info.count:
             claimed = src.claimed.get(name, 0)
             if claimed:
