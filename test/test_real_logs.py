@@ -539,7 +539,8 @@ def test_refusals_are_one_short_line_with_the_fix(tmp_path, capsys):
     cases = [([str(empty)], "holds no topics at all"),
              ([str(poses), "--state-topic", "/s", "--reference-topic", "/r"],
               "--components position,attitude"),
-             ([str(poses)], "more (--list)"),
+             ([str(poses)], "several pairings are possible"),
+             ([str(poses), "--state-topic", "/x", "--reference-topic", "/r"], "more (--list)"),
              ([str(poses), "--state-topic", "/s", "--reference-topic",
                "/topic_with_a_long_name_00"], "supported types: falm replay --help")]
     for args, words in cases:
@@ -547,3 +548,29 @@ def test_refusals_are_one_short_line_with_the_fix(tmp_path, capsys):
         line = err.rstrip("\n").replace(str(tmp_path), "")
         assert rc == 2 and err.count("\n") == 1 and words in err, err
         assert len(line) <= 200, (len(line), line)
+
+
+def test_no_topics_given_the_obvious_pairing_is_replayed_and_said(tmp_path, capsys):
+    """A first run names no topics: the one clear pairing runs, said; else one line naming it."""
+    t, ref, vel, st = track(n=400)
+    streams = {"/robot/odom": ("nav_msgs/msg/Odometry",
+                               [(int(t[k] * 1e9), odometry(TS2, t[k], st[k], vel=vel[k]))
+                                for k in range(len(t))]),
+               "/vicon/robot": ("geometry_msgs/msg/PoseStamped",
+                                [(int(t[k] * 1e9), pose_stamped(TS2, t[k], ref[k]))
+                                 for k in range(len(t))])}
+    bag = write_bag2(tmp_path / "bag", streams)
+    rc, out, err = replay([str(bag), "--out", str(tmp_path / "o")], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert (s["topics"]["state"], s["topics"]["reference"]) == ("/robot/odom", "/vicon/robot")
+    assert s["config"]["components"] == ["position", "attitude"]  # what both types carry
+    assert any("no topics given: comparing /robot/odom (state) with /vicon/robot" in w
+               for w in s["warnings"]) and "no topics given" in out
+    # two estimates with nothing in their names to tell them apart: one line, the command
+    amb = write_bag2(tmp_path / "amb", {
+        "/a/pose": streams["/vicon/robot"], "/b/pose": streams["/vicon/robot"],
+        "/c/pose": streams["/vicon/robot"]})
+    rc, _, err = replay([str(amb), "--out", str(tmp_path / "o2")], capsys)
+    assert rc == 2 and err.count("\n") == 1 and len(err.replace(str(tmp_path), "")) <= 201
+    assert "--state-topic /a/pose --reference-topic /b/pose" in err

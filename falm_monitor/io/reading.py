@@ -29,6 +29,7 @@ from ..core.pipeline_batch import TfArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
 from ..interfaces import TYPES, TimeSource
+from . import pairing
 from .bags import BagReadError, BagSource
 from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
 
@@ -123,6 +124,7 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
                                     twist_frame="header")
         return config, Plan(st, rf)
     topics = src.topics
+    config = _pair_when_unnamed(src, config, explicit)
     names = {}
     values = {}
     for role in ("state", "reference"):
@@ -160,6 +162,45 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
                "tf2_msgs/msg/TFMessage" and t not in names.values())
     phase = _match(topics, config.phase_topic, "phase") if config.phase_topic else ""
     return config, Plan(names["state"], names["reference"], tf, phase)
+
+
+def _pair_when_unnamed(src: BagSource, config: MonitorConfig, explicit: set[str]
+                       ) -> MonitorConfig:
+    """No topic given and none by the default names: the pairing rule (:mod:`.pairing`)."""
+    topics = src.topics
+    if {"state_topic", "reference_topic"} & set(explicit) or any(
+            _has(topics, getattr(config, f"{r}_topic")) for r in ("state", "reference")):
+        return config
+    chosen = pairing.choose(topics)
+    if chosen is None:
+        ranked = pairing.pairings(topics)
+        if not ranked:
+            return config  # no pair of readable types: the usual refusal names the topics
+        _, s, r = ranked[0]
+        raise InputError(f"no topics given, and several pairings are possible; e.g. "
+                         f"--state-topic {s} --reference-topic {r} (--list shows all)")
+    s, r = chosen
+    values = {"state_topic": s, "reference_topic": r}
+    if "components" not in explicit:
+        values["components"] = pairing.shared_components(topics[s].msgtype, topics[r].msgtype)
+        if "weights" in explicit and len(config.weights) != 1:
+            values.pop("components")
+    comps = ",".join(values.get("components", config.components))
+    src.notes.append(f"no topics given: comparing {s} (state) with {r} (reference), the "
+                     f"likely pairing; components {comps}")
+    try:
+        return config.with_values(**values)
+    except ConfigError as err:
+        raise InputError(f"the likely pairing {s} / {r} does not fit the configuration: {err}"
+                         ) from None
+
+
+def _has(topics: dict, name: str) -> bool:
+    try:
+        _match(topics, name, "")
+    except InputError:
+        return False
+    return True
 
 
 # -- reading in chunks --------------------------------------------------------------
