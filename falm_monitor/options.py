@@ -90,6 +90,10 @@ def _tolerances(text: str, components: list[str] | None) -> tuple[list[str], lis
                               "give each component once")
         tol[name] = v
     comps = components or list(tol)
+    unused = [c for c in tol if c not in comps]
+    if unused:  # never dropped without a word: the user meant it compared, or not given
+        raise ConfigError(f"--tolerance names {', '.join(unused)}, which --components "
+                          f"({','.join(comps)}) leaves out: add it there or drop its tolerance")
     missing = [c for c in comps if c not in tol]
     if missing:
         raise ConfigError(f"--tolerance: no tolerance for {', '.join(missing)}")

@@ -219,3 +219,12 @@ def test_duplicate_tolerance_keys_are_refused(tmp_path, capsys):
     rc = main(["replay", str(tmp_path), "--tolerance", "position=1,position=2"])
     err = capsys.readouterr().err
     assert rc == 2 and "given twice" in err and err.count("\n") == 1, err
+
+
+def test_a_tolerance_for_a_component_left_out_is_refused(tmp_path, capsys):
+    from falm_monitor.cli import main
+
+    rc = main(["replay", str(tmp_path), "--components", "position",
+               "--tolerance", "position=1,attitude=0.1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "attitude, which --components (position) leaves out" in err, err
