@@ -41,7 +41,7 @@ from .interfaces import (
 from .io.bags import BagReadError, BagSource, open_log, sniff
 from .io.outbag import OutputBag
 from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
-from .io.reading import Plan, check_overlap, list_topics, probe, read_chunks, resolve
+from .io.reading import Plan, check_blank, check_overlap, list_topics, probe, read_chunks, resolve
 from .io.summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
 from .io.ulog import UlogSource, open_ulog
 from .options import add_config_arguments, add_output_arguments, config_of
@@ -240,6 +240,9 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         check_overlap(pr, config)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
+        blank = check_blank(pr, config, set(explicit))
+        if blank:
+            src.notes.append(blank)
         alignment = NO_ALIGNMENT
         if config.align != AlignMode.NONE:
             alignment = _fit_offline(src, config, plan)

@@ -574,3 +574,23 @@ def test_no_topics_given_the_obvious_pairing_is_replayed_and_said(tmp_path, caps
     rc, _, err = replay([str(amb), "--out", str(tmp_path / "o2")], capsys)
     assert rc == 2 and err.count("\n") == 1 and len(err.replace(str(tmp_path), "")) <= 201
     assert "--state-topic /a/pose --reference-topic /b/pose" in err
+
+
+def test_a_state_without_velocity_is_not_compared_as_zero_velocity(tmp_path, capsys):
+    """An estimate format that leaves the twist 0: refused with the components to compare."""
+    t, ref, vel, st = track(n=400)
+    streams = odom_streams(TS2, t, ref, vel, st)
+    topic, (kind, msgs) = "/robot/state", streams["/robot/state"]
+    streams[topic] = (kind, [(ns, odometry(TS2, t[k], st[k])) for k, (ns, _m) in
+                             enumerate(msgs)])  # zero twist
+    bag = write_bag2(tmp_path / "bag", streams)
+    args = [str(bag), "--state-topic", "/robot/state", "--reference-topic",
+            "/robot/reference", "--quiet"]
+    rc, _, err = replay([*args, "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and err.count("\n") == 1, err
+    assert "state's velocity is 0 in every message" in err and "--components position" in err
+    # asked for: compared, and said
+    rc, _, err = replay([*args, "--components", "position,velocity", "--out",
+                         str(tmp_path / "o2")], capsys)
+    s = json.loads((tmp_path / "o2" / "summary.json").read_text())
+    assert any("velocity is 0 in every message" in w for w in s["warnings"])

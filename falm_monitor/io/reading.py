@@ -319,12 +319,16 @@ class Probe:
     reference_period: float | None = None
     #: per role, the receive-time lags (receive - header stamp, s) of the head's messages
     lags: dict = field(default_factory=dict)
+    #: per role, compared components that are exactly 0 in every message of its start
+    #: while the other topic's are not (a format that does not fill them)
+    blank: dict = field(default_factory=dict)
 
 
 def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
                    start_ns: int | None, limit: int, indices) -> dict:
     """Return converted stamps and the first frame of each role, from a stretch of the log."""
-    out = {"state": ([], None, np.zeros(0)), "reference": ([], None, np.zeros(0))}
+    out: dict = {"state": ([], None, np.zeros(0)), "reference": ([], None, np.zeros(0))}
+    zeros: dict[str, set] = {}
     if isinstance(src, UlogSource):
         st, rf = ulog_arrays(src, config, plan.state_topic, plan.reference_topic, frames)
         arrays = {"state": st, "reference": rf}
@@ -362,6 +366,10 @@ def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
             lag = (fa.recv - fa.t)[readable]
             lag = lag[np.isfinite(lag)]
         out[role] = (t, fr, lag)
+        zeros[role] = {c for c, k in (("velocity", "vel"), ("angular_rate", "rate"))
+                       if c in config.components and getattr(good, k) is not None
+                       and len(good) >= 8 and not np.any(getattr(good, k))}
+    out["zero"] = zeros
     return out
 
 
@@ -376,7 +384,8 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
         while True:
             tail = _stamps_frames(src, config, plan, frames, max(src.end_ns - span,
                                                                  src.start_ns), limit, indices)
-            if all(len(tail[r][0]) for r in tail) or src.end_ns - span <= src.start_ns:
+            if all(len(tail[r][0]) for r in ("state", "reference")) or \
+                    src.end_ns - span <= src.start_ns:
                 break
             span *= 4
 
@@ -397,9 +406,33 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
                 break
     ref_t = np.sort(head["reference"][0])
     period = float(np.median(np.diff(ref_t))) if len(ref_t) > 2 else None
-    lags = {} if isinstance(src, UlogSource) else {r: head[r][2] for r in head}
+    lags = {} if isinstance(src, UlogSource) else {r: head[r][2] for r in ("state",
+                                                                            "reference")}
+    z = head["zero"]
+    # zero in every message of one topic's start, not of the other's: a format without it
+    blank = {r: sorted(z.get(r, set()) - z.get(o, set()))
+             for r, o in (("state", "reference"), ("reference", "state"))}
     return Probe(rng("state"), rng("reference"), head["state"][1], head["reference"][1], tf,
-                 period, lags)
+                 period, lags, {r: v for r, v in blank.items() if v})
+
+
+def check_blank(p: Probe, config: MonitorConfig, explicit: set[str]) -> str:
+    """Refuse a compared component one topic does not fill (0 in all of its start).
+
+    Compared as it is, a state without velocity against a moving reference reads as a
+    velocity error the size of the motion: refused in one line naming the components
+    to compare, unless the components were given (then returned as a warning).
+    """
+    if not p.blank:
+        return ""
+    role, comps = next(iter(p.blank.items()))
+    rest = [c for c in config.components if c not in comps]
+    what = (f"the {role}'s {', '.join(comps)} is 0 in every message of its start and the "
+            "other topic's is not (a format that does not fill it?)")
+    if "components" in explicit or not rest:
+        return what + ": compared as given"
+    raise InputError(f"{what}: compare --components {','.join(rest)}, or give --components "
+                     "to compare it anyway")
 
 
 def offset_estimate(p: Probe) -> tuple[float, float] | None:
