@@ -41,7 +41,8 @@ from .interfaces import (
 from .io.bags import BagReadError, BagSource, open_log, sniff
 from .io.outbag import OutputBag
 from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
-from .io.reading import Plan, check_blank, check_overlap, list_topics, probe, read_chunks, resolve
+from .io.probe import check_blank, check_overlap, probe
+from .io.reading import Plan, list_topics, read_chunks, resolve
 from .io.summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
 from .io.ulog import UlogSource, open_ulog
 from .options import add_config_arguments, add_output_arguments, config_of

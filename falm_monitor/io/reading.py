@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from itertools import islice
@@ -24,11 +23,10 @@ import numpy as np
 from ..adapters import CdrExtractor, FrameTable, parse_tf_message
 from ..adapters.cdr import _LAYOUTS, _string
 from ..config import ConfigError, MonitorConfig
-from ..core.conversion import EnuOrigin, FieldArrays, RoleSpec, convert_batch
+from ..core.conversion import FieldArrays
 from ..core.pipeline_batch import TfArrays
-from ..core.tf import TfBuffer
 from ..errors import InputError
-from ..interfaces import TYPES, TimeSource
+from ..interfaces import TYPES
 from . import pairing
 from .bags import BagReadError, BagSource
 from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
@@ -306,182 +304,6 @@ def _ulog_chunks(src: UlogSource, config: MonitorConfig, plan: Plan, frames: Fra
                     np.round(part.t * 1e9).astype(np.int64))
 
 
-# -- looking before replaying ---------------------------------------------------------
-@dataclass
-class Probe:
-    """Stamp ranges (after the time base and offset) and frames of both topics."""
-
-    state_range: tuple[float, float] | None
-    reference_range: tuple[float, float] | None
-    state_frame: str | None
-    reference_frame: str | None
-    tf: TfBuffer
-    reference_period: float | None = None
-    #: per role, the receive-time lags (receive - header stamp, s) of the head's messages
-    lags: dict = field(default_factory=dict)
-    #: per role, compared components that are exactly 0 in every message of its start
-    #: while the other topic's are not (a format that does not fill them)
-    blank: dict = field(default_factory=dict)
-
-
-def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
-                   start_ns: int | None, limit: int, indices) -> dict:
-    """Return converted stamps and the first frame of each role, from a stretch of the log."""
-    out: dict = {"state": ([], None, np.zeros(0)), "reference": ([], None, np.zeros(0))}
-    zeros: dict[str, set] = {}
-    if isinstance(src, UlogSource):
-        st, rf = ulog_arrays(src, config, plan.state_topic, plan.reference_topic, frames)
-        arrays = {"state": st, "reference": rf}
-    else:
-        st_ext, rf_ext = extractors(config, indices, frames)
-        raws = {"state": ([], []), "reference": ([], [])}
-        topic_role = {plan.state_topic: "state", plan.reference_topic: "reference"}
-        for n, (conn, ts, raw) in enumerate(src.messages(list(topic_role), start_ns)):
-            r, rc = raws[topic_role[conn.topic]]
-            r.append(raw)
-            rc.append(ts)
-            if start_ns is None and (n >= 50 * limit or n >= 4 * limit and all(
-                    len(v[0]) >= limit for v in raws.values())):
-                break  # the head: enough of both (the tail is read to the end)
-        arrays = {}
-        for role, ext in (("state", st_ext), ("reference", rf_ext)):
-            r, rc = raws[role]
-            arrays[role] = _arrays(ext, r, rc, np.arange(len(r), dtype=np.int64))
-    for role, fa in arrays.items():
-        spec = RoleSpec.of(config, role)
-        good, _, _ = convert_batch(fa, spec, EnuOrigin(), frames)
-        t = good.t[np.isfinite(good.t)]
-        # the frame of the first readable message (a NaN payload still names its frame)
-        readable = np.flatnonzero(fa.ok & (fa.present if fa.present is not None else True))
-        fr = None
-        if spec.navsat and len(good):
-            fr = frames.names[int(good.frame[0])]
-        elif len(readable) and fa.frame is not None:
-            code = int(fa.frame[readable[0]])
-            fr = frames.names[code] if code >= 0 else ""
-        elif len(readable):
-            fr = ""
-        lag = np.zeros(0)
-        if fa.recv is not None and len(readable):
-            lag = (fa.recv - fa.t)[readable]
-            lag = lag[np.isfinite(lag)]
-        out[role] = (t, fr, lag)
-        zeros[role] = {c for c, k in (("velocity", "vel"), ("angular_rate", "rate"))
-                       if c in config.components and getattr(good, k) is not None
-                       and len(good) >= 8 and not np.any(getattr(good, k))}
-    out["zero"] = zeros
-    return out
-
-
-def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indices=(),
-          limit: int = 64) -> Probe:
-    """Look at the start and the end of both topics (module docstring)."""
-    frames = FrameTable()
-    head = _stamps_frames(src, config, plan, frames, None, limit, indices)
-    tail = head
-    if isinstance(src, BagSource) and src.end_ns > src.start_ns:
-        span = 1_000_000_000
-        while True:
-            tail = _stamps_frames(src, config, plan, frames, max(src.end_ns - span,
-                                                                 src.start_ns), limit, indices)
-            if all(len(tail[r][0]) for r in ("state", "reference")) or \
-                    src.end_ns - span <= src.start_ns:
-                break
-            span *= 4
-
-    def rng(role):
-        ts = [a for a in (head[role][0], tail[role][0]) if len(a)]
-        if not ts:
-            return None
-        allt = np.concatenate(ts)
-        return float(allt.min()), float(allt.max())
-
-    tf = TfBuffer(config.tf_tolerance_s, math.inf)
-    if isinstance(src, BagSource) and plan.tf_topics:
-        for n, (conn, _, raw) in enumerate(src.messages(list(plan.tf_topics))):
-            for stamp, parent, child, trans, rot in parse_tf_message(raw) or ():
-                tf.add(parent.lstrip("/"), child.lstrip("/"), stamp, trans, rot,
-                       TF_TOPICS[conn.topic])
-            if n > 20_000:  # the tree is known by then; the replay reads all of it
-                break
-    ref_t = np.sort(head["reference"][0])
-    period = float(np.median(np.diff(ref_t))) if len(ref_t) > 2 else None
-    lags = {} if isinstance(src, UlogSource) else {r: head[r][2] for r in ("state",
-                                                                            "reference")}
-    z = head["zero"]
-    # zero in every message of one topic's start, not of the other's: a format without it
-    blank = {r: sorted(z.get(r, set()) - z.get(o, set()))
-             for r, o in (("state", "reference"), ("reference", "state"))}
-    return Probe(rng("state"), rng("reference"), head["state"][1], head["reference"][1], tf,
-                 period, lags, {r: v for r, v in blank.items() if v})
-
-
-def check_blank(p: Probe, config: MonitorConfig, explicit: set[str]) -> str:
-    """Refuse a compared component one topic does not fill (0 in all of its start).
-
-    Compared as it is, a state without velocity against a moving reference reads as a
-    velocity error the size of the motion: refused in one line naming the components
-    to compare, unless the components were given (then returned as a warning).
-    """
-    if not p.blank:
-        return ""
-    role, comps = next(iter(p.blank.items()))
-    rest = [c for c in config.components if c not in comps]
-    what = (f"the {role}'s {', '.join(comps)} is 0 in every message of its start and the "
-            "other topic's is not (a format that does not fill it?)")
-    if "components" in explicit or not rest:
-        return what + ": compared as given"
-    raise InputError(f"{what}: compare --components {','.join(rest)}, or give --components "
-                     "to compare it anyway")
-
-
-def offset_estimate(p: Probe) -> tuple[float, float] | None:
-    """Estimate the ``--time-offset`` that puts the state's stamps on the reference's clock.
-
-    In a recording both topics' receive times share one clock, so the offset is
-    the difference of their median receive-time lags (receive - header stamp);
-    the uncertainty is the scatter of those lags (1.4826 MAD of each, combined).
-    Returns (offset, uncertainty) in seconds, or None without lags for both.
-    """
-    ls, lr = p.lags.get("state"), p.lags.get("reference")
-    if ls is None or lr is None or not len(ls) or not len(lr):
-        return None
-    ms, mr = float(np.median(ls)), float(np.median(lr))
-
-    def mad(x, m):
-        return 1.4826 * float(np.median(np.abs(x - m)))
-
-    return ms - mr, math.hypot(mad(ls, ms), mad(lr, mr))
-
-
-def check_overlap(p: Probe, config: MonitorConfig) -> None:
-    """Refuse a pairing whose stamps never come near each other (one line, the fix).
-
-    Nothing to compare when the first and last messages of a topic were all
-    rejected: the replay then counts the rejections and says why.
-
-    Raises:
-        InputError: the two topics' stamp ranges do not overlap.
-    """
-    a, b = p.state_range, p.reference_range
-    if a is None or b is None:  # the first and last were all rejected: the replay says why
-        return
-    slack = config.reference_timeout_s
-    if a[0] <= b[1] + slack and b[0] <= a[1] + slack:
-        return
-    est = offset_estimate(p) if config.time_source == TimeSource.HEADER else None
-    given = config.state_time_offset_s
-    if est is not None:
-        off, unc = est
-        fix = (f"--time-offset {off:.3f} (+-{max(unc, 5e-4):.3f} s"
-               + (f", instead of {given:g}" if given else ", from receive lags") + ")")
-    else:
-        fix = f"--time-offset {b[0] - a[0] + given:.3f} (the first stamps' difference)"
-    raise InputError(
-        f"no overlap: state stamps {a[0]:.3f}..{a[1]:.3f} s, reference {b[0]:.3f}..{b[1]:.3f} "
-        f"s; give {fix}, or --time-base receive")
-
-
 # -- --list --------------------------------------------------------------------------
 def _header(raw) -> tuple[float, str] | None:
     """Return stamp and frame_id of a CDR message that starts with a std_msgs/Header."""
@@ -547,5 +369,4 @@ def _has_header(info) -> bool:
     return bool(first) and first[0] in ("std_msgs/Header", "Header", "std_msgs/msg/Header")
 
 
-__all__ = ["CHUNK", "Chunk", "Plan", "Probe", "check_overlap", "list_topics", "probe",
-           "read_chunks", "resolve"]
+__all__ = ["CHUNK", "Chunk", "Plan", "list_topics", "read_chunks", "resolve"]
