@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ..cli import HelpFormatter
 from ..errors import ExitCode, InputError
-from ..io.outputs import RunOutput
+from ..io.outputs import RunOutput, sweep_stale
 from ..io.summary import write_junit
 from ..options import add_config_arguments, add_output_arguments, config_of
 from . import report
@@ -105,6 +105,7 @@ def _replay_all(path: Path, logs: list[Path], names: list[str], client, config,
         if bar is not None:
             bar.close()
     shutil.rmtree(work)
+    sweep_stale(path / "logs")  # what workers killed part-way left (their PIDs are gone)
     horizon = config.estimator.horizon_s
     idx = dict(enumerate(names))
     head, body = report.rows(outcomes, idx, horizon)

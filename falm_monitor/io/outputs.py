@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import errno
+import glob
 import json
 import os
 import shutil
@@ -100,14 +101,18 @@ def _identity(path: Path) -> tuple[int, int] | None:
 _TEMP_KINDS = ("part", "old")
 
 
-def sweep_stale(folder: Path) -> int:
+def sweep_stale(folder: Path, name: str | None = None) -> int:
     """Remove the temporary siblings a run killed part-way left in ``folder``.
 
-    Only those whose process is gone (the PID in the name); returns how many.
+    Only those whose process is gone (the PID in the name), and with ``name`` only
+    those of that result folder (a run looks at its own: a fleet's thousands of
+    per-log folders are not listed once per log); returns how many.
     """
     n = 0
     try:
-        entries = list(Path(folder).iterdir())
+        entries = ([q for k in _TEMP_KINDS
+                    for q in Path(folder).glob(f".{glob.escape(name)}.{k}-*")]
+                   if name is not None else list(Path(folder).iterdir()))
     except OSError:
         return 0
     for p in entries:
@@ -193,7 +198,7 @@ class RunOutput:
                                   "--out")
         try:
             f.parent.mkdir(parents=True, exist_ok=True)
-            sweep_stale(f.parent)
+            sweep_stale(f.parent, f.name)
             self._seen = _identity(f)
             self.path = _temp_dir(f, "part")
             (self.path / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
