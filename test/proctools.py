@@ -24,6 +24,7 @@ def descendants(pid: int) -> set[int]:
 def alive(pid: int) -> bool:
     """Whether ``pid`` runs (a zombie, waiting for its parent to reap it, does not)."""
     try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+        stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # after the name, which may hold spaces

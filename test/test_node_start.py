@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from conftest import have, import_rclpy, spawn
+from proctools import alive
 
 import_rclpy()
 pytestmark = pytest.mark.ros
@@ -89,12 +90,13 @@ def test_a_test_session_stopped_by_sigterm_leaves_no_node(tmp_path):
     """A CI time-out sends SIGTERM to pytest: the node it started must not survive it."""
     pid_file = tmp_path / "pid"
     (tmp_path / "test_child.py").write_text(textwrap.dedent(f"""
-        import subprocess, sys, time
+        import os, subprocess, sys, time
         from conftest import spawn
 
         def test_sleeps():
             p = spawn({node_cmd()!r}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            open({str(pid_file)!r}, "w").write(str(p.pid))
+            open({str(pid_file) + ".tmp"!r}, "w").write(str(p.pid))
+            os.replace({str(pid_file) + ".tmp"!r}, {str(pid_file)!r})  # whole, or absent
             time.sleep(120)
     """))
     (tmp_path / "conftest.py").write_text((ROOT / "test" / "conftest.py").read_text())
@@ -111,14 +113,6 @@ def test_a_test_session_stopped_by_sigterm_leaves_no_node(tmp_path):
     child.send_signal(signal.SIGTERM)
     child.communicate(timeout=30)
     end = time.monotonic() + 15
-    while time.monotonic() < end and _alive(pid):
+    while time.monotonic() < end and alive(pid):
         time.sleep(0.2)
-    assert not _alive(pid), "the node outlived the test session"
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+    assert not alive(pid), "the node outlived the test session"
