@@ -153,7 +153,7 @@ def write_ulog(path: Path, topics: dict[str, dict[str, np.ndarray]]) -> Path:
     """A PX4 ULog file (format version 1) of ``topics``: name -> {field: values}.
 
     ``timestamp`` (us) must be a field of each; a field named like ``q[2]`` is an
-    element of a float array ``q``. Fields are float32 unless named timestamp.
+    element of a float array ``q``; a name ``topic#1`` is instance 1 of ``topic``. Fields are float32 unless named timestamp.
     """
     out = bytearray(b"ULog\x01\x12\x35\x01" + struct.pack("<Q", 0))
 
@@ -184,11 +184,14 @@ def write_ulog(path: Path, topics: dict[str, dict[str, np.ndarray]]) -> Path:
             else:
                 spec.append(f"float {f}")
                 cols.append(f)
-        msg(b"F", f"{name}:{';'.join(spec)};".encode())
+        base = name.partition("#")[0]  # "topic#1": instance 1 of topic (multi_id)
+        if base not in {n.partition("#")[0] for n in layouts}:
+            msg(b"F", f"{base}:{';'.join(spec)};".encode())
         layouts[name] = cols
     rows = []
     for msg_id, (name, fields) in enumerate(topics.items()):
-        msg(b"A", struct.pack("<BH", 0, msg_id) + name.encode())
+        base, _, inst = name.partition("#")
+        msg(b"A", struct.pack("<BH", int(inst or 0), msg_id) + base.encode())
         cols = layouts[name]
         fmt = "<Q" + "f" * (len(cols) - 1)
         ts = np.asarray(fields["timestamp"], dtype=np.uint64)

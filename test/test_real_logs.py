@@ -594,3 +594,32 @@ def test_a_state_without_velocity_is_not_compared_as_zero_velocity(tmp_path, cap
                          str(tmp_path / "o2")], capsys)
     s = json.loads((tmp_path / "o2" / "summary.json").read_text())
     assert any("velocity is 0 in every message" in w for w in s["warnings"])
+
+
+def test_px4_list_says_what_each_topic_can_be(tmp_path, capsys):
+    """The pair the replay picks is marked, other topics have no frame, zero stamps are not
+    a range, and a topic logged twice says which instance is read."""
+    pytest.importorskip("pyulog")
+    n = 200
+    t_us = (np.arange(n) * 20_000 + 1_000_000).astype(np.uint64)
+    f = {"x": np.zeros(n), "y": np.zeros(n), "z": np.zeros(n), "vx": np.zeros(n),
+         "vy": np.zeros(n), "vz": np.zeros(n)}
+    batt = t_us.copy()
+    batt[:5] = 0  # not set before the clock started
+    log = write_ulog(tmp_path / "f.ulg", {
+        "vehicle_local_position": {"timestamp": t_us, **f},
+        "vehicle_local_position_setpoint": {"timestamp": t_us + 5, **f},
+        "battery_status": {"timestamp": batt, "voltage": np.full(n, 16.0)},
+        "sensor_gps": {"timestamp": t_us, "alt": np.zeros(n)},
+        "sensor_gps#1": {"timestamp": t_us, "alt": np.zeros(n)}})
+    rc, out, _ = replay([str(log), "--list"], capsys)
+    assert rc == 0
+    rows = {ln.split()[0]: ln for ln in out.splitlines() if ln and not ln.startswith("(")}
+    assert "state (kinematics)" in rows["vehicle_local_position"]
+    assert "reference (kinematics)" in rows["vehicle_local_position_setpoint"]
+    assert "px4_local_ned" in rows["vehicle_local_position"]
+    assert "px4_local_ned" not in rows["battery_status"]
+    assert "0.000.." not in rows["battery_status"] and "1.100.." in rows["battery_status"]
+    assert "instance 0 of 2" in rows["sensor_gps"]
+    rate = float(rows["battery_status"].split()[3])
+    assert rate == pytest.approx(50.0, rel=0.01)

@@ -29,7 +29,7 @@ from ..errors import InputError
 from ..interfaces import TYPES
 from . import pairing
 from .bags import BagReadError, BagSource
-from .ulog import ULOG_TYPE, UlogSource, ulog_arrays, ulog_topics
+from .ulog import LOCAL_FRAME, ULOG_TYPE, UlogSource, roles_of, ulog_arrays, ulog_topics
 
 CHUNK = 1 << 16  # messages per vectorised chunk
 TF_TOPICS = {"/tf": False, "/tf_static": True}
@@ -322,9 +322,13 @@ def list_topics(src: BagSource | UlogSource) -> str:
     if isinstance(src, UlogSource):
         for name, d in sorted(src.data.items()):
             t = np.asarray(d["timestamp"], float) * 1e-6
+            t = t[t > 0]  # a timestamp of 0: not set (before the clock started)
             rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
-            rows.append((name, ULOG_TYPE, len(t), rate,
-                         f"{t[0]:.3f}..{t[-1]:.3f}" if len(t) else "-", "px4_local_ned", ""))
+            n = src.instances.get(name, 1)
+            use = roles_of(name)
+            rows.append((name, ULOG_TYPE + (f" (instance 0 of {n})" if n > 1 else ""), len(t),
+                         rate, f"{t[0]:.3f}..{t[-1]:.3f}" if len(t) else "-",
+                         LOCAL_FRAME if use else "-", use))
     else:
         seen: dict[str, list] = {n: [] for n in src.topics}
         frames: dict[str, set] = {n: set() for n in src.topics}

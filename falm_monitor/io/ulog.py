@@ -119,6 +119,7 @@ class UlogSource:
     kind: str = "ulog"
     notes: list[str] = field(default_factory=list)
     damaged: str = ""
+    instances: dict[str, int] = field(default_factory=dict)  # topics logged several times
 
     @property
     def topics(self) -> dict[str, int]:
@@ -144,8 +145,12 @@ def open_ulog(path: Path) -> UlogSource:
         raise InputError(f"{path}: not a readable ULog file ({one_line(err, 100)})") from None
     src = UlogSource(Path(path))
     for d in log.data_list:
-        if d.multi_id == 0 and "timestamp" in d.data:
+        if "timestamp" not in d.data:
+            continue
+        if d.multi_id == 0:
             src.data[d.name] = d.data
+        else:  # read: instance 0 only; said in --list
+            src.instances[d.name] = max(src.instances.get(d.name, 1), d.multi_id + 1)
     if log.cut_at is not None:
         size = Path(path).stat().st_size
         src.damaged = (f"the file ends inside a message at byte {log.cut_at} of {size} "
@@ -153,6 +158,13 @@ def open_ulog(path: Path) -> UlogSource:
     elif getattr(log, "file_corruption", False):
         src.damaged = "pyulog found corrupted data in the file; results cover what it could read"
     return src
+
+
+def roles_of(topic: str) -> str:
+    """Return what a ULog topic can be compared as (state or reference of a group), or ''."""
+    out = [f"{role} ({group})" for group, (st, rf, _) in PAIRS.items()
+           for role, name in (("state", st), ("reference", rf)) if name == topic]
+    return ", ".join(out)
 
 
 def group_of(components: list[str]) -> str:
