@@ -153,7 +153,8 @@ def write_ulog(path: Path, topics: dict[str, dict[str, np.ndarray]]) -> Path:
     """A PX4 ULog file (format version 1) of ``topics``: name -> {field: values}.
 
     ``timestamp`` (us) must be a field of each; a field named like ``q[2]`` is an
-    element of a float array ``q``; a name ``topic#1`` is instance 1 of ``topic``. Fields are float32 unless named timestamp.
+    element of a float array ``q``; a name ``topic#1`` is instance 1 of ``topic``.
+    Fields are float32 unless named timestamp.
     """
     out = bytearray(b"ULog\x01\x12\x35\x01" + struct.pack("<Q", 0))
 
