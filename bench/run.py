@@ -9,9 +9,11 @@ in this VM would otherwise dominate the first pass).
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -72,11 +74,41 @@ def estimator() -> None:
             upd(t[k], dx[k])
         return (time.perf_counter() - t0) / count
 
+    def floor_loop(window_s: float, count: int = n) -> float:
+        """The floor: a minimal sliding-window slope (norm, log, deque, four running sums)."""
+        win: deque = deque()
+        sx = sy = sxx = sxy = 0.0
+        log, hypot = math.log, math.hypot
+        t0 = time.perf_counter()
+        for k in range(count):
+            tk = t[k]
+            lv = log(hypot(*dx[k]))
+            win.append((tk, lv))
+            sx += tk
+            sy += lv
+            sxx += tk * tk
+            sxy += tk * lv
+            cut = tk - window_s
+            while win[0][0] < cut:
+                to, lo = win.popleft()
+                sx -= to
+                sy -= lo
+                sxx -= to * to
+                sxy -= to * lo
+            m = len(win)
+            _ = (sxy - sx * sy / m) / (sxx - sx * sx / m) if m > 1 else 0.0
+        return (time.perf_counter() - t0) / count
+
     stream(EstimatorConfig(window_s=2.0), 20000)
     per = min(stream(EstimatorConfig(window_s=2.0)) for _ in range(3))
     report("streaming update, 6-D dx, 2 s window at 100 Hz", 1.0 / per, "updates/s",
            ">= 250,000")
     report("  time per update", per * 1e6, "us")
+    # the same run, side by side: the update's rate over the floor loop's
+    for w in (2.0, 10.0):
+        fl = min(floor_loop(w) for _ in range(3))
+        up = per if w == 2.0 else min(stream(EstimatorConfig(window_s=w)) for _ in range(3))
+        report(f"  update rate / floor loop rate, {w:g} s window", fl / up, "x", ">= 0.25")
     small = min(stream(EstimatorConfig(window_s=0.1, min_samples=3)) for _ in range(3))
     large = min(stream(EstimatorConfig(window_s=100.0)) for _ in range(3))
     report("per-update time, window 10 000 samples / 10 samples", large / small, "",

@@ -71,8 +71,8 @@ falm_monitor:
     stale_timeout_s: 1.0
     # /diagnostics WARN when p_bound exceeds this above the amplitude floor range [0, 1]
     warn_p_bound: 0.9
-    # sliding time window of ln||dX|| for alpha and beta [s] range [0.001, 1e+06]
-    window_s: 2.0
+    # sliding time window of ln||dX|| for alpha and beta (longer than the navigation error's wander, so the early warning can tell growth from it) [s] range [0.001, 1e+06]
+    window_s: 10.0
     # order of the l_p norm of dX (1, 2, inf or any p >= 1) range [1, inf]
     p: 2.0
     # floor of ||dX|| before the logarithm (counted as 'floored') [dX units] range (0, 1000]
@@ -113,7 +113,9 @@ falm_monitor:
     warning_sigma: 4.0
     # early warning: only with ||dX|| above this (below amplitude_floor, so it warns first) [dX units] range [0, 1e+09]
     warning_floor: 0.25
-    # correlation time of the navigation error (a filter's error wanders, it is not white): the early warning's standard error counts the window's samples as this correlated at least (0: only what the window itself shows) [s] range [0, 1e+06]
-    noise_corr_s: 1.0
+    # optional floor on the navigation error's correlation time: the early warning's standard error counts the samples as at least this correlated (0: what the data show, noise_pool_s) [s] range [0, 1e+06]
+    noise_corr_s: 0.0
+    # the early warning learns the error's variance and correlation from the windows of about this long a past (0: each window alone; until then it assumes the most correlated error a window admits) [s] range [0, inf]
+    noise_pool_s: 300.0
     # after a guidance phase change (phase_topic) nothing raises the alarm this long (its transient is not instability): what would alarm warns [s] range [0, 1e+06]
     phase_settle_s: 5.0

@@ -1,10 +1,12 @@
-"""The alarm on a slow drift (issue 19): levels, divergence, early warning, phase changes.
+"""The alarm on a slow drift: levels, divergence, early warning, phase changes.
 
 The drift replica: a visual-odometry estimate against motion capture, position
 only, weight 1 (||dX|| in metres), growing exponentially from 0.1 m to 15 m over
 150 s, with a filter's error on top (1 cm white jitter plus a 2 cm wander of
-correlation time 2 s, per axis). The null runs have the same noise around a
-constant 0.5 m offset: what a working estimator looks like.
+correlation time ``TAU``, per axis). The null runs have the same noise around a
+constant 0.5 m offset: what a working estimator looks like. The warning's
+settings are the shipped defaults; the seeds here were not used to choose them
+(those were 500-511 and 600-605).
 """
 
 from __future__ import annotations
@@ -25,13 +27,15 @@ RATE, T_DRIFT, TAU = 30.0, 150.0, 2.0
 GROWTH = math.log(150.0) / T_DRIFT  # 0.1 m -> 15 m
 
 
-def drift(seed: int, duration: float = T_DRIFT, growth: float = GROWTH, e0: float = 0.1):
+def drift(seed: int, duration: float = T_DRIFT, growth: float = GROWTH, e0: float = 0.1,
+          tau: float | None = None):
     """Stamps (N,) and dX (N, 3) [m]: ``e0 exp(growth t)`` along a wandering direction."""
+    tau = TAU if tau is None else tau
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration, 1.0 / RATE)
     u = np.cumsum(rng.normal(0.0, 0.01, (len(t), 3)), axis=0) + np.array([1.0, 0.3, 0.1])
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    phi = math.exp(-1.0 / (RATE * TAU))
+    phi = math.exp(-1.0 / (RATE * tau))
     z = rng.normal(0.0, 0.02 * math.sqrt(1.0 - phi * phi), (len(t), 3))
     wander = np.zeros_like(z)
     for k in range(1, len(t)):
@@ -39,10 +43,8 @@ def drift(seed: int, duration: float = T_DRIFT, growth: float = GROWTH, e0: floa
     return t, e0 * np.exp(growth * t)[:, None] * u + wander + rng.normal(0.0, 0.01, z.shape)
 
 
-#: ||dX|| of 1 m is the tolerance; the window long enough to resolve 0.033/s growth
-#: against a wander of 2 s correlation time, and the estimator told that time
-CFG = EstimatorConfig(window_s=10.0, noise_corr_s=TAU, amplitude_floor=1.0, hold_s=0.2,
-                      clear_s=1.0)
+#: ||dX|| of 1 m is the tolerance; everything else shipped defaults
+CFG = EstimatorConfig(amplitude_floor=1.0)
 LIMIT = CFG.divergence_factor * CFG.amplitude_floor  # 3 m
 
 
@@ -61,21 +63,22 @@ def held(mask: np.ndarray, t: np.ndarray, hold: float) -> np.ndarray:
     return out
 
 
-@pytest.fixture(scope="module")
-def null_max():
-    """Largest ||dX|| of the null runs, and that no null run warns or alarms."""
-    top = 0.0
-    for seed in range(6):
-        t, dx = drift(500 + seed, duration=600.0, growth=0.0, e0=0.5)
-        res = estimate_batch(t, dx, CFG)
-        assert res["level"].max() == 0, f"null run {seed} warned or alarmed"
+def false_warnings(tau: float, seeds=range(700, 706), duration: float = 1000.0):
+    """Warnings raised on null runs (6000 s by default), and their largest ||dX||."""
+    n, top = 0, 0.0
+    for seed in seeds:
+        t, dx = drift(seed, duration=duration, growth=0.0, e0=0.5, tau=tau)
+        level = estimate_batch(t, dx, CFG)["level"]
+        assert level.max() < 2, "a null run alarmed"
+        on = level >= 1
+        n += int(on[0]) + int((on[1:] & ~on[:-1]).sum())
         top = max(top, float(np.linalg.norm(dx, axis=1).max()))
-    return top
+    return n, top
 
 
 @pytest.mark.parametrize("seed", range(6))
 def test_drift_divergence_alarm_stays_on_while_outside_the_limit(seed):
-    t, dx = drift(600 + seed)
+    t, dx = drift(800 + seed)
     res = estimate_batch(t, dx, CFG)
     level, norm = res["level"], np.linalg.norm(dx, axis=1)
     beyond = held(norm > LIMIT, t, CFG.hold_s)
@@ -88,20 +91,25 @@ def test_drift_divergence_alarm_stays_on_while_outside_the_limit(seed):
     assert res["alarm"][-1] and norm[-1] > 10.0
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_drift_warning_leads_the_plain_threshold(seed, null_max):
-    """The warning leads ||dX|| > floor by 15 s or more, and the zero-false-alarm
-    threshold (the null runs' largest ||dX||) by more than 1 s; with no false warning
-    on 3600 s of null runs (the fixture)."""
-    t, dx = drift(600 + seed)
-    res = estimate_batch(t, dx, CFG)
-    norm = np.linalg.norm(dx, axis=1)
-    t_warn = first(res["level"] >= 1, t)
-    assert t_warn < first(norm > CFG.amplitude_floor, t) - 15.0
-    assert t_warn < first(norm > null_max, t) - 1.0
-    assert first(norm > CFG.warning_floor, t) <= t_warn  # never below the warning floor
-    warn = [e for e in res.events if e.kind is Transition.WARNING]
-    assert warn and warn[0].cause == Cause.SIGNIFICANT.label
+@pytest.mark.parametrize("tau", [0.5, 1.0, 2.0, 5.0])
+def test_drift_warning_leads_the_plain_threshold_at_the_shipped_defaults(tau):
+    """With no tuning: the warning leads ||dX|| > 1 m by 10 s or more on every drift run,
+    and no null run warns in 6000 s (the error's correlation time 0.5-5 s). (A threshold
+    set at the null runs' largest ||dX||, 0.6 m, fires 2-4 s before it: what knowing
+    the nominal error exactly is worth.)"""
+    n_false, null_max = false_warnings(tau)
+    assert n_false == 0 and null_max < 0.7
+    leads = []
+    for seed in range(800, 806):
+        t, dx = drift(seed, tau=tau)
+        res = estimate_batch(t, dx, CFG)
+        norm = np.linalg.norm(dx, axis=1)
+        t_warn = first(res["level"] >= 1, t)
+        leads.append(first(norm > CFG.amplitude_floor, t) - t_warn)
+        assert first(norm > CFG.warning_floor, t) <= t_warn  # never below the warning floor
+        warn = [e for e in res.events if e.kind is Transition.WARNING]
+        assert warn and warn[0].cause == Cause.SIGNIFICANT.label
+    assert min(leads) >= 10.0, leads
 
 
 def test_drift_streaming_equals_batch_levels():
@@ -114,30 +122,30 @@ def test_drift_streaming_equals_batch_levels():
 
 
 def test_short_window_cannot_lead_a_slow_drift():
-    """What the closing note states: a 2 s window (the default) cannot tell 0.033/s of
-    growth from a wander of 2 s correlation; the warning then comes no earlier than
-    the threshold would (and never on the null runs)."""
+    """A 2 s window cannot tell 0.033/s of growth from a wander of 2 s correlation: the
+    warning then comes no earlier than the threshold would (and never on the null runs)."""
     cfg = dataclasses.replace(CFG, window_s=2.0)
     leads = []
     for seed in range(4):
-        t, dx = drift(600 + seed)
+        t, dx = drift(800 + seed)
         res = estimate_batch(t, dx, cfg)
         norm = np.linalg.norm(dx, axis=1)
         leads.append(first(norm > cfg.amplitude_floor, t) - first(res["level"] >= 1, t))
     assert np.median(leads) < 5.0
 
 
-def test_without_the_correlation_time_the_warning_is_noise():
-    """noise_corr_s 0: the window's own lag-1 correlation misses the wander, and the
-    4-sigma warning fires on the null runs (why noise_corr_s exists)."""
-    cfg = dataclasses.replace(CFG, noise_corr_s=0.0)
-    t, dx = drift(500, duration=600.0, growth=0.0, e0=0.5)
-    assert np.mean(estimate_batch(t, dx, cfg)["level"] >= 1) > 0.05
+def test_the_correlation_floor_only_makes_the_warning_more_conservative():
+    """noise_corr_s states a correlation the data may not show: alpha_se can only grow."""
+    t, dx = drift(801)
+    se = estimate_batch(t, dx, CFG)["alpha_se"]
+    se_floor = estimate_batch(t, dx, dataclasses.replace(CFG, noise_corr_s=30.0))["alpha_se"]
+    ok = ~np.isnan(se)
+    assert (se_floor[ok] >= se[ok] * (1 - 1e-12)).all() and (se_floor[ok] > se[ok]).mean() > 0.5
 
 
 def test_drift_through_the_replay(tmp_path, capsys):
     """The issue's setup end to end: PoseStamped estimate against motion capture."""
-    t, dx = drift(603)
+    t, dx = drift(803)
     t = t + 1.7e9
     truth = np.stack([np.cos(0.1 * t), np.sin(0.1 * t), np.full(len(t), 1.0)], axis=1)
     est = truth + dx
@@ -150,8 +158,7 @@ def test_drift_through_the_replay(tmp_path, capsys):
     bag = write_bag2(tmp_path / "vo", streams)
     cfg = tmp_path / "vo.yaml"
     cfg.write_text("falm_monitor:\n  ros__parameters:\n    components: [position]\n"
-                   "    window_s: 10.0\n    noise_corr_s: 2.0\n    hold_s: 0.2\n"
-                   "    clear_s: 1.0\n    max_gap_s: 1.0\n")
+                   "    max_gap_s: 1.0\n")  # the warning at its shipped defaults
     out = tmp_path / "out"
     rc = main(["replay", str(bag), "--config", str(cfg), "--state-topic", "/vo/pose",
                "--reference-topic", "/mocap/pose", "--out", str(out), "--quiet"])
@@ -163,4 +170,4 @@ def test_drift_through_the_replay(tmp_path, capsys):
     assert a1 == pytest.approx(s["duration_s"])
     norm = np.linalg.norm(dx, axis=1)
     t_floor = t[np.flatnonzero(norm > 1.0)[0]] - s["t_start"]
-    assert s["warning_intervals_since_start"][0][0] < t_floor - 15.0
+    assert s["warning_intervals_since_start"][0][0] < t_floor - 10.0

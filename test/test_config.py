@@ -23,7 +23,7 @@ POSE = "geometry_msgs/msg/PoseStamped"
 
 
 def test_defaults_and_overrides():
-    assert EstimatorConfig().window_s == 2.0
+    assert EstimatorConfig().window_s == 10.0
     c = EstimatorConfig(window_s=1.0, p=2)
     assert c.window_s == 1.0 and c.p == 2.0 and isinstance(c.p, float)
     assert EstimatorConfig(p="inf").p == math.inf
@@ -110,7 +110,7 @@ def yaml_params(tmp_path, body: str) -> Path:
     ("min_dt_s: 1e300", "min_dt_s"), ("hold_s: .inf", "hold_s"),
     ("alpha_threshold: -.inf", "alpha_threshold"), ("weights: [0.0, 0.0]", "weights"),
     ("window_s: true", "window_s"), ("weights: [true]", "weights"),
-    ("window_s: '5'", "window_s"), ("min_dt_s: 0.5", "min_dt_s"),
+    ("window_s: '5'", "window_s"), ("min_dt_s: 2.0", "min_dt_s"),
 ])
 def test_values_that_make_monitoring_impossible_are_refused(tmp_path, line, name):
     with pytest.raises(ConfigError) as err:

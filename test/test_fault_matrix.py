@@ -49,7 +49,9 @@ from falm_monitor.cli import main
 pytestmark = pytest.mark.faultmatrix
 N = 300  # states (and references) per log: 6 s at 50 Hz
 T0 = 1.7e9
-ARGS = ["--state-topic", "/state", "--reference-topic", "/ref", "--quiet"]
+# the logs are 6 s long: a 2 s window (these tests are about faults, not the window)
+ARGS = ["--state-topic", "/state", "--reference-topic", "/ref", "--quiet", "--set",
+        "window_s=2"]
 
 
 def run(args, capsys):

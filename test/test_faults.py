@@ -43,7 +43,7 @@ def flight_bag(path, n=2000, storage="mcap", diverge_at=None):
 
 
 CFG_ARGS = ["--state-topic", "/lander/state", "--reference-topic", "/lander/reference",
-            "--tolerance", "position=1.0,velocity=1.0", "--quiet"]
+            "--tolerance", "position=1.0,velocity=1.0", "--quiet", "--set", "window_s=2"]
 
 
 def cli(args, capsys):

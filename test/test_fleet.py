@@ -17,15 +17,18 @@ import pytest
 from proctools import alive, descendants
 
 from falm_monitor.cli import main
-from falm_monitor.config import MonitorConfig
+from falm_monitor.config import EstimatorConfig, MonitorConfig
 from falm_monitor.errors import InputError
 from falm_monitor.fleet.cli import run_fleet
 from falm_monitor.fleet.sources import discover, out_names
 from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
-ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position"]
-CFG = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"])
-EXPLICIT = frozenset({"state_topic", "reference_topic", "components"})
+# the bags are 8 s long: a 2 s window
+ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position", "--set",
+        "window_s=2"]
+CFG = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"],
+                    estimator=EstimatorConfig(window_s=2.0))
+EXPLICIT = frozenset({"state_topic", "reference_topic", "components", "window_s"})
 
 
 def small_bag(path: Path, seed: int, n: int = 400, diverge: bool = False) -> Path:

@@ -250,7 +250,7 @@ def test_the_shipped_params_file():
     from pathlib import Path
 
     yaml = Path(__file__).resolve().parents[1] / "config" / "monitor.yaml"
-    text = yaml.read_text().replace("window_s: 2.0", "window_s: 3.0")
+    text = yaml.read_text().replace("window_s: 10.0", "window_s: 3.0")
     import tempfile
 
     f = Path(tempfile.mkdtemp()) / "monitor.yaml"

@@ -114,7 +114,7 @@ def test_no_overlap_in_time_is_refused_with_both_ranges_and_the_fix(tmp_path, ca
                          "1700000000"], capsys)
     assert rc == 0, err
     s = json.loads((tmp_path / "o2" / "summary.json").read_text())
-    assert s["n_samples"] == 600 and s["n_valid"] > 400
+    assert s["n_samples"] == 600 and s["n_valid"] > 90  # valid once the 10 s window filled
     rc, _, err = replay([str(bag), "--out", str(tmp_path / "o3"), *ARGS, "--time-base",
                          "receive"], capsys)
     assert rc == 0, err
@@ -159,7 +159,7 @@ def test_a_window_longer_than_the_log_is_exit_2_and_says_so(tmp_path, capsys):
     t, ref, vel, st = track(n=40)  # 0.8 s
     bag = write_bag2(tmp_path / "bag", odom_streams(TS2, t, ref, vel, st))
     rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
-    assert rc == 2 and "window_s is 2 s" in err and "span 0.78 s" in err
+    assert rc == 2 and "window_s is 10 s" in err and "span 0.78 s" in err
 
 
 def test_most_states_rejected_warns_with_the_dominant_reason_and_the_fix(tmp_path, capsys):
@@ -339,7 +339,7 @@ def test_odometry_against_amcl_pose_with_no_config_file(tmp_path, capsys):
     assert rc == 0, err
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["topics"]["reference_type"] == PCOV and s["config"]["weights"] == [2.0, 10.0]
-    assert s["n_valid"] > 800
+    assert s["n_valid"] > 450  # of 1000 states over 20 s, valid once the window filled
 
 
 def test_unsupported_type_is_refused_with_the_supported_list(tmp_path, capsys):
@@ -552,7 +552,7 @@ def test_refusals_are_one_short_line_with_the_fix(tmp_path, capsys):
 
 def test_no_topics_given_the_obvious_pairing_is_replayed_and_said(tmp_path, capsys):
     """A first run names no topics: the one clear pairing runs, said; else one line naming it."""
-    t, ref, vel, st = track(n=400)
+    t, ref, vel, st = track(n=700)  # 14 s: the default 10 s window fills
     streams = {"/robot/odom": ("nav_msgs/msg/Odometry",
                                [(int(t[k] * 1e9), odometry(TS2, t[k], st[k], vel=vel[k]))
                                 for k in range(len(t))]),

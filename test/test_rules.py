@@ -98,84 +98,18 @@ sums = st.tuples(st.integers(0, 40), st.one_of(st.floats(-1e3, 1e3), st.just(mat
 
 @SETTINGS
 @given(rows=st.lists(sums, min_size=1, max_size=50), beta_min=st.sampled_from([0.0, 1e-9, 0.3]),
-       half_h=st.sampled_from([0.0, 0.5, 5.0]), res=st.sampled_from([0.0, 1e-7, 0.5]),
-       corr_s=st.sampled_from([0.0, 0.05, 3.0]))
-def test_indicator_formulas_batch_equal_scalar(rows, beta_min, half_h, res, corr_s):
+       half_h=st.sampled_from([0.0, 0.5, 5.0]), res=st.sampled_from([0.0, 1e-7, 0.5]))
+def test_indicator_formulas_batch_equal_scalar(rows, beta_min, half_h, res):
     n = np.array([r[0] for r in rows])
     dxy, dxx, dyy, bnum, span = (np.array([r[j] for r in rows], dtype=float)
                                  for j in (1, 2, 3, 4, 5))
-    want = np.array([rules.indicators(*r, res, beta_min, half_h, corr_s) for r in rows])
+    want = np.array([rules.indicators(*r, res, beta_min, half_h) for r in rows])
     out = tuple(np.empty(len(rows)) for _ in range(5))
     got = np.array(rules.indicators_batch(n, dxy, dxx, dyy, bnum.copy(), span, res, beta_min,
-                                          half_h, out, corr_s)).T
+                                          half_h, out)).T
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    # numpy's exp may differ from libm's in the last bit; (1 + rho) / (1 - rho) magnifies it
-    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=1e-11)
-
-
-def test_alpha_se_is_the_least_squares_error_on_white_noise_and_inflated_on_a_random_walk():
-    """alpha_se against the textbook standard error, and its AR(1) correction."""
-    rng = np.random.default_rng(1)
-    n, dt = 400, 0.01
-    x = np.arange(n) * dt
-    for kind in ("white", "walk"):
-        ses, slopes = [], []
-        for _ in range(300):
-            e = rng.standard_normal(n) * 0.1
-            y = 0.0 * x + (np.cumsum(e) * 0.05 if kind == "walk" else e)
-            xc, yc = x - x.mean(), y - y.mean()
-            dxx, dxy, dyy = (xc * xc).sum(), (xc * yc).sum(), (yc * yc).sum()
-            inc = np.diff(y)
-            bnum = ((inc - (y[-1] - y[0]) / (x[-1] - x[0]) * dt) ** 2 / dt).sum()
-            a, se, *_ = rules.indicators(n, dxy, dxx, dyy, bnum, x[-1] - x[0], 0.0, 1e-9, 0.5)
-            ses.append(se)
-            slopes.append(a)
-        spread = np.std(slopes)
-        if kind == "white":  # the textbook sqrt(s2/dxx): the slopes' own spread
-            assert np.median(ses) == pytest.approx(spread, rel=0.15)
-        else:  # correlated residuals: the plain formula would claim ~10x the confidence
-            assert np.median(ses) > 0.3 * spread
-
-
-def _window_slopes(y, x, corr_s):
-    """alpha and alpha_se of each window (columns of ``y``) from its centred sums."""
-    n = len(x)
-    xc, yc = x - x.mean(), y - y.mean(axis=0)
-    dxx = (xc * xc).sum()
-    dxy, dyy = (xc[:, None] * yc).sum(axis=0), (yc * yc).sum(axis=0)
-    a = dxy / dxx
-    inc = np.diff(y, axis=0)
-    dt = x[1] - x[0]
-    bnum = ((inc - (y[-1] - y[0]) / (x[-1] - x[0]) * dt) ** 2 / dt).sum(axis=0)
-    out = tuple(np.empty(y.shape[1]) for _ in range(5))
-    _, se, *_ = rules.indicators_batch(np.full(y.shape[1], n), dxy, np.full(y.shape[1], dxx),
-                                       dyy, bnum, np.full(y.shape[1], x[-1] - x[0]), 0.0,
-                                       1e-12, 0.5, out, corr_s)
-    return a, se
-
-
-def test_alpha_se_with_the_noise_correlation_time_matches_the_slopes_spread():
-    """A filter's error: white jitter plus an AR(1) wander of correlation time 1 s.
-
-    A 5 s window's own lag-1 correlation misses the wander (the slopes spread about
-    4 times its standard error: a 4-sigma warning fires all the time); told the
-    correlation time, the standard error is the spread's (slightly conservative).
-    """
-    rng = np.random.default_rng(4)
-    hz, w, tau, m = 30.0, 5.0, 1.0, 4000
-    x = np.arange(int(w * hz)) / hz
-    phi = math.exp(-1.0 / (hz * tau))
-    z = rng.standard_normal((len(x) + 300, m)) * 0.04 * math.sqrt(1 - phi * phi)
-    c = np.zeros_like(z)
-    for k in range(1, len(z)):
-        c[k] = phi * c[k - 1] + z[k]
-    y = c[300:] + 0.02 * rng.standard_normal((len(x), m))  # stationary by then
-    a, se_own = _window_slopes(y, x, 0.0)
-    _, se_tau = _window_slopes(y, x, tau)
-    spread = a.std()
-    assert np.median(se_own) < 0.5 * spread
-    assert 0.9 * spread < np.median(se_tau) < 1.8 * spread
-    assert np.mean(a > 4.0 * se_own) > 0.02 and np.mean(a > 4.0 * se_tau) < 1e-3
+    # numpy's exp may differ from libm's in the last bit
+    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=1e-13)
 
 
 @SETTINGS

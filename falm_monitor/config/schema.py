@@ -87,7 +87,9 @@ class EstimatorConfig(_Validated):
     """
 
     window_s: float = param(
-        2.0, "sliding time window of ln||dX|| for alpha and beta", unit="s", lo=1e-3, hi=1e6
+        10.0, "sliding time window of ln||dX|| for alpha and beta (longer than the "
+        "navigation error's wander, so the early warning can tell growth from it)", unit="s",
+        lo=1e-3, hi=1e6,
     )
     p: float = param(
         2.0, "order of the l_p norm of dX (1, 2, inf or any p >= 1)", lo=1.0, hi=math.inf
@@ -163,10 +165,14 @@ class EstimatorConfig(_Validated):
         "warns first)", unit="dX units", lo=0.0, hi=1e9,
     )
     noise_corr_s: float = param(
-        1.0, "correlation time of the navigation error (a filter's error wanders, it is not "
-        "white): the early warning's standard error counts the window's samples as this "
-        "correlated at least (0: only what the window itself shows)", unit="s", lo=0.0,
-        hi=1e6,
+        0.0, "optional floor on the navigation error's correlation time: the early "
+        "warning's standard error counts the samples as at least this correlated (0: "
+        "what the data show, noise_pool_s)", unit="s", lo=0.0, hi=1e6,
+    )
+    noise_pool_s: float = param(
+        300.0, "the early warning learns the error's variance and correlation from the "
+        "windows of about this long a past (0: each window alone; until then it assumes "
+        "the most correlated error a window admits)", unit="s", lo=0.0, hi=math.inf,
     )
     phase_settle_s: float = param(
         5.0, "after a guidance phase change (phase_topic) nothing raises the alarm this "

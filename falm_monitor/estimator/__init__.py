@@ -12,7 +12,8 @@ quantities over a sliding *time* window of ``window_s`` seconds:
   counterpart of ``eq:alpha`` (``eq:mean_Y_new``: E[Y] <= alpha dt). A slope
   smaller than ``alpha_resolution`` reads as 0;
 * ``alpha_se``: alpha's standard error over the window, inflated for correlated
-  residuals (``noise_corr_s``), what the early warning compares alpha with;
+  residuals by the slopes' own measured spread (:mod:`.noise`), what the early
+  warning compares alpha with;
 * ``beta``: estimate of ``b`` in ``Var(Y_i) = b dt_i`` for the increments
   ``Y_i = l_i - l_{i-1}`` in the window (``eq:var_Y_new``);
 * ``alpha_norm`` ``alpha / max(speed, v_min)`` when a speed is supplied;

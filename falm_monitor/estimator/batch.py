@@ -14,7 +14,7 @@ from collections import deque
 
 import numpy as np
 
-from . import alarm, rules
+from . import alarm, noise, rules
 from .lognorm import log_norm_batch
 from .records import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Cause
 from .state import EstimatorState, Params
@@ -23,7 +23,8 @@ from .sums import prefix_chunks, recompute, window_starts, window_sums
 _BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
 _SIGNIFICANT = Cause.SIGNIFICANT
 
-_Hist = tuple[np.ndarray, np.ndarray]  # the window's stamps and log norms
+# the window's stamps, log norms, and the slope and textbook variance its entries carry
+_Hist = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _check_shapes(t, dx, speed) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -69,7 +70,8 @@ def update_batch(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
         hist = _chunk(s, k, t[i:j], dx[i:j], None if speed is None else speed[i:j], out,
                       events, hist)
     if hist is not None:  # the window as the streaming path keeps it
-        s.win = deque(zip(hist[0].tolist(), hist[1].tolist(), [0.0] * len(hist[0])))
+        s.win = deque(zip(hist[0].tolist(), hist[1].tolist(), [0.0] * len(hist[0]),
+                          hist[2].tolist(), hist[3].tolist()))
         recompute(s)
     return BatchResult(cols, events, s.counters.copy())
 
@@ -120,12 +122,12 @@ def _segments(s: EstimatorState, tc: np.ndarray, lv: np.ndarray, reset: np.ndarr
               hist: _Hist | None):
     """Join the carried window and the new rows into one series, cut at each reset.
 
-    Returns (T, L, seg_starts, H): H carried rows first (one segment), then the
-    new rows; ``seg_starts`` are the first rows of the segments.
+    Returns (T, L, seg_starts, H, hist): H carried rows first (one segment), then
+    the new rows; ``seg_starts`` are the first rows of the segments.
     """
     if hist is None and s.win:
-        rows = np.array(s.win, dtype=float).reshape(-1, 3)
-        hist = (rows[:, 0], rows[:, 1])
+        rows = np.array(s.win, dtype=float).reshape(-1, 5)
+        hist = (rows[:, 0], rows[:, 1], rows[:, 3], rows[:, 4])
     H = 0 if hist is None or (len(reset) and reset[0] == 0) else len(hist[0])
     if H:
         T = np.concatenate([hist[0], tc])
@@ -136,7 +138,7 @@ def _segments(s: EstimatorState, tc: np.ndarray, lv: np.ndarray, reset: np.ndarr
         seg_starts = reset.astype(np.intp)
         if not len(seg_starts) or seg_starts[0] != 0:
             seg_starts = np.concatenate([[0], seg_starts]).astype(np.intp)
-    return T, L, seg_starts, H
+    return T, L, seg_starts, H, hist
 
 
 def _windows(s: EstimatorState, k: Params, T: np.ndarray, seg_starts: np.ndarray, H: int,
@@ -187,7 +189,7 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     reset, n_back, n_gap = rules.resets(d, k.max_gap)
     cnt.time_backwards += n_back
     cnt.gap += n_gap
-    T, L, seg_starts, H = _segments(s, tc, lv, reset, hist)
+    T, L, seg_starts, H, hist = _segments(s, tc, lv, reset, hist)
     direct = cand is None  # every row accepted: compute into the output columns
 
     def dest(name: str) -> np.ndarray:
@@ -202,20 +204,22 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
 
     starts, t_seg, t_r0 = _windows(s, k, T, seg_starts, H, M)
     n, dxx, dxy, dyy, bnum, span = window_sums(T, L, seg_starts, starts, H)
-    alpha, alpha_se, beta, j_risk, p_bound = rules.indicators_batch(
+    alpha, s2, beta, j_risk, p_bound = rules.indicators_batch(
         n, dxy, dxx, dyy, bnum, span, k.alpha_res, k.beta_min, k.half_h,
-        (dest("alpha"), dest("alpha_se"), dest("beta"), dest("j_risk"), dest("p_bound")),
-        k.corr_s)
+        (dest("alpha"), dest("alpha_se"), dest("beta"), dest("j_risk"), dest("p_bound")))
     valid, n_bad = rules.is_valid_batch(n, tc - t_seg, j_risk, alpha_inst, k.min_samples,
                                         k.window_s)
     cnt.nonfinite_indicator += n_bad
+    alpha_se, ap, vp = _slope_se(s, k, hist if H else None, starts, reset, n, alpha, s2, dxx,
+                                 beta, span, valid, tc)
     d[reset] = 0.0  # never valid; their steps may be NaN or negative
     freq = dest("instability_frequency")
     cumi = rules.accumulate_batch(s.cum, d, alpha, valid, freq, prefix_chunks)
     raised, warned = _alarms(s, k, tc, lv, valid, alpha, alpha_se, p_bound, events)
 
     # carry the state over as the streaming path would have left it
-    hist = (T[int(starts[-1]):].copy(), L[int(starts[-1]):].copy())
+    st = int(starts[-1])
+    hist = (T[st:].copy(), L[st:].copy(), ap[st:].copy(), vp[st:].copy())
     s.t_r = t_r0[-1]
     s.t_prev = float(tc[-1])
     s.l_prev = float(lv[-1])
@@ -266,6 +270,35 @@ def _accepted(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
         cnt.floored += int(floored.sum())
         lv[floored] = k.log_eps
     return cand, tc, lv, hist
+
+
+def _slope_se(s: EstimatorState, k: Params, hist: _Hist | None, starts, reset, n, alpha, s2,
+              dxx, beta, span, valid, tc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return alpha_se of the new rows and what the window entries carry.
+
+    alpha_se by :mod:`.noise`, into the s2 array; the entries' slope and textbook
+    variance for the carried rows, then the new ones. Each window is paired with the
+    one ending just before its oldest row, as the streaming step does.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = s2 / dxx
+    v[~(dxx > 0.0)] = np.nan
+    a_valid = np.where(valid, alpha, np.nan)
+    M = len(tc)
+    ap, vp = np.empty(M), np.empty(M)  # what each new row's window entry carries
+    ap[1:], vp[1:] = a_valid[:-1], v[:-1]
+    ap[0], vp[0] = s.a_last, s.v_last
+    ap[reset], vp[reset] = np.nan, np.nan  # a window starts there
+    if hist is not None:
+        ap = np.concatenate([hist[2], ap])
+        vp = np.concatenate([hist[3], vp])
+    r = noise.pair_ratio_batch(alpha, v, ap[starts], vp[starts])
+    upd = valid & ~np.isnan(r)
+    prior = noise.walk_inflation_batch(n)
+    est, s.pool = noise.pool_batch(tc, r, upd, prior, k.pool_w0, s.pool, k.pool_s)
+    f = noise.inflation_of_batch(est, prior, noise.floor_inflation_batch(n, span, k.corr_s))
+    s.a_last, s.v_last = float(a_valid[-1]), float(v[-1])
+    return noise.slope_se_batch(n, s2, dxx, beta, k.beta_min, f, s2), ap, vp
 
 
 def _alarms(s: EstimatorState, k: Params, tc: np.ndarray, lv: np.ndarray, valid: np.ndarray,

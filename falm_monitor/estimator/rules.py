@@ -132,33 +132,24 @@ def resets(d: np.ndarray, max_gap: float) -> tuple[np.ndarray, int, int]:
 
 # -- 2. indicators from the window ---------------------------------------------------------
 def indicators(n: int, dxy: float, dxx: float, dyy: float, bnum: float, span: float,
-               resolution: float, beta_min: float, half_h: float, corr_s: float = 0.0
+               resolution: float, beta_min: float, half_h: float
                ) -> tuple[float, float, float, float, float]:
-    """Return ``(alpha, alpha_se, beta, J_risk, p_bound)`` from centred window sums.
+    """Return ``(alpha, s2, beta, J_risk, p_bound)`` from centred window sums.
 
     * ``alpha``: least-squares slope of ``l`` on ``t``, ``dxy / dxx`` with ``dxx =
       sum (x - mean)^2`` and ``dxy = sum (x - mean)(y - mean)`` over the window's
       ``n`` samples; the observable counterpart of ``eq:alpha``
       (``eq:mean_Y_new``). NaN for fewer than 2 samples; a slope below
       ``resolution`` in magnitude reads as 0 (rounding of a constant log norm).
+    * ``s2``: the residual variance about that line, ``(dyy - dxy^2 / dxx) / (n -
+      2)`` (``dyy = sum (y - mean)^2``; 0 when rounding makes it negative), from
+      which :func:`.noise.slope_se` makes alpha's standard error. NaN for fewer
+      than 3 samples or no spread in time.
     * ``beta``: ``b`` of ``Var(Y_i) = b dt_i`` over the window's increments
       (``eq:var_Y_new``): ``bnum = sum (Y_i - a dt_i)^2 / dt_i`` with ``a`` the
       window's mean rate, divided by ``m - 1 = n - 2`` for the ``m`` increments
       (unbiased for a Brownian log norm with drift); 0 when rounding makes it
       negative; NaN for fewer than 3 samples.
-    * ``alpha_se``: the standard error of alpha, what the early warning compares it
-      with: the least-squares ``sqrt(s2 / dxx)`` with the residual variance ``s2 =
-      (dyy - dxy^2 / dxx) / (n - 2)`` (``dyy = sum (y - mean)^2``), inflated for
-      the residuals' lag-1 correlation by ``sqrt(f)``, ``f = (1 + rho) / (1 -
-      rho)`` at most ``n`` (all samples one), with ``rho`` the larger of the
-      window's own ``1 - beta dt / (2 s2)`` (the increments' variance against the
-      residuals', ``dt = span / (n - 1)``) and ``exp(-dt / corr_s)``, an AR(1)
-      error of correlation time ``corr_s`` (``noise_corr_s``; 0: the window's own
-      only). A window a few correlation times long cannot see its noise's
-      long-run variance (the line absorbs the wander): the window's own rho is
-      then far too small and ``corr_s`` states what the navigation error's
-      correlation time is. 0 when beta is not above beta_min: no variability, an
-      exact line whose residual is only rounding. NaN for fewer than 3 samples.
     * ``J_risk = alpha^2 / max(beta, beta_min)`` (``eq:risk_metric``); with a
       zero denominator its limit (inf, or NaN for alpha = 0).
     * ``p_bound = exp(-J_risk H / 2)`` with ``half_h = H / 2`` for ``alpha < 0``
@@ -179,81 +170,40 @@ def indicators(n: int, dxy: float, dxx: float, dyy: float, bnum: float, span: fl
     if n < 3:
         return alpha, math.nan, math.nan, math.nan, math.nan
     beta = (bnum if not bnum < 0.0 else 0.0) / (n - 2)  # NaN stays NaN
-    se = math.nan
-    if beta == beta and not beta > beta_min:
-        se = 0.0  # no variability: an exact line (its residual is only rounding)
-    elif dxx > 0.0:
+    s2 = math.nan
+    if dxx > 0.0:
         res = dyy - dxy * dxy / dxx
         s2 = (res if not res < 0.0 else 0.0) / (n - 2)  # NaN stays NaN
-        if s2 > 0.0:
-            dt = span / (n - 1)
-            rho = 1.0 - beta * dt / (2.0 * s2)
-            if corr_s > 0.0:
-                rc = math.exp(-dt / corr_s)
-                rho = rc if rc > rho or rho != rho else rho
-            rho = rho if rho > 0.0 else 0.0  # NaN -> 0: no inflation
-            f = (1.0 + rho) / (1.0 - rho) if rho < 1.0 else math.inf
-            f = n if f > n else f
-            se = math.sqrt(s2 / dxx * f)
-        elif s2 == 0.0:
-            se = 0.0
     if beta != beta or alpha != alpha:
-        return alpha, se, beta, math.nan, math.nan
+        return alpha, s2, beta, math.nan, math.nan
     bf = beta if beta > beta_min else beta_min
     if bf > 0.0:
         j = alpha * alpha / bf
     else:
         j = math.inf if alpha != 0.0 else math.nan
     if alpha >= 0.0:
-        return alpha, se, beta, j, 1.0
-    return alpha, se, beta, j, math.exp(-j * half_h) if half_h > 0.0 else 1.0
+        return alpha, s2, beta, j, 1.0
+    return alpha, s2, beta, j, math.exp(-j * half_h) if half_h > 0.0 else 1.0
 
 
 def indicators_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, dyy: np.ndarray,
                      bnum: np.ndarray, span: np.ndarray, resolution: float, beta_min: float,
-                     half_h: float, out: tuple[np.ndarray, ...], corr_s: float = 0.0
-                     ) -> tuple[np.ndarray, ...]:
+                     half_h: float, out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     """Batch form of :func:`indicators` (into the five arrays of ``out``; bnum overwritten)."""
     alpha = slope_batch(n, dxy, dxx, resolution, out[0])
     beta = diffusion_batch(n, bnum, out[2])
-    se = out[1]
+    s2 = out[1]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        np.multiply(dxy, dxy, out=se)
-        se /= dxx
-        np.subtract(dyy, se, out=se)
-        np.maximum(se, 0.0, out=se)  # NaN stays NaN
-        se /= n - 2.0  # s2
-        # three scratch arrays, reused: this runs over every row of every chunk
-        dt = np.subtract(n, 1.0)
-        np.divide(span, dt, out=dt)
-        rho = np.multiply(beta, dt)
-        f = np.multiply(se, 2.0)
-        rho /= f
-        np.subtract(1.0, rho, out=rho)
-        if corr_s > 0.0:
-            dt /= -corr_s
-            np.exp(dt, out=dt)  # rc
-            np.fmax(rho, dt, out=rho)  # rc where rc > rho or rho is NaN, as the scalar
-        np.fmax(rho, 0.0, out=rho)  # NaN -> 0, as the scalar
-        # f = (1 + rho) / (1 - rho), inf at rho = 1 (rho <= 1 here: beta, dt >= 0)
-        np.add(rho, 1.0, out=f)
-        np.subtract(1.0, rho, out=rho)
-        f /= rho
-        np.minimum(f, n, out=f)
-        zero = se == 0.0
-        se /= dxx
-        se *= f
-        np.sqrt(se, out=se)
-    if zero.any():
-        se[zero] = 0.0
+        np.multiply(dxy, dxy, out=s2)
+        s2 /= dxx
+        np.subtract(dyy, s2, out=s2)
+        np.maximum(s2, 0.0, out=s2)  # NaN stays NaN
+        s2 /= n - 2.0
     bad = (n < 3) | ~(dxx > 0.0)
     if bad.any():
-        se[bad] = np.nan
-    flat = beta <= beta_min  # no variability: an exact line (NaN beta compares False)
-    if flat.any():
-        se[flat] = 0.0
+        s2[bad] = np.nan
     j, p = risk_batch(alpha, beta, beta_min, half_h, out[3], out[4])
-    return alpha, se, beta, j, p
+    return alpha, s2, beta, j, p
 
 
 def slope_batch(n: np.ndarray, dxy: np.ndarray, dxx: np.ndarray, resolution: float,

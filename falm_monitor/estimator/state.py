@@ -5,9 +5,11 @@ state as the other path would have (filterpy's ``predict``/``update`` on ``(x, P
 and ``batch_filter`` looping them are the model): the streaming step changes it
 sample by sample, the batch path chunk by chunk, so the two can be mixed.
 
-Window notation (the streaming running sums): each window sample is ``(t, l, q)``
-with ``q = (Y - c dt)^2 / dt`` of the increment ending at it (the oldest sample's
-``q`` is unused); ``x = t - t0``, ``y = l - l0`` are centred on the origin
+Window notation (the streaming running sums): each window sample is ``(t, l, q, a,
+v)`` with ``q = (Y - c dt)^2 / dt`` of the increment ending at it (the oldest
+sample's ``q`` is unused) and ``a, v`` the slope and textbook slope variance of
+the window ending at the sample before it (:mod:`.noise` pairs the window's slope
+with its oldest entry's); ``x = t - t0``, ``y = l - l0`` are centred on the origin
 ``(t0, l0)``; ``sx, sy, sxx, sxy, syy`` are sums of ``x, y, x^2, x y, y^2`` and ``sq`` the sum
 of ``q`` over the window's increments, shifted by the rate ``c``.
 """
@@ -44,7 +46,9 @@ class Params:
     min_samples: int
     v_min: float
     settle_s: float  # after a phase change nothing alarms this long
-    corr_s: float  # the navigation error's correlation time (alpha_se)
+    corr_s: float  # floor on the navigation error's correlation time (alpha_se)
+    pool_s: float  # the noise pool's horizon (alpha_se)
+    pool_w0: float  # the weight of the pool's prior: one window's worth
     alarm: AlarmThresholds
 
     @classmethod
@@ -57,6 +61,8 @@ class Params:
             late=float(c.late_tolerance_s),
             min_samples=int(c.min_samples), v_min=float(c.v_min),
             settle_s=float(c.phase_settle_s), corr_s=float(c.noise_corr_s),
+            pool_s=float(c.noise_pool_s),
+            pool_w0=min(float(c.window_s) / c.noise_pool_s, 1.0) if c.noise_pool_s > 0 else 1.0,
             alarm=AlarmThresholds(
                 log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
                 log_limit=c.log_limit, alpha_threshold=float(c.alpha_threshold),
@@ -95,6 +101,10 @@ class EstimatorState:
     sq: float = 0.0
     t_r: float = 0.0  # first stamp since the last reset
     since: int = 0  # updates since the last exact recomputation
+    # the noise pool (inflation, weight, stamp of its last pair) of noise.pool_step
+    pool: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    a_last: float = math.nan  # the previous sample's slope (NaN: not valid) and its
+    v_last: float = math.nan  # textbook variance, which the next window entry carries
 
     def clear_window(self) -> None:
         """Empty the window and its sums (a reset keeps the alarm and the totals)."""
@@ -103,6 +113,7 @@ class EstimatorState:
         self.sx = self.sy = self.sxx = self.sxy = self.syy = self.sq = 0.0
         self.t_r = 0.0
         self.since = 0
+        self.a_last = self.v_last = math.nan
 
     def new_phase(self, t: float, settle_s: float) -> None:
         """Start a guidance phase at ``t``: the window restarts, growth is quiet a while."""
@@ -118,3 +129,4 @@ class EstimatorState:
         self.alarm = AlarmState()
         self.warning = AlarmState()
         self.quiet_until = -math.inf
+        self.pool = (math.nan, math.nan, math.nan)

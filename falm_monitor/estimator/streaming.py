@@ -20,6 +20,14 @@ from collections.abc import Sequence
 import numpy as np
 
 from .alarm import ALARM_KINDS, WARNING_KINDS, conditions, level_of, machine_step
+from .noise import (
+    floor_inflation,
+    inflation_of,
+    pair_ratio,
+    pool_step,
+    slope_se,
+    walk_inflation,
+)
 from .records import Cause, Indicators
 from .rules import (
     BACKWARDS,
@@ -119,7 +127,7 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         alpha_inst = math.nan
     # the window and its sums: append this sample, drop those older than t - window_s
     win = s.win
-    win.append((t, lv, q))
+    win.append((t, lv, q, s.a_last, s.v_last))
     t0, l0 = s.t0, s.l0
     x = t - t0
     y = lv - l0
@@ -133,7 +141,9 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     if win[0][0] < cut:
         q_out = 0.0
         while win[0][0] < cut:
-            to, lo, _ = win.popleft()
+            e = win.popleft()
+            to = e[0]
+            lo = e[1]
             xo = to - t0
             yo = lo - l0
             s.sx -= xo
@@ -157,21 +167,35 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
 
     sx = s.sx
     if n >= 3:
-        t_old, l_old, _ = win[0]
+        t_old, l_old = win[0][0], win[0][1]
         span = t - t_old
         s_r = (lv - l_old) - s.c * span
         bnum = s.sq - s_r * s_r / span
     else:
         bnum = span = math.nan
     sy = s.sy
-    alpha, alpha_se, beta, j_risk, p_bound = indicators(
-        n, s.sxy - sx * sy / n, s.sxx - sx * sx / n, s.syy - sy * sy / n, bnum, span,
-        k.alpha_res, k.beta_min, k.half_h, k.corr_s)
+    dxx = s.sxx - sx * sx / n
+    alpha, s2, beta, j_risk, p_bound = indicators(
+        n, s.sxy - sx * sy / n, dxx, s.syy - sy * sy / n, bnum, span,
+        k.alpha_res, k.beta_min, k.half_h)
     valid = is_valid(n, t - s.t_r, j_risk, alpha_inst, k.min_samples, k.window_s)
+    v = s2 / dxx if dxx > 0.0 else math.nan
+    prior = walk_inflation(n)
     if valid is not True:
         if valid is False:
             cnt.nonfinite_indicator += 1
         valid = False
+        s.a_last = math.nan
+    else:
+        old = win[0]  # its entry carries the slope of the window just before this one
+        r = pair_ratio(alpha, v, old[3], old[4])
+        if r == r:
+            s.pool = pool_step(s.pool, t, r, prior, k.pool_w0, k.pool_s)
+        s.a_last = alpha
+    s.v_last = v
+    f = inflation_of(s.pool[0], prior, floor_inflation(n, span, k.corr_s)
+                     if k.corr_s > 0.0 else 1.0)
+    alpha_se = slope_se(n, s2, dxx, beta, k.beta_min, f)
     freq = accumulate(s.cum, d, alpha, valid)
 
     alpha_norm = math.nan

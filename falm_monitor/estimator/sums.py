@@ -406,7 +406,7 @@ def recompute(s: EstimatorState) -> None:
     if not win:
         s.sx = s.sy = s.sxx = s.sxy = s.syy = s.sq = 0.0
         return
-    t0, l0, _ = win[0]
+    t0, l0 = win[0][0], win[0][1]
     s.t0, s.l0 = t0, l0
     span = win[-1][0] - t0
     c = (win[-1][1] - l0) / span if span > 0 else 0.0
@@ -415,11 +415,12 @@ def recompute(s: EstimatorState) -> None:
     sx = sy = sxx = sxy = syy = sq = 0.0
     rows = [win[0]]
     ta, la = t0, l0
-    for tb, lb, _ in islice(win, 1, None):
+    for e in islice(win, 1, None):
+        tb, lb = e[0], e[1]
         d = tb - ta
         r = (lb - la) - c * d
         q = r * r / d
-        rows.append((tb, lb, q))
+        rows.append((tb, lb, q, e[3], e[4]))
         x = tb - t0
         y = lb - l0
         sx += x

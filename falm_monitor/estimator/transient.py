@@ -115,9 +115,9 @@ class TransientEstimator:
     def exact_sums(self) -> tuple[float, float, float, float, float]:
         """Return the same sums recomputed exactly (``math.fsum``) from the window."""
         s = self.state
-        xs = [t - s.t0 for t, _, _ in s.win]
-        ys = [lv - s.l0 for _, lv, _ in s.win]
-        qs = [q for _, _, q in s.win]
+        xs = [e[0] - s.t0 for e in s.win]
+        ys = [e[1] - s.l0 for e in s.win]
+        qs = [e[2] for e in s.win]
         return (math.fsum(xs), math.fsum(ys), math.fsum(x * x for x in xs),
                 math.fsum(x * y for x, y in zip(xs, ys)), math.fsum(qs[1:]))
 

@@ -1,0 +1,161 @@
+"""The early warning's standard error (estimator/noise.py) against exact sums and simulation.
+
+* The AR(1) floor against the exact discrete variance of a least-squares slope
+  (matrices, no approximation).
+* The pool and the pair ratio: batch equals the scalar recursion on generated
+  inputs with NaN, time going back and every horizon (0, finite, inf).
+* The estimated standard error on null data (white jitter plus a wander of
+  correlation 0.3-30 s, a 10 s window): alpha / alpha_se spreads about 1, where
+  the textbook error and the window's own lag-1 fit claim several times too much.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from props import examples
+
+from falm_monitor.config import EstimatorConfig
+from falm_monitor.estimator import estimate_batch, noise
+
+SETTINGS = settings(max_examples=examples(150), deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+def exact_inflation(n: int, phi: float) -> float:
+    """Var(slope) over E[s2] / Sxx for an AR(1) of lag-1 coefficient phi, from matrices."""
+    i = np.arange(n)
+    r = phi ** np.abs(i[:, None] - i[None, :])
+    x = i - i.mean()
+    sxx = (x * x).sum()
+    design = np.c_[np.ones(n), x]
+    hat = design @ np.linalg.inv(design.T @ design) @ design.T
+    var = x @ r @ x / sxx**2
+    es2 = (n - np.trace(hat @ r)) / (n - 2)
+    return var / (es2 / sxx)
+
+
+@pytest.mark.parametrize("n,tol", [(30, 0.15), (100, 0.04), (300, 0.02)])
+@pytest.mark.parametrize("tau", [0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 1000.0, 1e5])
+def test_ar1_floor_is_the_exact_discrete_inflation(n, tol, tau):
+    """tau in samples (dt = 1): white-like to far longer than the window."""
+    want = exact_inflation(n, math.exp(-1.0 / tau))
+    assert noise.floor_inflation(n, n - 1.0, tau) == pytest.approx(want, rel=tol)
+
+
+def test_inflation_limits():
+    """White: 1 (q = 1; the table's 1 + O(1 / n)); a random walk: 1.5 (n - 1)."""
+    assert noise.inflation(1.0, 1001) == pytest.approx(1.0, rel=1e-2)
+    n = 1001
+    assert noise.inflation(noise.Z_WALK / (n - 1), n) == pytest.approx(1.5 * (n - 1), rel=1e-2)
+    assert noise.floor_inflation(5, 4.0, 0.0) == 1.0 and noise.floor_inflation(2, 1.0, 3.0) == 1.0
+
+
+finite_or_nan = st.one_of(st.floats(-1e3, 1e3), st.just(0.0), st.just(math.nan),
+                          st.just(math.inf))
+
+
+@SETTINGS
+@given(rows=st.lists(st.tuples(st.integers(0, 400), st.floats(0.0, 1e3), finite_or_nan,
+                               finite_or_nan, st.floats(0.0, 50.0), finite_or_nan,
+                               finite_or_nan, finite_or_nan),
+                     min_size=1, max_size=40),
+       corr_s=st.sampled_from([0.0, 0.05, 2.0, 1e6]), beta_min=st.sampled_from([0.0, 1e-9]))
+def test_rules_batch_equal_scalar(rows, corr_s, beta_min):
+    """Every rule of noise.py, NaN and inf in every input."""
+    n, s2, dxx, beta, span, a, v, pooled = (np.array([r[j] for r in rows], dtype=float)
+                                            for j in range(8))
+    s2, dxx = np.abs(s2), dxx
+    fl = noise.floor_inflation_batch(n, span, corr_s)
+    np.testing.assert_allclose(fl, [noise.floor_inflation(*r, corr_s)
+                                    for r in zip(n.tolist(), span.tolist())], rtol=1e-12)
+    pri = noise.walk_inflation_batch(n)
+    assert pri.tolist() == [noise.walk_inflation(x) for x in n.tolist()]
+    f = noise.inflation_of_batch(pooled, pri, fl)
+    assert f.tolist() == [noise.inflation_of(*r) for r in zip(pooled.tolist(), pri.tolist(),
+                                                               fl.tolist())]
+    r = noise.pair_ratio_batch(a, v, np.roll(a, 1), np.roll(v, 1))
+    want = [noise.pair_ratio(*x) for x in zip(a.tolist(), v.tolist(), np.roll(a, 1).tolist(),
+                                              np.roll(v, 1).tolist())]
+    np.testing.assert_array_equal(r, want)
+    out = np.empty(len(n))
+    se = noise.slope_se_batch(n, s2, dxx, beta, beta_min, f, out)
+    want = [noise.slope_se(int(x[0]), x[1], x[2], x[3], beta_min, x[4])
+            for x in zip(n.tolist(), s2.tolist(), dxx.tolist(), beta.tolist(), f.tolist())]
+    np.testing.assert_array_equal(np.isnan(se), np.isnan(want))
+    ok = ~np.isnan(se)
+    np.testing.assert_allclose(se[ok], np.array(want)[ok], rtol=1e-14)
+
+
+@SETTINGS
+@given(rows=st.lists(st.tuples(st.one_of(st.floats(0.0, 5.0), st.floats(-50.0, 0.0)),
+                               st.floats(0.0, 1e3), st.booleans()), min_size=1, max_size=80),
+       pool_s=st.sampled_from([0.0, 0.3, 120.0, math.inf]),
+       carried=st.sampled_from([(math.nan,) * 3, (7.0, 0.5, 3.0), (7.0, 0.5, 1e4)]))
+def test_pool_batch_equals_the_scalar_recursion(rows, pool_s, carried):
+    """Steps forward and back (a restart), rows that do not update, a carried pool."""
+    t = np.cumsum([r[0] for r in rows])
+    x = np.array([r[1] for r in rows])
+    upd = np.array([r[2] for r in rows])
+    prior = np.full(len(t), 40.0)
+    est, end = noise.pool_batch(t, x, upd, prior, 0.1, carried, pool_s)
+    pool, want = carried, []
+    for ti, xi, ui in zip(t.tolist(), x.tolist(), upd.tolist()):
+        if ui:
+            pool = noise.pool_step(pool, ti, xi, 40.0, 0.1, pool_s)
+        want.append(pool[0])
+    np.testing.assert_allclose(est, want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(end, pool, rtol=1e-9, atol=1e-12)
+
+
+def test_pool_forgets_its_prior_and_follows_the_data():
+    pool = (math.nan,) * 3
+    for k in range(6000):  # 0.1 s steps, 600 s (5 horizons), every value 10
+        pool = noise.pool_step(pool, 0.1 * k, 10.0, 400.0, 10.0 / 120.0, 120.0)
+    assert pool[0] == pytest.approx(10.0, rel=0.05)
+    assert noise.pool_step(pool, -1.0, 3.0, 400.0, 0.1, 120.0)[0] == 400.0  # time back
+
+
+RATE = 30.0
+
+
+def null_run(seed: int, tau: float, duration: float = 1500.0):
+    """||dX|| of a working estimator: 0.5 m offset, 1 cm jitter, 2 cm wander of ``tau``."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration, 1.0 / RATE)
+    phi = math.exp(-1.0 / (RATE * tau))
+    from scipy.signal import lfilter
+    z = rng.normal(0.0, 0.02 * math.sqrt(1.0 - phi * phi), (len(t), 3))
+    wander = lfilter([1.0], [1.0, -phi], z, axis=0)
+    return t, np.array([0.5, 0.0, 0.0]) + wander + rng.normal(0.0, 0.01, z.shape)
+
+
+def textbook_t(t: np.ndarray, lv: np.ndarray, n: int) -> np.ndarray:
+    """alpha / sqrt(s2 / dxx) of every n-sample window, independent samples assumed."""
+    tc, lc = t - t.mean(), lv - lv.mean()
+
+    def w(a):
+        c = np.concatenate([[0.0], np.cumsum(a)])
+        return c[n:] - c[:-n]
+
+    sx, sy = w(tc), w(lc)
+    dxx, dxy, dyy = w(tc * tc) - sx * sx / n, w(tc * lc) - sx * sy / n, w(lc * lc) - sy * sy / n
+    return dxy / dxx / np.sqrt((dyy - dxy * dxy / dxx) / (n - 2) / dxx)
+
+
+@pytest.mark.parametrize("tau", [0.3, 2.0, 10.0, 30.0])
+def test_estimated_error_matches_the_slopes_spread_on_null_data(tau):
+    """After the pool's warm-up alpha / alpha_se spreads like a unit normal (0.8-1.25),
+    where the textbook error of the same windows claims several times too much."""
+    cfg = EstimatorConfig(window_s=10.0, amplitude_floor=1.0)
+    t, dx = null_run(int(tau * 10), tau)
+    res = estimate_batch(t, dx, cfg)
+    late = (t > 300.0) & res["valid"]
+    z = res["alpha"][late] / res["alpha_se"][late]
+    assert 0.8 < np.std(z) < 1.25
+    plain = textbook_t(t, np.log(np.linalg.norm(dx, axis=1)), int(cfg.window_s * RATE))
+    assert np.std(plain[t[299:] > 300.0]) > 2.5
