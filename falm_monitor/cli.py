@@ -26,6 +26,8 @@ _SUBCOMMANDS: list[tuple[str, str, str]] = [
      "replay many logs in parallel (local processes or a Dask cluster), one fleet report"),
     ("campaign", "falm_monitor.campaign.cli",
      "detection campaign: many seeded faulty descents, FALM against baselines"),
+    ("calibrate", "falm_monitor.calibrate",
+     "measure the monitor's settings (weights, floors, window, warning_sigma) on nominal logs"),
 ]
 
 

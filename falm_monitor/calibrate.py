@@ -1,0 +1,359 @@
+"""``falm calibrate LOG...``: the monitor's settings measured on nominal logs.
+
+Each log goes through the replay's own pipeline (same options, same time
+association, dX with unit weights); then, per component, the nominal error scale
+(RMS per element) and correlation time (autocorrelation at 1/e) are measured,
+and the settings proposed:
+
+* ``weights``: 1 / scale (or 1 / tolerance with ``--tolerance``): the nominal
+  error then has unit RMS per element (or 1 means "at tolerance");
+* ``amplitude_floor``: 1.25 times the nominal ``||dX||``'s 99.9th percentile (with
+  tolerances, 1 if the nominal error stays inside them); ``warning_floor`` the
+  larger of a quarter of it and the nominal median;
+* ``window_s``: four times the longest correlation time, 5-120 s (the warning
+  tells growth from wander only over a window longer than the wander);
+* ``noise_corr_s``: 0 (the warning measures the error's correlation online);
+* ``warning_sigma``: half a sigma above the smallest that gives at most the
+  chosen false-warning rate on the calibration logs.
+
+The logs are split: every ``1 / holdout``-th (sorted by path) is held out, and
+the achieved false-warning rates are reported on both parts with their 95 %
+upper bounds. Written to ``--out``: ``params.yaml`` (loads in the node and the
+replay as it is), ``calibration.json`` (every figure), ``calibration.html`` and
+``calibration.png`` (the nominal distributions with the chosen thresholds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .cli import HelpFormatter
+from .config import EstimatorConfig, MonitorConfig
+from .config.files import config_to_yaml
+from .core.association import Clock
+from .core.frames import check_frames
+from .core.pipeline import MonitorPipeline
+from .core.pipeline_batch import perturbations
+from .errors import ExitCode, FalmError, InputError
+from .estimator import estimate_batch
+from .interfaces import AlignMode
+from .io.bags import BagReadError
+from .io.outputs import RunOutput, write_text_atomic
+from .io.probe import check_overlap, probe
+from .io.reading import read_chunks, resolve
+from .measure import nominal
+from .options import add_config_arguments, config_of
+from .replay import _fit_offline, open_source
+
+SIGMAS = np.round(np.arange(2.0, 40.0001, 0.25), 2)
+MARGIN = 0.5  # sigma above the smallest that met the target on the calibration logs
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = HelpFormatter
+    p.add_argument("logs", nargs="+", metavar="LOG", type=Path,
+                   help="nominal logs (no fault): rosbag2, ROS 1 .bag, PX4 .ulg")
+    add_config_arguments(p)
+    p.add_argument("--out", type=Path, default=Path("falm-calibration"),
+                   help="output folder: params.yaml, calibration.json/.html/.png")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier calibration")
+    p.add_argument("--false-warnings", type=float, default=0.05, metavar="PER_HOUR",
+                   help="false-warning rate to choose warning_sigma for, per hour of nominal "
+                        "data")
+    p.add_argument("--holdout", type=float, default=0.3, metavar="FRACTION",
+                   help="share of the logs held out to check the chosen settings (0: none)")
+    p.add_argument("--quiet", action="store_true", help="no table on stdout")
+
+
+class Nominal:
+    """Hold one log's nominal samples: stamps, dX with unit weights, and what was said."""
+
+    def __init__(self, log: Path, t: np.ndarray, dx: np.ndarray, config: MonitorConfig,
+                 labels: list[str], notes: list[str]) -> None:
+        self.log, self.t, self.dx, self.config = log, t, dx, config
+        self.labels, self.notes = labels, notes
+
+    @property
+    def hours(self) -> float:
+        return float(self.t[-1] - self.t[0]) / 3600.0 if len(self.t) > 1 else 0.0
+
+
+def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nominal:
+    """Run ``log`` through the replay's pipeline up to dX, with unit weights."""
+    unit = MonitorConfig.from_flat({**config.to_flat(), "weights": [1.0]})
+    with open_source(log) as src:
+        cfg, plan = resolve(src, unit, set(explicit) | {"weights"})
+        pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
+        pr = probe(src, cfg, plan, pipe.perturbation.indices)
+        check_overlap(pr, cfg)
+        if pr.state_frame is not None and pr.reference_frame is not None:
+            check_frames(cfg, pr.state_frame, pr.reference_frame, pr.tf)
+        if cfg.align != AlignMode.NONE:
+            pipe = MonitorPipeline(cfg, _fit_offline(src, cfg, plan), clock=Clock.STAMP)
+        ts, dxs, notes, last = [], [], list(src.notes), None
+        try:
+            for ch in read_chunks(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices):
+                last = ch
+                p = perturbations(pipe, ch.state, ch.reference, ch.tf)
+                if p is None:
+                    raise InputError(f"{log}: references out of stamp order (a bag loop?): "
+                                     "calibrate needs a log in time order")
+                ts.append(p.t)
+                dxs.append(p.dx)
+        except BagReadError as err:
+            notes.append(f"damaged: {err}; calibrated on the messages before it")
+        if last is not None:
+            none = np.zeros(0, dtype=np.intp)
+            p = perturbations(pipe, last.state.take(none), last.reference.take(none),
+                              final=True)
+            if p is not None:
+                ts.append(p.t)
+                dxs.append(p.dx)
+    t = np.concatenate(ts) if ts else np.zeros(0)
+    dx = np.concatenate(dxs) if dxs else np.zeros((0, pipe.perturbation.dim))
+    ok = np.isfinite(t) & np.isfinite(dx).all(axis=1)
+    if ok.sum() < 100:
+        raise InputError(f"{log}: {int(ok.sum())} usable samples; calibrate needs at least "
+                         "100 per log (check the topics with falm replay --list)")
+    return Nominal(log, t[ok], dx[ok], cfg, list(pipe.perturbation.labels), notes)
+
+
+def _component_of(labels: list[str]) -> list[str]:
+    return [lb.split(".")[0].split("[")[0] for lb in labels]
+
+
+def measure_logs(logs: list[Nominal]) -> dict:
+    """Measure per component the scale (RMS per element) and correlation time."""
+    comps = list(logs[0].config.components)
+    of = np.array(_component_of(logs[0].labels))
+    out = {}
+    for c in comps:
+        cols = of == c
+        per_log = [float(np.sqrt(np.mean(nominal.rms(n.dx[:, cols]) ** 2))) for n in logs]
+        taus = [nominal.correlation_time(n.t, n.dx[:, cols]) for n in logs]
+        pooled = float(np.sqrt(np.mean(np.concatenate([n.dx[:, cols] for n in logs]) ** 2)))
+        ft = [x for x in taus if math.isfinite(x)]
+        out[c] = {"scale": pooled, "scale_per_log": per_log,
+                  "scale_sem": float(np.std(per_log, ddof=1) / math.sqrt(len(per_log)))
+                  if len(per_log) > 1 else math.nan,
+                  "corr_s": float(np.median(ft)) if ft else math.nan, "corr_s_per_log": taus}
+    return out
+
+
+def propose(logs: list[Nominal], stats: dict, config: MonitorConfig, tolerances: bool
+            ) -> tuple[MonitorConfig, dict]:
+    """Return the proposed configuration and the figures behind it (no warning_sigma yet)."""
+    comps = list(config.components)
+    weights = ([float(w) for w in config.weights] if tolerances
+               else [1.0 / stats[c]["scale"] if stats[c]["scale"] > 0 else 1.0 for c in comps])
+    w_el = _element_weights(logs[0], comps, weights)
+    norms = np.concatenate([np.linalg.norm(n.dx * w_el, axis=1) for n in logs])
+    p999, p50 = nominal.quantile(norms, 0.999), nominal.quantile(norms, 0.5)
+    floor = 1.25 * p999
+    notes = []
+    if tolerances:
+        if p999 < 1.0:
+            floor = 1.0
+        else:
+            notes.append(f"the nominal error exceeds the tolerances 0.1 % of the time "
+                         f"(99.9th percentile of ||dX|| {p999:.3g}): floor set above it")
+    taus = [stats[c]["corr_s"] for c in comps if math.isfinite(stats[c]["corr_s"])]
+    window = min(max(4.0 * max(taus), 5.0), 120.0) if taus else 10.0
+    window = math.ceil(window * 2.0) / 2.0
+    flat = {**config.to_flat(), "weights": weights, "amplitude_floor": _nice(floor),
+            "warning_floor": _nice(max(floor / 4.0, p50)), "window_s": window,
+            "noise_corr_s": 0.0}
+    return MonitorConfig.from_flat(flat), {"norm_p999": p999, "norm_p50": p50, "notes": notes}
+
+
+def _nice(x: float) -> float:
+    """Round to three significant digits (a parameter file a person reads)."""
+    return float(f"{x:.3g}")
+
+
+def _element_weights(n: Nominal, comps: list[str], weights: list[float]) -> np.ndarray:
+    of = _component_of(n.labels)
+    return np.array([weights[comps.index(c)] for c in of])
+
+
+def z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return alpha / alpha_se, where the warning could fire, and ||dX|| (proposed config)."""
+    w = _element_weights(n, list(cfg.components), [float(x) for x in cfg.weights])
+    est: EstimatorConfig = cfg.estimator
+    res = estimate_batch(n.t, n.dx * w, est)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = res["alpha"] / res["alpha_se"]
+    norm = np.exp(res["log_norm"])
+    eligible = res["valid"] & (norm > est.warning_floor)
+    return z, eligible, norm
+
+
+def choose_sigma(cal: list[Nominal], cfg: MonitorConfig, rate: float) -> tuple[float, dict]:
+    hours = sum(n.hours for n in cal)
+    counts = np.zeros(len(SIGMAS), dtype=int)
+    for n in cal:
+        z, el, _ = z_series(n, cfg)
+        counts += nominal.warning_counts(n.t, z, el, SIGMAS, cfg.estimator.hold_s)
+    allowed = rate * hours
+    met = np.flatnonzero(counts <= allowed)
+    if not len(met):
+        raise InputError(f"no warning_sigma up to {SIGMAS[-1]:g} gives {rate:g} false warnings "
+                         "per hour on these logs: are they nominal?")
+    s0 = float(SIGMAS[met[0]])
+    return s0 + MARGIN, {"sigma_met": s0, "counts": dict(zip(SIGMAS.tolist(), counts.tolist()))}
+
+
+def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
+    hours = sum(n.hours for n in logs)
+    k = 0
+    for n in logs:
+        z, el, _ = z_series(n, cfg)
+        k += int(nominal.warning_counts(n.t, z, el, [cfg.estimator.warning_sigma],
+                                        cfg.estimator.hold_s)[0])
+    return {"logs": len(logs), "hours": hours, "false_warnings": k,
+            "per_hour": k / hours if hours > 0 else math.nan,
+            "per_hour_95_upper": nominal.poisson_upper(k, hours)}
+
+
+def split(logs: list[Path], holdout: float) -> tuple[list[int], list[int]]:
+    """Return the calibration and held-out logs' indices (every ``1/holdout``-th held out)."""
+    order = sorted(range(len(logs)), key=lambda i: str(logs[i]))
+    if not holdout > 0.0 or len(logs) < 2:
+        return order, []
+    every = max(int(round(1.0 / holdout)), 2)
+    held = [i for k, i in enumerate(order) if k % every == every - 1]
+    return [i for i in order if i not in held], held
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 0.0 <= args.holdout < 1.0:
+        raise FalmError(f"--holdout {args.holdout:g}: give a share in [0, 1), e.g. 0.3")
+    if not args.false_warnings > 0.0:
+        raise FalmError(f"--false-warnings {args.false_warnings:g}: give a rate > 0 per hour")
+    config, explicit = config_of(args)
+    tolerances = "weights" in explicit
+    logs = [read_nominal(log, config, explicit) for log in args.logs]
+    kinds = {(n.config.state_type, n.config.reference_type, tuple(n.labels)) for n in logs}
+    if len(kinds) > 1:
+        raise InputError("the logs differ in message types or dX elements: calibrate one "
+                         "vehicle's logs together (same topics and types)")
+    cal_i, held_i = split(args.logs, args.holdout)
+    cal, held = [logs[i] for i in cal_i], [logs[i] for i in held_i]
+    stats = measure_logs(cal)
+    cfg, fig = propose(cal, stats, logs[0].config, tolerances)
+    sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
+    cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
+    result = {
+        "logs": {"calibration": [str(n.log) for n in cal], "held_out": [str(n.log) for n in held]},
+        "samples": sum(len(n.t) for n in logs), "hours": sum(n.hours for n in logs),
+        "components": stats, "figures": fig, "sigma": sig,
+        "target_false_warnings_per_hour": args.false_warnings,
+        "achieved": {"calibration": rate_at(cal, cfg),
+                     "held_out": rate_at(held, cfg) if held else None},
+        "proposed": {k: cfg.to_flat()[k] for k in ("weights", "amplitude_floor", "warning_floor",
+                                                 "window_s", "noise_corr_s", "warning_sigma")},
+        "notes": [f"{n.log}: {x}" for n in logs for x in n.notes] + fig["notes"],
+    }
+    with RunOutput(args.out, args.overwrite) as out:
+        header = "".join(f"# {line}\n" for line in summary_lines(result))
+        write_text_atomic(out.path / "params.yaml", header + config_to_yaml(cfg))
+        write_text_atomic(out.path / "calibration.json",
+                          json.dumps(result, indent=2, sort_keys=True, default=_num) + "\n")
+        _page(out.path, result, cal, cfg)
+        out.commit()
+    if not args.quiet:
+        print("\n".join(summary_lines(result)))
+        print(f"  outputs: {args.out}/ (params.yaml loads in the node and in falm replay "
+              "--config)")
+    for note in result["notes"]:
+        print(f"falm: note: {note}", file=sys.stderr)
+    return ExitCode.OK
+
+
+def _num(x):
+    return None if isinstance(x, float) and not math.isfinite(x) else str(x)
+
+
+def summary_lines(r: dict) -> list[str]:
+    cal, held = r["achieved"]["calibration"], r["achieved"]["held_out"]
+    lines = [f"falm calibrate: {len(r['logs']['calibration'])} calibration and "
+             f"{len(r['logs']['held_out'])} held-out logs, {r['samples']} samples, "
+             f"{r['hours']:.2f} h of nominal data"]
+    for c, s in r["components"].items():
+        lo, hi = min(s["scale_per_log"]), max(s["scale_per_log"])
+        lines.append(f"  {c}: scale {s['scale']:.4g} per element (logs {lo:.4g}-{hi:.4g}), "
+                     f"correlation time {s['corr_s']:.3g} s")
+    p = r["proposed"]
+    lines.append(f"  proposed: weights {[round(w, 4) for w in p['weights']]}, amplitude_floor "
+                 f"{p['amplitude_floor']:g}, warning_floor {p['warning_floor']:g}, window_s "
+                 f"{p['window_s']:g}, noise_corr_s {p['noise_corr_s']:g}, warning_sigma "
+                 f"{p['warning_sigma']:g}")
+    need = 3.0 / r["target_false_warnings_per_hour"]
+    if r["hours"] < need:
+        lines.append(f"  too little nominal data to show {r['target_false_warnings_per_hour']:g}"
+                     f" false warnings per hour: that takes {need:.3g} h without one")
+    for name, a in (("calibration", cal), ("held-out", held)):
+        if a is None:
+            lines.append("  held-out: none (one log, or --holdout 0): the rate is unchecked")
+            continue
+        lines.append(f"  {name}: {a['false_warnings']} false warnings in {a['hours']:.2f} h "
+                     f"({a['per_hour']:.3g}/h; 95 % upper bound {a['per_hour_95_upper']:.3g}/h; "
+                     f"target {r['target_false_warnings_per_hour']:g}/h)")
+    return lines
+
+
+def _page(folder: Path, r: dict, cal: list[Nominal], cfg: MonitorConfig) -> None:
+    """Write calibration.png (distributions, thresholds drawn) and calibration.html."""
+    import html
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    zs, norms = [], []
+    for n in cal:
+        z, el, norm = z_series(n, cfg)
+        zs.append(z[el])
+        norms.append(norm[np.isfinite(norm)])
+    norm = np.concatenate(norms)
+    est = cfg.estimator
+    ax[0].hist(norm, bins=np.geomspace(max(norm.min(), 1e-9), norm.max() * 1.5 + 1e-12, 80))
+    ax[0].set_xscale("log")
+    for x, lab in ((est.warning_floor, "warning_floor"), (est.amplitude_floor, "amplitude_floor")):
+        ax[0].axvline(x, color="C3", ls="--")
+        ax[0].text(x, ax[0].get_ylim()[1] * 0.9, lab, rotation=90, ha="right", va="top")
+    ax[0].set(xlabel="nominal ||dX|| (proposed weights)", ylabel="samples")
+    of = np.array(_component_of(cal[0].labels))
+    for c in r["components"]:
+        vals = np.concatenate([n.dx[:, of == c].ravel() for n in cal])
+        ax[1].hist(vals / r["components"][c]["scale"], bins=80, histtype="step", label=c)
+    ax[1].set(xlabel="element error / its scale", ylabel="samples", yscale="log")
+    ax[1].legend()
+    z = np.concatenate(zs)
+    z = z[np.isfinite(z)]
+    ax[2].hist(z, bins=120)
+    ax[2].axvline(est.warning_sigma, color="C3", ls="--")
+    ax[2].text(est.warning_sigma, 1, " warning_sigma", rotation=90, va="bottom")
+    ax[2].set(xlabel="alpha / alpha_se (where the warning could fire)", ylabel="samples",
+              yscale="log")
+    fig.tight_layout()
+    fig.savefig(folder / "calibration.png", dpi=90)
+    plt.close(fig)
+    rows = "".join(f"<li>{html.escape(x)}</li>" for x in summary_lines(r))
+    notes = "".join(f"<li>{html.escape(x)}</li>" for x in r["notes"]) or "<li>none</li>"
+    write_text_atomic(folder / "calibration.html", (
+        "<!doctype html><meta charset='utf-8'><title>falm calibrate</title>"
+        "<h1>Calibration from nominal logs</h1><ul>" + rows + "</ul>"
+        "<p>Thresholds drawn on the nominal distributions of the calibration logs.</p>"
+        "<img src='calibration.png' alt='nominal distributions' style='max-width:100%'>"
+        "<h2>Notes</h2><ul>" + notes + "</ul>"
+        "<p>The proposals: <code>params.yaml</code>; every figure: "
+        "<code>calibration.json</code>.</p>\n"))

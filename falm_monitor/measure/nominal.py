@@ -1,0 +1,99 @@
+"""What nominal data say about the monitor's settings: error scales, correlation, warnings.
+
+The analysis behind ``falm calibrate`` (ROS-free, arrays in, numbers out):
+
+* :func:`rms` of each element of dX: the nominal error scale;
+* :func:`correlation_time`: where the error's autocorrelation falls to 1/e;
+* :func:`warning_counts`: how many warnings ``alpha > sigma alpha_se``, held for
+  ``hold_s``, a series gives at each sigma of a grid (the choice of
+  ``warning_sigma`` for a false-warning rate);
+* :func:`poisson_upper`: the upper confidence bound of a rate from a count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+
+def rms(dx: np.ndarray) -> np.ndarray:
+    """Return the root mean square of each column of ``dx`` over its finite rows."""
+    dx = np.asarray(dx, dtype=float)
+    ok = np.isfinite(dx).all(axis=1)
+    if not ok.any():
+        return np.full(dx.shape[1], math.nan)
+    return np.sqrt(np.mean(dx[ok] ** 2, axis=0))
+
+
+def correlation_time(t: np.ndarray, x: np.ndarray) -> float:
+    """Return the lag [s] at which the columns' mean autocorrelation first falls to 1/e.
+
+    The columns are demeaned and taken at their median sampling step (the rows
+    are the samples in time order; a log's small gaps do not matter at this
+    precision); the autocorrelation comes from an FFT and is interpolated
+    linearly between lags. NaN when fewer than 16 rows, no variance, or it never
+    falls that far within a third of the record.
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    x = x[:, None] if x.ndim == 1 else x
+    ok = np.isfinite(t) & np.isfinite(x).all(axis=1)
+    t, x = t[ok], x[ok]
+    n = len(t)
+    if n < 16:
+        return math.nan
+    step = float(np.median(np.diff(t)))
+    if not step > 0.0:
+        return math.nan
+    x = x - x.mean(axis=0)
+    var = (x * x).sum(axis=0)
+    x = x[:, var > 0.0]
+    if not x.shape[1]:
+        return math.nan
+    size = 1 << int(math.ceil(math.log2(2 * n)))
+    spec = np.fft.rfft(x, size, axis=0)
+    acf = np.fft.irfft(spec * np.conj(spec), size, axis=0)[: n // 3]
+    acf = (acf / acf[0]).mean(axis=1)
+    below = np.flatnonzero(acf < math.exp(-1.0))
+    if not len(below):
+        return math.nan
+    k = int(below[0])
+    a, b = acf[k - 1], acf[k]
+    frac = (a - math.exp(-1.0)) / (a - b) if a != b else 0.0
+    return (k - 1 + frac) * step
+
+
+def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: np.ndarray,
+                   hold_s: float) -> np.ndarray:
+    """Count the warnings at each sigma: runs of ``eligible & (z > sigma)`` lasting ``hold_s``.
+
+    A run counts once, when it has held for ``hold_s`` (the warning machine's
+    raise rule); ``z = alpha / alpha_se``.
+    """
+    t = np.asarray(t, dtype=float)
+    z = np.where(eligible, np.asarray(z, dtype=float), -math.inf)
+    out = np.zeros(len(sigmas), dtype=int)
+    for i, s in enumerate(np.asarray(sigmas, dtype=float).tolist()):
+        on = z > s
+        if not on.any():
+            continue
+        edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+        out[i] = int((t[ends] - t[starts] >= hold_s).sum())
+    return out
+
+
+def poisson_upper(count: int, exposure: float, conf: float = 0.95) -> float:
+    """Return the upper ``conf`` bound on a Poisson rate seen ``count`` times in ``exposure``."""
+    if not exposure > 0.0:
+        return math.inf
+    return float(chi2.ppf(conf, 2 * count + 2)) / 2.0 / exposure
+
+
+def quantile(x: np.ndarray, q: float) -> float:
+    """Return the ``q`` quantile of the finite values of ``x`` (NaN when none)."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    return float(np.quantile(x, q)) if len(x) else math.nan

@@ -1,0 +1,151 @@
+"""``falm calibrate`` on nominal bags with known error scales and correlation times.
+
+The bags: a reference on a circle, the state off it by an Ornstein-Uhlenbeck error
+per axis (position 0.2 m, velocity 0.05 m/s, correlation 1.5 s), 20 Hz, 400 s
+each. The proposals are checked against that truth, the parameter file is loaded
+by the replay and by the node unchanged, and the false-warning rates are
+reported on calibration and held-out logs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from bagtools import TS2, odometry, write_bag2
+from scipy.signal import lfilter
+
+from falm_monitor.cli import main
+from falm_monitor.config import load_config
+from falm_monitor.measure import nominal
+
+ODOM = "nav_msgs/msg/Odometry"
+RATE, DURATION, TAU = 20.0, 400.0, 1.5
+SIGMA = {"position": 0.2, "velocity": 0.05}
+ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position,velocity"]
+
+
+def ou(rng, n: int, sigma: float) -> np.ndarray:
+    phi = math.exp(-1.0 / (RATE * TAU))
+    z = rng.normal(0.0, sigma * math.sqrt(1.0 - phi * phi), (n, 3))
+    x0 = rng.normal(0.0, sigma, (1, 3))
+    return lfilter([1.0], [1.0, -phi], z, axis=0, zi=phi * x0)[0]
+
+
+def nominal_bag(path: Path, seed: int) -> Path:
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + seed * 1000.0 + np.arange(int(DURATION * RATE)) / RATE
+    a = 0.1 * (t - t[0])
+    ref = np.stack([20 * np.cos(a), 20 * np.sin(a), np.full(len(t), 5.0)], axis=1)
+    vel = np.stack([-2 * np.sin(a), 2 * np.cos(a), np.zeros(len(t))], axis=1)
+    st = ref + ou(rng, len(t), SIGMA["position"])
+    sv = vel + ou(rng, len(t), SIGMA["velocity"])
+    ns = np.round(t * 1e9).astype(np.int64)
+    s = [(int(ns[k] + 2e6), odometry(TS2, t[k], st[k], vel=sv[k])) for k in range(len(t))]
+    r = [(int(ns[k] + 1e6), odometry(TS2, t[k], ref[k], vel=vel[k])) for k in range(len(t))]
+    return write_bag2(path, {"/s": (ODOM, s), "/r": (ODOM, r)})
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cal")
+    logs = [nominal_bag(root / f"log{i}", i) for i in range(4)]
+    out = root / "out"
+    rc = main(["calibrate", *map(str, logs), *ARGS, "--out", str(out), "--quiet"])
+    assert rc == 0
+    return logs, out, json.loads((out / "calibration.json").read_text())
+
+
+def test_scales_and_correlation_times_within_ten_percent_of_the_truth(calibrated):
+    _, _, r = calibrated
+    for comp, sigma in SIGMA.items():
+        c = r["components"][comp]
+        assert c["scale"] == pytest.approx(sigma, rel=0.1)
+        assert c["corr_s"] == pytest.approx(TAU, rel=0.1)
+    w = r["proposed"]["weights"]
+    assert w[0] == pytest.approx(1 / SIGMA["position"], rel=0.1)
+    assert w[1] == pytest.approx(1 / SIGMA["velocity"], rel=0.1)
+    longest = max(r["components"][c]["corr_s"] for c in SIGMA)
+    assert r["proposed"]["window_s"] == math.ceil(2 * max(4 * longest, 5.0)) / 2  # 6-6.5 s
+    assert r["proposed"]["noise_corr_s"] == 0.0
+
+
+def test_the_floor_holds_the_nominal_error_and_the_rates_are_reported(calibrated):
+    logs, _, r = calibrated
+    p = r["proposed"]
+    # unit RMS per element, 6 elements: ||dX|| ~ sqrt(6); the floor above its 99.9 %
+    assert p["amplitude_floor"] > r["figures"]["norm_p999"] > math.sqrt(6)
+    assert p["warning_floor"] >= p["amplitude_floor"] / 4
+    assert len(r["logs"]["held_out"]) == 1 and len(r["logs"]["calibration"]) == 3
+    cal, held = r["achieved"]["calibration"], r["achieved"]["held_out"]
+    assert cal["per_hour"] <= r["target_false_warnings_per_hour"]
+    assert held["hours"] == pytest.approx(DURATION / 3600.0, rel=0.01)
+    assert held["per_hour_95_upper"] == pytest.approx(
+        nominal.poisson_upper(held["false_warnings"], held["hours"]))
+    assert r["samples"] == 4 * int(DURATION * RATE)
+
+
+def test_the_parameter_file_loads_in_the_replay_unchanged(calibrated, tmp_path, capsys):
+    logs, out, r = calibrated
+    cfg = load_config(out / "params.yaml")
+    assert cfg.estimator.warning_sigma == r["proposed"]["warning_sigma"]
+    assert list(cfg.weights) == pytest.approx(r["proposed"]["weights"])
+    rc = main(["replay", str(logs[-1]), "--config", str(out / "params.yaml"), "--out",
+               str(tmp_path / "o"), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["config"]["warning_sigma"] == r["proposed"]["warning_sigma"]
+    assert s["level_max"] == 0  # a nominal log: no warning at the calibrated levels
+    assert (out / "calibration.png").stat().st_size > 10_000
+    assert "warning_sigma" in (out / "calibration.html").read_text()
+    doc = yaml.safe_load((out / "params.yaml").read_text())
+    assert set(doc) == {"falm_monitor"} and "ros__parameters" in doc["falm_monitor"]
+
+
+def test_the_parameter_file_starts_the_node_unchanged(calibrated):
+    """In a child process (the node needs rclpy; skipped where there is none)."""
+    pytest.importorskip("rclpy")
+    _, out, r = calibrated
+    params = str(out / "params.yaml")
+    code = ("import rclpy, sys; from falm_monitor.ros.node import MonitorNode; rclpy.init(); "
+            f"n = MonitorNode(cli_args=['--ros-args', '--params-file', {params!r}]);"
+            " e = n.config.estimator; print(e.warning_sigma, e.window_s, e.amplitude_floor); "
+            "n.destroy_node(); rclpy.shutdown()")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = [float(x) for x in p.stdout.split()[-3:]]
+    want = r["proposed"]
+    assert got == [want["warning_sigma"], want["window_s"], want["amplitude_floor"]]
+
+
+def test_bad_options_are_one_line(tmp_path, capsys):
+    log = nominal_bag(tmp_path / "l", 9)
+    for extra, words in ((["--holdout", "1.5"], "--holdout"),
+                         (["--false-warnings", "0"], "--false-warnings")):
+        rc = main(["calibrate", str(log), *ARGS, "--out", str(tmp_path / "o"), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and words in err and err.count("\n") == 1
+
+
+def test_correlation_time_of_an_ar1_is_its_time_constant():
+    rng = np.random.default_rng(3)
+    for tau in (0.2, 1.0, 5.0):
+        phi = math.exp(-0.01 / tau)
+        x = lfilter([1.0], [1.0, -phi], rng.standard_normal((200_000, 2)), axis=0)
+        t = np.arange(len(x)) * 0.01
+        assert nominal.correlation_time(t, x) == pytest.approx(tau, rel=0.08)
+    assert math.isnan(nominal.correlation_time(np.arange(10.0), np.ones(10)))
+
+
+def test_warning_counts_count_runs_that_held():
+    t = np.arange(10.0)
+    z = np.array([0, 5, 5, 5, 0, 5, 0, 5, 5, 0], dtype=float)
+    got = nominal.warning_counts(t, z, np.ones(10, bool), np.array([1.0, 6.0]), 1.0)
+    assert got.tolist() == [2, 0]  # runs of 3 and 2 samples held >= 1 s; the single one not
