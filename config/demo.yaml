@@ -19,10 +19,13 @@ falm_monitor:
     horizon_s: 10.0
     v_min: 1.0
     max_gap_s: 1.0
-    # the correlation time of the tracking error (what the early warning's standard
-    # error must allow for): 1 / (zeta w) is 16 s in braking, 2 s in the terminal
-    # phase (sim.py); a 5 s window cannot resolve the braking one, so the warning
-    # is conservative only where the error decorrelates within the window
+    # the tracking error decorrelates over 1 / (zeta w) = 16 s in braking, 2 s in the
+    # terminal phase (sim.py): longer than the 5 s window in braking, so the warning's
+    # standard error is floored at an AR(1) error of 10 s (it is measured on top)
     noise_corr_s: 10.0
+    # calibrated on 200 runs of nominal flight (nominal and benign-transient draws of
+    # campaign seed 1's calibration stream, never scored) for 1 false warning per 100
+    # descents: falm_monitor.campaign.evaluate.calibrate_warning, doc/campaign.md
+    warning_sigma: 12.0
     # the guidance phase topic: a gain step at the gate is a transient, not instability
     phase_topic: /lander/phase

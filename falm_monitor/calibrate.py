@@ -51,8 +51,7 @@ from .measure import nominal
 from .options import add_config_arguments, config_of
 from .replay import _fit_offline, open_source
 
-SIGMAS = np.round(np.arange(2.0, 40.0001, 0.25), 2)
-MARGIN = 0.5  # sigma above the smallest that met the target on the calibration logs
+SIGMAS = nominal.SIGMAS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -199,14 +198,14 @@ def choose_sigma(cal: list[Nominal], cfg: MonitorConfig, rate: float) -> tuple[f
     counts = np.zeros(len(SIGMAS), dtype=int)
     for n in cal:
         z, el, _ = z_series(n, cfg)
-        counts += nominal.warning_counts(n.t, z, el, SIGMAS, cfg.estimator.hold_s)
-    allowed = rate * hours
-    met = np.flatnonzero(counts <= allowed)
-    if not len(met):
+        counts += nominal.warning_counts(n.t, z, el, SIGMAS, cfg.estimator.hold_s,
+                                         cfg.estimator.clear_s)
+    sigma = nominal.choose_sigma(counts, rate * hours)
+    if sigma != sigma:
         raise InputError(f"no warning_sigma up to {SIGMAS[-1]:g} gives {rate:g} false warnings "
                          "per hour on these logs: are they nominal?")
-    s0 = float(SIGMAS[met[0]])
-    return s0 + MARGIN, {"sigma_met": s0, "counts": dict(zip(SIGMAS.tolist(), counts.tolist()))}
+    return sigma, {"sigma_met": sigma - nominal.MARGIN,
+                   "counts": dict(zip(SIGMAS.tolist(), counts.tolist()))}
 
 
 def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
@@ -215,7 +214,7 @@ def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
     for n in logs:
         z, el, _ = z_series(n, cfg)
         k += int(nominal.warning_counts(n.t, z, el, [cfg.estimator.warning_sigma],
-                                        cfg.estimator.hold_s)[0])
+                                        cfg.estimator.hold_s, cfg.estimator.clear_s)[0])
     return {"logs": len(logs), "hours": hours, "false_warnings": k,
             "per_hour": k / hours if hours > 0 else math.nan,
             "per_hour_95_upper": nominal.poisson_upper(k, hours)}

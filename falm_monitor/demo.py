@@ -123,7 +123,7 @@ def claims(results: dict) -> list[Claim]:
                  tel_s.outcome == "landed" and d_s["false_alarms"] == 0),
            Claim(f"biased descent (thrust -3 %, no fault) {tel_b.outcome}, no alarm at its "
                  f"gate transient ({d_b['false_alarms']} false; "
-                 f"{len(s_b['warning_intervals_since_start'])} warnings)",
+                 f"{len(s_b['warning_intervals_since_start'])} warning(s))",
                  tel_b.outcome == "landed" and d_b["false_alarms"] == 0),
            Claim(f"failed descent {tel_f.outcome}; no alarm before the fault "
                  f"({d_f['false_alarms']} false)",
@@ -137,6 +137,49 @@ def claims(results: dict) -> list[Claim]:
     else:
         out.append(Claim("failed descent: the fault was never alarmed", False))
     return out
+
+
+def warning_story(name: str, summary: dict, folder: Path, config) -> str:
+    """Say, measured, whether a run warned and why (or why not) from its indicators.
+
+    A run without a fault should not warn; a failed one should warn before its
+    alarm. The figure is alpha / alpha_se where the warning could fire (valid,
+    ||dX|| above ``warning_floor``): before the alarm for the failed run, over
+    the whole run otherwise.
+    """
+    import numpy as np
+
+    d = np.genfromtxt(folder / "indicators.csv", delimiter=",", names=True)
+    est = config.estimator
+    t = d["t"] - summary["t_start"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = d["alpha"] / d["alpha_se"]
+    ok = (d["valid"] > 0) & (d["log_norm"] > math.log(est.warning_floor)) & np.isfinite(z)
+    warns = summary["warning_intervals_since_start"]
+    alarms = summary["alarm_intervals_since_start"]
+    if name == "failed":
+        t_alarm = alarms[0][0] if alarms else math.inf
+        before = ok & (t < t_alarm)
+        zmax = float(z[before].max()) if before.any() else math.nan
+        if warns and warns[0][0] < t_alarm:
+            return f"[ok] failed descent warned {t_alarm - warns[0][0]:.1f} s before its alarm"
+        return (f"[--] failed descent: no warning before its alarm: its growth reached "
+                f"{zmax:.1f} standard errors of its window slope before it (the warning needs "
+                f"{est.warning_sigma:g})")
+    if not warns:
+        return f"[ok] {name} descent: no warning"
+    said = []
+    for a, _b in warns[:3]:
+        near = ok & (t >= a - est.hold_s - 1e-9) & (t <= a + 1e-9)
+        zmax = float(z[near].max()) if near.any() else math.nan
+        norm = float(np.exp(d["log_norm"][near]).max()) if near.any() else math.nan
+        if zmax > est.warning_sigma:
+            said.append(f"at {a:.1f} s its error grew {zmax:.1f} standard errors (||dX|| up to "
+                        f"{norm:.2f})")
+        else:  # not the slope test: an alarm condition while a phase change settled
+            said.append(f"at {a:.1f} s an alarm condition while the phase change settled "
+                        f"(shown as a warning, doc/alarm.md)")
+    return f"[--] {name} descent warned: " + "; ".join(said)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -187,6 +230,9 @@ def run(args: argparse.Namespace) -> int:
     print()
     for c in checks:
         print(f"  [{'ok' if c.held else 'FAILED'}] {c.text}")
+    print("  the early warning (measured; not a claim the demo fails on):")
+    for name, (_tel, s, _d) in results.items():
+        print("    " + warning_story(name, s, out / "replay" / name, config))
     rel = {}  # the report's time base: seconds since each run's first sample
     for name, (tel, s, _d) in results.items():
         shift = EPOCH - s["t_start"]

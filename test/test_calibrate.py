@@ -149,3 +149,12 @@ def test_warning_counts_count_runs_that_held():
     z = np.array([0, 5, 5, 5, 0, 5, 0, 5, 5, 0], dtype=float)
     got = nominal.warning_counts(t, z, np.ones(10, bool), np.array([1.0, 6.0]), 1.0)
     assert got.tolist() == [2, 0]  # runs of 3 and 2 samples held >= 1 s; the single one not
+
+
+def test_warning_counts_follow_the_machine_s_clear_time():
+    """Two runs 2 s apart are one warning when clearing takes 3 s, two when it takes 1 s."""
+    t = np.arange(12.0)
+    z = np.array([0, 5, 5, 0, 0, 0, 5, 5, 0, 0, 0, 0], dtype=float)
+    on = np.ones(12, bool)
+    assert nominal.warning_counts(t, z, on, np.array([1.0]), 1.0, 3.0).tolist() == [1]
+    assert nominal.warning_counts(t, z, on, np.array([1.0]), 1.0, 1.0).tolist() == [2]

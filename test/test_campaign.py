@@ -12,10 +12,22 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from falm_monitor.campaign.detectors import Falm, Nis, cusum, jacobian_mu, rises
-from falm_monitor.campaign.evaluate import EPOCH, evaluate_runs, run_data, telemetry_arrays
+from falm_monitor.campaign.detectors import Falm, FalmWarning, Nis, cusum, jacobian_mu, rises
+from falm_monitor.campaign.evaluate import (
+    EPOCH,
+    calibrate_warning,
+    evaluate_runs,
+    run_data,
+    telemetry_arrays,
+)
 from falm_monitor.campaign.metrics import matched, point
-from falm_monitor.campaign.runs import Label, Run, draw_scenarios, label_of
+from falm_monitor.campaign.runs import (
+    Label,
+    Run,
+    draw_scenarios,
+    label_of,
+    nominal_flight_scenarios,
+)
 from falm_monitor.cli import main
 from falm_monitor.config import load_config
 from falm_monitor.core.pipeline import MonitorPipeline
@@ -200,7 +212,8 @@ def test_evaluation_does_not_depend_on_batching():
 
 def test_campaign_command_end_to_end(tmp_path, capsys):
     out = tmp_path / "c"
-    args = ["campaign", "--n", "6", "--train", "2", "--batch", "3", "--out", str(out)]
+    args = ["campaign", "--n", "6", "--train", "2", "--calibrate", "4", "--batch", "3",
+            "--out", str(out)]
     assert main([*args, "--jobs", "2", "--quiet"]) == 0
     js = json.loads((out / "campaign.json").read_text())
     assert js["meta"]["n_runs"] == 6 and set(js["detectors"]) >= {
@@ -219,3 +232,32 @@ def test_campaign_command_end_to_end(tmp_path, capsys):
     assert js2["detectors"] == js["detectors"] and js2["matched"] == js["matched"]
     assert main(["campaign", "--n", "0", "--out", str(tmp_path / "x")]) == 2
     assert "at least 1" in capsys.readouterr().err
+
+
+def test_nominal_flight_runs_are_harmless_and_seeded_apart():
+    runs = nominal_flight_scenarios(40, 1)
+    kinds = {f.kind for sc in runs for f in sc.faults}
+    assert kinds <= {"benign_transient"} and any(not sc.faults for sc in runs)
+    scored = {r.scenario.seed for r in draw_scenarios(300, 1)}
+    assert not scored & {sc.seed for sc in runs}
+
+
+def test_calibrated_warning_counts_what_the_warning_detector_counts():
+    """The calibration's count at each sigma (slope test plus what does not depend on
+    sigma) equals the level >= 1 rises of the detector scored in the campaign."""
+    scen = nominal_flight_scenarios(5, 3)
+    sigma, info = calibrate_warning(scen, CFG)
+    assert info["n_runs"] == 5
+    from falm_monitor.campaign.evaluate import _warning_counts
+    from falm_monitor.measure import nominal
+
+    counts = _warning_counts(scen, CFG)
+    det = FalmWarning()
+    data = [run_data(tel, CFG) for tel in simulate_many(scen)]
+    for s in (3.0, 6.0, 12.0):
+        want = sum(len(det.alarms(d, s)) for d in data)
+        got = int(counts[int(np.flatnonzero(nominal.SIGMAS == s)[0])])
+        assert got >= want  # a slope warning and an alarm can overlap: counted twice
+        assert got - want <= 1
+    if sigma is not None:
+        assert sum(len(det.alarms(d, sigma)) for d in data) <= 0.01 * len(data)

@@ -24,10 +24,16 @@ from ..errors import InputError
 from ..io.outputs import RunOutput
 from ..sim import LANDING
 from .detectors import default_detectors
-from .evaluate import evaluate_runs, nominal_covariance
+from .evaluate import calibrate_warning, evaluate_runs, nominal_covariance
 from .metrics import BUDGETS, curves, matched, operating_point
 from .report import figures, write_html, write_json, write_runs_csv
-from .runs import DEFAULT_DRAWS, ONSET, draw_scenarios, training_scenarios
+from .runs import (
+    DEFAULT_DRAWS,
+    ONSET,
+    draw_scenarios,
+    nominal_flight_scenarios,
+    training_scenarios,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="worker processes (results do not depend on it)")
     p.add_argument("--train", type=int, default=20,
                    help="nominal training runs for the chi-square baseline's covariance")
+    p.add_argument("--calibrate", type=int, default=200, metavar="N",
+                   help="runs of nominal flight (nominal and benign-transient draws, seeded "
+                        "apart) the warning_sigma is calibrated on")
     p.add_argument("--batch", type=int, default=25,
                    help="runs simulated together (vectorised) per work unit")
     p.add_argument("--config", type=Path,
@@ -52,11 +61,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batch: int = 25,
-                 progress: bool = False) -> tuple[list[dict], list, dict]:
+                 progress: bool = False, calibrate: int = 200) -> tuple[list[dict], list, dict]:
     """Simulate and evaluate a campaign; return (records, detectors, meta)."""
     wall = time.perf_counter()
     runs = draw_scenarios(n, seed)
     cov = nominal_covariance(training_scenarios(train, seed), config)
+    sigma_cal, cal = calibrate_warning(nominal_flight_scenarios(calibrate, seed), config, jobs)
     chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
     records: list[dict] = []
     bar = None
@@ -67,14 +77,14 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
     if jobs > 1 and len(chunks) > 1:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(jobs, len(chunks)), mp_context=ctx) as pool:
-            futs = [pool.submit(evaluate_runs, c, config, cov) for c in chunks]
+            futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal) for c in chunks]
             for fut, c in zip(futs, chunks):
                 records += fut.result()
                 if bar is not None:
                     bar.update(len(c))
     else:
         for c in chunks:
-            records += evaluate_runs(c, config, cov)
+            records += evaluate_runs(c, config, cov, None, sigma_cal)
             if bar is not None:
                 bar.update(len(c))
     if bar is not None:
@@ -89,7 +99,8 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
                        "ranges": d.ranges} for d in DEFAULT_DRAWS],
             "hold_s": config.estimator.hold_s, "clear_s": config.estimator.clear_s,
             "wall_s": time.perf_counter() - wall, "jobs": jobs}
-    return records, default_detectors(config, cov), meta
+    meta["warning_calibration"] = cal
+    return records, default_detectors(config, cov, sigma_cal), meta
 
 
 def format_table(curves_, detectors) -> str:
@@ -110,24 +121,27 @@ def format_table(curves_, detectors) -> str:
                          f"{f(p.threshold, 10)} {f(p.p_detect, 10)} {f(p.lead_median, 9)} "
                          f"{f(p.lead_p10, 9)} {f(p.delay_median, 9)} "
                          f"{f(p.fa_per_descent, 8)}")
-        op = operating_point(curves_[d.name], d)
-        if op is not None:
-            lines.append(f"{'  shipped (' + format(d.operating, 'g') + ')':<38} {'':>7} "
-                         f"{f(op.threshold, 10)} {f(op.p_detect, 10)} "
-                         f"{f(op.lead_median, 9)} {f(op.lead_p10, 9)} "
-                         f"{f(op.delay_median, 9)} {f(op.fa_per_descent, 8)}")
+        for mark, value in d.marks().items():
+            op = operating_point(curves_[d.name], d, value)
+            if op is not None:
+                lines.append(f"{'  ' + mark + ' (' + format(value, 'g') + ')':<38} {'':>7} "
+                             f"{f(op.threshold, 10)} {f(op.p_detect, 10)} "
+                             f"{f(op.lead_median, 9)} {f(op.lead_p10, 9)} "
+                             f"{f(op.delay_median, 9)} {f(op.fa_per_descent, 8)}")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..demo import demo_config_path
 
-    if args.n < 1 or args.jobs < 1 or args.batch < 1 or args.train < 2:
-        raise InputError("--n, --jobs and --batch must be at least 1, --train at least 2")
+    if args.n < 1 or args.jobs < 1 or args.batch < 1 or args.train < 2 or args.calibrate < 1:
+        raise InputError("--n, --jobs, --batch and --calibrate must be at least 1, --train at "
+                         "least 2")
     config = load_config(args.config or demo_config_path())
     with RunOutput(args.out, args.overwrite) as out:
         records, dets, meta = run_campaign(args.n, args.seed, config, args.jobs, args.train,
-                                           args.batch, progress=not args.quiet)
+                                           args.batch, progress=not args.quiet,
+                                           calibrate=args.calibrate)
         cur = curves(records, dets)
         meta["config"] = str(args.config or demo_config_path())
         write_json(out.path / "campaign.json", meta, cur, dets)

@@ -82,6 +82,10 @@ class Detector:
     grid: np.ndarray = np.zeros(0)
     operating: float | None = None
 
+    def marks(self) -> dict[str, float]:
+        """Return the settings marked on the curves: the shipped one, and any other."""
+        return {} if self.operating is None else {"shipped": float(self.operating)}
+
     def statistic(self, run: RunData) -> np.ndarray:
         raise NotImplementedError
 
@@ -172,10 +176,18 @@ class FalmWarning(Detector):
     name, label, unit = "falm_warning", "FALM warning level", "warning_sigma"
     grid = np.geomspace(0.5, 200.0, 24)
 
-    def __init__(self, operating: float | None = None) -> None:
+    def __init__(self, operating: float | None = None, calibrated: float | None = None) -> None:
         self.operating = operating
-        if operating is not None:
-            self.grid = np.unique(np.append(type(self).grid, float(operating)))
+        self.calibrated = calibrated  # from the nominal training runs (evaluate.calibrate)
+        extra = [float(x) for x in (operating, calibrated) if x is not None]
+        if extra:
+            self.grid = np.unique(np.append(type(self).grid, extra))
+
+    def marks(self) -> dict[str, float]:
+        out = super().marks()
+        if self.calibrated is not None:
+            out["calibrated"] = self.calibrated
+        return out
 
     def alarms(self, run: RunData, threshold: float) -> np.ndarray:
         cfg = run.config.with_values(warning_sigma=float(threshold))
@@ -316,13 +328,19 @@ class InstantAlpha(Detector):
         return res["alpha_inst"][res["accepted"]]
 
 
-def default_detectors(config: MonitorConfig, nominal_cov: np.ndarray) -> list[Detector]:
-    """Return the campaign's detectors, FALM's operating points from ``config``."""
+def default_detectors(config: MonitorConfig, nominal_cov: np.ndarray,
+                      warning_sigma: float | None = None) -> list[Detector]:
+    """Return the campaign's detectors, FALM's operating points from ``config``.
+
+    ``warning_sigma``: the warning's level calibrated on the nominal training runs,
+    marked beside the shipped one.
+    """
     c = config.estimator
     limit = c.amplitude_limit or c.divergence_factor * c.amplitude_floor
     return [Falm(c.alpha_threshold), FalmGrowth(c.alpha_threshold),
             FalmLimit(limit if limit > c.amplitude_floor else None, c.amplitude_floor),
-            FalmWarning(c.warning_sigma), NormThreshold(), Cusum(nu=0.5 * c.alpha_threshold),
+            FalmWarning(c.warning_sigma, warning_sigma), NormThreshold(),
+            Cusum(nu=0.5 * c.alpha_threshold),
             Nis(nominal_cov), JacobianMu(), InstantAlpha()]
 
 

@@ -16,6 +16,7 @@ from ..core.association import Clock
 from ..core.conversion import FieldArrays
 from ..core.pipeline import MonitorPipeline
 from ..core.pipeline_batch import estimate, perturbations
+from ..measure import nominal
 from ..sim import PHASES, T_GATE, Telemetry, Vehicle, simulate_many
 from .detectors import Detector, Nis, RunData, default_detectors
 from .runs import Label, Run, label_of
@@ -113,14 +114,74 @@ def nominal_covariance(scenarios, config) -> np.ndarray:
     return Nis.fit(np.concatenate(dx))
 
 
+#: false warnings per descent the campaign asks of the warning (1 per 100), and the
+#: share of it the calibration runs may use (the margin is choose_sigma's)
+TARGET_PER_DESCENT, CALIBRATION_SHARE = 0.01, 1.0
+CALIBRATION_BUDGET = TARGET_PER_DESCENT * CALIBRATION_SHARE
+
+
+def _warning_counts(scenarios, config) -> np.ndarray:
+    """Level >= 1 rises of each run at each sigma of the grid, summed (a worker's part).
+
+    Warnings from the slope test (``alpha / alpha_se`` above sigma for ``hold_s``)
+    plus those that do not depend on sigma (alarms, and alarm conditions shown as
+    warnings while a phase change settles), counted once with the warning off.
+    """
+    est = config.estimator
+    off = config.with_values(warning_sigma=0.0)
+    total = np.zeros(len(nominal.SIGMAS), dtype=int)
+    for tel in simulate_many(list(scenarios)):
+        r = run_data(tel, config)
+        res = r.result
+        acc = res["accepted"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = res["alpha"][acc] / res["alpha_se"][acc]
+        eligible = res["valid"][acc] & (res["log_norm"][acc] > np.log(est.warning_floor))
+        total += nominal.warning_counts(res["t"][acc], z, eligible, nominal.SIGMAS, est.hold_s,
+                                        est.clear_s)
+        other = estimate(MonitorPipeline(off), r.p, r.phase)
+        if other is not None:
+            up = np.diff(np.concatenate([[0], other["level"][other["accepted"]] >= 1]).astype(
+                np.int8))
+            total += int((up > 0).sum())
+    return total
+
+
+def calibrate_warning(scenarios, config, jobs: int = 1) -> tuple[float | None, dict]:
+    """Choose warning_sigma on runs of nominal flight (``falm calibrate``'s rule).
+
+    At :data:`CALIBRATION_BUDGET` false warnings per descent: the smallest sigma of
+    the grid that meets it on these runs, plus a margin
+    (:func:`~falm_monitor.measure.nominal.choose_sigma`). None when none does.
+    """
+    scenarios = list(scenarios)
+    parts = [scenarios[i:i + 25] for i in range(0, len(scenarios), 25)]
+    if jobs > 1 and len(parts) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(jobs, len(parts)), mp_context=ctx) as pool:
+            counts = sum(f.result() for f in [pool.submit(_warning_counts, p, config)
+                                              for p in parts])
+    else:
+        counts = sum(_warning_counts(p, config) for p in parts)
+    sigma = nominal.choose_sigma(counts, CALIBRATION_BUDGET * len(scenarios))
+    sigma = sigma if sigma == sigma else None  # none met the budget: no calibrated point
+    return sigma, {"n_runs": len(scenarios), "budget_per_descent": CALIBRATION_BUDGET,
+                   "warning_sigma": sigma, "shipped": config.estimator.warning_sigma,
+                   "runs": "nominal and benign-transient draws, seeded apart from the scored"}
+
+
 def evaluate_runs(runs: list[Run], config, cov: np.ndarray,
-                  detectors: list[Detector] | None = None) -> list[dict]:
+                  detectors: list[Detector] | None = None,
+                  warning_sigma: float | None = None) -> list[dict]:
     """Simulate runs and return one record each: label and every detector's alarms.
 
     A record's ``alarms`` maps a detector's name to one array of rise times per
     threshold of its grid (simulated seconds). A process-pool worker runs this.
     """
-    dets = detectors if detectors is not None else default_detectors(config, cov)
+    dets = detectors if detectors is not None else default_detectors(config, cov, warning_sigma)
     out = []
     for run, tel in zip(runs, simulate_many([r.scenario for r in runs])):
         lab: Label = label_of(run, tel)

@@ -117,13 +117,13 @@ def curves(records: list[dict], detectors) -> dict[str, list[Point]]:
             for d in detectors}
 
 
-def operating_point(points: list[Point], detector) -> Point | None:
-    """Return the point of the shipped setting, when the detector has one."""
-    if detector.operating is None:
+def operating_point(points: list[Point], detector, value: float | None = None) -> Point | None:
+    """Return the point of the shipped setting (or of ``value``), when on the grid."""
+    value = detector.operating if value is None else value
+    if value is None:
         return None
-    k = int(np.argmin(np.abs(np.asarray(detector.grid) - detector.operating)))
-    return points[k] if math.isclose(points[k].threshold, detector.operating,
-                                     rel_tol=1e-9) else None
+    k = int(np.argmin(np.abs(np.asarray(detector.grid) - value)))
+    return points[k] if math.isclose(points[k].threshold, value, rel_tol=1e-9) else None
 
 
 def matched(points: list[Point], budget: float) -> Point | None:

@@ -56,6 +56,10 @@ def write_json(path: Path, meta: dict, curves, detectors) -> dict:
                                   "operating_point": (lambda p: None if p is None else
                                                       p.as_dict())(
                                       operating_point(curves[d.name], d)),
+                                  "marks": {k: {"threshold": v, "point": (
+                                      lambda p: None if p is None else p.as_dict())(
+                                      operating_point(curves[d.name], d, v))}
+                                      for k, v in d.marks().items()},
                                   "curve": [p.as_dict() for p in curves[d.name]]}
                          for d in detectors},
            "matched": table_rows(curves, detectors)}
@@ -129,16 +133,16 @@ def figures(out: Path, curves, detectors) -> dict[str, Path]:
             y = np.array([_nan(getattr(p, yk)) for p in pts])
             order = np.argsort(x, kind="stable")
             ax.plot(x[order], y[order], "-o", ms=2.5, lw=1.2, color=f"C{i}", label=d.label)
-            op = operating_point(pts, d)
-            if op is not None:
-                ax.plot(_nan(getattr(op, xk)), _nan(getattr(op, yk)), "*", ms=14,
-                        color=f"C{i}", mec="k",
-                        label=f"{d.label}: shipped ({d.operating:g})")
-        if stem == "amoc":
-            ax.set_xscale("symlog", linthresh=0.1)
-        for b in BUDGETS if stem == "amoc" else ():
-            # a budget per descent in per-hour units, at the mean descent (~760 s)
-            ax.axvline(b * 3600.0 / 760.0, color="0.5", ls=":", lw=1)
+            for (mark, value), sym in zip(d.marks().items(), ("*", "P")):
+                op = operating_point(pts, d, value)
+                if op is not None:
+                    ax.plot(_nan(getattr(op, xk)), _nan(getattr(op, yk)), sym, ms=14,
+                            color=f"C{i}", mec="k", label=f"{d.label}: {mark} ({value:g})")
+        # both false-alarm axes log-scaled near 0, where every useful point sits
+        ax.set_xscale("symlog", linthresh=0.1 if stem == "amoc" else 0.01)
+        for b in BUDGETS:
+            # a budget per descent; per hour at the mean descent (~760 s)
+            ax.axvline(b * 3600.0 / 760.0 if stem == "amoc" else b, color="0.5", ls=":", lw=1)
         ax.set(xlabel=xl, ylabel=yl, title=title)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -156,10 +160,13 @@ def _nan(x):
 CAPTIONS = {
     "roc": "Run-level ROC: each point one threshold. x: share of nominal and benign-fault "
            "runs with any alarm; y: share of failed runs alarmed after the fault's onset and "
-           "before the failure. Stars: the shipped configuration (config/demo.yaml).",
+           "before the failure; x log-scaled above 0.01, dotted at 1 per 100 and per 10 runs. "
+           "Stars: the shipped configuration (config/demo.yaml); plus: the warning_sigma "
+           "calibrated on the nominal training runs.",
     "amoc": "AMOC: mean lead time before the failure (detected failed runs) against false "
             "alarms per hour of nominal flight (alarms before a fault's onset included). "
-            "Dotted: 1 false alarm per 100 and per 10 descents. Stars: shipped.",
+            "Dotted: 1 false alarm per 100 and per 10 descents. Stars: shipped; plus: "
+            "calibrated.",
 }
 
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -120,6 +120,21 @@ def draw_scenarios(n: int, seed: int, draws: tuple[FaultDraw, ...] = DEFAULT_DRA
                         dispersed(base, sim_seed, name=f"run{i:04d}", faults=faults,
                                   thrust_bias=bias)))
     return runs
+
+
+def nominal_flight_scenarios(n: int, seed: int, draws: tuple[FaultDraw, ...] = DEFAULT_DRAWS
+                             ) -> list[Scenario]:
+    """Return runs of what must not alarm (the harmless draws, in their shares).
+
+    What ``falm calibrate`` is given in the campaign: nominal flight, benign
+    transients included, from seeds the scored runs never use (the campaign's seed
+    mixed with a constant, as :func:`training_scenarios`).
+    """
+    harmless = tuple(d for d in draws if not d.harmful)
+    total = sum(d.share for d in harmless)
+    harmless = tuple(replace(d, share=d.share / total) for d in harmless)
+    seq = int(np.random.SeedSequence([seed, 104729]).generate_state(1)[0])
+    return [r.scenario for r in draw_scenarios(n, seq, harmless)]
 
 
 def training_scenarios(n: int, seed: int, base: Scenario = SUCCESS) -> list[Scenario]:

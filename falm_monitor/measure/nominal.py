@@ -66,11 +66,13 @@ def correlation_time(t: np.ndarray, x: np.ndarray) -> float:
 
 
 def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: np.ndarray,
-                   hold_s: float) -> np.ndarray:
-    """Count the warnings at each sigma: runs of ``eligible & (z > sigma)`` lasting ``hold_s``.
+                   hold_s: float, clear_s: float = 0.0) -> np.ndarray:
+    """Count the warnings at each sigma, as the warning machine raises them.
 
-    A run counts once, when it has held for ``hold_s`` (the warning machine's
-    raise rule); ``z = alpha / alpha_se``.
+    The condition is ``eligible & (z > sigma)`` (``z = alpha / alpha_se``). A run
+    of it raises a warning once it has held for ``hold_s``; a raised warning
+    clears only after the condition has been off for ``clear_s`` (measured on
+    the samples), so a run before that raises nothing new.
     """
     t = np.asarray(t, dtype=float)
     z = np.where(eligible, np.asarray(z, dtype=float), -math.inf)
@@ -81,8 +83,37 @@ def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: n
             continue
         edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
         starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-        out[i] = int((t[ends] - t[starts] >= hold_s).sum())
+        held = t[ends] - t[starts] >= hold_s
+        if clear_s <= 0.0:
+            out[i] = int(held.sum())
+            continue
+        n, raised, last_end = 0, False, -1
+        for a, b, h in zip(starts.tolist(), ends.tolist(), held.tolist()):
+            # off from sample last_end + 1 to a - 1: cleared if that lasted clear_s
+            if raised and a - 1 > last_end and t[a - 1] - t[last_end + 1] >= clear_s:
+                raised = False
+            if not raised and h:
+                n += 1
+                raised = True
+            last_end = b
+        out[i] = n
     return out
+
+
+#: the sigma grid of the choice, and the margin added to the smallest that meets a target
+SIGMAS = np.round(np.arange(2.0, 40.0001, 0.25), 2)
+MARGIN = 0.5
+
+
+def choose_sigma(counts: np.ndarray, allowed: float) -> float:
+    """Return the warning_sigma for at most ``allowed`` warnings (counts on :data:`SIGMAS`).
+
+    The smallest grid sigma whose count is within ``allowed``, plus :data:`MARGIN`
+    (the smallest is chosen on the same data it is scored on: optimistic); NaN
+    when none is.
+    """
+    met = np.flatnonzero(np.asarray(counts) <= allowed)
+    return float(SIGMAS[met[0]]) + MARGIN if len(met) else math.nan
 
 
 def poisson_upper(count: int, exposure: float, conf: float = 0.95) -> float:
