@@ -147,7 +147,7 @@ def pool_batch(t: np.ndarray, x: np.ndarray, upd: np.ndarray, prior: np.ndarray,
         return est, pool
     tv, xv = t[r], x[r]
     fv = np.empty(len(r))
-    wv = np.empty(len(r))
+    wv = np.full(len(r), math.nan)  # the pool's weight: only where a run or block ends
     back = np.flatnonzero(tv[1:] < tv[:-1]) + 1
     restart0 = not tv[0] >= pool[2]
     bounds = np.concatenate([[0], back, [len(r)]]).tolist()
@@ -157,10 +157,15 @@ def pool_batch(t: np.ndarray, x: np.ndarray, upd: np.ndarray, prior: np.ndarray,
         else:  # restart at the prior
             f0, wt0, t0 = float(prior[r[a]]), w0, float(tv[a])
         _pool_run(tv[a:b], xv[a:b], f0, wt0, t0, pool_s, fv[a:b], wv[a:b])
-    idx = np.searchsorted(r, np.arange(M), side="right") - 1
-    np.copyto(est, fv[np.maximum(idx, 0)])
-    if idx[0] < 0:
-        est[idx < 0] = pool[0]
+    if len(r) == M:  # every row updated (the usual case)
+        est = fv
+    else:  # the pool after each row: forward fill from the rows that updated it
+        idx = np.zeros(M, dtype=np.intp)
+        idx[r] = np.arange(1, len(r) + 1)
+        np.maximum.accumulate(idx, out=idx)
+        np.copyto(est, fv[np.maximum(idx - 1, 0)])
+        if idx[0] == 0:
+            est[idx == 0] = pool[0]
     return est, (float(fv[-1]), float(wv[-1]), float(tv[-1]))
 
 
@@ -191,7 +196,8 @@ def _pool_run(tv, xv, f0, wt0, t0, pool_s, fv, wv) -> None:
         num = np.cumsum(w[lo:hi] * xv[lo:hi] * inv)
         num += num0
         np.divide(num, den, out=fv[lo:hi])
-        np.divide(den, inv, out=wv[lo:hi])
+        # the weight is needed where a block ends (the next block, the pool's end)
+        wv[hi - 1] = den[-1] / inv[-1]
         num0, den0, t0 = float(num[-1] / inv[-1]), float(wv[hi - 1]), float(tv[hi - 1])
         lo = hi
 
