@@ -169,7 +169,8 @@ def warning_story(name: str, summary: dict, folder: Path, config) -> str:
     if not warns:
         return f"[ok] {name} descent: no warning"
     said = []
-    for a, _b in warns[:3]:
+    limit = est.amplitude_limit or est.divergence_factor * est.amplitude_floor
+    for a, b in warns[:3]:
         near = ok & (t >= a - est.hold_s - 1e-9) & (t <= a + 1e-9)
         zmax = float(z[near].max()) if near.any() else math.nan
         norm = float(np.exp(d["log_norm"][near]).max()) if near.any() else math.nan
@@ -177,8 +178,11 @@ def warning_story(name: str, summary: dict, folder: Path, config) -> str:
             said.append(f"at {a:.1f} s its error grew {zmax:.1f} standard errors (||dX|| up to "
                         f"{norm:.2f})")
         else:  # not the slope test: an alarm condition while a phase change settled
-            said.append(f"at {a:.1f} s an alarm condition while the phase change settled "
-                        f"(shown as a warning, doc/alarm.md)")
+            during = (t >= a - 1e-9) & (t <= b + 1e-9)
+            top = float(np.exp(d["log_norm"][during]).max()) if during.any() else math.nan
+            said.append(f"at {a:.1f}-{b:.1f} s an alarm condition while the phase change "
+                        f"settled, shown as a warning by design (||dX|| up to {top:.2f}; the "
+                        f"divergence limit is {limit:g})")
     return f"[--] {name} descent warned: " + "; ".join(said)
 
 

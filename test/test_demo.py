@@ -101,6 +101,36 @@ def test_demo_claims(demo_dir):
         assert (demo_dir / "bags" / name / "metadata.yaml").exists()
 
 
+def test_the_warning_story_is_what_the_indicators_show(demo_dir):
+    """The demo's measured account of each run's warnings, against the files it reads."""
+    import json
+    import math
+
+    import numpy as np
+
+    from falm_monitor.config import load_config
+    from falm_monitor.demo import demo_config_path, warning_story
+
+    cfg = load_config(demo_config_path())
+    for name in ("successful", "biased", "failed"):
+        folder = demo_dir / "replay" / name
+        s = json.loads((folder / "summary.json").read_text())
+        line = warning_story(name, s, folder, cfg)
+        warned = s["warning_intervals_since_start"]
+        if name == "failed":
+            d = np.genfromtxt(folder / "indicators.csv", delimiter=",", names=True)
+            t = d["t"] - s["t_start"]
+            ok = (d["valid"] > 0) & (d["log_norm"] > math.log(cfg.estimator.warning_floor))
+            before = ok & (t < s["alarm_intervals_since_start"][0][0])
+            zmax = np.nanmax(d["alpha"][before] / d["alpha_se"][before])
+            early = warned and warned[0][0] < s["alarm_intervals_since_start"][0][0]
+            assert line.startswith("[ok]") == bool(early)
+            if not early:
+                assert f"{zmax:.1f} standard errors" in line
+        else:
+            assert line.startswith("[ok]") == (not warned), line
+
+
 def _replay(tel, tmp_path, name, **changes):
     from falm_monitor.config import load_config
     from falm_monitor.demo import demo_config_path
