@@ -21,6 +21,7 @@ from scipy.signal import lfilter
 
 from falm_monitor.config import EstimatorConfig
 from falm_monitor.estimator import estimate_batch, noise
+from falm_monitor.measure.nominal import textbook_slopes
 
 RATE, DURATION, SEEDS = 30.0, 1000.0, range(900, 924)
 
@@ -48,18 +49,6 @@ def episodes(on: np.ndarray, t: np.ndarray, hold: float) -> int:
     return n
 
 
-def textbook_v(t: np.ndarray, lv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    tc, lc = t - t.mean(), lv - lv.mean()
-
-    def w(a):
-        c = np.concatenate([[0.0], np.cumsum(a)])
-        return c[n:] - c[:-n]
-
-    sx, sy = w(tc), w(lc)
-    dxx, dxy, dyy = w(tc * tc) - sx * sx / n, w(tc * lc) - sx * sy / n, w(lc * lc) - sy * sy / n
-    return dxy / dxx, (dyy - dxy * dxy / dxx) / (n - 2) / dxx
-
-
 def main() -> None:
     cfg = EstimatorConfig(amplitude_floor=1.0)
     n = int(cfg.window_s * RATE) + 1
@@ -75,7 +64,7 @@ def main() -> None:
             res = estimate_batch(t, dx, cfg)
             counts["estimated"] += episodes(res["level"] >= 1, t, 0.0)
             norm = np.linalg.norm(dx, axis=1)
-            a, v = textbook_v(t, np.log(norm), n)
+            a, v = textbook_slopes(t, np.log(norm), n)
             tt, above = t[n - 1:], norm[n - 1:] > cfg.warning_floor
             for name, f in (("textbook", 1.0), ("fixed", f_fixed)):
                 on = (a > cfg.warning_sigma * np.sqrt(v * f)) & above

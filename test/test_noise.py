@@ -21,6 +21,7 @@ from props import examples
 
 from falm_monitor.config import EstimatorConfig
 from falm_monitor.estimator import estimate_batch, noise
+from falm_monitor.measure.nominal import textbook_slopes
 
 SETTINGS = settings(max_examples=examples(150), deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
@@ -134,19 +135,6 @@ def null_run(seed: int, tau: float, duration: float = 1500.0):
     return t, np.array([0.5, 0.0, 0.0]) + wander + rng.normal(0.0, 0.01, z.shape)
 
 
-def textbook_t(t: np.ndarray, lv: np.ndarray, n: int) -> np.ndarray:
-    """alpha / sqrt(s2 / dxx) of every n-sample window, independent samples assumed."""
-    tc, lc = t - t.mean(), lv - lv.mean()
-
-    def w(a):
-        c = np.concatenate([[0.0], np.cumsum(a)])
-        return c[n:] - c[:-n]
-
-    sx, sy = w(tc), w(lc)
-    dxx, dxy, dyy = w(tc * tc) - sx * sx / n, w(tc * lc) - sx * sy / n, w(lc * lc) - sy * sy / n
-    return dxy / dxx / np.sqrt((dyy - dxy * dxy / dxx) / (n - 2) / dxx)
-
-
 @pytest.mark.parametrize("tau", [0.3, 2.0, 10.0, 30.0])
 def test_estimated_error_matches_the_slopes_spread_on_null_data(tau):
     """After the pool's warm-up alpha / alpha_se spreads like a unit normal (0.8-1.25),
@@ -157,5 +145,6 @@ def test_estimated_error_matches_the_slopes_spread_on_null_data(tau):
     late = (t > 300.0) & res["valid"]
     z = res["alpha"][late] / res["alpha_se"][late]
     assert 0.8 < np.std(z) < 1.25
-    plain = textbook_t(t, np.log(np.linalg.norm(dx, axis=1)), int(cfg.window_s * RATE))
+    a, v = textbook_slopes(t, np.log(np.linalg.norm(dx, axis=1)), int(cfg.window_s * RATE))
+    plain = a / np.sqrt(v)
     assert np.std(plain[t[299:] > 300.0]) > 2.5

@@ -123,6 +123,25 @@ def poisson_upper(count: int, exposure: float, conf: float = 0.95) -> float:
     return float(chi2.ppf(conf, 2 * count + 2)) / 2.0 / exposure
 
 
+def textbook_slopes(t: np.ndarray, lv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return the slope and its textbook variance ``s2 / dxx`` of every ``n``-row window.
+
+    Independent samples assumed: the baseline the warning's measured standard
+    error is compared with (``bench/warning_null.py``, ``test/test_noise.py``).
+    Centred once, then sliding sums; row ``k`` of the output is the window ending
+    at row ``k + n - 1``.
+    """
+    tc, lc = t - t.mean(), lv - lv.mean()
+
+    def w(a):
+        c = np.concatenate([[0.0], np.cumsum(a)])
+        return c[n:] - c[:-n]
+
+    sx, sy = w(tc), w(lc)
+    dxx, dxy, dyy = w(tc * tc) - sx * sx / n, w(tc * lc) - sx * sy / n, w(lc * lc) - sy * sy / n
+    return dxy / dxx, (dyy - dxy * dxy / dxx) / (n - 2) / dxx
+
+
 def quantile(x: np.ndarray, q: float) -> float:
     """Return the ``q`` quantile of the finite values of ``x`` (NaN when none)."""
     x = np.asarray(x, dtype=float)
