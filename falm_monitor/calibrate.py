@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .cli import HelpFormatter
-from .config import EstimatorConfig, MonitorConfig
+from .config import EstimatorConfig, MonitorConfig, element_weights
 from .config.files import config_to_yaml
 from .core.association import Clock
 from .core.frames import check_frames
@@ -145,13 +145,18 @@ def measure_logs(logs: list[Nominal]) -> dict:
     return out
 
 
-def propose(logs: list[Nominal], stats: dict, config: MonitorConfig, tolerances: bool
-            ) -> tuple[MonitorConfig, dict]:
-    """Return the proposed configuration and the figures behind it (no warning_sigma yet)."""
+def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
+            user_weights: list[float] | None) -> tuple[MonitorConfig, dict]:
+    """Return the proposed configuration and the figures behind it (no warning_sigma yet).
+
+    ``user_weights``: the weights the command line gave (``--tolerance``), kept.
+    """
     comps = list(config.components)
-    weights = ([float(w) for w in config.weights] if tolerances
+    tolerances = user_weights is not None
+    weights = ([float(w) for w in user_weights] if tolerances
                else [1.0 / stats[c]["scale"] if stats[c]["scale"] > 0 else 1.0 for c in comps])
-    w_el = _element_weights(logs[0], comps, weights)
+    w_el = np.array(element_weights(MonitorConfig.from_flat({**config.to_flat(),
+                                                             "weights": weights})))
     norms = np.concatenate([np.linalg.norm(n.dx * w_el, axis=1) for n in logs])
     p999, p50 = nominal.quantile(norms, 0.999), nominal.quantile(norms, 0.5)
     floor = 1.25 * p999
@@ -176,14 +181,9 @@ def _nice(x: float) -> float:
     return float(f"{x:.3g}")
 
 
-def _element_weights(n: Nominal, comps: list[str], weights: list[float]) -> np.ndarray:
-    of = _component_of(n.labels)
-    return np.array([weights[comps.index(c)] for c in of])
-
-
 def z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return alpha / alpha_se, where the warning could fire, and ||dX|| (proposed config)."""
-    w = _element_weights(n, list(cfg.components), [float(x) for x in cfg.weights])
+    w = np.array(element_weights(cfg))
     est: EstimatorConfig = cfg.estimator
     res = estimate_batch(n.t, n.dx * w, est)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -221,12 +221,15 @@ def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
 
 
 def split(logs: list[Path], holdout: float) -> tuple[list[int], list[int]]:
-    """Return the calibration and held-out logs' indices (every ``1/holdout``-th held out)."""
+    """Return the calibration and held-out logs' indices.
+
+    Every ``1/holdout``-th log (sorted by path) is held out; at least one of two or more.
+    """
     order = sorted(range(len(logs)), key=lambda i: str(logs[i]))
     if not holdout > 0.0 or len(logs) < 2:
         return order, []
     every = max(int(round(1.0 / holdout)), 2)
-    held = [i for k, i in enumerate(order) if k % every == every - 1]
+    held = [i for k, i in enumerate(order) if k % every == every - 1] or [order[-1]]
     return [i for i in order if i not in held], held
 
 
@@ -245,7 +248,13 @@ def run(args: argparse.Namespace) -> int:
     cal_i, held_i = split(args.logs, args.holdout)
     cal, held = [logs[i] for i in cal_i], [logs[i] for i in held_i]
     stats = measure_logs(cal)
-    cfg, fig = propose(cal, stats, logs[0].config, tolerances)
+    flat = [c for c, s in stats.items() if not s["scale"] > 0.0]
+    if flat and not tolerances:
+        raise InputError(f"component {', '.join(flat)}: the nominal error is 0 on every "
+                         "sample (state and reference carry the same values?): leave it out "
+                         "of --components, or give --tolerance")
+    cfg, fig = propose(cal, stats, logs[0].config,
+                       list(config.weights) if tolerances else None)
     sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
     cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
     result = {
@@ -299,7 +308,7 @@ def summary_lines(r: dict) -> list[str]:
                      f" false warnings per hour: that takes {need:.3g} h without one")
     for name, a in (("calibration", cal), ("held-out", held)):
         if a is None:
-            lines.append("  held-out: none (one log, or --holdout 0): the rate is unchecked")
+            lines.append("  held-out: none (a single log, or --holdout 0): the rate is unchecked")
             continue
         lines.append(f"  {name}: {a['false_warnings']} false warnings in {a['hours']:.2f} h "
                      f"({a['per_hour']:.3g}/h; 95 % upper bound {a['per_hour_95_upper']:.3g}/h; "
@@ -332,8 +341,11 @@ def _page(folder: Path, r: dict, cal: list[Nominal], cfg: MonitorConfig) -> None
     ax[0].set(xlabel="nominal ||dX|| (proposed weights)", ylabel="samples")
     of = np.array(_component_of(cal[0].labels))
     for c in r["components"]:
-        vals = np.concatenate([n.dx[:, of == c].ravel() for n in cal])
-        ax[1].hist(vals / r["components"][c]["scale"], bins=80, histtype="step", label=c)
+        scale = r["components"][c]["scale"]
+        vals = np.concatenate([n.dx[:, of == c].ravel() for n in cal]) / (scale or 1.0)
+        vals = vals[np.isfinite(vals)]
+        if len(vals) and vals.min() < vals.max():
+            ax[1].hist(vals, bins=80, histtype="step", label=c)
     ax[1].set(xlabel="element error / its scale", ylabel="samples", yscale="log")
     ax[1].legend()
     z = np.concatenate(zs)

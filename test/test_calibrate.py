@@ -158,3 +158,25 @@ def test_warning_counts_follow_the_machine_s_clear_time():
     on = np.ones(12, bool)
     assert nominal.warning_counts(t, z, on, np.array([1.0]), 1.0, 3.0).tolist() == [1]
     assert nominal.warning_counts(t, z, on, np.array([1.0]), 1.0, 1.0).tolist() == [2]
+
+
+def test_split_by_log_holds_out_at_least_one_and_a_zero_error_component_is_refused(
+        calibrated, tmp_path, capsys):
+    from falm_monitor.calibrate import split
+
+    logs = [Path(f"/l{i}") for i in range(7)]
+    cal, held = split(logs, 0.3)
+    assert held == [2, 5] and sorted(cal + held) == list(range(7))
+    assert split(logs[:2], 0.3) == ([0], [1]) and split(logs[:1], 0.3) == ([0], [])
+    assert split(logs, 0.0) == (list(range(7)), [])
+    bags, _, _ = calibrated
+    rc = main(["calibrate", *map(str, bags[:2]), "--state-topic", "/s", "--reference-topic",
+               "/r", "--components", "position,attitude", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "attitude: the nominal error is 0" in err and err.count("\n") == 1
+    rc = main(["calibrate", *map(str, bags[:2]), "--state-topic", "/s", "--reference-topic",
+               "/r", "--tolerance", "position=0.5,attitude=0.1", "--out", str(tmp_path / "t"),
+               "--quiet"])
+    assert rc == 0
+    r = json.loads((tmp_path / "t" / "calibration.json").read_text())
+    assert r["proposed"]["weights"] == [2.0, 10.0]  # the tolerances' weights, kept
