@@ -77,6 +77,7 @@ class Nominal:
                  labels: list[str], notes: list[str]) -> None:
         self.log, self.t, self.dx, self.config = log, t, dx, config
         self.labels, self.notes = labels, notes
+        self.z_cache: dict = {}  # z_series by configuration (warning_sigma left out)
 
     @property
     def hours(self) -> float:
@@ -182,7 +183,17 @@ def _nice(x: float) -> float:
 
 
 def z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return alpha / alpha_se, where the warning could fire, and ||dX|| (proposed config)."""
+    """Return alpha / alpha_se, where the warning could fire, and ||dX|| (proposed config).
+
+    None of them depends on warning_sigma: computed once per log and configuration.
+    """
+    key = repr(sorted((k, v) for k, v in cfg.to_flat().items() if k != "warning_sigma"))
+    if key not in n.z_cache:
+        n.z_cache[key] = _z_series(n, cfg)
+    return n.z_cache[key]
+
+
+def _z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     w = np.array(element_weights(cfg))
     est: EstimatorConfig = cfg.estimator
     res = estimate_batch(n.t, n.dx * w, est)
