@@ -15,6 +15,7 @@ ROS_SETUP ?= $(firstword $(wildcard /opt/ros/jazzy/setup.bash))
 ROS_REQS  := $(wildcard $(dir $(ROS_SETUP))requirements.txt)
 DEMO_STAMP := $(VENV)/.demo-stamp
 TEST_STAMP := $(VENV)/.test-stamp
+BENCH_STAMP := $(VENV)/.bench-stamp
 FULL_STAMP := $(FULL)/.fullros-stamp
 PIP = $(1)/bin/python -m pip install --quiet --disable-pip-version-check
 # the PyPI run: nothing of a sourced ROS (its Python path, libraries) leaks in
@@ -42,6 +43,11 @@ $(DEMO_STAMP): setup.py setup.cfg package.xml | $(BIN)/python
 $(TEST_STAMP): setup.py setup.cfg package.xml | $(BIN)/python
 	$(call PIP,$(VENV)) -e ".[test,ros]"
 	@touch $@ $(DEMO_STAMP)
+
+# the benchmarks: the tests' packages and evo (the peer tool the replay is timed against)
+$(BENCH_STAMP): $(TEST_STAMP)
+	$(call PIP,$(VENV)) -e ".[test,ros,bench]"
+	@touch $@
 
 # a venv without PyPI's ROS, for a full ROS 2 sourced on top (its rclpy, tf2, launch)
 $(FULL_STAMP): setup.py setup.cfg package.xml $(ROS_REQS)
@@ -76,7 +82,7 @@ test-fullros: $(FULL_STAMP)
 	@. "$(ROS_SETUP)" && export FALM_REQUIRE_FULLROS=1 PATH="$(abspath $(FULL))/bin:$$PATH" \
 		&& $(FULL)/bin/python $(PYTEST) -q -rs -m fullros test
 
-bench: $(TEST_STAMP)
+bench: $(BENCH_STAMP)
 	@$(NO_ROS_ENV) PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python bench/run.py
 
 lint: $(TEST_STAMP)

@@ -36,6 +36,8 @@ setup(
         # (rosdep, package.xml) leave this out: two rclpy builds must never mix.
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7.1.4", "ros-jazzy-common-interfaces",
                 "ros-jazzy-lifecycle-msgs"],
+        # what `make bench` adds: evo, the trajectory tool the replay is timed against
+        "bench": ["evo>=1.28"],
         # what `make test` installs: tests, lint, the optional readers, colcon to build
         # the ament package the node tests launch
         "test": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6.80", "ruff>=0.5", "pyulog>=1.0",

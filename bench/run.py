@@ -279,6 +279,58 @@ def replay() -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _wall(cmd: list[str], repeat: int = 3) -> float:
+    """Best wall time of a command run as a user runs it (a new process each time)."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True, env=env)
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+@section
+def evo() -> None:
+    """falm replay against evo_ape on the same bag and topic pair (ROS 1, ROS 2), wall time."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import mavbag
+
+    print("replay against evo_ape (same bag, same topics, SE(3) alignment; best of 3 runs)")
+    evo_ape = shutil.which("evo_ape")
+    falm = shutil.which("falm")
+    if evo_ape is None or falm is None:
+        print("  evo_ape not installed (pip install evo, the bench extra): skipped")
+        MISSED.append("evo: not installed")
+        return
+    tmp = Path(tempfile.mkdtemp(prefix="falm-bench-evo-"))
+    cases = [("ROS 1", "ros1", "receive", "bag"),
+             ("ROS 1 merged offline", "ros1", "merged", "bag"),
+             ("ROS 2 mcap", "mcap", "receive", "bag2"),
+             ("ROS 2 sqlite3", "sqlite3", "receive", "bag2")]
+    for name, kind, order, evo_kind in cases:
+        log = mavbag.write(tmp / f"{kind}-{order}{'.bag' if kind == 'ros1' else ''}", kind,
+                           order=order)
+        n = 6600 * 2
+        t_evo = _wall([evo_ape, evo_kind, str(log), mavbag.GT, mavbag.EST, "-a"])
+        t_falm = _wall([falm, "replay", str(log), "--state-topic", mavbag.EST,
+                        "--reference-topic", mavbag.GT, "--components", "position,attitude",
+                        "--align", "se3", "--out", str(tmp / "out"), "--overwrite", "--quiet"])
+        t_list = _wall([falm, "replay", str(log), "--list"])
+        report(f"{name}: evo_ape bag{'2' if evo_kind == 'bag2' else ''} -a", t_evo, "s")
+        report(f"{name}: falm replay --align se3 ({n:,} messages of 26,400)", t_falm, "s")
+        report(f"{name}: falm replay --list", t_list, "s")
+        report(f"{name}: falm / evo_ape wall time", t_falm / t_evo, "", "<= 1.0")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
 @section
 def mc() -> None:
     """1000-realisation exact-protocol study vs a solve_ivp loop: time and accuracy."""

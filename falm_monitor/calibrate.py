@@ -46,7 +46,7 @@ from .interfaces import AlignMode
 from .io.bags import BagReadError
 from .io.outputs import RunOutput, write_text_atomic
 from .io.probe import check_overlap, probe
-from .io.reading import read_chunks, resolve
+from .io.reading import ChunkTape, read_chunks, resolve
 from .measure import nominal
 from .options import add_config_arguments, config_of
 from .replay import _fit_offline, open_source
@@ -94,11 +94,15 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
         check_overlap(pr, cfg)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(cfg, pr.state_frame, pr.reference_frame, pr.tf)
-        if cfg.align != AlignMode.NONE:
-            pipe = MonitorPipeline(cfg, _fit_offline(src, cfg, plan), clock=Clock.STAMP)
+        chunks = read_chunks(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices)
+        if cfg.align != AlignMode.NONE:  # the fit's chunks kept for the pass below
+            tape = ChunkTape(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices)
+            pipe = MonitorPipeline(cfg, _fit_offline(tape.first(), cfg, pipe.frames_table),
+                                   clock=Clock.STAMP, frames=pipe.frames_table)
+            chunks = tape.second()
         ts, dxs, notes, last = [], [], list(src.notes), None
         try:
-            for ch in read_chunks(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices):
+            for ch in chunks:
                 last = ch
                 p = perturbations(pipe, ch.state, ch.reference, ch.tf)
                 if p is None:

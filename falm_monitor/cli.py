@@ -49,7 +49,22 @@ class _Parser(argparse.ArgumentParser):
         self.exit(ExitCode.ERROR, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _chosen(argv: Sequence[str]) -> str | None:
+    """Return the subcommand ``argv`` names (its first word that is not an option)."""
+    names = {name for name, _, _ in _SUBCOMMANDS}
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in names else None
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """Return the ``falm`` parser; with ``argv``, only the subcommand it names gets options.
+
+    A subcommand's module is imported only when it runs (or ``argv`` is None: all of
+    them, for the tests and the documentation): ``falm replay`` must not pay for the
+    campaign's scipy.stats or the fleet's Dask at every start.
+    """
     import importlib
 
     parser = _Parser(
@@ -58,7 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"falm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    chosen = None if argv is None else _chosen(argv)
     for name, module, help_text in _SUBCOMMANDS:
+        if argv is not None and name != chosen:
+            sub.add_parser(name, help=help_text, add_help=False)
+            continue
         mod = importlib.import_module(module)
         # the module's first docstring line, without its reST markup
         desc = (mod.__doc__ or "").split("\n")[0].replace("``", "")
@@ -69,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     run: Callable[[argparse.Namespace], int] | None = getattr(args, "_run", None)
     if run is None:

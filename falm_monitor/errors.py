@@ -18,6 +18,18 @@ class ExitCode(IntEnum):
     INCOMPLETE = 3  # a log was damaged part-way: results cover its readable prefix
 
 
+def short(name: str, limit: int = 40) -> str:
+    """Return a name (a topic, a frame) cut in the middle to ``limit`` characters.
+
+    A message echoing what it was given must stay one short line; both ends of a
+    name are what tells it apart.
+    """
+    if len(name) <= limit:
+        return name
+    head = (limit - 3) // 2
+    return name[:head] + "..." + name[len(name) - (limit - 3 - head):]
+
+
 class FalmError(Exception):
     """Base of the project's expected errors (bad input, bad usage).
 

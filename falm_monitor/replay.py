@@ -20,11 +20,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from .adapters import FrameTable
 from .adapters.cdr import header_first
 from .cli import HelpFormatter
 from .config import MonitorConfig
@@ -41,9 +42,10 @@ from .interfaces import (
 from .io.bags import BagReadError, BagSource, open_log, sniff
 from .io.outbag import OutputBag
 from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
-from .io.probe import check_blank, check_overlap, probe
-from .io.reading import Plan, list_topics, read_chunks, resolve
-from .io.summary import Stats, build_summary, diagnose, format_summary, rank_runs, write_junit
+from .io.probe import check_blank, check_overlap, check_planar, probe
+from .io.reading import Chunk, ChunkTape, Plan, list_topics, read_chunks, resolve
+from .io.summary import Stats, build_summary, diagnose, write_junit
+from .io.terminal import format_summary, rank_runs
 from .io.ulog import UlogSource, open_ulog
 from .options import add_config_arguments, add_output_arguments, config_of
 
@@ -69,12 +71,17 @@ def _phase_header(info) -> bool:
     return header_first(info.msgtype, text)
 
 
-def _fit_offline(src, config: MonitorConfig, plan: Plan) -> Alignment:
-    """Fit ``align`` on the matched positions of the fit window (the whole overlap: 0)."""
-    pipe = MonitorPipeline(config, clock=Clock.STAMP)
+def _fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTable
+                 ) -> Alignment:
+    """Fit ``align`` on the matched positions of the fit window (the whole overlap: 0).
+
+    ``chunks``: the log's first pass (:meth:`~.io.reading.ChunkTape.first`), read with
+    the frame codes of ``frames``.
+    """
+    pipe = MonitorPipeline(config, clock=Clock.STAMP, frames=frames)
     pos_s, pos_r, q0 = [], [], None
     t_end = None
-    for ch in read_chunks(src, config, plan, pipe.frames_table, pipe.perturbation.indices):
+    for ch in chunks:
         m = match_arrays(pipe, ch.state, ch.reference, ch.tf)
         if m is None or not len(m.idx):
             continue
@@ -98,9 +105,12 @@ def _fit_offline(src, config: MonitorConfig, plan: Plan) -> Alignment:
                          state_quat0=q0[0] if q0 else None, ref_quat0=q0[1] if q0 else None)
 
 
-def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, out: Path,
+def _replay_into(src, chunks: Iterable[Chunk], plan: Plan, pipe: MonitorPipeline, out: Path,
                  write_bag: bool, progress: bool) -> tuple[Stats, int, BagReadError | None]:
-    """Run the main pass: chunks through the pipeline into the run folder."""
+    """Run the main pass: ``chunks`` through the pipeline into the run folder.
+
+    The chunks were read with ``pipe.frames_table``'s frame codes.
+    """
     stats = Stats(log_floor=pipe.estimator.params.alarm.log_floor)
     claimed = _claimed(src, plan)
     bar = None
@@ -128,12 +138,11 @@ def _replay_into(src, config: MonitorConfig, plan: Plan, pipe: MonitorPipeline, 
             obag = obag_cm.__enter__() if obag_cm is not None else None
             last = None
             try:
-                for ch in read_chunks(src, config, plan, pipe.frames_table,
-                                      pipe.perturbation.indices):
+                for ch in chunks:
                     read += ch.n_read
                     last = ch
                     if stats.t_log is None and len(ch.state):
-                        stats.t_log = _first_stamp(ch.state, config)
+                        stats.t_log = _first_stamp(ch.state, pipe.config)
                     if len(ref_steps) < 1000 and len(ch.reference):
                         rt = ch.reference.t[np.isfinite(ch.reference.t)]
                         if ref_last is not None and len(rt):
@@ -188,10 +197,14 @@ def _first_stamp(state, config: MonitorConfig) -> float | None:
 
 
 def _claimed(src, plan: Plan) -> int:
+    """Return the messages the log claims on the replayed topics.
+
+    Each topic counted once: one TF topic can be both state and reference.
+    """
+    topics = dict.fromkeys((plan.state_topic, plan.reference_topic))
     if isinstance(src, UlogSource):
-        return sum(src.topics[t] for t in (plan.state_topic, plan.reference_topic))
-    return sum(src.claimed.get(t, 0) for t in (plan.state_topic, plan.reference_topic,
-                                               *plan.tf_topics))
+        return sum(src.topics[t] for t in topics)
+    return sum(src.claimed.get(t, 0) for t in (*topics, *plan.tf_topics))
 
 
 def _nothing_computed(summary: dict, config: MonitorConfig, warnings: list[str]) -> str:
@@ -241,16 +254,21 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         check_overlap(pr, config)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
-        blank = check_blank(pr, config, set(explicit))
-        if blank:
-            src.notes.append(blank)
+        for note in (check_blank(pr, config, set(explicit)), check_planar(pr, config)):
+            if note:
+                src.notes.append(note)
         alignment = NO_ALIGNMENT
-        if config.align != AlignMode.NONE:
-            alignment = _fit_offline(src, config, plan)
-            pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP)
+        chunks: Iterable[Chunk] = read_chunks(src, config, plan, pipe.frames_table,
+                                              pipe.perturbation.indices)
+        if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
+            tape = ChunkTape(src, config, plan, pipe.frames_table, pipe.perturbation.indices)
+            alignment = _fit_offline(tape.first(), config, pipe.frames_table)
+            pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP,
+                                   frames=pipe.frames_table)
+            chunks = tape.second()
         if plan.phase_topic:
             pipe.phase_header = _phase_header(src.topics[plan.phase_topic])
-        stats, read, damage = _replay_into(src, config, plan, pipe, run.path, write_bag,
+        stats, read, damage = _replay_into(src, chunks, plan, pipe, run.path, write_bag,
                                            progress)
         claimed = _claimed(src, plan)
         if read == 0 and claimed > 0 and damage is None:
@@ -279,8 +297,6 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         if getattr(src, "damaged", ""):
             summary.update(status="incomplete", complete=False,
                            incomplete_reason=src.damaged)
-        if not alignment.identity:
-            warnings.insert(0, alignment.describe())
         summary["warnings"] = warnings
         if not summary["n_valid"]:
             kept = {k: summary[k] for k in FAILED_KEEPS if k in summary}

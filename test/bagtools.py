@@ -85,6 +85,13 @@ def tf_message(ts, transforms):
         transforms=[transform(ts, *tr) for tr in transforms])
 
 
+def twist_stamped(ts, t, vel, rate, frame="base_link"):
+    T = ts.types
+    return T["geometry_msgs/msg/TwistStamped"](
+        header=header(ts, t, frame),
+        twist=T["geometry_msgs/msg/Twist"](linear=_v3(ts, vel), angular=_v3(ts, rate)))
+
+
 def imu(ts, t, quat, rate, frame="imu_link"):
     T = ts.types
     return T["sensor_msgs/msg/Imu"](
@@ -94,13 +101,13 @@ def imu(ts, t, quat, rate, frame="imu_link"):
         linear_acceleration_covariance=np.zeros(9))
 
 
-def navsatfix(ts, t, lat, lon, alt, status=0, frame="gps"):
+def navsatfix(ts, t, lat, lon, alt, status=0, frame="gps", service=1, cov_type=0):
     T = ts.types
     return T["sensor_msgs/msg/NavSatFix"](
         header=header(ts, t, frame),
-        status=T["sensor_msgs/msg/NavSatStatus"](status=status, service=1),
+        status=T["sensor_msgs/msg/NavSatStatus"](status=status, service=service),
         latitude=lat, longitude=lon, altitude=alt, position_covariance=np.zeros(9),
-        position_covariance_type=0)
+        position_covariance_type=cov_type)
 
 
 def write_bag2(path: Path, streams: dict, storage: str = "mcap", extra: tuple = ()) -> Path:
@@ -128,18 +135,29 @@ def write_bag2(path: Path, streams: dict, storage: str = "mcap", extra: tuple = 
     return Path(path)
 
 
-def write_bag1(path: Path, streams: dict) -> Path:
-    """A ROS 1 bag (rosbags.rosbag1.Writer) of ROS 1 messages (:data:`TS1`)."""
+def write_bag1(path: Path, streams: dict, merged: bool = False, chunk_bytes: int = 0,
+               compression: str = "") -> Path:
+    """A ROS 1 bag (rosbags.rosbag1.Writer) of ROS 1 messages (:data:`TS1`).
+
+    ``merged``: the topics written one after the other (a bag merged offline), so
+    chunks overlap in time; else in time order, as a recorder writes.
+    ``chunk_bytes``: the chunk size (rosbags' default, 1 MiB, when 0);
+    ``compression``: '', 'bz2' or 'lz4'.
+    """
     from rosbags.rosbag1 import Writer
 
     w = Writer(Path(path))
+    if chunk_bytes:
+        w.chunk_threshold = chunk_bytes
+    if compression:
+        w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
     w.open()
     rows = []
     for topic, (msgtype, msgs) in streams.items():
         c = w.add_connection(topic, msgtype, typestore=TS1)
         rows += [(ns, k, c, bytes(TS1.serialize_ros1(m, msgtype)))
                  for k, (ns, m) in enumerate(msgs)]
-    for ns, _, c, raw in sorted(rows, key=lambda r: (r[0], r[1])):
+    for ns, _, c, raw in (rows if merged else sorted(rows, key=lambda r: (r[0], r[1]))):
         w.write(c, int(ns), raw)
     w.close()
     return Path(path)

@@ -162,7 +162,7 @@ def test_the_offset_hint_is_the_real_offset_and_absolute(tmp_path, capsys):
         assert rc == 2 and err.count("\n") == 1 and len(err) <= 200, err
         hint = float(re.search(r"--time-offset (-?[0-9.]+) \(\+-", err).group(1))
         assert abs(hint - base) < 0.1, err
-        assert ("instead of 100" in err) == bool(given)
+        assert ("not 100" in err) == bool(given)
     rc, _, err = replay([str(tmp_path / "bag"), "--out", str(tmp_path / "o"), *MAV,
                          "--time-offset", f"{hint:.3f}"], capsys)
     assert rc == 0, err

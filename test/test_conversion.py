@@ -4,7 +4,8 @@ Hypothesis draws messages of every supported type with NaN, inf and huge values
 in every field, zero and non-finite quaternions, and every NavSatFix status; the
 two forms must keep the same messages, give the same fields, and reject the rest
 with the same reason. A non-finite quaternion element is rejected, never read as
-the identity; NavSatFix STATUS_UNKNOWN (-2, "not set") is a fix on both paths.
+the identity; NavSatFix STATUS_UNKNOWN (-2, "not set") is a fix on both paths; a
+message whose every compared element is NaN is 'unset', not blamed on one component.
 """
 
 from __future__ import annotations
@@ -41,12 +42,19 @@ def messages(draw):
                           unique=True))
     n = draw(st.integers(1, 12))
     rows = []
+    # a whole message of NaN now and then: nothing set (rule 4, 'unset')
+    unset = draw(st.floats(0.0, 0.6))
     for _ in range(n):
-        def vec(k):
+        blank = draw(st.floats(0.0, 1.0)) < unset
+
+        def vec(k, blank=blank):
+            if blank:
+                return (math.nan,) * k
             return tuple(draw(value()) for _ in range(k)) if draw(st.booleans()) else \
                 tuple(draw(st.floats(-10.0, 10.0)) for _ in range(k))
-        quat = draw(st.one_of(st.just((0.0, 0.0, 0.0, 1.0)), st.just((0.0, 0.0, 0.0, 0.0)),
-                              st.tuples(value(), value(), value(), value())))
+        quat = (math.nan,) * 4 if blank else draw(st.one_of(
+            st.just((0.0, 0.0, 0.0, 1.0)), st.just((0.0, 0.0, 0.0, 0.0)),
+            st.tuples(value(), value(), value(), value())))
         rows.append(dict(t=draw(st.one_of(st.floats(1.0, 1e4), st.sampled_from(BAD[:3]))),
                          pos=vec(3), vel=vec(3), quat=quat, rate=vec(3), arr=vec(1),
                          status=draw(st.sampled_from([-2, -1, 0, 1, 2]))))
@@ -136,6 +144,6 @@ def test_a_twist_that_overflows_in_rotation_is_rejected_on_both_paths():
 
 def test_generated_inputs_hit_every_check():
     """The property test above met each rejection and each kept case (runs after it)."""
-    for name in ("stamp", "quaternion", "position", "velocity", "angular_rate", "no_fix",
-                 "kept", "status_unknown_kept"):
+    for name in ("stamp", "unset", "quaternion", "position", "velocity", "angular_rate",
+                 "no_fix", "kept", "status_unknown_kept"):
         assert SEEN[name] > 0, name

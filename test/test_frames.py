@@ -133,7 +133,7 @@ def test_different_frames_without_tf_are_refused_and_ignore_runs_as_before(tmp_p
     rc, err = run([str(bag), "--out", str(tmp_path / "o"), *ARGS], capsys)
     assert rc == 2 and err.count("\n") == 1
     assert "frame 'map'" in err and "'odom'" in err and "--align se3" in err
-    assert "frame_policy: ignore" in err
+    assert "--frame-policy ignore" in err
     cfg = tmp_path / "c.yaml"
     cfg.write_text("falm_monitor:\n  ros__parameters:\n    frame_policy: ignore\n")
     rc, err = run([str(bag), "--out", str(tmp_path / "o2"), *ARGS, "--config", str(cfg)],
@@ -176,7 +176,12 @@ def test_alignment_recovers_a_known_offset_and_removes_false_alarms(tmp_path, ca
     np.testing.assert_allclose(a["scale"], 1.0 / scale, rtol=1e-9)
     np.testing.assert_allclose(a["translation"], -inv.apply(tr) / scale, atol=1e-8)
     assert a["residual_rms"] < 1e-8 and s["alarm"] is False
-    assert s["warnings"][0].startswith(f"alignment {mode}")
+    # a result of the run: its own field and line, not a warning
+    assert not any("alignment" in w for w in s["warnings"])
+    from falm_monitor.io.terminal import format_summary
+
+    line = next(ln for ln in format_summary(s).splitlines() if ln.startswith("  alignment"))
+    assert line.split()[:2] == ["alignment", f"{mode}:"] and "residual" in line
 
 
 def test_umeyama_against_a_direct_fit_and_degenerate_input():
@@ -276,3 +281,66 @@ def test_tf_rules_static_chain_tolerance_and_no_extrapolation():
     # an out-of-order sample is dropped and counted
     assert not b.add("map", "odom", 10.5, (0, 0, 0), (0, 0, 0, 1))
     assert b.counters.out_of_order == 1
+
+
+def test_aligning_reads_the_log_once_and_a_reread_gives_the_same_run(tmp_path, capsys,
+                                                                     monkeypatch):
+    """The fit's pass keeps its chunks for the replay; past the budget the log is read
+    again. Both give the same files; the first reads each message once."""
+    from falm_monitor.io import bags, reading
+
+    t, ref, st_pos, q, vb = motion(n=1200, seed=5)
+    rot = Rotation.from_rotvec([0.0, 0.0, 0.4])
+    est = rot.apply(st_pos) + [2.0, -1.0, 0.0]
+    bag = bag_of(tmp_path / "bag", t, est, (rot * Rotation.from_quat(q)).as_quat(), vb, ref, q,
+                 "mocap", state_frame="odom")
+    yielded = [0]
+    original = bags.BagSource.messages
+
+    def counted(self, *a, **kw):
+        for m in original(self, *a, **kw):
+            yielded[0] += 1
+            yield m
+
+    monkeypatch.setattr(bags.BagSource, "messages", counted)
+    args = ["--state-topic", "/state", "--reference-topic", "/reference", "--components",
+            "position,attitude", "--align", "se3", "--quiet", "--set", "window_s=2"]
+    outs, reads = {}, {}
+    default = reading.KEEP_MESSAGES
+    for keep in (default, 100):
+        monkeypatch.setattr(reading, "KEEP_MESSAGES", keep)
+        yielded[0] = 0
+        rc, err = run([str(bag), "--out", str(tmp_path / f"o{keep}"), *args], capsys)
+        assert rc == 0, err
+        outs[keep] = ((tmp_path / f"o{keep}" / "indicators.csv").read_bytes(),
+                      json.loads((tmp_path / f"o{keep}" / "summary.json").read_text()))
+        reads[keep] = yielded[0]
+    once, twice = reads[default], reads[100]
+    assert twice - once == 2 * len(t)  # the reread: one more pass over both topics
+    assert once < 3 * len(t)  # one pass (2n) and the probe's head and tail
+    assert outs[default] == outs[100]
+
+
+@pytest.mark.parametrize("case", ["z_up", "optical_named", "z_forward"])
+def test_planar_in_a_frame_whose_z_is_not_up_is_said(tmp_path, capsys, case):
+    """--planar takes x-y as the ground plane: a camera optical frame (z forward, y down),
+    by its name or by where the motion is, gets a warning; a z-up frame none."""
+    t, ref, st_pos, q, vb = motion(n=1500, seed=6)
+    frame = "map"
+    if case != "z_up":  # the same ground motion seen from a forward-looking camera
+        to_optical = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+        ref, st_pos = ref @ to_optical.T, st_pos @ to_optical.T
+        frame = "camera_color_optical_frame" if case == "optical_named" else "cam"
+    bag = bag_of(tmp_path / "bag", t, st_pos, q, vb, ref, q, frame, state_frame=frame)
+    rc, err = run([str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/state",
+                   "--reference-topic", "/reference", "--components", "position",
+                   "--planar", "--quiet"], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    said = [w for w in s["warnings"] if w.startswith("--planar")]
+    if case == "z_up":
+        assert not said, said
+    else:
+        assert len(said) == 1 and len(said[0]) <= 200, said
+        assert ("optical frame" if case == "optical_named" else "spreads most along z") \
+            in said[0]

@@ -98,3 +98,55 @@ def test_every_option_has_help_and_the_help_has_no_markup(name, capsys):
     for action in p._actions:
         if action.dest == "config":
             assert re.search(r"default|without it", action.help), name
+
+
+def test_chunk_tape_keeps_the_first_pass_and_raises_its_damage_after_it(monkeypatch):
+    """Damage met in the fit's pass ends it; the replay's pass gets the same chunks and
+    then the same error, as a single pass would (the prefix replayed, exit 3)."""
+    from types import SimpleNamespace
+
+    from falm_monitor.io import reading
+    from falm_monitor.io.bags import BagReadError
+
+    damage = BagReadError("damaged (CRC)")
+    calls = []
+    a, b = SimpleNamespace(n_read=5), SimpleNamespace(n_read=5)
+
+    def chunks(*args, **kw):
+        calls.append(1)
+        yield a
+        yield b
+        raise damage
+
+    monkeypatch.setattr(reading, "read_chunks", chunks)
+    for keep, want_calls in ((None, 1), (0, 2)):
+        calls.clear()
+        tape = reading.ChunkTape(None, None, None, None, keep=keep)
+        got = []
+        for ch in tape.first():
+            got.append(ch)
+        assert got == [a, b]
+        again = []
+        with pytest.raises(BagReadError) as err:
+            for ch in tape.second():
+                again.append(ch)
+        assert again == [a, b] and err.value is damage
+        assert len(calls) == want_calls and tape.rereads == want_calls - 1
+
+
+def test_a_subcommand_imports_only_its_own_modules():
+    """`falm replay` must not pay at every start for the campaign, the fleet's Dask or
+    scipy.stats: only the chosen subcommand's module is imported."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from falm_monitor.cli import main\n"
+            "try:\n    main(['replay', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('falm_monitor.campaign', "
+            "'falm_monitor.fleet', 'falm_monitor.calibrate', 'scipy.stats', 'dask'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+    # and the full parser (every subcommand) still builds for the help of each
+    assert set(build_parser()._subparsers._group_actions[0].choices) == {
+        n for n, _, _ in _SUBCOMMANDS}

@@ -385,6 +385,50 @@ def test_the_fixture_bags_cases_on_a_bag_the_test_writes(tmp_path, capsys):
                         "geometry_msgs/msg/PoseStamped") in err
 
 
+def test_one_tf_topic_with_two_child_frames_is_state_and_reference(tmp_path, capsys):
+    """An estimate and its ground truth as two child frames of one /tf: compared, and the
+    same run as with each on its own topic (the reference part of a message first)."""
+    n = 900
+    t = 1.7e9 + np.arange(n) * 0.02
+    rng = np.random.default_rng(2)
+    gt = np.stack([0.5 * np.arange(n) * 0.02, np.sin(0.02 * np.arange(n)), np.zeros(n)], 1)
+    est = gt + np.cumsum(0.002 * rng.standard_normal((n, 3)), axis=0)
+
+    def tr(k, child, pos):
+        return (t[k], "world", child, tuple(pos[k]))
+
+    shared = write_bag2(tmp_path / "shared", {"/tf": ("tf2_msgs/msg/TFMessage", [
+        (int(t[k] * 1e9), tf_message(TS2, [tr(k, "base_link", est), tr(k, "base_link_gt", gt)]))
+        for k in range(n)])})
+    apart = write_bag2(tmp_path / "apart", {
+        "/tf_gt": ("tf2_msgs/msg/TFMessage", [(int(t[k] * 1e9), tf_message(
+            TS2, [tr(k, "base_link_gt", gt)])) for k in range(n)]),
+        "/tf_est": ("tf2_msgs/msg/TFMessage", [(int(t[k] * 1e9) + 1, tf_message(
+            TS2, [tr(k, "base_link", est)])) for k in range(n)])})
+    args = ["--state-tf-child", "base_link", "--reference-tf-child", "base_link_gt",
+            "--components", "position", "--tolerance", "position=0.05", "--quiet"]
+    rc, _, err = replay([str(shared), "--out", str(tmp_path / "o1"), "--state-topic", "/tf",
+                         "--reference-topic", "/tf", *args], capsys)
+    assert rc == 0, err
+    rc, _, err = replay([str(apart), "--out", str(tmp_path / "o2"), "--state-topic", "/tf_est",
+                         "--reference-topic", "/tf_gt", *args], capsys)
+    assert rc == 0, err
+    a, b = ((tmp_path / o / "indicators.csv").read_bytes() for o in ("o1", "o2"))
+    assert a == b and len(a.splitlines()) > 800
+    s = json.loads((tmp_path / "o1" / "summary.json").read_text())
+    assert s["n_read"] == s["n_claimed"] == n  # each message read once, counted once
+    lv = np.array([float(r[1]) for r in csv_rows(tmp_path / "o1" / "indicators.csv")[1:]])
+    np.testing.assert_allclose(np.exp(lv[1:]), np.linalg.norm(est - gt, axis=1)[-len(lv) + 1:]
+                               / 0.05, rtol=1e-9)
+    # the same child frame for both (or none given): dX would be zero, refused
+    for extra in (["--state-tf-child", "base_link", "--reference-tf-child", "base_link"], []):
+        a2 = [x for x in args if x not in ("--state-tf-child", "base_link",
+                                           "--reference-tf-child", "base_link_gt")]
+        rc, _, err = replay([str(shared), "--out", str(tmp_path / "o3"), "--state-topic",
+                             "/tf", "--reference-topic", "/tf", *a2, *extra], capsys)
+        assert rc == 2 and "same topic" in err and "--reference-tf-child" in err, err
+
+
 @pytest.mark.parametrize("kind", ["tf", "imu", "navsat"])
 def test_new_input_types_replay(tmp_path, capsys, kind):
     n = 800
@@ -466,7 +510,8 @@ def test_px4_ulog_replays_with_nan_setpoints_rejected(tmp_path, capsys):
     assert rc == 0, err
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["topics"]["state"] == "vehicle_local_position"
-    assert s["rejected_reasons"]["reference"] == {"position": 200}
+    # every setpoint field NaN together (before take-off): 'unset', not blamed on position
+    assert s["rejected_reasons"]["reference"] == {"unset": 200}
     # the first state comes before any setpoint; the next 200 after NaN ones
     assert s["n_rejected"]["no_reference"] == 1 and s["n_rejected"]["invalid_reference"] == 200
     onset = 41.0 - s["t_start"]  # divergence at 40 s of flight, the log starts at 1 s
@@ -475,6 +520,38 @@ def test_px4_ulog_replays_with_nan_setpoints_rejected(tmp_path, capsys):
     assert (tmp_path / "o" / "falm_mcap").is_dir()
     rc, out, _ = replay([str(log), "--list"], capsys)
     assert rc == 0 and "vehicle_local_position_setpoint" in out
+
+
+@pytest.mark.parametrize("blank", ["all", "z"])
+def test_px4_nan_setpoints_get_the_hint_their_cause_calls_for(tmp_path, capsys, blank):
+    """All six setpoint fields NaN together: the source set nothing (leaving one component
+    out would not help); only z NaN: an uncontrolled axis, leave that component out."""
+    pytest.importorskip("pyulog")
+    n = 3000
+    t_us = (np.arange(n) * 20_000 + 1_000_000).astype(np.uint64)
+    tau = np.arange(n) * 0.02
+    sp = {"x": 5 * np.sin(0.3 * tau), "y": np.zeros(n), "z": np.full(n, -10.0),
+          "vx": 1.5 * np.cos(0.3 * tau), "vy": np.zeros(n), "vz": np.zeros(n)}
+    lp = {k: v + 0.02 * np.random.default_rng(1).standard_normal(n) for k, v in sp.items()}
+    off = tau < 36.0  # most of the log
+    for k in (sp if blank == "all" else ("z", "vz")):
+        sp[k] = np.where(off, np.nan, sp[k])
+    log = write_ulog(tmp_path / "f.ulg", {
+        "vehicle_local_position": {"timestamp": t_us, **lp},
+        "vehicle_local_position_setpoint": {"timestamp": t_us + 5, **sp}})
+    rc, out, err = replay([str(log), "--out", str(tmp_path / "o"), "--components",
+                           "position,velocity", "--tolerance", "position=0.5,velocity=0.5"],
+                          capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    hint = [w for w in s["warnings"] if "rejected" in w]
+    assert len(hint) == 1 and len(hint[0]) <= 200 and hint[0] in out, s["warnings"]
+    if blank == "all":
+        assert s["rejected_reasons"]["reference"] == {"unset": int(off.sum())}
+        assert "set nothing" in hint[0] and "uncontrolled axis" not in hint[0]
+    else:
+        assert s["rejected_reasons"]["reference"] == {"position": int(off.sum())}
+        assert "uncontrolled axis" in hint[0] and "set nothing" not in hint[0]
 
 
 # -- no input gives exit 0 with nothing computed ------------------------------------------------
@@ -623,3 +700,53 @@ def test_px4_list_says_what_each_topic_can_be(tmp_path, capsys):
     assert "instance 0 of 2" in rows["sensor_gps"]
     rate = float(rows["battery_status"].split()[3])
     assert rate == pytest.approx(50.0, rel=0.01)
+
+
+def test_no_line_the_replay_prints_is_over_200_characters(tmp_path, capsys):
+    """Every refusal and every note this test knows how to cause, measured: each refusal
+    is one line, and no line (the log's path left out) is over 200 characters."""
+    t, ref, vel, st = track(n=700)
+    names = "/a_rather_long_namespace/of_a_vehicle/state_estimate_odometry_filtered"
+    long_frames = ("a_long_odometry_frame_name_of_the_estimator", "a_long_mocap_frame_name")
+    bags = {
+        "frames": write_bag2(tmp_path / "frames", odom_streams(TS2, t, ref, vel, st,
+                                                               frames=long_frames)),
+        "offset": write_bag2(tmp_path / "offset", odom_streams(TS2, t, ref, vel, st,
+                                                               state_t=t - 1.7e9)),
+        "plain": write_bag2(tmp_path / "plain", odom_streams(TS2, t, ref, vel, st)),
+        "short": write_bag2(tmp_path / "short", odom_streams(TS2, t[:200], ref, vel, st)),
+        "long_names": write_bag2(tmp_path / "names", {
+            names: ("nav_msgs/msg/Odometry", odom_streams(TS2, t, ref, vel, st)[
+                "/robot/state"][1])}),
+    }
+    plain = str(bags["plain"])
+    refusals = [
+        [str(bags["frames"]), *ARGS],
+        [str(bags["offset"]), *ARGS],
+        [str(bags["offset"]), *ARGS, "--time-offset", "5"],
+        [plain, *ARGS[:2], "--reference-topic", "/robot/state", *ARGS[4:]],
+        [plain, "--state-topic", "/nope" * 20, *ARGS[2:]],
+        [plain, *ARGS, "--state-type", "geometry_msgs/msg/PoseStamped"],
+        [str(bags["short"]), *ARGS],
+        [plain, *ARGS, "--set", "window_s=-1"],
+        [plain, *ARGS, "--set", "no_such_parameter=1"],
+        [plain, *ARGS, "--tolerance", "attitude=0.1"],
+        [plain, *ARGS, "--align", "se3", "--components", "velocity", "--tolerance",
+         "velocity=0.1"],
+        [str(bags["long_names"]), "--reference-topic", names],
+        [str(tmp_path / "does_not_exist")],
+    ]
+    for args in refusals:
+        rc, out, err = replay([*args, "--out", str(tmp_path / "o"), "--overwrite"], capsys)
+        assert rc == 2 and err.count("\n") == 1, (args, err)
+        line = err.rstrip("\n").replace(str(tmp_path), "")
+        assert len(line) <= 200, (len(line), line)
+    # notes of runs that compute: every printed line short as well
+    notes = [[str(bags["frames"]), *ARGS[:-1], "--frame-policy", "ignore", "--planar"],
+             [plain, *ARGS[:-1], "--align", "se3", "--set", "reference_wait_s=0"]]
+    for args in notes:
+        rc, out, err = replay([*args, "--out", str(tmp_path / "o"), "--overwrite"], capsys)
+        assert rc == 0, err
+        for ln in (out + err).splitlines():
+            ln = ln.replace(str(tmp_path), "")
+            assert len(ln) <= 200, (len(ln), ln)

@@ -136,6 +136,35 @@ def test_fail_on_alarm_junit_and_ranking(tmp_path, capsys):
     assert xml.count("<testcase") == 2 and xml.count("<failure") == 1
     assert main(["replay", str(calm), "--out", str(tmp_path / "o2"), "--quiet",
                  "--fail-on-alarm"]) == 0
+    # the ranking's J_risk (of the run's means) is told apart from the logs' own
+    assert "not the same number" in out and "j_risk_mean_stable" in out
+
+
+def test_the_terminal_summary_explains_its_counts_and_summarises_many_intervals(tmp_path):
+    """n_samples and n_valid say what they count; 36 warning intervals are a count, the
+    total time and the longest three, and where all of them are, not 36 lines."""
+    from falm_monitor.io.terminal import INTERVALS_INLINE, LONGEST, format_summary
+
+    bag = make_bag(tmp_path / "bag", n=2000)
+    assert main(["replay", str(bag), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    lines = format_summary(s).splitlines()
+    n_samples = next(ln for ln in lines if ln.split()[0] == "n_samples")
+    n_valid = next(ln for ln in lines if ln.split()[0] == "n_valid")
+    assert "paired with a reference" in n_samples and "filled window" in n_valid
+    spans = [[1.0 * k, 1.0 * k + 0.1 + 0.01 * (k % 7)] for k in range(36)]
+    few = format_summary({**s, "warning_intervals_since_start": spans[:INTERVALS_INLINE]})
+    assert sum(ln.startswith("  warning ") for ln in few.splitlines()) == INTERVALS_INLINE
+    many = format_summary({**s, "warning_intervals_since_start": spans}).splitlines()
+    listed = [ln for ln in many if ln.strip().startswith("warning ") and ".." in ln]
+    assert len(listed) == LONGEST
+    head = next(ln for ln in many if "warning intervals:" in ln)
+    total = sum(b - a for a, b in spans)
+    assert f"36, {total:.3f} s in all" in head
+    longest = sorted(spans, key=lambda sp: sp[0] - sp[1])[:LONGEST]
+    for a, b in longest:
+        assert any(f"{a:.3f} s .. {b:.3f} s" in ln for ln in listed)
+    assert any("summary.json warning_intervals_since_start" in ln for ln in many)
 
 
 def test_write_bag_holds_the_node_topics(tmp_path):

@@ -80,6 +80,60 @@ def _string(raw, o: int, endian: str, ln: int) -> tuple[str, int] | None:
     return text, o + 4 + slen
 
 
+#: bytes after the float64 block (NavSatFix's uint8 position_covariance_type)
+_TAIL = {NAVSATFIX: 1}
+#: the MD5 of each fixed-layout type's standard ROS 1 definition (Noetic's; a test checks
+#: them against rosbags' Noetic store): a bag's connection with another MD5 has another
+#: layout, converted from its own definition
+ROS1_MD5 = {
+    ODOMETRY: "cd5e73d190d741a2f92e81eda573aca7",
+    POSE_STAMPED: "d3812c3cbc69362b77dc0b19b345f8f5",
+    POSE_COV_STAMPED: "953b798c0f514ff060a53a3498ce6246",
+    TWIST_STAMPED: "98d34b0043a2093cf9d9345ab6eef12e",
+    TRANSFORM_STAMPED: "b5764a33bfeb3588febc2682852579b0",
+    IMU: "6a62c6daae103f4ff57a132d6f95cec2",
+    NAVSATFIX: "2d3a8cd499b9b4a0249fb98fd05cfa48",
+}
+_U32LE = struct.Struct("<I")
+
+
+def ros1_to_cdr(raw, msgtype: str) -> bytes | None:
+    """Return the CDR bytes of a ROS 1 message of a fixed-layout type, as rosbags converts it.
+
+    The same layout table as the extractor: a ROS 1 message is seq, stamp, its
+    strings (length, bytes), the small fields, the float64 block and its tail,
+    packed; CDR drops seq, ends each string with a NUL and aligns (4 for lengths,
+    the small fields to their size, 8 for the block; zero padding). Byte for byte
+    what ``rosbags``' ``ros1_to_cdr`` gives for the standard definition (a test),
+    at a fraction of its cost. None when the bytes do not fit the layout (the
+    caller converts them the general way, which says why).
+    """
+    lay = _LAYOUTS[msgtype]
+    ln = len(raw)
+    parts = [b"\x00\x01\x00\x00", bytes(raw[4:12])]
+    i, o = 12, 8  # read offset in raw; write offset in the CDR body
+    for _ in lay.strings:
+        if i + 4 > ln:
+            return None
+        (slen,) = _U32LE.unpack_from(raw, i)
+        if i + 4 + slen > ln:
+            return None
+        pad = -o & 3
+        parts += [b"\x00" * pad, _U32LE.pack(slen + 1), bytes(raw[i + 4:i + 4 + slen]), b"\x00"]
+        o += pad + 4 + slen + 1
+        i += 4 + slen
+    for _, code in lay.pre:
+        size = struct.calcsize(code)
+        pad = -o & (_ALIGN[code] - 1)
+        parts += [b"\x00" * pad, bytes(raw[i:i + size])]
+        o += pad + size
+        i += size
+    if ln - i != 8 * lay.min_floats + _TAIL.get(msgtype, 0):
+        return None
+    parts += [b"\x00" * (-o & 7), bytes(raw[i:])]
+    return b"".join(parts)
+
+
 class FrameTable:
     """Frame names as small integer codes, shared by the messages of a replay."""
 

@@ -93,9 +93,13 @@ class ParamSpec:
     read_only: bool
     item: type | None
 
-    def describe(self) -> str:
-        """One line: description, unit and range, as shown in ``--help`` and ROS."""
-        parts = [self.description]
+    def describe(self, limits_only: bool = False) -> str:
+        """One line: description, unit and range, as shown in ``--help`` and ROS.
+
+        ``limits_only``: the unit, choices and range without the description (what
+        a refusal needs, kept short).
+        """
+        parts = [] if limits_only else [self.description]
         if self.unit:
             parts.append(f"[{self.unit}]")
         if self.choices:
@@ -142,11 +146,12 @@ def _check_number(spec: ParamSpec, value: Any) -> float | int:
         bound = spec.hi if value > 0 else spec.lo
         if bound != value:
             raise ConfigError(f"parameter '{spec.name}' = {value!r} must be finite: "
-                              f"{spec.describe()}")
+                              f"{spec.describe(limits_only=True)}")
     low = spec.lo is not None and (value < spec.lo or (spec.lo_open and value == spec.lo))
     if low or (spec.hi is not None and value > spec.hi):
         raise ConfigError(
-            f"parameter '{spec.name}' = {shown(value)} is out of range: {spec.describe()}"
+            f"parameter '{spec.name}' = {shown(value)} is out of range: "
+            f"{spec.describe(limits_only=True)}"
         )
     return value
 

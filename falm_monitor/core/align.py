@@ -85,11 +85,7 @@ class Alignment:
                 "residual_rms": self.residual_rms, "n_pairs": self.n_pairs}
 
     def describe(self) -> str:
-        ang = math.degrees(2.0 * math.acos(min(1.0, abs(self.quat[3]))))
-        t = ", ".join(f"{v:.4g}" for v in self.translation)
-        return (f"alignment {self.mode}: rotation {ang:.3f} deg, translation ({t}) m, "
-                f"scale {self.scale:.6g}, residual {self.residual_rms:.4g} m RMS over "
-                f"{self.n_pairs} positions")
+        return "alignment " + describe_alignment(self.as_dict())
 
     # scalar form (the node, per message) and batch form (the replay)
     def apply(self, pos, vel, quat):
@@ -121,6 +117,15 @@ class Alignment:
 
 
 NO_ALIGNMENT = Alignment("none", (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 1.0, 0.0, 0)
+
+
+def describe_alignment(a: dict) -> str:
+    """Return one line of an alignment (:meth:`Alignment.as_dict`): what it moved, how well."""
+    ang = math.degrees(2.0 * math.acos(min(1.0, abs(a["rotation_xyzw"][3]))))
+    t = ", ".join(f"{v:.4g}" for v in a["translation"])
+    return (f"{a['mode']}: rotation {ang:.3f} deg, translation ({t}) m, scale "
+            f"{a['scale']:.6g}, residual {a['residual_rms']:.4g} m RMS over {a['n_pairs']} "
+            "positions")
 
 
 def fit_alignment(mode: str, state_pos: np.ndarray, ref_pos: np.ndarray, *,

@@ -11,14 +11,18 @@ Applied to every state and reference message, by the node one at a time
 3. NavSatFix: no fix (status STATUS_NO_FIX, -1) is rejected ('no_fix'; Jazzy's
    STATUS_UNKNOWN, -2, "not set", is accepted: a finite fix is a position); a fix
    becomes East, North, Up about the first fix of either topic (frame ``enu``);
-4. the orientation, where it is needed (attitude compared, or an Odometry
+4. every element the comparison uses NaN, over two or more components (the
+   quaternion counted for attitude): nothing is set (a setpoint in a mode that
+   controls none of them, an estimator not yet started): rejected ('unset'),
+   before the checks below would blame one component for it;
+5. the orientation, where it is needed (attitude compared, or an Odometry
    twist to rotate), must be a non-zero finite quaternion ('quaternion'); it is
    normalised;
-5. every element the comparison uses must be finite, else the message is
+6. every element the comparison uses must be finite, else the message is
    rejected with the component's name as the reason (a PX4 setpoint is NaN on
    an uncontrolled axis: the whole message is rejected, never a part of it,
    because dropping one component would change ||dX|| discontinuously);
-6. an Odometry twist (REP 105: in the child frame) is rotated by the pose's
+7. an Odometry twist (REP 105: in the child frame) is rotated by the pose's
    orientation into the pose frame, unless ``twist_frame: header``; a twist
    so large that the rotation overflows (not finite) is rejected ('velocity').
 
@@ -45,6 +49,7 @@ from ..interfaces import TYPES, TimeSource, TwistFrame
 FIELD_OF = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr",
             "attitude": "quat"}
 ABSENT = "absent"
+UNSET = "unset"  # every compared element NaN (rule 4)
 NO_FIX = -1  # sensor_msgs/NavSatStatus.STATUS_NO_FIX
 
 
@@ -61,6 +66,8 @@ class RoleSpec:
     rotate_twist: bool
     navsat: bool
     tf_child: str
+    #: the Fields attributes compared, when two or more (rule 4: all NaN is 'unset')
+    unset_fields: tuple[str, ...] = ()
 
     @classmethod
     def of(cls, config: MonitorConfig, role: str) -> RoleSpec:
@@ -69,13 +76,16 @@ class RoleSpec:
         info = TYPES[msgtype]
         rotate = (msgtype == ODOMETRY and config.twist_frame == TwistFrame.CHILD
                   and "velocity" in comps)
+        compared = tuple(FIELD_OF[c] for c in comps)
         return cls(role=role, msgtype=msgtype,
                    use_header=config.time_source == TimeSource.HEADER and info.header,
                    offset=config.state_time_offset_s if role == "state" else 0.0,
                    needs_quat="attitude" in comps or rotate,
                    checked=tuple(c for c in comps if c != "attitude"),
                    rotate_twist=rotate, navsat=msgtype == NAVSATFIX,
-                   tf_child=getattr(config, f"{role}_tf_child"))
+                   tf_child=getattr(config, f"{role}_tf_child"),
+                   unset_fields=compared if len(compared) >= 2 and msgtype != NAVSATFIX
+                   else ())
 
 
 class EnuOrigin:
@@ -108,6 +118,17 @@ def _finite(v) -> bool:
     return math.isfinite(acc) or all(math.isfinite(x) for x in v)
 
 
+def _unset(f: Fields, names: tuple[str, ...]) -> bool:
+    """Rule 4: every element of the compared fields NaN (and there are two or more)."""
+    if not names:
+        return False
+    for name in names:
+        v = getattr(f, name)
+        if v is None or not all(math.isnan(x) for x in v):
+            return False
+    return True
+
+
 def convert(f: Fields | None, recv_t: float, spec: RoleSpec, origin: EnuOrigin
             ) -> tuple[Fields | None, str]:
     """Apply the conversion rule to one message's fields; return (fields, '') or (None, reason).
@@ -130,6 +151,8 @@ def convert(f: Fields | None, recv_t: float, spec: RoleSpec, origin: EnuOrigin
         origin.claim(f.pos)
         f.pos = tuple(geodetic_to_enu(np.array([f.pos]), np.array(origin.lla))[0].tolist())
         f.frame = ENU_FRAME
+    if _unset(f, spec.unset_fields):
+        return None, UNSET
     if spec.needs_quat:
         q = quat_normalise(f.quat) if f.quat is not None else None
         if q is None:
@@ -242,6 +265,13 @@ def convert_batch(fa: FieldArrays, spec: RoleSpec, origin: EnuOrigin, frames: Fr
         if len(good):
             pos[good] = geodetic_to_enu(fa.pos[good], np.array(origin.lla))
         out = replace(out, pos=pos, frame=np.full(n, frames.code(ENU_FRAME), np.int32))
+    arrays = [getattr(fa, name) for name in spec.unset_fields]
+    if arrays and all(a is not None for a in arrays):
+        m = keep.copy()
+        for a in arrays:
+            m &= np.isnan(a).all(axis=1)
+        reasons[UNSET] = int(m.sum())
+        keep &= ~m
     if spec.needs_quat:
         # a non-finite element makes the norm non-finite: rejected, as by the scalar rule
         q, qok = quat_normalise_batch(fa.quat)

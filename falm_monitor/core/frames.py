@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from ..adapters.fields import Fields
 from ..adapters.rotations import quat_mul, quat_rotate
 from ..config import MonitorConfig
-from ..errors import FalmError
+from ..errors import FalmError, short
 from ..interfaces import AlignMode, FramePolicy
 from .align import AlignmentError, fit_alignment
 from .tf import TfBuffer
@@ -144,12 +144,14 @@ def check_frames(config: MonitorConfig, state_frame: str, ref_frame: str, tf: Tf
     target = rule.target or state_frame
     for role, frame in (("state", state_frame), ("reference", ref_frame)):
         if frame != target and not tf.can_transform(target, frame):
+            def nm(f: str) -> str:
+                return short(f) or "(empty)"
+
             raise FrameError(
-                f"the state is in frame '{state_frame or '(empty)'}' and the reference in "
-                f"'{ref_frame or '(empty)'}'" + (f" (target '{target}')" if rule.target else "")
-                + f", and no /tf or /tf_static in the bag relates the {role}'s frame to it: "
-                "record TF, or fit an alignment (--align se3), or set frame_policy: ignore if "
-                "the frames agree")
+                f"state frame '{nm(state_frame)}', reference '{nm(ref_frame)}'"
+                + (f" (target '{nm(target)}')" if rule.target else "")
+                + f": no TF in the log relates the {role}'s: record /tf, --align se3, or "
+                "--frame-policy ignore")
 
 
 class OnlineAligner:

@@ -122,10 +122,13 @@ class MonitorPipeline:
         clock: what the association's wait is measured on: the node's receive
             time (default) or, for the replay, the reference's stamps
             (:class:`~falm_monitor.core.association.Clock`).
+        frames: the frame-name codes of the arrays it is given (the replay's passes
+            over one log share the table their chunks were read with).
     """
 
     def __init__(self, config: MonitorConfig | None = None,
-                 alignment: Alignment = NO_ALIGNMENT, clock: Clock = Clock.RECEIVE) -> None:
+                 alignment: Alignment = NO_ALIGNMENT, clock: Clock = Clock.RECEIVE,
+                 frames: FrameTable | None = None) -> None:
         self.config = c = config if config is not None else MonitorConfig()
         self.perturbation = Perturbation(c)
         self.estimator = TransientEstimator(c.estimator)
@@ -143,7 +146,7 @@ class MonitorPipeline:
         self.latency_max_s = 0.0
         self.sample_recv: list[float] | None = None  # if a list: each sample's receive time
         self.tf = TfBuffer(c.tf_tolerance_s, c.tf_buffer_s)
-        self.frames_table = FrameTable()
+        self.frames_table = frames if frames is not None else FrameTable()
         self.enu = EnuOrigin()
         self.frames = FrameRule(c, self.tf)
         self.alignment = alignment

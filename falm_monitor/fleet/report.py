@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config.files import flatten
 from ..io.outputs import write_text_atomic
-from ..io.summary import RANK_KEY, RANK_NOTE, rank_order
+from ..io.terminal import RANK_KEY, RANK_NOTE, rank_order
 from .engine import Outcome
 
 LEAD = ["rank", "log", "name", "status", "error", "attempts"]

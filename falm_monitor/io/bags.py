@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
+from ..adapters.cdr import ROS1_MD5, ros1_to_cdr
 from ..config import ConfigError
 from ..errors import InputError
 
@@ -131,17 +132,19 @@ class BagSource:
     def topic(self, name: str) -> TopicInfo:
         return self.topics[name]
 
-    def messages(self, topics: Sequence[str], start_ns: int | None = None
-                 ) -> Generator[tuple[object, int, bytes], None, None]:
+    def messages(self, topics: Sequence[str], start_ns: int | None = None, *,
+                 native: bool = False) -> Generator[tuple[object, int, bytes], None, None]:
         """Read the messages of ``topics`` in recorded order.
 
         Args:
             topics: topic names of :attr:`topics`.
             start_ns: only messages received at or after this time.
+            native: yield a ROS 1 bag's messages as they are stored (ROS 1
+                serialization, not converted: what ``--list`` needs of a header).
 
         Yields:
-            (connection, receive time in ns, CDR bytes); ``connection.topic`` is the
-            topic's name.
+            (connection, receive time in ns, CDR bytes, or ROS 1 bytes when
+            ``native``); ``connection.topic`` is the topic's name.
 
         Raises:
             BagReadError: the storage is damaged (the consumer knows how many
@@ -154,8 +157,8 @@ class BagSource:
             conns = [c for c in st.connections if c.topic in wanted]
             if not conns:
                 continue
-            convert = {c.id: self._converter(c) for c in conns} if self.kind == "rosbag1" \
-                else None
+            convert = {c.id: self._converter(c) for c in conns} \
+                if self.kind == "rosbag1" and not native else None
             it = st.messages(conns, start_ns) if start_ns is not None else st.messages(conns)
             try:
                 if zstd is None and convert is None:
@@ -174,10 +177,35 @@ class BagSource:
                 raise BagReadError(f"{self.path}: damaged ({describe_damage(err)})") from None
 
     def _converter(self, conn):
-        """Return the ROS 1 -> CDR conversion of a connection, as rosbags-convert does it."""
-        key = conn.msgtype
+        """Return the ROS 1 -> CDR conversion of a connection, as rosbags-convert does it.
+
+        A fixed-layout type with the standard definition (Noetic's MD5) is converted
+        by :func:`~..adapters.cdr.ros1_to_cdr`, the same bytes at a fraction of the
+        cost; any other definition, or bytes that do not fit the layout, by rosbags
+        from the definition the bag carries (built when first needed: a type store
+        costs 0.1 s to load).
+        """
+        key = (conn.msgtype, getattr(conn, "digest", ""))
         if key in self._converters:
             return self._converters[key]
+        if ROS1_MD5.get(conn.msgtype) != key[1]:
+            self._converters[key] = self._general_converter(conn)
+            return self._converters[key]
+        general: list = []
+
+        def convert_fixed(raw, _conn=conn, _t=conn.msgtype):
+            out = ros1_to_cdr(raw, _t)
+            if out is not None:
+                return out
+            if not general:  # bytes off the layout: rosbags says what is wrong
+                general.append(self._general_converter(_conn))
+            return general[0](raw)
+
+        self._converters[key] = convert_fixed
+        return convert_fixed
+
+    def _general_converter(self, conn):
+        """Return rosbags' conversion from the definition the bag carries for ``conn``."""
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
         header = get_typestore(Stores.ROS2_FOXY).fielddefs["std_msgs/msg/Header"]
@@ -189,12 +217,7 @@ class BagSource:
                              f"{conn.msgtype} does not parse ({one_line(err, 80)})") from None
         types.pop("std_msgs/msg/Header", None)
         ts.register({**types, "std_msgs/msg/Header": header})
-
-        def convert(raw, _ts=ts, _t=conn.msgtype):
-            return _ts.ros1_to_cdr(raw, _t)
-
-        self._converters[key] = convert
-        return convert
+        return lambda raw, _ts=ts, _t=conn.msgtype: _ts.ros1_to_cdr(raw, _t)
 
 
 def describe_damage(err: BaseException, path: Path | None = None) -> str:
@@ -393,10 +416,10 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
 
 
 def _open_ros1(src: BagSource, files: list[Path]) -> None:
-    from rosbags.rosbag1 import Reader
+    from .ros1bag import CachedReader
 
     for f in files:
-        st = Reader(f)
+        st = CachedReader(f)
         try:
             st.open()
         except Exception as err:

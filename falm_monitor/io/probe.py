@@ -39,6 +39,8 @@ class Probe:
     #: per role, compared components that are exactly 0 in every message of its start
     #: while the other topic's are not (a format that does not fill them)
     blank: dict = field(default_factory=dict)
+    #: per role, the positions of the start and the end read (N, 3), for the planar check
+    positions: dict = field(default_factory=dict)
 
 
 def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
@@ -52,11 +54,15 @@ def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
     else:
         st_ext, rf_ext = extractors(config, indices, frames)
         raws = {"state": ([], []), "reference": ([], [])}
-        topic_role = {plan.state_topic: "state", plan.reference_topic: "reference"}
-        for n, (conn, ts, raw) in enumerate(src.messages(list(topic_role), start_ns)):
-            r, rc = raws[topic_role[conn.topic]]
-            r.append(raw)
-            rc.append(ts)
+        # a topic's roles (one TF topic can hold both, as two child frames)
+        topic_roles: dict[str, list[str]] = {}
+        for role in ("state", "reference"):
+            topic_roles.setdefault(getattr(plan, f"{role}_topic"), []).append(role)
+        for n, (conn, ts, raw) in enumerate(src.messages(list(topic_roles), start_ns)):
+            for role in topic_roles[conn.topic]:
+                r, rc = raws[role]
+                r.append(raw)
+                rc.append(ts)
             if start_ns is None and (n >= 50 * limit or n >= 4 * limit and all(
                     len(v[0]) >= limit for v in raws.values())):
                 break  # the head: enough of both (the tail is read to the end)
@@ -83,6 +89,8 @@ def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
             lag = (fa.recv - fa.t)[readable]
             lag = lag[np.isfinite(lag)]
         out[role] = (t, fr, lag)
+        if good.pos is not None and len(good):
+            out.setdefault("pos", {})[role] = good.pos[np.isfinite(good.pos).all(axis=1)]
         zeros[role] = {c for c, k in (("velocity", "vel"), ("angular_rate", "rate"))
                        if c in config.components and getattr(good, k) is not None
                        and len(good) >= 8 and not np.any(getattr(good, k))}
@@ -129,8 +137,45 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
     # zero in every message of one topic's start, not of the other's: a format without it
     blank = {r: sorted(z.get(r, set()) - z.get(o, set()))
              for r, o in (("state", "reference"), ("reference", "state"))}
+    pos = {}
+    for r in ("state", "reference"):
+        parts = [x["pos"][r] for x in (head, tail) if r in x.get("pos", {})]
+        if parts:
+            pos[r] = np.concatenate(parts if tail is not head else parts[:1])
     return Probe(rng("state"), rng("reference"), head["state"][1], head["reference"][1], tf,
-                 period, lags, {r: v for r, v in blank.items() if v})
+                 period, lags, {r: v for r, v in blank.items() if v}, pos)
+
+
+#: REP 103's suffix of camera frames: z forward, x right, y down
+OPTICAL = "optical"
+
+
+def check_planar(p: Probe, config: MonitorConfig) -> str:
+    """Warn when ``--planar`` (x, y, heading) meets a frame whose z is not up.
+
+    Planar compares x and y: in a camera's optical frame (REP 103: z forward, y down)
+    that is across-track and height. Said when a frame is named so, or when a topic's
+    start and end spread most along z (positions in its own frame; with
+    ``--target-frame`` only the name is checked). Returns '' or the warning.
+    """
+    if not config.planar:
+        return ""
+    named = config.target_frame or next(
+        (f for f in (p.state_frame, p.reference_frame) if f and OPTICAL in f), "")
+    if OPTICAL in named:
+        return (f"--planar compares x, y and heading, but frame '{named}' is a camera's "
+                "optical frame (z forward, y down): give --target-frame with z up")
+    if config.target_frame:
+        return ""
+    for role, xyz in p.positions.items():
+        if len(xyz) < 3:
+            continue
+        sd = xyz.std(axis=0)
+        if sd[2] > 1e-3 and sd[2] > max(sd[0], sd[1]):
+            return (f"--planar compares x, y and heading, but the {role} spreads most along z "
+                    f"(x {sd[0]:.3g}, y {sd[1]:.3g}, z {sd[2]:.3g} m): is z up in its frame? "
+                    "(else --target-frame)")
+    return ""
 
 
 def check_blank(p: Probe, config: MonitorConfig, explicit: set[str]) -> str:
@@ -191,12 +236,11 @@ def check_overlap(p: Probe, config: MonitorConfig) -> None:
     if est is not None:
         off, unc = est
         fix = (f"--time-offset {off:.3f} (+-{max(unc, 5e-4):.3f} s"
-               + (f", instead of {given:g}" if given else ", from receive lags") + ")")
+               + (f", not {given:g}" if given else ", receive lags") + ")")
     else:
-        fix = f"--time-offset {b[0] - a[0] + given:.3f} (the first stamps' difference)"
-    raise InputError(
-        f"no overlap: state stamps {a[0]:.3f}..{a[1]:.3f} s, reference {b[0]:.3f}..{b[1]:.3f} "
-        f"s; give {fix}, or --time-base receive")
+        fix = f"--time-offset {b[0] - a[0] + given:.3f} (first stamps' difference)"
+    raise InputError(f"no overlap: state stamps {a[0]:.3f}..{a[1]:.3f} s, reference "
+                     f"{b[0]:.3f}..{b[1]:.3f} s; {fix} or --time-base receive")
 
 
 __all__ = ["Probe", "check_blank", "check_overlap", "offset_estimate", "probe"]

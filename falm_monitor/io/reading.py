@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from itertools import islice
@@ -22,10 +23,11 @@ import numpy as np
 
 from ..adapters import CdrExtractor, FrameTable, parse_tf_message
 from ..adapters.cdr import _LAYOUTS, _string
+from ..adapters.fields import TF_MESSAGE
 from ..config import ConfigError, MonitorConfig
 from ..core.conversion import FieldArrays
 from ..core.pipeline_batch import TfArrays
-from ..errors import InputError
+from ..errors import InputError, short
 from ..interfaces import TYPES
 from . import pairing
 from .bags import BagReadError, BagSource
@@ -65,13 +67,13 @@ def _match(topics: dict, name: str, role: str, where: str = "bag") -> str:
             return "/" + name
         cands = sorted(t for t in topics if t.endswith("/" + name))
         if len(cands) > 1:
-            raise InputError(f"{role} topic '{name}' matches several topics: "
+            raise InputError(f"{role} topic '{short(name)}' matches several topics: "
                              f"{', '.join(cands)}; give the full name")
         if cands:
             return cands[0]
     if not topics:
         raise InputError(f"the {where} holds no topics at all (empty?): nothing to replay")
-    raise InputError(f"{role} topic '{name}' is not in the {where}; topics: "
+    raise InputError(f"{role} topic '{short(name)}' is not in the {where}; topics: "
                      f"{_listing(topics, 110)}")
 
 
@@ -149,9 +151,11 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
             raise InputError(f"{role} topic '{name}' has no messages in the log")
         names[role] = name
         values[key] = info.msgtype
-    if names["state"] == names["reference"]:
+    if names["state"] == names["reference"] and not _two_children(config, values):
         raise InputError(f"state and reference are the same topic '{names['state']}': dX would "
-                         "be zero; give two topics (--list shows them)")
+                         "be zero; give two topics (--list shows them)" + (
+                             ", or two child frames (--state-tf-child, --reference-tf-child)"
+                             if values["state_type"] == TF_MESSAGE else ""))
     try:
         config = config.with_values(**values)
     except ConfigError as err:
@@ -160,6 +164,12 @@ def resolve(src: BagSource | UlogSource, config: MonitorConfig, explicit: set[st
                "tf2_msgs/msg/TFMessage" and t not in names.values())
     phase = _match(topics, config.phase_topic, "phase") if config.phase_topic else ""
     return config, Plan(names["state"], names["reference"], tf, phase)
+
+
+def _two_children(config: MonitorConfig, values: dict) -> bool:
+    """One TF topic compared with itself: fine when the two roles read two child frames."""
+    return (values["state_type"] == TF_MESSAGE and config.state_tf_child != ""
+            and config.reference_tf_child not in ("", config.state_tf_child))
 
 
 def _pair_when_unnamed(src: BagSource, config: MonitorConfig, explicit: set[str]
@@ -241,7 +251,9 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
         yield from _ulog_chunks(src, config, plan, frames, chunk)
         return
     st_ext, rf_ext = extractors(config, indices, frames)
-    role_of = {plan.state_topic: 0, plan.reference_topic: 1}
+    # one TF topic for both (two child frames): each message is read for both roles
+    shared = plan.state_topic == plan.reference_topic
+    role_of = {plan.reference_topic: 1, plan.state_topic: 5 if shared else 0}
     for t in plan.tf_topics:
         role_of[t] = 3 if TF_TOPICS[t] else 2
     if plan.phase_topic:
@@ -249,16 +261,16 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
     # the roles by connection identity (the storages yield their own connection objects)
     by_id = {id(c): role_of[name] for name in role_of for c in src.topics[name].connections}
     sc = src.topics[plan.state_topic].connections
-    s_conn = sc[0] if len(sc) == 1 else None
+    s_conn = sc[0] if len(sc) == 1 and not shared else None
     it = src.messages(list(role_of))
-    read = 0
+    read = 0  # messages read
+    k = 0  # arrival positions: a shared message takes two, its reference part first
     damage = None
     while damage is None:
         # the per-message loop is the replay's floor: keep it to appends
         s_raw, s_recv, s_seq, r_raw, r_recv, r_seq, t_raw, t_seq, t_static = (
             [], [], [], [], [], [], [], [], [])
         phase: list = []
-        k = read
         try:
             for conn, ts, raw in islice(it, chunk):
                 role = 0 if conn is s_conn else by_id[id(conn)]
@@ -270,6 +282,14 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
                     r_raw.append(raw)
                     r_recv.append(ts)
                     r_seq.append(k)
+                elif role == 5:
+                    r_raw.append(raw)
+                    r_recv.append(ts)
+                    r_seq.append(k)
+                    k += 1
+                    s_raw.append(raw)
+                    s_recv.append(ts)
+                    s_seq.append(k)
                 elif role == 4:
                     phase.append((k, bytes(raw)))
                 else:
@@ -278,10 +298,12 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
                     t_static.append(role == 3)
                 k += 1
         except BagReadError as err:  # keep what came before the damage
-            damage = BagReadError(f"{err} after {k} messages of the replayed topics")
-        n = k - read
+            damage = err
+        n = len(r_raw) + len(t_raw) + len(phase) + (0 if shared else len(s_raw))
+        if damage is not None:
+            damage = BagReadError(f"{damage} after {read + n} messages of the replayed topics")
         if n:
-            read = k
+            read += n
             tf = _tf_arrays(t_raw, np.asarray(t_seq, np.int64), t_static) if t_raw else None
             yield Chunk(_arrays(st_ext, s_raw, s_recv, np.asarray(s_seq, np.int64)),
                         _arrays(rf_ext, r_raw, r_recv, np.asarray(r_seq, np.int64)), tf, n,
@@ -289,6 +311,58 @@ def read_chunks(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
         if damage is None and n < chunk:
             return
     raise damage
+
+
+#: messages a :class:`ChunkTape` keeps for its second pass (about 160 bytes each)
+KEEP_MESSAGES = 1_000_000
+
+
+class ChunkTape:
+    """A log read once for two passes: an alignment fit, then the replay.
+
+    :meth:`first` yields the chunks and keeps them; :meth:`second` yields the kept
+    chunks, then reads on from where the first pass stopped (a fit over the first
+    ``align_s`` seconds stops early). Past :data:`KEEP_MESSAGES` the kept chunks
+    are dropped and the second pass reads the log again, so memory stays bounded.
+    A damaged storage met in the first pass ends it there; the second pass raises
+    the same :class:`~.bags.BagReadError` after the chunks before the damage.
+    """
+
+    def __init__(self, src: BagSource | UlogSource, config: MonitorConfig, plan: Plan,
+                 frames: FrameTable, indices=(), keep: int | None = None) -> None:
+        self._args = (src, config, plan, frames, indices)
+        self._it = read_chunks(*self._args)
+        self._kept: list[Chunk] | None = []
+        self._held = 0
+        self._keep = KEEP_MESSAGES if keep is None else keep
+        self._error: BagReadError | None = None
+        self.rereads = 0  # whether the second pass had to read the log again (0 or 1)
+
+    def first(self) -> Iterator[Chunk]:
+        try:
+            for ch in self._it:
+                if self._kept is not None:
+                    self._kept.append(ch)
+                    self._held += ch.n_read
+                    if self._held > self._keep:
+                        self._kept = None
+                yield ch
+        except BagReadError as err:
+            self._error = err
+
+    def second(self) -> Iterator[Chunk]:
+        if self._kept is None:
+            self._it.close()
+            self.rereads = 1
+            yield from read_chunks(*self._args)
+            return
+        kept, self._kept = self._kept, []
+        kept.reverse()
+        while kept:  # each chunk let go as it is handed on
+            yield kept.pop()
+        if self._error is not None:
+            raise self._error
+        yield from self._it
 
 
 def _ulog_chunks(src: UlogSource, config: MonitorConfig, plan: Plan, frames: FrameTable,
@@ -305,6 +379,19 @@ def _ulog_chunks(src: UlogSource, config: MonitorConfig, plan: Plan, frames: Fra
 
 
 # -- --list --------------------------------------------------------------------------
+def _header_ros1(raw) -> tuple[float, str] | None:
+    """Return stamp and frame_id of a ROS 1 message that starts with a std_msgs/Header.
+
+    Its layout: uint32 seq, uint32 sec, uint32 nsec, frame_id (uint32 length, bytes).
+    """
+    if len(raw) < 16:
+        return None
+    sec, nsec, n = struct.unpack_from("<III", raw, 4)
+    if 16 + n > len(raw):
+        return None
+    return sec + nsec * 1e-9, bytes(raw[16:16 + n]).decode("utf-8", "replace")
+
+
 def _header(raw) -> tuple[float, str] | None:
     """Return stamp and frame_id of a CDR message that starts with a std_msgs/Header."""
     if len(raw) < 16 or raw[0] != 0 or raw[1] not in (0, 1):
@@ -334,11 +421,15 @@ def list_topics(src: BagSource | UlogSource) -> str:
         frames: dict[str, set] = {n: set() for n in src.topics}
         headed = {n for n, i in src.topics.items() if _has_header(i)}
         recv: dict[str, list] = {n: [] for n in src.topics}
-        for conn, ts, raw in src.messages(list(src.topics)):
+        # a ROS 1 bag's headers read as stored: converting every message to CDR (camera
+        # images too) would cost most of the listing
+        native = src.kind == "rosbag1"
+        header = _header_ros1 if native else _header
+        for conn, ts, raw in src.messages(list(src.topics), native=native):
             topic = conn.topic
             recv[topic].append(ts)
             if topic in headed:
-                h = _header(raw)
+                h = header(raw)
                 if h is not None:
                     seen[topic].append(h[0])
                     if len(frames[topic]) < 4:
@@ -373,4 +464,4 @@ def _has_header(info) -> bool:
     return bool(first) and first[0] in ("std_msgs/Header", "Header", "std_msgs/msg/Header")
 
 
-__all__ = ["CHUNK", "Chunk", "Plan", "list_topics", "read_chunks", "resolve"]
+__all__ = ["CHUNK", "Chunk", "ChunkTape", "Plan", "list_topics", "read_chunks", "resolve"]

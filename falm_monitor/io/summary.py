@@ -31,6 +31,7 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from ..config import MonitorConfig
+from ..core.conversion import FIELD_OF, UNSET
 from ..core.pipeline import MonitorPipeline
 from ..estimator.records import REJECT_REASONS, Transition
 from .outputs import write_text_atomic
@@ -295,6 +296,21 @@ def _set(name: str, value: float) -> str:
     return f"--set {name}={value:.3g}"
 
 
+def _rejections(reasons: dict) -> str:
+    """Return the rejection counts, closed, with the hint their reasons call for.
+
+    A component's name (its elements not finite, the rest of the message fine) hints
+    at an uncontrolled axis; 'unset' (every compared element NaN together) is a
+    source that set nothing, which leaving one component out would not fix.
+    """
+    text = ", ".join(f"{r}: {c}" for r, c in reasons.items()) + ")"
+    if any(r in FIELD_OF or r == "quaternion" for r in reasons):
+        text += "; NaN on an uncontrolled axis? leave that component out (--components)"
+    if reasons.get(UNSET):
+        text += "; unset: every compared field NaN, the source set nothing yet"
+    return text
+
+
 def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> list[str]:
     """Return warnings: most states made no sample (the cause, the fix); many extrapolated."""
     n = summary["n_state"]
@@ -337,13 +353,9 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
         "no_reference": "there was no reference yet at their stamps (it starts later, or the "
                         "clocks differ: --list shows both ranges; --time-offset)",
         "invalid_reference": "the reference had just been rejected ("
-                             + ", ".join(f"{r}: {c}" for r, c in
-                                         summary["rejected_reasons"]["reference"].items())
-                             + "); NaN on an uncontrolled axis? leave that component out "
-                             "(--components)",
+                             + _rejections(summary["rejected_reasons"]["reference"]),
         "bad_state": "the state messages were rejected ("
-                     + ", ".join(f"{r}: {c}" for r, c in
-                                 summary["rejected_reasons"]["state"].items()) + ")",
+                     + _rejections(summary["rejected_reasons"]["state"]),
         "duplicate_t": f"their stamps were closer than min_dt_s = "
                        f"{config.estimator.min_dt_s:g} to the previous one",
         "late_t": "they were stamped before the previous state (out of order, within "
@@ -359,100 +371,6 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
 
 
 # -- the terminal ------------------------------------------------------------------
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
-def format_summary(s: dict) -> str:
-    """Return a terminal table of one log's summary (times in seconds since t_start)."""
-    keys = ["alpha_max", "alpha_mean", "beta_max", "j_risk_mean_stable", "p_bound_mean_stable",
-            "time_growing_above_floor_s", "instability_frequency", "cumulative_instability",
-            "level_max", "alarm", "first_sample_s", "n_state", "n_reference", "n_samples",
-            "n_valid", "duration_s"]
-    t0 = s.get("t_start")
-    lines = [f"{s['log']}  ({s['topics']['state']} vs {s['topics']['reference']})",
-             f"  {'t_start':<26} {t0!r} (times below: seconds since t_start)"]
-    lines += [f"  {k:<26} {_fmt(s.get(k))}" for k in keys]
-    w = s.get("worst_growing_stretch")
-    if w:
-        lines.append(f"  {'worst growing stretch':<26} {w['start_s']:.3f} s, lasting "
-                     f"{w['duration_s']:.3f} s, growth x{w['growth_factor']:.3g}")
-    for a, b, cause in s["alarm_intervals_since_start"]:
-        lines.append(f"  alarm {a:.3f} s .. {b:.3f} s  ({cause})")
-    for a, b in s.get("warning_intervals_since_start", []):
-        lines.append(f"  warning {a:.3f} s .. {b:.3f} s")
-    if s.get("level_at_end"):
-        lines.append(f"  still {'alarmed' if s['level_at_end'] == 2 else 'warning'} at the end "
-                     "of the log")
-    a = s.get("association")
-    if a:
-        lines.append(f"  {'association':<26} {a['interpolated']} interpolated, "
-                     f"{a['extrapolated']} extrapolated ({a['held']} held for the reference, "
-                     f"wait <= {a['wait_s']:g} s on the {a['clock']} clock)")
-    rej = {k: v for k, v in s["n_rejected"].items() if v}
-    if rej:
-        lines.append("  no sample from: " + ", ".join(f"{k}={v}" for k, v in rej.items()))
-    for role in ("state", "reference"):
-        reasons = s.get("rejected_reasons", {}).get(role, {})
-        if reasons:
-            lines.append(f"  rejected {role} messages: "
-                         + ", ".join(f"{k}={v}" for k, v in reasons.items()))
-    for w in s.get("warnings", []):
-        lines.append(f"  warning: {w}")
-    if not s.get("complete", True):
-        lines.append(f"  INCOMPLETE: {s.get('incomplete_reason', '')}")
-    return "\n".join(lines)
-
-
-def rank_order(summaries: Sequence[dict], horizon: float) -> list[tuple[dict, object]]:
-    """Order runs by transient risk, the sign rule (doc/theory.md) applied, lowest first.
-
-    Alarmed runs last; then by the Chernoff bound of (mean alpha, mean beta) over
-    ``horizon``, with every growing run (mean alpha > 0) below every contracting
-    one (:func:`falm_monitor.measure.rank_designs`), so a large J_risk with
-    growing alpha never reads as safe. Returns (summary, DesignRow) pairs; runs
-    of the same name are told apart by their position.
-    """
-    from ..measure import rank_designs
-
-    keyed = []
-    for i, s in enumerate(summaries):
-        a = s["alpha_mean"] if s["alpha_mean"] is not None else 0.0
-        b = s["beta_mean"] if s["beta_mean"] is not None else 0.0
-        keyed.append((f"{i:09d}", a, max(b, 1e-300)))
-    rows = rank_designs(keyed, horizon)
-    pairs = [(summaries[int(r.name)], r) for r in rows]
-    pairs.sort(key=lambda p: bool(p[0]["alarm"]))  # stable: alarmed runs last
-    return pairs
-
-
-RANK_KEY = ("key = (alarm raised, mean alpha > 0, Chernoff bound p_bound = exp(-J_risk H/2) "
-            "over H = {h:g} s)")
-RANK_NOTE = ("J_risk = alpha^2/beta ignores the sign: a large J_risk with alpha > 0 (sign +) "
-             "is confident growth, so growing runs rank below every contracting one.")
-
-
-def rank_runs(summaries: Sequence[dict], horizon: float) -> str:
-    """Return the ranking of :func:`rank_order` as a terminal table."""
-    head = (f"{'rank':>4}  {'log':<28} {'alarm':>5} {'sign':>4} {'alpha_mean':>11} "
-            f"{'beta_mean':>10} {'J_risk':>9} {'p_bound':>8} {'alpha_max':>10}")
-    lines = [f"runs ranked by transient risk, lowest first: {RANK_KEY.format(h=horizon)}",
-             head, "-" * len(head)]
-    for i, (s, r) in enumerate(rank_order(summaries, horizon), 1):
-        sign = "+" if r.alpha > 0 else "-"
-        lines.append(f"{i:>4}  {Path(s['log']).name[:28]:<28} {_fmt(s['alarm']):>5} "
-                     f"{sign:>4} {r.alpha:>11.4g} {r.beta:>10.4g} {r.j_risk:>9.3g} "
-                     f"{r.p_bound:>8.3g} {_fmt(s['alpha_max']):>10}")
-    lines.append(RANK_NOTE)
-    return "\n".join(lines)
-
-
 #: characters XML 1.0 cannot hold: controls but tab, newline, return; surrogates; FFFE/FFFF
 _NOT_XML = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
 
