@@ -28,7 +28,7 @@ PYTEST := -m pytest -p no:launch_testing -p no:launch_ros
 TEST_JOBS ?= auto
 PARALLEL := $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
 
-.PHONY: demo test test-fast test-fullros fuzz bench lint clean
+.PHONY: demo test test-slow test-fast test-fullros fuzz bench lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -58,10 +58,18 @@ $(FULL_STAMP): setup.py setup.cfg package.xml $(ROS_REQS)
 demo: $(DEMO_STAMP)
 	$(BIN)/falm demo
 
+# the suite but its slow cases (campaigns, ten million updates, seeds of the demo):
+# the maintainer's loop, about 3 minutes here; `make test-slow` runs the slow cases and
+# CI runs both (.ci/run)
 test: $(TEST_STAMP)
 	@$(NO_ROS_ENV) FALM_REQUIRE_ROS=1 PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) \
-		-q -rs $(PARALLEL) test
+		-q -rs $(PARALLEL) -m "not slow" test
 	@if [ -n "$(ROS_SETUP)" ]; then $(MAKE) --no-print-directory test-fullros; fi
+
+# the slow cases alone (what `make test` leaves out)
+test-slow: $(TEST_STAMP)
+	@$(NO_ROS_ENV) FALM_REQUIRE_ROS=1 PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) \
+		-q -rs $(PARALLEL) -m "slow and not fullros" test
 
 # the inner loop: the suite without the slow cases (process tests, campaigns, fleets)
 test-fast: $(TEST_STAMP)

@@ -46,10 +46,10 @@ from .interfaces import AlignMode
 from .io.bags import BagReadError
 from .io.outputs import RunOutput, write_text_atomic
 from .io.probe import check_overlap, probe
-from .io.reading import ChunkTape, read_chunks, resolve
+from .io.reading import ChunkTape, open_source
 from .measure import nominal
 from .options import add_config_arguments, config_of
-from .replay import _fit_offline, open_source
+from .replay import _fit_offline
 
 SIGMAS = nominal.SIGMAS
 
@@ -88,13 +88,13 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
     """Run ``log`` through the replay's pipeline up to dX, with unit weights."""
     unit = MonitorConfig.from_flat({**config.to_flat(), "weights": [1.0]})
     with open_source(log) as src:
-        cfg, plan = resolve(src, unit, set(explicit) | {"weights"})
+        cfg, plan = src.resolve(unit, set(explicit) | {"weights"})
         pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
         pr = probe(src, cfg, plan, pipe.perturbation.indices)
         check_overlap(pr, cfg)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(cfg, pr.state_frame, pr.reference_frame, pr.tf)
-        chunks = read_chunks(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices)
+        chunks = src.chunks(cfg, plan, pipe.frames_table, pipe.perturbation.indices)
         if cfg.align != AlignMode.NONE:  # the fit's chunks kept for the pass below
             tape = ChunkTape(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices)
             pipe = MonitorPipeline(cfg, _fit_offline(tape.first(), cfg, pipe.frames_table),

@@ -39,27 +39,18 @@ from .interfaces import (
     AlignMode,
     TimeSource,
 )
-from .io.bags import BagReadError, BagSource, open_log, sniff
 from .io.outbag import OutputBag
 from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
 from .io.probe import check_blank, check_overlap, check_planar, probe
-from .io.reading import Chunk, ChunkTape, Plan, list_topics, read_chunks, resolve
+from .io.reading import ChunkTape, list_topics, open_source
+from .io.source import BagReadError, Chunk, LogSource, Plan
 from .io.summary import Stats, build_summary, diagnose, write_junit
 from .io.terminal import format_summary, rank_runs
-from .io.ulog import UlogSource, open_ulog
 from .options import add_config_arguments, add_output_arguments, config_of
 
 __all__ = ["CSV_COLUMNS", "ReplayError", "open_source", "replay_bag", "replay_log", "run"]
 
 ReplayError = InputError  # the name earlier versions exported
-
-
-def open_source(path: Path) -> BagSource | UlogSource:
-    """Open any supported log (a context manager): bags, mcap, db3, ROS 1 or ULog."""
-    path = Path(path)
-    if path.is_file() and sniff(path) == "ulog":
-        return open_ulog(path)
-    return open_log(path)
 
 
 def _phase_header(info) -> bool:
@@ -196,15 +187,9 @@ def _first_stamp(state, config: MonitorConfig) -> float | None:
     return float(t[ok[0]]) + config.state_time_offset_s if len(ok) else None
 
 
-def _claimed(src, plan: Plan) -> int:
-    """Return the messages the log claims on the replayed topics.
-
-    Each topic counted once: one TF topic can be both state and reference.
-    """
-    topics = dict.fromkeys((plan.state_topic, plan.reference_topic))
-    if isinstance(src, UlogSource):
-        return sum(src.topics[t] for t in topics)
-    return sum(src.claimed.get(t, 0) for t in (*topics, *plan.tf_topics))
+def _claimed(src: LogSource, plan: Plan) -> int:
+    """Return the messages the log claims on the replayed topics (each topic once)."""
+    return src.claimed_on((plan.state_topic, plan.reference_topic, *plan.tf_topics))
 
 
 def _nothing_computed(summary: dict, config: MonitorConfig, warnings: list[str]) -> str:
@@ -248,7 +233,7 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
     """
     wall = time.perf_counter()
     with RunOutput(out, overwrite) as run, open_source(log) as src:
-        config, plan = resolve(src, config, set(explicit))
+        config, plan = src.resolve(config, set(explicit))
         pipe = MonitorPipeline(config, clock=Clock.STAMP)
         pr = probe(src, config, plan, pipe.perturbation.indices)
         check_overlap(pr, config)
@@ -258,8 +243,8 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
             if note:
                 src.notes.append(note)
         alignment = NO_ALIGNMENT
-        chunks: Iterable[Chunk] = read_chunks(src, config, plan, pipe.frames_table,
-                                              pipe.perturbation.indices)
+        chunks: Iterable[Chunk] = src.chunks(config, plan, pipe.frames_table,
+                                             pipe.perturbation.indices)
         if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
             tape = ChunkTape(src, config, plan, pipe.frames_table, pipe.perturbation.indices)
             alignment = _fit_offline(tape.first(), config, pipe.frames_table)

@@ -156,8 +156,8 @@ def pytest_runtest_makereport(item, call):
 def pytest_configure(config):
     config.addinivalue_line("markers", "ros: needs a real ROS 2 (rclpy); fails under "
                                        "FALM_REQUIRE_ROS=1 instead of skipping")
-    config.addinivalue_line("markers", "slow: a slow case (make test-fast leaves it out; "
-                                       "make test and CI run it)")
+    config.addinivalue_line("markers", "slow: a slow case (make test and make test-fast "
+                                       "leave it out; make test-slow and CI run it)")
     config.addinivalue_line("markers", "fullros: needs what PyPI lacks (tf2_msgs, launch, "
                                        "ros2cli); fails under FALM_REQUIRE_FULLROS=1 instead "
                                        "of skipping")

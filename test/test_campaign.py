@@ -198,6 +198,7 @@ def test_falm_at_its_operating_point_is_the_estimators_own_alarm():
     assert len(shortcut) and list(shortcut) == list(recomputed)
 
 
+@pytest.mark.slow
 def test_evaluation_does_not_depend_on_batching():
     runs = draw_scenarios(4, 9)
     cov = np.eye(6)
@@ -210,6 +211,7 @@ def test_evaluation_does_not_depend_on_batching():
                                                              b["alarms"][name])), name
 
 
+@pytest.mark.slow
 def test_campaign_command_end_to_end(tmp_path, capsys):
     out = tmp_path / "c"
     args = ["campaign", "--n", "6", "--train", "2", "--calibrate", "4", "--batch", "3",
@@ -242,6 +244,7 @@ def test_nominal_flight_runs_are_harmless_and_seeded_apart():
     assert not scored & {sc.seed for sc in runs}
 
 
+@pytest.mark.slow
 def test_calibrated_warning_counts_what_the_warning_detector_counts():
     """The calibration's count at each sigma (slope test plus what does not depend on
     sigma) equals the level >= 1 rises of the detector scored in the campaign."""

@@ -52,6 +52,7 @@ def test_energy_balance_of_the_flight():
     assert np.all(np.diff(e) < 1.0)  # the engine only ever takes energy out here
 
 
+@pytest.mark.slow
 def test_reproducible_by_seed_and_seed_matters():
     a, b = simulate(FAILED), simulate(FAILED)
     np.testing.assert_array_equal(a.nav_pos, b.nav_pos)
@@ -66,6 +67,7 @@ def test_outcomes_of_the_scenarios():
     assert f.touchdown_t > FAILED.faults[0].onset_s  # the fault came first
 
 
+@pytest.mark.slow
 def test_batched_runs_equal_single_runs():
     """A run's noise is its own: simulating it with others changes nothing."""
     alone = simulate(BIASED)
@@ -157,6 +159,7 @@ def test_the_phase_topic_is_what_keeps_the_biased_gate_transient_quiet(tmp_path)
     assert fault["alarm"] and fault["alarm_intervals"][0][0] - 1.7e9 >= 690.0
 
 
+@pytest.mark.slow
 def test_claims_hold_on_other_seeds(tmp_path):
     """Nominal and biased descents never alarm, the fault-only one alarms after its
     onset and before its crash, on seeds the demo does not use."""

@@ -262,6 +262,7 @@ def test_batch_in_chunks_continues_the_stream():
     assert est.counters == mixed.counters
 
 
+@pytest.mark.slow
 def test_ten_million_updates_running_sums_exact_and_batch_parity():
     """10^7 streaming updates: sums equal exact recomputation, and batch parity holds."""
     n = 10_000_000

@@ -110,3 +110,23 @@ def test_no_module_over_500_lines():
     long = {_name(p): n for p in PKG.rglob("*.py")
             if (n := len(p.read_text(encoding="utf-8").splitlines())) > 500}
     assert not long, long
+
+
+def test_log_formats_sit_behind_one_protocol():
+    """Both backends are LogSources, and no module outside a backend asks which format
+    it holds (no ``isinstance`` of a source class, not even one of the two)."""
+    import re
+
+    from falm_monitor.io.bags import BagSource
+    from falm_monitor.io.source import LogSource
+    from falm_monitor.io.ulog import UlogSource
+
+    for cls in (BagSource, UlogSource):
+        for name in ("resolve", "chunks", "stretch", "tf_start", "claimed_on", "rows",
+                     "__enter__", "__exit__", "receive_lags"):
+            assert hasattr(cls, name), (cls.__name__, name)
+    assert isinstance(UlogSource(Path("x.ulg")), LogSource)
+    asks = re.compile(r"isinstance\([^)]*\b(BagSource|UlogSource)\b")
+    offenders = [str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
+                 if asks.search(p.read_text(encoding="utf-8"))]
+    assert offenders == []

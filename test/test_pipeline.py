@@ -251,11 +251,16 @@ def test_status_levels_and_indicator_vector():
 
 def test_the_indicator_table_drives_every_output():
     """CSV columns and formats, falm/indicators' labels and vector: the table's order."""
+    from falm_monitor.estimator import Indicators
     from falm_monitor.estimator.records import INDICATORS
     from falm_monitor.io.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
 
     names = [s.name for s in INDICATORS]
     assert list(CSV_COLUMNS) == list(INDICATOR_LABELS) == ["t", *names]
+    # the record is made from the table, and refuses values for another table
+    assert list(Indicators._fields) == ["t", *names]
+    with pytest.raises(TypeError):
+        Indicators._make([0.0] * len(names))
     assert [f == "%d" for f in CSV_FORMATS[1:]] == [s.flag for s in INDICATORS]
     _, rows = run_streaming(scenario())
     ind = next(r for r in rows if r.valid and r.alarm is not None)

@@ -100,38 +100,37 @@ def test_every_option_has_help_and_the_help_has_no_markup(name, capsys):
             assert re.search(r"default|without it", action.help), name
 
 
-def test_chunk_tape_keeps_the_first_pass_and_raises_its_damage_after_it(monkeypatch):
+def test_chunk_tape_keeps_the_first_pass_and_raises_its_damage_after_it():
     """Damage met in the fit's pass ends it; the replay's pass gets the same chunks and
     then the same error, as a single pass would (the prefix replayed, exit 3)."""
     from types import SimpleNamespace
 
     from falm_monitor.io import reading
-    from falm_monitor.io.bags import BagReadError
+    from falm_monitor.io.source import BagReadError
 
     damage = BagReadError("damaged (CRC)")
-    calls = []
     a, b = SimpleNamespace(n_read=5), SimpleNamespace(n_read=5)
 
-    def chunks(*args, **kw):
-        calls.append(1)
-        yield a
-        yield b
-        raise damage
+    class Source:  # a LogSource's chunks(): two chunks, then the damage
+        calls = 0
 
-    monkeypatch.setattr(reading, "read_chunks", chunks)
+        def chunks(self, *args):
+            Source.calls += 1
+            yield a
+            yield b
+            raise damage
+
     for keep, want_calls in ((None, 1), (0, 2)):
-        calls.clear()
-        tape = reading.ChunkTape(None, None, None, None, keep=keep)
-        got = []
-        for ch in tape.first():
-            got.append(ch)
+        Source.calls = 0
+        tape = reading.ChunkTape(Source(), None, None, None, keep=keep)
+        got = list(tape.first())
         assert got == [a, b]
         again = []
         with pytest.raises(BagReadError) as err:
             for ch in tape.second():
                 again.append(ch)
         assert again == [a, b] and err.value is damage
-        assert len(calls) == want_calls and tape.rereads == want_calls - 1
+        assert Source.calls == want_calls and tape.rereads == want_calls - 1
 
 
 def test_a_subcommand_imports_only_its_own_modules():

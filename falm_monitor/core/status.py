@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import attrgetter
 
 from ..config import MonitorConfig, ParamSpec
 from ..estimator import INDICATOR_NAMES, Indicators
@@ -23,15 +22,13 @@ LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 INDICATOR_LABELS: tuple[str, ...] = ("t", *INDICATOR_NAMES)
 
 
-_VECTOR = attrgetter(*INDICATOR_LABELS)  # the table's order, read in one C call
-
-
 def indicator_vector(ind: Indicators) -> list[float]:
     """Return the ``falm/indicators`` data of one sample (labels: :data:`INDICATOR_LABELS`).
 
-    In the order of the indicator table; flags and the level as 0.0/1.0/2.0.
+    The record is the table's order (:class:`~..estimator.Indicators`); flags and
+    the level as 0.0/1.0/2.0.
     """
-    return [float(v) for v in _VECTOR(ind)]
+    return list(map(float, ind))
 
 
 @dataclass(frozen=True)

@@ -12,18 +12,27 @@ import dataclasses
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, fields
 from enum import Enum, IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
 
 @dataclass(frozen=True)
 class IndicatorSpec:
-    """One indicator: its name, whether it is a flag, its unit and meaning."""
+    """One indicator: its name, whether it is a flag, its unit and meaning.
+
+    ``kind``: the Python type of its value in :class:`Indicators` (bool for a flag).
+    """
 
     name: str
     unit: str
     description: str
     flag: bool = False
+    kind: type = float
+
+    def __post_init__(self) -> None:
+        if self.flag:
+            object.__setattr__(self, "kind", bool)
 
 
 #: Every indicator, in the order of CSV columns and of the indicators topic.
@@ -38,7 +47,7 @@ INDICATORS: tuple[IndicatorSpec, ...] = (
     IndicatorSpec("p_bound", "", "Chernoff bound over horizon_s (eq:final_probability_bound)"),
     IndicatorSpec("instability_frequency", "", "fraction of valid time with alpha > 0"),
     IndicatorSpec("cumulative_instability", "", "integral of max(alpha, 0) dt"),
-    IndicatorSpec("level", "", "0 nominal, 1 growth warning, 2 alarm (Level)"),
+    IndicatorSpec("level", "", "0 nominal, 1 growth warning, 2 alarm (Level)", kind=int),
     IndicatorSpec("alarm", "", "the alarm is raised (level 2)", flag=True),
     IndicatorSpec("valid", "", "the window is filled and the indicators finite", flag=True),
 )
@@ -91,32 +100,25 @@ class Level(IntEnum):
     ALARM = 2  # growth above the amplitude floor, or divergence beyond the limit
 
 
-@dataclass(slots=True)
-class Indicators:
-    """The indicators of one accepted sample (names: :data:`INDICATOR_NAMES`).
+#: the record of one sample, made from the table: ``t``, then each indicator in order
+_IndicatorsRecord = NamedTuple("_IndicatorsRecord",
+                               [("t", float), *((s.name, s.kind) for s in INDICATORS)])
 
-    ``alpha_norm`` is NaN when no speed was supplied; the others are finite
-    whenever ``valid`` is true. Units: :data:`INDICATORS`.
+
+class Indicators(_IndicatorsRecord):
+    """The indicators of one accepted sample: ``t``, then :data:`INDICATORS` in order.
+
+    A named tuple made from the table, so a field added there is a field here, in
+    the CSV column's place; built with :meth:`_make`, which refuses a value list of
+    another length. ``alpha_norm`` is NaN when no speed was supplied; the others are
+    finite whenever ``valid`` is true. Units: :data:`INDICATORS`.
     """
 
-    t: float
-    log_norm: float
-    alpha_inst: float
-    alpha: float
-    alpha_se: float
-    alpha_norm: float
-    beta: float
-    j_risk: float
-    p_bound: float
-    instability_frequency: float
-    cumulative_instability: float
-    level: int
-    alarm: bool
-    valid: bool
+    __slots__ = ()
 
     def as_dict(self) -> dict[str, float | bool]:
         """``t`` and every indicator by name."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return dict(zip(self._fields, self))
 
 
 @dataclass(frozen=True, slots=True)

@@ -45,6 +45,7 @@ from .state import EstimatorState, Params
 from .sums import _RECOMPUTE_MIN, CANCEL, recompute
 
 _NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
+_make = Indicators._make
 
 def _stamp(t) -> float | None:
     try:
@@ -217,5 +218,6 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     if ev is not None:
         s.events.append(ev)
     raised = s.alarm.raised
-    return Indicators(t, lv, alpha_inst, alpha, alpha_se, alpha_norm, beta, j_risk, p_bound,
-                      freq, s.cum.cum, level_of(raised, s.warning.raised), raised, valid)
+    # the table's order (records.INDICATORS); _make refuses a list of another length
+    return _make((t, lv, alpha_inst, alpha, alpha_se, alpha_norm, beta, j_risk, p_bound, freq,
+                  s.cum.cum, level_of(raised, s.warning.raised), raised, valid))

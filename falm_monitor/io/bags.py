@@ -27,21 +27,22 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Generator, Sequence
+from collections.abc import Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
+from ..adapters import FrameTable
 from ..adapters.cdr import ROS1_MD5, ros1_to_cdr
-from ..config import ConfigError
+from ..config import ConfigError, MonitorConfig
+from ..core.conversion import FieldArrays
+from ..core.tf import TfBuffer
 from ..errors import InputError
+from . import bagread
+from .source import CHUNK, BagReadError, Chunk, ListRow, Plan
 
 MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
          b"ULog\x01\x12\x35": "ulog"}
-
-
-class BagReadError(InputError):
-    """Reading failed part-way (a truncated or corrupted storage, a CRC failure)."""
 
 
 def one_line(err: BaseException, limit: int = 160) -> str:
@@ -127,6 +128,31 @@ class BagSource:
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
+
+    # -- the LogSource protocol (the bag's side: bagread.py) --------------------------
+    receive_lags = True  # receive times: the recorder's clock
+
+    def resolve(self, config: MonitorConfig, explicit: set[str]
+                ) -> tuple[MonitorConfig, Plan]:
+        return bagread.resolve_bag(self, config, explicit)
+
+    def chunks(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
+               indices: Sequence[int] = (), chunk: int = CHUNK) -> Iterator[Chunk]:
+        return bagread.bag_chunks(self, config, plan, frames, indices, chunk)
+
+    def stretch(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
+                start_ns: int | None, limit: int, indices: Sequence[int] = ()
+                ) -> dict[str, FieldArrays]:
+        return bagread.bag_stretch(self, config, plan, frames, start_ns, limit, indices)
+
+    def tf_start(self, config: MonitorConfig, plan: Plan) -> TfBuffer:
+        return bagread.bag_tf_start(self, config, plan)
+
+    def claimed_on(self, topics: Sequence[str]) -> int:
+        return sum(self.claimed.get(t, 0) for t in dict.fromkeys(topics))
+
+    def rows(self) -> list[ListRow]:
+        return bagread.bag_rows(self)
 
     # -- reading ----------------------------------------------------------------------
     def topic(self, name: str) -> TopicInfo:

@@ -13,15 +13,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..adapters import FrameTable, parse_tf_message
+from ..adapters import FrameTable
 from ..config import MonitorConfig
 from ..core.conversion import EnuOrigin, RoleSpec, convert_batch
 from ..core.tf import TfBuffer
 from ..errors import InputError
 from ..interfaces import TimeSource
-from .bags import BagSource
-from .reading import TF_TOPICS, Plan, _arrays, extractors
-from .ulog import UlogSource, ulog_arrays
+from .source import LogSource, Plan
 
 
 @dataclass
@@ -43,33 +41,12 @@ class Probe:
     positions: dict = field(default_factory=dict)
 
 
-def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
+def _stamps_frames(src: LogSource, config: MonitorConfig, plan: Plan, frames: FrameTable,
                    start_ns: int | None, limit: int, indices) -> dict:
     """Return converted stamps and the first frame of each role, from a stretch of the log."""
     out: dict = {"state": ([], None, np.zeros(0)), "reference": ([], None, np.zeros(0))}
     zeros: dict[str, set] = {}
-    if isinstance(src, UlogSource):
-        st, rf = ulog_arrays(src, config, plan.state_topic, plan.reference_topic, frames)
-        arrays = {"state": st, "reference": rf}
-    else:
-        st_ext, rf_ext = extractors(config, indices, frames)
-        raws = {"state": ([], []), "reference": ([], [])}
-        # a topic's roles (one TF topic can hold both, as two child frames)
-        topic_roles: dict[str, list[str]] = {}
-        for role in ("state", "reference"):
-            topic_roles.setdefault(getattr(plan, f"{role}_topic"), []).append(role)
-        for n, (conn, ts, raw) in enumerate(src.messages(list(topic_roles), start_ns)):
-            for role in topic_roles[conn.topic]:
-                r, rc = raws[role]
-                r.append(raw)
-                rc.append(ts)
-            if start_ns is None and (n >= 50 * limit or n >= 4 * limit and all(
-                    len(v[0]) >= limit for v in raws.values())):
-                break  # the head: enough of both (the tail is read to the end)
-        arrays = {}
-        for role, ext in (("state", st_ext), ("reference", rf_ext)):
-            r, rc = raws[role]
-            arrays[role] = _arrays(ext, r, rc, np.arange(len(r), dtype=np.int64))
+    arrays = src.stretch(config, plan, frames, start_ns, limit, indices)
     for role, fa in arrays.items():
         spec = RoleSpec.of(config, role)
         good, _, _ = convert_batch(fa, spec, EnuOrigin(), frames)
@@ -98,13 +75,13 @@ def _stamps_frames(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
     return out
 
 
-def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indices=(),
+def probe(src: LogSource, config: MonitorConfig, plan: Plan, indices=(),
           limit: int = 64) -> Probe:
     """Look at the start and the end of both topics (module docstring)."""
     frames = FrameTable()
     head = _stamps_frames(src, config, plan, frames, None, limit, indices)
     tail = head
-    if isinstance(src, BagSource) and src.end_ns > src.start_ns:
+    if src.end_ns > src.start_ns:  # a log read apart in stretches: its end too
         span = 1_000_000_000
         while True:
             tail = _stamps_frames(src, config, plan, frames, max(src.end_ns - span,
@@ -121,18 +98,10 @@ def probe(src: BagSource | UlogSource, config: MonitorConfig, plan: Plan, indice
         allt = np.concatenate(ts)
         return float(allt.min()), float(allt.max())
 
-    tf = TfBuffer(config.tf_tolerance_s, math.inf)
-    if isinstance(src, BagSource) and plan.tf_topics:
-        for n, (conn, _, raw) in enumerate(src.messages(list(plan.tf_topics))):
-            for stamp, parent, child, trans, rot in parse_tf_message(raw) or ():
-                tf.add(parent.lstrip("/"), child.lstrip("/"), stamp, trans, rot,
-                       TF_TOPICS[conn.topic])
-            if n > 20_000:  # the tree is known by then; the replay reads all of it
-                break
+    tf = src.tf_start(config, plan)
     ref_t = np.sort(head["reference"][0])
     period = float(np.median(np.diff(ref_t))) if len(ref_t) > 2 else None
-    lags = {} if isinstance(src, UlogSource) else {r: head[r][2] for r in ("state",
-                                                                            "reference")}
+    lags = {r: head[r][2] for r in ("state", "reference")} if src.receive_lags else {}
     z = head["zero"]
     # zero in every message of one topic's start, not of the other's: a format without it
     blank = {r: sorted(z.get(r, set()) - z.get(o, set()))

@@ -21,6 +21,8 @@ first instance (multi_id 0) of a topic is read.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,11 +31,12 @@ import numpy as np
 from ..adapters.cdr import FrameTable
 from ..config import MonitorConfig
 from ..core.conversion import FieldArrays
+from ..core.tf import TfBuffer
 from ..errors import InputError
 from .bags import one_line
+from .source import CHUNK, ULOG_TYPE, Chunk, ListRow, Plan, match_topic
 
 LOCAL_FRAME = "px4_local_ned"
-ULOG_TYPE = "px4/ulog"  # the type shown for a ULog topic
 
 # group -> (state topic, reference topic, {field: (state columns, reference columns)})
 PAIRS = {
@@ -121,6 +124,11 @@ class UlogSource:
     damaged: str = ""
     instances: dict[str, int] = field(default_factory=dict)  # topics logged several times
 
+    # read whole: no stretch of receive times to read apart, no recorder's clock
+    start_ns: int = 0
+    end_ns: int = 0
+    receive_lags = False
+
     @property
     def topics(self) -> dict[str, int]:
         return {name: len(d["timestamp"]) for name, d in self.data.items()}
@@ -130,6 +138,64 @@ class UlogSource:
 
     def __exit__(self, *exc) -> None:
         self.data = {}
+
+    # -- the LogSource protocol ---------------------------------------------------------
+    def resolve(self, config: MonitorConfig, explicit: set[str]
+                ) -> tuple[MonitorConfig, Plan]:
+        """Find the topics by the components (:data:`PAIRS`) unless given; as Odometry."""
+        if config.phase_topic:
+            raise InputError(f"phase_topic '{config.phase_topic}' is set, but a ULog log has "
+                             "no ROS topics to take guidance phases from; leave phase_topic "
+                             "empty for ULog logs")
+        st, rf = ulog_topics(config, explicit)
+        st, rf = (match_topic(self.data, st, "state", "ULog"),
+                  match_topic(self.data, rf, "reference", "ULog"))
+        if st == rf:
+            raise InputError(f"state and reference are the same ULog topic '{st}'")
+        # a ULog topic reads like an Odometry whose velocity is in the pose frame (NED)
+        config = config.with_values(state_type="nav_msgs/msg/Odometry",
+                                    reference_type="nav_msgs/msg/Odometry",
+                                    twist_frame="header")
+        return config, Plan(st, rf)
+
+    def chunks(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
+               indices: Sequence[int] = (), chunk: int = CHUNK) -> Iterator[Chunk]:
+        st, rf = ulog_arrays(self, config, plan.state_topic, plan.reference_topic, frames)
+        total = len(st) + len(rf)
+        for a in range(0, max(total, 1), chunk):
+            b = a + chunk
+            si = np.flatnonzero((st.seq >= a) & (st.seq < b))
+            ri = np.flatnonzero((rf.seq >= a) & (rf.seq < b))
+            part = st.take(si)
+            yield Chunk(part, rf.take(ri), None, len(si) + len(ri),
+                        np.round(part.t * 1e9).astype(np.int64))
+
+    def stretch(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
+                start_ns: int | None, limit: int, indices: Sequence[int] = ()
+                ) -> dict[str, FieldArrays]:
+        """Return the whole topics (a ULog is read whole)."""
+        st, rf = ulog_arrays(self, config, plan.state_topic, plan.reference_topic, frames)
+        return {"state": st, "reference": rf}
+
+    def tf_start(self, config: MonitorConfig, plan: Plan) -> TfBuffer:
+        return TfBuffer(config.tf_tolerance_s, math.inf)  # one local frame: no TF
+
+    def claimed_on(self, topics: Sequence[str]) -> int:
+        have = self.topics
+        return sum(have.get(t, 0) for t in dict.fromkeys(topics))
+
+    def rows(self) -> list[ListRow]:
+        rows = []
+        for name, d in sorted(self.data.items()):
+            t = np.asarray(d["timestamp"], float) * 1e-6
+            t = t[t > 0]  # a timestamp of 0: not set (before the clock started)
+            rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+            n = self.instances.get(name, 1)
+            use = roles_of(name)
+            rows.append((name, ULOG_TYPE + (f" (instance 0 of {n})" if n > 1 else ""), len(t),
+                         rate, f"{t[0]:.3f}..{t[-1]:.3f}" if len(t) else "-",
+                         LOCAL_FRAME if use else "-", use))
+        return rows
 
 
 def open_ulog(path: Path) -> UlogSource:
