@@ -33,7 +33,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import HelpFormatter
 from .config import EstimatorConfig, MonitorConfig, element_weights
 from .config.files import config_to_yaml
 from .core.association import Clock
@@ -48,7 +47,7 @@ from .io.outputs import RunOutput, write_text_atomic
 from .io.probe import check_overlap, probe
 from .io.reading import ChunkTape, open_source
 from .measure import nominal
-from .options import add_config_arguments, config_of
+from .options import HelpFormatter, add_config_arguments, config_of
 from .replay import _fit_offline
 
 SIGMAS = nominal.SIGMAS

@@ -29,9 +29,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cli import HelpFormatter
 from .config import load_config
 from .errors import FalmError
+from .options import HelpFormatter
 
 #: Table tab:lunar_metrics of the paper: metric -> (failed, successful).
 PAPER_LUNAR = {

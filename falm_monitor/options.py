@@ -16,6 +16,18 @@ from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, s
 from .interfaces import COMPONENTS, MESSAGE_TYPES, AlignMode, FramePolicy, TimeSource, values_of
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default when it has one worth showing (not None, not False)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "%(default)" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
 def add_output_arguments(p: argparse.ArgumentParser) -> None:
     """Add the options of what is written (shared with ``falm fleet``)."""
     p.add_argument("--overwrite", action="store_true",

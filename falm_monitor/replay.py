@@ -27,7 +27,6 @@ import numpy as np
 
 from .adapters import FrameTable
 from .adapters.cdr import header_first
-from .cli import HelpFormatter
 from .config import MonitorConfig
 from .core.align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
 from .core.association import Clock
@@ -46,7 +45,7 @@ from .io.reading import ChunkTape, list_topics, open_source
 from .io.source import BagReadError, Chunk, LogSource, Plan
 from .io.summary import Stats, build_summary, diagnose, write_junit
 from .io.terminal import format_summary, rank_runs
-from .options import add_config_arguments, add_output_arguments, config_of
+from .options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 
 __all__ = ["CSV_COLUMNS", "ReplayError", "open_source", "replay_bag", "replay_log", "run"]
 

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import HelpFormatter
 from .errors import FalmError
+from .options import HelpFormatter
 
 FIGURES = [  # (file stem, column, y label, paper figure)
     ("perturbation", "log_norm", "ln ||dX||", "fig:perturb"),

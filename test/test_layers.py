@@ -130,3 +130,14 @@ def test_log_formats_sit_behind_one_protocol():
     offenders = [str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
                  if asks.search(p.read_text(encoding="utf-8"))]
     assert offenders == []
+
+
+def test_the_subcommands_do_not_import_the_command_that_loads_them():
+    """cli.py imports each subcommand by name (importlib, when it runs): that is an edge
+    of the graph too, so no subcommand may import cli back (their shared options and
+    help formatter live in options.py)."""
+    from falm_monitor.cli import _SUBCOMMANDS
+
+    graph = import_graph()
+    for _, module, _ in _SUBCOMMANDS:
+        assert "falm_monitor.cli" not in graph[module], module

@@ -18,10 +18,10 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-from ..cli import HelpFormatter
 from ..config import load_config
 from ..errors import InputError
 from ..io.outputs import RunOutput
+from ..options import HelpFormatter
 from ..sim import LANDING
 from .detectors import default_detectors
 from .evaluate import calibrate_warning, evaluate_runs, nominal_covariance

@@ -15,11 +15,10 @@ import shutil
 import sys
 from pathlib import Path
 
-from ..cli import HelpFormatter
 from ..errors import ExitCode, InputError
 from ..io.outputs import RunOutput, sweep_stale
 from ..io.summary import write_junit
-from ..options import add_config_arguments, add_output_arguments, config_of
+from ..options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 from . import report
 from .engine import Outcome, Task, dask_client, run_dask, run_local
 from .sources import discover, out_names

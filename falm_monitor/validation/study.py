@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import HelpFormatter
+from ..options import HelpFormatter
 from .metrics import Realisation, _diff4, aggregate, evaluate
 from .system import (
     LABELS,
