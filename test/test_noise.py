@@ -90,6 +90,10 @@ def test_rules_batch_equal_scalar(rows, corr_s, beta_min):
     np.testing.assert_array_equal(np.isnan(se), np.isnan(want))
     ok = ~np.isnan(se)
     np.testing.assert_allclose(se[ok], np.array(want)[ok], rtol=1e-14)
+    wv = noise.window_variance_batch(s2, dxx, beta, beta_min)
+    want = [noise.window_variance(*x, beta_min) for x in zip(s2.tolist(), dxx.tolist(),
+                                                              beta.tolist())]
+    np.testing.assert_array_equal(wv, want)
 
 
 @SETTINGS
@@ -148,3 +152,31 @@ def test_estimated_error_matches_the_slopes_spread_on_null_data(tau):
     a, v = textbook_slopes(t, np.log(np.linalg.norm(dx, axis=1)), int(cfg.window_s * RATE))
     plain = a / np.sqrt(v)
     assert np.std(plain[t[299:] > 300.0]) > 2.5
+
+
+def test_an_exact_line_enters_no_pair_so_rounding_cannot_set_the_pool():
+    """A window floored flat at eps (beta 0 in one path, 4e-17 in the other) has a
+    residual of rounding alone: dividing a pair by it pooled zeros on one path and
+    nothing on the other, and alpha_se differed after the stretch. No pair now."""
+    from falm_monitor.config import EstimatorConfig
+    from falm_monitor.estimator import TransientEstimator, estimate_batch
+
+    assert math.isnan(noise.window_variance(0.0, 1.0, 0.0, 1e-9))
+    assert math.isnan(noise.window_variance(1e-30, 1.0, 4e-17, 1e-9))
+    assert noise.window_variance(2.0, 4.0, 1e-3, 1e-9) == 0.5
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.005, 0.03, 3000))
+    lv = 0.3 * rng.standard_normal(len(t))
+    flat = (t > t[1000]) & (t < t[1000] + 3.0)  # 3 s below eps: floored flat
+    dx = np.exp(lv)[:, None] * np.array([[0.6, 0.8, 0.0]])
+    dx[flat] = 1e-6
+    cfg = EstimatorConfig(window_s=0.25, min_samples=4, eps=1e-3, noise_pool_s=2.0)
+    est = TransientEstimator(cfg)
+    rows = [est.update(float(a), b) for a, b in zip(t, dx)]
+    batch = estimate_batch(t, dx, cfg)
+    se = np.array([r.alpha_se for r in rows])
+    b = batch["alpha_se"]
+    ok = np.isfinite(se)
+    np.testing.assert_array_equal(ok, np.isfinite(b))
+    np.testing.assert_allclose(se[ok], b[ok], rtol=1e-9, atol=1e-12)
+

@@ -280,9 +280,7 @@ def _slope_se(s: EstimatorState, k: Params, hist: _Hist | None, starts, reset, n
     variance for the carried rows, then the new ones. Each window is paired with the
     one ending just before its oldest row, as the streaming step does.
     """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = s2 / dxx
-    v[~(dxx > 0.0)] = np.nan
+    v = noise.window_variance_batch(s2, dxx, beta, k.beta_min)
     a_valid = np.where(valid, alpha, np.nan)
     M = len(tc)
     ap, vp = np.empty(M), np.empty(M)  # what each new row's window entry carries

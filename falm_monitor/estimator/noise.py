@@ -202,6 +202,28 @@ def _pool_run(tv, xv, f0, wt0, t0, pool_s, fv, wv) -> None:
         lo = hi
 
 
+def window_variance(s2: float, dxx: float, beta: float, beta_min: float) -> float:
+    """Return a window's textbook slope variance ``v = s2 / dxx``, what a pair divides by.
+
+    NaN (the window enters no pair) when there is no spread in time, or when the
+    window is an exact line (``beta`` not above ``beta_min``, as :func:`slope_se`
+    reads it): its residual is rounding alone, of a size that differs between the
+    streaming and the batch sums, so dividing by it would pool noise of nothing.
+    """
+    if not dxx > 0.0 or not beta > beta_min:
+        return math.nan
+    return s2 / dxx
+
+
+def window_variance_batch(s2: np.ndarray, dxx: np.ndarray, beta: np.ndarray,
+                          beta_min: float) -> np.ndarray:
+    """:func:`window_variance` over arrays."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = s2 / dxx
+    v[~((dxx > 0.0) & (beta > beta_min))] = np.nan
+    return v
+
+
 def pair_ratio(alpha: float, v: float, a_old: float, v_old: float) -> float:
     """``r = (alpha - a_old)^2 / (v + v_old)``: one pair's estimate of the inflation.
 

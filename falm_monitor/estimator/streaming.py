@@ -27,6 +27,7 @@ from .noise import (
     pool_step,
     slope_se,
     walk_inflation,
+    window_variance,
 )
 from .records import Cause, Indicators
 from .rules import (
@@ -180,7 +181,7 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         n, s.sxy - sx * sy / n, dxx, s.syy - sy * sy / n, bnum, span,
         k.alpha_res, k.beta_min, k.half_h)
     valid = is_valid(n, t - s.t_r, j_risk, alpha_inst, k.min_samples, k.window_s)
-    v = s2 / dxx if dxx > 0.0 else math.nan
+    v = window_variance(s2, dxx, beta, k.beta_min)
     prior = walk_inflation(n)
     if valid is not True:
         if valid is False:
