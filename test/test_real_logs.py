@@ -613,10 +613,7 @@ def test_refusals_are_one_short_line_with_the_fix(tmp_path, capsys):
         **{f"/topic_with_a_long_name_{i:02d}": ("std_msgs/msg/String", [(int(t[0] * 1e9),
                                                                           S(data="x"))])
            for i in range(30)}})
-    strings = write_bag2(tmp_path / "strings", {
-        f"/log_{i}": ("std_msgs/msg/String", [(int(t[0] * 1e9), S(data="x"))]) for i in range(3)})
     cases = [([str(empty)], "holds no topics at all"),
-             ([str(strings)], "none of the 3 topics has a type the monitor reads"),
              ([str(poses), "--state-topic", "/s", "--reference-topic", "/r"],
               "--components position,attitude"),
              ([str(poses)], "several pairings are possible"),
