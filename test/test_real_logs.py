@@ -371,6 +371,12 @@ def test_the_fixture_bags_cases_on_a_bag_the_test_writes(tmp_path, capsys):
         "/count": ("std_msgs/msg/Int32", [(int(t[k] * 1e9), Int(data=k)) for k in range(50)])})
     rc, _, err = replay([str(other), "--out", str(tmp_path / "o")], capsys)
     assert rc == 2 and err.count("\n") == 1
+    assert ("none of the 2 topics has a type the monitor reads: /count [std_msgs/msg/Int32], "
+            "AAA [std_msgs/msg/String]") in err
+    # a topic named that is not there: the bag's topics listed with their types
+    rc, _, err = replay([str(other), "--out", str(tmp_path / "o"), "--state-topic", "state",
+                         "--reference-topic", "AAA"], capsys)
+    assert rc == 2 and err.count("\n") == 1
     assert ("state topic 'state' is not in the bag; topics: /count [std_msgs/msg/Int32], "
             "AAA [std_msgs/msg/String]") in err
     for a in ("AAA", "/count"):
@@ -613,7 +619,10 @@ def test_refusals_are_one_short_line_with_the_fix(tmp_path, capsys):
         **{f"/topic_with_a_long_name_{i:02d}": ("std_msgs/msg/String", [(int(t[0] * 1e9),
                                                                           S(data="x"))])
            for i in range(30)}})
+    strings = write_bag2(tmp_path / "strings", {
+        f"/log_{i}": ("std_msgs/msg/String", [(int(t[0] * 1e9), S(data="x"))]) for i in range(3)})
     cases = [([str(empty)], "holds no topics at all"),
+             ([str(strings)], "none of the 3 topics has a type the monitor reads"),
              ([str(poses), "--state-topic", "/s", "--reference-topic", "/r"],
               "--components position,attitude"),
              ([str(poses)], "several pairings are possible"),

@@ -210,8 +210,11 @@ def run_cli(args, capsys):
 @pytest.mark.parametrize("name, args, match", [
     ("missing", [], "no such file"),
     ("wrong_rmw_test_mcap", [], "wrong_format"),
-    ("cdr_test_mcap", [], "state topic 'state' is not in the bag; topics: /array_topic "
+    ("cdr_test_mcap", [], "none of the 2 topics has a type the monitor reads: /array_topic "
                           "[test_msgs/msg/Arrays], /test_topic [test_msgs/msg/BasicTypes]"),
+    ("cdr_test_mcap", ["--state-topic", "state", "--reference-topic", "/test_topic"],
+     "state topic 'state' is not in the bag; topics: /array_topic [test_msgs/msg/Arrays], "
+     "/test_topic [test_msgs/msg/BasicTypes]"),
     # the type comes from the bag: an unsupported one is named, and where the list is
     ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic"],
      "has type test_msgs/msg/BasicTypes, which the monitor cannot read (the supported types: "
@@ -220,7 +223,8 @@ def run_cli(args, capsys):
     ("cdr_test_sqlite3", ["--state-topic", "/test_topic", "--reference-topic", "/array_topic",
                           "--state-type", "nav_msgs/msg/Odometry"],
      "has type test_msgs/msg/BasicTypes, but the configuration expects nav_msgs/msg/Odometry"),
-    ("wbag_mcap", [], "is not in the bag; topics: AAA [std_msgs/msg/String]"),
+    ("wbag_mcap", [], "none of the 8 topics has a type the monitor reads: AAA "
+                      "[std_msgs/msg/String]"),
 ])
 def test_real_bags_of_the_wrong_kind_are_refused_clearly(tmp_path, capsys, name, args, match):
     rc, err = run_cli(["replay", str(FIXTURES / name), "--out", str(tmp_path / "o"), *args],

@@ -41,6 +41,7 @@ from .source import (
     Plan,
     has_topic,
     match_topic,
+    topic_listing,
 )
 
 
@@ -117,7 +118,11 @@ def _pair_when_unnamed(src, config: MonitorConfig, explicit: set[str]
     if chosen is None:
         ranked = pairing.pairings(topics)
         if not ranked:
-            return config  # no pair of readable types: the usual refusal names the topics
+            if topics and not any(i.msgtype in TYPES for i in topics.values()):
+                raise InputError(f"no topics given, and none of the {len(topics)} topics has a "
+                                 f"type the monitor reads: {topic_listing(topics, 75)} "
+                                 "(falm replay --help)")
+            return config  # one readable topic, no pair: the usual refusal names the topics
         _, s, r = ranked[0]
         raise InputError(f"no topics given, and several pairings are possible; e.g. "
                          f"--state-topic {s} --reference-topic {r} (--list shows all)")
