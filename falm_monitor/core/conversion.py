@@ -124,8 +124,12 @@ def _unset(f: Fields, names: tuple[str, ...]) -> bool:
         return False
     for name in names:
         v = getattr(f, name)
-        if v is None or not all(math.isnan(x) for x in v):
+        # the node's per-message path: a set first element ends it at once, no generator
+        if v is None or (v and v[0] == v[0]):
             return False
+        for x in v:
+            if x == x:  # not NaN
+                return False
     return True
 
 
