@@ -26,6 +26,6 @@ falm_monitor:
     # calibrated on 200 runs of nominal flight (nominal and benign-transient draws of
     # campaign seed 1's calibration stream, never scored) for 1 false warning per 100
     # descents: falm_monitor.campaign.evaluate.calibrate_warning, doc/campaign.md
-    warning_sigma: 12.0
+    warning_sigma: 8.75
     # the guidance phase topic: a gain step at the gate is a transient, not instability
     phase_topic: /lander/phase

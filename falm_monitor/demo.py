@@ -169,20 +169,12 @@ def warning_story(name: str, summary: dict, folder: Path, config) -> str:
     if not warns:
         return f"[ok] {name} descent: no warning"
     said = []
-    limit = est.amplitude_limit or est.divergence_factor * est.amplitude_floor
-    for a, b in warns[:3]:
+    for a, _b in warns[:3]:  # the slope test raised each: what it saw before the raise
         near = ok & (t >= a - est.hold_s - 1e-9) & (t <= a + 1e-9)
         zmax = float(z[near].max()) if near.any() else math.nan
         norm = float(np.exp(d["log_norm"][near]).max()) if near.any() else math.nan
-        if zmax > est.warning_sigma:
-            said.append(f"at {a:.1f} s its error grew {zmax:.1f} standard errors (||dX|| up to "
-                        f"{norm:.2f})")
-        else:  # not the slope test: an alarm condition while a phase change settled
-            during = (t >= a - 1e-9) & (t <= b + 1e-9)
-            top = float(np.exp(d["log_norm"][during]).max()) if during.any() else math.nan
-            said.append(f"at {a:.1f}-{b:.1f} s an alarm condition while the phase change "
-                        f"settled, shown as a warning by design (||dX|| up to {top:.2f}; the "
-                        f"divergence limit is {limit:g})")
+        said.append(f"at {a:.1f} s its error grew {zmax:.1f} standard errors (||dX|| up to "
+                    f"{norm:.2f})")
     return f"[--] {name} descent warned: " + "; ".join(said)
 
 

@@ -171,3 +171,57 @@ def test_drift_through_the_replay(tmp_path, capsys):
     norm = np.linalg.norm(dx, axis=1)
     t_floor = t[np.flatnonzero(norm > 1.0)[0]] - s["t_start"]
     assert s["warning_intervals_since_start"][0][0] < t_floor - 10.0
+
+
+def _through_a_phase_change(cfg: EstimatorConfig, t: np.ndarray, dx: np.ndarray, at: int):
+    """Levels and events of the streaming and the batch path, a phase change before row ``at``."""
+    est = TransientEstimator(cfg)
+    levels = []
+    for i, (a, b) in enumerate(zip(t.tolist(), dx.tolist())):
+        if i == at:
+            est.phase_change()
+        levels.append(est.update(a, b).level)
+    bat = TransientEstimator(cfg)
+    parts = [bat.update_batch(t[:at], dx[:at])]
+    bat.phase_change()
+    parts.append(bat.update_batch(t[at:], dx[at:]))
+    np.testing.assert_array_equal(levels, np.concatenate([p["level"] for p in parts]))
+    assert est.pop_events() == parts[0].events + parts[1].events
+    return np.asarray(levels), est
+
+
+def test_a_phase_change_settles_with_no_level_and_what_outlasts_it_alarms_after_it():
+    """Within phase_settle_s of a phase change an error beyond the divergence limit
+    neither alarms nor warns (the transient is expected); one that outlasts the
+    settling period alarms hold_s after it ends, on both paths."""
+    cfg = dataclasses.replace(CFG, phase_settle_s=5.0)
+    t = np.arange(0.0, 60.0, 1.0 / RATE)
+    at = int(np.searchsorted(t, 20.0))
+    rng = np.random.default_rng(5)
+    base = np.array([0.5, 0.0, 0.0]) + rng.normal(0.0, 0.01, (len(t), 3))
+    short = base.copy()
+    short[(t >= 20.0) & (t < 23.0), 0] += 4.5  # 5 m for 3 s: inside the settling period
+    levels, _ = _through_a_phase_change(cfg, t, short, at)
+    assert np.linalg.norm(short, axis=1).max() > LIMIT
+    assert levels.max() == 0
+    long = base.copy()
+    long[t >= 20.0, 0] += 4.5  # stays beyond the limit
+    levels, est = _through_a_phase_change(cfg, t, long, at)
+    assert levels[t < 25.0].max() == 0  # nothing while it settles
+    raised = first(levels == 2, t)
+    assert 25.0 + cfg.hold_s - 1e-9 <= raised <= 25.0 + cfg.hold_s + 2.0 / RATE
+    assert est.alarm
+
+
+def test_the_slope_test_still_warns_inside_a_long_settling_period():
+    """The settle silences the alarm's conditions, not the early warning: a growth the
+    slope test sees once the restarted window is valid warns before the period ends."""
+    cfg = dataclasses.replace(CFG, phase_settle_s=60.0, window_s=5.0)
+    t = np.arange(0.0, 64.0, 1.0 / RATE)
+    at = int(np.searchsorted(t, 5.0))
+    rng = np.random.default_rng(6)
+    e = 0.2 * np.exp(np.clip(t - 10.0, 0.0, None) * 0.1)  # grows from 10 s, past 3 m at 37 s
+    dx = np.c_[e, np.zeros_like(e), np.zeros_like(e)] + rng.normal(0.0, 0.005, (len(t), 3))
+    levels, _ = _through_a_phase_change(cfg, t, dx, at)
+    assert levels.max() == 1  # warned, never alarmed: the settle lasts to 65 s
+    assert first(levels == 1, t) < first(np.linalg.norm(dx, axis=1) > LIMIT, t)

@@ -154,7 +154,7 @@ def test_the_phase_topic_is_what_keeps_the_biased_gate_transient_quiet(tmp_path)
     first = blind["alarm_intervals"][0][0] - 1.7e9
     assert 680.0 <= first < 690.0  # at the gate
     told = _replay(b, tmp_path, "told")
-    assert not told["alarm"] and told["level_max"] == 1
+    assert not told["alarm"] and told["level_max"] == 0  # the settle period shows nothing
     fault = _replay(f, tmp_path, "fault")
     assert fault["alarm"] and fault["alarm_intervals"][0][0] - 1.7e9 >= 690.0
 

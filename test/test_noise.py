@@ -63,37 +63,49 @@ finite_or_nan = st.one_of(st.floats(-1e3, 1e3), st.just(0.0), st.just(math.nan),
 @SETTINGS
 @given(rows=st.lists(st.tuples(st.integers(0, 400), st.floats(0.0, 1e3), finite_or_nan,
                                finite_or_nan, st.floats(0.0, 50.0), finite_or_nan,
-                               finite_or_nan, finite_or_nan),
+                               st.booleans(), st.one_of(st.floats(0.0, 2.0), st.just(-1.0)),
+                               finite_or_nan),
                      min_size=1, max_size=40),
-       corr_s=st.sampled_from([0.0, 0.05, 2.0, 1e6]), beta_min=st.sampled_from([0.0, 1e-9]))
-def test_rules_batch_equal_scalar(rows, corr_s, beta_min):
-    """Every rule of noise.py, NaN and inf in every input."""
-    n, s2, dxx, beta, span, a, v, pooled = (np.array([r[j] for r in rows], dtype=float)
-                                            for j in range(8))
-    s2, dxx = np.abs(s2), dxx
+       corr_s=st.sampled_from([0.0, 0.05, 2.0, 1e6]), beta_min=st.sampled_from([0.0, 1e-9]),
+       pool_s=st.sampled_from([0.0, 0.3, 120.0, math.inf]),
+       carried=st.sampled_from([(math.nan,) * 3, (7.0, 0.5, 3.0), (7.0, 0.5, 1e4)]))
+def test_rules_batch_equal_scalar(rows, corr_s, beta_min, pool_s, carried):
+    """The standard error's rules, one sample at a time and over rows: NaN and inf in
+    every input, stamps back and forth, every pool horizon, a carried pool.
+
+    Each row is paired with the row before (the older window), as a window of one row's
+    lag; ``a_old`` is NaN where the older window was not valid.
+    """
+    n, s2, dxx, beta, span, alpha, valid, dt, v_in = (np.array([r[j] for r in rows])
+                                                      for j in range(9))
+    n, s2, dxx, beta, span, alpha, v_in = (x.astype(float) for x in (n, s2, dxx, beta, span,
+                                                                    alpha, v_in))
+    s2 = np.abs(s2)
+    valid = valid.astype(bool)
+    t = 10.0 + np.cumsum(dt)
+    k = noise.NoiseParams(beta_min=beta_min, pool_w0=0.1, pool_s=pool_s, corr_s=corr_s)
+    # the scalar step, in order: each row's v and slope enter the next row's pair
+    pool, a_old, v_old, want_se, want_v = carried, math.nan, float(v_in[0]), [], []
+    for i in range(len(n)):
+        se, v, pool = noise.slope_se_step(int(n[i]), float(s2[i]), float(dxx[i]),
+                                          float(beta[i]), float(alpha[i]), bool(valid[i]),
+                                          a_old, v_old, float(t[i]), float(span[i]), pool, k)
+        want_se.append(se)
+        want_v.append(v)
+        a_old, v_old = (float(alpha[i]) if valid[i] else math.nan), v
+    v = noise.window_variance_batch(s2, dxx, beta, beta_min)
+    np.testing.assert_array_equal(v, want_v)
+    ap = np.r_[math.nan, np.where(valid, alpha, np.nan)[:-1]]
+    vp = np.r_[v_in[0], v[:-1]]
+    se, end = noise.slope_se_rows(v, n, s2.copy(), dxx, beta, alpha, valid, ap, vp, t, span,
+                                  carried, k)
+    np.testing.assert_array_equal(np.isnan(se), np.isnan(want_se))
+    ok = ~np.isnan(se)
+    np.testing.assert_allclose(se[ok], np.array(want_se)[ok], rtol=1e-9)
+    np.testing.assert_allclose(end, pool, rtol=1e-9, atol=1e-12)
     fl = noise.floor_inflation_batch(n, span, corr_s)
     np.testing.assert_allclose(fl, [noise.floor_inflation(*r, corr_s)
                                     for r in zip(n.tolist(), span.tolist())], rtol=1e-12)
-    pri = noise.walk_inflation_batch(n)
-    assert pri.tolist() == [noise.walk_inflation(x) for x in n.tolist()]
-    f = noise.inflation_of_batch(pooled, pri, fl)
-    assert f.tolist() == [noise.inflation_of(*r) for r in zip(pooled.tolist(), pri.tolist(),
-                                                               fl.tolist())]
-    r = noise.pair_ratio_batch(a, v, np.roll(a, 1), np.roll(v, 1))
-    want = [noise.pair_ratio(*x) for x in zip(a.tolist(), v.tolist(), np.roll(a, 1).tolist(),
-                                              np.roll(v, 1).tolist())]
-    np.testing.assert_array_equal(r, want)
-    out = np.empty(len(n))
-    se = noise.slope_se_batch(n, s2, dxx, beta, beta_min, f, out)
-    want = [noise.slope_se(int(x[0]), x[1], x[2], x[3], beta_min, x[4])
-            for x in zip(n.tolist(), s2.tolist(), dxx.tolist(), beta.tolist(), f.tolist())]
-    np.testing.assert_array_equal(np.isnan(se), np.isnan(want))
-    ok = ~np.isnan(se)
-    np.testing.assert_allclose(se[ok], np.array(want)[ok], rtol=1e-14)
-    wv = noise.window_variance_batch(s2, dxx, beta, beta_min)
-    want = [noise.window_variance(*x, beta_min) for x in zip(s2.tolist(), dxx.tolist(),
-                                                              beta.tolist())]
-    np.testing.assert_array_equal(wv, want)
 
 
 @SETTINGS
@@ -161,9 +173,15 @@ def test_an_exact_line_enters_no_pair_so_rounding_cannot_set_the_pool():
     from falm_monitor.config import EstimatorConfig
     from falm_monitor.estimator import TransientEstimator, estimate_batch
 
-    assert math.isnan(noise.window_variance(0.0, 1.0, 0.0, 1e-9))
-    assert math.isnan(noise.window_variance(1e-30, 1.0, 4e-17, 1e-9))
-    assert noise.window_variance(2.0, 4.0, 1e-3, 1e-9) == 0.5
+    k = noise.NoiseParams(beta_min=1e-9, pool_w0=0.1, pool_s=2.0, corr_s=0.0)
+    pool = (math.nan,) * 3
+    for s2, beta in ((0.0, 0.0), (1e-30, 4e-17)):  # exact lines: no v, no pair
+        se, v, after = noise.slope_se_step(50, s2, 1.0, beta, 0.3, True, 0.1, 0.5, 1.0, 1.0,
+                                           pool, k)
+        assert math.isnan(v) and after is pool and se == 0.0
+    se, v, after = noise.slope_se_step(50, 2.0, 4.0, 1e-3, 0.3, True, 0.1, 0.5, 1.0, 1.0,
+                                       pool, k)
+    assert v == 0.5 and after[2] == 1.0 and se > 0.0  # a pair entered the pool
     rng = np.random.default_rng(5)
     t = np.cumsum(rng.uniform(0.005, 0.03, 3000))
     lv = 0.3 * rng.standard_normal(len(t))

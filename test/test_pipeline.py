@@ -264,6 +264,7 @@ def test_the_indicator_table_drives_every_output():
     assert [f == "%d" for f in CSV_FORMATS[1:]] == [s.flag for s in INDICATORS]
     _, rows = run_streaming(scenario())
     ind = next(r for r in rows if r.valid and r.alarm is not None)
+    assert len(ind) == len(Indicators._fields)  # the step fills every field of the table
     vec = indicator_vector(ind)
     assert vec == [float(getattr(ind, n)) for n in INDICATOR_LABELS]
     # each column written with its format: a float keeps its digits, a flag is 0/1

@@ -6,6 +6,7 @@ and the final counts make sure the interesting cases were generated).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -215,3 +216,22 @@ def test_alarm_machine_batch_equals_scalar_across_a_cut(codes, clears, dt, cut, 
     np.testing.assert_array_equal(np.concatenate(parts), state_s)
     assert ev_b == ev_s
     assert alb == al
+
+
+@SETTINGS
+@given(raised=st.booleans(), cond=st.sampled_from([None, 0.5, 2.0]),
+       clear_since=st.sampled_from([None, 0.5]), cause=st.sampled_from(list(Cause)),
+       clear_ok=st.booleans(), t=st.floats(0.0, 10.0), hold=st.sampled_from([0.0, 0.3]),
+       clear=st.sampled_from([0.0, 0.6]))
+def test_the_step_skips_only_calls_that_change_nothing(raised, cond, clear_since, cause,
+                                                       clear_ok, t, hold, clear):
+    """The streaming step calls machine_step only when the machine is raised, has a run
+    of its condition, or gets a cause: every call it skips returns nothing and leaves
+    the machine as it was (and a machine not raised never holds a clear run)."""
+    al = alarm.AlarmState(raised=raised, cond_since=None if raised else cond,
+                          clear_since=clear_since if raised else None)
+    skipped = not (cause or al.raised or al.cond_since is not None)
+    before = dataclasses.replace(al)
+    ev = alarm.machine_step(al, cause, clear_ok, t, hold, clear)
+    if skipped:
+        assert ev is None and al == before

@@ -124,8 +124,7 @@ def _warning_counts(scenarios, config) -> np.ndarray:
     """Level >= 1 rises of each run at each sigma of the grid, summed (a worker's part).
 
     Warnings from the slope test (``alpha / alpha_se`` above sigma for ``hold_s``)
-    plus those that do not depend on sigma (alarms, and alarm conditions shown as
-    warnings while a phase change settles), counted once with the warning off.
+    plus those that do not depend on sigma (alarms), counted once with the warning off.
     """
     est = config.estimator
     off = config.with_values(warning_sigma=0.0)

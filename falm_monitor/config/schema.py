@@ -176,8 +176,8 @@ class EstimatorConfig(_Validated):
     )
     phase_settle_s: float = param(
         5.0, "after a guidance phase change (phase_topic) nothing raises the alarm this "
-        "long (its transient is not instability): what would alarm warns", unit="s",
-        lo=0.0, hi=1e6,
+        "long (its transient is not instability), nor warns unless the slope test does",
+        unit="s", lo=0.0, hi=1e6,
     )
 
     @property

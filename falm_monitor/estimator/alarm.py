@@ -15,9 +15,10 @@ Levels (:class:`~.records.Level`; ``doc/alarm.md`` draws the state machine):
   when that has been absent for ``clear_s``.
 * **NOMINAL** (0) otherwise.
 
-After a guidance phase change (the monitor's phase input) nothing raises the
-alarm for ``phase_settle_s``: a gain step or a re-targeting makes a transient
-that is not instability, so what would alarm shows as a WARNING instead. A
+After a guidance phase change (the monitor's phase input) the alarm's conditions
+are silent for ``phase_settle_s``: a gain step or a re-targeting makes a
+transient that is not instability, so it neither alarms nor warns (the early
+warning's own slope test still runs once the restarted window is valid). A
 divergence or growth that outlasts the settling period raises the alarm
 ``hold_s`` after the period ends (the condition counts from there).
 
@@ -83,7 +84,8 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
                quiet: bool, th: AlarmThresholds) -> tuple[Cause, bool, bool]:
     """Return (alarm cause, clear allowed, warning) of one sample (module docstring).
 
-    ``quiet``: within ``phase_settle_s`` of a phase change (what would alarm warns).
+    ``quiet``: within ``phase_settle_s`` of a phase change (no alarm cause; the
+    warning is its own slope test alone).
     """
     growing = _NONE if not valid else growth_test(alpha, p_bound, th)
     above = lv > th.log_floor
@@ -97,7 +99,7 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
     warn = (valid and lv > th.log_warn and alpha > 0.0
             and alpha > th.warn_sigma * alpha_se)
     if quiet:
-        return _NONE, clear_ok, warn or bool(cause)
+        return _NONE, clear_ok, warn
     return cause, clear_ok, warn
 
 
@@ -123,7 +125,6 @@ def conditions_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
     else:
         warn = none
     if quiet is not None:
-        warn = warn | (quiet & (code > 0))
         code = np.where(quiet, np.int8(_NONE), code).astype(np.int8, copy=False)
     return code, clear_ok, warn
 

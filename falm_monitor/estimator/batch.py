@@ -290,13 +290,10 @@ def _slope_se(s: EstimatorState, k: Params, hist: _Hist | None, starts, reset, n
     if hist is not None:
         ap = np.concatenate([hist[2], ap])
         vp = np.concatenate([hist[3], vp])
-    r = noise.pair_ratio_batch(alpha, v, ap[starts], vp[starts])
-    upd = valid & ~np.isnan(r)
-    prior = noise.walk_inflation_batch(n)
-    est, s.pool = noise.pool_batch(tc, r, upd, prior, k.pool_w0, s.pool, k.pool_s)
-    f = noise.inflation_of_batch(est, prior, noise.floor_inflation_batch(n, span, k.corr_s))
+    se, s.pool = noise.slope_se_rows(v, n, s2, dxx, beta, alpha, valid, ap[starts],
+                                     vp[starts], tc, span, s.pool, k.noise)
     s.a_last, s.v_last = float(a_valid[-1]), float(v[-1])
-    return noise.slope_se_batch(n, s2, dxx, beta, k.beta_min, f, s2), ap, vp
+    return se, ap, vp
 
 
 def _alarms(s: EstimatorState, k: Params, tc: np.ndarray, lv: np.ndarray, valid: np.ndarray,

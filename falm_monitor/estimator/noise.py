@@ -39,6 +39,7 @@ against exact discrete sums and simulated slopes.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import gammainc
@@ -202,55 +203,23 @@ def _pool_run(tv, xv, f0, wt0, t0, pool_s, fv, wv) -> None:
         lo = hi
 
 
-def window_variance(s2: float, dxx: float, beta: float, beta_min: float) -> float:
-    """Return a window's textbook slope variance ``v = s2 / dxx``, what a pair divides by.
-
-    NaN (the window enters no pair) when there is no spread in time, or when the
-    window is an exact line (``beta`` not above ``beta_min``, as :func:`slope_se`
-    reads it): its residual is rounding alone, of a size that differs between the
-    streaming and the batch sums, so dividing by it would pool noise of nothing.
-    """
-    if not dxx > 0.0 or not beta > beta_min:
-        return math.nan
-    return s2 / dxx
-
-
 def window_variance_batch(s2: np.ndarray, dxx: np.ndarray, beta: np.ndarray,
                           beta_min: float) -> np.ndarray:
-    """:func:`window_variance` over arrays."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    """Rule 1 of :func:`slope_se_step` over arrays."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         v = s2 / dxx
     v[~((dxx > 0.0) & (beta > beta_min))] = np.nan
     return v
 
 
-def pair_ratio(alpha: float, v: float, a_old: float, v_old: float) -> float:
-    """``r = (alpha - a_old)^2 / (v + v_old)``: one pair's estimate of the inflation.
-
-    NaN when the older window had no valid slope or the variances are not finite
-    and positive (the pair then does not enter the pool).
-    """
-    den = v + v_old
-    if not 0.0 < den < math.inf:
-        return math.nan
-    d = alpha - a_old
-    return d * d / den
-
-
 def pair_ratio_batch(alpha, v, a_old, v_old) -> np.ndarray:
-    """:func:`pair_ratio` over arrays."""
+    """Rule 3's pair ratio of :func:`slope_se_step` over arrays."""
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         den = v + v_old
         d = alpha - a_old
         r = d * d / den
     r[~((den > 0.0) & (den < math.inf))] = np.nan
     return r
-
-
-def walk_inflation(n: float) -> float:
-    """Return the pool's prior: a random walk's inflation, ``1.5 (n - 1)`` (at least 1)."""
-    f = 1.5 * (n - 1.0)
-    return f if f > 1.0 else 1.0
 
 
 def floor_inflation(n: float, span: float, corr_s: float) -> float:
@@ -290,23 +259,9 @@ def floor_inflation_batch(n: np.ndarray, span: np.ndarray, corr_s: float) -> np.
     return f
 
 
-def slope_se(n: int, s2: float, dxx: float, beta: float, beta_min: float, f: float) -> float:
-    """``alpha_se = sqrt(s2 / dxx * f)`` with the inflation ``f`` (module docstring).
-
-    0 when beta is not above ``beta_min`` (an exact line: its residual is only
-    rounding) or ``s2`` is 0; NaN for fewer than 3 samples, no spread in time or a
-    NaN ``s2``.
-    """
-    if n < 3 or not dxx > 0.0:
-        return math.nan
-    if beta == beta and not beta > beta_min:
-        return 0.0
-    return math.sqrt(s2 / dxx * f)
-
-
 def slope_se_batch(n: np.ndarray, s2: np.ndarray, dxx: np.ndarray, beta: np.ndarray,
                    beta_min: float, f: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """:func:`slope_se` over arrays, into ``out`` (which may be ``s2`` itself)."""
+    """Rule 5 of :func:`slope_se_step` over arrays, into ``out`` (may be ``s2`` itself)."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         np.divide(s2, dxx, out=out)
         out *= f
@@ -322,7 +277,7 @@ def slope_se_batch(n: np.ndarray, s2: np.ndarray, dxx: np.ndarray, beta: np.ndar
 
 def inflation_of_batch(pooled: np.ndarray, prior: np.ndarray, floor: np.ndarray
                        ) -> np.ndarray:
-    """:func:`inflation_of` over arrays."""
+    """Rule 4 of :func:`slope_se_step` over arrays (with the floor given)."""
     f = np.where(pooled == pooled, pooled, prior)
     np.maximum(f, floor, out=f)
     np.maximum(f, 1.0, out=f)
@@ -330,12 +285,87 @@ def inflation_of_batch(pooled: np.ndarray, prior: np.ndarray, floor: np.ndarray
 
 
 def walk_inflation_batch(n: np.ndarray) -> np.ndarray:
-    """:func:`walk_inflation` over arrays."""
+    """Rule 2 of :func:`slope_se_step` over arrays."""
     return np.maximum(1.5 * (n - 1.0), 1.0)
 
 
-def inflation_of(pooled: float, prior: float, floor: float) -> float:
-    """Return the window's ``f``: the pool's (prior while empty), at least the floor and 1."""
-    f = pooled if pooled == pooled else prior
-    f = floor if floor > f else f
-    return f if f > 1.0 else 1.0
+@dataclass(frozen=True, slots=True)
+class NoiseParams:
+    """The constants the standard error uses (from the estimator's configuration)."""
+
+    beta_min: float  # a window with beta not above it is an exact line
+    pool_w0: float  # the weight of the pool's prior: one window's worth
+    pool_s: float  # noise_pool_s
+    corr_s: float  # noise_corr_s (0: no floor)
+
+
+def slope_se_step(n: int, s2: float, dxx: float, beta: float, alpha: float, valid: bool,
+                  a_old: float, v_old: float, t: float, span: float,
+                  pool: tuple[float, float, float], k: NoiseParams
+                  ) -> tuple[float, float, tuple[float, float, float]]:
+    """One window's ``alpha_se``, its textbook variance ``v`` and the pool after its pair.
+
+    The rules of the module docstring, in order, each with its batch form (what
+    :func:`slope_se_rows` applies over arrays):
+
+    1. ``v = s2 / dxx``, NaN (the window enters no pair) with no spread in time or
+       for an exact line (``beta`` not above ``beta_min``: its residual is rounding
+       alone, of a size that differs between the streaming and the batch sums)
+       (:func:`window_variance_batch`);
+    2. the prior, a random walk's inflation ``1.5 (n - 1)``, at least 1
+       (:func:`walk_inflation_batch`);
+    3. a valid window paired with the one ending at its oldest sample (``a_old``,
+       ``v_old``; ``a_old`` NaN when that one was not valid): ``r = (alpha -
+       a_old)^2 / (v + v_old)`` when ``v + v_old`` is finite and positive
+       (:func:`pair_ratio_batch`), into the pool (:func:`pool_step`);
+    4. ``f``: the pool's estimate (the prior while empty), at least the floor
+       (:func:`floor_inflation`) and 1 (:func:`inflation_of_batch`);
+    5. ``alpha_se = sqrt(s2 / dxx f)``; 0 for an exact line or ``s2`` 0; NaN for
+       fewer than 3 samples, no spread in time or a NaN ``s2``
+       (:func:`slope_se_batch`).
+
+    One function because it is the streaming step's per-sample path (five calls
+    cost about a tenth of an update).
+    """
+    beta_min = k.beta_min
+    v = s2 / dxx if dxx > 0.0 and beta > beta_min else math.nan
+    prior = 1.5 * (n - 1.0)
+    if not prior > 1.0:
+        prior = 1.0
+    if valid:
+        den = v + v_old
+        if 0.0 < den < math.inf:
+            d = alpha - a_old
+            r = d * d / den
+            if r == r:  # NaN: the older window had no valid slope
+                pool = pool_step(pool, t, r, prior, k.pool_w0, k.pool_s)
+    f = pool[0]
+    if f != f:
+        f = prior
+    if k.corr_s > 0.0:
+        fl = floor_inflation(n, span, k.corr_s)
+        if fl > f:
+            f = fl
+    if n < 3 or not dxx > 0.0:
+        return math.nan, v, pool
+    if beta == beta and not beta > beta_min:
+        return 0.0, v, pool
+    return math.sqrt(s2 / dxx * (f if f > 1.0 else 1.0)), v, pool
+
+
+def slope_se_rows(v: np.ndarray, n: np.ndarray, s2: np.ndarray, dxx: np.ndarray,
+                  beta: np.ndarray, alpha: np.ndarray, valid: np.ndarray, a_old: np.ndarray,
+                  v_old: np.ndarray, t: np.ndarray, span: np.ndarray,
+                  pool: tuple[float, float, float], k: NoiseParams
+                  ) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """:func:`slope_se_step` over rows in order: ``alpha_se`` (into ``s2``) and the pool.
+
+    ``v`` is rule 1's, :func:`window_variance_batch`, which the caller computes
+    first: a row's ``v_old`` is an earlier row's ``v``.
+    """
+    r = pair_ratio_batch(alpha, v, a_old, v_old)
+    upd = valid & ~np.isnan(r)
+    prior = walk_inflation_batch(n)
+    est, pool = pool_batch(t, r, upd, prior, k.pool_w0, pool, k.pool_s)
+    f = inflation_of_batch(est, prior, floor_inflation_batch(n, span, k.corr_s))
+    return slope_se_batch(n, s2, dxx, beta, k.beta_min, f, s2), pool

@@ -143,7 +143,7 @@ def indicators(n: int, dxy: float, dxx: float, dyy: float, bnum: float, span: fl
       ``resolution`` in magnitude reads as 0 (rounding of a constant log norm).
     * ``s2``: the residual variance about that line, ``(dyy - dxy^2 / dxx) / (n -
       2)`` (``dyy = sum (y - mean)^2``; 0 when rounding makes it negative), from
-      which :func:`.noise.slope_se` makes alpha's standard error. NaN for fewer
+      which :func:`.noise.slope_se_step` makes alpha's standard error. NaN for fewer
       than 3 samples or no spread in time.
     * ``beta``: ``b`` of ``Var(Y_i) = b dt_i`` over the window's increments
       (``eq:var_Y_new``): ``bnum = sum (Y_i - a dt_i)^2 / dt_i`` with ``a`` the

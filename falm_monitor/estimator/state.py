@@ -24,6 +24,7 @@ from ..config import EstimatorConfig
 from ..interfaces import GrowthCondition
 from .alarm import AlarmState, AlarmThresholds
 from .lognorm import log_norm_fn
+from .noise import NoiseParams
 from .records import AlarmEvent, Counters
 from .rules import Cumulative
 
@@ -46,9 +47,7 @@ class Params:
     min_samples: int
     v_min: float
     settle_s: float  # after a phase change nothing alarms this long
-    corr_s: float  # floor on the navigation error's correlation time (alpha_se)
-    pool_s: float  # the noise pool's horizon (alpha_se)
-    pool_w0: float  # the weight of the pool's prior: one window's worth
+    noise: NoiseParams  # what alpha_se uses (noise.slope_se_step)
     alarm: AlarmThresholds
 
     @classmethod
@@ -60,9 +59,12 @@ class Params:
             min_dt=float(c.min_dt_s), max_gap=float(c.max_gap_s),
             late=float(c.late_tolerance_s),
             min_samples=int(c.min_samples), v_min=float(c.v_min),
-            settle_s=float(c.phase_settle_s), corr_s=float(c.noise_corr_s),
-            pool_s=float(c.noise_pool_s),
-            pool_w0=min(float(c.window_s) / c.noise_pool_s, 1.0) if c.noise_pool_s > 0 else 1.0,
+            settle_s=float(c.phase_settle_s),
+            noise=NoiseParams(
+                beta_min=float(c.beta_min), corr_s=float(c.noise_corr_s),
+                pool_s=float(c.noise_pool_s),
+                pool_w0=(min(float(c.window_s) / c.noise_pool_s, 1.0) if c.noise_pool_s > 0
+                         else 1.0)),
             alarm=AlarmThresholds(
                 log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
                 log_limit=c.log_limit, alpha_threshold=float(c.alpha_threshold),

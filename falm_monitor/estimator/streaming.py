@@ -20,15 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .alarm import ALARM_KINDS, WARNING_KINDS, conditions, level_of, machine_step
-from .noise import (
-    floor_inflation,
-    inflation_of,
-    pair_ratio,
-    pool_step,
-    slope_se,
-    walk_inflation,
-    window_variance,
-)
+from .noise import slope_se_step
 from .records import Cause, Indicators
 from .rules import (
     BACKWARDS,
@@ -46,7 +38,7 @@ from .state import EstimatorState, Params
 from .sums import _RECOMPUTE_MIN, CANCEL, recompute
 
 _NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
-_make = Indicators._make
+_new = tuple.__new__  # a record from the values in the table's order, with no Python frame
 
 def _stamp(t) -> float | None:
     try:
@@ -181,23 +173,15 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         n, s.sxy - sx * sy / n, dxx, s.syy - sy * sy / n, bnum, span,
         k.alpha_res, k.beta_min, k.half_h)
     valid = is_valid(n, t - s.t_r, j_risk, alpha_inst, k.min_samples, k.window_s)
-    v = window_variance(s2, dxx, beta, k.beta_min)
-    prior = walk_inflation(n)
     if valid is not True:
         if valid is False:
             cnt.nonfinite_indicator += 1
         valid = False
-        s.a_last = math.nan
-    else:
-        old = win[0]  # its entry carries the slope of the window just before this one
-        r = pair_ratio(alpha, v, old[3], old[4])
-        if r == r:
-            s.pool = pool_step(s.pool, t, r, prior, k.pool_w0, k.pool_s)
-        s.a_last = alpha
+    old = win[0]  # its entry carries the slope of the window just before this one
+    alpha_se, v, s.pool = slope_se_step(n, s2, dxx, beta, alpha, valid, old[3], old[4], t,
+                                        span, s.pool, k.noise)
+    s.a_last = alpha if valid else math.nan
     s.v_last = v
-    f = inflation_of(s.pool[0], prior, floor_inflation(n, span, k.corr_s)
-                     if k.corr_s > 0.0 else 1.0)
-    alpha_se = slope_se(n, s2, dxx, beta, k.beta_min, f)
     freq = accumulate(s.cum, d, alpha, valid)
 
     alpha_norm = math.nan
@@ -211,14 +195,22 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     th = k.alarm
     cause, clear_ok, warn = conditions(lv, valid, alpha, alpha_se, p_bound, t < s.quiet_until,
                                        th)
-    ev = machine_step(s.alarm, cause, clear_ok, t, th.hold_s, th.clear_s, ALARM_KINDS)
-    if ev is not None:
-        s.events.append(ev)
-    ev = machine_step(s.warning, _SIGNIFICANT if warn else _NONE, not warn, t, th.hold_s,
-                      th.clear_s, WARNING_KINDS)
-    if ev is not None:
-        s.events.append(ev)
-    raised = s.alarm.raised
-    # the table's order (records.INDICATORS); _make refuses a list of another length
-    return _make((t, lv, alpha_inst, alpha, alpha_se, alpha_norm, beta, j_risk, p_bound, freq,
-                  s.cum.cum, level_of(raised, s.warning.raised), raised, valid))
+    # a machine at rest (not raised, no run of its condition) given no cause stays at
+    # rest and says nothing (machine_step's first branches): the call is skipped then,
+    # which is most samples (test_rules checks the shortcut against the call)
+    al = s.alarm
+    if cause or al.raised or al.cond_since is not None:
+        ev = machine_step(al, cause, clear_ok, t, th.hold_s, th.clear_s, ALARM_KINDS)
+        if ev is not None:
+            s.events.append(ev)
+    wm = s.warning
+    if warn or wm.raised or wm.cond_since is not None:
+        ev = machine_step(wm, _SIGNIFICANT if warn else _NONE, not warn, t, th.hold_s,
+                          th.clear_s, WARNING_KINDS)
+        if ev is not None:
+            s.events.append(ev)
+    raised = al.raised
+    # the table's order (records.INDICATORS): a test checks the record's length
+    return _new(Indicators, (t, lv, alpha_inst, alpha, alpha_se, alpha_norm, beta, j_risk,
+                             p_bound, freq, s.cum.cum, level_of(raised, wm.raised), raised,
+                             valid))
