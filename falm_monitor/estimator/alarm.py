@@ -61,33 +61,29 @@ class AlarmThresholds:
     warn_sigma: float = 0.0
 
 
-def growth_test(alpha: float, p_bound: float, th: AlarmThresholds) -> Cause:
-    """Return the cause the growth test of ``growth_condition`` gives (NONE: none).
-
-    GROWTH for ``alpha > alpha_threshold`` (with ``p_bound > p_max`` too in
-    ALPHA_AND_P_BOUND), RISK for ``p_bound > p_max`` (P_BOUND, or ALPHA_OR_P_BOUND
-    when alpha is not above its threshold).
-    """
-    mode = th.mode
-    g = alpha > th.alpha_threshold
-    if mode is _ALPHA:
-        return _GROWTH if g else _NONE
-    r = p_bound > th.p_max
-    if mode is _AND:
-        return _GROWTH if g and r else _NONE
-    if mode is _OR and g:
-        return _GROWTH
-    return _RISK if r else _NONE
-
-
 def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: float,
                quiet: bool, th: AlarmThresholds) -> tuple[Cause, bool, bool]:
     """Return (alarm cause, clear allowed, warning) of one sample (module docstring).
 
+    The growth test of ``growth_condition``, on a valid window: GROWTH for
+    ``alpha > alpha_threshold`` (with ``p_bound > p_max`` too in
+    ALPHA_AND_P_BOUND), RISK for ``p_bound > p_max`` (P_BOUND, or
+    ALPHA_OR_P_BOUND when alpha is not above its threshold); it is a cause above
+    the amplitude floor, and divergence (``lv`` above the limit) is one anywhere.
     ``quiet``: within ``phase_settle_s`` of a phase change (no alarm cause; the
     warning is its own slope test alone).
     """
-    growing = _NONE if not valid else growth_test(alpha, p_bound, th)
+    growing = _NONE
+    if valid:
+        mode = th.mode
+        if mode is _ALPHA:
+            growing = _GROWTH if alpha > th.alpha_threshold else _NONE
+        elif mode is _AND:
+            growing = _GROWTH if alpha > th.alpha_threshold and p_bound > th.p_max else _NONE
+        elif mode is _OR and alpha > th.alpha_threshold:
+            growing = _GROWTH
+        elif p_bound > th.p_max:
+            growing = _RISK
     above = lv > th.log_floor
     if lv > th.log_limit:
         cause = _AMPLITUDE

@@ -38,6 +38,7 @@ from .state import EstimatorState, Params
 from .sums import _RECOMPUTE_MIN, CANCEL, recompute
 
 _NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
+_INF, _NINF, _NAN = math.inf, -math.inf, math.nan  # one global load each per sample
 _new = tuple.__new__  # a record from the values in the table's order, with no Python frame
 
 def _stamp(t) -> float | None:
@@ -68,7 +69,7 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         t = float(t)
     except (TypeError, ValueError, OverflowError):  # not a real number, or beyond float
         t = math.nan
-    if not -math.inf < t < math.inf:
+    if not _NINF < t < _INF:
         cnt.nonfinite_t += 1
         return None
     if type(dx) is np.ndarray:  # Python floats: faster here, and no numpy warnings
@@ -112,65 +113,64 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         y_inc = lv - s.l_prev
         r_inc = y_inc - s.c * d
         q = r_inc * r_inc / d
-        s.sq += q
+        sq = s.sq + q
         alpha_inst = y_inc / d
     else:  # a window starts here
         s.clear_window()
         s.t0, s.l0, s.t_r = t, lv, t
-        q = 0.0
-        alpha_inst = math.nan
-    # the window and its sums: append this sample, drop those older than t - window_s
+        q = sq = 0.0
+        alpha_inst = _NAN
+    # the window and its sums (in locals, stored once): append this sample, drop
+    # those older than t - window_s
     win = s.win
     win.append((t, lv, q, s.a_last, s.v_last))
     t0, l0 = s.t0, s.l0
     x = t - t0
     y = lv - l0
-    s.sx += x
-    s.sy += y
-    s.sxx += x * x
-    s.sxy += x * y
-    s.syy += y * y
+    sx = s.sx + x
+    sy = s.sy + y
+    sxx = s.sxx + x * x
+    sxy = s.sxy + x * y
+    syy = s.syy + y * y
     cut = t - k.window_s
     lost = False
     if win[0][0] < cut:
         q_out = 0.0
         while win[0][0] < cut:
             e = win.popleft()
-            to = e[0]
-            lo = e[1]
-            xo = to - t0
-            yo = lo - l0
-            s.sx -= xo
-            s.sy -= yo
-            s.sxx -= xo * xo
-            s.sxy -= xo * yo
-            s.syy -= yo * yo
+            xo = e[0] - t0
+            yo = e[1] - l0
+            sx -= xo
+            sy -= yo
+            sxx -= xo * xo
+            sxy -= xo * yo
+            syy -= yo * yo
             qo = win[0][2]
-            s.sq -= qo
+            sq -= qo
             if qo > q_out:
                 q_out = qo
         # an outgoing increment that dwarfed the sum that remains (a spike left)
         # took the sum's digits with it: recompute
-        lost = q_out > CANCEL * s.sq
+        lost = q_out > CANCEL * sq
+    s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq = sx, sy, sxx, sxy, syy, sq
     s.t_prev = t
     s.l_prev = lv
     n = len(win)
     s.since += 1
     if lost or (s.since >= 2 * n and s.since >= _RECOMPUTE_MIN):
         recompute(s)
+        sx, sy, sxx, sxy, syy, sq = s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq
 
-    sx = s.sx
     if n >= 3:
         t_old, l_old = win[0][0], win[0][1]
         span = t - t_old
         s_r = (lv - l_old) - s.c * span
-        bnum = s.sq - s_r * s_r / span
+        bnum = sq - s_r * s_r / span
     else:
-        bnum = span = math.nan
-    sy = s.sy
-    dxx = s.sxx - sx * sx / n
+        bnum = span = _NAN
+    dxx = sxx - sx * sx / n
     alpha, s2, beta, j_risk, p_bound = indicators(
-        n, s.sxy - sx * sy / n, dxx, s.syy - sy * sy / n, bnum, span,
+        n, sxy - sx * sy / n, dxx, syy - sy * sy / n, bnum, span,
         k.alpha_res, k.beta_min, k.half_h)
     valid = is_valid(n, t - s.t_r, j_risk, alpha_inst, k.min_samples, k.window_s)
     if valid is not True:
@@ -180,11 +180,11 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     old = win[0]  # its entry carries the slope of the window just before this one
     alpha_se, v, s.pool = slope_se_step(n, s2, dxx, beta, alpha, valid, old[3], old[4], t,
                                         span, s.pool, k.noise)
-    s.a_last = alpha if valid else math.nan
+    s.a_last = alpha if valid else _NAN
     s.v_last = v
     freq = accumulate(s.cum, d, alpha, valid)
 
-    alpha_norm = math.nan
+    alpha_norm = _NAN
     if speed is not None:
         sp = _stamp(speed)  # the same test: a finite real number
         if sp is None:
