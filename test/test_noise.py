@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from props import examples
 
@@ -69,6 +69,10 @@ finite_or_nan = st.one_of(st.floats(-1e3, 1e3), st.just(0.0), st.just(math.nan),
        corr_s=st.sampled_from([0.0, 0.05, 2.0, 1e6]), beta_min=st.sampled_from([0.0, 1e-9]),
        pool_s=st.sampled_from([0.0, 0.3, 120.0, math.inf]),
        carried=st.sampled_from([(math.nan,) * 3, (7.0, 0.5, 3.0), (7.0, 0.5, 1e4)]))
+@example(rows=[(235, 385.6, 0.0, math.inf, 29.4, 0.0, True, -1.0, 0.0),  # a ratio of 1e308:
+               (391, 1.1e-308, 1.0, math.inf, 6.6, 1.0, True, -1.0, 0.0),  # the batch pool
+               (32, 600.4, math.inf, 1.0, 1e-290, 0.0, True, -1.0, math.inf)],  # overflowed
+         corr_s=2.0, beta_min=1e-9, pool_s=0.3, carried=(7.0, 0.5, 3.0))
 def test_rules_batch_equal_scalar(rows, corr_s, beta_min, pool_s, carried):
     """The standard error's rules, one sample at a time and over rows: NaN and inf in
     every input, stamps back and forth, every pool horizon, a carried pool.

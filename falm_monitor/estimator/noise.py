@@ -47,6 +47,9 @@ from scipy.special import gammainc
 Z_WALK = 7.5  # (n - 1) q of a random walk: the smallest the window admits
 H_WALK = 45.0 / 8.0  # H at the random-walk limit
 _N = 512  # intervals of the H table, uniform in sqrt(1 - Z_WALK / z)
+#: a pair ratio above this enters the pool as this (an overflowed d^2 too): the pool's
+#: batch form scales values by up to 1e13 within a block, and no real window comes near
+R_MAX = 1e280
 
 
 def _moments(kappa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -219,6 +222,7 @@ def pair_ratio_batch(alpha, v, a_old, v_old) -> np.ndarray:
         d = alpha - a_old
         r = d * d / den
     r[~((den > 0.0) & (den < math.inf))] = np.nan
+    np.minimum(r, R_MAX, out=r)  # NaN stays NaN
     return r
 
 
@@ -316,8 +320,9 @@ def slope_se_step(n: int, s2: float, dxx: float, beta: float, alpha: float, vali
        (:func:`walk_inflation_batch`);
     3. a valid window paired with the one ending at its oldest sample (``a_old``,
        ``v_old``; ``a_old`` NaN when that one was not valid): ``r = (alpha -
-       a_old)^2 / (v + v_old)`` when ``v + v_old`` is finite and positive
-       (:func:`pair_ratio_batch`), into the pool (:func:`pool_step`);
+       a_old)^2 / (v + v_old)`` when ``v + v_old`` is finite and positive, at
+       most :data:`R_MAX` (:func:`pair_ratio_batch`), into the pool
+       (:func:`pool_step`);
     4. ``f``: the pool's estimate (the prior while empty), at least the floor
        (:func:`floor_inflation`) and 1 (:func:`inflation_of_batch`);
     5. ``alpha_se = sqrt(s2 / dxx f)``; 0 for an exact line or ``s2`` 0; NaN for
@@ -338,7 +343,8 @@ def slope_se_step(n: int, s2: float, dxx: float, beta: float, alpha: float, vali
             d = alpha - a_old
             r = d * d / den
             if r == r:  # NaN: the older window had no valid slope
-                pool = pool_step(pool, t, r, prior, k.pool_w0, k.pool_s)
+                pool = pool_step(pool, t, r if r < R_MAX else R_MAX, prior, k.pool_w0,
+                                 k.pool_s)
     f = pool[0]
     if f != f:
         f = prior
