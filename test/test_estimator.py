@@ -483,7 +483,10 @@ def rule_series(draw):
         elif kind == "backwards":  # further back than LATE_S: a reset
             dts = np.concatenate([[-rng.uniform(0.05, 3.0)], rng.uniform(0.01, 0.03, m)])
         elif kind == "late":  # one stamp back by at most LATE_S, then on from before it
-            back = rng.uniform(0.001, LATE_S)
+            # back by more than min_dt: after a 'close' stretch the last accepted stamp
+            # is up to min_dt (2.5 ms) before the last one drawn, and a smaller step
+            # back from that would be a duplicate, not late
+            back = rng.uniform(0.004, LATE_S)
             dts = np.concatenate([[-back, back + 0.01], rng.uniform(0.01, 0.03, m)])
         elif kind == "gap":
             dts = np.concatenate([[rng.uniform(0.6, 3.0)], rng.uniform(0.01, 0.03, m)])
