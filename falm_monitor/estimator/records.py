@@ -65,7 +65,7 @@ class Cause(IntEnum):
     """What makes the alarm condition true on a sample; the value is its batch code.
 
     The priority when several hold is AMPLITUDE, then GROWTH, then RISK
-    (:func:`falm_monitor.estimator.rules.alarm_cause`).
+    (:func:`falm_monitor.estimator.alarm.conditions`).
     """
 
     NONE = 0
