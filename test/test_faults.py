@@ -7,6 +7,7 @@ I/O failure read as an alarm.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from proctools import alive, descendants
+from proctools import carrying, kill_at
 
 from falm_monitor.cli import main
 from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
@@ -60,30 +61,93 @@ def status(folder):
 # -- kill -9 -----------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_sigkill_leaves_no_orphan_and_nothing_that_claims_to_be_complete(tmp_path):
-    # long enough for the CSV worker process (more than 400k messages)
-    bag = flight_bag(tmp_path / "big", n=230_000)
-    out = tmp_path / "out"
+@pytest.fixture(scope="module")
+def long_bag(tmp_path_factory):
+    """Long enough for the CSV writer process (more than 400k messages)."""
+    return flight_bag(tmp_path_factory.mktemp("long") / "big", n=230_000)
+
+
+def _kill_replay(bag, out, delay):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "falm_monitor", "replay", str(bag), "--out",
-                             str(out), *CFG_ARGS], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    workers: set[int] = set()
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not workers and proc.poll() is None:
-        workers = descendants(proc.pid)
-        time.sleep(0.05)
-    assert workers, "the replay finished before a worker started"
-    time.sleep(0.5)  # mid-run
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=10)
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and any(alive(w) for w in workers):
-        time.sleep(0.05)
-    assert not any(alive(w) for w in workers), "the CSV worker outlived the replay"
-    assert status(out) != "ok"  # nothing claims to be complete
-    assert not (out / "indicators.csv").exists()
+    cmd = [sys.executable, "-m", "falm_monitor", "replay", str(bag), "--out", str(out),
+           *CFG_ARGS]
+    return kill_at(cmd, env, delay)
+
+
+#: kill moments after the writer process appears: before it has started (0: it is
+#: still importing), while it starts, and mid-run
+KILL_DELAYS = (0.0, 0.0, 0.01, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_sigkill_leaves_no_orphan_and_nothing_that_claims_to_be_complete(tmp_path, long_bag):
+    for k, delay in enumerate(KILL_DELAYS):
+        out = tmp_path / f"out{k}"
+        seen, left = _kill_replay(long_bag, out, delay)
+        assert seen, "the replay started no writer process"
+        assert not left, f"killed {delay} s after its writer appeared, {len(left)} outlived it"
+        assert status(out) != "ok"  # nothing claims to be complete
+        assert not (out / "indicators.csv").exists()
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_writer_still_starting_when_the_replay_is_killed_ends_too(tmp_path, long_bag):
+    """The race of a loaded machine, made certain: the writer is stopped as it appears
+    (before its first instruction), the replay reads on and is killed, then the
+    writer goes on. It must end, not sleep on the pipe it was fed through."""
+    token = f"stopped-writer-{os.getpid()}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), FALM_KILL_TOKEN=token)
+    proc = subprocess.Popen([sys.executable, "-m", "falm_monitor", "replay", str(long_bag),
+                             "--out", str(tmp_path / "o"), *CFG_ARGS], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stopped: set[int] = set()
+
+    def stop_new() -> None:
+        for pid in carrying(token) - {proc.pid} - stopped:
+            os.kill(pid, signal.SIGSTOP)
+            stopped.add(pid)
+
+    try:
+        end = time.monotonic() + 60
+        while not stopped and proc.poll() is None and time.monotonic() < end:
+            stop_new()
+            time.sleep(0.001)
+        assert stopped, "the replay started no writer process"
+        end = time.monotonic() + 2.0  # the replay reads on and feeds the pipe
+        while time.monotonic() < end:
+            stop_new()  # every process it starts (a helper, then the writer) is held
+            time.sleep(0.001)
+        proc.kill()
+        proc.wait(timeout=10)
+        for pid in stopped:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGCONT)
+        end = time.monotonic() + 5
+        while carrying(token) and time.monotonic() < end:
+            time.sleep(0.05)
+        left = carrying(token)
+        assert not left, f"{len(left)} process(es) outlived the replay"
+    finally:
+        proc.kill()
+        for pid in carrying(token):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+    assert status(tmp_path / "o") != "ok"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_sigkill_at_random_moments_leaves_no_process(tmp_path, long_bag):
+    """A race that happens one time in two or less often shows in this many kills
+    (FALM_KILLS: the count; 200 for the record in the closing note)."""
+    rng = np.random.default_rng(int(os.environ.get("FALM_KILL_SEED", "0")))
+    n = int(os.environ.get("FALM_KILLS", "40"))
+    survivors = []
+    for k in range(n):
+        delay = float(rng.choice([0.0, rng.uniform(0, 0.15), rng.uniform(0, 1.5)]))
+        _, left = _kill_replay(long_bag, tmp_path / f"o{k}", delay)
+        survivors += [(round(delay, 3), len(left))] if left else []
+    assert not survivors, f"{len(survivors)} of {n} kills left processes: {survivors}"
 
 
 # -- a full disk ----------------------------------------------------------------------------

@@ -278,3 +278,27 @@ def test_the_indicator_table_drives_every_output():
             assert float(cell) == pytest.approx(v, rel=1e-11, abs=1e-300)
     with pytest.raises(ValueError, match="indicator table"):
         csv_text(np.zeros((1, len(CSV_COLUMNS) + 1)))
+
+
+def test_the_csv_writer_process_writes_the_bytes_the_replay_would(tmp_path):
+    """indicators.csv from the writer process (long logs) equals the in-process file,
+    NaN, infinities and a one-row block included; a block of another width is refused
+    before it reaches the process."""
+    from falm_monitor.io.outputs import CSV_FORMATS, CsvSink
+
+    rng = np.random.default_rng(3)
+    blocks = [rng.standard_normal((n, len(CSV_FORMATS))) for n in (1, 3000, 7)]
+    blocks[1][5, 2:5] = [np.nan, np.inf, -np.inf]
+    for b in blocks:
+        b[:, 0] += 1.7e9
+    text = {}
+    for parallel in (False, True):
+        path = tmp_path / f"{parallel}.csv"
+        with CsvSink(path, parallel) as sink:
+            for b in blocks:
+                sink.write(b)
+            if parallel:
+                with pytest.raises(ValueError, match="indicator table"):
+                    sink.write(np.zeros((2, len(CSV_FORMATS) + 1)))
+        text[parallel] = path.read_bytes()
+    assert text[True] == text[False] and text[True].count(b"\n") == 1 + 3008

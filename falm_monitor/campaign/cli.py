@@ -14,12 +14,12 @@ import os
 import sys
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
 from ..config import load_config
 from ..errors import InputError
+from ..io import procs
 from ..io.outputs import RunOutput
 from ..options import HelpFormatter
 from ..sim import LANDING
@@ -76,7 +76,7 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
         bar = tqdm(total=len(runs), unit="run", file=sys.stderr, desc="campaign")
     if jobs > 1 and len(chunks) > 1:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(jobs, len(chunks)), mp_context=ctx) as pool:
+        with procs.pool(min(jobs, len(chunks)), ctx) as pool:
             futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal) for c in chunks]
             for fut, c in zip(futs, chunks):
                 records += fut.result()

@@ -157,10 +157,11 @@ def calibrate_warning(scenarios, config, jobs: int = 1) -> tuple[float | None, d
     parts = [scenarios[i:i + 25] for i in range(0, len(scenarios), 25)]
     if jobs > 1 and len(parts) > 1:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+
+        from ..io import procs
 
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(jobs, len(parts)), mp_context=ctx) as pool:
+        with procs.pool(min(jobs, len(parts)), ctx) as pool:
             counts = sum(f.result() for f in [pool.submit(_warning_counts, p, config)
                                               for p in parts])
     else:

@@ -25,12 +25,12 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..io.outputs import die_with_parent
+from ..io import procs
 
 LOST = ("the worker running it was lost twice (killed, out of memory, or a crash); "
         "replay it alone with falm replay to see why")
@@ -105,19 +105,19 @@ def _context():
     return ctx
 
 
-def _worker_init() -> None:
-    """Make a pool worker die with the fleet that started it, even by kill -9.
+def _watch_fleet() -> None:
+    """Make a pool worker end with the fleet that started it, even by kill -9.
 
-    Its parent is the forkserver, which only exits once no process holds its
-    "alive" pipe, and every worker holds it: so a worker watches the fleet
-    process itself (multiprocessing's parent sentinel, ready when it is gone) and
-    ends then; the forkserver and the resource tracker follow. Linux's parent-death
-    signal covers a forkserver that dies first.
+    Every worker already dies with its own parent (:func:`~falm_monitor.io.procs.guard`,
+    run first by :func:`~falm_monitor.io.procs.pool`). With the forkserver that parent
+    is the server, which exits only once no process holds its "alive" pipe, and every
+    worker holds it: so a worker also watches the fleet process itself
+    (multiprocessing's parent sentinel, ready when it is gone, already ready if it died
+    before this ran) and ends then; the forkserver and the resource tracker follow.
     """
     import threading
     from multiprocessing.connection import wait as wait_ready
 
-    die_with_parent()
     parent = multiprocessing.parent_process()
     if parent is None or parent.sentinel is None:
         return
@@ -145,8 +145,7 @@ def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome
     while todo:
         started_before = sum(attempts_of(work, t.index) for t in todo)
         made_before, retry_before = len(outcomes), len(retry)
-        with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo))), mp_context=ctx,
-                                 initializer=_worker_init) as pool:
+        with procs.pool(min(jobs, len(todo)), ctx, _watch_fleet) as pool:
             futs = {}
             for t in todo:
                 try:
@@ -182,7 +181,7 @@ def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome
             raise FalmError("the local worker processes die before they start a task "
                             "(twice); run with --jobs 1 to see why")
     for t in retry:  # each alone: a log that kills its worker hurts no other
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        with procs.pool(1, ctx, _watch_fleet) as pool:  # guarded like the first pools
             fut = pool.submit(replay_task, t, *args)
             err = fut.exception()
         n = attempts_of(work, t.index)

@@ -6,21 +6,22 @@
   ``"status": "failed"`` and why, never an older run's results. A non-empty
   folder is replaced only with ``overwrite``.
 * :class:`CsvSink`: ``indicators.csv``; on long bags a second process formats
-  the rows (formatting costs about as much as reading the message); it dies with
-  the replay (Linux parent-death signal, and it watches its parent), and a write
-  error in it (a full disk) stops the replay within a second.
+  the rows (formatting costs about as much as reading the message), fed through a
+  pipe the replay alone writes; it dies with the replay however the replay ends
+  (:mod:`.procs`: the parent-death signal set before it imports anything, and end
+  of file on its pipe), and a write error in it (a full disk) stops the replay at
+  the next block.
 * :class:`OutputBag`: an mcap bag of the node's output topics.
 * :func:`write_text_atomic`: any other file (JUnit, fleet tables).
 """
 
 from __future__ import annotations
 
-import errno
 import glob
 import json
 import os
 import shutil
-import sys
+import subprocess
 import tempfile
 from contextlib import suppress
 from pathlib import Path
@@ -31,18 +32,11 @@ import numpy as np
 from ..core.status import INDICATOR_LABELS
 from ..errors import OutputError
 from ..estimator.records import INDICATORS
+from .csvwriter import END, HEADER, frame, os_problem, rows_text
+from .procs import spawn_child
 
 #: indicators.csv's columns: the labels of the node's falm/indicators topic
 CSV_COLUMNS = INDICATOR_LABELS
-
-
-def os_problem(err: OSError) -> str:
-    """Return an OS error in words a user acts on (a full disk says so)."""
-    if err.errno == errno.ENOSPC:
-        return "disk full (ENOSPC)"
-    if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-        return "permission denied (read-only?)"
-    return err.strerror or type(err).__name__
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -287,46 +281,7 @@ CSV_FORMATS: tuple[str, ...] = ("%.17g", *("%d" if s.flag else "%.12g" for s in 
 
 def csv_text(block: np.ndarray) -> str:
     """CSV rows of a block of :data:`CSV_COLUMNS` (formats: :data:`CSV_FORMATS`)."""
-    if block.shape[1] != len(CSV_FORMATS):
-        raise ValueError(f"{block.shape[1]} columns, the indicator table has "
-                         f"{len(CSV_FORMATS)}")
-    fmt = ",".join(CSV_FORMATS)
-    return "".join(fmt % r + "\n" for r in map(tuple, block.tolist()))
-
-
-def die_with_parent() -> None:
-    """Ask Linux for SIGKILL when the parent dies (the replay or the fleet killed with -9).
-
-    A fleet worker's parent is the forkserver, which exits when the fleet dies: so the
-    workers go, and with them the resource tracker they hold open.
-    """
-    if sys.platform.startswith("linux"):
-        with suppress(Exception):
-            import ctypes
-            import signal
-
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-
-
-def _csv_worker(path: str, queue, errors, parent: int) -> None:  # runs in a child process
-    import queue as q
-
-    die_with_parent()
-    try:
-        with open(path, "a", encoding="ascii", newline="") as fh:
-            while True:
-                try:
-                    block = queue.get(timeout=0.5)
-                except q.Empty:
-                    if os.getppid() != parent:  # orphaned: the replay is gone
-                        return
-                    continue
-                if block is None:
-                    break
-                fh.write(csv_text(block))
-    except OSError as err:
-        errors.put(os_problem(err))
-        sys.exit(1)
+    return rows_text(block, CSV_FORMATS)
 
 
 class CsvSink:
@@ -334,16 +289,18 @@ class CsvSink:
 
     Args:
         path: the file.
-        parallel: format rows in a second process (long bags).
+        parallel: format rows in a second process (long bags): :mod:`.csvwriter`,
+            fed through its standard input, started by
+            :func:`~falm_monitor.io.procs.spawn_child` so it dies with the replay.
 
     Raises:
-        OutputError: a write fails (a full disk says so), within about a second
-            of the failure even when the worker process writes.
+        OutputError: a write fails (a full disk says so); when the writer process
+            writes, at the next block after it stopped.
     """
 
     def __init__(self, path: Path, parallel: bool) -> None:
         self.path = Path(path)
-        self._proc = None
+        self._proc: subprocess.Popen | None = None
         self._fh = None
         self._parallel = parallel
 
@@ -353,24 +310,27 @@ class CsvSink:
             if not self._parallel:
                 self._fh = open(self.path, "a", encoding="ascii", newline="")  # noqa: SIM115
                 return self
+            self._proc = spawn_child("falm_monitor.io.csvwriter",
+                                     [str(self.path), ",".join(CSV_FORMATS)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE)
         except OSError as err:
             raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        self._queue = ctx.Queue(maxsize=4)
-        self._errors = ctx.Queue()
-        self._proc = ctx.Process(target=_csv_worker, daemon=True,
-                                 args=(str(self.path), self._queue, self._errors, os.getpid()))
-        self._proc.start()
         return self
 
-    def _worker_failed(self) -> OutputError:
+    def _end_worker(self) -> str | None:
+        """Close the writer's pipe and wait for it; None if it finished, else its line."""
+        proc, self._proc = self._proc, None
+        with suppress(OSError):
+            proc.stdin.close()
         try:
-            why = self._errors.get(timeout=1.0)
-        except Exception:  # no message: it died of something else
-            why = f"the writer process exited with {self._proc.exitcode}"
-        return OutputError(f"cannot write {self.path}: {why}")
+            why = proc.stderr.read().decode("ascii", "replace").strip()
+            proc.wait()
+        finally:
+            proc.stderr.close()
+        if proc.returncode == 0:
+            return None
+        return why.splitlines()[-1] if why else f"the writer process exited with {proc.returncode}"
 
     def write(self, block: np.ndarray) -> None:
         if not len(block):
@@ -381,36 +341,25 @@ class CsvSink:
             except OSError as err:
                 raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
             return
-        import queue as q
-
-        while True:
-            try:
-                self._queue.put(block, timeout=0.5)
-                return
-            except q.Full:
-                if not self._proc.is_alive():
-                    raise self._worker_failed() from None
+        if block.shape[1] != len(CSV_FORMATS):  # the child would say it too late
+            rows_text(block[:0], CSV_FORMATS)
+        try:
+            self._proc.stdin.write(frame(block))
+        except OSError:  # a broken pipe: the writer stopped, its stderr says why
+            why = self._end_worker() or "the writer process stopped"
+            raise OutputError(f"cannot write {self.path}: {why}") from None
 
     def close(self) -> None:
         """Finish the file; raises OutputError if any write failed."""
         if self._proc is not None:
-            proc, self._proc = self._proc, None
-            import queue as q
-
-            while proc.is_alive():
-                try:
-                    self._queue.put(None, timeout=0.5)
-                    break
-                except q.Full:
-                    continue
-            proc.join()
-            if proc.exitcode != 0:
-                self._proc = proc
-                err = self._worker_failed()
-                self._proc = None
-                self._queue.cancel_join_thread()  # nobody reads what is left in it
-                self._queue.close()
-                raise err
+            try:
+                self._proc.stdin.write(HEADER.pack(END, 0))
+                self._proc.stdin.flush()
+            except OSError:
+                pass
+            why = self._end_worker()
+            if why is not None:
+                raise OutputError(f"cannot write {self.path}: {why}")
         if self._fh is not None:
             fh, self._fh = self._fh, None
             try:
@@ -419,15 +368,14 @@ class CsvSink:
                 raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
 
     def abort(self) -> None:
-        """Stop without finishing (the run failed): no process or thread is left behind."""
+        """Stop without finishing (the run failed): no process is left behind."""
         if self._proc is not None:
-            self._proc.kill()
-            self._proc.join()
-            self._proc = None
-        if self._parallel and hasattr(self, "_queue"):
-            # the queue's feeder thread would wait at exit for a reader that is gone
-            self._queue.cancel_join_thread()
-            self._queue.close()
+            proc, self._proc = self._proc, None
+            proc.kill()
+            proc.wait()
+            for pipe in (proc.stdin, proc.stderr):
+                with suppress(OSError):
+                    pipe.close()
         if self._fh is not None:
             with suppress(OSError):
                 self._fh.close()

@@ -7,7 +7,6 @@ import csv
 import json
 import math
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,7 +68,12 @@ def run_study(study: Study, protocol: str, jobs: int = 1, progress: bool = False
                    leave=False)
     rows: list[Realisation] = []
     if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as ex:
+        import multiprocessing
+
+        from ..io import procs
+
+        # spawned, guarded and capped at the processors there are (--jobs 100000 starts 2)
+        with procs.pool(jobs, multiprocessing.get_context("spawn")) as ex:
             for part in ex.map(_run_chunk, chunks):
                 rows += part
                 if bar:

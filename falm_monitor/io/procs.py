@@ -1,0 +1,114 @@
+"""Worker processes that never outlive the command that started them.
+
+The one rule every command's workers follow (the replay's CSV writer, the fleet's
+pools, the campaign's, validate-mc's): a worker asks Linux for SIGKILL when its parent
+dies (``PR_SET_PDEATHSIG``) and *then* checks that its parent is still the one that
+started it. The order closes the race a late guard leaves open: a parent killed
+before the request is seen by the check (the worker was re-parented), one killed
+after it is signalled by the kernel. Asking early is not enough on its own: a
+spawned worker imports numpy and unpickles its arguments before it runs a line of
+ours, and a ``kill -9`` in that half second left it orphaned, asleep on a pipe
+whose other end it held itself.
+
+:func:`guard` is that rule; :func:`pool` gives a ``ProcessPoolExecutor`` whose
+workers run it first; :func:`spawn_child` starts a plain subprocess whose first
+statements are the same rule, before it imports anything (the CSV writer). Workers
+started this way hold no semaphore of their own, and once they are gone
+multiprocessing's resource tracker and forkserver, which live only while some
+process holds their pipes, end too. :func:`cap_jobs` bounds ``--jobs`` by the
+processors this process may run on.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+PR_SET_PDEATHSIG = 1
+_SIGKILL = 9
+
+#: the child's first statements, before any import but ctypes (see :func:`spawn_child`)
+_BOOT = (
+    "import os,sys\n"
+    "try:\n"
+    " import ctypes;ctypes.CDLL(None).prctl(1,9)\n"
+    "except Exception:\n"
+    " pass\n"
+    "if os.getppid()!=int(sys.argv[1]):os._exit(70)\n"
+    "sys.path.insert(0,sys.argv[2]);import importlib\n"
+    "sys.exit(importlib.import_module(sys.argv[3]).main(sys.argv[4:]))\n"
+)
+#: the exit status of a worker whose parent was gone before it could guard itself
+ORPHANED = 70
+
+
+def guard(parent: int) -> None:
+    """Die with ``parent``: SIGKILL when it dies, or exit now if it already has.
+
+    Call it first in a worker, with the pid of the process that started it. Where
+    Linux's parent-death signal is missing (another OS) only the check is made.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, _SIGKILL)
+        except (OSError, AttributeError):  # no libc prctl here: the check still holds
+            pass
+    if os.getppid() != parent:
+        os._exit(ORPHANED)
+
+
+def cap_jobs(jobs: int) -> int:
+    """``jobs`` bounded by the processors this process may use (at least 1)."""
+    try:
+        have = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        have = os.cpu_count() or 1
+    return max(1, min(int(jobs), have))
+
+
+def _init(parent: int, then, args: tuple) -> None:
+    guard(parent)
+    if then is not None:
+        then(*args)
+
+
+def pool(jobs: int, context, initializer=None, initargs: tuple = ()) -> ProcessPoolExecutor:
+    """Return a pool of ``jobs`` workers (capped) that each run :func:`guard` first.
+
+    ``context`` is a multiprocessing context; with the forkserver a worker's parent
+    is the server, which lives only while the command or a worker holds its pipe,
+    so the guard is against the server and ``initializer`` may add a watch on the
+    command itself (the fleet does).
+    """
+    if context.get_start_method() == "forkserver":
+        # the server starts on first use; its pid is the workers' parent
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+        parent = forkserver._forkserver._forkserver_pid  # noqa: SLF001 - no public accessor
+    else:
+        parent = os.getpid()
+    return ProcessPoolExecutor(max_workers=cap_jobs(jobs), mp_context=context,
+                               initializer=_init, initargs=(parent, initializer, initargs))
+
+
+def package_root() -> str:
+    """Return the folder that holds the ``falm_monitor`` package (a child's import path)."""
+    return str(Path(__file__).resolve().parents[2])
+
+
+def spawn_child(module: str, args: list[str], **popen) -> subprocess.Popen:
+    """Start ``python -c BOOT`` running ``module.main(args)``, guarded from its first line.
+
+    The child sets the parent-death signal and checks its parent before it imports
+    anything of ours; ``popen`` goes to :class:`subprocess.Popen` (pipes, cwd).
+    Its exit status is ``main``'s return value, :data:`ORPHANED` if its parent was
+    gone before the guard.
+    """
+    cmd = [sys.executable, "-c", _BOOT, str(os.getpid()), package_root(), module, *args]
+    return subprocess.Popen(cmd, **popen)  # noqa: S603 - our own interpreter and module

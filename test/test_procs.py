@@ -1,0 +1,87 @@
+"""Worker processes die with the command that started them, however it is killed.
+
+The rule (falm_monitor.io.procs): the parent-death signal, then a check that the
+parent is still the one that started the worker. These tests kill the commands that
+start workers (validate-mc's and the campaign's pools, a guarded child) at several
+moments, from before a worker has finished starting, and find every process by a
+token in its environment, so nothing re-parented escapes the count.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from proctools import carrying, kill_at
+
+from falm_monitor.io import procs
+
+ROOT = Path(__file__).resolve().parents[1]
+LINUX = pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+
+
+def test_jobs_are_capped_at_the_processors_this_process_may_use():
+    have = len(os.sched_getaffinity(0))
+    assert procs.cap_jobs(100_000) == have
+    assert procs.cap_jobs(1) == 1 and procs.cap_jobs(0) == 1 and procs.cap_jobs(-3) == 1
+
+
+@LINUX
+def test_a_child_whose_parent_died_before_its_guard_exits_at_once(tmp_path):
+    """The check half of the rule: a parent gone before the guard ran (here: the child
+    is told another pid is its parent) ends the child with ORPHANED, before it imports
+    anything of ours."""
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from falm_monitor.io import procs; "
+            "procs.guard(1); print('ran on')")
+    r = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == procs.ORPHANED and "ran on" not in r.stdout
+
+
+@LINUX
+def test_a_guarded_child_dies_with_its_parent_whatever_it_is_doing(tmp_path):
+    """The signal half: a child asleep (not reading any pipe) still dies when the
+    process that started it is killed."""
+    mod = tmp_path / "sleeper.py"
+    mod.write_text("import time\n\ndef main(argv):\n    time.sleep(120)\n    return 0\n")
+    parent = ("import sys, time; sys.path.insert(0, sys.argv[1]); sys.path.insert(0, sys.argv[2]);"
+              "from falm_monitor.io import procs;"
+              "procs.spawn_child('sleeper', []); time.sleep(120)")
+    env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
+    seen, left = kill_at([sys.executable, "-c", parent, str(ROOT), str(tmp_path)], env, 0.3)
+    assert seen and not left
+
+
+@LINUX
+@pytest.mark.parametrize("delay", [0.0, 0.3, 1.5])
+def test_validate_mc_workers_die_with_it(tmp_path, delay):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "falm_monitor", "validate-mc", "--n", "4000", "--jobs",
+           "100000", "--protocol", "exact", "--quiet", "--out", str(tmp_path / "mc")]
+    seen, left = kill_at(cmd, env, delay)
+    assert seen and not left, f"{len(left)} of {len(seen)} outlived the kill"
+
+
+@LINUX
+def test_validate_mc_starts_no_more_workers_than_processors(tmp_path):
+    """--jobs 100000 on this machine: the pool has as many workers as processors."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), FALM_KILL_TOKEN="mc-count-" + str(os.getpid()))
+    p = subprocess.Popen([sys.executable, "-m", "falm_monitor", "validate-mc", "--n", "3000",
+                          "--jobs", "100000", "--protocol", "exact", "--quiet", "--out",
+                          str(tmp_path / "mc")], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    most = 0
+    try:
+        end = time.monotonic() + 60
+        while p.poll() is None and time.monotonic() < end:
+            most = max(most, len(carrying(env["FALM_KILL_TOKEN"])) - 1)  # less itself
+            time.sleep(0.05)
+    finally:
+        p.kill()
+        p.wait()
+    # the workers, and multiprocessing's resource tracker
+    assert 1 <= most <= procs.cap_jobs(100_000) + 1, most
