@@ -4,7 +4,7 @@
 # (||dX|| = 0.2: 2 m, 0.2 m/s): below it dX carries no growth information, and
 # the logarithm of a vanishing error must not read as instability. Everything
 # not set here keeps the default of config/monitor.yaml.
-falm_monitor:
+/**:
   ros__parameters:
     state_topic: /lander/state
     reference_topic: /lander/reference

@@ -3,7 +3,7 @@
 # file is written by `python -m falm_monitor.config config/monitor.yaml`.
 # Weights: divide each component by its tracking tolerance, so that ||dX|| = 1
 # means 'at tolerance'; amplitude_floor and amplitude_limit are in those units.
-falm_monitor:
+/**:
   ros__parameters:
     # navigation state topic (relative, remappable)
     state_topic: state
@@ -117,5 +117,5 @@ falm_monitor:
     noise_corr_s: 0.0
     # the early warning learns the error's variance and correlation from the windows of about this long a past (0: each window alone; until then it assumes the most correlated error a window admits) [s] range [0, inf]
     noise_pool_s: 300.0
-    # after a guidance phase change (phase_topic) nothing raises the alarm this long (its transient is not instability): what would alarm warns [s] range [0, 1e+06]
+    # after a guidance phase change (phase_topic) nothing raises the alarm this long (its transient is not instability), nor warns unless the slope test does [s] range [0, 1e+06]
     phase_settle_s: 5.0

@@ -105,16 +105,20 @@ def test_the_parameter_file_loads_in_the_replay_unchanged(calibrated, tmp_path, 
     assert (out / "calibration.png").stat().st_size > 10_000
     assert "warning_sigma" in (out / "calibration.html").read_text()
     doc = yaml.safe_load((out / "params.yaml").read_text())
-    assert set(doc) == {"falm_monitor"} and "ros__parameters" in doc["falm_monitor"]
+    # the wildcard: the node reads it under any name and namespace
+    assert set(doc) == {"/**"} and "ros__parameters" in doc["/**"]
 
 
-def test_the_parameter_file_starts_the_node_unchanged(calibrated):
-    """In a child process (the node needs rclpy; skipped where there is none)."""
+@pytest.mark.parametrize("where", [[], ["-r", "__ns:=/veh1", "-r", "__node:=falm_b"]],
+                         ids=["default name", "namespaced and renamed"])
+def test_the_parameter_file_starts_the_node_unchanged(calibrated, where):
+    """In a child process (the node needs rclpy; skipped where there is none); under a
+    namespace and another node name too."""
     pytest.importorskip("rclpy")
     _, out, r = calibrated
     params = str(out / "params.yaml")
     code = ("import rclpy, sys; from falm_monitor.ros.node import MonitorNode; rclpy.init(); "
-            f"n = MonitorNode(cli_args=['--ros-args', '--params-file', {params!r}]);"
+            f"n = MonitorNode(cli_args=['--ros-args', *{where!r}, '--params-file', {params!r}]);"
             " e = n.config.estimator; print(e.warning_sigma, e.window_s, e.amplitude_floor); "
             "n.destroy_node(); rclpy.shutdown()")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

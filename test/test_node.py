@@ -484,3 +484,86 @@ def test_node_equals_replay_on_a_slow_late_reference(tmp_path):
         m = np.isfinite(a)
         np.testing.assert_array_equal(m, np.isfinite(b))
         assert close(INDICATOR_LABELS[j], a[m], b[m]), INDICATOR_LABELS[j]
+
+
+def _params_file(tmp_path, key: str, body: str):
+    f = tmp_path / "params.yaml"
+    f.write_text(f"{key}:\n  ros__parameters:\n" + body)
+    return f
+
+
+@pytest.mark.parametrize("key", ["/**", "/veh1/falm_b", "/**/falm_b"])
+def test_a_params_file_applies_under_a_namespace_and_another_node_name(tmp_path, key):
+    """The shipped files and calibrate's are keyed /**: any name, any namespace reads
+    them; an integer for a double is that double, and stays one when set again."""
+    from rclpy.parameter import Parameter as P
+
+    f = _params_file(tmp_path, key, "    window_s: 12\n    amplitude_floor: 5.8\n"
+                     "    weights: [1, 2]\n")
+    h = Harness(MonitorNode, args=("-r", "__node:=falm_b", "--params-file", str(f)),
+                namespace="/veh1")
+    try:
+        assert h.monitor.get_fully_qualified_name() == "/veh1/falm_b"
+        w = h.monitor.get_parameter("window_s")
+        assert w.type_ == P.Type.DOUBLE and w.value == 12.0
+        assert h.monitor.config.estimator.window_s == 12.0
+        assert h.monitor.config.estimator.amplitude_floor == 5.8
+        assert h.monitor.get_parameter("weights").type_ == P.Type.DOUBLE_ARRAY
+        assert h.monitor.set_parameters([P("window_s", P.Type.INTEGER, 4)])[0].successful
+        w = h.monitor.get_parameter("window_s")
+        assert w.type_ == P.Type.DOUBLE and w.value == 4.0
+        assert h.monitor.config.estimator.window_s == 4.0
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("body, words", [
+    ("    windw_s: 2.0\n", "did you mean 'window_s'"),
+    ("    window_s: 2.0\n    window_s: 3.0\n", "appears twice"),
+    ("    window_s: fast\n", "parameter 'window_s'"),
+    ("    window_s: true\n", "parameter 'window_s'"),
+])
+def test_a_params_file_the_replay_refuses_the_node_refuses(tmp_path, body, words):
+    """One rule for a params file: the node and `falm replay --config` refuse the same
+    typo (with the suggestion), duplicate and type, each in one line."""
+    from falm_monitor.config import ConfigError, load_config
+
+    f = _params_file(tmp_path, "/**", body)
+    with pytest.raises(ConfigError, match=words):
+        load_config(f)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(SystemExit) as exc:
+            MonitorNode(context=ctx, cli_args=["--ros-args", "--params-file", str(f)])
+        text = str(exc.value.code)
+        assert words in text and "\n" not in text and len(text) <= 200, text
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_a_params_file_for_the_node_name_in_another_namespace_is_refused(tmp_path):
+    """rcl ignores a section 'falm_b:' for /veh1/falm_b without a word: the node says so."""
+    f = _params_file(tmp_path, "falm_b", "    window_s: 12.0\n")
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(SystemExit) as exc:
+            MonitorNode(context=ctx, namespace="/veh1",
+                        cli_args=["--ros-args", "-r", "__node:=falm_b", "--params-file", str(f)])
+        text = str(exc.value.code)
+        assert "another namespace" in text and "'/**:'" in text and len(text) <= 200, text
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_a_shared_wildcard_section_may_hold_other_nodes_parameters(tmp_path):
+    """A launch file's /** section holds parameters of other nodes too: those are not
+    the monitor's business, but a near miss of one of its own is refused."""
+    f = _params_file(tmp_path, "/**", "    robot_radius: 0.3\n    use_sim_time: false\n"
+                     "    window_s: 3.0\n")
+    h = Harness(MonitorNode, args=("--params-file", str(f)))
+    try:
+        assert h.monitor.config.estimator.window_s == 3.0
+    finally:
+        h.close()

@@ -8,7 +8,7 @@ in ``dataclasses.field(metadata=...)``; :func:`parameter_specs` turns that into
 the list the node declares as ROS parameters, the replay turns into options, and
 :func:`load_config` reads from a ROS 2 parameter file::
 
-    falm_monitor:            # or /** or /<namespace>/falm_monitor
+    /**:                     # or falm_monitor, or /<namespace>/falm_monitor
       ros__parameters:
         window_s: 2.0
         components: [position, velocity]

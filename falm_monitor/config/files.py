@@ -14,6 +14,10 @@ from typing import Any
 from .params import NODE_NAME, ConfigError, shown
 from .schema import MonitorConfig, parameter_specs
 
+#: the node key every file we write uses: ROS 2's wildcard, so the file applies to the
+#: node whatever its name or namespace (``-r __node:=falm_b``, ``namespace:=veh1``)
+WILDCARD = "/**"
+
 #: largest YAML text read (a parameter file, a bag's metadata): far above any real one
 MAX_YAML_BYTES = 4 << 20
 
@@ -121,6 +125,100 @@ def params_from_yaml(text: str, source: str = "<yaml>", node_name: str = NODE_NA
     return flat
 
 
+#: parameters rclpy itself declares or reads, never the monitor's: a params file may set them
+ROS_OWN = ("use_sim_time", "start_type_description_service", "qos_overrides.")
+
+
+def params_file_arguments(argv: list[str]) -> list[str]:
+    """Return the ``--params-file`` paths in a process's ROS arguments (``--ros-args ... --``)."""
+    out, ros, it = [], False, iter(argv)
+    for a in it:
+        if a == "--ros-args":
+            ros = True
+        elif a == "--":
+            ros = False
+        elif ros and a == "--params-file":
+            nxt = next(it, None)
+            if nxt is not None:
+                out.append(nxt)
+    return out
+
+
+def _names_node(key: str, fqn: str) -> bool:
+    """Whether a params-file node key applies to the node ``fqn`` (rcl's rule).
+
+    A key is a fully qualified name (a leading ``/`` implied), in which ``*`` stands
+    for one name and ``**`` for any number of them.
+    """
+    key = key if key.startswith("/") else "/" + key
+    pattern = "".join("(?:/[^/]+)*" if part == "**" else "/[^/]+" if part == "*"
+                      else "/" + re.escape(part) for part in key.strip("/").split("/"))
+    return re.fullmatch(pattern or "/", fqn) is not None
+
+
+def node_file_keys(path: str | Path, fqn: str) -> set[str]:
+    """Read a ROS 2 parameter file strictly for the node ``fqn``; return its wildcard keys.
+
+    The node's half of the file rule: a duplicate key, an alias or bad YAML
+    anywhere in the file is a :class:`ConfigError` (rcl would take the last of two
+    keys without a word), and so is a file whose only section with the node's name
+    is for another namespace (rcl would ignore it without a word). The keys set
+    only under wildcard sections, which a launch file shares between nodes, are
+    returned so that they can be told apart from those addressed to this node.
+    """
+    text = read_text_bounded(Path(path))
+    data = _yaml_safe_load(text, str(path))
+    if not isinstance(data, Mapping):
+        return set()
+    wild: set[str] = set()
+    named: set[str] = set()
+    elsewhere = []
+    for key, value in data.items():
+        if not (isinstance(value, Mapping) and isinstance(value.get("ros__parameters"),
+                                                           Mapping)):
+            continue
+        key_s = str(key)
+        keys = set(flatten(value["ros__parameters"]))
+        if not _names_node(key_s, fqn):
+            if key_s.rstrip("/").split("/")[-1] == fqn.rsplit("/", 1)[-1]:
+                elsewhere.append(key_s)
+        elif "*" in key_s:
+            wild |= keys
+        else:
+            named |= keys
+    if elsewhere and not (wild or named):
+        raise ConfigError(f"section '{shown(elsewhere[0])}' is not for this node, {fqn} "
+                          f"(another namespace); key it '/**:' or '{fqn}:'")
+    return wild - named
+
+
+def check_node_overrides(overrides: Mapping[str, Any], wildcard: set[str]) -> dict[str, Any]:
+    """Check the parameters rcl gave this node (files, ``-p``) by the replay's rule.
+
+    Returns the monitor's own, validated by :meth:`MonitorConfig.from_flat` (a bad
+    type or range is one line naming the parameter). An unknown name is refused,
+    with the nearest known one, unless it came only from a ``/**`` section and is
+    no near miss of a monitor parameter (a launch file's shared section holds
+    other nodes' parameters), or is one of rclpy's own (:data:`ROS_OWN`).
+
+    Raises:
+        ConfigError: an unknown parameter, or a value the schema refuses.
+    """
+    import difflib
+
+    names = [s.name for s in parameter_specs()]
+    mine = {k: v for k, v in overrides.items() if k in names}
+    for k in overrides:
+        if k in mine or k.startswith(ROS_OWN) or k in ROS_OWN:
+            continue
+        near = difflib.get_close_matches(k, names, n=1, cutoff=0.8)
+        if k in wildcard and not near:
+            continue
+        MonitorConfig.from_flat({k: overrides[k]})  # raises: the one unknown-name line
+    MonitorConfig.from_flat(mine)
+    return mine
+
+
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """Return nested mappings as one level with dotted keys (``a.b.c``)."""
     out: dict[str, Any] = {}
@@ -193,15 +291,19 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     return MonitorConfig.from_flat(values)
 
 
-def config_to_yaml(config: MonitorConfig, node_name: str = NODE_NAME) -> str:
-    """Return the ROS 2 parameter file for ``config`` (inf written as YAML's .inf)."""
+def config_to_yaml(config: MonitorConfig, node_name: str = WILDCARD) -> str:
+    """Return the ROS 2 parameter file for ``config`` (inf written as YAML's .inf).
+
+    Keyed ``/**`` by default: any node name and namespace reads it, and so does
+    ``falm replay --config``.
+    """
     import yaml
 
     flat = config.to_flat()
     return yaml.safe_dump({node_name: {"ros__parameters": flat}}, sort_keys=False)
 
 
-def documented_yaml(config: MonitorConfig | None = None, node_name: str = NODE_NAME,
+def documented_yaml(config: MonitorConfig | None = None, node_name: str = WILDCARD,
                     header: str = "") -> str:
     """Return a parameter file with every parameter, each under its one-line description.
 

@@ -29,10 +29,10 @@ def msg_class(name: str):
 
 
 def descriptor(spec) -> ParameterDescriptor:
-    # dynamic typing: a YAML `window_s: 2` (an integer) must not stop the node; the
-    # schema coerces and validates every value in _check_parameters instead
-    d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
-                            dynamic_typing=True)
+    # statically typed (the default's type): `param describe` and `param get` agree.
+    # A YAML `window_s: 2` (an integer) is made the double before it is declared or
+    # set (node._as_declared), and the schema validates every value
+    d = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only)
     d.additional_constraints = f"type: {ros_parameter_kind(spec)}"
     if spec.unit:
         d.additional_constraints += f"; unit: {spec.unit}"

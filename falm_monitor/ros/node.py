@@ -51,6 +51,8 @@ except ImportError:  # Humble and older
     from rclpy.qos_event import SubscriptionEventCallbacks, UnsupportedEventTypeError
 
 from ..config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
+from ..config.files import check_node_overrides, node_file_keys, params_file_arguments
+from ..config.params import shown
 from ..core.frames import OnlineAligner
 from ..core.pipeline import MonitorPipeline
 from ..core.status import (
@@ -62,6 +64,7 @@ from ..core.status import (
     indicator_vector,
     monitor_status,
     ros_default,
+    ros_parameter_kind,
 )
 from ..estimator.records import Transition
 from ..interfaces import SCALAR_TOPICS, AlignMode, Reliability
@@ -87,20 +90,64 @@ class _Monitor:
     _active = True  # a lifecycle node is active only between activate and deactivate
 
     # -- parameters -------------------------------------------------------------------
-    def _setup_parameters(self) -> None:
+    def _setup_parameters(self, argv: list[str] | None) -> None:
+        """Declare the schema's parameters, strictly typed, from checked overrides.
+
+        One rule however parameters arrive: what rcl gave this node (its params files,
+        ``-p``) goes through the replay's check (:func:`check_node_overrides`: unknown
+        names with the nearest known one, types, ranges), and every params file is
+        read strictly too (a key twice is refused; rcl keeps the last). An integer
+        for a double is the double, at start and in ``ros2 param set`` alike, so the
+        parameter never changes type.
+        """
+        import sys
+
         from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
         self._specs = {s.name: s for s in parameter_specs()}
+        wildcard: set[str] = set()
+        # the process's arguments and the node's own (rclpy's cli_args) both carry files
+        argv = [*(sys.argv if argv is None else argv), "--", *self._node_cli_args]
+        for path in params_file_arguments(argv):
+            try:
+                wildcard |= node_file_keys(path, self.get_fully_qualified_name())
+            except ConfigError as err:
+                raise ConfigError(f"params file {shown(path)}: {err}") from None
+            except OSError as err:
+                raise ConfigError(f"cannot read params file {shown(path)}: "
+                                  f"{err.strerror}") from None
+        # rclpy's record of what rcl applied to this node (no public accessor)
+        overrides = self._parameter_overrides
+        for name, param in list(overrides.items()):
+            overrides[name] = self._as_declared(param)
+        check_node_overrides({n: p.value for n, p in overrides.items()}, wildcard)
         for spec in self._specs.values():
             try:
                 self.declare_parameter(spec.name, ros_default(spec), descriptor(spec))
             except (InvalidParameterValueException, InvalidParameterTypeException):
-                # an override out of the descriptor's range (-p window_s:=0.0): one line
+                # the schema checked the value already; rclpy's range is the same one
                 raise ConfigError(f"parameter '{spec.name}': the value given is outside "
-                                  f"{spec.describe()[:120]}") from None
+                                  f"{spec.describe()[-120:]}") from None
         self._pending: MonitorConfig | None = None
+        self.add_pre_set_parameters_callback(
+            lambda params: [self._as_declared(p) for p in params])
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+
+    def _as_declared(self, param):
+        """Return an integer (or integer array) given for a double parameter as the double."""
+        from rclpy.parameter import Parameter
+
+        spec = self._specs.get(param.name)
+        if spec is None:
+            return param
+        kind = ros_parameter_kind(spec)
+        if kind == "double" and param.type_ == Parameter.Type.INTEGER:
+            return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+        if kind == "double_array" and param.type_ == Parameter.Type.INTEGER_ARRAY:
+            return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY,
+                             [float(v) for v in param.value])
+        return param
 
     def _read_config(self, changed: dict | None = None) -> MonitorConfig:
         values = {n: self.get_parameter(n).value for n in self._specs}
@@ -194,8 +241,9 @@ class _Monitor:
         # raw: the CDR bytes, read with the replay's layouts; no Python message objects
         # (an Odometry costs ~60 us to build in rclpy, the whole pipeline ~15 us)
         self._subs = [
-            self._subscribe(msg_class(c.state_type), "state", self._on_state, qos),
-            self._subscribe(msg_class(c.reference_type), "reference", self._on_reference, qos),
+            self._subscribe(msg_class(c.state_type), c.state_topic, "state", self._on_state, qos),
+            self._subscribe(msg_class(c.reference_type), c.reference_topic, "reference",
+                            self._on_reference, qos),
         ]
         self._tf_subs = []  # made when the frames first differ (_want_tf)
         self._no_tf2 = False  # TF is needed but tf2_msgs is not installed
@@ -211,8 +259,10 @@ class _Monitor:
             post_callback=self._on_time_jump)
         self._last_rx = {"state": None, "reference": None}
 
-    def _subscribe(self, cls, topic: str, callback, qos):
-        def lost(event, role=topic):
+    def _subscribe(self, cls, topic: str, role: str, callback, qos):
+        """Subscribe ``role`` (state, reference) to ``topic`` (its parameter; a remap wins)."""
+
+        def lost(event, role=role):
             self._lost[role] = event.total_count
 
         # only the events used: every event handler is one more entity in each wait of
@@ -271,8 +321,9 @@ class _Monitor:
         for w in self.pipeline.warnings:
             self.get_logger().warning(w)  # once, at start: e.g. no header on a topic
         self.get_logger().info(
-            f"monitoring {self.resolve_topic_name('state')} against "
-            f"{self.resolve_topic_name('reference')}: dX = {self.pipeline.perturbation.labels}")
+            f"monitoring {self.resolve_topic_name(self.config.state_topic)} against "
+            f"{self.resolve_topic_name(self.config.reference_topic)}: "
+            f"dX = {self.pipeline.perturbation.labels}")
 
     # -- callbacks --------------------------------------------------------------------
     def _now_s(self) -> float:
@@ -418,15 +469,17 @@ class _Monitor:
 class MonitorNode(_Monitor, Node):
     """Transient-stability monitor beside a GNC stack (module docstring)."""
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, argv: list[str] | None = None, **kwargs) -> None:
+        self._node_cli_args = list(kwargs.get("cli_args") or [])
         super().__init__(NODE_NAME, **kwargs)
         try:
-            self._setup_parameters()
+            self._setup_parameters(argv)
             self.config = self._read_config()
             self.pipeline = self._make_pipeline(self.config)
             self._create_publishers(self.create_publisher)
             self._alarm_pub.publish(Bool(data=False))
             self._level_pub.publish(UInt8(data=0))
+            self._published = (False, 0)  # once at start; then on the sample that changes it
             self._create_inputs()
         except ConfigError as err:
             self.destroy_node()
@@ -439,10 +492,11 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
 
     _active = False
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, argv: list[str] | None = None, **kwargs) -> None:
+        self._node_cli_args = list(kwargs.get("cli_args") or [])
         super().__init__(NODE_NAME, **kwargs)
         try:
-            self._setup_parameters()
+            self._setup_parameters(argv)
         except ConfigError as err:
             self.destroy_node()
             raise SystemExit(f"{NODE_NAME}: {err}") from None

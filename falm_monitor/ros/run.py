@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -53,7 +54,7 @@ def spin(make, args=None) -> None:
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = executor = None
     try:
-        node = make()
+        node = make(argv=sys.argv if args is None else args)
         executor, name = make_executor(node.get_parameter("executor").value)
         node.executor_name = name
         node.get_logger().info(f"executor: {name}")
