@@ -69,8 +69,6 @@
     diagnostics_period_s: 1.0
     # inputs silent this long make /diagnostics STALE [s] range (0, inf]
     stale_timeout_s: 1.0
-    # /diagnostics WARN when p_bound exceeds this above the amplitude floor range [0, 1]
-    warn_p_bound: 0.9
     # sliding time window of ln||dX|| for alpha and beta (longer than the navigation error's wander, so the early warning can tell growth from it) [s] range [0.001, 1e+06]
     window_s: 10.0
     # order of the l_p norm of dX (1, 2, inf or any p >= 1) range [1, inf]

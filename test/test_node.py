@@ -78,8 +78,11 @@ def test_alpha_converges_alarm_latches_layout_and_diagnostics_go_stale(harness):
     levels = [d.level for d in h.got["diagnostics"]]
     assert bytes([2]) in levels  # ERROR while alarmed
     h.got["diagnostics"].clear()
-    h.spin_for(1.0)  # inputs stop
-    assert h.got["diagnostics"][-1].level == bytes([3])  # STALE
+    h.spin_for(1.0)  # inputs stop: the latched alarm stays visible (not hidden by STALE)
+    last = h.got["diagnostics"][-1]
+    assert last.level == bytes([2]) and "silent" in last.message, last.message
+    d = {kv.key: kv.value for kv in last.values}
+    assert d["alarm"] == "true" and d["level"] == "2"
     late.destroy_node()
 
 
@@ -188,6 +191,36 @@ def test_sim_time_and_a_clock_jump_backwards_reset_the_window(harness):
     h.send(h.ref_pub, odom(50.0))
     h.send(h.state_pub, odom(50.0, (1.0, 0, 0)))
     assert h.monitor.pipeline.estimator.window_len == 1
+
+
+def test_diagnostics_go_stale_when_sim_time_stops(harness):
+    """/diagnostics runs on the steady clock: when /clock stops, it keeps publishing
+    and goes STALE within two periods of the stale timeout (not silent, never 'nominal')."""
+    h = harness(sim_time=True)
+    h.clock(100.0)
+    assert h.wait(lambda: h.monitor.get_clock().now().nanoseconds >= 100e9)
+    for k in range(80):
+        t = 100.0 + 0.01 * k
+        h.clock(t)
+        h.send(h.ref_pub, odom(t))
+        h.send(h.state_pub, odom(t, (1.0, 0, 0)))
+    h.got["diagnostics"].clear()
+    h.spin_for(0.5 + 2 * 0.1 + 0.2)  # stale_timeout_s 0.5, diagnostics_period_s 0.1
+    assert len(h.got["diagnostics"]) >= 4
+    assert h.got["diagnostics"][-1].level == bytes([3]), h.got["diagnostics"][-1].message
+
+
+def test_two_namespaced_instances_have_distinct_status_names():
+    names = []
+    for ns in ("/veh1", "/veh2"):
+        h = Harness(MonitorNode, args=FAST, namespace=ns)
+        try:
+            assert h.wait(lambda: bool(h.got["diagnostics"]), 5.0)
+            names.append(h.got["diagnostics"][-1].name)
+            assert h.got["diagnostics"][-1].hardware_id == f"{ns}/falm_monitor"
+        finally:
+            h.close()
+    assert names == ["/veh1/falm_monitor: transient", "/veh2/falm_monitor: transient"]
 
 
 def test_qos_mismatch_warns(harness):
@@ -365,14 +398,22 @@ def test_lifecycle_node_monitors_only_while_active():
         for k in range(20):
             h.ref_pub.publish(odom(100 + 0.01 * k))
             h.state_pub.publish(odom(100 + 0.01 * k, (1.0, 0, 0)))
+        h.got["diagnostics"].clear()
         h.spin_for(0.3)
         assert h.monitor.pipeline.counters.n_state == 0  # configured, not active
+        # a heartbeat says so: a supervisor tells inactive from dead
+        beat = h.got["diagnostics"][-1]
+        assert beat.level == bytes([3]) and "inactive" in beat.message, beat.message
+        assert beat.name == "/falm_monitor: transient"
         change(Transition.TRANSITION_ACTIVATE)
         drive(h, 0.0, 60, t0=101.0, x=lambda t: 1.0)
         h.spin_for(0.2)
         assert h.got["indicators"] and h.monitor.pipeline.counters.samples == 60
         change(Transition.TRANSITION_DEACTIVATE)
         change(Transition.TRANSITION_CLEANUP)
+        h.got["diagnostics"].clear()
+        h.spin_for(0.3)
+        assert "unconfigured" in h.got["diagnostics"][-1].message
     finally:
         h.close()
 

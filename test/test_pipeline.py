@@ -237,12 +237,28 @@ def test_status_levels_and_indicator_vector():
                           alarm=alarm, valid=True)
 
     high = ind(math.log(5.0))
-    assert monitor_status(cfg, high, False, 0.1, 0.1).level == WARN  # elevated p_bound
+    # the level is the monitor's: p_bound 1 above the floor is a value, not a WARN
+    assert monitor_status(cfg, high, False, 0.1, 0.1).level == OK
     assert monitor_status(cfg, ind(math.log(0.5)), False, 0.1, 0.1).level == OK  # below floor
     warned = monitor_status(cfg, ind(math.log(0.5), level=1), False, 0.1, 0.1)
     assert warned.level == WARN and "5.0 standard errors" in warned.message
-    assert monitor_status(cfg, ind(math.log(5.0), level=2, alarm=True), True, 0.1,
-                          0.1).level == ERROR
+    alarmed = ind(math.log(5.0), level=2, alarm=True)
+    assert monitor_status(cfg, alarmed, True, 0.1, 0.1).level == ERROR
+    # silent inputs: STALE, but a latched alarm stays ERROR (an aggregator ranks STALE
+    # above ERROR and would hide it), and says the inputs are silent
+    latched = monitor_status(cfg, alarmed, True, 5.0, 5.0)
+    assert latched.level == ERROR and "state silent for 5.0 s" in latched.message
+    assert monitor_status(cfg, high, False, 5.0, 0.1).level == STALE
+    # inputs arrive but every state is rejected: the monitor cannot see, never OK
+    blind = monitor_status(cfg, high, False, 0.1, 0.1, "late_t", since_sample_s=3.0)
+    assert blind.level == WARN and "late_t" in blind.message
+    assert monitor_status(cfg, high, False, 0.1, 0.1, "late_t", since_sample_s=0.1).level == OK
+    from falm_monitor.core.status import INDICATOR_KEYS, indicator_values
+
+    vals = indicator_values(alarmed, True)
+    assert list(vals) == list(INDICATOR_KEYS) and vals["level"] == "2"
+    assert vals["alarm"] == "true" and vals["alpha [1/s]"] == "0.2"
+    assert indicator_values(None, False) == {"level": "0", "alarm": "false"}
     v = indicator_vector(high)
     assert len(v) == len(INDICATOR_LABELS) and v[0] == 1.0 and v[4] == 0.04
     assert v[-3:] == [0.0, 0.0, 1.0]

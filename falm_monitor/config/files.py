@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .params import NODE_NAME, ConfigError, shown
-from .schema import MonitorConfig, parameter_specs
+from .schema import RETIRED, MonitorConfig, parameter_specs
 
 #: the node key every file we write uses: ROS 2's wildcard, so the file applies to the
 #: node whatever its name or namespace (``-r __node:=falm_b``, ``namespace:=veh1``)
@@ -122,6 +122,10 @@ def params_from_yaml(text: str, source: str = "<yaml>", node_name: str = NODE_NA
             flat.update(flatten(section))
         except RecursionError:
             raise ConfigError(f"{source}: nested too deeply to be a parameter file") from None
+    for name in [k for k in flat if k in RETIRED]:
+        del flat[name]
+        if notes is not None:
+            notes.append(f"{source}: '{name}' is retired and ignored ({RETIRED[name]})")
     return flat
 
 
@@ -187,8 +191,8 @@ def node_file_keys(path: str | Path, fqn: str) -> set[str]:
         else:
             named |= keys
     if elsewhere and not (wild or named):
-        raise ConfigError(f"section '{shown(elsewhere[0])}' is not for this node, {fqn} "
-                          f"(another namespace); key it '/**:' or '{fqn}:'")
+        raise ConfigError(f"{shown(str(path))}: section '{shown(elsewhere[0])}' is not for "
+                          f"this node, {fqn} (another namespace); key it '/**:' or '{fqn}:'")
     return wild - named
 
 
@@ -209,7 +213,7 @@ def check_node_overrides(overrides: Mapping[str, Any], wildcard: set[str]) -> di
     names = [s.name for s in parameter_specs()]
     mine = {k: v for k, v in overrides.items() if k in names}
     for k in overrides:
-        if k in mine or k.startswith(ROS_OWN) or k in ROS_OWN:
+        if k in mine or k.startswith(ROS_OWN) or k in ROS_OWN or k in RETIRED:
             continue
         near = difflib.get_close_matches(k, names, n=1, cutoff=0.8)
         if k in wildcard and not near:

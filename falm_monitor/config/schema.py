@@ -75,6 +75,13 @@ def reach_of(config: MonitorConfig) -> float:
     return top * sum((x / top) ** p for x in v) ** (1.0 / p)
 
 
+#: parameters an earlier version had, with what replaced them: a parameter file that
+#: still sets one is read with a note (config.files), a live set or --set is refused
+RETIRED: dict[str, str] = {
+    "warn_p_bound": "p_bound is a value on /diagnostics, never a second level; the status "
+                    "level is the monitor's level",
+}
+
 @dataclass(frozen=True)
 class EstimatorConfig(_Validated):
     """Parameters of :class:`falm_monitor.estimator.TransientEstimator` (theory.md s.4).
@@ -368,10 +375,6 @@ class MonitorConfig(_Validated):
         1.0, "inputs silent this long make /diagnostics STALE", unit="s", lo=0.0, lo_open=True,
         hi=math.inf,
     )
-    warn_p_bound: float = param(
-        0.9, "/diagnostics WARN when p_bound exceeds this above the amplitude floor",
-        lo=0.0, hi=1.0,
-    )
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
 
     def _check_relations(self) -> None:
@@ -422,6 +425,10 @@ class MonitorConfig(_Validated):
         base = base or cls()
         mon_names = {s.name for s in _specs_of(MonitorConfig)}
         est_names = {s.name for s in _specs_of(EstimatorConfig)}
+        retired = [k for k in values if k in RETIRED]
+        if retired:
+            raise ConfigError(f"parameter '{retired[0]}' is retired: {RETIRED[retired[0]]}; "
+                              "remove it")
         unknown = [k for k in values if k not in mon_names | est_names]
         if unknown:
             k = unknown[0]

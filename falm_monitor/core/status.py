@@ -6,12 +6,11 @@ topics themselves are listed once in :data:`falm_monitor.interfaces.OUTPUT_TOPIC
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from ..config import MonitorConfig, ParamSpec
 from ..estimator import INDICATOR_NAMES, Indicators
-from ..estimator.records import Level
+from ..estimator.records import FLAG_NAMES, INDICATORS, Level
 
 # diagnostic_msgs/msg/DiagnosticStatus levels
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -49,43 +48,122 @@ _FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothi
 
 def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
                    state_age_s: float | None, reference_age_s: float | None,
-                   last_reason: str = "", aligner=None) -> Status:
-    """Return the /diagnostics level of the monitor.
+                   last_reason: str = "", aligner=None,
+                   since_sample_s: float | None = None) -> Status:
+    """Return the /diagnostics level of the monitor (REP 107 levels).
 
-    STALE: no state or no reference within ``stale_timeout_s`` (ages in seconds
-    since the last message; None: never received). ERROR: the alarm is raised,
-    or the frames cannot be related (no indicators are computed). WARN: the
-    last valid sample is above the amplitude floor with ``p_bound`` above
-    ``warn_p_bound`` (elevated risk, not yet an alarm), or the last state made
-    no sample for another reason (named). OK otherwise.
+    The level is the monitor's level (OK 0, WARN 1 growth warning, ERROR 2 alarm),
+    raised only where the monitor cannot see: ERROR when the frames cannot be
+    related, STALE when an input is silent for ``stale_timeout_s`` (ages in seconds
+    since its last message; None: never received), WARN when inputs arrive but no
+    sample was made for ``stale_timeout_s`` (``since_sample_s``: every state
+    rejected, the reason named). A raised alarm stays ERROR while the inputs are
+    silent (the message says so): STALE would hide it from an aggregator, which
+    ranks STALE above ERROR. ``p_bound`` and every other figure are values, never
+    a level of their own.
     """
     tmo = config.stale_timeout_s
+    silent = ""
     for name, age in (("state", state_age_s), ("reference", reference_age_s)):
         if age is None:
-            return Status(STALE, f"no {name} received yet")
+            silent = f"no {name} received yet"
+            break
         if age > tmo:
-            return Status(STALE, f"{name} silent for {age:.1f} s")
+            silent = f"{name} silent for {age:.1f} s"
+            break
     if alarm:
-        return Status(ERROR, "transient-instability alarm raised")
+        return Status(ERROR, "transient-instability alarm raised" + (
+            f" (latched; {silent}: no new samples)" if silent else ""))
+    if silent:
+        return Status(STALE, silent)
+    if last_reason in _FRAME_REASONS:
+        return Status(ERROR, _FRAME_REASONS[last_reason])
     if last is not None and last.level == Level.WARNING:
         return Status(WARN, f"growth warning: alpha {last.alpha:.3g} 1/s, "
                             f"{last.alpha / last.alpha_se:.1f} standard errors above 0"
                       if last.alpha_se > 0 else "growth warning")
-    if last_reason in _FRAME_REASONS:
-        return Status(ERROR, _FRAME_REASONS[last_reason])
     if last_reason == "aligning" and aligner is not None:
         extra = f" ({aligner.error})" if aligner.error else ""
         return Status(OK, f"fitting the alignment over align_s{extra}")
-    if last_reason:
-        return Status(WARN, f"the last state made no sample: {last_reason}")
+    if since_sample_s is not None and since_sample_s > tmo:
+        why = f": the states are rejected ({last_reason})" if last_reason else ""
+        return Status(WARN, f"no sample for {since_sample_s:.1f} s{why}")
     if last is not None and last.valid:
-        floor = config.estimator.amplitude_floor
-        above = floor <= 0 or last.log_norm > math.log(floor)
-        if above and last.p_bound > config.warn_p_bound:
-            return Status(WARN, f"elevated transient risk: p_bound {last.p_bound:.3g}, "
-                                f"alpha {last.alpha:.3g} 1/s")
         return Status(OK, "nominal")
     return Status(OK, "window filling")
+
+
+#: /diagnostics keys of the indicators: the name, with its unit where it has one
+INDICATOR_KEYS: tuple[str, ...] = ("t [s]", *(f"{s.name} [{s.unit}]" if s.unit else s.name
+                                              for s in INDICATORS))
+
+
+def indicator_values(last: Indicators | None, alarm: bool) -> dict[str, str]:
+    """Return the indicators' /diagnostics values, one key each (:data:`INDICATOR_KEYS`).
+
+    ``level`` is always the monitor's level (0 before the first sample) and
+    ``alarm`` the estimator's latched alarm, whatever the status level.
+    """
+    if last is None:
+        return {"level": "0", "alarm": str(bool(alarm)).lower()}
+    out = {}
+    for key, spec_name, v in zip(INDICATOR_KEYS, ("t", *INDICATOR_NAMES), last):
+        if spec_name in FLAG_NAMES:
+            out[key] = str(bool(v)).lower()
+        elif spec_name == "level":
+            out[key] = str(int(v))
+        else:
+            out[key] = f"{v:.9g}"
+    out["alarm"] = str(bool(alarm)).lower()
+    return out
+
+
+@dataclass(frozen=True)
+class InputFigures:
+    """What the node measured of one input.
+
+    Seconds since its last message (None: never), messages it estimates lost from
+    stamp gaps, stamp jumps, messages the middleware reported lost, QoS
+    incompatibilities with its publishers.
+    """
+
+    age_s: float | None
+    dropped_estimated: int
+    stamp_jumps: int
+    message_lost: int
+    qos_incompatible: int
+
+
+def diagnostic_values(last: Indicators | None, pipe, counts: dict,
+                      inputs: dict[str, InputFigures], busy: float, last_rejection: str,
+                      executor: str) -> dict[str, str]:
+    """Return the /diagnostics key-values of the monitor (the node only publishes them).
+
+    One key, one meaning: the indicators with their units (:func:`indicator_values`),
+    then per input its figures, the pipeline's and estimator's counters since start
+    (``counts``), the association's latency, the alignment and the executor.
+    """
+    values = indicator_values(last, pipe.estimator.alarm)
+    values["input.busy_fraction"] = f"{busy:.3f}"
+    for role, f in inputs.items():
+        values[f"input.{role}.age_s"] = "never" if f.age_s is None else f"{f.age_s:.3f}"
+        values[f"input.{role}.dropped_estimated"] = str(f.dropped_estimated)
+        values[f"input.{role}.stamp_jumps"] = str(f.stamp_jumps)
+        values[f"input.{role}.message_lost"] = str(f.message_lost)
+        values[f"input.{role}.qos_incompatible"] = str(f.qos_incompatible)
+    values.update({f"pipeline.{k}": str(v) for k, v in counts["pipeline"].items()})
+    values["pipeline.last_rejection"] = last_rejection or "none"
+    values.update({"association.wait_s": f"{pipe.wait_s:g}",
+                   "association.held_now": str(len(pipe.held)),
+                   "association.latency_s": f"{pipe.latency_s:.6f}",
+                   "association.latency_max_s": f"{pipe.latency_max_s:.6f}"})
+    if pipe.config.phase_topic:
+        values["pipeline.phase_changes"] = str(pipe.phase_changes)
+    values.update({f"estimator.{k}": str(v) for k, v in counts["estimator"].items()})
+    if not pipe.alignment.identity:
+        values["alignment"] = pipe.alignment.describe()
+    values["executor"] = executor
+    return values
 
 
 #: a gap in an input's stamps longer than this is a jump of its clock, not lost messages

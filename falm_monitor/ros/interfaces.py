@@ -49,6 +49,22 @@ def descriptor(spec) -> ParameterDescriptor:
     return d
 
 
+def as_declared(param, spec):
+    """Return an integer (or integer array) given for a double parameter as the double.
+
+    rcl types a YAML ``window_s: 12`` as an integer; the parameter is declared a
+    double, and must stay one (at start, and in ``ros2 param set``).
+    """
+    from rclpy.parameter import Parameter
+
+    kind = ros_parameter_kind(spec)
+    if kind == "double" and param.type_ == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if kind == "double_array" and param.type_ == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in param.value])
+    return param
+
+
 #: /diagnostics WARN when the input callbacks take more than this share of the time
 BUSY_WARN = 0.9
 

@@ -31,14 +31,12 @@ or ``ros2 launch falm_monitor monitor.launch.py``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (
-    SetParametersResult,
-)
-from rclpy.clock import JumpThreshold
+from rclpy.clock import Clock, ClockType, JumpThreshold
 from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
@@ -50,25 +48,24 @@ try:  # Jazzy
 except ImportError:  # Humble and older
     from rclpy.qos_event import SubscriptionEventCallbacks, UnsupportedEventTypeError
 
-from ..config import NODE_NAME, ConfigError, MonitorConfig, parameter_specs
-from ..config.files import check_node_overrides, node_file_keys, params_file_arguments
-from ..config.params import shown
+from ..config import NODE_NAME, ConfigError, MonitorConfig
 from ..core.frames import OnlineAligner
 from ..core.pipeline import MonitorPipeline
 from ..core.status import (
     _FRAME_REASONS,
     INDICATOR_LABELS,
-    LEVEL_NAMES,
+    STALE,
     WARN,
+    InputFigures,
     InputRate,
+    diagnostic_values,
     indicator_vector,
     monitor_status,
-    ros_default,
-    ros_parameter_kind,
 )
 from ..estimator.records import Transition
 from ..interfaces import SCALAR_TOPICS, AlignMode, Reliability
-from .interfaces import BUSY_WARN, descriptor, msg_class, sum_counts
+from .interfaces import BUSY_WARN, msg_class, sum_counts
+from .params import NodeParameters
 from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -84,104 +81,22 @@ _EVENT_TEXT = {"raised": "alarm raised", "cleared": "alarm cleared",
                "warning": "growth warning", "warning_cleared": "growth warning cleared"}
 
 
-class _Monitor:
+class _Monitor(NodeParameters):
     """The wiring both nodes share (a mixin over rclpy's Node or LifecycleNode)."""
 
     _active = True  # a lifecycle node is active only between activate and deactivate
 
-    # -- parameters -------------------------------------------------------------------
-    def _setup_parameters(self, argv: list[str] | None) -> None:
-        """Declare the schema's parameters, strictly typed, from checked overrides.
+    def _create_diagnostics(self) -> None:
+        """/diagnostics from construction on, on the steady clock.
 
-        One rule however parameters arrive: what rcl gave this node (its params files,
-        ``-p``) goes through the replay's check (:func:`check_node_overrides`: unknown
-        names with the nearest known one, types, ranges), and every params file is
-        read strictly too (a key twice is refused; rcl keeps the last). An integer
-        for a double is the double, at start and in ``ros2 param set`` alike, so the
-        parameter never changes type.
+        A supervisor hears a lifecycle node that is not active (a heartbeat saying
+        so), and a node whose sim time stopped still reports, and goes STALE.
         """
-        import sys
-
-        from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-
-        self._specs = {s.name: s for s in parameter_specs()}
-        wildcard: set[str] = set()
-        # the process's arguments and the node's own (rclpy's cli_args) both carry files
-        argv = [*(sys.argv if argv is None else argv), "--", *self._node_cli_args]
-        for path in params_file_arguments(argv):
-            try:
-                wildcard |= node_file_keys(path, self.get_fully_qualified_name())
-            except ConfigError as err:
-                raise ConfigError(f"params file {shown(path)}: {err}") from None
-            except OSError as err:
-                raise ConfigError(f"cannot read params file {shown(path)}: "
-                                  f"{err.strerror}") from None
-        # rclpy's record of what rcl applied to this node (no public accessor)
-        overrides = self._parameter_overrides
-        for name, param in list(overrides.items()):
-            overrides[name] = self._as_declared(param)
-        check_node_overrides({n: p.value for n, p in overrides.items()}, wildcard)
-        for spec in self._specs.values():
-            try:
-                self.declare_parameter(spec.name, ros_default(spec), descriptor(spec))
-            except (InvalidParameterValueException, InvalidParameterTypeException):
-                # the schema checked the value already; rclpy's range is the same one
-                raise ConfigError(f"parameter '{spec.name}': the value given is outside "
-                                  f"{spec.describe()[-120:]}") from None
-        self._pending: MonitorConfig | None = None
-        self.add_pre_set_parameters_callback(
-            lambda params: [self._as_declared(p) for p in params])
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
-
-    def _as_declared(self, param):
-        """Return an integer (or integer array) given for a double parameter as the double."""
-        from rclpy.parameter import Parameter
-
-        spec = self._specs.get(param.name)
-        if spec is None:
-            return param
-        kind = ros_parameter_kind(spec)
-        if kind == "double" and param.type_ == Parameter.Type.INTEGER:
-            return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
-        if kind == "double_array" and param.type_ == Parameter.Type.INTEGER_ARRAY:
-            return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY,
-                             [float(v) for v in param.value])
-        return param
-
-    def _read_config(self, changed: dict | None = None) -> MonitorConfig:
-        values = {n: self.get_parameter(n).value for n in self._specs}
-        values.update(changed or {})
-        cfg = MonitorConfig.from_flat(values)
-        if cfg.align != AlignMode.NONE and not cfg.align_s > 0:
-            raise ConfigError("parameter 'align_s' must be > 0 in the node: it fits the "
-                              "alignment over the first align_s seconds, then freezes it")
-        return cfg
-
-    def _check_parameters(self, params) -> SetParametersResult:
-        """Check a change (set-parameters callback): the whole new configuration must hold."""
-        changed = {p.name: p.value for p in params if p.name in self._specs}
-        if not changed:
-            return SetParametersResult(successful=True)
-        try:
-            cfg = self._read_config(changed)
-            MonitorPipeline(cfg)  # components, weights and types must fit together too
-        except ConfigError as err:
-            return SetParametersResult(successful=False, reason=str(err))
-        self._pending = cfg
-        return SetParametersResult(successful=True)
-
-    def _apply_parameters(self, params) -> None:
-        """Apply a checked change (post-set callback): a new pipeline, the window afresh."""
-        cfg, self._pending = self._pending, None
-        if cfg is None or not hasattr(self, "pipeline"):
-            return
-        self.config = cfg
-        # the counters are totals since start: a change resets the window, not them
-        self._carried = sum_counts(self._carried, self._counts(self.pipeline))
-        self.pipeline = self._make_pipeline(cfg)
-        names = ", ".join(p.name for p in params)
-        self.get_logger().info(f"parameters changed ({names}): window reset")
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_name = f"{self.get_fully_qualified_name()}: transient"
+        self._diag_timer = self.create_timer(
+            self.get_parameter("diagnostics_period_s").value, self._publish_diagnostics,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     @staticmethod
     def _counts(pipe: MonitorPipeline) -> dict:
@@ -215,7 +130,6 @@ class _Monitor:
         self._alarm_pub = make(Bool, "falm/alarm", LATCHED)
         self._level_pub = make(UInt8, "falm/level", LATCHED)
         self._ind_pub = make(Float64MultiArray, "falm/indicators", 10)
-        self._diag_pub = make(DiagnosticArray, "/diagnostics", 10)
         self._layout_dims = [MultiArrayDimension(label=label, size=1, stride=1)
                              for label in INDICATOR_LABELS]
         # one message, refilled per sample: building one and checking its layout costs
@@ -236,7 +150,7 @@ class _Monitor:
         self._rates = {"state": InputRate(), "reference": InputRate()}
         self._carried: dict = {}  # counters of the pipelines before a parameter change
         self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
-        self._busy_since = time.perf_counter()
+        self._busy_since = self._started = time.perf_counter()
         self._lost = {"state": 0, "reference": 0}
         # raw: the CDR bytes, read with the replay's layouts; no Python message objects
         # (an Odometry costs ~60 us to build in rclpy, the whole pipeline ~15 us)
@@ -251,13 +165,14 @@ class _Monitor:
             self._subs.append(self.create_subscription(
                 msg_class(c.phase_type), c.phase_topic, self._on_phase, 10, raw=True,
                 event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
-        self._timer = self.create_timer(c.diagnostics_period_s, self._publish_diagnostics)
         # sim time going backwards (bag loop, simulator reset): start over cleanly
         self._jump = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
                           on_clock_change=True),
             post_callback=self._on_time_jump)
-        self._last_rx = {"state": None, "reference": None}
+        self._last_rx = {"state": None, "reference": None}  # steady clock, for staleness
+        self._last_sample_rx: float | None = None  # steady clock of the last sample made
+        self._qos_incompatible = {"state": 0, "reference": 0}
 
     def _subscribe(self, cls, topic: str, role: str, callback, qos):
         """Subscribe ``role`` (state, reference) to ``topic`` (its parameter; a remap wins)."""
@@ -265,15 +180,22 @@ class _Monitor:
         def lost(event, role=role):
             self._lost[role] = event.total_count
 
+        def incompatible(event, role=role):
+            self._qos_incompatible[role] = event.total_count
+            self.get_logger().warning(
+                f"{role} topic {topic}: incompatible QoS with a publisher (policy "
+                f"{event.last_policy_kind}); set qos_overrides./{topic.lstrip('/')}"
+                ".subscription.reliability (or durability) to match it")
+
         # only the events used: every event handler is one more entity in each wait of
         # the executor, and the executor's wait is the node's cost per message
         try:
-            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+            events = SubscriptionEventCallbacks(incompatible_qos=incompatible,
                                                 message_lost=lost, use_default_callbacks=False)
             return self.create_subscription(cls, topic, callback, qos, event_callbacks=events,
                                             raw=True)
         except UnsupportedEventTypeError:  # the rmw does not report lost messages
-            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+            events = SubscriptionEventCallbacks(incompatible_qos=incompatible,
                                                 use_default_callbacks=False)
             return self.create_subscription(cls, topic, callback, qos, event_callbacks=events,
                                             raw=True)
@@ -310,9 +232,6 @@ class _Monitor:
         for s in getattr(self, "_subs", []) + getattr(self, "_tf_subs", []):
             self.destroy_subscription(s)
         self._subs, self._tf_subs = [], []
-        if getattr(self, "_timer", None) is not None:
-            self.destroy_timer(self._timer)
-            self._timer = None
         if getattr(self, "_jump", None) is not None:
             self._jump.unregister()
             self._jump = None
@@ -331,11 +250,10 @@ class _Monitor:
         # (the ROS time override, sim time, is on the handle: the same value)
         return self._clock_handle.get_now().nanoseconds * 1e-9
 
-    def _on_incompatible_qos(self, event) -> None:
-        self.incompatible_qos_events = getattr(self, "incompatible_qos_events", 0) + 1
-        self.get_logger().warning(
-            f"incompatible QoS with a publisher (policy {event.last_policy_kind}); set "
-            "qos_reliability to match it")
+    @property
+    def incompatible_qos_events(self) -> int:
+        """QoS incompatibilities met by the inputs since start (both roles)."""
+        return sum(getattr(self, "_qos_incompatible", {}).values())
 
     def _on_time_jump(self, _info) -> None:
         self._emit(self.pipeline.reset())
@@ -351,7 +269,7 @@ class _Monitor:
             return
         t0 = time.perf_counter()
         now = self._now_s()
-        self._last_rx["reference"] = now
+        self._last_rx["reference"] = t0
         pipe = self.pipeline
         released = pipe.on_reference_raw(raw, now)  # held states the reference passed
         self._rates["reference"].add(pipe.last_stamp["reference"])
@@ -364,7 +282,7 @@ class _Monitor:
             return
         t0 = time.perf_counter()
         now = self._now_s()
-        self._last_rx["state"] = now
+        self._last_rx["state"] = t0
         pipe = self.pipeline
         released = pipe.on_state_raw(raw, now)
         self._rates["state"].add(pipe.last_stamp["state"])
@@ -388,6 +306,7 @@ class _Monitor:
     def _publish(self, ind) -> None:
         pipe = self.pipeline
         self._last = ind
+        self._last_sample_rx = time.perf_counter()
         t = ind.t
         # the scalar topics at most publish_rate_hz (a dashboard's rate): one Python
         # publish each costs about as much as the whole monitor's work per sample
@@ -417,20 +336,36 @@ class _Monitor:
                 self._level_pub.publish(UInt8(data=now_pub[1]))
             self._published = now_pub
 
+    def _heartbeat(self) -> DiagnosticStatus:
+        """Return the status of a node that is not monitoring (a lifecycle node not active)."""
+        state = "unconfigured"
+        with contextlib.suppress(AttributeError, IndexError, TypeError):
+            state = self._state_machine.current_state[1]
+        return DiagnosticStatus(level=bytes([STALE]), name=self._diag_name,
+                                message=f"lifecycle state {state}: not monitoring",
+                                hardware_id=self.get_fully_qualified_name(),
+                                values=[KeyValue(key="lifecycle_state", value=state)])
+
     def _publish_diagnostics(self) -> None:
-        if not self._active:
+        if not self._active or not hasattr(self, "pipeline") or not hasattr(self, "_rates"):
+            arr = DiagnosticArray(status=[self._heartbeat()])
+            arr.header.stamp = self.get_clock().now().to_msg()
+            self._diag_pub.publish(arr)
             return
         now = self._now_s()
         pipe = self.pipeline
         if pipe.held.queue:  # inputs silent: the held states whose wait ran out
             self._emit(pipe.tick(now))
-        ages = {k: None if v is None else now - v for k, v in self._last_rx.items()}
+        wall = time.perf_counter()
+        ages = {k: None if v is None else wall - v for k, v in self._last_rx.items()}
+        since_sample = (None if ages["state"] is None else
+                        wall - (self._last_sample_rx if self._last_sample_rx is not None
+                                else self._started))
         dropped = {k: self._rates[k].dropped for k in self._rates}
         reason = ("no_tf2_msgs" if self._no_tf2 and pipe.last_reason in
                   ("frame_mismatch", "no_transform") else pipe.last_reason)
         st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
-                            ages["reference"], reason, pipe.aligner)
-        wall = time.perf_counter()
+                            ages["reference"], reason, pipe.aligner, since_sample)
         busy = self._busy_s / max(wall - self._busy_since, 1e-9)
         self._busy_s, self._busy_since = 0.0, wall
         level, message = st.level, st.message
@@ -438,28 +373,15 @@ class _Monitor:
             level, message = WARN, (f"busy {100 * busy:.0f} % of the time in its input "
                                     "callbacks: messages are dropped from the queues (lower "
                                     "the input rate, or publish_scalars false)")
-        status = DiagnosticStatus(level=bytes([level]),
-                                  name=f"{self.get_name()}: transient",
-                                  message=message, hardware_id=self.get_fully_qualified_name())
-        values = {"level": LEVEL_NAMES[level], "input.busy_fraction": f"{busy:.3f}"}
-        if self._last is not None:
-            values.update({k: f"{v}" for k, v in self._last.as_dict().items()})
-        for role in ("state", "reference"):
-            values[f"input.{role}.dropped_estimated"] = str(dropped[role])
-            values[f"input.{role}.stamp_jumps"] = str(self._rates[role].jumps)
-            values[f"input.{role}.message_lost"] = str(self._lost[role])
-        counts = sum_counts(self._carried, self._counts(pipe))
-        values.update({f"pipeline.{k}": str(v) for k, v in counts["pipeline"].items()})
-        values.update({"association.wait_s": f"{pipe.wait_s:g}",
-                       "association.held_now": str(len(pipe.held)),
-                       "association.latency_s": f"{pipe.latency_s:.6f}",
-                       "association.latency_max_s": f"{pipe.latency_max_s:.6f}"})
-        if self.config.phase_topic:
-            values["pipeline.phase_changes"] = str(pipe.phase_changes)
-        values.update({f"estimator.{k}": str(v) for k, v in counts["estimator"].items()})
-        if not pipe.alignment.identity:
-            values["alignment"] = pipe.alignment.describe()
-        values["executor"] = getattr(self, "executor_name", "external")
+        status = DiagnosticStatus(level=bytes([level]), name=self._diag_name, message=message,
+                                  hardware_id=self.get_fully_qualified_name())
+        inputs = {role: InputFigures(ages[role], dropped[role], self._rates[role].jumps,
+                                     self._lost[role], self._qos_incompatible[role])
+                  for role in ("state", "reference")}
+        values = diagnostic_values(self._last, pipe, sum_counts(self._carried,
+                                                                self._counts(pipe)),
+                                   inputs, busy, reason,
+                                   getattr(self, "executor_name", "external"))
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
@@ -474,6 +396,7 @@ class MonitorNode(_Monitor, Node):
         super().__init__(NODE_NAME, **kwargs)
         try:
             self._setup_parameters(argv)
+            self._create_diagnostics()
             self.config = self._read_config()
             self.pipeline = self._make_pipeline(self.config)
             self._create_publishers(self.create_publisher)
@@ -497,6 +420,7 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
         super().__init__(NODE_NAME, **kwargs)
         try:
             self._setup_parameters(argv)
+            self._create_diagnostics()
         except ConfigError as err:
             self.destroy_node()
             raise SystemExit(f"{NODE_NAME}: {err}") from None
@@ -527,8 +451,7 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
     def on_cleanup(self, state) -> TransitionCallbackReturn:
         self._active = False
         self._destroy_inputs()
-        for p in (*self._pubs.values(), self._alarm_pub, self._level_pub, self._ind_pub,
-                  self._diag_pub):
+        for p in (*self._pubs.values(), self._alarm_pub, self._level_pub, self._ind_pub):
             self.destroy_publisher(p)
         return TransitionCallbackReturn.SUCCESS
 
