@@ -55,7 +55,7 @@
     reference_buffer_s: 2.0
     # time stamp of a sample: message header stamp or receive time one of header, receive
     time_source: header
-    # reliability of the two subscriptions (best_effort accepts both) one of best_effort, reliable
+    # reliability of the two subscriptions (best_effort accepts both); qos_overrides./TOPIC.subscription.reliability (and durability, history, depth) override it per input, never contradicting it one of best_effort, reliable
     qos_reliability: best_effort
     # history depth of the two subscriptions (100 ms of a 1 kHz input) range [1, 100000]
     qos_depth: 100

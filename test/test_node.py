@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -608,3 +609,41 @@ def test_a_shared_wildcard_section_may_hold_other_nodes_parameters(tmp_path):
         assert h.monitor.config.estimator.window_s == 3.0
     finally:
         h.close()
+
+
+def test_a_transient_local_reference_published_before_the_start_is_received():
+    """qos_overrides, as ROS 2 does it: a reference published once, transient_local,
+    before the node starts, reaches it when durability asks for it; a contradiction
+    between qos_reliability and its override is refused."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        io = rclpy.create_node("falm_latched_ref", context=ctx)
+        pub = io.create_publisher(Odometry, "/reference", QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        pub.publish(odom(100.0))
+        node = MonitorNode(context=ctx, cli_args=[
+            "--ros-args", "-p", "qos_overrides./reference.subscription.durability:=transient_local",
+            "-p", "qos_overrides./reference.subscription.reliability:=reliable"])
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        ex.add_node(io)
+        end = time.monotonic() + 10
+        while node.pipeline.counters.n_reference == 0 and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert node.pipeline.counters.n_reference == 1
+        assert node.get_parameter(
+            "qos_overrides./reference.subscription.durability").value == "transient_local"
+        ex.shutdown()
+        node.destroy_node()
+        with pytest.raises(SystemExit, match="contradicts"):
+            MonitorNode(context=ctx, cli_args=[
+                "--ros-args", "-p", "qos_reliability:=best_effort",
+                "-p", "qos_overrides./state.subscription.reliability:=reliable"])
+        io.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -348,7 +348,9 @@ class MonitorConfig(_Validated):
         choices=values_of(TimeSource),
     )
     qos_reliability: str = param(
-        "best_effort", "reliability of the two subscriptions (best_effort accepts both)",
+        "best_effort", "reliability of the two subscriptions (best_effort accepts both); "
+        "qos_overrides./TOPIC.subscription.reliability (and durability, history, depth) "
+        "override it per input, never contradicting it",
         choices=values_of(Reliability), read_only=True,
     )
     qos_depth: int = param(100, "history depth of the two subscriptions (100 ms of a 1 kHz "

@@ -40,7 +40,14 @@ from rclpy.clock import Clock, ClockType, JumpThreshold
 from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSPolicyKind,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from std_msgs.msg import Bool, Float64, Float64MultiArray, MultiArrayDimension, UInt8
 
 try:  # Jazzy
@@ -63,7 +70,7 @@ from ..core.status import (
     monitor_status,
 )
 from ..estimator.records import Transition
-from ..interfaces import SCALAR_TOPICS, AlignMode, Reliability
+from ..interfaces import SCALAR_TOPICS, AlignMode
 from .interfaces import BUSY_WARN, msg_class, sum_counts
 from .params import NodeParameters
 from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
@@ -76,6 +83,12 @@ TF_STATIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
 TF_DYNAMIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                         history=HistoryPolicy.KEEP_LAST)
 
+
+#: the QoS policies of the inputs ROS 2's qos_overrides parameters may set
+#: (``qos_overrides./state.subscription.durability: transient_local``)
+INPUT_OVERRIDES = QoSOverridingOptions(policy_kinds=(
+    QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY, QoSPolicyKind.HISTORY,
+    QoSPolicyKind.DEPTH))
 
 _EVENT_TEXT = {"raised": "alarm raised", "cleared": "alarm cleared",
                "warning": "growth warning", "warning_cleared": "growth warning cleared"}
@@ -141,12 +154,7 @@ class _Monitor(NodeParameters):
 
     def _create_inputs(self) -> None:
         c = self.config
-        qos = QoSProfile(
-            depth=c.qos_depth,
-            reliability=(ReliabilityPolicy.BEST_EFFORT
-                         if c.qos_reliability == Reliability.BEST_EFFORT
-                         else ReliabilityPolicy.RELIABLE),
-            history=HistoryPolicy.KEEP_LAST)
+        qos = self._input_qos((c.state_topic, c.reference_topic))
         self._rates = {"state": InputRate(), "reference": InputRate()}
         self._carried: dict = {}  # counters of the pipelines before a parameter change
         self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
@@ -193,12 +201,12 @@ class _Monitor(NodeParameters):
             events = SubscriptionEventCallbacks(incompatible_qos=incompatible,
                                                 message_lost=lost, use_default_callbacks=False)
             return self.create_subscription(cls, topic, callback, qos, event_callbacks=events,
-                                            raw=True)
+                                            raw=True, qos_overriding_options=INPUT_OVERRIDES)
         except UnsupportedEventTypeError:  # the rmw does not report lost messages
             events = SubscriptionEventCallbacks(incompatible_qos=incompatible,
                                                 use_default_callbacks=False)
             return self.create_subscription(cls, topic, callback, qos, event_callbacks=events,
-                                            raw=True)
+                                            raw=True, qos_overriding_options=INPUT_OVERRIDES)
 
     def _want_tf(self) -> None:
         """Subscribe to /tf and /tf_static once the frames are seen to differ.

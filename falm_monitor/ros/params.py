@@ -9,6 +9,7 @@ What arrives at start (params files, ``-p``) goes through the replay's rule firs
 from __future__ import annotations
 
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..config import ConfigError, MonitorConfig, parameter_specs
 from ..config.files import check_node_overrides, node_file_keys, params_file_arguments
@@ -16,7 +17,7 @@ from ..config.params import shown
 from ..config.schema import RETIRED
 from ..core.pipeline import MonitorPipeline
 from ..core.status import ros_default
-from ..interfaces import AlignMode
+from ..interfaces import AlignMode, Reliability
 from .interfaces import as_declared, descriptor, sum_counts
 
 
@@ -106,3 +107,28 @@ class NodeParameters:
         names = ", ".join(p.name for p in params)
         self.get_logger().info(f"parameters changed ({names}): window reset")
 
+    def _input_qos(self, topics: tuple[str, ...]) -> QoSProfile:
+        """Return the inputs' QoS: qos_reliability and qos_depth, then qos_overrides.
+
+        ROS 2's qos_overrides parameters of each input (reliability, durability,
+        history, depth) override the profile made of the two. The two ways cannot
+        disagree: an override that contradicts a qos_reliability or qos_depth also
+        given is refused at start, naming both.
+        """
+        c = self.config
+        given = self._parameter_overrides
+        for topic in topics:
+            name = self.resolve_topic_name(topic)
+            for mine, policy, value in (
+                    ("qos_reliability", "reliability", str(c.qos_reliability)),
+                    ("qos_depth", "depth", c.qos_depth)):
+                key = f"qos_overrides.{name}.subscription.{policy}"
+                if mine in given and key in given and given[key].value != value:
+                    raise ConfigError(f"parameter '{key}' = {given[key].value!r} contradicts "
+                                      f"'{mine}' = {value!r}: give one of them")
+        return QoSProfile(
+            depth=c.qos_depth,
+            reliability=(ReliabilityPolicy.BEST_EFFORT
+                         if c.qos_reliability == Reliability.BEST_EFFORT
+                         else ReliabilityPolicy.RELIABLE),
+            durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
