@@ -216,7 +216,7 @@ def test_two_namespaced_instances_have_distinct_status_names():
     for ns in ("/veh1", "/veh2"):
         h = Harness(MonitorNode, args=FAST, namespace=ns)
         try:
-            assert h.wait(lambda: bool(h.got["diagnostics"]), 5.0)
+            assert h.wait(lambda h=h: bool(h.got["diagnostics"]), 5.0)
             names.append(h.got["diagnostics"][-1].name)
             assert h.got["diagnostics"][-1].hardware_id == f"{ns}/falm_monitor"
         finally:
@@ -626,9 +626,10 @@ def test_a_transient_local_reference_published_before_the_start_is_received():
             depth=1, reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL))
         pub.publish(odom(100.0))
+        over = "qos_overrides./reference.subscription."
         node = MonitorNode(context=ctx, cli_args=[
-            "--ros-args", "-p", "qos_overrides./reference.subscription.durability:=transient_local",
-            "-p", "qos_overrides./reference.subscription.reliability:=reliable"])
+            "--ros-args", "-p", f"{over}durability:=transient_local",
+            "-p", f"{over}reliability:=reliable"])
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         ex.add_node(io)
