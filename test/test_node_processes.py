@@ -135,3 +135,70 @@ def test_ros2_launch_with_its_arguments_stops_cleanly(ros_env, tmp_path, sig):
 def test_lifecycle_executable_is_installed(ros_env):
     r = ros2(ros_env, "pkg", "executables", "falm_monitor")
     assert "monitor_lifecycle_node" in r.stdout and "monitor_node" in r.stdout
+
+
+def _calibrated_params(tmp_path):
+    """A params file as falm calibrate writes it (the same writer), keyed /**."""
+    from falm_monitor.config import MonitorConfig, config_to_yaml
+
+    cfg = MonitorConfig().with_values(window_s=83.5, amplitude_floor=5.8, warning_sigma=7.25)
+    f = tmp_path / "params.yaml"
+    f.write_text(config_to_yaml(cfg))
+    assert f.read_text().startswith("/**:")
+    return f
+
+
+def test_ros2_launch_in_a_namespace_reads_calibrates_params_file(ros_env, tmp_path):
+    f = _calibrated_params(tmp_path)
+    p = start(ros_env, "ros2", "launch", "falm_monitor", "monitor.launch.py", f"config:={f}",
+              "namespace:=veh1")
+    try:
+        assert wait_for_node(ros_env, "/veh1/falm_monitor")
+        for name, want in (("window_s", "83.5"), ("amplitude_floor", "5.8"),
+                           ("warning_sigma", "7.25")):
+            g = ros2(ros_env, "param", "get", "/veh1/falm_monitor", name, "--no-daemon")
+            assert f"Double value is: {want}" in g.stdout, (name, g.stdout)
+    finally:
+        stop(p, signal.SIGINT)
+
+
+def test_ros2_run_under_another_name_reads_it_too_and_refuses_a_typo(ros_env, tmp_path):
+    f = _calibrated_params(tmp_path)
+    name = f"falm_b_{os.getpid()}"
+    p = start(ros_env, "ros2", "run", "falm_monitor", "monitor_node", "--ros-args",
+              "-r", f"__node:={name}", "--params-file", str(f))
+    try:
+        assert wait_for_node(ros_env, f"/{name}")
+        g = ros2(ros_env, "param", "get", f"/{name}", "window_s", "--no-daemon")
+        assert "Double value is: 83.5" in g.stdout, g.stdout
+    finally:
+        stop(p, signal.SIGINT)
+    for body, words in (("    windw_s: 2.0\n", "did you mean 'window_s'"),
+                        ("    window_s: 2.0\n    window_s: 3.0\n", "appears twice")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text("/**:\n  ros__parameters:\n" + body)
+        r = subprocess.run(["ros2", "run", "falm_monitor", "monitor_node", "--ros-args",
+                            "-r", f"__node:={name}", "--params-file", str(bad)], env=ros_env,
+                           capture_output=True, text=True, timeout=60)
+        err = r.stdout + r.stderr
+        lines = [ln for ln in err.splitlines() if words in ln]
+        assert r.returncode != 0 and "Traceback" not in err, err
+        assert len(lines) == 1 and len(lines[0]) <= 200, err
+
+
+def test_ros2_launch_lifecycle_autostarts_through_configure_and_activate(ros_env, tmp_path):
+    f = _calibrated_params(tmp_path)
+    p = start(ros_env, "ros2", "launch", "falm_monitor", "monitor.launch.py", f"config:={f}",
+              "namespace:=veh2", "lifecycle:=true")
+    try:
+        assert wait_for_node(ros_env, "/veh2/falm_monitor")
+        end, state = time.monotonic() + 20, ""
+        while time.monotonic() < end and "active" not in state.split("label=")[-1][:10]:
+            state = ros2(ros_env, "service", "call", "/veh2/falm_monitor/get_state",
+                         "lifecycle_msgs/srv/GetState").stdout
+            time.sleep(0.3)
+        assert "label='active'" in state, state
+        g = ros2(ros_env, "param", "get", "/veh2/falm_monitor", "window_s", "--no-daemon")
+        assert "Double value is: 83.5" in g.stdout, g.stdout
+    finally:
+        stop(p, signal.SIGINT)

@@ -449,7 +449,12 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
     def on_activate(self, state) -> TransitionCallbackReturn:
         ret = super().on_activate(state)  # activates the lifecycle publishers
         self._active = True
-        self._alarm_pub.publish(Bool(data=self.pipeline.estimator.alarm))
+        # the latched outputs once, as the plain node does at start
+        alarm = self.pipeline.estimator.alarm
+        self._published = (alarm, int(self._last.level) if self._last is not None
+                           else 2 * alarm)
+        self._alarm_pub.publish(Bool(data=self._published[0]))
+        self._level_pub.publish(UInt8(data=self._published[1]))
         return ret
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
