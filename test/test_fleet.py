@@ -149,7 +149,10 @@ def _kill_when_started(out: Path, index: int, stop: threading.Event) -> list[int
     while not stop.is_set():
         for rec in glob.glob(str(out.parent / f".{out.name}.part-*" / ".falm-fleet" /
                                  f"{index}.start")):
-            pid = int(Path(rec).read_text().split()[0])
+            pids = Path(rec).read_text().split()
+            if not pids:  # created, its line not yet written: look again
+                continue
+            pid = int(pids[0])
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
             return killed
