@@ -648,3 +648,45 @@ def test_a_transient_local_reference_published_before_the_start_is_received():
         io.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.slow
+def test_the_failed_demo_descent_live_diagnostics_agree_with_the_level(tmp_path):
+    """The failed demo bag played into the node (sim time, the demo's params file):
+    every /diagnostics status is the monitor's level (no WARN while falm/level is 0,
+    p_bound whatever it is), ERROR once the alarm is raised, and after the bag ends
+    the latched alarm is still ERROR, saying the inputs are silent."""
+    from pathlib import Path
+
+    from std_msgs.msg import String
+
+    from falm_monitor.demo import EPOCH
+    from falm_monitor.sim import FAILED, simulate_many, write_bags
+
+    bag = write_bags(simulate_many([FAILED])[0], tmp_path / "failed", storage="mcap",
+                     epoch=EPOCH)
+    demo = Path(__file__).resolve().parents[1] / "config" / "demo.yaml"
+    h = Harness(MonitorNode, args=("--params-file", str(demo), "-p",
+                                   "diagnostics_period_s:=0.05"), sim_time=True,
+                state_topic="/lander/state", reference_topic="/lander/reference")
+    try:
+        play_bag(h, bag, "/lander/state", "/lander/reference", Odometry, Odometry,
+                 phase=("/lander/phase", String))
+        assert h.got["level"] and h.got["level"][-1] == 2  # the failed run alarms
+        seen = [(d.level[0], {kv.key: kv.value for kv in d.values}, d.message)
+                for d in h.got["diagnostics"]]
+        played = [(lv, d, m) for lv, d, m in seen if "level" in d and "t [s]" in d]
+        assert len(played) > 50
+        # STALE only if this loaded machine stalled the player past stale_timeout_s
+        wrong = [(lv, d["level"], m) for lv, d, m in played
+                 if lv != int(d["level"]) and lv != 3]
+        assert not wrong, wrong[:5]
+        assert any(lv == 2 for lv, _, _ in played)
+        h.got["diagnostics"].clear()
+        h.spin_for(h.monitor.config.stale_timeout_s + 0.5)  # the bag has ended
+        last = h.got["diagnostics"][-1]
+        d = {kv.key: kv.value for kv in last.values}
+        assert last.level == bytes([2]) and "silent" in last.message, last.message
+        assert d["alarm"] == "true" and d["level"] == "2"
+    finally:
+        h.close()
