@@ -13,7 +13,7 @@ from ..config import NODE_NAME, ConfigError
 from ..interfaces import ExecutorKind
 
 
-def make_executor(kind: str):
+def make_executor(kind: str, context=None):
     """Return ``(executor, name)`` for the ``executor`` parameter.
 
     ``events``: rclpy.experimental.EventsExecutor (rclpy >= 7.1.4), far cheaper per
@@ -29,10 +29,10 @@ def make_executor(kind: str):
                                   "rclpy.experimental.EventsExecutor (rclpy >= 7.1.4 has); "
                                   "use auto or single_threaded") from None
         else:
-            return EventsExecutor(), "events"
+            return EventsExecutor(context=context), "events"
     from rclpy.executors import SingleThreadedExecutor
 
-    return SingleThreadedExecutor(), "single_threaded"
+    return SingleThreadedExecutor(context=context), "single_threaded"
 
 
 def spin(make, args=None) -> None:
