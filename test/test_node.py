@@ -690,3 +690,42 @@ def test_the_failed_demo_descent_live_diagnostics_agree_with_the_level(tmp_path)
         assert d["alarm"] == "true" and d["level"] == "2"
     finally:
         h.close()
+
+
+def test_the_indicators_bytes_are_what_rclpy_serializes():
+    """falm/indicators is published pre-serialized: the same bytes as rclpy's own
+    serialization of the labelled Float64MultiArray, NaN, infinities and flags too."""
+    from bagtools import TS2
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+
+    from falm_monitor.core.status import float64_cdr, indicator_vector, indicators_cdr
+    from falm_monitor.estimator import Indicators
+
+    rng = np.random.default_rng(8)
+    for k in range(200):
+        vals = rng.standard_normal(len(INDICATOR_LABELS) - 4) * 10.0 ** rng.integers(-300, 300)
+        if k % 3 == 0:
+            vals[rng.integers(len(vals))] = rng.choice([np.nan, np.inf, -np.inf])
+        ind = Indicators(1.7e9 + k * 0.01, *map(float, vals), int(k % 3), bool(k % 2),
+                         bool(k % 5))
+        msg = Float64MultiArray(data=indicator_vector(ind))
+        msg.layout.dim = [MultiArrayDimension(label=lab, size=1, stride=1)
+                          for lab in INDICATOR_LABELS]
+        raw = indicators_cdr(ind)
+        # rclpy's serializer leaves padding bytes as they were in its buffer: compare
+        # what a subscriber reads, and the bytes with rosbags' (zeroed) serializer
+        back = deserialize_message(raw, Float64MultiArray)
+        assert [d.label for d in back.layout.dim] == list(INDICATOR_LABELS)
+        assert all((d.size, d.stride) == (1, 1) for d in back.layout.dim)
+        np.testing.assert_array_equal(back.data, msg.data)
+        assert len(raw) == len(serialize_message(msg))
+        for v in msg.data:  # the scalar topics' bytes likewise
+            got = deserialize_message(float64_cdr(v), Float64).data
+            assert got == v or (got != got and v != v)
+            assert float64_cdr(v) == serialize_message(Float64(data=v))
+        assert raw == bytes(TS2.serialize_cdr(TS2.types["std_msgs/msg/Float64MultiArray"](
+            layout=TS2.types["std_msgs/msg/MultiArrayLayout"](
+                dim=[TS2.types["std_msgs/msg/MultiArrayDimension"](label=lab, size=1, stride=1)
+                     for lab in INDICATOR_LABELS], data_offset=0),
+            data=np.array(msg.data)), "std_msgs/msg/Float64MultiArray")), k

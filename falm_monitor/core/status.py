@@ -6,6 +6,7 @@ topics themselves are listed once in :data:`falm_monitor.interfaces.OUTPUT_TOPIC
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 from ..config import MonitorConfig, ParamSpec
@@ -19,6 +20,54 @@ LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 #: Labels of the ``falm/indicators`` Float64MultiArray, in order (flags as 0/1); also
 #: the columns of the replay's indicators.csv.
 INDICATOR_LABELS: tuple[str, ...] = ("t", *INDICATOR_NAMES)
+
+
+def _float64_multiarray_prefix(labels: tuple[str, ...]) -> bytes:
+    """Return the CDR bytes of a std_msgs/Float64MultiArray up to its first double.
+
+    The layout (one dimension per label, size 1, stride 1, data_offset 0) and the
+    data's length are the same for every sample; CDR aligns each field to its size,
+    counted from the end of the 4-byte encapsulation header (little-endian CDR).
+    """
+    body = bytearray()
+
+    def align(n: int) -> None:
+        body.extend(b"\0" * (-len(body) % n))
+
+    body += struct.pack("<I", len(labels))
+    for label in labels:
+        text = label.encode("utf-8") + b"\0"
+        align(4)
+        body += struct.pack("<I", len(text)) + text
+        align(4)
+        body += struct.pack("<II", 1, 1)
+    align(4)
+    body += struct.pack("<II", 0, len(labels))  # data_offset, then the data's length
+    align(8)
+    return b"\x00\x01\x00\x00" + bytes(body)
+
+
+_INDICATORS_PREFIX = _float64_multiarray_prefix(INDICATOR_LABELS)
+_INDICATORS_DATA = struct.Struct(f"<{len(INDICATOR_LABELS)}d")
+
+
+def indicators_cdr(ind: Indicators) -> bytes:
+    """Return the serialized ``falm/indicators`` message of one sample.
+
+    Byte for byte what rclpy serializes from a Float64MultiArray with the labelled
+    layout and :func:`indicator_vector`'s data (a test checks it); publishing these
+    bytes skips rclpy's conversion of the fifteen-dimension layout from Python
+    objects, which was most of the node's cost per sample (about 0.4 ms).
+    """
+    return _INDICATORS_PREFIX + _INDICATORS_DATA.pack(*ind)
+
+
+_FLOAT64 = struct.Struct("<4sd")
+
+
+def float64_cdr(value: float) -> bytes:
+    """Return the serialized std_msgs/Float64 of ``value`` (the scalar topics)."""
+    return _FLOAT64.pack(b"\x00\x01\x00\x00", value)
 
 
 def indicator_vector(ind: Indicators) -> list[float]:

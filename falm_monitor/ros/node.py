@@ -48,7 +48,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
-from std_msgs.msg import Bool, Float64, Float64MultiArray, MultiArrayDimension, UInt8
+from std_msgs.msg import Bool, Float64, Float64MultiArray, UInt8
 
 try:  # Jazzy
     from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
@@ -60,13 +60,13 @@ from ..core.frames import OnlineAligner
 from ..core.pipeline import MonitorPipeline
 from ..core.status import (
     _FRAME_REASONS,
-    INDICATOR_LABELS,
     STALE,
     WARN,
     InputFigures,
     InputRate,
     diagnostic_values,
-    indicator_vector,
+    float64_cdr,
+    indicators_cdr,
     monitor_status,
 )
 from ..estimator.records import Transition
@@ -143,12 +143,6 @@ class _Monitor(NodeParameters):
         self._alarm_pub = make(Bool, "falm/alarm", LATCHED)
         self._level_pub = make(UInt8, "falm/level", LATCHED)
         self._ind_pub = make(Float64MultiArray, "falm/indicators", 10)
-        self._layout_dims = [MultiArrayDimension(label=label, size=1, stride=1)
-                             for label in INDICATOR_LABELS]
-        # one message, refilled per sample: building one and checking its layout costs
-        # 6 us, refilling 1 us (publish serialises it at once)
-        self._ind_msg = Float64MultiArray()
-        self._ind_msg.layout.dim = self._layout_dims
         self._clock_handle = self.get_clock().handle
         self._published = None  # (alarm, level) last published
 
@@ -320,14 +314,14 @@ class _Monitor(NodeParameters):
         # publish each costs about as much as the whole monitor's work per sample
         if self._pubs and (t - self._scalar_t >= self._scalar_period or t < self._scalar_t):
             self._scalar_t = t
-            if ind.valid:
+            if ind.valid:  # serialized here too: a Float64 object costs more than its bytes
                 for name, pub in self._valid_pubs:
-                    pub.publish(Float64(data=float(getattr(ind, name))))
+                    pub.publish(float64_cdr(getattr(ind, name)))
             if self._log_norm_pub is not None:
-                self._log_norm_pub.publish(Float64(data=float(ind.log_norm)))
-        arr = self._ind_msg
-        arr.data = indicator_vector(ind)
-        self._ind_pub.publish(arr)
+                self._log_norm_pub.publish(float64_cdr(ind.log_norm))
+        # serialized here (core.status.indicators_cdr): rclpy's conversion of the
+        # labelled layout from Python objects costs ~0.4 ms a message, the bytes ~2 us
+        self._ind_pub.publish(indicators_cdr(ind))
         for ev in pipe.estimator.pop_events():
             text = f"{_EVENT_TEXT.get(ev.kind, ev.kind)} at t={ev.t:.3f} s (cause: {ev.cause})"
             if ev.kind == Transition.RAISED:  # one severity per call site: rclpy requires it
