@@ -295,6 +295,9 @@ HOSTILE = [
     ["--set", "no_such_parameter=1"],
     ["--set", "components=[position, position]"],
     ["--set", "weights=*a"],
+    ["--set", "min_dt_s=1e-3", "--set", "max_gap_s=1e-6"],  # every step a duplicate or a gap
+    ["--set", "max_gap_s=1e-5"],  # gaps at any real navigation rate
+    ["--set", "warn_p_bound=0.5"],  # retired: refused where it is set, not ignored
 ]
 
 

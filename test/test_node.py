@@ -264,6 +264,13 @@ def test_parameters_through_the_services(harness):
     r = _set(h, "min_samples", ParameterValue(type=ParameterType.PARAMETER_INTEGER,
                                                integer_value=1_000_000))
     assert not r.successful and "never fills" in r.reason, r.reason
+    # settings that together blind it, set one at a time: the second is refused
+    r = _set(h, "min_dt_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                            double_value=1e-3))
+    assert r.successful, r.reason
+    r = _set(h, "max_gap_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                             double_value=1e-6))
+    assert not r.successful and "never fills" in r.reason and len(r.reason) <= 200, r.reason
     r = _set(h, "state_type", ParameterValue(type=ParameterType.PARAMETER_STRING,
                                               string_value="geometry_msgs/msg/PoseStamped"))
     assert not r.successful  # read-only: needs a restart
@@ -310,8 +317,8 @@ def test_dropped_inputs_are_counted(harness):
     h.spin_for(0.3)
     d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
     assert d["input.state.dropped_estimated"] == "10"
-    # one header stamp of 0 (a driver's unset stamp) is a jump there and back, not 8e10
-    # lost messages
+    # one header stamp of 0 (a driver's unset stamp) is one stray stamp, not 8e10 lost
+    # messages nor two jumps
     h.send(h.state_pub, odom(0.0, (1.0, 0, 0)))
     for k in range(200, 220):
         t = 100.0 + 0.01 * k
@@ -319,7 +326,7 @@ def test_dropped_inputs_are_counted(harness):
         h.send(h.state_pub, odom(t, (1.0, 0, 0)))
     h.spin_for(0.3)
     d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
-    assert d["input.state.dropped_estimated"] == "10" and d["input.state.stamp_jumps"] == "2"
+    assert d["input.state.dropped_estimated"] == "10" and d["input.state.stamp_jumps"] == "1"
     assert float(d["input.busy_fraction"]) < 0.9
     # a parameter change resets the window, not the totals
     received = int(d["estimator.received"])

@@ -6,7 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from parity import tolerance
+from props import examples
 from rosbags.typesys import Stores, get_typestore
 
 from falm_monitor.adapters import CdrExtractor
@@ -318,3 +321,41 @@ def test_the_csv_writer_process_writes_the_bytes_the_replay_would(tmp_path):
                     sink.write(np.zeros((2, len(CSV_FORMATS) + 1)))
         text[parallel] = path.read_bytes()
     assert text[True] == text[False] and text[True].count(b"\n") == 1 + 3008
+
+
+@settings(max_examples=examples(200), deadline=None)
+@given(rate=st.sampled_from([10.0, 50.0, 100.0, 1000.0]), n=st.integers(20, 300),
+       at=st.floats(0.1, 0.9), offset=st.one_of(st.floats(-1e9, 1e9), st.sampled_from(
+           [0.0, 1e8, -1e8, 10.0, 59.0, -5.0, 61.0])),
+       replace=st.booleans(), lost=st.integers(0, 30), seed=st.integers(0, 2**16))
+def test_an_input_stamp_outlier_costs_one_event_and_real_losses_are_counted(
+        rate, n, at, offset, replace, lost, seed):
+    """The node's loss estimate from header stamps: one stray stamp anywhere (a
+    driver's zero, a clock error of any size, forward or back) is at most one counted
+    event and never a phantom loss; ``lost`` messages missing in a run are counted
+    exactly; a little jitter changes neither."""
+    from falm_monitor.core.status import InputRate
+
+    rng = np.random.default_rng(seed)
+    base = 1000.0 + np.arange(n) / rate + rng.uniform(-0.05, 0.05, n) / rate
+    k = int(at * n)
+    if k < 12:  # the period is learned on the first steps
+        k = 12
+    stray = base[k] + offset
+    ts = list(base)
+    if abs(offset) > 2.0 / rate:
+        if replace:
+            ts[k] = stray
+        else:
+            ts.insert(k, stray)
+        r = InputRate()
+        for t in ts:
+            r.add(t)
+        assert r.dropped == 0 and r.jumps <= 1, (r.dropped, r.jumps)
+    if lost and k + lost + 2 < n:
+        ts = list(base[:k]) + list(base[k + lost:])
+        r = InputRate()
+        for t in ts:
+            r.add(t)
+        assert r.dropped == lost and r.jumps == 0, (r.dropped, r.jumps)
+        assert r.received == len(ts)

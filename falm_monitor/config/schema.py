@@ -248,6 +248,12 @@ class EstimatorConfig(_Validated):
                 f"parameter 'min_dt_s' = {self.min_dt_s!r}: {self.min_samples} samples at "
                 f"least that far apart never fit in window_s = {self.window_s!r}"
             )
+        if self.max_gap_s < max(self.min_dt_s, 1.0 / MAX_RATE_HZ):
+            # every step is a duplicate (< min_dt_s) or a gap that resets (> max_gap_s)
+            raise ConfigError(
+                f"parameter 'max_gap_s' = {self.max_gap_s!r}: every step between samples "
+                f"is a duplicate (below min_dt_s = {self.min_dt_s!r}) or a gap, so the window "
+                f"never fills; give more than {max(self.min_dt_s, 1.0 / MAX_RATE_HZ):g} s")
 
 
 FRAME_POLICIES = values_of(FramePolicy)

@@ -223,39 +223,81 @@ class InputRate:
     """Counts messages an input probably lost: gaps in its header stamps.
 
     The period is the median of the last 32 stamp steps; a step longer than 1.5
-    periods counts ``round(step / period) - 1`` lost messages. Cheap, and it
-    sees what the middleware's own message-lost event (where the rmw has one)
-    does not: messages dropped from a full subscription queue. A step longer
-    than :data:`MAX_OUTAGE_S`, or back in time, is a jump of the stamps (one
-    stamp of 0, a clock reset), not a loss: counted in ``jumps``, and the
-    steps next to it are not periods. It cannot see a steady loss (every
-    fourth message kept: the median step is four periods); the node's busy
-    fraction says when its queues overflow.
+    periods means ``round(step / period) - 1`` lost messages. Cheap, and it sees
+    what the middleware's own message-lost event (where the rmw has one) does not:
+    messages dropped from a full subscription queue (a flood overflows the queue
+    in bursts: the messages kept come in runs, whose steps keep the period).
+
+    A stamp that breaks the pattern (a gap, a step back, a jump beyond
+    :data:`MAX_OUTAGE_S`) is held as a suspect until the next one says what it
+    was: if the series goes on from the stamp before it, the suspect was one
+    outlier (one stamp jump, no loss: a driver's stray stamp costs one event,
+    never hundreds of phantom losses); if it goes on from the suspect, the gap was
+    real (its losses counted) or the clock jumped (one jump). It cannot see a
+    steady loss (every fourth message kept: the median step is four periods).
     """
+
+    __slots__ = ("last", "steps", "dropped", "jumps", "received", "_suspect")
 
     def __init__(self) -> None:
         self.last: float | None = None
         self.steps: list[float] = []
         self.dropped = 0
         self.jumps = 0
+        self.received = 0  # messages with a stamp
+        self._suspect: float | None = None
+
+    def _period(self) -> float | None:
+        return sorted(self.steps)[len(self.steps) // 2] if len(self.steps) >= 8 else None
+
+    def _normal(self, d: float, slots: float = 1.5) -> bool:
+        """Whether a step continues the series (no gap, not back, not a jump).
+
+        ``slots``: periods a step may span (2.5 past a stray stamp, which took one).
+        """
+        period = self._period()
+        return 0.0 <= d <= (slots * period if period is not None else MAX_OUTAGE_S)
+
+    def _take(self, d: float) -> None:
+        """Count a normal step into the period's history."""
+        if d > 0.0:
+            self.steps.append(d)
+            if len(self.steps) > 32:
+                del self.steps[0]
+
+    def _confirm(self, suspect: float) -> None:
+        """Take the suspect as real: a gap (its losses) or a jump of the clock."""
+        d = suspect - self.last
+        period = self._period()
+        if 0.0 < d <= MAX_OUTAGE_S and period is not None:
+            self.dropped += max(int(round(d / period)) - 1, 0)
+            self._take(d)
+        else:
+            self.jumps += 1
+        self.last = suspect
 
     def add(self, t: float | None) -> None:
         """Take a message's header stamp (None: the type has none)."""
         if t is None or t != t:
             return
-        if self.last is not None:
-            d = t - self.last
-            if d > MAX_OUTAGE_S or d < 0.0:
-                self.jumps += 1
-            elif d > 0.0:
-                if len(self.steps) >= 8:
-                    period = sorted(self.steps)[len(self.steps) // 2]
-                    if d > 1.5 * period:
-                        self.dropped += max(int(round(d / period)) - 1, 0)
-                self.steps.append(d)
-                if len(self.steps) > 32:
-                    del self.steps[0]
-        self.last = t
+        self.received += 1
+        if self.last is None:
+            self.last = t
+            return
+        suspect = self._suspect
+        if suspect is not None:
+            self._suspect = None
+            if self._normal(t - self.last, 2.5) and not self._normal(t - suspect):
+                self.jumps += 1  # one stray stamp; the series goes on from before it
+                self.last = t
+                return
+            self._confirm(suspect)  # real: the series goes on from it (or, unclear, as came)
+        d = t - self.last
+        if self._normal(d):
+            self._take(d)
+            self.last = t
+        else:
+            self._suspect = t
 
 
 def ros_parameter_kind(spec: ParamSpec) -> str:
