@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import signal
 import sys
 
@@ -59,6 +60,12 @@ def spin(make, args=None) -> None:
         node.executor_name = name
         node.get_logger().info(f"executor: {name}")
         executor.add_node(node)
+        # everything made so far (rclpy, numpy, scipy, the node: ~60 000 objects) lives
+        # as long as the process: out of the collector's reach, a full collection scans
+        # only what came after, instead of holding the executor ~90 ms (a latency spike
+        # on every input at once)
+        gc.collect()
+        gc.freeze()
         while not stop and rclpy.ok():
             executor.spin_once(timeout_sec=0.5)
     except ConfigError as err:
