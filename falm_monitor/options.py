@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, shown
+from .config.schema import RETIRED
 from .interfaces import COMPONENTS, MESSAGE_TYPES, AlignMode, FramePolicy, TimeSource, values_of
 
 
@@ -140,6 +141,8 @@ def settings_of(items: Sequence[str]) -> dict:
                               "reference_wait_s=3")
         if name in out:
             raise ConfigError(f"--set: parameter '{name}' is given twice")
+        if name in RETIRED:  # a file's is dropped with a note; one set here is refused
+            MonitorConfig.from_flat({name: text})
         out[name] = params_from_yaml(f"{name}: {text}", f"--set {name}")[name]
     return out
 
