@@ -75,7 +75,26 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, taken as Ctrl-C is.
+
+    The run's --out is marked failed, its temporaries removed, its workers ended;
+    the exit status is the signal's (128 + its number).
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _terminate(signum: int, _frame) -> None:
+    raise Terminated(signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    import signal
+    import threading
+
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
@@ -83,22 +102,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return ExitCode.ERROR
+    before = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            before[sig] = signal.signal(sig, _terminate)
     try:
         return int(run(args))
     except FalmError as err:
         print(f"falm: error: {err}", file=sys.stderr)
         return int(err.exit_code)
+    except BrokenPipeError:  # `falm ... | head`: the reader has what it wanted
+        import io
+        import os
+
+        # what is left in stdout's buffer must not fail again at exit
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, io.UnsupportedOperation, AttributeError):  # not a real file
+            pass
+        return ExitCode.OK
     except OSError as err:  # an I/O failure the command did not name itself
-        name = f" {err.filename}" if err.filename else ""
         from .io.outputs import os_problem
 
-        print(f"falm: error:{name}: {os_problem(err)}", file=sys.stderr)
+        name = f"{err.filename}: " if err.filename else ""
+        print(f"falm: error: {name}{os_problem(err)}", file=sys.stderr)
         return ExitCode.ERROR
+    except Terminated as sig:
+        print(f"falm: terminated by {signal.Signals(sig.signum).name}", file=sys.stderr)
+        return 128 + sig.signum
     except KeyboardInterrupt:
         print("falm: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # `falm ... | head`
-        return ExitCode.OK
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

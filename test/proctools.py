@@ -46,8 +46,9 @@ def carrying(token: str) -> set[int]:
     return out
 
 
-def kill_at(cmd: list[str], env: dict, delay: float, timeout: float = 60.0) -> tuple[set, set]:
-    """Start ``cmd``, SIGKILL it ``delay`` s after its first child process appears.
+def kill_at(cmd: list[str], env: dict, delay: float, timeout: float = 60.0,
+            sig: int = 9) -> tuple[set, set]:
+    """Start ``cmd``, signal it (SIGKILL) ``delay`` s after its first child process appears.
 
     Returns (the processes it had started, those still alive 5 s after the kill).
     Whatever is left is killed before returning, so a failing test leaves nothing.
@@ -77,8 +78,8 @@ def kill_at(cmd: list[str], env: dict, delay: float, timeout: float = 60.0) -> t
     while time.monotonic() < kill_time:
         seen |= descendants(proc.pid)
         time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=10)
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
     seen |= carrying(token)
     end = time.monotonic() + 5
     left = carrying(token)

@@ -554,3 +554,58 @@ def test_junit_stays_well_formed_whatever_a_log_path_holds(tmp_path):
     assert root.get("errors") == "2"
     names = [c.get("name") for c in root.iter("testcase")]
     assert names[0] == "/logs/a\\x01b\\x1b[31m\\udcff\nc\x7f\\ufffe.mcap"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_and_sighup_end_a_rerun_as_ctrl_c_does(tmp_path, long_bag, sig):
+    """`timeout 4 falm replay BIG --out res --overwrite` (SIGTERM) must not leave the
+    previous run's result looking current, nor a temporary folder, nor a process."""
+    small = flight_bag(tmp_path / "small")
+    out = tmp_path / "res"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), FALM_KILL_TOKEN=f"term-{sig}-{os.getpid()}")
+    cmd = [sys.executable, "-m", "falm_monitor", "replay"]
+    r = subprocess.run([*cmd, str(small), "--out", str(out), *CFG_ARGS], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and status(out) == "ok", r.stderr
+    p = subprocess.Popen([*cmd, str(long_bag), "--out", str(out), "--overwrite", *CFG_ARGS],
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 60
+    while time.monotonic() < end and not (carrying(env["FALM_KILL_TOKEN"]) - {p.pid}):
+        time.sleep(0.01)  # until its writer process runs: well inside the replay
+    time.sleep(0.3)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + sig, (p.returncode, err)
+    assert err.strip() == f"falm: terminated by {signal.Signals(sig).name}", err
+    assert status(out) == "failed"  # the old result is gone, not left looking current
+    assert not [q.name for q in tmp_path.iterdir() if q.name.startswith(".")]
+    assert not carrying(env["FALM_KILL_TOKEN"])
+
+
+def test_a_closed_pipe_is_a_quiet_exit_and_an_os_error_one_line(monkeypatch, capsys):
+    """`falm replay ... | head -1`: exit 0, no error line; an OS error without a file
+    name is one line without an empty field."""
+    import errno
+
+    from falm_monitor import cli
+
+    def broken(_args):
+        raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+
+    def full(_args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    for fn, rc, text in ((broken, 0, ""), (full, 2, "falm: error: disk full (ENOSPC)\n")):
+        monkeypatch.setattr(cli, "build_parser", lambda argv, fn=fn: _parser_running(fn))
+        assert cli.main(["replay", "x"]) == rc
+        assert capsys.readouterr().err == text
+
+
+def _parser_running(fn):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    p.add_argument("rest", nargs="*")
+    p.set_defaults(_run=fn)
+    return p

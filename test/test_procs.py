@@ -10,6 +10,7 @@ token in its environment, so nothing re-parented escapes the count.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -57,13 +58,15 @@ def test_a_guarded_child_dies_with_its_parent_whatever_it_is_doing(tmp_path):
 
 
 @LINUX
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGHUP])
 @pytest.mark.parametrize("delay", [0.0, 0.3, 1.5])
-def test_validate_mc_workers_die_with_it(tmp_path, delay):
+def test_validate_mc_workers_die_with_it(tmp_path, delay, sig):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     cmd = [sys.executable, "-m", "falm_monitor", "validate-mc", "--n", "4000", "--jobs",
            "100000", "--protocol", "exact", "--quiet", "--out", str(tmp_path / "mc")]
-    seen, left = kill_at(cmd, env, delay)
-    assert seen and not left, f"{len(left)} of {len(seen)} outlived the kill"
+    seen, left = kill_at(cmd, env, delay, sig=sig)
+    assert seen and not left, f"{len(left)} of {len(seen)} outlived the signal"
+    assert not (tmp_path / "mc" / "mc_results.json").exists()  # nothing looks complete
 
 
 @LINUX

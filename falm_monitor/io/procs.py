@@ -77,6 +77,25 @@ def _init(parent: int, then, args: tuple) -> None:
         then(*args)
 
 
+class GuardedPool(ProcessPoolExecutor):
+    """A process pool that kills its workers when left by an exception.
+
+    Ctrl-C, SIGTERM or a failure ends the workers at once instead of waiting for
+    their tasks to finish.
+    """
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            return super().__exit__(exc_type, exc, tb)
+        for proc in list((getattr(self, "_processes", None) or {}).values()):
+            try:
+                proc.kill()
+            except (OSError, AttributeError):
+                pass
+        self.shutdown(wait=True, cancel_futures=True)
+        return False
+
+
 def pool(jobs: int, context, initializer=None, initargs: tuple = ()) -> ProcessPoolExecutor:
     """Return a pool of ``jobs`` workers (capped) that each run :func:`guard` first.
 
@@ -93,8 +112,8 @@ def pool(jobs: int, context, initializer=None, initargs: tuple = ()) -> ProcessP
         parent = forkserver._forkserver._forkserver_pid  # noqa: SLF001 - no public accessor
     else:
         parent = os.getpid()
-    return ProcessPoolExecutor(max_workers=cap_jobs(jobs), mp_context=context,
-                               initializer=_init, initargs=(parent, initializer, initargs))
+    return GuardedPool(max_workers=cap_jobs(jobs), mp_context=context,
+                       initializer=_init, initargs=(parent, initializer, initargs))
 
 
 def package_root() -> str:
