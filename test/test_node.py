@@ -736,3 +736,56 @@ def test_the_indicators_bytes_are_what_rclpy_serializes():
                 dim=[TS2.types["std_msgs/msg/MultiArrayDimension"](label=lab, size=1, stride=1)
                      for lab in INDICATOR_LABELS], data_offset=0),
             data=np.array(msg.data)), "std_msgs/msg/Float64MultiArray")), k
+
+
+FLOOD = """
+import sys, time, rclpy
+from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+rclpy.init()
+n = rclpy.create_node("falm_flood")
+qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+st, rf = n.create_publisher(Odometry, "state", qos), n.create_publisher(Odometry, "reference", qos)
+end = time.monotonic() + 20
+while time.monotonic() < end and (st.get_subscription_count() == 0 or rf.get_subscription_count() == 0):
+    time.sleep(0.05)
+m = Odometry()
+m.pose.pose.orientation.w = 1.0
+k, end = 0, time.monotonic() + float(sys.argv[1])
+while time.monotonic() < end:
+    t = 1000.0 + k * 1e-4
+    m.header.stamp.sec, m.header.stamp.nanosec = int(t), int(round((t - int(t)) * 1e9)) % 10**9
+    rf.publish(m)
+    st.publish(m)
+    k += 1
+print(k)
+"""
+
+
+def test_an_input_flood_turns_diagnostics_warn_or_error_naming_the_share_lost(harness):
+    """A flood the node cannot keep up with (a small queue, states as fast as Python
+    publishes them): the loss is measured where it happens, and /diagnostics says
+    so, WARN or ERROR with the share lost, never OK."""
+    import os
+    import subprocess
+    import sys
+
+    h = harness("-p", "qos_depth:=5", "-p", "diagnostics_period_s:=0.2")
+    flood = subprocess.Popen([sys.executable, "-c", FLOOD, "3.0"], stdout=subprocess.PIPE,
+                             text=True, env=dict(os.environ))
+    try:
+        end = time.monotonic() + 25
+        while flood.poll() is None and time.monotonic() < end:
+            h.ex.spin_once(timeout_sec=0.01)
+            # the node's callbacks are slower than the flood: let the queue overflow
+            time.sleep(0.0005)
+        sent = int(flood.communicate(timeout=10)[0].split()[-1])
+    finally:
+        flood.kill()
+    h.spin_for(0.5)
+    taken = h.monitor._rates["state"].received
+    assert taken < 0.9 * sent, (taken, sent)  # the flood did overflow the queue
+    bad = [d for d in h.got["diagnostics"] if "lost" in d.message]
+    assert bad and all(d.level in (bytes([1]), bytes([2])) for d in bad), \
+        [d.message for d in h.got["diagnostics"]][-5:]
+    assert any("% of its messages" in d.message for d in bad)

@@ -256,6 +256,16 @@ def test_status_levels_and_indicator_vector():
     blind = monitor_status(cfg, high, False, 0.1, 0.1, "late_t", since_sample_s=3.0)
     assert blind.level == WARN and "late_t" in blind.message
     assert monitor_status(cfg, high, False, 0.1, 0.1, "late_t", since_sample_s=0.1).level == OK
+    # an input losing messages: WARN above 1 %, ERROR above 25 %, the share named
+    from falm_monitor.core.status import loss_fraction
+
+    assert loss_fraction(990, 10) == 0.01 and loss_fraction(0, 0) == 0.0
+    some = monitor_status(cfg, high, False, 0.1, 0.1, lost={"state": 0.05, "reference": 0.0})
+    assert some.level == WARN and "state input lost 5 %" in some.message
+    most = monitor_status(cfg, high, False, 0.1, 0.1, lost={"state": 0.0, "reference": 0.96})
+    assert most.level == ERROR and "reference input lost 96 %" in most.message
+    assert monitor_status(cfg, high, False, 0.1, 0.1, lost={"state": 0.005}).level == OK
+    assert monitor_status(cfg, alarmed, True, 0.1, 0.1, lost={"state": 0.5}).level == ERROR
     from falm_monitor.core.status import INDICATOR_KEYS, indicator_values
 
     vals = indicator_values(alarmed, True)

@@ -95,10 +95,22 @@ _FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothi
                                  "frame_policy / align"}
 
 
+#: the share of an input's messages lost (over a diagnostics period) above which
+#: /diagnostics is WARN, and above which ERROR: the monitor then sees a fraction of
+#: the navigation state, and what it computes is not what it claims to be
+LOSS_WARN, LOSS_ERROR = 0.01, 0.25
+
+
+def loss_fraction(received: int, lost: int) -> float:
+    """Return the share of messages lost: lost / (received + lost), 0 if none were."""
+    return lost / (received + lost) if lost > 0 else 0.0
+
+
 def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
                    state_age_s: float | None, reference_age_s: float | None,
                    last_reason: str = "", aligner=None,
-                   since_sample_s: float | None = None) -> Status:
+                   since_sample_s: float | None = None,
+                   lost: dict[str, float] | None = None) -> Status:
     """Return the /diagnostics level of the monitor (REP 107 levels).
 
     The level is the monitor's level (OK 0, WARN 1 growth warning, ERROR 2 alarm),
@@ -108,8 +120,10 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
     sample was made for ``stale_timeout_s`` (``since_sample_s``: every state
     rejected, the reason named). A raised alarm stays ERROR while the inputs are
     silent (the message says so): STALE would hide it from an aggregator, which
-    ranks STALE above ERROR. ``p_bound`` and every other figure are values, never
-    a level of their own.
+    ranks STALE above ERROR. ``lost``: each input's share of messages lost over
+    the last period (:func:`loss_fraction`): WARN above :data:`LOSS_WARN`, ERROR
+    above :data:`LOSS_ERROR`, the share named. ``p_bound`` and every other figure
+    are values, never a level of their own.
     """
     tmo = config.stale_timeout_s
     silent = ""
@@ -127,10 +141,18 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
         return Status(STALE, silent)
     if last_reason in _FRAME_REASONS:
         return Status(ERROR, _FRAME_REASONS[last_reason])
+    role, share = max((lost or {"state": 0.0}).items(), key=lambda kv: kv[1])
+    losing = (f"the {role} input lost {100 * share:.0f} % of its messages in the last "
+              f"{config.diagnostics_period_s:g} s (header-stamp gaps): the monitor sees a "
+              "fraction of them; lower the rate or raise qos_depth")
+    if share > LOSS_ERROR:
+        return Status(ERROR, losing)
     if last is not None and last.level == Level.WARNING:
         return Status(WARN, f"growth warning: alpha {last.alpha:.3g} 1/s, "
                             f"{last.alpha / last.alpha_se:.1f} standard errors above 0"
                       if last.alpha_se > 0 else "growth warning")
+    if share > LOSS_WARN:
+        return Status(WARN, losing)
     if last_reason == "aligning" and aligner is not None:
         extra = f" ({aligner.error})" if aligner.error else ""
         return Status(OK, f"fitting the alignment over align_s{extra}")

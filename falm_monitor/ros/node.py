@@ -67,6 +67,7 @@ from ..core.status import (
     diagnostic_values,
     float64_cdr,
     indicators_cdr,
+    loss_fraction,
     monitor_status,
 )
 from ..estimator.records import Transition
@@ -150,6 +151,7 @@ class _Monitor(NodeParameters):
         c = self.config
         qos = self._input_qos((c.state_topic, c.reference_topic))
         self._rates = {"state": InputRate(), "reference": InputRate()}
+        self._rate_marks: dict[str, tuple[int, int]] = {}  # at the last /diagnostics
         self._carried: dict = {}  # counters of the pipelines before a parameter change
         self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
         self._busy_since = self._started = time.perf_counter()
@@ -366,8 +368,13 @@ class _Monitor(NodeParameters):
         dropped = {k: self._rates[k].dropped for k in self._rates}
         reason = ("no_tf2_msgs" if self._no_tf2 and pipe.last_reason in
                   ("frame_mismatch", "no_transform") else pipe.last_reason)
+        lost = {}
+        for role, rate in self._rates.items():  # this period's share of messages lost
+            r0, d0 = self._rate_marks.get(role, (0, 0))
+            lost[role] = loss_fraction(rate.received - r0, rate.dropped - d0)
+            self._rate_marks[role] = (rate.received, rate.dropped)
         st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
-                            ages["reference"], reason, pipe.aligner, since_sample)
+                            ages["reference"], reason, pipe.aligner, since_sample, lost)
         busy = self._busy_s / max(wall - self._busy_since, 1e-9)
         self._busy_s, self._busy_since = 0.0, wall
         level, message = st.level, st.message
