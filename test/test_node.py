@@ -745,9 +745,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 rclpy.init()
 n = rclpy.create_node("falm_flood")
 qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-st, rf = n.create_publisher(Odometry, "state", qos), n.create_publisher(Odometry, "reference", qos)
+st = n.create_publisher(Odometry, "state", qos)
+rf = n.create_publisher(Odometry, "reference", qos)
 end = time.monotonic() + 20
-while time.monotonic() < end and (st.get_subscription_count() == 0 or rf.get_subscription_count() == 0):
+while time.monotonic() < end and 0 in (st.get_subscription_count(), rf.get_subscription_count()):
     time.sleep(0.05)
 m = Odometry()
 m.pose.pose.orientation.w = 1.0
