@@ -177,15 +177,20 @@ def test_remapping_and_namespace(harness):
     assert h.got["indicators"]  # on /robot1/falm/indicators
 
 
-def test_sim_time_and_a_clock_jump_backwards_reset_the_window(harness):
-    h = harness(sim_time=True)
+def drive_sim(h, n, x):
+    """Under sim time from 100 s: /clock, then a reference and a state at 100 Hz."""
     h.clock(100.0)
     assert h.wait(lambda: h.monitor.get_clock().now().nanoseconds >= 100e9)
-    for k in range(100):
+    for k in range(n):
         t = 100.0 + 0.01 * k
         h.clock(t)
         h.send(h.ref_pub, odom(t))
-        h.send(h.state_pub, odom(t, (1.0 + 0.01 * k, 0, 0)))
+        h.send(h.state_pub, odom(t, (x(k), 0, 0)))
+
+
+def test_sim_time_and_a_clock_jump_backwards_reset_the_window(harness):
+    h = harness(sim_time=True)
+    drive_sim(h, 100, lambda k: 1.0 + 0.01 * k)
     assert h.monitor.pipeline.estimator.window_len > 10
     h.clock(50.0)  # a bag loop
     assert h.wait(lambda: h.monitor.pipeline.estimator.window_len == 0)
@@ -198,13 +203,7 @@ def test_diagnostics_go_stale_when_sim_time_stops(harness):
     """/diagnostics runs on the steady clock: when /clock stops, it keeps publishing
     and goes STALE within two periods of the stale timeout (not silent, never 'nominal')."""
     h = harness(sim_time=True)
-    h.clock(100.0)
-    assert h.wait(lambda: h.monitor.get_clock().now().nanoseconds >= 100e9)
-    for k in range(80):
-        t = 100.0 + 0.01 * k
-        h.clock(t)
-        h.send(h.ref_pub, odom(t))
-        h.send(h.state_pub, odom(t, (1.0, 0, 0)))
+    drive_sim(h, 80, lambda k: 1.0)
     h.got["diagnostics"].clear()
     h.spin_for(0.5 + 2 * 0.1 + 0.2)  # stale_timeout_s 0.5, diagnostics_period_s 0.1
     assert len(h.got["diagnostics"]) >= 4
