@@ -37,7 +37,8 @@ TS = get_typestore(Stores.ROS2_JAZZY)
 ODOM = "nav_msgs/msg/Odometry"
 ARRAY = {"components": ["array"], "state_type": "std_msgs/msg/Float64MultiArray",
          "reference_type": "std_msgs/msg/Float64MultiArray"}
-TFM = {"state_type": "tf2_msgs/msg/TFMessage", "reference_type": "tf2_msgs/msg/TFMessage"}
+TFM = {"state_type": "tf2_msgs/msg/TFMessage", "reference_type": "tf2_msgs/msg/TFMessage",
+       "state_tf_child": "lander", "reference_tf_child": "guide", "components": ["position"]}
 FAST = {"window_s": 1.0, "min_samples": 5, "amplitude_floor": 1.5, "hold_s": 0.2}
 
 #: parameter -> (the changed value, the base it is changed from: defaults, FAST and
