@@ -14,6 +14,7 @@ import math
 from collections import Counter
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from props import examples
@@ -147,3 +148,46 @@ def test_generated_inputs_hit_every_check():
     for name in ("stamp", "unset", "quaternion", "position", "velocity", "angular_rate",
                  "no_fix", "kept", "status_unknown_kept"):
         assert SEEN[name] > 0, name
+
+
+@pytest.mark.parametrize("nsec", [999_999_999, 1_000_000_000, 1_500_000_000, 2**32 - 1])
+def test_a_nanosec_of_a_second_or_more_is_no_time_on_every_path(nsec):
+    """builtin_interfaces/Time's nanosec < 1e9: a stamp with more is malformed, and is
+    rejected and counted (bad_state, reason 'stamp') on the streaming and the block path,
+    never read as a time seconds later; from a message object too."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from falm_monitor.adapters import CdrExtractor, fields_from_msg
+    from falm_monitor.config import MonitorConfig
+    from falm_monitor.core.pipeline import MonitorPipeline
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types  # noqa: N806
+    hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=100,
+                                                                           nanosec=nsec),
+                                   frame_id="map")
+    pose = T["geometry_msgs/msg/PoseWithCovariance"](
+        pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=1, y=0, z=0),
+                                         orientation=T["geometry_msgs/msg/Quaternion"](
+                                             x=0, y=0, z=0, w=1)), covariance=np.zeros(36))
+    tw = T["geometry_msgs/msg/TwistWithCovariance"](
+        twist=T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),
+                                           angular=T["geometry_msgs/msg/Vector3"](x=0, y=0,
+                                                                                  z=0)),
+        covariance=np.zeros(36))
+    msg = T["nav_msgs/msg/Odometry"](header=hdr, child_frame_id="base", pose=pose, twist=tw)
+    raw = bytes(ts.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
+    ext = CdrExtractor("nav_msgs/msg/Odometry")
+    one = ext.extract_one(raw).t
+    block = ext.extract([raw, raw])["t"]
+    obj = fields_from_msg(msg, "nav_msgs/msg/Odometry").t
+    if nsec < 1_000_000_000:
+        assert one == block[0] == obj == pytest.approx(100 + nsec * 1e-9)
+        return
+    assert math.isnan(one) and np.isnan(block).all() and math.isnan(obj)
+    pipe = MonitorPipeline(MonitorConfig())
+    pipe.on_reference_raw(raw, 100.0)
+    pipe.on_state_raw(raw, 100.0)
+    c = pipe.counters.as_dict()
+    assert c["bad_state_reasons"] == {"stamp": 1} and c["bad_reference_reasons"] == {"stamp": 1}
+    assert c["samples"] == 0

@@ -22,6 +22,7 @@ from .fields import (
     FLOAT64_ARRAY,
     IMU,
     NAVSATFIX,
+    NSEC_PER_S,
     ODOMETRY,
     POSE_COV_STAMPED,
     POSE_STAMPED,
@@ -31,6 +32,7 @@ from .fields import (
     AdapterError,
     Fields,
     frame_name,
+    stamp_s,
 )
 
 
@@ -276,7 +278,7 @@ class CdrExtractor:
         vals = {}
         for name, (fo, cnt) in lay.floats.items():
             vals[name] = struct.unpack_from(f"{e}{cnt}d", raw, info.block + 8 * fo)
-        f = Fields(sec + nsec * 1e-9, vals.get("pos"), vals.get("vel"), vals.get("quat"),
+        f = Fields(stamp_s(sec, nsec), vals.get("pos"), vals.get("vel"), vals.get("quat"),
                    vals.get("rate"))
         f.frame = frame
         f.child = child
@@ -289,7 +291,9 @@ class CdrExtractor:
               info: _Info, lay: _Layout) -> None:
         e = info.endian
         head = np.ascontiguousarray(arr[:, 4:12]).view(e + "u4")
-        out["t"][ii] = head[:, 0].astype(np.int32) + head[:, 1] * 1e-9
+        # stamp_s, vectorised: nanosec >= 1e9 is no time (NaN: rejected, reason 'stamp')
+        out["t"][ii] = np.where(head[:, 1] < NSEC_PER_S,
+                                head[:, 0].astype(np.int32) + head[:, 1] * 1e-9, np.nan)
         for name, (fo, cnt) in lay.floats.items():  # copy only the bytes of each field
             a = info.block + 8 * fo
             out[name][ii] = np.ascontiguousarray(arr[:, a:a + 8 * cnt]).view(e + "f8")
@@ -396,7 +400,7 @@ def parse_tf_message(raw) -> list[Transform] | None:
             o = (child[1] + 7) & ~7
             v = struct.unpack_from(e + "7d", raw, 4 + o)
             o += 56
-            out.append((sec + nsec * 1e-9, parent[0], child[0], v[:3], v[3:]))
+            out.append((stamp_s(sec, nsec), parent[0], child[0], v[:3], v[3:]))
         return out
     except struct.error:
         return None

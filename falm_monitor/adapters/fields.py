@@ -58,9 +58,24 @@ class Fields:
     status: int = 0
 
 
+#: builtin_interfaces/Time's nanosec is below this: a stamp at or above it is no time
+NSEC_PER_S = 1_000_000_000
+
+
+def stamp_s(sec: int, nsec: int) -> float:
+    """Return a (sec, nanosec) stamp in seconds; NaN when nanosec is no nanosecond count.
+
+    The one stamp rule of every reader (message objects, CDR one by one and in
+    blocks, TF): nanosec >= 1e9 is malformed, and a NaN time is rejected and
+    counted (the conversion rule's 'stamp' reason; TF's 'bad'), never taken as a
+    time a second or more later.
+    """
+    return sec + nsec * 1e-9 if 0 <= nsec < NSEC_PER_S else float("nan")
+
+
 def _stamp(header) -> float:
     s = header.stamp
-    return s.sec + s.nanosec * 1e-9
+    return stamp_s(s.sec, s.nanosec)
 
 
 def _v3(v) -> tuple[float, float, float]:

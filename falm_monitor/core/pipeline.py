@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields
 
 from ..adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
 from ..adapters.cdr import ABSENT_FIELDS, without_header
-from ..adapters.fields import Fields
+from ..adapters.fields import Fields, stamp_s
 from ..config import MonitorConfig
 from ..estimator import Indicators, TransientEstimator
 from ..interfaces import TimeSource
@@ -258,7 +258,7 @@ class MonitorPipeline:
             s = tr.header.stamp
             x = tr.transform
             self.tf.add(tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"),
-                        s.sec + s.nanosec * 1e-9,
+                        stamp_s(s.sec, s.nanosec),
                         (x.translation.x, x.translation.y, x.translation.z),
                         (x.rotation.x, x.rotation.y, x.rotation.z, x.rotation.w), static)
 

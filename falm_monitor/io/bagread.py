@@ -24,7 +24,7 @@ import numpy as np
 
 from ..adapters import CdrExtractor, FrameTable, parse_tf_message
 from ..adapters.cdr import _LAYOUTS, _string
-from ..adapters.fields import TF_MESSAGE
+from ..adapters.fields import TF_MESSAGE, stamp_s
 from ..config import ConfigError, MonitorConfig
 from ..core.conversion import FieldArrays
 from ..core.pipeline_batch import TfArrays
@@ -291,7 +291,7 @@ def _header_ros1(raw) -> tuple[float, str] | None:
     sec, nsec, n = struct.unpack_from("<III", raw, 4)
     if 16 + n > len(raw):
         return None
-    return sec + nsec * 1e-9, bytes(raw[16:16 + n]).decode("utf-8", "replace")
+    return stamp_s(sec, nsec), bytes(raw[16:16 + n]).decode("utf-8", "replace")
 
 
 def _header(raw) -> tuple[float, str] | None:
@@ -302,7 +302,7 @@ def _header(raw) -> tuple[float, str] | None:
     sec = int.from_bytes(bytes(raw[4:8]), "little" if e == "<" else "big", signed=True)
     nsec = int.from_bytes(bytes(raw[8:12]), "little" if e == "<" else "big")
     got = _string(raw, 8, e, len(raw))
-    return (sec + nsec * 1e-9, got[0]) if got else None
+    return (stamp_s(sec, nsec), got[0]) if got else None
 
 
 def bag_rows(src) -> list[ListRow]:
