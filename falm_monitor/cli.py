@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from . import __version__
-from .errors import ExitCode, FalmError
+from .errors import ExitCode, FalmError, escaped
 
 _SUBCOMMANDS: list[tuple[str, str, str]] = [
     # (name, module, help); each module has add_arguments(parser) and run(args) -> int
@@ -108,8 +108,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             before[sig] = signal.signal(sig, _terminate)
     try:
         return int(run(args))
-    except FalmError as err:
-        print(f"falm: error: {err}", file=sys.stderr)
+    except FalmError as err:  # control characters from a log's names written out
+        print(f"falm: error: {escaped(str(err))}", file=sys.stderr)
         return int(err.exit_code)
     except BrokenPipeError:  # `falm ... | head`: the reader has what it wanted
         import io
@@ -125,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .io.outputs import os_problem
 
         name = f"{err.filename}: " if err.filename else ""
-        print(f"falm: error: {name}{os_problem(err)}", file=sys.stderr)
+        print(escaped(f"falm: error: {name}{os_problem(err)}"), file=sys.stderr)
         return ExitCode.ERROR
     except Terminated as sig:
         print(f"falm: terminated by {signal.Signals(sig.signum).name}", file=sys.stderr)

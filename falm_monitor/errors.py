@@ -18,6 +18,19 @@ class ExitCode(IntEnum):
     INCOMPLETE = 3  # a log was damaged part-way: results cover its readable prefix
 
 
+def escaped(text: str) -> str:
+    r"""Return text with its control characters written out (``\\x1b``, ``\\n``).
+
+    Names come from logs (topics, frame ids, types): an ESC, an OSC sequence, a
+    carriage return or a newline in one must reach a terminal as text, never as a
+    command to it, and a message stays one line.
+    """
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() or c == " " else
+                   c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 def short(name: str, limit: int = 40) -> str:
     """Return a name (a topic, a frame) cut in the middle to ``limit`` characters.
 

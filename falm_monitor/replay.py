@@ -33,7 +33,7 @@ from .core.association import Clock
 from .core.frames import check_frames
 from .core.pipeline import MonitorPipeline
 from .core.pipeline_batch import match_arrays, process_arrays
-from .errors import ExitCode, FalmError, InputError
+from .errors import ExitCode, FalmError, InputError, escaped
 from .interfaces import (
     AlignMode,
     TimeSource,
@@ -358,14 +358,14 @@ def run(args: argparse.Namespace) -> int:
             s = replay_log(log, config, out, explicit=explicit, write_bag=args.write_bag,
                            progress=progress, overwrite=args.overwrite or len(args.logs) > 1)
         except FalmError as err:
-            print(f"falm: error: {err}", file=sys.stderr)
+            print(f"falm: error: {escaped(str(err))}", file=sys.stderr)
             results.append((str(log), None, str(err)))
             code = ExitCode.ERROR
             continue
         results.append((str(log), s, None))
         summaries.append(s)
         if not s["complete"]:
-            print(f"falm: warning: {log}: incomplete: {s['incomplete_reason']}",
+            print(escaped(f"falm: warning: {log}: incomplete: {s['incomplete_reason']}"),
                   file=sys.stderr)
             code = max(code, ExitCode.INCOMPLETE) if code != ExitCode.ERROR else code
         if not args.quiet:

@@ -609,3 +609,26 @@ def _parser_running(fn):
     p.add_argument("rest", nargs="*")
     p.set_defaults(_run=fn)
     return p
+
+
+def test_control_characters_in_a_logs_names_reach_the_terminal_as_text(tmp_path, capsys):
+    """A frame id with ESC, an OSC title sequence, CR and a newline: --list and the
+    error lines write them out, so nothing in a log commands the terminal."""
+    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+
+    n = 50
+    t = 1.7e9 + np.arange(n) * 0.1
+    z = np.zeros((n, 3))
+    evil = "map\x1b]0;pwned\x07\r\nfake"
+    bag = write_odometry_bag(tmp_path / "evil", {"/s\x1b[31m": OdometrySeries(t, z, z),
+                                                 "/r": OdometrySeries(t, z, z)},
+                             storage="mcap", frame_id=evil)
+    assert main(["replay", str(bag), "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "\x1b" not in out and "\x07" not in out and "\r" not in out
+    assert "map\\x1b]0;pwned\\x07\\r\\nfake" in out
+    rc = main(["replay", str(bag), "--state-topic", "/nope", "--reference-topic", "/r",
+               "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert "\x1b" not in err and "\x07" not in err and "\r" not in err
+    assert rc == 2 and err.count("\n") == 1, err

@@ -15,7 +15,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from ..errors import ExitCode, InputError
+from ..errors import ExitCode, InputError, escaped
 from ..io.outputs import RunOutput, sweep_stale
 from ..io.summary import write_junit
 from ..options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
@@ -149,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
     failed = [o for o in outcomes if o.summary is None]
     partial = [o for o in outcomes if o.summary is not None and not o.summary["complete"]]
     for o in failed:
-        print(f"falm: error: {o.task.log}: {o.error} ({o.attempts} attempts)", file=sys.stderr)
+        print(escaped(f"falm: error: {o.task.log}: {o.error} ({o.attempts} attempts)"),
+              file=sys.stderr)
     for o in partial:
         print(f"falm: warning: {o.task.log}: incomplete: {o.summary['incomplete_reason']}",
               file=sys.stderr)

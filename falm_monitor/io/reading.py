@@ -17,6 +17,7 @@ from pathlib import Path
 
 from ..adapters import FrameTable
 from ..config import MonitorConfig
+from ..errors import escaped
 from .bags import open_log, sniff
 from .source import BagReadError, Chunk, LogSource, Plan
 from .ulog import open_ulog
@@ -84,14 +85,14 @@ class ChunkTape:
 
 def list_topics(src: LogSource) -> str:
     """Return a table of the log's topics: type, count, rate, stamps, frames, use."""
-    rows = src.rows()
+    rows = [[escaped(c) if isinstance(c, str) else c for c in r] for r in src.rows()]
     head = ("topic", "type", "count", "rate [Hz]", "header stamps [s]", "frame ids", "usable as")
     widths = [max(len(str(r[i])) if i != 3 else 9 for r in [head, *rows]) for i in range(7)]
     lines = ["  ".join(str(h).ljust(w) for h, w in zip(head, widths))]
     for r in rows:
         cells = [r[0], r[1], str(r[2]), f"{r[3]:.3g}", r[4], r[5], r[6]]
         lines.append("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
-    lines.append(f"({src.kind}: {src.path})")
+    lines.append(f"({src.kind}: {escaped(str(src.path))})")
     return "\n".join(lines)
 
 
