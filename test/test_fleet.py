@@ -77,6 +77,16 @@ def test_discovery_rules(fleet_dir, tmp_path):
     one = discover([fleet_dir / "site1" / "run01", str(fleet_dir / "site1" / "run0*"),
                     fleet_dir / "site1" / "run01"])
     assert [p.name for p in one] == ["run01", "run03", "run05", "run07", "run09"]
+    # the README's pattern matches each bag's folder and its storage files: each bag once
+    everything = discover([str(fleet_dir / "**")])
+    assert [p.resolve() for p in everything] == [p.resolve() for p in logs]
+    split = tmp_path / "split"  # a bag of several storage files is one log, not one each
+    shutil.copytree(fleet_dir / "site1" / "run01", split)
+    first = next(split.glob("*.mcap"))
+    for k in range(2, 5):
+        shutil.copy(first, split / f"{first.stem}_{k}.mcap")
+    assert discover([str(split / "*.mcap")]) == [split]
+    assert discover([str(tmp_path / "split" / "**")]) == [split]
     # single files: an mcap, and a folder of them (each file a log)
     loose = tmp_path / "loose"
     loose.mkdir()

@@ -9,7 +9,9 @@ Rules (stated once, tested in ``test/test_fleet.py``):
   it is one log. (A split mcap bag without metadata is several files here;
   ``falm replay FOLDER`` reads such a folder as one bag.)
 * A source with ``*``, ``?`` or ``[`` that is not an existing path is a glob
-  (``**`` recursive), expanded by the same rules.
+  (``**`` recursive), expanded by the same rules; a file it matches inside a
+  rosbag2 folder is that bag (``'DIR/**'`` matches a bag's folder and its storage
+  files: one log, and a split bag is one log, not one per file).
 * A source that is none of these is an error naming it; a log found twice is
   replayed once. Logs are replayed and reported in sorted path order.
 * A search skips hidden entries (a name starting with '.') and the result folders
@@ -80,6 +82,8 @@ def discover(sources: list[str | Path], skipped: list[tuple[Path, str]] | None =
             for h in hits:
                 if h.is_dir():
                     logs.update(_search(h, skipped))
+                elif (h.parent / "metadata.yaml").is_file():
+                    logs.add(h.parent)  # a storage file of a bag: the bag, once
                 elif _is_log_file(h):
                     logs.add(h)
             if not hits:
