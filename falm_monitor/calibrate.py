@@ -39,7 +39,7 @@ from .core.association import Clock
 from .core.frames import check_frames
 from .core.pipeline import MonitorPipeline
 from .core.pipeline_batch import perturbations
-from .errors import ExitCode, FalmError, InputError
+from .errors import ExitCode, FalmError, InputError, short
 from .estimator import estimate_batch
 from .interfaces import AlignMode
 from .io.bags import BagReadError
@@ -254,6 +254,13 @@ def run(args: argparse.Namespace) -> int:
         raise FalmError(f"--false-warnings {args.false_warnings:g}: give a rate > 0 per hour")
     config, explicit = config_of(args)
     tolerances = "weights" in explicit
+    seen: dict[Path, Path] = {}
+    for log in args.logs:  # one log given twice would be held out against itself
+        key = log.resolve()
+        if key in seen:
+            raise FalmError(f"{short(str(log), 56)} is the same log as "
+                            f"{short(str(seen[key]), 56)}: give each nominal log once")
+        seen[key] = log
     logs = [read_nominal(log, config, explicit) for log in args.logs]
     kinds = {(n.config.state_type, n.config.reference_type, tuple(n.labels)) for n in logs}
     if len(kinds) > 1:

@@ -136,6 +136,13 @@ def test_bad_options_are_one_line(tmp_path, capsys):
         rc = main(["calibrate", str(log), *ARGS, "--out", str(tmp_path / "o"), *extra])
         err = capsys.readouterr().err
         assert rc == 2 and words in err and err.count("\n") == 1
+    # the same log twice (by another path too) would validate on its own data
+    other = tmp_path / "again"
+    other.symlink_to(log)
+    rc = main(["calibrate", str(log), str(other), *ARGS, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "is the same log as" in err and err.count("\n") == 1, err
+    assert len(err) <= 200
 
 
 def test_correlation_time_of_an_ar1_is_its_time_constant():
