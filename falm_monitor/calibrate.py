@@ -253,43 +253,47 @@ def run(args: argparse.Namespace) -> int:
     if not args.false_warnings > 0.0:
         raise FalmError(f"--false-warnings {args.false_warnings:g}: give a rate > 0 per hour")
     config, explicit = config_of(args)
-    tolerances = "weights" in explicit
-    seen: dict[Path, Path] = {}
-    for log in args.logs:  # one log given twice would be held out against itself
-        key = log.resolve()
-        if key in seen:
-            raise FalmError(f"{short(str(log), 56)} is the same log as "
-                            f"{short(str(seen[key]), 56)}: give each nominal log once")
-        seen[key] = log
-    logs = [read_nominal(log, config, explicit) for log in args.logs]
-    kinds = {(n.config.state_type, n.config.reference_type, tuple(n.labels)) for n in logs}
-    if len(kinds) > 1:
-        raise InputError("the logs differ in message types or dX elements: calibrate one "
-                         "vehicle's logs together (same topics and types)")
-    cal_i, held_i = split(args.logs, args.holdout)
-    cal, held = [logs[i] for i in cal_i], [logs[i] for i in held_i]
-    stats = measure_logs(cal)
-    flat = [c for c, s in stats.items() if not s["scale"] > 0.0]
-    if flat and not tolerances:
-        raise InputError(f"component {', '.join(flat)}: the nominal error is 0 on every "
-                         "sample (state and reference carry the same values?): leave it out "
-                         "of --components, or give --tolerance")
-    cfg, fig = propose(cal, stats, logs[0].config,
-                       list(config.weights) if tolerances else None)
-    sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
-    cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
-    result = {
-        "logs": {"calibration": [str(n.log) for n in cal], "held_out": [str(n.log) for n in held]},
-        "samples": sum(len(n.t) for n in logs), "hours": sum(n.hours for n in logs),
-        "components": stats, "figures": fig, "sigma": sig,
-        "target_false_warnings_per_hour": args.false_warnings,
-        "achieved": {"calibration": rate_at(cal, cfg),
-                     "held_out": rate_at(held, cfg) if held else None},
-        "proposed": {k: cfg.to_flat()[k] for k in ("weights", "amplitude_floor", "warning_floor",
-                                                 "window_s", "noise_corr_s", "warning_sigma")},
-        "notes": [f"{n.log}: {x}" for n in logs for x in n.notes] + fig["notes"],
-    }
+    # the output first: a failure anywhere below leaves --out marked failed, never an
+    # older calibration's params.yaml looking current
     with RunOutput(args.out, args.overwrite) as out:
+        tolerances = "weights" in explicit
+        seen: dict[Path, Path] = {}
+        for log in args.logs:  # one log given twice would be held out against itself
+            key = log.resolve()
+            if key in seen:
+                raise FalmError(f"{short(str(log), 56)} is the same log as "
+                                f"{short(str(seen[key]), 56)}: give each nominal log once")
+            seen[key] = log
+        logs = [read_nominal(log, config, explicit) for log in args.logs]
+        kinds = {(n.config.state_type, n.config.reference_type, tuple(n.labels)) for n in logs}
+        if len(kinds) > 1:
+            raise InputError("the logs differ in message types or dX elements: calibrate one "
+                             "vehicle's logs together (same topics and types)")
+        cal_i, held_i = split(args.logs, args.holdout)
+        cal, held = [logs[i] for i in cal_i], [logs[i] for i in held_i]
+        stats = measure_logs(cal)
+        flat = [c for c, s in stats.items() if not s["scale"] > 0.0]
+        if flat and not tolerances:
+            raise InputError(f"component {', '.join(flat)}: the nominal error is 0 on every "
+                             "sample (state and reference carry the same values?): leave it out "
+                             "of --components, or give --tolerance")
+        cfg, fig = propose(cal, stats, logs[0].config,
+                           list(config.weights) if tolerances else None)
+        sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
+        cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
+        result = {
+            "logs": {"calibration": [str(n.log) for n in cal],
+                     "held_out": [str(n.log) for n in held]},
+            "samples": sum(len(n.t) for n in logs), "hours": sum(n.hours for n in logs),
+            "components": stats, "figures": fig, "sigma": sig,
+            "target_false_warnings_per_hour": args.false_warnings,
+            "achieved": {"calibration": rate_at(cal, cfg),
+                         "held_out": rate_at(held, cfg) if held else None},
+            "proposed": {k: cfg.to_flat()[k] for k in (
+                "weights", "amplitude_floor", "warning_floor", "window_s", "noise_corr_s",
+                "warning_sigma")},
+            "notes": [f"{n.log}: {x}" for n in logs for x in n.notes] + fig["notes"],
+        }
         header = "".join(f"# {line}\n" for line in summary_lines(result))
         write_text_atomic(out.path / "params.yaml", header + config_to_yaml(cfg))
         write_text_atomic(out.path / "calibration.json",

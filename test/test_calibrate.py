@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -191,3 +192,21 @@ def test_split_by_log_holds_out_at_least_one_and_a_zero_error_component_is_refus
     assert rc == 0
     r = json.loads((tmp_path / "t" / "calibration.json").read_text())
     assert r["proposed"]["weights"] == [2.0, 10.0]  # the tolerances' weights, kept
+
+
+def test_a_failed_rerun_leaves_no_older_params_file_looking_current(calibrated, tmp_path,
+                                                                    capsys):
+    """calibrate --overwrite that fails (a log that is not one) marks --out failed; the
+    previous params.yaml is not left for the node to load as if it were this run's."""
+    logs, out, _ = calibrated
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    assert (again / "params.yaml").is_file()
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a log at all")
+    rc = main(["calibrate", str(logs[0]), str(junk), *ARGS, "--out", str(again),
+               "--overwrite"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1, err
+    assert not (again / "params.yaml").exists()
+    assert json.loads((again / "summary.json").read_text())["status"] == "failed"
