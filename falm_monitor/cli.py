@@ -96,8 +96,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     import threading
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    try:  # Ctrl-C while the subcommand's modules load (numpy, scipy): no traceback
+        parser = build_parser(argv)
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("falm: interrupted", file=sys.stderr)
+        return 130
     run: Callable[[argparse.Namespace], int] | None = getattr(args, "_run", None)
     if run is None:
         parser.print_help(sys.stderr)
