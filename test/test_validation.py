@@ -116,3 +116,17 @@ def test_fa_rate_matches_the_library_measure():
     x = rng.uniform(-1, 1, (100, 2))
     d = rng.normal(size=(100, 2)) * 1e-3
     np.testing.assert_allclose(fa_rate(x, d), fa_measure(mc_field, x, d, 2), rtol=1e-9)
+
+
+@pytest.mark.parametrize("extra", [
+    ["--t-end", "inf"], ["--seed", "-1"], ["--dx0", "1e300"], ["--dx0", "20"],
+    ["--n", "100000000"], ["--t-end", "1e6", "--dt", "1e-3"], ["--dt", "0"],
+    ["--dx0", "nan"], ["--bound", "nan"], ["--jobs", "0"],
+])
+def test_bad_validate_mc_options_are_one_line(tmp_path, capsys, extra):
+    """Values that would raise deep in the study (an infinite grid, a negative seed, a
+    start beyond the escape bound) or ask for hours and gigabytes are refused first."""
+    rc = main(["validate-mc", "--n", "4", "--quiet", "--out", str(tmp_path / "mc"), *extra])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("falm: error: ") and err.count("\n") == 1, err
+    assert len(err) <= 201 and not (tmp_path / "mc").exists()

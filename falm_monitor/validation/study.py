@@ -209,6 +209,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+#: what one run may ask for: beyond these a typo becomes hours of work and gigabytes
+MAX_STEPS = 1e7
+MAX_REALISATIONS = 1_000_000
+
+
 def run(args: argparse.Namespace) -> int:
     from ..errors import FalmError
 
@@ -216,6 +221,14 @@ def run(args: argparse.Namespace) -> int:
         raise FalmError("need --n >= 2, --jobs >= 1 and --t-end of at least 4 --dt")
     if not (args.dx0 != 0 and math.isfinite(args.dx0) and args.bound > 1):
         raise FalmError("need a finite non-zero --dx0 and --bound > 1")
+    if not (math.isfinite(args.t_end) and args.t_end / args.dt <= MAX_STEPS):
+        raise FalmError(f"--t-end {args.t_end:g} / --dt {args.dt:g}: at most {MAX_STEPS:g} "
+                        "grid steps (a finite --t-end, a coarser --dt)")
+    if args.seed < 0 or args.n > MAX_REALISATIONS:
+        raise FalmError(f"need --seed >= 0 and --n <= {MAX_REALISATIONS}")
+    if abs(args.dx0) >= args.bound:
+        raise FalmError(f"--dx0 {args.dx0:g} starts beyond --bound {args.bound:g}: every "
+                        "realisation would have escaped at t = 0; give a smaller --dx0")
     study = Study(n=args.n, seed=args.seed, dx0=args.dx0, t_end=args.t_end, dt=args.dt,
                   bound=args.bound)
     protocols = ["paper", "exact"] if args.protocol == "both" else [args.protocol]
