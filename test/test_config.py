@@ -72,6 +72,11 @@ def test_node_section_overrides_wildcard_and_unknown_is_named(tmp_path):
     f.write_text("falm_monitor:\n  ros__parameters:\n    windw_s: 1.0\n")
     with pytest.raises(ConfigError, match="unknown parameter 'windw_s'.*window_s"):
         load_config(f)
+    # two vehicles' sections are never merged (the last winning) without a word
+    f.write_text("/veh1/falm_monitor:\n  ros__parameters:\n    window_s: 2.0\n"
+                 "/veh2/falm_monitor:\n  ros__parameters:\n    window_s: 3.0\n")
+    with pytest.raises(ConfigError, match="both name the node"):
+        load_config(f)
     f.write_text("falm_monitor: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(f)

@@ -101,6 +101,7 @@ def params_from_yaml(text: str, source: str = "<yaml>", node_name: str = NODE_NA
     if not isinstance(data, Mapping):
         raise ConfigError(f"{source}: expected a mapping at the top level")
     sections = []
+    named = []
     for key, value in data.items():
         key_s = str(key)
         if isinstance(value, Mapping) and "ros__parameters" in value:
@@ -108,6 +109,10 @@ def params_from_yaml(text: str, source: str = "<yaml>", node_name: str = NODE_NA
                 sections.insert(0, value["ros__parameters"])
             elif key_s.rstrip("/").split("/")[-1] == node_name:
                 sections.append(value["ros__parameters"])
+                named.append(key_s)
+    if len({"/" + k.strip("/") for k in named}) > 1:  # two vehicles' settings, merged?
+        raise ConfigError(f"{source}: sections {shown(named[0])} and {shown(named[1])} both "
+                          "name the node: keep the one to use (shared values under '/**')")
     if not sections:
         if any(isinstance(v, Mapping) and "ros__parameters" in v for v in data.values()):
             raise ConfigError(f"{source}: no section for node '{node_name}' or '/**'")
