@@ -188,7 +188,7 @@ class _Monitor(NodeParameters):
             self._qos_incompatible[role] = event.total_count
             self.get_logger().warning(
                 f"{role} topic {topic}: incompatible QoS with a publisher (policy "
-                f"{event.last_policy_kind}); set qos_overrides./{topic.lstrip('/')}"
+                f"{event.last_policy_kind}); set qos_overrides.{self.resolve_topic_name(topic)}"
                 ".subscription.reliability (or durability) to match it")
 
         # only the events used: every event handler is one more entity in each wait of
