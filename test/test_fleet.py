@@ -295,3 +295,21 @@ def test_a_malformed_dask_address_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "not a scheduler address" in err and "Traceback" not in err
     assert err.count("\n") == 1 and len(err) <= 201, err
+
+
+def test_a_file_name_that_is_not_utf8_is_reported_escaped(tmp_path, capsys):
+    """A log whose name is not UTF-8 (bytes 0xff): every fleet output is written, the
+    name escaped, never a traceback that loses every result (it was exit 1)."""
+    import os
+
+    root = tmp_path / "logs"
+    small_bag(root / "ok", 1)
+    bad = os.fsdecode(os.fsencode(str(root)) + b"/bag\xff")
+    shutil.copytree(root / "ok", bad)
+    rc = main(["fleet", str(root), *ARGS, "--jobs", "1", "--quiet", "--out",
+               str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 0 and "Traceback" not in err, err
+    csv = (tmp_path / "out" / "fleet.csv").read_text()
+    assert "bag\\udcff" in csv and len(json.loads(
+        (tmp_path / "out" / "fleet.json").read_text())["logs"]) == 2

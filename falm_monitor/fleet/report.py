@@ -32,6 +32,19 @@ from .engine import Outcome
 LEAD = ["rank", "log", "name", "status", "error", "attempts"]
 
 
+def _valid(text: str) -> str:
+    r"""Return text whose file-name bytes that are not UTF-8 are escaped ('\udcff').
+
+    Python keeps such bytes as surrogates, which no table format can hold; escaped,
+    the report still says which log it was.
+    """
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return text.encode("utf-8", "backslashreplace").decode("ascii", "replace")
+
+
 def _text(v) -> str:
     if v is None:
         return ""
@@ -41,7 +54,7 @@ def _text(v) -> str:
         return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf" if v < 0 else "nan")
     if isinstance(v, (list, tuple)):
         return json.dumps(v, separators=(",", ":"))
-    return str(v)
+    return _valid(str(v))
 
 
 def status_of(o: Outcome) -> str:
@@ -69,8 +82,8 @@ def rows(outcomes: list[Outcome], names: dict[int, str], horizon: float
     head = LEAD + keys
     body = []
     for o in outcomes:
-        lead = [_text(rk.get(o.task.index)), o.task.log, names[o.task.index], status_of(o),
-                o.error or "", str(o.attempts)]
+        lead = [_text(rk.get(o.task.index)), _valid(o.task.log), _valid(names[o.task.index]),
+                status_of(o), _valid(o.error or ""), str(o.attempts)]
         f = flat[o.task.index]
         body.append(lead + [_text(f.get(k)) for k in keys])
     return head, body

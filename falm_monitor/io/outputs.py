@@ -51,7 +51,9 @@ def write_text_atomic(path: Path, text: str) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        # a file name that is not UTF-8 (its bytes kept as surrogates) is written
+        # escaped ('\\udcff'), never a UnicodeEncodeError that loses every result
+        with os.fdopen(fd, "w", encoding="utf-8", errors="backslashreplace") as fh:
             fh.write(text)
         os.replace(tmp, path)
     except OSError as err:
