@@ -15,7 +15,6 @@ from ..estimator.records import FLAG_NAMES, INDICATORS, Level
 
 # diagnostic_msgs/msg/DiagnosticStatus levels
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
-LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 
 #: Labels of the ``falm/indicators`` Float64MultiArray, in order (flags as 0/1); also
 #: the columns of the replay's indicators.csv.

@@ -343,8 +343,9 @@ class CsvSink:
             except OSError as err:
                 raise OutputError(f"cannot write {self.path}: {os_problem(err)}") from None
             return
-        if block.shape[1] != len(CSV_FORMATS):  # the child would say it too late
-            rows_text(block[:0], CSV_FORMATS)
+        if block.ndim != 2 or block.shape[1] != len(CSV_FORMATS):  # the child: too late
+            raise ValueError(f"{block.shape[-1]} columns, the indicator table has "
+                             f"{len(CSV_FORMATS)}")
         try:
             self._proc.stdin.write(frame(block))
         except OSError:  # a broken pipe: the writer stopped, its stderr says why
