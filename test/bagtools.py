@@ -222,3 +222,117 @@ def write_ulog(path: Path, topics: dict[str, dict[str, np.ndarray]]) -> Path:
         msg(b"D", payload)
     Path(path).write_bytes(bytes(out))
     return Path(path)
+
+
+# -- mcap as other writers lay it out: one compressed chunk, lz4, no message index, lies ---------
+def mcap_records(path: Path) -> list[tuple[int, bytes]]:
+    """The (opcode, body) records inside the chunks of an mcap file, in order."""
+    from rosbags.rosbag2.storage_mcap import decompress
+
+    raw = Path(path).read_bytes()
+    out, pos = [], 8
+    while pos + 9 <= len(raw):
+        op, n = struct.unpack_from("<BQ", raw, pos)
+        body = raw[pos + 9:pos + 9 + n]
+        if op in (0x02, 0x0F):
+            break
+        if op == 0x06:
+            _, _, usize, crc, clen = struct.unpack_from("<QQQII", body)
+            kind = body[32:32 + clen].decode()
+            (csize,) = struct.unpack_from("<Q", body, 32 + clen)
+            data = decompress(body[40 + clen:40 + clen + csize], kind, usize, crc)
+            k = 0
+            while k < len(data):
+                o, m = struct.unpack_from("<BQ", data, k)
+                out.append((o, data[k + 9:k + 9 + m]))
+                k += 9 + m
+        elif op in (0x03, 0x04, 0x05):
+            out.append((op, body))
+        pos += 9 + n
+    return out
+
+
+def write_mcap(path: Path, records: list[tuple[int, bytes]], compression: str = "zstd",
+               chunk_bytes: int = 2**30, message_index: bool = True, summary: bool = True,
+               index_only: int | None = None, empty_counts: bool = False) -> Path:
+    """An mcap of ``records`` (see :func:`mcap_records`) laid out as asked.
+
+    ``chunk_bytes``: uncompressed bytes per chunk (the default: one chunk);
+    ``compression``: 'zstd', 'lz4' or '' (CRC written, as the mcap library does);
+    ``message_index``: write each chunk's message index records (optional in the spec);
+    ``summary``: the summary (schemas, channels, chunk indexes, statistics), else a footer
+    with no summary offset;
+    ``index_only``: a lying summary that indexes only the first ``index_only`` chunks;
+    ``empty_counts``: statistics whose per-channel count map is empty (spec-valid).
+    """
+    import zlib
+
+    import lz4.frame
+    from backports import zstd
+
+    def rec(op, body):
+        return struct.pack("<BQ", op, len(body)) + body
+
+    def s(text):
+        b = text.encode() if isinstance(text, str) else text
+        return struct.pack("<I", len(b)) + b
+
+    press = {"zstd": zstd.compress, "lz4": lz4.frame.compress, "": lambda b: b}[compression]
+    out = bytearray(b"\x89MCAP0\r\n" + rec(0x01, s("ros2") + s("falm-test")))
+    groups, cur = [], []
+    for op, body in records:
+        cur.append((op, body))
+        if sum(9 + len(b) for _, b in cur) >= chunk_bytes:
+            groups.append(cur)
+            cur = []
+    if cur:
+        groups.append(cur)
+    chunk_index, counts, times = [], {}, []
+    for group in groups:
+        plain, idx = bytearray(), {}
+        for op, body in group:
+            if op == 0x05:
+                cid, _, log_t = struct.unpack_from("<HIQ", body)
+                idx.setdefault(cid, []).append((log_t, len(plain)))
+                counts[cid] = counts.get(cid, 0) + 1
+                times.append(log_t)
+            plain += rec(op, body)
+        ts = [t for v in idx.values() for t, _ in v] or [0]
+        comp = press(bytes(plain))
+        start = len(out)
+        out += rec(0x06, struct.pack("<QQQI", min(ts), max(ts), len(plain),
+                                     zlib.crc32(plain)) + s(compression)
+                   + struct.pack("<Q", len(comp)) + comp)
+        chunk_len = len(out) - start
+        offsets = {}
+        if message_index:
+            for cid, entries in idx.items():
+                offsets[cid] = len(out)
+                out += rec(0x07, struct.pack("<HI", cid, 16 * len(entries))
+                           + b"".join(struct.pack("<QQ", t, o) for t, o in entries))
+        chunk_index.append(struct.pack("<QQQQ", min(ts), max(ts), start, chunk_len)
+                           + struct.pack("<I", 10 * len(offsets))
+                           + b"".join(struct.pack("<HQ", c, o) for c, o in offsets.items())
+                           + struct.pack("<Q", len(out) - start - chunk_len) + s(compression)
+                           + struct.pack("<QQ", len(comp), len(plain)))
+    out += rec(0x0F, struct.pack("<I", 0))
+    if not summary:  # a footer that points at no summary
+        return _write(path, out + rec(0x02, struct.pack("<QQI", 0, 0, 0)) + b"\x89MCAP0\r\n")
+    summary_start = len(out)
+    for op, body in records:
+        if op in (0x03, 0x04):
+            out += rec(op, body)
+    for ci in chunk_index[:index_only]:
+        out += rec(0x08, ci)
+    per = {} if empty_counts else counts
+    out += rec(0x0B, struct.pack("<QHIIIIQQ", len(times), 0, len(counts), 0, 0, 0,
+                                 min(times, default=0), max(times, default=0))
+               + struct.pack("<I", 10 * len(per))
+               + b"".join(struct.pack("<HQ", c, n) for c, n in per.items()))
+    out += rec(0x02, struct.pack("<QQI", summary_start, 0, 0)) + b"\x89MCAP0\r\n"
+    return _write(path, out)
+
+
+def _write(path: Path, data) -> Path:
+    Path(path).write_bytes(bytes(data))
+    return Path(path)

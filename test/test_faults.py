@@ -495,8 +495,8 @@ def test_a_truncated_mcap_keeps_its_prefix_marked_incomplete(tmp_path, capsys, c
     assert rc == 3 and err.count("\n") == 1 and "truncated" in err, err
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["status"] == "incomplete" and s["complete"] is False
-    if cut > 0:  # the prefix up to the last whole chunk, not nothing
-        assert cut - 0.1 < s["n_state"] / 20_000 <= cut
+    if cut > 0:  # the prefix up to the cut (the whole records of the chunk it cuts too)
+        assert cut - 0.1 < s["n_state"] / 20_000 <= cut + 0.01
     else:  # only the summary was cut: every message is there
         assert s["n_state"] == 20_000
 
@@ -632,3 +632,216 @@ def test_control_characters_in_a_logs_names_reach_the_terminal_as_text(tmp_path,
     err = capsys.readouterr().err
     assert "\x1b" not in err and "\x07" not in err and "\r" not in err
     assert rc == 2 and err.count("\n") == 1, err
+
+
+# -- mcap as other writers lay it out, cut short, lying, or a bomb -------------------------------
+def _relaid(tmp_path, name, n=4000, **layout):
+    """A flight bag whose mcap is rewritten (bagtools.write_mcap) with ``layout``."""
+    from bagtools import mcap_records, write_mcap
+
+    bag = flight_bag(tmp_path / name, n=n)
+    f = next(bag.glob("*.mcap"))
+    write_mcap(f, mcap_records(f), **layout)
+    return bag, f
+
+
+def _states(tmp_path, bag, capsys, out="o"):
+    rc, err = cli([str(bag), "--out", str(tmp_path / out), *CFG_ARGS], capsys)
+    f = tmp_path / out / "summary.json"
+    return rc, err, (json.loads(f.read_text()) if f.exists() else {})
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", ""])
+@pytest.mark.parametrize("cut", [0.3, 0.6, 0.9])
+def test_a_one_chunk_mcap_cut_short_gives_the_messages_before_the_cut(tmp_path, capsys,
+                                                                     compression, cut):
+    """Short recordings are often one compressed chunk: its stream's prefix decodes."""
+    bag, f = _relaid(tmp_path, "bag", compression=compression)
+    raw = f.read_bytes()
+    pos = 8 + 9 + struct.unpack_from("<Q", raw, 9)[0]  # the chunk, after the header
+    assert raw[pos] == 0x06
+    clen = struct.unpack_from("<I", raw, pos + 9 + 28)[0]
+    (csize,) = struct.unpack_from("<Q", raw, pos + 9 + 32 + clen)
+    data = pos + 9 + 40 + clen
+    f.write_bytes(raw[:data + int(cut * csize)])  # cut its compressed stream at ``cut``
+    rc, err, s = _states(tmp_path, bag, capsys)
+    assert rc == 3 and err.count("\n") == 1 and "truncated" in err, err
+    assert s["status"] == "incomplete" and s["complete"] is False
+    # the messages are spread evenly over the stream: the share read is the share kept,
+    # less at most a block (zstd 128 KiB, lz4 64 KiB of the 6 MB decoded)
+    assert cut - 0.05 < s["n_state"] / 4000 <= cut + 0.005, s["n_state"]
+    assert "unchecked" in s["incomplete_reason"]
+
+
+def test_a_lying_chunk_index_is_checked_against_the_records(tmp_path, capsys):
+    bag, _ = _relaid(tmp_path, "bag", chunk_bytes=50_000, index_only=3)
+    rc, err, s = _states(tmp_path, bag, capsys)
+    assert rc == 0, err
+    assert s["n_state"] == 4000  # every message, not the indexed third
+    assert any("chunk index disagrees" in w for w in s["warnings"]), s["warnings"]
+
+
+@pytest.mark.parametrize("layout", [dict(message_index=False), dict(empty_counts=True),
+                                    dict(summary=False)])
+def test_a_spec_valid_mcap_without_optional_records_is_read_whole(tmp_path, capsys, layout):
+    bag, _ = _relaid(tmp_path, "bag", chunk_bytes=50_000, **layout)
+    rc, err, s = _states(tmp_path, bag, capsys)
+    assert rc == 0, err
+    assert s["n_state"] == 4000 and s["complete"] is True
+
+
+def test_a_zero_filled_mcap_is_refused_at_once(tmp_path, capsys):
+    bag, f = _relaid(tmp_path, "bag", n=200)
+    raw = f.read_bytes()
+    head = raw[:8 + 9 + struct.unpack_from("<Q", raw, 9)[0]]
+    with open(f, "wb") as fh:  # the header, then 200 MB of zeros (sparse: no disk used)
+        fh.write(head)
+        fh.truncate(200 * 2**20)
+    t0 = time.monotonic()
+    rc, err, _ = _states(tmp_path, bag, capsys)
+    assert rc == 2 and "opcode 0x00" in err and "nothing to read" in err, err
+    assert time.monotonic() - t0 < 10
+
+
+def _bomb(tmp_path, claim):
+    """A whole mcap whose last chunk expands a few kB into 300 MB of zeros."""
+    from backports import zstd
+    from bagtools import mcap_records, write_mcap
+
+    bag = flight_bag(tmp_path / "bag", n=4000)
+    f = next(bag.glob("*.mcap"))
+    recs = mcap_records(f)
+    write_mcap(f, recs, chunk_bytes=50_000)
+    raw = bytearray(f.read_bytes())
+    pos, last = 8, None
+    while True:  # find the last chunk record
+        op, n = struct.unpack_from("<BQ", raw, pos)
+        if op == 0x0F:
+            break
+        last = pos if op == 0x06 else last
+        pos += 9 + n
+    bomb = zstd.compress(b"\0" * (300 * 2**20))
+    body = raw[last + 9:last + 9 + 28]  # times, size, crc: then its compression and data
+    usize = claim(len(bomb))
+    body[16:24] = struct.pack("<Q", usize)
+    body[24:28] = struct.pack("<I", 0)
+    rec = bytes(body) + struct.pack("<I", 4) + b"zstd" + struct.pack("<Q", len(bomb)) + bomb
+    f.write_bytes(bytes(raw[:last]) + struct.pack("<BQ", 0x06, len(rec)) + rec
+                  + struct.pack("<BQ", 0x0F, 4) + b"\0" * 4)  # no summary: scanned
+    return bag
+
+
+@pytest.mark.parametrize("claim", [lambda c: 300 * 2**20, lambda c: 1000])
+def test_a_decompression_bomb_is_bounded_and_the_data_before_it_kept(tmp_path, capsys, claim):
+    """A chunk claiming 300 MB from 10 kB is refused by ratio; one claiming 1000 bytes is
+    decoded to 1001 at most: either way the chunks before it are read, exit 3."""
+    import tracemalloc
+
+    bag = _bomb(tmp_path, claim)
+    tracemalloc.start()
+    try:
+        rc, err, s = _states(tmp_path, bag, capsys)
+        grew = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert rc == 3 and err.count("\n") == 1, err
+    assert "decompression bomb" in s["incomplete_reason"] or "mismatch" in err, err
+    assert 3000 < s["n_state"] < 4000
+    assert grew < 100 * 2**20, f"{grew} B"  # never near the 300 MB the stream holds
+    print(s["incomplete_reason"])
+
+
+@pytest.mark.parametrize("mode", ["file", "message"])
+def test_a_compressed_rosbag2_bomb_is_bounded(tmp_path, capsys, monkeypatch, mode):
+    """A few kB of zstd that expand to 200 MB: a file-compressed bag is refused before it
+    fills $TMPDIR (nothing left there); a message-compressed one keeps the messages before."""
+    import tempfile
+
+    import yaml
+    from backports import zstd
+
+    tmpd = tmp_path / "tmp"
+    tmpd.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmpd))
+    bag = flight_bag(tmp_path / "bag", n=1000, storage="sqlite3" if mode == "file" else "mcap")
+    meta = bag / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text())
+    b = info["rosbag2_bagfile_information"]
+    b["compression_mode"], b["compression_format"] = mode.upper(), "zstd"
+    bomb = zstd.compress(b"\0" * (200 * 2**20))
+    if mode == "file":
+        f = next(bag.glob("*.db3"))
+        (bag / (f.name + ".zstd")).write_bytes(bomb)
+        f.unlink()
+        b["relative_file_paths"] = [f.name + ".zstd"]
+    else:  # every message compressed, the last state a bomb
+        from bagtools import mcap_records, write_mcap
+
+        f = next(bag.glob("*.mcap"))
+        recs = mcap_records(f)
+        last = max(k for k, (op, _) in enumerate(recs) if op == 0x05)
+        recs = [(op, body[:22] + (bomb if k == last else zstd.compress(body[22:])))
+                if op == 0x05 else (op, body) for k, (op, body) in enumerate(recs)]
+        write_mcap(f, recs, compression="")
+    meta.write_text(yaml.safe_dump(info))
+    rc, err, s = _states(tmp_path, bag, capsys)
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    if mode == "file":
+        assert rc == 2 and "decompression bomb" in err and "zstd -d" in err, err
+        assert len(err) <= 200 + len(str(tmp_path))
+    else:
+        assert rc == 3 and "decompression bomb" in s["incomplete_reason"], err
+        assert 990 <= s["n_state"] < 1000
+    assert not list(tmpd.iterdir())
+
+
+@pytest.mark.parametrize("cut", [0.3, 0.6, 0.9])
+def test_a_sqlite3_bag_cut_short_gives_its_readable_rows(tmp_path, capsys, monkeypatch, cut):
+    import tempfile
+
+    tmpd = tmp_path / "tmp"
+    tmpd.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmpd))
+    bag = flight_bag(tmp_path / "bag", n=20_000, storage="sqlite3")
+    f = next(bag.glob("*.db3"))
+    raw = f.read_bytes()
+    f.write_bytes(raw[:int(cut * len(raw))])
+    rc, err, s = _states(tmp_path, bag, capsys)
+    assert rc == 3 and err.count("\n") == 1 and "truncated" in err, err
+    assert s["status"] == "incomplete"
+    # rows fill the pages in order; the index and free pages are a few per cent
+    assert cut - 0.1 < s["n_state"] / 20_000 <= cut, s["n_state"]
+    assert not list(tmpd.iterdir())  # the recovered copy is gone with the run
+
+
+@pytest.mark.parametrize("compression", ["", "bz2", "lz4"])
+@pytest.mark.parametrize("cut", [0.3, 0.9])
+def test_a_ros1_bag_cut_short_gives_its_whole_chunks(tmp_path, capsys, compression, cut):
+    from bagtools import TS1, odometry, write_bag1
+
+    n = 5000
+    t = 1.7e9 + np.arange(n) * 0.02
+    kind = "nav_msgs/msg/Odometry"
+    ref = [(int(x * 1e9), odometry(TS1, x, (3 * (x - t[0]), 0, 100))) for x in t]
+    st = [(int(x * 1e9) + 1000, odometry(TS1, x, (3 * (x - t[0]) + 0.1, 0, 100))) for x in t]
+    bag = write_bag1(tmp_path / "r.bag", {"/lander/reference": (kind, ref),
+                                          "/lander/state": (kind, st)},
+                     chunk_bytes=100_000, compression=compression)
+    raw = bag.read_bytes()
+    full = main(["replay", str(bag), "--out", str(tmp_path / "full"), *CFG_ARGS])
+    capsys.readouterr()
+    end = int(cut * len(raw))
+    from rosbags.rosbag1 import Reader  # the whole bag's index says what is before the cut
+
+    with Reader(bag) as r:
+        sid = next(c.id for c in r.connections if c.topic == "/lander/state")
+        whole = sum(ci.connection_counts.get(sid, 0) for ci in r.chunk_infos
+                    if r.chunks[ci.pos].datapos + r.chunks[ci.pos].datasize <= end)
+        most = max(ci.connection_counts.get(sid, 0) for ci in r.chunk_infos)
+    bag.write_bytes(raw[:end])
+    rc, err, s = _states(tmp_path, bag, capsys)
+    assert full == 0 and rc == 3 and err.count("\n") == 1 and "truncated" in err, err
+    if compression:  # whole chunks only
+        assert s["n_state"] == whole
+    else:  # and the whole records of the chunk the cut runs through
+        assert whole <= s["n_state"] <= whole + most

@@ -63,7 +63,9 @@ ROS_MODULES = {"rclpy", "std_msgs", "nav_msgs", "geometry_msgs", "sensor_msgs", 
 #: third-party modules the package imports at run time, and their rosdep keys
 PYTHON_KEYS = {"numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml",
                "rosbags": "python3-rosbags-pip", "matplotlib": "python3-matplotlib",
-               "tqdm": "python3-tqdm"}
+               "tqdm": "python3-tqdm",
+               # rosbags' own dependencies (its storage readers): installed with it
+               "lz4": "python3-rosbags-pip", "apsw": "python3-rosbags-pip"}
 #: optional extras, imported only by the features that need them (setup.py extras), and
 #: zstd (Python 3.14's compression.zstd, or the backport rosbags itself depends on)
 OPTIONAL = {"pyulog", "dask", "distributed", "pyarrow", "compression", "backports"}

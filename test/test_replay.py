@@ -249,7 +249,7 @@ def test_not_a_bag_truncated_corrupted_and_empty(tmp_path, capsys):
     f.write_bytes(data[:400])
     rc, err = run_cli(["replay", str(bag), "--out", str(tmp_path / "o1b")], capsys)
     assert rc == 2 and err.startswith("falm: error:") and err.count("\n") == 1
-    assert "before its first whole chunk" in err
+    assert "before its first whole message" in err
     # corrupted sqlite3: garbage over the database
     bag = make_bag(tmp_path / "corrupt", storage="sqlite3", n=1000)
     f = next(bag.glob("*.db3"))

@@ -59,6 +59,9 @@ def resolve_bag(src, config: MonitorConfig, explicit: set[str]
             serialization that is not CDR, a topic with no messages.
     """
     topics = src.topics
+    if topics and not any(i.count for i in topics.values()) and not any(src.claimed.values()):
+        raise InputError(f"{src.path}: the log is empty: its {len(topics)} topic(s) hold no "
+                         "message")
     config = _pair_when_unnamed(src, config, explicit)
     names = {}
     values = {}
@@ -133,8 +136,12 @@ def _pair_when_unnamed(src, config: MonitorConfig, explicit: set[str]
         if "weights" in explicit and len(config.weights) != 1:
             values.pop("components")
     comps = ",".join(values.get("components", config.components))
+    others = [f"{a} / {b}" for score, a, b in pairing.pairings(topics)[1:]
+              if score > 0 and {a, b} != {s, r}][:2]
     src.notes.append(f"no topics given: comparing {s} (state) with {r} (reference), the "
-                     f"likely pairing; components {comps}")
+                     f"likely pairing; components {comps}" + (
+                         f"; also possible (state / reference): {'; '.join(others)}"
+                         if others else ""))
     try:
         return config.with_values(**values)
     except ConfigError as err:
@@ -254,14 +261,17 @@ def bag_stretch(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
     topic_roles: dict[str, list[str]] = {}
     for role in ("state", "reference"):
         topic_roles.setdefault(getattr(plan, f"{role}_topic"), []).append(role)
-    for n, (conn, ts, raw) in enumerate(src.messages(list(topic_roles), start_ns)):
-        for role in topic_roles[conn.topic]:
-            r, rc = raws[role]
-            r.append(raw)
-            rc.append(ts)
-        if start_ns is None and (n >= 50 * limit or n >= 4 * limit and all(
-                len(v[0]) >= limit for v in raws.values())):
-            break  # the head: enough of both (the tail is read to the end)
+    try:
+        for n, (conn, ts, raw) in enumerate(src.messages(list(topic_roles), start_ns)):
+            for role in topic_roles[conn.topic]:
+                r, rc = raws[role]
+                r.append(raw)
+                rc.append(ts)
+            if start_ns is None and (n >= 50 * limit or n >= 4 * limit and all(
+                    len(v[0]) >= limit for v in raws.values())):
+                break  # the head: enough of both (the tail is read to the end)
+    except BagReadError:
+        pass  # a stretch is what came before the damage: the replay's read reports it
     return {role: _arrays(ext, *raws[role], np.arange(len(raws[role][0]), dtype=np.int64))
             for role, ext in (("state", st_ext), ("reference", rf_ext))}
 

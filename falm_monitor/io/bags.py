@@ -24,7 +24,6 @@ topic's serialization format, so the metadata is read here.
 from __future__ import annotations
 
 import os
-import shutil
 import sys
 import tempfile
 from collections.abc import Generator, Iterator, Sequence
@@ -39,6 +38,8 @@ from ..core.conversion import FieldArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
 from . import bagread
+from .procs import sweep_tmp
+from .recover import TMP_PREFIX, copy_bounded, sqlite_prefix
 from .source import CHUNK, BagReadError, Chunk, ListRow, Plan
 
 MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
@@ -178,7 +179,9 @@ class BagSource:
             InputError: a requested ROS 1 topic's definition cannot be converted.
         """
         wanted = set(topics)
-        zstd = _zstd() if self._compressed_messages else None
+        zstd = self._compressed_messages or None
+        if zstd:
+            from .salvage import MAX_RATIO, RATIO_FLOOR_BYTES, decode
         for st in self._storages:
             conns = [c for c in st.connections if c.topic in wanted]
             if not conns:
@@ -192,8 +195,9 @@ class BagSource:
                     yield from it
                     continue
                 for conn, ts, data in it:
-                    if zstd is not None:
-                        data = zstd.decompress(data)
+                    if zstd is not None:  # bounded: one message may not cost gigabytes
+                        data = decode(data, "zstd", max(RATIO_FLOOR_BYTES,
+                                                        MAX_RATIO * len(data)))
                     if convert is not None:
                         data = bytes(convert[conn.id](data))
                     yield conn, ts, data
@@ -330,7 +334,7 @@ def _open_folder(src: BagSource, path: Path) -> None:
 def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
     from ..config.files import load_yaml
 
-    _sweep_decompressed()
+    sweep_tmp(TMP_PREFIX)  # the copies a replay killed while decompressing left behind
     if not meta.is_file():
         raise InputError(f"{meta}: not a regular file (a pipe or a device?)")
     try:
@@ -383,7 +387,9 @@ def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
             out = Path(src._tmp.name) / f.stem
             try:
                 with open(f, "rb") as bio, zstd.open(bio, "rb") as zin, open(out, "wb") as fo:
-                    shutil.copyfileobj(zin, fo)
+                    copy_bounded(zin, fo, f, src._tmp.name)
+            except InputError:
+                raise
             except Exception as err:
                 raise InputError(f"{f}: cannot decompress ({one_line(err, 80)})") from None
             plain.append(out)
@@ -397,25 +403,6 @@ def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
         src._tmp = None
 
 
-#: decompressed copies of file-compressed bags live in $TMPDIR/falm-bag-<pid>-*
-TMP_PREFIX = "falm-bag-"
-
-
-def _sweep_decompressed() -> None:
-    """Remove the decompressed copies a replay killed while decompressing left behind."""
-    root = Path(tempfile.gettempdir())
-    for d in root.glob(f"{TMP_PREFIX}*-*"):
-        pid = d.name[len(TMP_PREFIX):].split("-", 1)[0]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(d, ignore_errors=True)
-        except OSError:  # alive, another user's: not ours to remove
-            continue
-
-
 def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
     from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
@@ -423,21 +410,38 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
 
     plugin = SalvageMcapReader if kind == "mcap" else Sqlite3Reader
     for k, f in enumerate(files):
-        st = plugin(f)
+        cut = sqlite_prefix(f) if kind == "sqlite3" else None
+        st = plugin(cut[0] if cut else f)
         try:
             st.open()
         except Exception as err:
             raise InputError(f"{f}: cannot open {kind} storage ({describe_damage(err, f)})") \
                 from None
+        finally:
+            if cut:  # open, so unlinked now: its space is freed when the process ends
+                cut[0].unlink()
         src._storages.append(st)
-        if getattr(st, "cut_at", None) is not None and not st.metadata.message_count:
-            raise InputError(f"{f}: cannot open {kind} storage (truncated at byte {st.cut_at} "
-                             f"of {st.size}, before its first whole chunk: nothing to read)")
-        if getattr(st, "cut_at", None) is not None and not src.damaged:
+        if cut and not src.damaged:
             later = len(files) - k - 1
-            src.damaged = (f"{f.name} is truncated (its records end at byte {st.cut_at} of "
-                           f"{st.size}, no summary)" + (f" and {later} later file(s) are read "
-                                                        "after the cut" if later else ""))
+            src.damaged = (f"{f.name} is truncated (its pages end at byte {cut[1]} of the "
+                           f"{cut[2]} its header states; {cut[3]} message rows before the cut "
+                           "read)" + (f" and {later} later file(s) are read after it"
+                                      if later else ""))
+        src.notes += [f"{f}: {n}" for n in getattr(st, "notes", ())]
+        if getattr(st, "cut_at", None) is None:
+            continue
+        what = st.why or "truncated"
+        if not st.metadata.message_count:
+            raise InputError(f"{f}: cannot open {kind} storage ({what} at byte {st.cut_at} of "
+                             f"{st.size}, before its first whole message: nothing to read)")
+        if not src.damaged:
+            later = len(files) - k - 1
+            cut = (f" ({st.salvaged} messages of the chunk it cuts read, unchecked)"
+                   if st.salvaged else "")
+            src.damaged = ((f"{f.name} is truncated (its records end at byte {st.cut_at} of "
+                            f"{st.size}, no summary){cut}" if not st.why else
+                            f"{f.name} is damaged ({st.why}; read up to byte {st.cut_at})")
+                           + (f" and {later} later file(s) are read after it" if later else ""))
     _collect_topics(src, lambda c: getattr(c.ext, "serialization_format", "cdr") or "cdr")
 
 
@@ -451,6 +455,13 @@ def _open_ros1(src: BagSource, files: list[Path]) -> None:
         except Exception as err:
             raise InputError(f"{f}: cannot open ROS 1 bag ({describe_damage(err)})") from None
         src._storages.append(st)
+        if st.cut_at is not None:
+            if not st.indexes:
+                raise InputError(f"{f}: cannot open ROS 1 bag (truncated at byte {st.cut_at} "
+                                 f"of {st.size}, before its first whole chunk: nothing to read)")
+            src.damaged = src.damaged or (
+                f"{f.name} is truncated (its records end at byte {st.cut_at} of {st.size}, "
+                "no index)")
     _collect_topics(src, lambda c: "ros1")
     src.claimed = {n: t.count for n, t in src.topics.items()}
 

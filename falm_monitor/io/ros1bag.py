@@ -46,7 +46,129 @@ def record_op(header: bytes) -> int:
 
 
 class CachedReader(Reader):
-    """The ROS 1 reader of rosbags with a chunk cache and a lean message loop (the module)."""
+    """The ROS 1 reader of rosbags with a chunk cache and a lean message loop (the module).
+
+    A bag cut short (a recorder killed: its index, written last, is missing or
+    points past the end) is read by its records instead (:meth:`_scan`): every
+    whole chunk, and the whole records of an uncompressed chunk the cut runs
+    through. ``cut_at`` says where the readable records end (None: whole).
+    """
+
+    cut_at: int | None = None
+    size: int = 0
+
+    def open(self) -> None:
+        try:
+            super().open()
+        except ReaderError as err:
+            text = str(err)
+            if not any(w in text for w in ("damaged", "not indexed", "past", "Could not read",
+                                           "unpack", "buffer")):
+                raise
+            self._scan()
+
+    def _scan(self) -> None:
+        """Index the records from the bag header on, up to the first one cut short."""
+        from io import BytesIO
+
+        from rosbags.rosbag1.reader import (
+            Chunk,
+            ChunkInfo,
+            Header,
+            IndexData,
+            RecordType,
+            decompressors,
+        )
+
+        self.bio = self.path.open("rb")
+        bio = self.bio
+        self.size = size = bio.seek(0, 2)
+        bio.seek(0)
+        bio.readline()
+        Header.read(bio, RecordType.BAGHEADER)
+        pos = bio.tell() + 4
+        bio.seek(pos - 4)
+        (n,) = _U32.unpack(bio.read(4))
+        pos += n  # the bag header's padding
+        conns: dict[int, object] = {}
+        indexes: dict[int, list] = {}
+        self.chunks, self.chunk_infos = {}, []
+        while pos < size:
+            bio.seek(pos)
+            try:
+                head = Header.read(bio)
+                (dlen,) = _U32.unpack(bio.read(4))
+            except (ReaderError, struct.error):
+                break
+            datapos = bio.tell()
+            if datapos + dlen > size:
+                if head.get_uint8("op") != RecordType.CHUNK or \
+                        head.get_string("compression") != "none":
+                    break
+                dlen = size - datapos  # an uncompressed chunk cut short: its whole records
+            op = head.get_uint8("op")
+            if op == RecordType.CHUNK:
+                unpack = decompressors.get(head.get_string("compression"))
+                try:
+                    plain = unpack(bio.read(dlen))
+                except Exception:  # a compressed chunk cut or damaged: the prefix ends
+                    break
+                counts: dict[int, int] = {}
+                times = []
+                sub = BytesIO(plain)
+                while sub.tell() < len(plain):
+                    at = sub.tell()
+                    try:
+                        h = Header.read(sub)
+                        (m,) = _U32.unpack(sub.read(4))
+                    except (ReaderError, struct.error):
+                        break
+                    if sub.tell() + m > len(plain):
+                        break
+                    body = sub.read(m)
+                    if h.get_uint8("op") == RecordType.CONNECTION:
+                        self._add_connection(conns, h, body)
+                    elif h.get_uint8("op") == RecordType.MSGDATA:
+                        cid, t = h.get_uint32("conn"), h.get_time("time")
+                        indexes.setdefault(cid, []).append(IndexData(t, pos, at))
+                        counts[cid] = counts.get(cid, 0) + 1
+                        times.append(t)
+                self.chunks[pos] = Chunk(dlen, datapos, unpack)  # decoded again when read
+                if times:
+                    self.chunk_infos.append(ChunkInfo(pos, min(times), max(times) + 1, counts))
+            elif op == RecordType.CONNECTION:
+                self._add_connection(conns, head, bio.read(dlen))
+            pos = datapos + dlen
+        self.cut_at = pos
+        self.connections = [c for c in conns.values() if c.id in indexes]
+        self.indexes = {c.id: sorted(indexes[c.id]) for c in self.connections}
+        self.connections = [c._replace(msgcount=len(self.indexes[c.id]))
+                            for c in self.connections]
+
+    def _add_connection(self, conns: dict, head, body: bytes) -> None:
+        from io import BytesIO
+
+        from rosbags.interfaces import (
+            Connection,
+            ConnectionExtRosbag1,
+            MessageDefinition,
+            MessageDefinitionFormat,
+        )
+        from rosbags.rosbag1.reader import Header, normalize
+        from rosbags.typesys.msg import normalize_msgtype
+
+        cid = head.get_uint32("conn")
+        if cid in conns:
+            return
+        data = BytesIO(_U32.pack(len(body)) + body)
+        h = Header.read(data)
+        latching = h.get_string("latching") if "latching" in h else None
+        conns[cid] = Connection(
+            cid, normalize(head.get_string("topic")), normalize_msgtype(h.get_string("type")),
+            MessageDefinition(MessageDefinitionFormat.MSG, h.get_string("message_definition")),
+            h.get_string("md5sum"), 0,
+            ConnectionExtRosbag1(h.get_string("callerid") if "callerid" in h else None,
+                                 int(latching) if latching not in (None, "") else None), self)
 
     def messages(self, connections: Collection = (), start: int | None = None,
                  stop: int | None = None) -> Generator[tuple[object, int, bytes], None, None]:
