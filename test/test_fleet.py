@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import glob
 import json
@@ -53,7 +54,7 @@ def fleet_dir(tmp_path_factory):
     bad = root / "site0" / "zz_broken"
     shutil.copytree(root / "site0" / "run00", bad)
     f = next(bad.glob("*.mcap"))
-    f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    f.write_bytes(f.read_bytes()[:12])  # cut inside its header: nothing can be read
     return root
 
 
@@ -313,3 +314,42 @@ def test_a_file_name_that_is_not_utf8_is_reported_escaped(tmp_path, capsys):
     csv = (tmp_path / "out" / "fleet.csv").read_text()
     assert "bag\\udcff" in csv and len(json.loads(
         (tmp_path / "out" / "fleet.json").read_text())["logs"]) == 2
+
+
+def test_a_dask_cluster_without_workers_fails_its_logs_in_bounded_time(fleet_dir, tmp_path,
+                                                                      monkeypatch, capsys):
+    """All workers lost: each pending log fails with one line, in about DASK_IDLE_S."""
+    from distributed import Client, LocalCluster
+
+    from falm_monitor.fleet import engine
+
+    monkeypatch.setattr(engine, "DASK_IDLE_S", 2.0)
+    t0 = time.monotonic()
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        outcomes, _ = run_fleet([fleet_dir / "site1"], CFG, EXPLICIT, tmp_path / "o",
+                                dask=client)
+    assert time.monotonic() - t0 < 30
+    assert outcomes and all(o.summary is None and "no worker for 2 s" in o.error
+                            for o in outcomes)
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_a_lost_dask_scheduler_fails_its_logs_in_one_line_each(fleet_dir, tmp_path, capsys):
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=0, processes=False, dashboard_address=None)
+    client = Client(cluster)
+    threading.Timer(1.0, cluster.close).start()  # the scheduler goes while logs wait
+    t0 = time.monotonic()
+    try:
+        outcomes, _ = run_fleet([fleet_dir / "site1"], CFG, EXPLICIT, tmp_path / "o",
+                                dask=client)
+    finally:
+        with contextlib.suppress(Exception):
+            client.close()
+    assert time.monotonic() - t0 < 60
+    assert outcomes and all(o.summary is None and "scheduler was lost" in o.error
+                            for o in outcomes), {o.error for o in outcomes}
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err

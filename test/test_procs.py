@@ -9,6 +9,7 @@ token in its environment, so nothing re-parented escapes the count.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -16,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from proctools import carrying, kill_at
 
@@ -61,12 +63,44 @@ def test_a_guarded_child_dies_with_its_parent_whatever_it_is_doing(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGHUP])
 @pytest.mark.parametrize("delay", [0.0, 0.3, 1.5])
 def test_validate_mc_workers_die_with_it(tmp_path, delay, sig):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    tmpd = tmp_path / "tmp"
+    tmpd.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmpd))
     cmd = [sys.executable, "-m", "falm_monitor", "validate-mc", "--n", "4000", "--jobs",
            "100000", "--protocol", "exact", "--quiet", "--out", str(tmp_path / "mc")]
     seen, left = kill_at(cmd, env, delay, sig=sig)
     assert seen and not left, f"{len(left)} of {len(seen)} outlived the signal"
     assert not (tmp_path / "mc" / "mc_results.json").exists()  # nothing looks complete
+    assert not list(tmpd.iterdir())
+
+
+@LINUX
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+@pytest.mark.parametrize("delay", [0.0, 0.5, 2.0])
+def test_fleet_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, delay, sig):
+    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+
+    for i in range(3):
+        t = 1.7e9 + np.arange(30_000) * 0.02
+        p = np.stack([t - t[0], 0 * t, 0 * t + i], axis=1)
+        v = np.tile([1.0, 0, 0], (len(t), 1))
+        write_odometry_bag(tmp_path / "logs" / f"l{i}", {"/r": OdometrySeries(t, p, v),
+                                                          "/s": OdometrySeries(t, p, v)})
+    tmpd = tmp_path / "tmp"
+    tmpd.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmpd))
+    cmd = [sys.executable, "-m", "falm_monitor", "fleet", str(tmp_path / "logs"), "--jobs", "2",
+           "--state-topic", "/s", "--reference-topic", "/r", "--quiet", "--out",
+           str(tmp_path / "out")]
+    seen, left = kill_at(cmd, env, delay, sig=sig)
+    assert seen and not left, f"{len(left)} of {len(seen)} outlived the signal"
+    assert not list(tmpd.iterdir()), list(tmpd.iterdir())
+    out = tmp_path / "out"
+    if out.exists():  # marked failed from the start, never an older result looking current
+        assert sorted(p.name for p in out.iterdir()) == [".falm-run", "summary.json"]
+        assert json.loads((out / "summary.json").read_text())["status"] == "failed"
+    if sig != signal.SIGKILL:  # (SIGKILL: swept by the next run to this --out)
+        assert not [p for p in tmp_path.iterdir() if ".part" in p.name]
 
 
 @LINUX

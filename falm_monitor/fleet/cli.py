@@ -10,12 +10,14 @@ leaves the previous results as they were.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
 from pathlib import Path
 
 from ..errors import ExitCode, InputError, escaped
+from ..io import procs
 from ..io.outputs import RunOutput, sweep_stale
 from ..io.summary import write_junit
 from ..options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
@@ -72,7 +74,8 @@ def run_fleet(sources: list, config, explicit: frozenset, out: Path, *, jobs: in
             run.commit()
     finally:
         if isinstance(dask, str):
-            client.close()
+            with contextlib.suppress(Exception):  # a lost scheduler: the logs already say so
+                client.close()
     return outcomes, dict(enumerate(names))
 
 
@@ -120,19 +123,22 @@ def _local_cluster(jobs: int):
     except ImportError:
         raise InputError("--dask local needs dask.distributed: pip install "
                          "'falm_monitor[fleet]'") from None
+    # the workers' scratch space in a folder of this run, removed with it (dask's default,
+    # $TMPDIR/dask-scratch-space, is left behind by every run)
+    scratch = procs.private_tmp("falm-dask-")
     cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                           dashboard_address=None)
-    return cluster, Client(cluster)
+                           dashboard_address=None, local_directory=str(scratch))
+    return cluster, Client(cluster), scratch
 
 
 def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise InputError("--jobs must be at least 1")
     config, explicit = config_of(args)
-    cluster = client = None
+    cluster = client = scratch = None
     dask = args.dask
     if dask == "local":
-        cluster, client = _local_cluster(args.jobs)
+        cluster, client, scratch = _local_cluster(args.jobs)
         dask = client
     try:
         outcomes, names = run_fleet(args.sources, config, explicit, args.out, jobs=args.jobs,
@@ -141,8 +147,10 @@ def run(args: argparse.Namespace) -> int:
                                     progress=not args.quiet and sys.stderr.isatty())
     finally:
         if client is not None:
-            client.close()
-            cluster.close()
+            with contextlib.suppress(Exception):  # a lost cluster: the logs already say so
+                client.close()
+                cluster.close()
+            shutil.rmtree(scratch, ignore_errors=True)
     results = [(o.task.log, o.summary, o.error) for o in outcomes]
     if args.junit:
         write_junit(args.junit, results)

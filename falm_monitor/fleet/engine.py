@@ -97,12 +97,13 @@ def one_line(err: BaseException) -> str:
 
 
 def _context():
-    """Return the forkserver context where there is one (fast, no threads), else spawn."""
-    methods = multiprocessing.get_all_start_methods()
-    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-    if "forkserver" in methods:
-        ctx.set_forkserver_preload(["falm_monitor.replay"])
-    return ctx
+    """Return the spawn context.
+
+    Not the forkserver, though its workers start faster: its listening socket lives in
+    a ``$TMPDIR/pymp-*`` folder that only the command removes, so a fleet killed with
+    SIGKILL left it behind; a spawned pool talks over pipes and leaves nothing there.
+    """
+    return multiprocessing.get_context("spawn")
 
 
 def _watch_fleet() -> None:
@@ -194,22 +195,78 @@ def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome
     return [outcomes[t.index] for t in tasks]
 
 
-def run_dask(tasks: list[Task], client, args: tuple, done: Callable[[Outcome], None]
-             ) -> list[Outcome]:
-    """Run the tasks on a Dask cluster through ``client`` (module docstring)."""
-    from distributed import as_completed
+#: a Dask cluster with no worker for this long fails the logs still pending (s)
+DASK_IDLE_S = 60.0
+NO_WORKERS = ("not run: the Dask cluster had no worker for {:.0f} s (all lost?); start "
+              "workers, or replay on this machine with --jobs")
+NO_SCHEDULER = "not run: the Dask scheduler was lost ({}); restart it and run the fleet again"
 
+
+def run_dask(tasks: list[Task], client, args: tuple, done: Callable[[Outcome], None],
+             idle_s: float | None = None) -> list[Outcome]:
+    """Run the tasks on a Dask cluster through ``client`` (module docstring).
+
+    The cluster is watched while tasks are pending: with no worker for ``idle_s``
+    (:data:`DASK_IDLE_S`), or once the scheduler cannot be reached, every pending
+    log fails with one line (the scheduler would hold its tasks forever), and
+    distributed's own logging of the lost connections is kept off the terminal.
+    """
+    import logging
+    import time
+
+    from distributed import wait as dask_wait
+
+    idle_s = DASK_IDLE_S if idle_s is None else idle_s
     work = args[-1]
-    futs = {client.submit(replay_task, t, *args, pure=False, retries=1): t for t in tasks}
+    loggers = [logging.getLogger(n) for n in ("distributed", "tornado")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:  # a lost worker or scheduler is our one line, not 58 of theirs
+        lg.setLevel(logging.CRITICAL)
     outcomes: dict[int, Outcome] = {}
-    for fut in as_completed(list(futs)):
-        t = futs[fut]
-        try:
-            outcomes[t.index] = Outcome(t, fut.result(), None, attempts_of(work, t.index))
-        except Exception as err:  # noqa: BLE001 - every failure is that log's outcome
-            msg = (LOST if type(err).__name__ == "KilledWorker" else one_line(err))
-            outcomes[t.index] = Outcome(t, None, msg, attempts_of(work, t.index))
+
+    def record(t: Task, summary, error) -> None:
+        outcomes[t.index] = Outcome(t, summary, error, attempts_of(work, t.index))
         done(outcomes[t.index])
+
+    try:
+        futs = {client.submit(replay_task, t, *args, pure=False, retries=1): t for t in tasks}
+        pending, idle_from = set(futs), None
+        while pending:
+            why = ""
+            try:
+                finished, left = dask_wait(list(pending), timeout=min(5.0, idle_s / 2),
+                                           return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                finished, left = set(), pending
+            except Exception as err:  # noqa: BLE001 - the connection to the scheduler
+                finished, left, why = set(), pending, NO_SCHEDULER.format(one_line(err))
+            pending = set(left)
+            for fut in finished:
+                try:
+                    record(futs[fut], fut.result(), None)
+                except Exception as err:  # noqa: BLE001 - every failure is that log's outcome
+                    record(futs[fut], None, LOST if type(err).__name__ == "KilledWorker"
+                           else one_line(err))
+            if pending and not finished and not why:
+                try:
+                    workers = len(client.scheduler_info().get("workers", {}))
+                except Exception as err:  # noqa: BLE001
+                    why = NO_SCHEDULER.format(one_line(err))
+                else:
+                    idle_from = None if workers else (idle_from or time.monotonic())
+                    if idle_from is not None and time.monotonic() - idle_from >= idle_s:
+                        why = NO_WORKERS.format(idle_s)
+            if why:
+                for fut in sorted(pending, key=lambda f: futs[f].index):
+                    record(futs[fut], None, why)
+                try:
+                    client.cancel(list(pending))
+                except Exception:  # noqa: BLE001 - the scheduler may be gone
+                    pass
+                pending = set()
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
     return [outcomes[t.index] for t in tasks]
 
 

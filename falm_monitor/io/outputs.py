@@ -23,6 +23,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from contextlib import suppress
 from pathlib import Path
 from types import TracebackType
@@ -195,10 +196,18 @@ class RunOutput:
         try:
             f.parent.mkdir(parents=True, exist_ok=True)
             sweep_stale(f.parent, f.name)
-            self._seen = _identity(f)
             self.path = _temp_dir(f, "part")
             (self.path / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
+            # until this run commits, ``final`` says it failed: a run killed with SIGKILL
+            # (no handler runs) leaves that, never an older run's results looking current
+            self._write_marker({"status": "failed", "complete": False, "error": (
+                f"the run started at {time.strftime('%Y-%m-%d %H:%M:%S')} (pid "
+                f"{os.getpid()}) did not finish: it was killed, or it is still running")})
+            self._seen = _identity(f)
         except OSError as err:
+            if self.path is not None:
+                with suppress(OSError):
+                    _remove(self.path)
             raise OutputError(f"cannot create output folder {f}: {os_problem(err)}") from None
         return self
 
@@ -259,20 +268,26 @@ class RunOutput:
         if self._taken():  # another run's results are there now: not ours to mark
             return
         marker = {**(details or {}), "status": "failed", "complete": False, "error": message}
-        tmp = None
         try:
-            tmp = _temp_dir(self.final, "part")
+            self._write_marker(marker)
+        except OSError:
+            # cannot even write the marker (a full disk): at least leave no old result
+            with suppress(OSError):
+                if self.final.exists() or self.final.is_symlink():
+                    _remove(self.final)
+
+    def _write_marker(self, marker: dict) -> None:
+        """Swap a folder holding only ``marker`` as summary.json in place of ``final``."""
+        tmp = _temp_dir(self.final, "part")
+        try:
             (tmp / RUN_MARK).write_text(_MARK_TEXT, encoding="utf-8")
             (tmp / "summary.json").write_text(json.dumps(marker, indent=2, default=str) + "\n",
                                               encoding="utf-8")
             self._swap(tmp)
         except OSError:
-            # cannot even write the marker (a full disk): at least leave no old result
             with suppress(OSError):
-                if tmp is not None:
-                    _remove(tmp)
-                if self.final.exists() or self.final.is_symlink():
-                    _remove(self.final)
+                _remove(tmp)
+            raise
 
 
 # -- indicators.csv --------------------------------------------------------------------

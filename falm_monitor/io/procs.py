@@ -131,3 +131,36 @@ def spawn_child(module: str, args: list[str], **popen) -> subprocess.Popen:
     """
     cmd = [sys.executable, "-c", _BOOT, str(os.getpid()), package_root(), module, *args]
     return subprocess.Popen(cmd, **popen)  # noqa: S603 - our own interpreter and module
+
+
+def private_tmp(prefix: str) -> Path:
+    """Return a new folder ``$TMPDIR/<prefix><pid>-*`` for this process's scratch files.
+
+    The folders such a prefix left by processes that are gone (killed before their
+    cleanup) are removed first (:func:`sweep_tmp`).
+    """
+    import tempfile
+
+    sweep_tmp(prefix)
+    return Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-"))
+
+
+def sweep_tmp(prefix: str) -> None:
+    """Remove ``$TMPDIR/<prefix><pid>-*`` entries whose process is gone."""
+    import shutil
+    import tempfile
+
+    for d in Path(tempfile.gettempdir()).glob(f"{prefix}*-*"):
+        pid = d.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            if d.is_dir():
+                shutil.rmtree(d, ignore_errors=True)
+            else:
+                d.unlink(missing_ok=True)
+        except OSError:  # alive, another user's: not ours to remove
+            continue
+
