@@ -18,6 +18,7 @@ incomplete. Results are written as a set (:class:`~falm_monitor.io.outputs.RunOu
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -61,9 +62,11 @@ def _phase_header(info) -> bool:
     return header_first(info.msgtype, text)
 
 
-def _fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTable
-                 ) -> Alignment:
+def fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTable
+                 ) -> tuple[Alignment, str]:
     """Fit ``align`` on the matched positions of the fit window (the whole overlap: 0).
+
+    Returns the fit and a warning on it ('': none, see :func:`start_after_fit`).
 
     ``chunks``: the log's first pass (:meth:`~.io.reading.ChunkTape.first`), read with
     the frame codes of ``frames``.
@@ -91,8 +94,36 @@ def _fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTa
             break
     ps = np.concatenate(pos_s) if pos_s else np.zeros((0, 3))
     pr = np.concatenate(pos_r) if pos_r else np.zeros((0, 3))
-    return fit_alignment(config.align, ps, pr, planar=config.planar,
-                         state_quat0=q0[0] if q0 else None, ref_quat0=q0[1] if q0 else None)
+    al = fit_alignment(config.align, ps, pr, planar=config.planar,
+                       state_quat0=q0[0] if q0 else None, ref_quat0=q0[1] if q0 else None)
+    return al, start_after_fit(al, ps[:20], pr[:20], config)
+
+
+def start_after_fit(alignment: Alignment, ps: np.ndarray, pr: np.ndarray,
+                    config: MonitorConfig) -> str:
+    """Return a warning when a fit over the whole run leaves the start beyond the limit.
+
+    A drifting estimate fitted end to end is wrong at both ends: its first states
+    land more than the divergence limit away and alarm from the start, by the fit,
+    not the flight. ``ps``, ``pr``: the first matched positions (unaligned state,
+    reference), weighed by the amplitude's position weights; '' when they are
+    within the limit, or the fit was of the start.
+    """
+    if config.align in (AlignMode.NONE, AlignMode.ORIGIN) or config.align_s > 0 or not len(ps):
+        return ""
+    pert = MonitorPipeline(config, clock=Clock.STAMP).perturbation
+    w = [wt for wt, lab in zip(pert.weights, pert.labels) if lab.startswith("position.")]
+    limit = math.exp(config.estimator.log_limit)
+    if not w or not math.isfinite(limit):
+        return ""
+    moved, _, _ = alignment.apply_batch(ps, None, None)
+    d = (moved - pr)[:, :len(w)] * np.asarray(w)
+    worst = float(np.sqrt((d * d).sum(axis=1)).max())
+    if worst <= limit:
+        return ""
+    return (f"--align {config.align} fitted over the whole run leaves its start "
+            f"{worst / max(w):.3g} m off (beyond the divergence limit, {limit:g} in dX units): "
+            "alarms at the start are the fit's; fit the start with --align-s (e.g. 10)")
 
 
 def _replay_into(src, chunks: Iterable[Chunk], plan: Plan, pipe: MonitorPipeline, out: Path,
@@ -246,7 +277,9 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
                                              pipe.perturbation.indices)
         if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
             tape = ChunkTape(src, config, plan, pipe.frames_table, pipe.perturbation.indices)
-            alignment = _fit_offline(tape.first(), config, pipe.frames_table)
+            alignment, note = fit_offline(tape.first(), config, pipe.frames_table)
+            if note:
+                src.notes.append(note)
             pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP,
                                    frames=pipe.frames_table)
             chunks = tape.second()

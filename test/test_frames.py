@@ -184,6 +184,77 @@ def test_alignment_recovers_a_known_offset_and_removes_false_alarms(tmp_path, ca
     assert line.split()[:2] == ["alignment", f"{mode}:"] and "residual" in line
 
 
+@pytest.mark.parametrize("components", ["position", "position,attitude"])
+def test_origin_alignment_is_evos_whatever_is_compared(tmp_path, capsys, components):
+    """evo's origin alignment: the first estimated pose onto the first true pose, rotation
+    included, also when only positions are compared (it ignored the rotation then)."""
+    t, ref, _st, q, vb = motion(n=1500, seed=5)
+    rng = np.random.default_rng(5)
+    rot = Rotation.from_rotvec([0.05, -0.08, 0.6])  # the estimator's frame against the truth
+    tr = np.array([3.0, -1.0, 0.5])
+    est = rot.apply(ref) + tr + 0.01 * rng.standard_normal(ref.shape)
+    est[0] = rot.apply(ref[0]) + tr
+    est_q = (rot * Rotation.from_quat(q)).as_quat()
+    bag = bag_of(tmp_path / "bag", t, est, est_q, vb, ref, q, "mocap",
+                 state_frame="odom_estimator")
+    rc, err = run([str(bag), "--out", str(tmp_path / "o"), "--state-topic", "/state",
+                   "--reference-topic", "/reference", "--components", components,
+                   "--tolerance", ",".join(f"{c}=0.1" for c in components.split(",")),
+                   "--align", "origin", "--quiet",
+                   "--amplitude-floor", "1.0"], capsys)
+    assert rc == 0, err
+    a = json.loads((tmp_path / "o" / "summary.json").read_text())["alignment"]
+    # evo (trajectory.align_origin): T = T_ref0 * inv(T_est0), independently here
+    r0, e0 = Rotation.from_quat(q[0]), Rotation.from_quat(est_q[0])
+    R = r0 * e0.inv()
+    np.testing.assert_allclose(Rotation.from_quat(a["rotation_xyzw"]).as_matrix(),
+                               R.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(a["translation"], ref[0] - R.apply(est[0]), atol=1e-8)
+    moved = R.apply(est) + (ref[0] - R.apply(est[0]))
+    assert np.sqrt(((moved - ref) ** 2).sum(axis=1).mean()) < 0.05  # the noise, no more
+    # the node's path (fitted as messages come) takes the same rotation
+    from rosbags.highlevel import AnyReader
+
+    from falm_monitor.config import MonitorConfig
+    from falm_monitor.core.frames import OnlineAligner
+    from falm_monitor.core.pipeline import Clock, MonitorPipeline
+
+    cfg = MonitorConfig(components=components.split(","), align="origin",
+                        state_type=ODOM, reference_type=ODOM)
+    pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
+    pipe.aligner = OnlineAligner(cfg)  # as the node sets it up
+    with AnyReader([bag]) as rd:
+        for conn, ts, raw in rd.messages():
+            m = rd.deserialize(raw, conn.msgtype)
+            (pipe.on_state if conn.topic == "/state" else pipe.on_reference)(m, ts * 1e-9)
+    np.testing.assert_allclose(Rotation.from_quat(pipe.alignment.quat).as_matrix(),
+                               R.as_matrix(), atol=1e-9)
+
+
+def test_a_whole_run_fit_that_leaves_the_start_off_says_so_and_names_align_s(tmp_path, capsys):
+    """A drifting estimate fitted end to end starts metres off: said, with --align-s."""
+    t, ref, _st, q, vb = motion(n=3000, seed=6)
+    rot = Rotation.from_rotvec([0.0, 0.0, 0.4])
+    tau = (t - t[0]) / (t[-1] - t[0])
+    drift = np.stack([30.0 * tau ** 2, 10.0 * tau, 0 * tau], axis=1)  # 30 m by the end
+    est = rot.apply(ref + drift) + np.array([2.0, 1.0, 0.0])
+    bag = bag_of(tmp_path / "bag", t, est, (rot * Rotation.from_quat(q)).as_quat(), vb, ref,
+                 q, "mocap", state_frame="odom_estimator")
+    args = ["--state-topic", "/state", "--reference-topic", "/reference", "--components",
+            "position", "--tolerance", "position=1", "--quiet", "--align", "se3"]
+    rc, err = run([str(bag), "--out", str(tmp_path / "w"), *args], capsys)
+    s = json.loads((tmp_path / "w" / "summary.json").read_text())
+    said = [w for w in s["warnings"] if "whole run" in w]
+    assert said and "--align-s" in said[0] and len(said[0]) <= 200, s["warnings"]
+    moved = Rotation.from_quat(s["alignment"]["rotation_xyzw"]).apply(est[:20]) + \
+        s["alignment"]["translation"]
+    off = float(np.linalg.norm(moved - ref[:20], axis=1).max())
+    assert off > 3.0 and f"{off:.3g} m off" in said[0]  # measured independently
+    rc, err = run([str(bag), "--out", str(tmp_path / "s"), *args, "--align-s", "10"], capsys)
+    s = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert not [w for w in s["warnings"] if "whole run" in w]
+
+
 def test_umeyama_against_a_direct_fit_and_degenerate_input():
     rng = np.random.default_rng(0)
     src = rng.normal(size=(50, 3))

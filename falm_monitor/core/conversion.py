@@ -43,7 +43,7 @@ from ..adapters.fields import NAVSATFIX, ODOMETRY, Fields, frame_name
 from ..adapters.geodesy import ENU_FRAME, geodetic_to_enu
 from ..adapters.rotations import quat_normalise, quat_normalise_batch, quat_rotate, rotate_batch
 from ..config import MonitorConfig
-from ..interfaces import TYPES, TimeSource, TwistFrame
+from ..interfaces import TYPES, AlignMode, TimeSource, TwistFrame
 
 #: which Fields attribute carries each component
 FIELD_OF = {"position": "pos", "velocity": "vel", "angular_rate": "rate", "array": "arr",
@@ -77,10 +77,12 @@ class RoleSpec:
         rotate = (msgtype == ODOMETRY and config.twist_frame == TwistFrame.CHILD
                   and "velocity" in comps)
         compared = tuple(FIELD_OF[c] for c in comps)
+        # origin alignment takes the first poses' rotation too (evo's), compared or not
+        orient = config.align == AlignMode.ORIGIN and "attitude" in info.provides
         return cls(role=role, msgtype=msgtype,
                    use_header=config.time_source == TimeSource.HEADER and info.header,
                    offset=config.state_time_offset_s if role == "state" else 0.0,
-                   needs_quat="attitude" in comps or rotate,
+                   needs_quat="attitude" in comps or rotate or orient,
                    checked=tuple(c for c in comps if c != "attitude"),
                    rotate_twist=rotate, navsat=msgtype == NAVSATFIX,
                    tf_child=getattr(config, f"{role}_tf_child"),

@@ -142,16 +142,34 @@ def check_frames(config: MonitorConfig, state_frame: str, ref_frame: str, tf: Tf
     if not rule.active:
         return
     target = rule.target or state_frame
-    for role, frame in (("state", state_frame), ("reference", ref_frame)):
+    for frame in (state_frame, ref_frame):
         if frame != target and not tf.can_transform(target, frame):
-            def nm(f: str) -> str:
-                return short(f) or "(empty)"
-
+            tail = (": no TF relates them: record /tf, --align se3 (--align-s N: fit the "
+                    "first N s), or --frame-policy ignore")
+            names = [config.state_topic, state_frame, config.reference_topic, ref_frame,
+                     *([target] if rule.target else [])]
+            # the line stays within 200 characters ('falm: error: ' included), whatever
+            # the names: they share what the words leave
+            words = len("falm: error: state  in frame '', reference  in ''") + len(tail) + (
+                len(" (target '')") if rule.target else 0)
+            st_t, st_f, rf_t, rf_f, *tg = [short(n, k) or "(empty)"
+                                           for n, k in zip(names, shares(names, 200 - words))]
             raise FrameError(
-                f"state frame '{nm(state_frame)}', reference '{nm(ref_frame)}'"
-                + (f" (target '{nm(target)}')" if rule.target else "")
-                + f": no TF in the log relates the {role}'s: record /tf, --align se3, or "
-                "--frame-policy ignore")
+                f"state {st_t} in frame '{st_f}', reference {rf_t} in '{rf_f}'"
+                + (f" (target '{tg[0]}')" if tg else "") + tail)
+
+
+def shares(names: list[str], budget: int, least: int = 8) -> list[int]:
+    """Return how many characters each name may keep so that together they fit ``budget``.
+
+    Short names keep all they have; the longer ones share what is left equally.
+    """
+    out = [0] * len(names)
+    left, todo = budget, sorted(range(len(names)), key=lambda i: len(names[i]))
+    for k, i in enumerate(todo):
+        out[i] = max(least, min(len(names[i]) or 7, left // (len(todo) - k)))
+        left -= out[i]
+    return out
 
 
 class OnlineAligner:

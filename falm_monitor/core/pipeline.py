@@ -29,7 +29,7 @@ from ..adapters.cdr import ABSENT_FIELDS, without_header
 from ..adapters.fields import Fields, stamp_s
 from ..config import MonitorConfig
 from ..estimator import Indicators, TransientEstimator
-from ..interfaces import TimeSource
+from ..interfaces import AlignMode, TimeSource
 from .align import NO_ALIGNMENT, Alignment
 from .association import Clock, HeldStates, is_expired, is_ready, lead_of, wait_of
 from .conversion import (
@@ -168,6 +168,8 @@ class MonitorPipeline:
         # which reference fields to interpolate: the perturbation's (velocity always,
         # for alpha_norm's speed)
         self.want = frozenset(FIELD_OF[k] for k in c.components) | {"vel"}
+        if c.align == AlignMode.ORIGIN:  # the first poses' rotation (core/align.py)
+            self.want |= {"quat"}
 
     # -- inputs ------------------------------------------------------------------------
     def _convert(self, msg, role: str, recv_t: float) -> tuple[Fields | None, str]:
