@@ -108,7 +108,7 @@ def test_slow_late_reference_the_old_rule_would_have_dropped_most(tmp_path, caps
     assert "association" in out and "1200 interpolated, 0 extrapolated" in out
 
 
-def mav_bag(path, base=0.0, n_truth=4000, seed=1):
+def mav_bag(path, base=0.0, n_truth=4000, seed=1, latency=0.03):
     """Truth at 200 Hz stamped in epoch time; an estimate at 20 Hz stamped ``base`` earlier.
 
     Both are received on the bag's one clock, with a few ms of transport lag.
@@ -122,7 +122,7 @@ def mav_bag(path, base=0.0, n_truth=4000, seed=1):
     sp = sp + 0.01 * rng.standard_normal(sp.shape)
     r_msgs = [(int(round((tr[k] + 0.002 + 0.001 * rng.random()) * 1e9)),
                odometry(TS2, tr[k], rp[k], vel=rv[k])) for k in range(len(tr))]
-    s_msgs = [(int(round((ts[k] + 0.03 + 0.01 * rng.random()) * 1e9)),
+    s_msgs = [(int(round((ts[k] + latency + 0.01 * rng.random()) * 1e9)),
                odometry(TS2, ts[k] - base, sp[k], vel=sv[k])) for k in range(len(ts))]
     write_bag2(path, {"/mav/estimate": (ODOM, s_msgs), "/vicon/mav": (ODOM, r_msgs)})
     return ts, sp, tr, rp
@@ -151,6 +151,62 @@ def test_any_time_offset_inside_the_overlap_interpolates_the_truth(tmp_path, cap
     np.testing.assert_allclose(got[:, 0], shifted[inside], rtol=0, atol=1e-6)
     want = np.linalg.norm((sp - interp(tr, rp, shifted))[inside] / 0.3, axis=1)
     np.testing.assert_allclose(np.exp(got[:, 1]), want, rtol=1e-6)
+
+
+def late_bag(path, stamp_shift, recv_delay):
+    """mav_bag's flight, the estimate stamped ``stamp_shift`` off and received ``recv_delay``
+    after its time (a batch estimator, a delayed link)."""
+    t0 = 1.7e9
+    tr = t0 + np.arange(4000) * 0.005
+    ts = t0 + 0.0021 + np.arange(400) * 0.05
+    rp, rv = circle(tr, t0)
+    sp, sv = circle(ts, t0)
+    r_msgs = [(int(round((tr[k] + 0.002) * 1e9)), odometry(TS2, tr[k], rp[k], vel=rv[k]))
+              for k in range(len(tr))]
+    s_msgs = [(int(round((ts[k] + recv_delay) * 1e9)),
+               odometry(TS2, ts[k] + stamp_shift, sp[k], vel=sv[k])) for k in range(len(ts))]
+    return write_bag2(path, {"/mav/estimate": (ODOM, s_msgs), "/vicon/mav": (ODOM, r_msgs)})
+
+
+@pytest.mark.parametrize(("shift", "delay"), [(3.0, 0.03), (3.0, 3.03), (0.0, 3.03),
+                                              (-3.0, 3.03)])
+def test_states_that_lag_their_references_need_no_hand_raised_buffer(tmp_path, capsys, shift,
+                                                                      delay):
+    """States received 3 s after their references, or stamped 3 s off and given the
+    offset: every one interpolated, the first ones too (reference_buffer_s is 2 s), on
+    the replay's path and the node's."""
+    bag = late_bag(tmp_path / "bag", shift, delay)
+    rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *MAV, "--time-offset",
+                         repr(-shift)], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["association"]["interpolated"] == s["n_samples"] == 400, s["n_rejected"]
+    from rosbags.highlevel import AnyReader
+
+    cfg = MonitorConfig(components=["position"], state_time_offset_s=-shift)
+    pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
+    rows = []
+    with AnyReader([bag]) as rd:
+        for conn, ts, raw in rd.messages():
+            m = rd.deserialize(raw, conn.msgtype)
+            rows += (pipe.on_state if conn.topic == "/mav/estimate" else pipe.on_reference)(
+                m, ts * 1e-9)
+    rows += pipe.flush()
+    assert len(rows) == 400 and not any(pipe.counters.unmatched().values())
+
+
+@pytest.mark.parametrize("latency", [0.03, 0.087, 0.25])
+def test_the_offset_hints_uncertainty_covers_its_error(tmp_path, capsys, latency):
+    """The estimate arrives ``latency`` s after its stamp, the truth 2 ms after its: the
+    receive lags alone are off by the difference; the hint says the real offset, within
+    the uncertainty it prints."""
+    base = 1_700_000_000.0 - 12.345
+    mav_bag(tmp_path / "bag", base=base, latency=latency)
+    rc, _, err = replay([str(tmp_path / "bag"), "--out", str(tmp_path / "o"), *MAV], capsys)
+    assert rc == 2, err
+    got = re.search(r"--time-offset (-?[0-9.]+) \(\+-([0-9.]+) s", err)
+    hint, unc = float(got.group(1)), float(got.group(2))
+    assert abs(hint - base) <= unc < 0.02, (hint - base, unc)
 
 
 def test_the_offset_hint_is_the_real_offset_and_absolute(tmp_path, capsys):

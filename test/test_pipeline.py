@@ -37,12 +37,13 @@ def quat_z(a):
     return (0.0, 0.0, math.sin(a / 2), math.cos(a / 2))
 
 
-def scenario(seed=0, loop=False, late=0.0, late_s=0.15, outlier=False):
+def scenario(seed=0, loop=False, late=0.0, late_s=0.15, outlier=False, first=0.0):
     """Interleaved (role, recv_time, raw) of a reference at 20 Hz and a state at 50 Hz.
 
     A fraction ``late`` of the states carry a stamp ``late_s`` before their slot
     (a delayed message: it arrives in its place, stamped earlier than the one before).
-    ``outlier``: one state in the middle stamped 1e8 s ahead (a clock error).
+    ``outlier``: one state in the middle stamped 1e8 s ahead (a clock error);
+    ``first``: the first state's stamp moved by this many seconds.
     """
     rng = np.random.default_rng(seed)
     msgs = []
@@ -59,6 +60,8 @@ def scenario(seed=0, loop=False, late=0.0, late_s=0.15, outlier=False):
         t = slot - late_s if is_late[k] and k > 10 else slot
         if outlier and k == 1500:
             t = slot + 1e8
+        if k == 0:
+            t += first
         grow = math.exp(0.6 * (slot - 50.0)) if slot > 50 else 0.0
         d = rng.normal(size=3) * 0.3 + np.array([grow, 0, 0])
         pos = (100.0 * t + d[0], 5.0 * t + d[1], 1000.0 - 2.0 * t + d[2])
@@ -185,6 +188,24 @@ def test_a_state_stamped_far_ahead_does_not_hold_the_states_behind_it():
     assert pipe_s.counters.samples == clean.counters.samples - 1
     lost, lost0 = (sum(p.counters.unmatched().values()) for p in (pipe_s, clean))
     assert lost == lost0 + 1
+
+
+@pytest.mark.parametrize("first", [100.0, 59.0, 10.0, -5.0, 1e8])
+def test_an_outlier_first_stamp_is_dropped_and_counted_alike_on_both_paths(first):
+    """The first state stamped far off: one state lost, one counted rejection, the same on
+    the node's path and the replay's, and the time base is the states' that follow."""
+    msgs = scenario(first=first)
+    pipe_s, rows = run_streaming(msgs)
+    pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
+    compare(rows, cols)
+    assert pipe_s.counters == pipe_v.counters
+    assert pipe_s.estimator.counters == pipe_v.estimator.counters
+    clean, clean_rows = run_streaming(scenario())
+    assert pipe_s.counters.samples == clean.counters.samples - 1
+    lost, lost0 = (sum(p.counters.unmatched().values()) + p.estimator.counters.rejected
+                   for p in (pipe_s, clean))
+    assert lost == lost0 + 1
+    assert rows[0].t == pytest.approx(10.024, abs=1e-9)  # the second state's stamp
 
 
 def test_reference_loop_takes_streaming_rules_too():

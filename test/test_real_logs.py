@@ -662,6 +662,41 @@ def test_no_topics_given_the_obvious_pairing_is_replayed_and_said(tmp_path, caps
     assert "--state-topic /a/pose --reference-topic /b/pose" in err
 
 
+def test_no_topics_given_the_pairing_chosen_names_the_others_and_the_refusals_name_it(
+        tmp_path, capsys):
+    """Two estimates against one truth (ORB-SLAM and S-PTAM): the one run is said with the
+    other; a frame refusal names the topics it compared; an empty bag is called empty."""
+    t, ref, vel, st = track(n=700)
+    pose = [(int(t[k] * 1e9), pose_stamped(TS2, t[k], ref[k])) for k in range(len(t))]
+    odom = [(int(t[k] * 1e9), odometry(TS2, t[k], st[k], vel=vel[k])) for k in range(len(t))]
+    bag = write_bag2(tmp_path / "bag", {
+        "/orb_slam/odom": ("nav_msgs/msg/Odometry", odom),
+        "/sptam/pose": ("geometry_msgs/msg/PoseStamped", pose[::2]),
+        "/ground_truth/pose": ("geometry_msgs/msg/PoseStamped", pose)})
+    rc, out, err = replay([str(bag), "--out", str(tmp_path / "o")], capsys)
+    assert rc == 0, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    note = next(w for w in s["warnings"] if w.startswith("no topics given"))
+    assert "comparing /orb_slam/odom (state) with /ground_truth/pose" in note
+    assert "also possible (state / reference): " in note
+    assert "/sptam/pose / /ground_truth/pose" in note
+    # frames that differ: the refusal says which pairing it compared
+    other = [(ns, pose_stamped(TS2, tt, p, frame="odom")) for (ns, _), tt, p in
+             zip(pose, t, ref)]
+    bag2 = write_bag2(tmp_path / "bag2", {"/robot/odom": ("nav_msgs/msg/Odometry", odom),
+                                          "/vicon/robot": ("geometry_msgs/msg/PoseStamped",
+                                                           other)})
+    rc, _, err = replay([str(bag2), "--out", str(tmp_path / "o2")], capsys)
+    assert rc == 2 and "state /robot/odom in frame 'map'" in err, err
+    assert "reference /vicon/robot in 'odom'" in err
+    assert len(err.rstrip("\n").replace(str(tmp_path), "")) <= 200
+    # a bag whose topics hold no message
+    empty = write_bag2(tmp_path / "empty", {"/a": ("nav_msgs/msg/Odometry", []),
+                                            "/b": ("geometry_msgs/msg/PoseStamped", [])})
+    rc, _, err = replay([str(empty), "--out", str(tmp_path / "o3")], capsys)
+    assert rc == 2 and "the log is empty: its 2 topic(s) hold no message" in err, err
+
+
 def test_a_state_without_velocity_is_not_compared_as_zero_velocity(tmp_path, capsys):
     """An estimate format that leaves the twist 0: refused with the components to compare."""
     t, ref, vel, st = track(n=400)

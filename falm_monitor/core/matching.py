@@ -180,8 +180,9 @@ def _trim_cuts(pipe: MonitorPipeline, T: np.ndarray, H: int, rf_g: FieldArrays,
     else:
         s_t = np.full(len(rf_g), t_prev)
     tr = T[H:]
-    use_ref = (s_t == -np.inf) | (s_t > tr)
-    cut = np.where(use_ref, tr, s_t) - pipe.config.reference_buffer_s
+    # reference.trim_cut on arrays: none drops out before the first state
+    cut = np.where(s_t > tr, tr, s_t) - pipe.config.reference_buffer_s
+    cut[s_t == -np.inf] = -np.inf
     return np.maximum.accumulate(cut)
 
 

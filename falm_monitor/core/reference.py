@@ -9,7 +9,7 @@ The node applies them message by message (:class:`ReferenceBuffer`,
   (``reference_backwards``, as after a bag loop). References more than
   ``reference_buffer_s`` before the newest reference, or before the newest
   state when the states lag the reference (a state log stamped behind it), drop
-  out; at most :data:`MAX_REFERENCES` are kept.
+  out, none before the first state; at most :data:`MAX_REFERENCES` are kept.
 * A rejected reference (NaN, bad quaternion, no fix) ends the history: the
   buffer is cleared, so no interpolation or extrapolation ever spans it; until
   the next good reference a state has none, and a state older than the first
@@ -64,9 +64,14 @@ def trim_cut(t_ref: float, t_state: float, keep_s: float) -> float:
     """Return the stamp below which references drop out when one stamped ``t_ref`` arrives.
 
     ``t_state`` is the newest state stamp so far (-inf before the first state):
-    a reference is kept while a state could still need it.
+    a reference is kept while a state could still need it. Before the first state
+    none drops out (up to :data:`MAX_REFERENCES`): how far the states lag the
+    references (a late estimator, a ``state_time_offset_s``) is not known yet, and
+    the first states would find their references gone.
     """
-    return (t_ref if t_state == -math.inf or t_state > t_ref else t_state) - keep_s
+    if t_state == -math.inf:
+        return -math.inf
+    return (t_ref if t_state > t_ref else t_state) - keep_s
 
 
 class ReferenceBuffer:

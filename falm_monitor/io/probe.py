@@ -39,6 +39,8 @@ class Probe:
     blank: dict = field(default_factory=dict)
     #: per role, the positions of the start and the end read (N, 3), for the planar check
     positions: dict = field(default_factory=dict)
+    #: per role, (stamps as logged, positions) of the start read: the offset's refinement
+    tracks: dict = field(default_factory=dict)
 
 
 def _stamps_frames(src: LogSource, config: MonitorConfig, plan: Plan, frames: FrameTable,
@@ -67,7 +69,10 @@ def _stamps_frames(src: LogSource, config: MonitorConfig, plan: Plan, frames: Fr
             lag = lag[np.isfinite(lag)]
         out[role] = (t, fr, lag)
         if good.pos is not None and len(good):
-            out.setdefault("pos", {})[role] = good.pos[np.isfinite(good.pos).all(axis=1)]
+            fin = np.isfinite(good.pos).all(axis=1) & np.isfinite(good.t)
+            out.setdefault("pos", {})[role] = good.pos[fin]
+            # the stamps as logged (without the offset given), for the offset's refinement
+            out.setdefault("track", {})[role] = (good.t[fin] - spec.offset, good.pos[fin])
         zeros[role] = {c for c, k in (("velocity", "vel"), ("angular_rate", "rate"))
                        if c in config.components and getattr(good, k) is not None
                        and len(good) >= 8 and not np.any(getattr(good, k))}
@@ -112,7 +117,8 @@ def probe(src: LogSource, config: MonitorConfig, plan: Plan, indices=(),
         if parts:
             pos[r] = np.concatenate(parts if tail is not head else parts[:1])
     return Probe(rng("state"), rng("reference"), head["state"][1], head["reference"][1], tf,
-                 period, lags, {r: v for r, v in blank.items() if v}, pos)
+                 period, lags, {r: v for r, v in blank.items() if v}, pos,
+                 head.get("track", {}))
 
 
 #: REP 103's suffix of camera frames: z forward, x right, y down
@@ -182,7 +188,56 @@ def offset_estimate(p: Probe) -> tuple[float, float] | None:
     def mad(x, m):
         return 1.4826 * float(np.median(np.abs(x - m)))
 
-    return ms - mr, math.hypot(mad(ls, ms), mad(lr, mr))
+    coarse, scatter = ms - mr, math.hypot(mad(ls, ms), mad(lr, mr))
+    fine = refine_offset(p, coarse)
+    return fine if fine is not None else (coarse, scatter)
+
+
+def refine_offset(p: Probe, coarse: float, reach: float = 0.5, steps: int = 500
+                  ) -> tuple[float, float] | None:
+    """Refine a receive-lag offset by the motion: the shift that lays the tracks on each other.
+
+    The lags' difference holds the two topics' latencies (an estimator's processing,
+    a link's delay), not only the clocks' offset: tens of milliseconds the lags'
+    scatter does not show. Within ``reach`` s of ``coarse``, the shift is the one
+    whose state positions, less their mean difference (frames apart by a
+    translation), lie closest to the reference's interpolated at the shifted stamps.
+    The uncertainty is the grid step combined with the residual over the speed.
+    None when the start does not move enough to tell (or too few samples overlap).
+    """
+    s, r = p.tracks.get("state"), p.tracks.get("reference")
+    if s is None or r is None or len(s[0]) < 8 or len(r[0]) < 8:
+        return None
+    order = np.argsort(r[0], kind="stable")
+    tr, pr = r[0][order], r[1][order]
+    ts, ps = s
+    dt = np.diff(tr)
+    step_ok = dt > 0
+    if not step_ok.any():
+        return None
+    speed = float(np.median(np.linalg.norm(np.diff(pr, axis=0)[step_ok], axis=1)
+                            / dt[step_ok]))
+    if not speed > 1e-3 or not (np.ptp(pr, axis=0).max() > 0.05):
+        return None
+    grid = coarse + np.linspace(-reach, reach, steps + 1)
+    cost = np.full(len(grid), np.inf)
+    for k, off in enumerate(grid):
+        t = ts + off
+        inside = (t >= tr[0]) & (t <= tr[-1])
+        if inside.sum() < 8:
+            continue
+        q = np.stack([np.interp(t[inside], tr, pr[:, i]) for i in range(pr.shape[1])], 1)
+        e = ps[inside] - q
+        e -= e.mean(axis=0)
+        cost[k] = float((e * e).sum(axis=1).mean())
+    best = int(np.argmin(cost))
+    if not np.isfinite(cost[best]) or best in (0, len(grid) - 1):
+        return None  # no minimum inside the reach: the motion does not tell
+    finite = cost[np.isfinite(cost)]
+    if not cost[best] < 0.25 * float(np.median(finite)):
+        return None  # a flat cost: nothing to choose by
+    step = 2.0 * reach / steps
+    return float(grid[best]), math.hypot(step, math.sqrt(cost[best]) / speed)
 
 
 def check_overlap(p: Probe, config: MonitorConfig) -> None:
@@ -212,4 +267,5 @@ def check_overlap(p: Probe, config: MonitorConfig) -> None:
                      f"{b[0]:.3f}..{b[1]:.3f} s; {fix} or --time-base receive")
 
 
-__all__ = ["Probe", "check_blank", "check_overlap", "offset_estimate", "probe"]
+__all__ = ["Probe", "check_blank", "check_overlap", "offset_estimate", "probe",
+           "refine_offset"]

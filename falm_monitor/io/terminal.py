@@ -51,6 +51,10 @@ def _intervals(kind: str, spans: list, key: str) -> list[str]:
             + [f"    (all {len(spans)}: summary.json {key}; per sample: indicators.csv level)"])
 
 
+#: the n_rejected reasons the estimator gives a state already compared (records.Counters)
+ESTIMATOR_REJECTIONS = ("nonfinite_t", "nonfinite_dx", "bad_length", "duplicate_t", "late_t")
+
+
 def format_summary(s: dict) -> str:
     """Return a terminal table of one log's summary (times in seconds since t_start)."""
     keys = ["alpha_max", "alpha_mean", "beta_max", "j_risk_mean_stable", "p_bound_mean_stable",
@@ -77,9 +81,16 @@ def format_summary(s: dict) -> str:
                      "of the log")
     a = s.get("association")
     if a:
+        # the estimator may still drop a compared state (a duplicate or late stamp): the
+        # counts then say so, and add up to the samples
+        later = a["interpolated"] + a["extrapolated"] - s.get("n_samples", 0)
+        why = ", ".join(f"{k}={v}" for k, v in s["n_rejected"].items()
+                        if v and k in ESTIMATOR_REJECTIONS)
         lines.append(f"  {'association':<26} {a['interpolated']} interpolated, "
                      f"{a['extrapolated']} extrapolated ({a['held']} held for the reference, "
-                     f"wait <= {a['wait_s']:g} s on the {a['clock']} clock)")
+                     f"wait <= {a['wait_s']:g} s on the {a['clock']} clock)"
+                     + (f"; {later} of them then rejected ({why}): {s['n_samples']} samples"
+                        if later > 0 else ""))
     rej = {k: v for k, v in s["n_rejected"].items() if v}
     if rej:
         lines.append("  no sample from: " + ", ".join(f"{k}={v}" for k, v in rej.items()))
