@@ -16,7 +16,9 @@ and the settings proposed:
 * ``warning_sigma``: half a sigma above the smallest that gives at most the
   chosen false-warning rate on the calibration logs.
 
-The logs are split: every ``1 / holdout``-th (sorted by path) is held out, and
+A log whose error grows within it, or is far larger than the others', is refused
+as not nominal (:func:`not_nominal` states the two rules). The logs are split:
+every ``1 / holdout``-th (sorted by path) is held out, and
 the achieved false-warning rates are reported on both parts with their 95 %
 upper bounds. Written to ``--out``: ``params.yaml`` (loads in the node and the
 replay as it is), ``calibration.json`` (every figure), ``calibration.html`` and
@@ -48,7 +50,7 @@ from .io.probe import check_overlap, probe
 from .io.reading import ChunkTape, open_source
 from .measure import nominal
 from .options import HelpFormatter, add_config_arguments, config_of
-from .replay import _fit_offline
+from .replay import fit_offline
 
 SIGMAS = nominal.SIGMAS
 
@@ -96,7 +98,7 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
         chunks = src.chunks(cfg, plan, pipe.frames_table, pipe.perturbation.indices)
         if cfg.align != AlignMode.NONE:  # the fit's chunks kept for the pass below
             tape = ChunkTape(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices)
-            pipe = MonitorPipeline(cfg, _fit_offline(tape.first(), cfg, pipe.frames_table),
+            pipe = MonitorPipeline(cfg, fit_offline(tape.first(), cfg, pipe.frames_table)[0],
                                    clock=Clock.STAMP, frames=pipe.frames_table)
             chunks = tape.second()
         ts, dxs, notes, last = [], [], list(src.notes), None
@@ -125,6 +127,40 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
         raise InputError(f"{log}: {int(ok.sum())} usable samples; calibrate needs at least "
                          "100 per log (check the topics with falm replay --list)")
     return Nominal(log, t[ok], dx[ok], cfg, list(pipe.perturbation.labels), notes)
+
+
+#: a nominal log's error does not grow: its RMS over the last tenth at most this many
+#: times its RMS over the first half, per component (stationary noise: about 1; a random
+#: walk's drift: about 2; a diverging error: orders of magnitude)
+GROWTH_LIMIT = 5.0
+#: nor is one log's error scale this many times the median of the others' (3 logs or more)
+SCALE_LIMIT = 5.0
+
+
+def not_nominal(logs: list[Nominal]) -> str:
+    """Return why a log is not nominal ('' when every one is): the two rules above."""
+    comps = _component_of(logs[0].labels)
+    for n in logs:
+        k = len(n.t)
+        for c in dict.fromkeys(comps):
+            cols = np.array(comps) == c
+            first = float(np.sqrt(np.mean(n.dx[: k // 2, cols] ** 2)))
+            last = float(np.sqrt(np.mean(n.dx[k - k // 10:, cols] ** 2)))
+            if last > GROWTH_LIMIT * first and last > 0:
+                return (f"{short(str(n.log), 60)} is not nominal: its {c} error grows "
+                        f"x{last / max(first, 1e-300):.3g} from its first half to its last "
+                        f"tenth (limit x{GROWTH_LIMIT:g}); calibrate on fault-free logs")
+    if len(logs) >= 3:
+        for c in dict.fromkeys(comps):
+            cols = np.array(comps) == c
+            rms = np.array([float(np.sqrt(np.mean(n.dx[:, cols] ** 2))) for n in logs])
+            for i, n in enumerate(logs):
+                others = float(np.median(np.delete(rms, i)))
+                if others > 0 and rms[i] > SCALE_LIMIT * others:
+                    return (f"{short(str(n.log), 60)} is not nominal: its {c} error is "
+                            f"x{rms[i] / others:.3g} the other logs' median (limit "
+                            f"x{SCALE_LIMIT:g}); calibrate on fault-free logs")
+    return ""
 
 
 def _component_of(labels: list[str]) -> list[str]:
@@ -269,6 +305,9 @@ def run(args: argparse.Namespace) -> int:
         if len(kinds) > 1:
             raise InputError("the logs differ in message types or dX elements: calibrate one "
                              "vehicle's logs together (same topics and types)")
+        why = not_nominal(logs)
+        if why:
+            raise InputError(why)
         cal_i, held_i = split(args.logs, args.holdout)
         cal, held = [logs[i] for i in cal_i], [logs[i] for i in held_i]
         stats = measure_logs(cal)

@@ -39,14 +39,16 @@ def ou(rng, n: int, sigma: float) -> np.ndarray:
     return lfilter([1.0], [1.0, -phi], z, axis=0, zi=phi * x0)[0]
 
 
-def nominal_bag(path: Path, seed: int) -> Path:
+def nominal_bag(path: Path, seed: int, grow: float = 0.0, scale: float = 1.0) -> Path:
+    """A nominal log; ``grow``: its position error grows as exp(grow t) (a fault), ``scale``:
+    its error that many times the others'."""
     rng = np.random.default_rng(seed)
     t = 1.7e9 + seed * 1000.0 + np.arange(int(DURATION * RATE)) / RATE
     a = 0.1 * (t - t[0])
     ref = np.stack([20 * np.cos(a), 20 * np.sin(a), np.full(len(t), 5.0)], axis=1)
     vel = np.stack([-2 * np.sin(a), 2 * np.cos(a), np.zeros(len(t))], axis=1)
-    st = ref + ou(rng, len(t), SIGMA["position"])
-    sv = vel + ou(rng, len(t), SIGMA["velocity"])
+    st = ref + scale * ou(rng, len(t), SIGMA["position"]) * np.exp(grow * (t - t[0]))[:, None]
+    sv = vel + scale * ou(rng, len(t), SIGMA["velocity"])
     ns = np.round(t * 1e9).astype(np.int64)
     s = [(int(ns[k] + 2e6), odometry(TS2, t[k], st[k], vel=sv[k])) for k in range(len(t))]
     r = [(int(ns[k] + 1e6), odometry(TS2, t[k], ref[k], vel=vel[k])) for k in range(len(t))]
@@ -210,3 +212,16 @@ def test_a_failed_rerun_leaves_no_older_params_file_looking_current(calibrated, 
     assert rc == 2 and err.count("\n") == 1, err
     assert not (again / "params.yaml").exists()
     assert json.loads((again / "summary.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize(("grow", "scale", "rule"), [(0.01, 1.0, "grows x"),
+                                                      (0.0, 20.0, "the other logs' median")])
+def test_a_log_that_is_not_nominal_is_refused_by_its_rule(calibrated, tmp_path, capsys, grow,
+                                                          scale, rule):
+    logs, _, _ = calibrated
+    bad = nominal_bag(tmp_path / "bad", 9, grow=grow, scale=scale)
+    rc = main(["calibrate", *map(str, logs[:3]), str(bad), *ARGS, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "bad is not nominal" in err and rule in err, err
+    assert len(err.rstrip("\n")) <= 200  # the path cut in the middle
+
