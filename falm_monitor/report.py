@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FalmError
+from .errors import FalmError, short
 from .options import HelpFormatter
 
 FIGURES = [  # (file stem, column, y label, paper figure)
@@ -69,7 +69,8 @@ def load_run(path: Path) -> Run:
     csv_path, js = path / "indicators.csv", path / "summary.json"
     marker = _failed(js)
     if marker is not None:
-        raise ReportError(f"{path}: the replay failed ({marker}): nothing to draw")
+        raise ReportError(f"{short(str(path), 50)}: the replay failed ({short(marker, 100)}):"
+                          " nothing to draw")
     if not csv_path.exists() or not js.exists():
         raise ReportError(f"{path}: not a replay output (needs indicators.csv and "
                           "summary.json; run `falm replay` first)")

@@ -21,6 +21,7 @@ SIGTERM from Linux when the session dies, even by SIGKILL.
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -166,15 +167,65 @@ def pytest_configure(config):
 
 
 MATRIX: dict[str, int] = {"tried": 0, "survived": 0}
+#: per fault class (the test function), [cases, survived]
+CLASSES: dict[str, list[int]] = {}
+#: every refusal line the command line printed in this session: (length, line)
+REFUSALS: list[tuple[int, str]] = []
+_TMP = re.compile(r"/tmp/pytest-of-[^/]+/pytest-\d+/[^/ ]+")
 
 
 def pytest_runtest_logreport(report):
     if report.when == "call" and "faultmatrix" in report.keywords:
         MATRIX["tried"] += 1
         MATRIX["survived"] += report.passed
+        c = CLASSES.setdefault(report.nodeid.split("::")[-1].split("[")[0], [0, 0])
+        c[0] += 1
+        c[1] += report.passed
+    if report.when == "teardown":  # (from the workers too, under xdist)
+        for key, value in report.user_properties:
+            if key == "refusal_lines":
+                REFUSALS.extend((n, line) for n, line in value)
+
+
+@pytest.fixture(autouse=True)
+def _measure_refusals(monkeypatch, request):
+    """Measure every ``falm: error:`` line a command prints, less the test's own folder.
+
+    A line over 200 characters fails the test that printed it (the rule: one line,
+    the problem and the fix), so every refusal path the suite walks is measured, not
+    only those a test asserts on; the session's end reports the count and the longest.
+    """
+    import falm_monitor.cli as cli_mod
+    import falm_monitor.errors as errors
+
+    seen: list[tuple[int, str]] = []
+
+    def recording(text: str, _real=errors.escaped) -> str:
+        out = _real(text)
+        line = _TMP.sub("", out if out.startswith("falm: error:") else f"falm: error: {out}")
+        seen.append((len(line), line))
+        return out
+
+    monkeypatch.setattr(cli_mod, "escaped", recording)
+    fleet = sys.modules.get("falm_monitor.fleet.cli")
+    if fleet is not None:
+        monkeypatch.setattr(fleet, "escaped", recording)
+    yield
+    request.node.user_properties.append(("refusal_lines", seen))
+    over = [line for n, line in seen if n > 200]
+    if over:
+        pytest.fail(f"a refusal line of {len(over[0])} characters (over 200): {over[0]}")
 
 
 def pytest_terminal_summary(terminalreporter):
     if MATRIX["tried"]:
         terminalreporter.write_line(f"fault matrix: {MATRIX['tried']} cases tried, "
                                     f"{MATRIX['survived']} survived")
+        if os.environ.get("HYPOTHESIS_PROFILE") == "fuzz":  # make fuzz: each class
+            for name, (n, ok) in sorted(CLASSES.items()):
+                terminalreporter.write_line(f"  {name}: {n} cases, {ok} survived")
+    if REFUSALS:
+        longest = max(REFUSALS)
+        terminalreporter.write_line(
+            f"refusal lines: {len(REFUSALS)} printed ({len({ln for _, ln in REFUSALS})} "
+            f"distinct), the longest {longest[0]} characters (at most 200, each checked)")

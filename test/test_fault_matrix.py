@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -281,6 +282,25 @@ def test_stamps_out_of_order_are_rules_not_resets(tmp_path, capsys, shape):
         assert s["time_jumps_back"] == 1
 
 
+@pytest.mark.parametrize("shape", ["duplicate", "late"])
+def test_the_association_line_adds_up_to_the_samples(tmp_path, capsys, shape):
+    """States compared, then dropped by the estimator (a duplicate or late stamp): the
+    terminal's association line says how many, so its counts add up to the samples."""
+    log = _stamp_log(tmp_path / "log", shape)
+    rc, _ = run([str(log), "--out", str(tmp_path / "o"), *[a for a in ARGS if a != "--quiet"]],
+                capsys)
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    a = s["association"]
+    from falm_monitor.io.terminal import format_summary
+
+    line = next(ln for ln in format_summary(s).splitlines()
+                if ln.lstrip().startswith("association"))
+    nums = [int(x) for x in re.findall(r"(\d+) (?:interpolated|extrapolated|of them)", line)]
+    assert rc == 0 and nums[:2] == [a["interpolated"], a["extrapolated"]], line
+    assert nums[0] + nums[1] - nums[2] == s["n_samples"] and nums[2] > 0, line
+    assert f": {s['n_samples']} samples" in line
+
+
 # -- hostile configurations --------------------------------
 HOSTILE = [
     ["--set", "growth_condition=p_bound", "--set", "p_max=1.0"],
@@ -345,3 +365,77 @@ def test_killed_part_way_leaves_no_process_and_no_lie(tmp_path, capsys, long_log
     rc, err = run([str(long_log), "--out", str(out), "--overwrite", *ARGS], capsys)
     assert_truthful(rc, err, out, tmp_path)
     assert rc == 0, err
+
+
+# -- the edges of the API: values that are not real numbers ------------------------------------
+NOT_REAL_VALUES = [1j, 1 + 0j, 10**400, -(10**400), "a", None, b"x", object(), [1.0, 2.0]]
+
+
+def _id(v) -> str:  # the same on every xdist worker (an object's repr has its address)
+    return type(v).__name__ if isinstance(v, object) and type(v) is object else repr(v)[:12]
+
+
+def _measure_functions():
+    import inspect
+
+    import falm_monitor.measure as m
+
+    for name in m.__all__:
+        f = getattr(m, name)
+        if not inspect.isfunction(f):
+            continue
+        req = [p for p in inspect.signature(f).parameters.values()
+               if p.default is p.empty and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        if any(p.annotation in ("VectorField", "Sequence[VectorField]") for p in req):
+            continue  # takes a vector field: called with arrays it builds itself
+        yield name, f, req
+
+
+@pytest.mark.parametrize("value", NOT_REAL_VALUES, ids=_id)
+def test_every_analysis_function_refuses_what_is_not_real_in_one_line(value):
+    """Complex, an int beyond float, text, None, an object, in any argument: MeasureError
+    (a ValueError) of one short line, never a TypeError or OverflowError from inside."""
+    from falm_monitor.measure import MeasureError
+
+    tried = 0
+    for name, f, req in _measure_functions():
+        for i in range(len(req)):
+            args = [np.eye(2) if p.name == "A" else [("x", 0.1, 1.0)] if p.name == "designs"
+                    else np.ones(2) if p.name in ("x", "dx") else 1.0 for p in req]
+            args[i] = value
+            try:
+                f(*args)
+            except MeasureError as err:
+                assert "\n" not in str(err) and len(str(err)) <= 200, (name, str(err))
+            except Exception as err:  # noqa: BLE001 - the defect this test is for
+                pytest.fail(f"{name}(arg {i} = {value!r}) raised {type(err).__name__}: {err}")
+            tried += 1
+    assert tried >= 20
+
+
+@pytest.mark.parametrize("value", NOT_REAL_VALUES[:-1] + [float("nan"), float("inf"), 1e308],
+                         ids=_id)
+def test_the_streaming_update_never_raises_and_the_batch_refuses_types_in_one_line(value):
+    from falm_monitor.config import EstimatorConfig
+    from falm_monitor.estimator import TransientEstimator, estimate_batch
+
+    cfg = EstimatorConfig()
+    e = TransientEstimator(cfg)
+    for k in range(30):
+        e.update(k * 0.1, [1.0, 2.0], 1.0)
+    before = e.counters.rejected
+    for args in ((3.1, [1.0, 2.0], value), (value, [1.0, 2.0], 1.0), (3.2, [value, 1.0], 1.0),
+                 (3.3, value, 1.0)):
+        e.update(*args)  # counted, never raised
+    # a bad stamp, element and vector each rejected (1e308 is a fine value, but not a
+    # vector); the speed is optional: a bad one is counted apart and the sample kept
+    assert e.counters.rejected == before + (1 if value == 1e308 else 3)
+    for which in range(3):
+        arrs = [np.arange(10.0), np.ones((10, 2)), np.ones(10)]
+        a = np.array(arrs[which], dtype=object)
+        a.flat[3] = value
+        arrs[which] = a
+        try:
+            estimate_batch(arrs[0], arrs[1], cfg, speed=arrs[2])
+        except ValueError as err:
+            assert "\n" not in str(err) and len(str(err)) <= 200

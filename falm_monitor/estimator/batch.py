@@ -27,18 +27,33 @@ _SIGNIFICANT = Cause.SIGNIFICANT
 _Hist = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
+def _real(name: str, a) -> np.ndarray:
+    """Return ``a`` as floats; ValueError in one line when it is not real numbers.
+
+    A complex array is refused (the cast would drop its imaginary part), and so are
+    text, None and integers beyond the float range in an object array: a usage
+    error, where a bad *value* (NaN, inf) is data, counted and rejected by the step.
+    """
+    try:
+        arr = np.asarray(a)
+        if np.iscomplexobj(arr):
+            raise TypeError
+        return arr if arr.dtype == np.float64 else arr.astype(float)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{name} must be an array of real numbers (not complex, text or "
+                         "an integer beyond the float range)") from None
+
+
 def _check_shapes(t, dx, speed) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    if any(np.iscomplexobj(a) for a in (t, dx, speed) if a is not None):
-        raise ValueError("t, dx and speed must be real (a complex array would lose its "
-                         "imaginary part)")
-    t = np.asarray(t, dtype=float).reshape(-1)
-    dx = np.asarray(dx, dtype=float)
+    t, dx, speed = (None if a is None else _real(name, a)
+                    for name, a in (("t", t), ("dx", dx), ("speed", speed)))
+    t = t.reshape(-1)
     if dx.ndim == 1 and len(t) == len(dx):
         dx = dx[:, None]
     if dx.ndim != 2 or dx.shape[0] != t.shape[0]:
         raise ValueError(f"dx must have shape (N, n) with N = len(t) = {len(t)}, got {dx.shape}")
     if speed is not None:
-        speed = np.asarray(speed, dtype=float).reshape(-1)
+        speed = speed.reshape(-1)
         if speed.shape != t.shape:
             raise ValueError(f"speed must have shape ({len(t)},), got {speed.shape}")
     return t, dx, speed

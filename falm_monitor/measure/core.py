@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..errors import FalmError
+from ..errors import FalmError, short
 
 VectorField = Callable[[np.ndarray], np.ndarray]
 
@@ -22,21 +22,40 @@ class MeasureError(FalmError, ValueError):
 
 
 # -- input checks ---------------------------------------------------------------------
+#: what converting a value that is not a real number raises: text, None, complex, an int
+#: beyond the float range
+NOT_REAL = (TypeError, ValueError, OverflowError)
+
+
+def as_real(name: str, a) -> np.ndarray:
+    """Return ``a`` as a float array; MeasureError naming it when it is not real numbers.
+
+    Complex values are refused, not cast (numpy would drop the imaginary part).
+    """
+    try:
+        arr = np.asarray(a)
+        if np.iscomplexobj(arr):
+            raise TypeError
+        return arr if arr.dtype == np.float64 else arr.astype(float)
+    except NOT_REAL:
+        raise MeasureError(f"{name} must be real numbers, got {short(repr(a), 40)}") from None
+
+
 def _check_p(p: float) -> float:
     try:
+        if isinstance(p, complex):
+            raise TypeError
         p = float(p)
-    except (TypeError, ValueError):
-        raise MeasureError(f"p must be a number >= 1 or inf, got {p!r}") from None
+    except NOT_REAL:
+        raise MeasureError(f"p must be a number >= 1 or inf, got {short(repr(p), 40)}") \
+            from None
     if not p >= 1.0:  # also refuses NaN
         raise MeasureError(f"p must be >= 1 (or inf), got {p!r}")
     return p
 
 
 def _as_finite(name: str, a, ndim_min: int = 1) -> np.ndarray:
-    try:
-        arr = np.asarray(a, dtype=float)
-    except (TypeError, ValueError):
-        raise MeasureError(f"{name} must be an array of numbers") from None
+    arr = as_real(name, a)
     if arr.ndim < ndim_min:
         raise MeasureError(f"{name} must have at least {ndim_min} dimension(s), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -54,7 +73,9 @@ def _square(A) -> np.ndarray:
 def vector_norm(x: np.ndarray, p: float) -> np.ndarray:
     """l_p norm over the last axis (scaled, so no overflow)."""
     p = _check_p(p)
-    a = np.abs(np.asarray(x, dtype=float))
+    a = np.abs(as_real("x", x))
+    if a.ndim < 1 or a.shape[-1] == 0:
+        raise MeasureError(f"x must have at least one element on its last axis, got {a.shape}")
     m = a.max(axis=-1)
     if math.isinf(p):
         return m

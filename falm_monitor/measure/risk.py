@@ -12,8 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import short
 from ..estimator.rules import risk_batch
-from .core import MeasureError, VectorField, norm_constants
+from .core import NOT_REAL, MeasureError, VectorField, as_real, norm_constants
 from .sup import Region, fa_measure_sup, lipschitz_estimate
 
 
@@ -28,10 +29,11 @@ def transient_parameters(mu_f: float, lipschitz_b: Sequence[float] | float, p: f
     alpha is inf: the bound does not exist in that norm.
     """
     c_p, k_p = norm_constants(p)
-    mu_f = float(mu_f)
-    if not math.isfinite(mu_f):
-        raise MeasureError(f"mu_f must be finite, got {mu_f!r}")
-    ls = np.atleast_1d(np.asarray(lipschitz_b, dtype=float))
+    m = as_real("mu_f", mu_f)
+    if m.ndim or not math.isfinite(float(m)):
+        raise MeasureError(f"mu_f must be one finite number, got {short(repr(mu_f), 40)}")
+    mu_f = float(m)
+    ls = np.atleast_1d(as_real("lipschitz_b", lipschitz_b))
     if ls.ndim != 1 or not np.all(np.isfinite(ls)) or np.any(ls < 0):
         raise MeasureError("lipschitz_b must be finite non-negative constants L_{b_j}")
     s2 = float(np.sum(ls * ls))
@@ -71,8 +73,14 @@ def chernoff_bound(alpha, beta, horizon) -> np.ndarray | float:
 
 def _risk_inputs(alpha, beta, horizon) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Broadcast and check: no NaN, beta and horizon not negative."""
-    a, b, h = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (alpha, beta,
-                                                                          horizon)))
+    try:
+        a, b, h = np.broadcast_arrays(*(as_real(n, v) for n, v in (
+            ("alpha", alpha), ("beta", beta), ("horizon", horizon))))
+    except ValueError as err:
+        if isinstance(err, MeasureError):
+            raise
+        raise MeasureError(f"alpha, beta and horizon do not broadcast together ({err})"
+                           ) from None
     if np.isnan(a).any() or np.isnan(b).any() or np.isnan(h).any():
         raise MeasureError("alpha, beta and horizon must not be NaN")
     if (b < 0).any() or (h < 0).any():
@@ -102,11 +110,20 @@ def rank_designs(designs: Mapping[str, tuple[float, float]] | Iterable[tuple[str
     first; every ``alpha > 0`` design ranks below every contracting one (its bound
     is 1 whatever J_risk says), larger alpha worse; ties by larger J_risk.
     """
-    items = list(designs.items()) if isinstance(designs, Mapping) else [
-        (n, (a, b)) for n, a, b in designs]
+    try:
+        items = list(designs.items()) if isinstance(designs, Mapping) else [
+            (n, (a, b)) for n, a, b in designs]
+        items = [(name, a, b) for name, (a, b) in items]
+    except NOT_REAL:
+        raise MeasureError("designs must map each name to (alpha, beta), or be (name, alpha, "
+                           "beta) rows") from None
+    h = as_real("horizon", horizon)
+    if h.ndim:
+        raise MeasureError(f"horizon must be one number, got shape {h.shape}")
     rows = []
-    for name, (a, b) in items:
-        a, b = float(a), float(b)
+    for name, a, b in items:
+        a, b = (float(v) if not v.ndim else math.nan for v in (
+            as_real(f"{name}: alpha", a), as_real(f"{name}: beta", b)))
         rows.append((str(name), a, b, float(risk_index(a, b)), float(chernoff_bound(a, b,
                                                                                     horizon))))
 
@@ -124,6 +141,12 @@ def format_design_table(rows: Sequence[DesignRow]) -> str:
     """Return a plain-text table of :func:`rank_designs` rows."""
     head = f"{'rank':>4}  {'design':<20} {'alpha':>11} {'beta':>11} {'J_risk':>11} {'p_bound':>10}"
     lines = [head, "-" * len(head)]
+    try:
+        rows = list(rows)
+    except TypeError:
+        raise MeasureError("rows must be rank_designs' DesignRow list") from None
+    if not all(isinstance(r, DesignRow) for r in rows):
+        raise MeasureError("rows must be rank_designs' DesignRow list")
     for r in rows:
         lines.append(f"{r.rank:>4}  {r.name:<20} {r.alpha:>11.4g} {r.beta:>11.4g} "
                      f"{r.j_risk:>11.4g} {r.p_bound:>10.4g}")
