@@ -151,7 +151,7 @@ class _Monitor(NodeParameters):
         c = self.config
         qos = self._input_qos((c.state_topic, c.reference_topic))
         self._rates = {"state": InputRate(), "reference": InputRate()}
-        self._rate_marks: dict[str, tuple[int, int]] = {}  # at the last /diagnostics
+        self._rate_marks: dict[str, tuple[int, int, int]] = {}  # at the last /diagnostics
         self._carried: dict = {}  # counters of the pipelines before a parameter change
         self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
         self._busy_since = self._started = time.perf_counter()
@@ -370,9 +370,12 @@ class _Monitor(NodeParameters):
                   ("frame_mismatch", "no_transform") else pipe.last_reason)
         lost = {}
         for role, rate in self._rates.items():  # this period's share of messages lost
-            r0, d0 = self._rate_marks.get(role, (0, 0))
-            lost[role] = loss_fraction(rate.received - r0, rate.dropped - d0)
-            self._rate_marks[role] = (rate.received, rate.dropped)
+            # by the stamps' gaps (a queue overflowed here) or by the middleware's own
+            # count (message_lost: lost before the queue), whichever saw more
+            r0, d0, m0 = self._rate_marks.get(role, (0, 0, 0))
+            m = self._lost.get(role, 0)
+            lost[role] = loss_fraction(rate.received - r0, max(rate.dropped - d0, m - m0))
+            self._rate_marks[role] = (rate.received, rate.dropped, m)
         st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
                             ages["reference"], reason, pipe.aligner, since_sample, lost)
         busy = self._busy_s / max(wall - self._busy_since, 1e-9)
