@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from falm_monitor.config import (
@@ -233,3 +234,42 @@ def test_a_tolerance_for_a_component_left_out_is_refused(tmp_path, capsys):
                "--tolerance", "position=1,attitude=0.1"])
     err = capsys.readouterr().err
     assert rc == 2 and "attitude, which --components (position) leaves out" in err, err
+
+
+def _pv(weights):
+    from falm_monitor.config import MonitorConfig
+
+    return MonitorConfig(components=["position", "velocity"]).with_values(weights=weights)
+
+
+@pytest.mark.parametrize(("matrix", "words"), [
+    (np.full((6, 6), np.nan), "NaN"),
+    (np.where(np.eye(6) > 0, 1.0, np.inf), "inf"),
+    (np.ones((6, 6)), "not positive definite"),
+    (np.eye(6) + np.diag(np.ones(5), 1) - np.diag(np.ones(5), -1) * 0.5, "neither symmetric"),
+    (np.triu(np.ones((6, 6))) - 2 * np.eye(6), "positive diagonal"),
+    (np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 1e-9]) + np.triu(np.full((6, 6), 1e-3), 1),
+     "condition number"),
+])
+def test_a_weight_matrix_that_is_no_whitening_is_refused_in_one_line(matrix, words):
+    from falm_monitor.config import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        _pv(np.asarray(matrix).ravel().tolist())
+    assert words in str(e.value) and "\n" not in str(e.value) and len(str(e.value)) <= 200
+
+
+def test_a_weight_matrix_of_the_wrong_size_names_the_forms_and_nan_in_any_entry_is_refused():
+    from falm_monitor.config import ConfigError, weight_matrix
+
+    with pytest.raises(ConfigError, match="nor a 6x6 matrix"):
+        _pv([1.0] * 35)
+    good = np.eye(6)
+    good[0, 3] = good[3, 0] = 0.3
+    assert weight_matrix(_pv(good.ravel().tolist())) is not None
+    assert weight_matrix(_pv(np.diag(np.arange(1.0, 7.0)).ravel().tolist())) is None  # diagonal
+    for k in range(36):  # NaN in every entry
+        bad = good.ravel().copy()
+        bad[k] = np.nan
+        with pytest.raises(ConfigError, match="NaN"):
+            _pv(bad.tolist())

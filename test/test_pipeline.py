@@ -155,6 +155,42 @@ def test_streaming_pipeline_equals_vectorised(chunk):
     assert any(e.kind == "raised" for e in events)
 
 
+def _spd_whitening(n: int, seed: int = 3) -> list[float]:
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n, n))
+    e, v = np.linalg.eigh(a @ a.T / n + 0.5 * np.eye(n))
+    return ((v / np.sqrt(e)) @ v.T).ravel().tolist()  # S^(-1/2) of an SPD S
+
+
+@pytest.mark.parametrize("form", ["symmetric", "triangular"])
+def test_a_full_weight_matrix_gives_the_same_bits_on_both_paths(form):
+    """W (9x9) on the scenario (a bad quaternion, a reference outage, a divergence): the
+    node's path and the replay's make the same samples, counters and events (W itself
+    is applied in the same order on both: config.weights.matvec)."""
+    w = np.array(_spd_whitening(9)).reshape(9, 9)
+    if form == "triangular":
+        w = np.linalg.inv(np.linalg.cholesky(np.linalg.inv(w @ w)))  # inverse Cholesky factor
+        w = np.linalg.inv(np.linalg.cholesky(np.linalg.inv(w.T @ w)))
+    cfg = CFG.with_values(weights=w.ravel().tolist())
+    msgs = scenario()
+    pipe_s, rows = run_streaming(msgs, cfg=cfg)
+    pipe_v, cols, events = run_vectorised(msgs, cfg=cfg, chunk=700)
+    assert pipe_s.perturbation.matrix is not None
+    np.testing.assert_array_equal([r.t for r in rows], cols["t"])
+    compare(rows, cols)  # within the paths' stated tolerance (the attitude error's rounding)
+    assert pipe_s.counters == pipe_v.counters
+    assert pipe_s.estimator.pop_events() == events and any(e.kind == "raised" for e in events)
+
+
+def test_a_diagonal_matrix_is_the_per_element_weights_to_the_bit():
+    per = [1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 100.0, 100.0, 100.0]
+    a = run_vectorised(scenario(), cfg=CFG.with_values(weights=per), chunk=700)[1]
+    b = run_vectorised(scenario(), cfg=CFG.with_values(weights=np.diag(per).ravel().tolist()),
+                       chunk=700)[1]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], k)
+
+
 @pytest.mark.parametrize("late", [0.01, 0.05])
 def test_late_states_are_dropped_and_counted_the_window_goes_on(late):
     """A state stamped 0.15 s before the one before it is out of order, not a clock reset."""

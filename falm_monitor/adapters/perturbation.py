@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import ConfigError, MonitorConfig, element_weights
+from ..config import ConfigError, MonitorConfig, element_weights, weight_matrix
+from ..config.weights import matvec, matvec_batch
 from ..interfaces import COMPONENTS, TYPES
 from .fields import Fields
 from .rotations import (
@@ -31,6 +32,10 @@ _PLANAR_AXES = {"position": "xy", "velocity": "xy", "attitude": ("yaw",),
 
 class Perturbation:
     """``dX = W (state - reference)`` for the configured components.
+
+    W is diagonal (``weights`` per element) or a full matrix (``weights`` with n*n
+    values: :func:`~falm_monitor.config.weight_matrix`), applied by one rule on both
+    paths (:func:`~falm_monitor.config.weights.matvec` and its batch twin).
 
     Raises ConfigError at construction when a component is not carried by the
     state or the reference type, or the weights do not fit.
@@ -53,8 +58,10 @@ class Perturbation:
         self.indices = tuple(int(i) for i in config.array_indices)
         full = element_weights(config)
         self.dim = len(full)
-        self.weights = tuple(full)
+        self.weights = tuple(full)  # per element (a full matrix: its diagonal)
         self.weight_array = np.array(full)
+        W = weight_matrix(config)  # None: the per-element form (a diagonal matrix too)
+        self.matrix = None if W is None else tuple(tuple(float(v) for v in row) for row in W)
         axes = _PLANAR_AXES if self.planar else _AXES
         self.labels = [f"{c}[{i}]" if c == "array" else f"{c}.{a}"
                        for c in comps
@@ -80,6 +87,8 @@ class Perturbation:
                     out.extend((a[0] - b[0], a[1] - b[1]))
             else:
                 out.extend(x - y for x, y in zip(a, b))
+        if self.matrix is not None:
+            return matvec(self.matrix, out)
         return [v * wi for v, wi in zip(out, self.weights)]
 
     def vectors(self, s: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> np.ndarray:
@@ -98,4 +107,7 @@ class Perturbation:
             if planar and c != "array":
                 d = d[:, 2:3] if c == "angular_rate" else d[:, :2]
             cols.append(d)
-        return np.concatenate(cols, axis=1) * self.weight_array
+        raw = np.concatenate(cols, axis=1)
+        if self.matrix is not None:
+            return matvec_batch(self.matrix, raw)
+        return raw * self.weight_array

@@ -36,12 +36,12 @@ from .schema import (
     GROWTH_CONDITIONS,
     EstimatorConfig,
     MonitorConfig,
-    element_weights,
     parameter_specs,
-    reach_of,
 )
+from .weights import MAX_CONDITION, element_weights, reach_of, weight_matrix
 
-__all__ = ["ALIGNMENTS", "FRAME_POLICIES", "GROWTH_CONDITIONS", "NODE_NAME", "ConfigError",
+__all__ = ["ALIGNMENTS", "FRAME_POLICIES", "GROWTH_CONDITIONS", "MAX_CONDITION", "NODE_NAME",
+           "ConfigError",
            "EstimatorConfig", "MonitorConfig", "ParamSpec", "check_value", "config_to_yaml",
            "documented_yaml", "element_weights", "load_config", "load_values", "param",
-           "parameter_specs", "params_from_yaml", "reach_of", "shown"]
+           "parameter_specs", "params_from_yaml", "reach_of", "shown", "weight_matrix"]

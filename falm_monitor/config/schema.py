@@ -15,12 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..interfaces import (
-    ARR,
     COMPONENTS,
     MESSAGE_TYPES,
-    PLANAR_SIZES,
-    REACH,
-    SIZES,
     AlignMode,
     ExecutorKind,
     FramePolicy,
@@ -31,48 +27,12 @@ from ..interfaces import (
     values_of,
 )
 from .params import ConfigError, ParamSpec, _specs_of, _Validated, param, shown
+from .weights import element_weights, reach_of, weight_matrix
 
 GROWTH_CONDITIONS = values_of(GrowthCondition)
 LN_DBL_MAX = math.log(1.7976931348623157e308)
 #: No navigation state comes faster: a window that needs more never fills.
 MAX_RATE_HZ = 1e4
-
-
-def element_weights(config: MonitorConfig) -> list[float]:
-    """Return the weight of each element of dX, from ``weights`` (the one expansion rule).
-
-    One value weighs every element, one per component weighs its elements, or one
-    per element. Raises ConfigError when the count fits none of them.
-    """
-    comps = list(config.components)
-    sizes_of = PLANAR_SIZES if config.planar else SIZES
-    sizes = [len(config.array_indices) if c == ARR else sizes_of[c] for c in comps]
-    dim = sum(sizes)
-    w = [float(v) for v in config.weights]
-    if len(w) == 1:
-        return w * dim
-    if len(w) == len(comps):
-        return [wi for wi, n in zip(w, sizes) for _ in range(n)]
-    if len(w) == dim:
-        return w
-    raise ConfigError(f"parameter 'weights': {len(w)} values fit neither 1, the {len(comps)} "
-                      f"components nor the {dim} elements of dX")
-
-
-def reach_of(config: MonitorConfig) -> float:
-    """Return the largest ||dX||_p any data could give: the weights times :data:`REACH`."""
-    comps = list(config.components)
-    sizes_of = PLANAR_SIZES if config.planar else SIZES
-    bounds = [REACH[c] for c in comps
-              for _ in range(len(config.array_indices) if c == ARR else sizes_of[c])]
-    v = [w * b for w, b in zip(element_weights(config), bounds)]
-    p = float(config.estimator.p)
-    if math.isinf(p):
-        return max(v)
-    top = max(v)
-    if top <= 0.0:
-        return 0.0
-    return top * sum((x / top) ** p for x in v) ** (1.0 / p)
 
 
 #: parameters an earlier version had, with what replaced them: a parameter file that
@@ -188,6 +148,15 @@ class EstimatorConfig(_Validated):
     )
 
     @property
+    def warning_clear_s(self) -> float:
+        """How long a raised warning's evidence must be absent before it clears.
+
+        ``clear_s``, but at least ``window_s``: the evidence is a window's slope,
+        which changes sign on that time scale (alarm.warning_evidence).
+        """
+        return max(float(self.clear_s), float(self.window_s))
+
+    @property
     def log_limit(self) -> float:
         """Ln of the divergence limit (+inf: no divergence alarm)."""
         if self.amplitude_limit > 0:
@@ -288,9 +257,10 @@ class MonitorConfig(_Validated):
     )
     weights: list = param(
         [1.0],
-        "weight per component (one value: all), per scalar element (one per element), or "
-        "one per component; dX = W (state - reference); 1/tolerance makes ||dX|| = 1 the "
-        "tolerance", item=float, lo=0.0, hi=1e12,
+        "one value (all elements), one per component, one per element, or n*n values: a "
+        "full matrix W row by row (S^(-1/2) of the nominal covariance S: falm calibrate); "
+        "dX = W (state - reference); 1/tolerance makes ||dX|| = 1 the tolerance",
+        item=float, lo=-1e12, hi=1e12,
     )
     array_indices: list = param(
         [0], "Float64MultiArray element indices used by the 'array' component", item=int,
@@ -393,9 +363,13 @@ class MonitorConfig(_Validated):
                               f"{shown(self.components)}")
         if not self.weights:
             raise ConfigError("parameter 'weights': at least one weight is needed")
-        if not any(w > 0 for w in self.weights):
-            raise ConfigError("parameter 'weights': at least one weight must be > 0 "
-                              "(dX would be 0 always)")
+        if weight_matrix(self) is None:  # the per-element forms (a matrix: its own rule)
+            if any(w < 0 for w in self.weights):
+                raise ConfigError(f"parameter 'weights': {shown(self.weights)} has a negative "
+                                  "weight (only a full matrix may have negative entries)")
+            if not any(w > 0 for w in self.weights):
+                raise ConfigError("parameter 'weights': at least one weight must be > 0 "
+                                  "(dX would be 0 always)")
         for role in ("state", "reference"):
             if (getattr(self, f"{role}_type") == "tf2_msgs/msg/TFMessage"
                     and not getattr(self, f"{role}_tf_child")):
