@@ -35,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import EstimatorConfig, MonitorConfig, element_weights
+from .config import EstimatorConfig, MonitorConfig
 from .config.files import config_to_yaml
+from .config.weights import weigh
 from .core.association import Clock
 from .core.frames import check_frames
 from .core.pipeline import MonitorPipeline
@@ -68,6 +69,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "data")
     p.add_argument("--holdout", type=float, default=0.3, metavar="FRACTION",
                    help="share of the logs held out to check the chosen settings (0: none)")
+    p.add_argument("--whiten", action="store_true",
+                   help="propose a full weight matrix W = S^(-1/2) of the nominal error's "
+                        "covariance S (shrunk toward its diagonal when the logs are short): "
+                        "||dX|| is then the whitened error, its square chi-square")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
 
 
@@ -185,19 +190,34 @@ def measure_logs(logs: list[Nominal]) -> dict:
     return out
 
 
+def covariance(logs: list[Nominal], stats: dict) -> dict:
+    """Return the nominal error's covariance (compared elements), shrunk, and W = S^(-1/2).
+
+    Independent samples: the logs' duration over twice the longest correlation time.
+    """
+    taus = [s["corr_s"] for s in stats.values() if math.isfinite(s["corr_s"])]
+    seconds = sum(float(n.t[-1] - n.t[0]) for n in logs)
+    n_eff = seconds / (2.0 * max(max(taus, default=0.0), 1e-3))
+    S, lam = nominal.shrunk_covariance(np.concatenate([n.dx for n in logs]), n_eff)
+    return {"S": S, "shrinkage": lam, "n_eff": n_eff, "W": nominal.whitening(S)}
+
+
 def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
-            user_weights: list[float] | None) -> tuple[MonitorConfig, dict]:
+            user_weights: list[float] | None, cov: dict | None = None
+            ) -> tuple[MonitorConfig, dict]:
     """Return the proposed configuration and the figures behind it (no warning_sigma yet).
 
-    ``user_weights``: the weights the command line gave (``--tolerance``), kept.
+    ``user_weights``: the weights the command line gave (``--tolerance``), kept;
+    ``cov``: :func:`covariance` to weigh by its full matrix W instead (``--whiten``).
     """
     comps = list(config.components)
     tolerances = user_weights is not None
     weights = ([float(w) for w in user_weights] if tolerances
                else [1.0 / stats[c]["scale"] if stats[c]["scale"] > 0 else 1.0 for c in comps])
-    w_el = np.array(element_weights(MonitorConfig.from_flat({**config.to_flat(),
-                                                             "weights": weights})))
-    norms = np.concatenate([np.linalg.norm(n.dx * w_el, axis=1) for n in logs])
+    if cov is not None:
+        weights = [float(f"{v:.6g}") for v in np.asarray(cov["W"]).ravel()]
+    wcfg = MonitorConfig.from_flat({**config.to_flat(), "weights": weights})
+    norms = np.concatenate([np.linalg.norm(weigh(wcfg, n.dx), axis=1) for n in logs])
     p999, p50 = nominal.quantile(norms, 0.999), nominal.quantile(norms, 0.5)
     floor = 1.25 * p999
     notes = []
@@ -214,6 +234,30 @@ def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
             "warning_floor": _nice(max(floor / 4.0, p50)), "window_s": window,
             "noise_corr_s": 0.0}
     return MonitorConfig.from_flat(flat), {"norm_p999": p999, "norm_p50": p50, "notes": notes}
+
+
+def whitened_figures(cov: dict, cfg: MonitorConfig, cal: list[Nominal], held: list[Nominal],
+                     stats: dict) -> dict:
+    """Return the covariance, its shrinkage, and how chi-square the whitened ||dX||^2 is.
+
+    Samples a correlation time apart (every other one is not independent): the
+    Kolmogorov-Smirnov p-value of ||W dx||^2 against chi-square(n) on the calibration
+    and the held-out logs.
+    """
+    n = cov["S"].shape[0]
+    tau = max((s["corr_s"] for s in stats.values() if math.isfinite(s["corr_s"])),
+              default=0.0)
+
+    def fit(logs: list[Nominal]) -> float:
+        z2 = []
+        for lg in logs:
+            step = max(1, int(round(2.0 * tau / max(float(np.median(np.diff(lg.t))), 1e-9))))
+            z2.append((weigh(cfg, lg.dx[::step]) ** 2).sum(axis=1))
+        return nominal.chi2_fit(np.concatenate(z2), n) if z2 else math.nan
+
+    return {"S": cov["S"].tolist(), "shrinkage": cov["shrinkage"], "n_eff": cov["n_eff"],
+            "labels": cal[0].labels, "chi2_p": {"calibration": fit(cal),
+                                                "held_out": fit(held) if held else None}}
 
 
 def _nice(x: float) -> float:
@@ -233,9 +277,8 @@ def z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np
 
 
 def _z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    w = np.array(element_weights(cfg))
     est: EstimatorConfig = cfg.estimator
-    res = estimate_batch(n.t, n.dx * w, est)
+    res = estimate_batch(n.t, weigh(cfg, n.dx), est)
     with np.errstate(divide="ignore", invalid="ignore"):
         z = res["alpha"] / res["alpha_se"]
     norm = np.exp(res["log_norm"])
@@ -249,7 +292,7 @@ def choose_sigma(cal: list[Nominal], cfg: MonitorConfig, rate: float) -> tuple[f
     for n in cal:
         z, el, _ = z_series(n, cfg)
         counts += nominal.warning_counts(n.t, z, el, SIGMAS, cfg.estimator.hold_s,
-                                         cfg.estimator.clear_s)
+                                         cfg.estimator.warning_clear_s)
     sigma = nominal.choose_sigma(counts, rate * hours)
     if sigma != sigma:
         raise InputError(f"no warning_sigma up to {SIGMAS[-1]:g} gives {rate:g} false warnings "
@@ -264,7 +307,8 @@ def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
     for n in logs:
         z, el, _ = z_series(n, cfg)
         k += int(nominal.warning_counts(n.t, z, el, [cfg.estimator.warning_sigma],
-                                        cfg.estimator.hold_s, cfg.estimator.clear_s)[0])
+                                        cfg.estimator.hold_s,
+                                        cfg.estimator.warning_clear_s)[0])
     return {"logs": len(logs), "hours": hours, "false_warnings": k,
             "per_hour": k / hours if hours > 0 else math.nan,
             "per_hour_95_upper": nominal.poisson_upper(k, hours)}
@@ -316,8 +360,12 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"component {', '.join(flat)}: the nominal error is 0 on every "
                              "sample (state and reference carry the same values?): leave it out "
                              "of --components, or give --tolerance")
+        cov = covariance(cal, stats) if args.whiten else None
+        if cov is not None and tolerances:
+            raise InputError("--whiten proposes the weights (a full matrix): drop --tolerance, "
+                             "or calibrate without --whiten")
         cfg, fig = propose(cal, stats, logs[0].config,
-                           list(config.weights) if tolerances else None)
+                           list(config.weights) if tolerances else None, cov)
         sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
         cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
         result = {
@@ -333,6 +381,8 @@ def run(args: argparse.Namespace) -> int:
                 "warning_sigma")},
             "notes": [f"{n.log}: {x}" for n in logs for x in n.notes] + fig["notes"],
         }
+        if cov is not None:
+            result["covariance"] = whitened_figures(cov, cfg, cal, held, stats)
         header = "".join(f"# {line}\n" for line in summary_lines(result))
         write_text_atomic(out.path / "params.yaml", header + config_to_yaml(cfg))
         write_text_atomic(out.path / "calibration.json",
@@ -362,7 +412,12 @@ def summary_lines(r: dict) -> list[str]:
         lines.append(f"  {c}: scale {s['scale']:.4g} per element (logs {lo:.4g}-{hi:.4g}), "
                      f"correlation time {s['corr_s']:.3g} s")
     p = r["proposed"]
-    lines.append(f"  proposed: weights {[round(w, 4) for w in p['weights']]}, amplitude_floor "
+    cov = r.get("covariance")
+    shown_w = ([round(w, 4) for w in p["weights"]] if cov is None else
+               f"a {len(cov['S'])}x{len(cov['S'])} matrix W = S^(-1/2) (shrinkage "
+               f"{cov['shrinkage']:.3g}, {cov['n_eff']:.0f} independent samples; whitened "
+               f"||dX||^2 against chi-square: p = {cov['chi2_p']['calibration']:.3g})")
+    lines.append(f"  proposed: weights {shown_w}, amplitude_floor "
                  f"{p['amplitude_floor']:g}, warning_floor {p['warning_floor']:g}, window_s "
                  f"{p['window_s']:g}, noise_corr_s {p['noise_corr_s']:g}, warning_sigma "
                  f"{p['warning_sigma']:g}")

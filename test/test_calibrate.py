@@ -32,8 +32,8 @@ SIGMA = {"position": 0.2, "velocity": 0.05}
 ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position,velocity"]
 
 
-def ou(rng, n: int, sigma: float) -> np.ndarray:
-    phi = math.exp(-1.0 / (RATE * TAU))
+def ou(rng, n: int, sigma: float, tau: float = TAU) -> np.ndarray:
+    phi = math.exp(-1.0 / (RATE * tau))
     z = rng.normal(0.0, sigma * math.sqrt(1.0 - phi * phi), (n, 3))
     x0 = rng.normal(0.0, sigma, (1, 3))
     return lfilter([1.0], [1.0, -phi], z, axis=0, zi=phi * x0)[0]
@@ -225,3 +225,96 @@ def test_a_log_that_is_not_nominal_is_refused_by_its_rule(calibrated, tmp_path, 
     assert rc == 2 and err.count("\n") == 1 and "bad is not nominal" in err and rule in err, err
     assert len(err.rstrip("\n")) <= 200  # the path cut in the middle
 
+
+
+RHO = 0.9  # the position-velocity correlation of each axis in correlated_bag
+
+
+def correlated_bag(path: Path, seed: int) -> Path:
+    """A nominal log whose velocity error follows its position error (correlation 0.9)."""
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + seed * 1000.0 + np.arange(int(DURATION * RATE)) / RATE
+    a = 0.1 * (t - t[0])
+    ref = np.stack([20 * np.cos(a), 20 * np.sin(a), np.full(len(t), 5.0)], axis=1)
+    vel = np.stack([-2 * np.sin(a), 2 * np.cos(a), np.zeros(len(t))], axis=1)
+    # a short correlation time: 2000 independent samples in the 3 calibration logs, so the
+    # covariance's sampling error (3 %) is well inside the 10 % asked of it
+    e_p = ou(rng, len(t), 1.0, tau=0.3)
+    e_o = ou(rng, len(t), 1.0, tau=0.3)
+    st = ref + SIGMA["position"] * e_p
+    sv = vel + SIGMA["velocity"] * (RHO * e_p + math.sqrt(1 - RHO ** 2) * e_o)
+    ns = np.round(t * 1e9).astype(np.int64)
+    s = [(int(ns[k] + 2e6), odometry(TS2, t[k], st[k], vel=sv[k])) for k in range(len(t))]
+    r = [(int(ns[k] + 1e6), odometry(TS2, t[k], ref[k], vel=vel[k])) for k in range(len(t))]
+    return write_bag2(path, {"/s": (ODOM, s), "/r": (ODOM, r)})
+
+
+@pytest.fixture(scope="module")
+def whitened(tmp_path_factory):
+    root = tmp_path_factory.mktemp("white")
+    logs = [correlated_bag(root / f"log{i}", 10 + i) for i in range(4)]
+    out = root / "out"
+    rc = main(["calibrate", *map(str, logs), *ARGS, "--whiten", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return logs, out, json.loads((out / "calibration.json").read_text())
+
+
+def test_whiten_recovers_the_nominal_covariance_within_ten_percent(whitened):
+    _, _, r = whitened
+    S = np.array(r["covariance"]["S"])
+    sp, sv = SIGMA["position"], SIGMA["velocity"]
+    true = np.zeros((6, 6))
+    for i in range(3):
+        true[i, i], true[3 + i, 3 + i] = sp ** 2, sv ** 2
+        true[i, 3 + i] = true[3 + i, i] = RHO * sp * sv
+    scale = np.sqrt(np.outer(np.diag(true), np.diag(true)))
+    np.testing.assert_array_less(np.abs(S - true), 0.1 * scale + 1e-12)
+    assert 0.0 <= r["covariance"]["shrinkage"] < 0.05  # plenty of data: barely shrunk
+    W = np.array(r["proposed"]["weights"]).reshape(6, 6)
+    np.testing.assert_allclose(W @ S @ W, np.eye(6), atol=1e-4)  # W = S^(-1/2)
+
+
+def test_the_whitened_amplitude_is_chi_square_on_held_out_logs(whitened):
+    """||W dX||^2 ~ chi-square(6) on the held-out log (samples a correlation time apart),
+    by a goodness-of-fit test; and without whitening it is not (the correlation shows)."""
+    from scipy.stats import chi2, kstest
+
+    logs, out, r = whitened
+    assert r["covariance"]["chi2_p"]["held_out"] > 0.01
+    cfg = load_config(out / "params.yaml")
+    from falm_monitor.calibrate import read_nominal
+    from falm_monitor.config.weights import weigh
+
+    held = read_nominal(Path(r["logs"]["held_out"][0]), cfg, frozenset({"state_topic"}))
+    z2 = (weigh(cfg, held.dx[::12]) ** 2).sum(axis=1)  # 0.6 s apart
+    assert kstest(z2, chi2(6).cdf).pvalue > 0.01
+    diag = cfg.with_values(weights=[1 / SIGMA["position"], 1 / SIGMA["velocity"]])
+    z2d = (weigh(diag, held.dx[::12]) ** 2).sum(axis=1)
+    assert kstest(z2d, chi2(6).cdf).pvalue < 1e-3
+
+
+def test_the_matrix_params_file_loads_in_the_replay_and_a_nominal_log_stays_quiet(
+        whitened, tmp_path, capsys):
+    logs, out, r = whitened
+    cfg = load_config(out / "params.yaml")
+    assert len(cfg.weights) == 36
+    rc = main(["replay", str(logs[-1]), "--config", str(out / "params.yaml"), "--out",
+               str(tmp_path / "o"), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["config"]["weights"] == r["proposed"]["weights"] and s["level_max"] == 0
+
+
+def test_the_matrix_params_file_starts_the_node_with_the_matrix(whitened):
+    pytest.importorskip("rclpy")
+    _, out, r = whitened
+    params = str(out / "params.yaml")
+    code = ("import rclpy; from falm_monitor.ros.node import MonitorNode; rclpy.init(); "
+            f"n = MonitorNode(cli_args=['--ros-args', '--params-file', {params!r}]);"
+            " print(list(n.config.weights)); print(n.pipeline.perturbation.matrix is not None);"
+            " n.destroy_node(); rclpy.shutdown()")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.strip().splitlines()
+    assert eval(lines[-2]) == r["proposed"]["weights"] and lines[-1] == "True"  # noqa: S307

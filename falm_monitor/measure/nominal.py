@@ -7,7 +7,10 @@ The analysis behind ``falm calibrate`` (ROS-free, arrays in, numbers out):
 * :func:`warning_counts`: how many warnings ``alpha > sigma alpha_se``, held for
   ``hold_s``, a series gives at each sigma of a grid (the choice of
   ``warning_sigma`` for a false-warning rate);
-* :func:`poisson_upper`: the upper confidence bound of a rate from a count.
+* :func:`poisson_upper`: the upper confidence bound of a rate from a count;
+* :func:`shrunk_covariance`, :func:`whitening`, :func:`chi2_fit`: the full weight
+  matrix W = S^(-1/2) of the nominal error's covariance, and how chi-square the
+  whitened ||dX||^2 is.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ import math
 
 import numpy as np
 from scipy.stats import chi2
+
+from ..estimator.alarm import EVIDENCE_SIGMA
 
 
 def rms(dx: np.ndarray) -> np.ndarray:
@@ -71,12 +76,25 @@ def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: n
 
     The condition is ``eligible & (z > sigma)`` (``z = alpha / alpha_se``). A run
     of it raises a warning once it has held for ``hold_s``; a raised warning
-    clears only after the condition has been off for ``clear_s`` (measured on
-    the samples), so a run before that raises nothing new.
+    clears only after its evidence (``eligible & (z > EVIDENCE_SIGMA)``: growth above
+    the warning floor, :func:`~falm_monitor.estimator.alarm.warning_evidence`) has been
+    absent for ``clear_s`` (measured on the samples), so a run before that raises
+    nothing new.
     """
     t = np.asarray(t, dtype=float)
     z = np.where(eligible, np.asarray(z, dtype=float), -math.inf)
     out = np.zeros(len(sigmas), dtype=int)
+    # the samples where a clear completes: clear_s into a stretch without evidence
+    with np.errstate(invalid="ignore"):
+        gone = ~(z > max(EVIDENCE_SIGMA, 0.0))
+    edges = np.diff(np.concatenate([[0], gone.astype(np.int8), [0]]))
+    g0, g1 = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    clears = []
+    for a, b in zip(g0.tolist(), g1.tolist()):
+        c = int(np.searchsorted(t[a:b + 1], t[a] + clear_s, side="left")) + a
+        if c <= b:
+            clears.append(c)
+    clears_arr = np.asarray(clears, dtype=np.int64)
     for i, s in enumerate(np.asarray(sigmas, dtype=float).tolist()):
         on = z > s
         if not on.any():
@@ -84,13 +102,11 @@ def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: n
         edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
         starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
         held = t[ends] - t[starts] >= hold_s
-        if clear_s <= 0.0:
-            out[i] = int(held.sum())
-            continue
         n, raised, last_end = 0, False, -1
         for a, b, h in zip(starts.tolist(), ends.tolist(), held.tolist()):
-            # off from sample last_end + 1 to a - 1: cleared if that lasted clear_s
-            if raised and a - 1 > last_end and t[a - 1] - t[last_end + 1] >= clear_s:
+            # cleared if, between the runs, the evidence was gone for clear_s
+            k = int(np.searchsorted(clears_arr, last_end, side="right"))
+            if raised and k < len(clears_arr) and clears_arr[k] < a:
                 raised = False
             if not raised and h:
                 n += 1
@@ -147,3 +163,43 @@ def quantile(x: np.ndarray, q: float) -> float:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
     return float(np.quantile(x, q)) if len(x) else math.nan
+
+
+def shrunk_covariance(dx: np.ndarray, n_eff: float) -> tuple[np.ndarray, float]:
+    """Return the nominal error's covariance, shrunk toward its diagonal, and the shrinkage.
+
+    ``dx`` (N, n): the nominal errors (unit weights), their second moment about 0 (a
+    bias is error too). ``n_eff``: the independent samples they amount to (the
+    duration over twice the correlation time: correlated samples inform less). The
+    correlations are shrunk toward 0 by lambda = sum Var(r_ij) / sum r_ij^2 over i != j
+    (Schaefer and Strimmer 2005, with Var(r) = (1 - r^2)^2 / n_eff), clipped to [0, 1]:
+    few independent samples, or correlations that small, give the diagonal.
+    """
+    dx = np.asarray(dx, dtype=float)
+    dx = dx[np.isfinite(dx).all(axis=1)]
+    S = dx.T @ dx / max(len(dx), 1)
+    d = np.sqrt(np.diag(S))
+    if len(d) < 2 or not (d > 0).all():
+        return np.diag(np.diag(S)), 1.0
+    R = S / np.outer(d, d)
+    off = ~np.eye(len(d), dtype=bool)
+    r2 = R[off] ** 2
+    num = float(((1.0 - r2) ** 2).sum()) / max(n_eff, 1.0)
+    lam = 1.0 if not r2.sum() > 0 else min(1.0, max(0.0, num / float(r2.sum())))
+    Rs = np.where(off, (1.0 - lam) * R, 1.0)
+    return Rs * np.outer(d, d), lam
+
+
+def whitening(S: np.ndarray) -> np.ndarray:
+    """Return W = S^(-1/2), the symmetric inverse square root: W S W = I."""
+    e, V = np.linalg.eigh(0.5 * (S + S.T))
+    return (V / np.sqrt(e)) @ V.T
+
+
+def chi2_fit(z2: np.ndarray, dof: int) -> float:
+    """Return the Kolmogorov-Smirnov p-value of whitened ||dX||^2 against chi-square(dof)."""
+    from scipy.stats import kstest
+
+    z2 = np.asarray(z2, dtype=float)
+    z2 = z2[np.isfinite(z2)]
+    return float(kstest(z2, chi2(dof).cdf).pvalue) if len(z2) > 2 else math.nan
