@@ -112,6 +112,38 @@ def test_drift_warning_leads_the_plain_threshold_at_the_shipped_defaults(tau):
     assert min(leads) >= 10.0, leads
 
 
+@pytest.mark.parametrize("tau", [0.5, 2.0, 5.0])
+def test_the_warning_holds_from_its_first_rise_until_the_alarm_takes_over(tau):
+    """On a steady drift the slope test flickers as the noise wanders; the warning holds
+    while its evidence lasts (growth above the warning floor), so it is on from its
+    first rise to the alarm, one warning, on runs no setting was chosen on."""
+    for seed in range(900, 910):
+        t, dx = drift(seed, tau=tau)
+        res = estimate_batch(t, dx, CFG)
+        level = res["level"]
+        rise, alarm = np.flatnonzero(level >= 1)[0], np.flatnonzero(level == 2)[0]
+        assert (level[rise:alarm] >= 1).all(), (seed, int((level[rise:alarm] == 0).sum()))
+        assert sum(e.kind is Transition.WARNING for e in res.events) == 1
+        norm = np.linalg.norm(dx, axis=1)
+        assert t[rise] < first(norm > CFG.amplitude_floor, t)  # before the tolerance
+
+
+def test_the_warning_clears_once_its_evidence_is_gone_for_its_clear_time():
+    """Growth that stops: the warning clears window_s (its clear time) after alpha is no
+    longer above 0, not while the error keeps growing slowly."""
+    t = np.arange(0.0, 120.0, 1.0 / RATE)
+    amp = np.where(t < 60.0, 0.3 * np.exp(0.03 * t), 0.3 * math.exp(1.8))  # then flat
+    rng = np.random.default_rng(5)
+    dx = amp[:, None] * np.array([1.0, 0.0, 0.0]) + rng.normal(0.0, 0.01, (len(t), 3))
+    cfg = dataclasses.replace(CFG, amplitude_floor=5.0)  # no alarm: the warning alone
+    res = estimate_batch(t, dx, cfg)
+    on = res["level"] >= 1
+    assert on[np.searchsorted(t, 55.0)]  # warned during the growth
+    cleared = [e for e in res.events if e.kind is Transition.WARNING_CLEARED]
+    assert len(cleared) == 1 and cleared[0].t >= 60.0 + cfg.warning_clear_s
+    assert cfg.warning_clear_s == max(cfg.clear_s, cfg.window_s)
+
+
 def test_drift_streaming_equals_batch_levels():
     t, dx = drift(601)
     est = TransientEstimator(CFG)

@@ -137,7 +137,7 @@ def _warning_counts(scenarios, config) -> np.ndarray:
             z = res["alpha"][acc] / res["alpha_se"][acc]
         eligible = res["valid"][acc] & (res["log_norm"][acc] > np.log(est.warning_floor))
         total += nominal.warning_counts(res["t"][acc], z, eligible, nominal.SIGMAS, est.hold_s,
-                                        est.clear_s)
+                                        est.warning_clear_s)
         other = estimate(MonitorPipeline(off), r.p, r.phase)
         if other is not None:
             up = np.diff(np.concatenate([[0], other["level"][other["accepted"]] >= 1]).astype(

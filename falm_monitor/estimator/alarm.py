@@ -11,8 +11,12 @@ Levels (:class:`~.records.Level`; ``doc/alarm.md`` draws the state machine):
   however slowly it grows.
 * **WARNING** (1): the early warning, below the floor too: ``||dX||`` above
   ``warning_floor`` and ``alpha`` more than ``warning_sigma`` standard errors
-  of its own window slope above 0 (cause SIGNIFICANT), for ``hold_s``; cleared
-  when that has been absent for ``clear_s``.
+  of its own window slope above 0 (cause SIGNIFICANT), for ``hold_s``. It holds
+  while the evidence lasts, as the alarm does: cleared only once, for
+  ``clear_s`` but at least ``window_s`` (the evidence is a window's slope), there
+  has been no evidence of growth above the warning floor (``alpha`` not a standard
+  error above 0, or ``||dX||`` at or below ``warning_floor``: :func:`warning_evidence`),
+  so a steady drift whose slope test flickers keeps one warning until the alarm.
 * **NOMINAL** (0) otherwise.
 
 After a guidance phase change (the monitor's phase input) the alarm's conditions
@@ -59,6 +63,7 @@ class AlarmThresholds:
     clear_s: float
     log_warn: float = math.inf  # ln warning_floor (inf: no warning)
     warn_sigma: float = 0.0
+    warn_clear_s: float = 1.0  # the warning's clear time (EstimatorConfig.warning_clear_s)
 
 
 def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: float,
@@ -97,6 +102,33 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
     if quiet:
         return _NONE, clear_ok, warn
     return cause, clear_ok, warn
+
+
+#: a raised warning's evidence: alpha at least this many standard errors above 0 (the
+#: slope test raises it at warning_sigma; a flat error, z about N(0, 1), loses it soon)
+EVIDENCE_SIGMA = 1.0
+
+
+def warning_evidence(lv: float, valid: bool, alpha: float, alpha_se: float,
+                     th: AlarmThresholds) -> bool:
+    """Whether a raised warning's evidence lasts: growth above the warning floor.
+
+    Growth: ``alpha > EVIDENCE_SIGMA * alpha_se`` (and above 0). The warning clears
+    once this has been false for its clear time; the slope test that raises it
+    (``alpha > warning_sigma * alpha_se``, warning_sigma >= 1) implies it.
+    """
+    return (valid and lv > th.log_warn and alpha > 0.0
+            and alpha > EVIDENCE_SIGMA * alpha_se)
+
+
+def warning_evidence_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
+                           alpha_se: np.ndarray, th: AlarmThresholds) -> np.ndarray:
+    """Batch form of :func:`warning_evidence`."""
+    if not th.log_warn < math.inf:
+        return np.zeros(len(lv), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        return (valid & (lv > th.log_warn) & (alpha > 0.0)
+                & (alpha > EVIDENCE_SIGMA * alpha_se))
 
 
 def conditions_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,

@@ -329,8 +329,11 @@ def _alarms(s: EstimatorState, k: Params, tc: np.ndarray, lv: np.ndarray, valid:
     rows_w: list[int] = []
     raised = alarm.machine_batch(s.alarm, tc, code, clear_ok, th.hold_s, th.clear_s, ev_a,
                                  alarm.ALARM_KINDS, rows_a)
+    evidence = alarm.warning_evidence_batch(lv, valid, alpha, alpha_se, th)
     warned = alarm.machine_batch(s.warning, tc, warn.astype(np.int8) * np.int8(_SIGNIFICANT),
-                                 ~warn, th.hold_s, th.clear_s, ev_w, alarm.WARNING_KINDS, rows_w)
+                                 ~evidence, th.hold_s, th.warn_clear_s, ev_w,
+                                 alarm.WARNING_KINDS,
+                                 rows_w)
     merged = sorted([(r, 0, e) for r, e in zip(rows_a, ev_a)]
                     + [(r, 1, e) for r, e in zip(rows_w, ev_w)], key=lambda x: x[:2])
     events.extend(e for _, _, e in merged)

@@ -73,7 +73,7 @@ class Params:
                 log_warn=(math.log(c.warning_floor) if c.warning_sigma > 0
                           and c.warning_floor > 0 else (-math.inf if c.warning_sigma > 0
                                                         else math.inf)),
-                warn_sigma=float(c.warning_sigma)),
+                warn_sigma=float(c.warning_sigma), warn_clear_s=c.warning_clear_s),
         )
 
 

@@ -19,7 +19,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .alarm import ALARM_KINDS, WARNING_KINDS, conditions, level_of, machine_step
+from .alarm import (
+    ALARM_KINDS,
+    WARNING_KINDS,
+    conditions,
+    level_of,
+    machine_step,
+    warning_evidence,
+)
 from .noise import slope_se_step
 from .records import Cause, Indicators
 from .rules import (
@@ -206,8 +213,10 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
             s.events.append(ev)
     wm = s.warning
     if warn or wm.raised or wm.cond_since is not None:
-        ev = machine_step(wm, _SIGNIFICANT if warn else _NONE, not warn, t, th.hold_s,
-                          th.clear_s, WARNING_KINDS)
+        # raised by the slope test, held while its evidence lasts (alarm.warning_evidence)
+        ev = machine_step(wm, _SIGNIFICANT if warn else _NONE,
+                          not warning_evidence(lv, valid, alpha, alpha_se, th), t, th.hold_s,
+                          th.warn_clear_s, WARNING_KINDS)
         if ev is not None:
             s.events.append(ev)
     raised = al.raised
