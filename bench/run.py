@@ -188,6 +188,25 @@ def pipeline() -> None:
         label = "+".join(comps)
         report(f"on_state ({label}) median", float(np.median(arr)), "us")
         report(f"on_state ({label}) p99", float(np.percentile(arr, 99)), "us", "<= 50 us")
+    # a full 6x6 weight matrix (calibrate --whiten) against the diagonal, interleaved in
+    # one run so the machine's speed is the same for both: the streaming update per state
+    e, v = np.linalg.eigh(np.cov(rng.standard_normal((6, 200))) + 0.5 * np.eye(6))
+    full = ((v / np.sqrt(e)) @ v.T).ravel().tolist()
+    pipes = {"diagonal": MonitorPipeline(MonitorConfig(components=["position", "velocity"],
+                                                       weights=[2.0, 5.0])),
+             "6x6 matrix": MonitorPipeline(MonitorConfig(components=["position", "velocity"],
+                                                         weights=full))}
+    per = {k: [] for k in pipes}
+    for t, ref, st in msgs:
+        for k, pipe in pipes.items():
+            pipe.on_reference(ref, t)
+            t0 = clock()
+            pipe.on_state(st, t)
+            per[k].append(clock() - t0)
+    med = {k: float(np.median(np.array(v[1000:]))) * 1e-3 for k, v in per.items()}
+    for k, m in med.items():
+        report(f"on_state (position+velocity, {k} weights) median", m, "us")
+    report("full 6x6 matrix / diagonal", med["6x6 matrix"] / med["diagonal"], "x", "<= 1.2")
     # the state before its reference: held, then released by the reference (the
     # association's queue on the hot path); the cost of both callbacks per pair
     pipe = MonitorPipeline(MonitorConfig(components=["position", "velocity"]))
