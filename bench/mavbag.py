@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
-import bagtools as bt  # noqa: E402
+import bagtools as bt
 
 GT, EST, IMU = "/vicon/firefly/firefly", "/msf_core/odometry", "/imu0"
 

@@ -48,9 +48,8 @@ from .io.summary import Stats, build_summary, diagnose, write_junit
 from .io.terminal import format_summary, rank_runs
 from .options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 
-__all__ = ["CSV_COLUMNS", "ReplayError", "open_source", "replay_bag", "replay_log", "run"]
+__all__ = ["CSV_COLUMNS", "open_source", "replay_bag", "replay_log", "run"]
 
-ReplayError = InputError  # the name earlier versions exported
 
 
 def _phase_header(info) -> bool:

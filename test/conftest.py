@@ -122,7 +122,7 @@ def _end_children() -> None:
             try:
                 os.killpg(p.pid, signal.SIGTERM)
                 p.wait(timeout=5)
-            except Exception:  # noqa: BLE001 (whatever it is, the next line ends it)
+            except Exception:  # whatever it is, the next line ends it
                 try:
                     os.killpg(p.pid, signal.SIGKILL)
                 except OSError:

@@ -317,4 +317,4 @@ def test_the_matrix_params_file_starts_the_node_with_the_matrix(whitened):
                        timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     lines = p.stdout.strip().splitlines()
-    assert eval(lines[-2]) == r["proposed"]["weights"] and lines[-1] == "True"  # noqa: S307
+    assert eval(lines[-2]) == r["proposed"]["weights"] and lines[-1] == "True"

@@ -162,7 +162,7 @@ def test_a_nanosec_of_a_second_or_more_is_no_time_on_every_path(nsec):
     from falm_monitor.core.pipeline import MonitorPipeline
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    T = ts.types  # noqa: N806
+    T = ts.types
     hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=100,
                                                                            nanosec=nsec),
                                    frame_id="map")

@@ -407,7 +407,7 @@ def test_every_analysis_function_refuses_what_is_not_real_in_one_line(value):
                 f(*args)
             except MeasureError as err:
                 assert "\n" not in str(err) and len(str(err)) <= 200, (name, str(err))
-            except Exception as err:  # noqa: BLE001 - the defect this test is for
+            except Exception as err:  # the defect this test is for
                 pytest.fail(f"{name}(arg {i} = {value!r}) raised {type(err).__name__}: {err}")
             tried += 1
     assert tried >= 20

@@ -141,3 +141,15 @@ def test_the_subcommands_do_not_import_the_command_that_loads_them():
     graph = import_graph()
     for _, module, _ in _SUBCOMMANDS:
         assert "falm_monitor.cli" not in graph[module], module
+
+
+def test_no_private_name_is_imported_across_modules():
+    """A name with a leading underscore is its module's own: another module that needs
+    it needs a public name (an underscore name imported elsewhere is a hidden API)."""
+    found = []
+    for p in PKG.rglob("*.py"):
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                found += [f"{_name(p)}: {node.module}.{a.name}" for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not found, found

@@ -124,11 +124,11 @@ def stream(frame: str = "moon", array: bool = False) -> list[tuple[str, float, b
     reference gap; two guidance phases."""
     rng = np.random.default_rng(4)
     ref_enc, st_enc = OdometryEncoder("moon", "lander"), OdometryEncoder(frame, "lander")
-    String = TS.types["std_msgs/msg/String"]  # noqa: N806 (a class)
+    String = TS.types["std_msgs/msg/String"]  # a class
     msgs = [("phase", t, bytes(TS.serialize_cdr(String(data=d), "std_msgs/msg/String")))
             for t, d in ((10.0, "braking"), (15.0, "terminal"))]
-    F64 = TS.types["std_msgs/msg/Float64MultiArray"]  # noqa: N806
-    Layout = TS.types["std_msgs/msg/MultiArrayLayout"]  # noqa: N806
+    F64 = TS.types["std_msgs/msg/Float64MultiArray"]
+    Layout = TS.types["std_msgs/msg/MultiArrayLayout"]
 
     def arr(x: float) -> bytes:  # data [x, 2x, 3x]
         return bytes(TS.serialize_cdr(F64(layout=Layout(dim=[], data_offset=0),

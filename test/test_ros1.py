@@ -21,7 +21,7 @@ from props import examples
 from rosbags.rosbag1 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from falm_monitor.adapters.cdr import _LAYOUTS, ROS1_MD5, ros1_to_cdr
+from falm_monitor.adapters.cdr import LAYOUTS, ROS1_MD5, ros1_to_cdr
 from falm_monitor.io import ros1bag
 from falm_monitor.io.bags import open_log
 
@@ -49,7 +49,7 @@ def _message(ts, msgtype, t, frame, child, v3, w3, q, status, service, cov_type)
                         cov_type=cov_type)
 
 
-@pytest.mark.parametrize("msgtype", sorted(_LAYOUTS))
+@pytest.mark.parametrize("msgtype", sorted(LAYOUTS))
 @settings(max_examples=examples(40), deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(t=st.floats(0, 2.1e9), frame=NAME, child=NAME, v3=V3, w3=V3, q=V4,
@@ -70,7 +70,7 @@ def test_ros1_to_cdr_is_what_rosbags_serialises_as_cdr(msgtype, t, frame, child,
 
 
 @settings(max_examples=examples(200), deadline=None)
-@given(raw=st.binary(max_size=200), msgtype=st.sampled_from(sorted(_LAYOUTS)))
+@given(raw=st.binary(max_size=200), msgtype=st.sampled_from(sorted(LAYOUTS)))
 def test_ros1_to_cdr_never_raises_on_garbage(raw, msgtype):
     out = ros1_to_cdr(raw, msgtype)
     assert out is None or isinstance(out, bytes)
@@ -78,7 +78,7 @@ def test_ros1_to_cdr_never_raises_on_garbage(raw, msgtype):
 
 def test_the_md5_table_is_noetics():
     ts = get_typestore(Stores.ROS1_NOETIC)
-    assert set(ROS1_MD5) == set(_LAYOUTS)
+    assert set(ROS1_MD5) == set(LAYOUTS)
     for msgtype, md5 in ROS1_MD5.items():
         assert ts.generate_msgdef(msgtype)[1] == md5, msgtype
 

@@ -53,7 +53,7 @@ class _Layout:
     pre: tuple[tuple[str, str], ...] = ()
 
 
-_LAYOUTS = {
+LAYOUTS = {
     ODOMETRY: _Layout(("frame", "child"), {"pos": (0, 3), "quat": (3, 4), "vel": (43, 3),
                                            "rate": (46, 3)}, 3 + 4 + 36 + 3 + 3 + 36),
     POSE_STAMPED: _Layout(("frame",), {"pos": (0, 3), "quat": (3, 4)}, 7),
@@ -70,7 +70,7 @@ _STAMP = {"<": struct.Struct("<iI"), ">": struct.Struct(">iI")}
 ABSENT_FIELDS = Fields(None)
 
 
-def _string(raw, o: int, endian: str, ln: int) -> tuple[str, int] | None:
+def cdr_string(raw, o: int, endian: str, ln: int) -> tuple[str, int] | None:
     """Read a CDR string at body offset ``o`` (4-aligned); return it and the offset after."""
     o = (o + 3) & ~3
     if 4 + o + 4 > ln:
@@ -110,7 +110,7 @@ def ros1_to_cdr(raw, msgtype: str) -> bytes | None:
     at a fraction of its cost. None when the bytes do not fit the layout (the
     caller converts them the general way, which says why).
     """
-    lay = _LAYOUTS[msgtype]
+    lay = LAYOUTS[msgtype]
     ln = len(raw)
     parts = [b"\x00\x01\x00\x00", bytes(raw[4:12])]
     i, o = 12, 8  # read offset in raw; write offset in the CDR body
@@ -190,7 +190,7 @@ class CdrExtractor:
             out.update(pos=np.full((n, 3), np.nan), quat=np.full((n, 4), np.nan),
                        present=np.zeros(n, dtype=bool))
         else:
-            lay = _LAYOUTS[self.msgtype]
+            lay = LAYOUTS[self.msgtype]
             for name, (_, cnt) in lay.floats.items():
                 out[name] = np.full((n, cnt), np.nan)
             for name, _ in lay.pre:
@@ -208,7 +208,7 @@ class CdrExtractor:
         if self.msgtype == TF_MESSAGE:
             self._extract_tf(raws, out)
             return out
-        lay = _LAYOUTS[self.msgtype]
+        lay = LAYOUTS[self.msgtype]
         # the usual case: one layout for the whole batch (same length, same frame ids),
         # checked for every message with one vectorised comparison
         lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
@@ -257,7 +257,7 @@ class CdrExtractor:
                     return Fields(t, tuple(tr), None, tuple(q), frame=frame_name(parent),
                                   child=frame_name(child))
             return ABSENT_FIELDS
-        lay = _LAYOUTS[typ]
+        lay = LAYOUTS[typ]
         last = self._last
         # a stream from one publisher repeats its frame strings: the same bytes up to the
         # end of them (and the same length) is the same layout, found once
@@ -315,7 +315,7 @@ class CdrExtractor:
         names, ranges = [], [(0, 4)]  # the encapsulation header
         for _ in lay.strings:
             start = (o + 3) & ~3
-            got = _string(raw, o, endian, ln)
+            got = cdr_string(raw, o, endian, ln)
             if got is None:
                 return None
             names.append(got[0])
@@ -391,10 +391,10 @@ def parse_tf_message(raw) -> list[Transform] | None:
             o = (o + 3) & ~3
             sec, nsec = struct.unpack_from(e + "iI", raw, 4 + o)
             o += 8
-            parent = _string(raw, o, e, ln)
+            parent = cdr_string(raw, o, e, ln)
             if parent is None:
                 return None
-            child = _string(raw, parent[1], e, ln)
+            child = cdr_string(raw, parent[1], e, ln)
             if child is None:
                 return None
             o = (child[1] + 7) & ~7

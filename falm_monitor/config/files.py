@@ -71,7 +71,7 @@ def _yaml_safe_load(text: str, source: str) -> Any:
         raise ConfigError(f"{source}: {len(text)} bytes of YAML, more than any parameter "
                           f"file ({MAX_YAML_BYTES} at most)")
     try:
-        return yaml.load(text, Loader=_yaml_loader())  # noqa: S506 (a SafeLoader)
+        return yaml.load(text, Loader=_yaml_loader())  # a SafeLoader
     except ConfigError as err:
         raise ConfigError(f"{source}: {err}") from None
     except yaml.YAMLError as err:

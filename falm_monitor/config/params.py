@@ -199,7 +199,7 @@ def check_value(spec: ParamSpec, value: Any) -> Any:
     return _check_number(spec, value)
 
 
-def _specs_of(cls: type) -> list[ParamSpec]:
+def specs_of(cls: type) -> list[ParamSpec]:
     specs = []
     for f in dataclasses.fields(cls):
         if not f.metadata:
@@ -224,11 +224,11 @@ def _specs_of(cls: type) -> list[ParamSpec]:
     return specs
 
 
-class _Validated:
+class Validated:
     """Mixin: validate every schema field after construction."""
 
     def __post_init__(self) -> None:
-        for spec in _specs_of(type(self)):
+        for spec in specs_of(type(self)):
             object.__setattr__(self, spec.name, check_value(spec, getattr(self, spec.name)))
         self._check_relations()
 

@@ -26,7 +26,7 @@ from ..interfaces import (
     TwistFrame,
     values_of,
 )
-from .params import ConfigError, ParamSpec, _specs_of, _Validated, param, shown
+from .params import ConfigError, ParamSpec, Validated, param, shown, specs_of
 from .weights import element_weights, reach_of, weight_matrix
 
 GROWTH_CONDITIONS = values_of(GrowthCondition)
@@ -43,7 +43,7 @@ RETIRED: dict[str, str] = {
 }
 
 @dataclass(frozen=True)
-class EstimatorConfig(_Validated):
+class EstimatorConfig(Validated):
     """Parameters of :class:`falm_monitor.estimator.TransientEstimator` (theory.md s.4).
 
     All fields have defaults: ``EstimatorConfig()`` works and
@@ -230,7 +230,7 @@ ALIGNMENTS = values_of(AlignMode)
 
 
 @dataclass(frozen=True)
-class MonitorConfig(_Validated):
+class MonitorConfig(Validated):
     """Everything the node and the replay need: topics, types, perturbation, estimator.
 
     ``estimator`` holds the :class:`EstimatorConfig`; its fields are flattened
@@ -392,8 +392,8 @@ class MonitorConfig(_Validated):
     # -- flat views ---------------------------------------------------------------
     def to_flat(self) -> dict[str, Any]:
         """All parameters as one flat mapping (ROS parameter names)."""
-        out = {s.name: getattr(self, s.name) for s in _specs_of(MonitorConfig)}
-        out.update({s.name: getattr(self.estimator, s.name) for s in _specs_of(EstimatorConfig)})
+        out = {s.name: getattr(self, s.name) for s in specs_of(MonitorConfig)}
+        out.update({s.name: getattr(self.estimator, s.name) for s in specs_of(EstimatorConfig)})
         return out
 
     @classmethod
@@ -405,8 +405,8 @@ class MonitorConfig(_Validated):
             ConfigError: an unknown name (with the nearest known one), or a bad value.
         """
         base = base or cls()
-        mon_names = {s.name for s in _specs_of(MonitorConfig)}
-        est_names = {s.name for s in _specs_of(EstimatorConfig)}
+        mon_names = {s.name for s in specs_of(MonitorConfig)}
+        est_names = {s.name for s in specs_of(EstimatorConfig)}
         retired = [k for k in values if k in RETIRED]
         if retired:
             raise ConfigError(f"parameter '{retired[0]}' is retired: {RETIRED[retired[0]]}; "
@@ -431,6 +431,6 @@ class MonitorConfig(_Validated):
 
 def parameter_specs() -> list[ParamSpec]:
     """Return the whole schema, flat: monitor parameters first, then the estimator's."""
-    return _specs_of(MonitorConfig) + _specs_of(EstimatorConfig)
+    return specs_of(MonitorConfig) + specs_of(EstimatorConfig)
 
 

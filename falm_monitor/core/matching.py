@@ -19,16 +19,11 @@ from ..adapters import FrameTable
 from ..adapters.fields import Fields
 from .association import Clock, deadline, release_positions
 from .conversion import NO_FIX, FieldArrays, convert_batch
-from .pipeline import (
-    _AFTER,
-    _BEFORE,
-    _BEYOND,
-    _NONE,
-    _STALE,
-    MonitorPipeline,
-    PipelineCounters,
-)
-from .reference import MAX_REFERENCES, interpolate_batch, locate_batch
+from .pipeline import MonitorPipeline, PipelineCounters
+from .reference import MAX_REFERENCES, Loc, interpolate_batch, locate_batch
+
+_BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.BEFORE, Loc.AFTER, Loc.STALE, Loc.BEYOND,
+                                          Loc.NONE)
 
 
 @dataclass

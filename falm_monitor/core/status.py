@@ -85,7 +85,7 @@ class Status:
 
 
 # why the last state made no sample -> the diagnostics it calls for
-_FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothing relates "
+FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothing relates "
                                     "them: publish TF, or set frame_policy / align",
                   "no_transform": "TF cannot relate the state and reference frames at the "
                                   "state's stamp (tf_tolerance_s)",
@@ -138,8 +138,8 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
             f" (latched; {silent}: no new samples)" if silent else ""))
     if silent:
         return Status(STALE, silent)
-    if last_reason in _FRAME_REASONS:
-        return Status(ERROR, _FRAME_REASONS[last_reason])
+    if last_reason in FRAME_REASONS:
+        return Status(ERROR, FRAME_REASONS[last_reason])
     role, share = max((lost or {"state": 0.0}).items(), key=lambda kv: kv[1])
     losing = (f"the {role} input lost {100 * share:.0f} % of its messages in the last "
               f"{config.diagnostics_period_s:g} s (header-stamp gaps): the monitor sees a "

@@ -42,7 +42,7 @@ from .rules import (
     step_kind,
 )
 from .state import EstimatorState, Params
-from .sums import _RECOMPUTE_MIN, CANCEL, recompute
+from .sums import CANCEL, RECOMPUTE_MIN, recompute
 
 _NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
 _INF, _NINF, _NAN = math.inf, -math.inf, math.nan  # one global load each per sample
@@ -165,7 +165,7 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     s.l_prev = lv
     n = len(win)
     s.since += 1
-    if lost or (s.since >= 2 * n and s.since >= _RECOMPUTE_MIN):
+    if lost or (s.since >= 2 * n and s.since >= RECOMPUTE_MIN):
         recompute(s)
         sx, sy, sxx, sxy, syy, sq = s.sx, s.sy, s.sxx, s.sxy, s.syy, s.sq
 

@@ -387,7 +387,7 @@ def window_sums(T: np.ndarray, L: np.ndarray, seg_starts: np.ndarray, s: np.ndar
 
 
 # -- the streaming path's exact recomputation (the same sums, one pass) --------------
-_RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
+RECOMPUTE_MIN = 256  # recompute the running sums at most this often (and every 2n)
 # a difference of sums whose terms exceed its value by this much is recomputed: its
 # rounding (eps times the terms) would exceed 1e-12 of the value
 CANCEL = 1e4

@@ -238,19 +238,19 @@ def run_dask(tasks: list[Task], client, args: tuple, done: Callable[[Outcome], N
                                            return_when="FIRST_COMPLETED")
             except TimeoutError:
                 finished, left = set(), pending
-            except Exception as err:  # noqa: BLE001 - the connection to the scheduler
+            except Exception as err:  # the connection to the scheduler
                 finished, left, why = set(), pending, NO_SCHEDULER.format(one_line(err))
             pending = set(left)
             for fut in finished:
                 try:
                     record(futs[fut], fut.result(), None)
-                except Exception as err:  # noqa: BLE001 - every failure is that log's outcome
+                except Exception as err:  # every failure is that log's outcome
                     record(futs[fut], None, LOST if type(err).__name__ == "KilledWorker"
                            else one_line(err))
             if pending and not finished and not why:
                 try:
                     workers = len(client.scheduler_info().get("workers", {}))
-                except Exception as err:  # noqa: BLE001
+                except Exception as err:
                     why = NO_SCHEDULER.format(one_line(err))
                 else:
                     idle_from = None if workers else (idle_from or time.monotonic())
@@ -261,7 +261,7 @@ def run_dask(tasks: list[Task], client, args: tuple, done: Callable[[Outcome], N
                     record(futs[fut], None, why)
                 try:
                     client.cancel(list(pending))
-                except Exception:  # noqa: BLE001 - the scheduler may be gone
+                except Exception:  # the scheduler may be gone
                     pass
                 pending = set()
     finally:

@@ -23,7 +23,7 @@ from itertools import islice
 import numpy as np
 
 from ..adapters import CdrExtractor, FrameTable, parse_tf_message
-from ..adapters.cdr import _LAYOUTS, _string
+from ..adapters.cdr import LAYOUTS, cdr_string
 from ..adapters.fields import TF_MESSAGE, stamp_s
 from ..config import ConfigError, MonitorConfig
 from ..core.conversion import FieldArrays
@@ -311,7 +311,7 @@ def _header(raw) -> tuple[float, str] | None:
     e = "<" if raw[1] == 1 else ">"
     sec = int.from_bytes(bytes(raw[4:8]), "little" if e == "<" else "big", signed=True)
     nsec = int.from_bytes(bytes(raw[8:12]), "little" if e == "<" else "big")
-    got = _string(raw, 8, e, len(raw))
+    got = cdr_string(raw, 8, e, len(raw))
     return (stamp_s(sec, nsec), got[0]) if got else None
 
 
@@ -351,7 +351,7 @@ def bag_rows(src) -> list[ListRow]:
 
 
 def _has_header(info) -> bool:
-    if info.msgtype in _LAYOUTS:
+    if info.msgtype in LAYOUTS:
         return True
     if info.msgtype in TYPES:
         return TYPES[info.msgtype].header and info.msgtype != "tf2_msgs/msg/TFMessage"

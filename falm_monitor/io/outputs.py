@@ -325,7 +325,7 @@ class CsvSink:
         try:
             self.path.write_text(",".join(CSV_COLUMNS) + "\n", encoding="ascii")
             if not self._parallel:
-                self._fh = open(self.path, "a", encoding="ascii", newline="")  # noqa: SIM115
+                self._fh = open(self.path, "a", encoding="ascii", newline="")
                 return self
             self._proc = spawn_child("falm_monitor.io.csvwriter",
                                      [str(self.path), ",".join(CSV_FORMATS)],

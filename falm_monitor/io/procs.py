@@ -109,7 +109,7 @@ def pool(jobs: int, context, initializer=None, initargs: tuple = ()) -> ProcessP
         from multiprocessing import forkserver
 
         forkserver.ensure_running()
-        parent = forkserver._forkserver._forkserver_pid  # noqa: SLF001 - no public accessor
+        parent = forkserver._forkserver._forkserver_pid  # no public accessor
     else:
         parent = os.getpid()
     return GuardedPool(max_workers=cap_jobs(jobs), mp_context=context,
@@ -130,7 +130,7 @@ def spawn_child(module: str, args: list[str], **popen) -> subprocess.Popen:
     gone before the guard.
     """
     cmd = [sys.executable, "-c", _BOOT, str(os.getpid()), package_root(), module, *args]
-    return subprocess.Popen(cmd, **popen)  # noqa: S603 - our own interpreter and module
+    return subprocess.Popen(cmd, **popen)  # our own interpreter and module
 
 
 def private_tmp(prefix: str) -> Path:

@@ -80,14 +80,14 @@ def recover_sqlite(path, out) -> int:
             super().__init__("", fname, flags)
             self._fd = os.open(str(path), os.O_RDONLY)
 
-        def xRead(self, amount: int, offset: int) -> bytes:  # noqa: N802 - apsw's name
+        def xRead(self, amount: int, offset: int) -> bytes:  # apsw's name
             got = os.pread(self._fd, amount, offset)
             return got + b"\0" * (amount - len(got))
 
-        def xFileSize(self) -> int:  # noqa: N802
+        def xFileSize(self) -> int:
             return stated
 
-        def xClose(self) -> None:  # noqa: N802
+        def xClose(self) -> None:
             os.close(self._fd)
             super().xClose()
 
@@ -95,7 +95,7 @@ def recover_sqlite(path, out) -> int:
         def __init__(self) -> None:
             super().__init__(name, "")
 
-        def xOpen(self, fname, flags):  # noqa: N802
+        def xOpen(self, fname, flags):
             return PadFile(fname, flags)
 
     vfs = PadVFS()

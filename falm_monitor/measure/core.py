@@ -41,7 +41,7 @@ def as_real(name: str, a) -> np.ndarray:
         raise MeasureError(f"{name} must be real numbers, got {short(repr(a), 40)}") from None
 
 
-def _check_p(p: float) -> float:
+def check_p(p: float) -> float:
     try:
         if isinstance(p, complex):
             raise TypeError
@@ -54,7 +54,7 @@ def _check_p(p: float) -> float:
     return p
 
 
-def _as_finite(name: str, a, ndim_min: int = 1) -> np.ndarray:
+def as_finite(name: str, a, ndim_min: int = 1) -> np.ndarray:
     arr = as_real(name, a)
     if arr.ndim < ndim_min:
         raise MeasureError(f"{name} must have at least {ndim_min} dimension(s), got {arr.shape}")
@@ -64,7 +64,7 @@ def _as_finite(name: str, a, ndim_min: int = 1) -> np.ndarray:
 
 
 def _square(A) -> np.ndarray:
-    A = _as_finite("A", A, 2)
+    A = as_finite("A", A, 2)
     if A.shape[-1] != A.shape[-2]:
         raise MeasureError(f"A must be square (..., n, n), got shape {A.shape}")
     return A
@@ -72,7 +72,7 @@ def _square(A) -> np.ndarray:
 
 def vector_norm(x: np.ndarray, p: float) -> np.ndarray:
     """l_p norm over the last axis (scaled, so no overflow)."""
-    p = _check_p(p)
+    p = check_p(p)
     a = np.abs(as_real("x", x))
     if a.ndim < 1 or a.shape[-1] == 0:
         raise MeasureError(f"x must have at least one element on its last axis, got {a.shape}")
@@ -98,8 +98,8 @@ def matrix_norm(A, p: float = 2) -> np.ndarray:
     (largest row sum); other p by maximising ``||A x||_p / ||x||_p`` from many
     starts (a lower estimate, exact to rounding for the small matrices of GNC models).
     """
-    A = _as_finite("A", A, 2)
-    p = _check_p(p)
+    A = as_finite("A", A, 2)
+    p = check_p(p)
     if p == 1.0:
         return np.abs(A).sum(axis=-2).max(axis=-1)
     if math.isinf(p):
@@ -158,7 +158,7 @@ def matrix_measure(A, p: float = 2) -> np.ndarray:
     starts. :func:`matrix_measure_limit` evaluates the limit quotient itself.
     """
     A = _square(A)
-    p = _check_p(p)
+    p = check_p(p)
     if p == 2.0:
         return np.linalg.eigvalsh(0.5 * (A + np.swapaxes(A, -1, -2)))[..., -1]
     diag = np.diagonal(A, axis1=-2, axis2=-1)
@@ -187,7 +187,7 @@ def matrix_measure_limit(A, p: float, h: float | None = None) -> np.ndarray:
     route for general p, so each checks the other.
     """
     A = _square(A)
-    p = _check_p(p)
+    p = check_p(p)
     flat = A.reshape(-1, *A.shape[-2:])
     out = []
     for M in flat:
@@ -202,7 +202,7 @@ def matrix_measure_limit(A, p: float, h: float | None = None) -> np.ndarray:
 
 # -- gradient, Hessian and constants -----------------------------------------------------
 def _check_dx(dx) -> np.ndarray:
-    dx = _as_finite("dx", dx)
+    dx = as_finite("dx", dx)
     if np.any(np.all(dx == 0.0, axis=-1)):
         raise MeasureError("dx must be a non-zero perturbation (||dx|| > 0)")
     return dx
@@ -215,7 +215,7 @@ def log_norm_grad(dx, p: float = 2) -> np.ndarray:
     (p = 1 with zero components, p = inf with tied maxima) this returns one
     subgradient: zero on zero components (p = 1), the first maximal index (p = inf).
     """
-    p = _check_p(p)
+    p = check_p(p)
     dx = _check_dx(dx)
     r = vector_norm(dx, p)[..., None]
     if math.isinf(p):
@@ -235,7 +235,7 @@ def log_norm_hessian(dx, p: float = 2) -> np.ndarray:
     everywhere Hessian ``-g g^T`` (the norm is piecewise linear); for 1 < p < 2 a
     zero component makes it unbounded and this raises MeasureError.
     """
-    p = _check_p(p)
+    p = check_p(p)
     dx = _check_dx(dx)
     g = log_norm_grad(dx, p)
     outer = g[..., :, None] * g[..., None, :]
@@ -263,14 +263,14 @@ def norm_constants(p: float = 2) -> tuple[float, float]:
       the coordinate planes (the Hessian is unbounded there, or Ito's formula
       needs a local-time term): no finite constant exists and ``C_p = inf``.
     """
-    p = _check_p(p)
+    p = check_p(p)
     if math.isinf(p) or p < 2.0:
         return math.inf, 1.0
     return p - 1.0, 1.0
 
 
 # -- finite-amplitude measure ----------------------------------------------------------
-def _phi_delta(phi: VectorField, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+def phi_delta(phi: VectorField, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     try:
         f1 = np.asarray(phi(x + dx), dtype=float)
         f0 = np.asarray(phi(x), dtype=float)
@@ -294,9 +294,9 @@ def fa_measure_delta(dx, dphi, p: float = 2) -> np.ndarray:
     * p = 1: ``(sum_{dx_i != 0} sign(dx_i) dphi_i + sum_{dx_i = 0} |dphi_i|) / ||dx||_1``;
     * p = inf: ``max over i with |dx_i| = ||dx||_inf of sign(dx_i) dphi_i / ||dx||_inf``.
     """
-    p = _check_p(p)
+    p = check_p(p)
     dx = _check_dx(dx)
-    dphi = _as_finite("dphi", dphi)
+    dphi = as_finite("dphi", dphi)
     if dphi.shape != dx.shape:
         raise MeasureError(f"dphi shape {dphi.shape} differs from dx shape {dx.shape}")
     r = vector_norm(dx, p)
@@ -327,13 +327,13 @@ def fa_measure(phi: VectorField, x, dx, p: float = 2) -> np.ndarray:
         definition with ``dphi = phi(x + dx) - phi(x)`` (see :func:`fa_measure_delta`).
         ``mu_p(phi)`` is its supremum over pairs (:func:`fa_measure_sup`).
     """
-    p = _check_p(p)
-    x = _as_finite("x", x)
+    p = check_p(p)
+    x = as_finite("x", x)
     dx = _check_dx(dx)
     try:
         x, dx = np.broadcast_arrays(x, dx)
     except ValueError:
         raise MeasureError(f"x {x.shape} and dx {dx.shape} do not broadcast") from None
-    return fa_measure_delta(dx, _phi_delta(phi, x, dx), p)
+    return fa_measure_delta(dx, phi_delta(phi, x, dx), p)
 
 

@@ -15,10 +15,10 @@ import numpy as np
 from .core import (
     MeasureError,
     VectorField,
-    _as_finite,
-    _check_p,
-    _phi_delta,
+    as_finite,
+    check_p,
     fa_measure,
+    phi_delta,
     vector_norm,
 )
 
@@ -32,8 +32,8 @@ class Box:
     hi: np.ndarray
 
     def __post_init__(self) -> None:
-        lo = _as_finite("Box.lo", self.lo)
-        hi = _as_finite("Box.hi", self.hi)
+        lo = as_finite("Box.lo", self.lo)
+        hi = as_finite("Box.hi", self.hi)
         if lo.shape != hi.shape or lo.ndim != 1:
             raise MeasureError(f"Box bounds must be vectors of one shape, got {lo.shape}, "
                                f"{hi.shape}")
@@ -59,7 +59,7 @@ Region = Box | np.ndarray
 def _region(region: Region) -> tuple[Box | None, np.ndarray | None, int]:
     if isinstance(region, Box):
         return region, None, region.dim
-    pts = _as_finite("region", region, 1)
+    pts = as_finite("region", region, 1)
     if pts.ndim == 1:
         pts = pts[None, :]
     if pts.ndim != 2 or len(pts) == 0:
@@ -167,7 +167,7 @@ def fa_measure_sup(phi: VectorField, region: Region, amplitude: float, p: float 
     coordinate and sign directions where l_1 / l_inf suprema lie), then
     Nelder-Mead from the ``local`` best. Seeded; a lower estimate of the supremum.
     """
-    p = _check_p(p)
+    p = check_p(p)
     return _sup_search(lambda x, d: fa_measure(phi, x, d, p), region, amplitude, p,
                        samples, local, seed)
 
@@ -179,10 +179,10 @@ def lipschitz_estimate(phi: VectorField, region: Region, amplitude: float, p: fl
     The constant of ``eq:lognorm_subadd`` and ``eq:lognorm_bounds``, over pairs as
     in :func:`fa_measure_sup`; a lower estimate of the supremum.
     """
-    p = _check_p(p)
+    p = check_p(p)
 
     def ratio(x: np.ndarray, d: np.ndarray) -> np.ndarray:
-        return vector_norm(_phi_delta(phi, x, d), p) / vector_norm(d, p)
+        return vector_norm(phi_delta(phi, x, d), p) / vector_norm(d, p)
 
     return _sup_search(ratio, region, amplitude, p, samples, local, seed)
 
@@ -196,7 +196,7 @@ def jacobian(phi: Callable[[np.ndarray], np.ndarray], x, *, step: float | None =
     differences). Pass an analytic Jacobian instead where one is known (e.g.
     :class:`falm_monitor.measure.projected.ProjectedModel` ``h_jac``).
     """
-    x = _as_finite("x", x)
+    x = as_finite("x", x)
     n = x.shape[-1]
     h = step if step is not None else np.cbrt(np.finfo(float).eps) * np.maximum(1.0, np.abs(x))
     h = np.broadcast_to(np.asarray(h, dtype=float), x.shape)

@@ -59,7 +59,7 @@ from ..config import NODE_NAME, ConfigError, MonitorConfig
 from ..core.frames import OnlineAligner
 from ..core.pipeline import MonitorPipeline
 from ..core.status import (
-    _FRAME_REASONS,
+    FRAME_REASONS,
     STALE,
     WARN,
     InputFigures,
@@ -217,10 +217,10 @@ class _Monitor(NodeParameters):
         if self._tf_subs or not self.pipeline.frames.active or self._no_tf2:
             return
         try:
-            TFMessage = msg_class("tf2_msgs/msg/TFMessage")  # noqa: N806 (a class)
+            TFMessage = msg_class("tf2_msgs/msg/TFMessage")  # a class
         except ConfigError:  # pip-only ROS: no tf2_msgs; /diagnostics says so (ERROR)
             self._no_tf2 = True
-            self.get_logger().error(_FRAME_REASONS["no_tf2_msgs"])
+            self.get_logger().error(FRAME_REASONS["no_tf2_msgs"])
             return
         none = SubscriptionEventCallbacks(use_default_callbacks=False)
         self._tf_subs = [

@@ -15,7 +15,7 @@ from .system import DX0, Trajectories, fa_rate, jacobian_mu2
 
 
 # -- rates and metrics -----------------------------------------------------------------------
-def _diff4(y: np.ndarray, h: float) -> np.ndarray:
+def diff4(y: np.ndarray, h: float) -> np.ndarray:
     """4th-order finite-difference derivative along the last axis (one-sided at ends)."""
     d = np.full_like(y, np.nan)
     n = y.shape[-1]
@@ -90,7 +90,7 @@ def evaluate(tr: Trajectories, protocol: str, start_index: int = 0) -> list[Real
     if len(idx):
         xn, dx = tr.xn[idx], tr.dx[idx]
         lnorm = np.log(np.sqrt(np.einsum("rti,rti->rt", dx, dx)) / math.hypot(*DX0))
-        true = np.gradient(lnorm, h, axis=1) if protocol == "paper" else _diff4(lnorm, h)
+        true = np.gradient(lnorm, h, axis=1) if protocol == "paper" else diff4(lnorm, h)
         jac = jacobian_mu2(xn)
         fa = fa_rate(xn, dx)
         ej, ef = jac - true, fa - true
@@ -115,7 +115,7 @@ def evaluate(tr: Trajectories, protocol: str, start_index: int = 0) -> list[Real
         if protocol == "paper":
             true = np.gradient(lnorm, h) if npts >= 2 else np.full(npts, np.nan)
         else:
-            true = _diff4(lnorm, h)
+            true = diff4(lnorm, h)
         xn, dx = tr.xn[r, :npts], tr.dx[r, :npts]
         jac = jacobian_mu2(xn)
         fa = fa_rate(xn, dx)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..options import HelpFormatter
-from .metrics import Realisation, _diff4, aggregate, evaluate
+from .metrics import Realisation, aggregate, diff4, evaluate
 from .system import (
     LABELS,
     PAPER,
@@ -148,7 +148,7 @@ def plots(out: Path, study: Study, rows: dict[str, list[Realisation]]) -> list[P
     tr = (integrate_paper(x0, dx0, study.t_end, study.dt, study.bound) if protocol == "paper"
           else integrate_fixed(x0, dx0, study.t_end, study.dt, study.substeps, study.bound))
     lnorm = np.log(np.linalg.norm(tr.dx[0], axis=1) / study.dx0)
-    true = np.gradient(lnorm, study.dt) if protocol == "paper" else _diff4(lnorm, study.dt)
+    true = np.gradient(lnorm, study.dt) if protocol == "paper" else diff4(lnorm, study.dt)
     def save(fig, ax, name: str) -> None:
         ax.legend()
         paths.append(out / name)
