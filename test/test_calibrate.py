@@ -112,22 +112,28 @@ def test_the_parameter_file_loads_in_the_replay_unchanged(calibrated, tmp_path, 
     assert set(doc) == {"/**"} and "ros__parameters" in doc["/**"]
 
 
+def node_prints(params: Path, where: list[str], code: str) -> str:
+    """Start the node on ``params`` in a child process, run ``code`` on it (``n``), and
+    return what it printed (the node needs rclpy: skipped where there is none)."""
+    pytest.importorskip("rclpy")
+    full = ("import rclpy; from falm_monitor.ros.node import MonitorNode; rclpy.init(); "
+            f"n = MonitorNode(cli_args=['--ros-args', *{where!r}, '--params-file', "
+            f"{str(params)!r}]); {code}; n.destroy_node(); rclpy.shutdown()")
+    p = subprocess.run([sys.executable, "-c", full], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return p.stdout
+
+
 @pytest.mark.parametrize("where", [[], ["-r", "__ns:=/veh1", "-r", "__node:=falm_b"]],
                          ids=["default name", "namespaced and renamed"])
 def test_the_parameter_file_starts_the_node_unchanged(calibrated, where):
     """In a child process (the node needs rclpy; skipped where there is none); under a
     namespace and another node name too."""
-    pytest.importorskip("rclpy")
     _, out, r = calibrated
-    params = str(out / "params.yaml")
-    code = ("import rclpy, sys; from falm_monitor.ros.node import MonitorNode; rclpy.init(); "
-            f"n = MonitorNode(cli_args=['--ros-args', *{where!r}, '--params-file', {params!r}]);"
-            " e = n.config.estimator; print(e.warning_sigma, e.window_s, e.amplitude_floor); "
-            "n.destroy_node(); rclpy.shutdown()")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 0, p.stderr[-2000:]
-    got = [float(x) for x in p.stdout.split()[-3:]]
+    out_ = node_prints(out / "params.yaml", where, "e = n.config.estimator; "
+                       "print(e.warning_sigma, e.window_s, e.amplitude_floor)")
+    got = [float(x) for x in out_.split()[-3:]]
     want = r["proposed"]
     assert got == [want["warning_sigma"], want["window_s"], want["amplitude_floor"]]
 
@@ -306,15 +312,7 @@ def test_the_matrix_params_file_loads_in_the_replay_and_a_nominal_log_stays_quie
 
 
 def test_the_matrix_params_file_starts_the_node_with_the_matrix(whitened):
-    pytest.importorskip("rclpy")
     _, out, r = whitened
-    params = str(out / "params.yaml")
-    code = ("import rclpy; from falm_monitor.ros.node import MonitorNode; rclpy.init(); "
-            f"n = MonitorNode(cli_args=['--ros-args', '--params-file', {params!r}]);"
-            " print(list(n.config.weights)); print(n.pipeline.perturbation.matrix is not None);"
-            " n.destroy_node(); rclpy.shutdown()")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 0, p.stderr[-2000:]
-    lines = p.stdout.strip().splitlines()
+    lines = node_prints(out / "params.yaml", [], "print(list(n.config.weights)); "
+                        "print(n.pipeline.perturbation.matrix is not None)").strip().splitlines()
     assert eval(lines[-2]) == r["proposed"]["weights"] and lines[-1] == "True"
