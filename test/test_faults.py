@@ -670,7 +670,7 @@ def test_a_one_chunk_mcap_cut_short_gives_the_messages_before_the_cut(tmp_path, 
     # the messages are spread evenly over the stream: the share read is the share kept,
     # less at most a block (zstd 128 KiB, lz4 64 KiB of the 6 MB decoded)
     assert cut - 0.05 < s["n_state"] / 4000 <= cut + 0.005, s["n_state"]
-    assert "unchecked" in s["incomplete_reason"]
+    assert "unchecked by CRC" in s["incomplete_reason"]
 
 
 def test_a_lying_chunk_index_is_checked_against_the_records(tmp_path, capsys):

@@ -436,10 +436,10 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
                              f"{st.size}, before its first whole message: nothing to read)")
         if not src.damaged:
             later = len(files) - k - 1
-            cut = (f" ({st.salvaged} messages of the chunk it cuts read, unchecked)"
-                   if st.salvaged else "")
-            src.damaged = ((f"{f.name} is truncated (its records end at byte {st.cut_at} of "
-                            f"{st.size}, no summary){cut}" if not st.why else
+            whole = (f"cut at byte {st.size} inside the chunk at byte {st.cut_at}: its "
+                     f"{st.salvaged} whole messages before the cut read, unchecked by CRC"
+                     if st.salvaged else f"its records end at byte {st.cut_at} of {st.size}")
+            src.damaged = ((f"{f.name} is truncated ({whole}; no summary)" if not st.why else
                             f"{f.name} is damaged ({st.why}; read up to byte {st.cut_at})")
                            + (f" and {later} later file(s) are read after it" if later else ""))
     _collect_topics(src, lambda c: getattr(c.ext, "serialization_format", "cdr") or "cdr")
