@@ -125,6 +125,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (OSError, io.UnsupportedOperation, AttributeError):  # not a real file
             pass
         return ExitCode.OK
+    except RuntimeError as err:  # a pool's worker killed (out of memory, kill -9)
+        from concurrent.futures.process import BrokenProcessPool
+
+        if not isinstance(err, BrokenProcessPool):
+            raise
+        print("falm: error: a worker process was lost (killed, or out of memory): the run "
+              "failed; rerun with fewer --jobs (or a smaller --batch)", file=sys.stderr)
+        return ExitCode.ERROR
     except OSError as err:  # an I/O failure the command did not name itself
         from .io.outputs import os_problem
 

@@ -235,3 +235,24 @@ def test_the_step_skips_only_calls_that_change_nothing(raised, cond, clear_since
     ev = alarm.machine_step(al, cause, clear_ok, t, hold, clear)
     if skipped:
         assert ev is None and al == before
+
+
+def test_a_row_with_a_cause_and_clear_allowed_never_clears_nor_loops():
+    """The machines' rule: clearing forbids a cause. A caller's masks that break it (a
+    sample both raising and clearing) keep the machine raised, on both paths, in bounded
+    work (it raised and cleared for ever on one row)."""
+    from falm_monitor.estimator.alarm import AlarmState, machine_batch, machine_step
+    from falm_monitor.estimator.records import Cause
+
+    t = np.arange(10.0)
+    code = np.array([1, 1, 1, 1, 0, 0, 1, 1, 0, 0], dtype=np.int8)
+    both = np.ones(10, dtype=bool)  # clear allowed on every row, causes included
+    events: list = []
+    state = machine_batch(AlarmState(), t, code, both, 1.0, 1.0, events)
+    al, step_events, step_state = AlarmState(), [], []
+    for ti, c, ok in zip(t.tolist(), code.tolist(), both.tolist()):
+        ev = machine_step(al, Cause(int(c)), ok, ti, 1.0, 1.0)
+        step_events += [ev] if ev is not None else []
+        step_state.append(al.raised)
+    assert len(events) <= len(t) and events == step_events
+    np.testing.assert_array_equal(state, step_state)

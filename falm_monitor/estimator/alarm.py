@@ -113,12 +113,15 @@ def warning_evidence(lv: float, valid: bool, alpha: float, alpha_se: float,
                      th: AlarmThresholds) -> bool:
     """Whether a raised warning's evidence lasts: growth above the warning floor.
 
-    Growth: ``alpha > EVIDENCE_SIGMA * alpha_se`` (and above 0). The warning clears
+    Growth: ``alpha > min(EVIDENCE_SIGMA, warning_sigma) * alpha_se`` (and above 0).
+    The warning clears
     once this has been false for its clear time; the slope test that raises it
     (``alpha > warning_sigma * alpha_se``, warning_sigma >= 1) implies it.
     """
+    # never stricter than the slope test itself: its condition must imply the evidence,
+    # or a sample would raise and clear the warning at once
     return (valid and lv > th.log_warn and alpha > 0.0
-            and alpha > EVIDENCE_SIGMA * alpha_se)
+            and alpha > min(EVIDENCE_SIGMA, th.warn_sigma) * alpha_se)
 
 
 def warning_evidence_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
@@ -128,7 +131,7 @@ def warning_evidence_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
         return np.zeros(len(lv), dtype=bool)
     with np.errstate(invalid="ignore"):
         return (valid & (lv > th.log_warn) & (alpha > 0.0)
-                & (alpha > EVIDENCE_SIGMA * alpha_se))
+                & (alpha > min(EVIDENCE_SIGMA, th.warn_sigma) * alpha_se))
 
 
 def conditions_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
@@ -174,10 +177,11 @@ def machine_step(al: AlarmState, cause: Cause, clear_ok: bool, t: float, hold_s:
 
     CLEAR -> RAISED when the raise condition (``cause``) has held on every sample
     for at least ``hold_s`` (a run's first sample counts from its own stamp);
-    RAISED -> CLEAR when ``clear_ok`` has held on every sample for ``clear_s``.
+    RAISED -> CLEAR when ``clear_ok`` has held on every sample for ``clear_s``; a
+    sample with a cause never allows clearing (as in :func:`machine_batch`).
     """
     if al.raised:
-        if not clear_ok:
+        if not clear_ok or cause:
             al.clear_since = None
             return None
         if al.clear_since is None:
@@ -256,6 +260,9 @@ def machine_batch(al: AlarmState, tc: np.ndarray, code: np.ndarray, clear_ok: np
     """
     M = len(tc)
     on = code > 0
+    # clearing forbids a cause (the loop below relies on it: a row with both would
+    # raise and clear for ever); a caller's masks are made to keep the rule
+    clear_ok = np.asarray(clear_ok, dtype=bool) & ~on
     r_s, r_e = _runs(on)
     c_s, c_e = _runs(clear_ok)
     r_t, c_t = tc[r_s].copy(), tc[c_s].copy()

@@ -76,7 +76,7 @@ def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: n
 
     The condition is ``eligible & (z > sigma)`` (``z = alpha / alpha_se``). A run
     of it raises a warning once it has held for ``hold_s``; a raised warning
-    clears only after its evidence (``eligible & (z > EVIDENCE_SIGMA)``: growth above
+    clears only after its evidence (``eligible & (z > min(EVIDENCE_SIGMA, sigma))``: growth above
     the warning floor, :func:`~falm_monitor.estimator.alarm.warning_evidence`) has been
     absent for ``clear_s`` (measured on the samples), so a run before that raises
     nothing new.
@@ -84,17 +84,23 @@ def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: n
     t = np.asarray(t, dtype=float)
     z = np.where(eligible, np.asarray(z, dtype=float), -math.inf)
     out = np.zeros(len(sigmas), dtype=int)
-    # the samples where a clear completes: clear_s into a stretch without evidence
-    with np.errstate(invalid="ignore"):
-        gone = ~(z > max(EVIDENCE_SIGMA, 0.0))
-    edges = np.diff(np.concatenate([[0], gone.astype(np.int8), [0]]))
-    g0, g1 = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-    clears = []
-    for a, b in zip(g0.tolist(), g1.tolist()):
-        c = int(np.searchsorted(t[a:b + 1], t[a] + clear_s, side="left")) + a
-        if c <= b:
-            clears.append(c)
-    clears_arr = np.asarray(clears, dtype=np.int64)
+    cache: dict[float, np.ndarray] = {}
+
+    def clears_at(e: float) -> np.ndarray:
+        """Return the samples where a clear completes (clear_s into no evidence)."""
+        if e not in cache:
+            with np.errstate(invalid="ignore"):
+                gone = ~(z > e)
+            edges = np.diff(np.concatenate([[0], gone.astype(np.int8), [0]]))
+            g0, g1 = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+            out_c = []
+            for a, b in zip(g0.tolist(), g1.tolist()):
+                c = int(np.searchsorted(t[a:b + 1], t[a] + clear_s, side="left")) + a
+                if c <= b:
+                    out_c.append(c)
+            cache[e] = np.asarray(out_c, dtype=np.int64)
+        return cache[e]
+
     for i, s in enumerate(np.asarray(sigmas, dtype=float).tolist()):
         on = z > s
         if not on.any():
@@ -102,6 +108,7 @@ def warning_counts(t: np.ndarray, z: np.ndarray, eligible: np.ndarray, sigmas: n
         edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
         starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
         held = t[ends] - t[starts] >= hold_s
+        clears_arr = clears_at(min(EVIDENCE_SIGMA, max(s, 0.0)))
         n, raised, last_end = 0, False, -1
         for a, b, h in zip(starts.tolist(), ends.tolist(), held.tolist()):
             # cleared if, between the runs, the evidence was gone for clear_s
