@@ -264,3 +264,25 @@ def test_calibrated_warning_counts_what_the_warning_detector_counts():
         assert got - want <= 1
     if sigma is not None:
         assert sum(len(det.alarms(d, sigma)) for d in data) <= 0.01 * len(data)
+
+
+@pytest.mark.slow
+def test_the_whitened_falm_is_calibrated_on_the_nominal_stream_only():
+    """calibrate --whiten's rule on the campaign's nominal-flight stream: W whitens that
+    stream (W S W = I), the floor sits above the whitened error, and the scored runs'
+    seeds are not in it."""
+    from falm_monitor.campaign.detectors import FalmWhitened, default_detectors
+    from falm_monitor.campaign.evaluate import whitened_config
+    from falm_monitor.config import weight_matrix
+
+    stream = nominal_flight_scenarios(8, 3)
+    cfg, fig = whitened_config(stream, CFG)
+    W = weight_matrix(cfg)
+    S = np.array(fig["S"])
+    assert W is not None and 0.0 <= fig["shrinkage"] <= 1.0
+    np.testing.assert_allclose(W @ S @ W, np.eye(len(S)), atol=1e-3)
+    assert cfg.estimator.amplitude_floor == fig["amplitude_floor"] > 0
+    dets = default_detectors(CFG, np.eye(len(S)), None, cfg)
+    assert any(isinstance(d, FalmWhitened) for d in dets)
+    scored = {r.scenario.seed for r in draw_scenarios(20, 3)}
+    assert not scored & {sc.seed for sc in stream}

@@ -24,7 +24,7 @@ from ..io.outputs import RunOutput
 from ..options import HelpFormatter
 from ..sim import LANDING
 from .detectors import default_detectors
-from .evaluate import calibrate_warning, evaluate_runs, nominal_covariance
+from .evaluate import calibrate_warning, evaluate_runs, nominal_covariance, whitened_config
 from .metrics import BUDGETS, curves, matched, operating_point
 from .report import figures, write_html, write_json, write_runs_csv
 from .runs import (
@@ -66,7 +66,9 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
     wall = time.perf_counter()
     runs = draw_scenarios(n, seed)
     cov = nominal_covariance(training_scenarios(train, seed), config)
-    sigma_cal, cal = calibrate_warning(nominal_flight_scenarios(calibrate, seed), config, jobs)
+    stream = nominal_flight_scenarios(calibrate, seed)
+    sigma_cal, cal = calibrate_warning(stream, config, jobs)
+    whitened, white = whitened_config(stream, config, jobs)
     chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
     records: list[dict] = []
     bar = None
@@ -77,14 +79,15 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
     if jobs > 1 and len(chunks) > 1:
         ctx = multiprocessing.get_context("spawn")
         with procs.pool(min(jobs, len(chunks)), ctx) as pool:
-            futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal) for c in chunks]
+            futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal, whitened)
+                    for c in chunks]
             for fut, c in zip(futs, chunks):
                 records += fut.result()
                 if bar is not None:
                     bar.update(len(c))
     else:
         for c in chunks:
-            records += evaluate_runs(c, config, cov, None, sigma_cal)
+            records += evaluate_runs(c, config, cov, None, sigma_cal, whitened)
             if bar is not None:
                 bar.update(len(c))
     if bar is not None:
@@ -100,7 +103,8 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
             "hold_s": config.estimator.hold_s, "clear_s": config.estimator.clear_s,
             "wall_s": time.perf_counter() - wall, "jobs": jobs}
     meta["warning_calibration"] = cal
-    return records, default_detectors(config, cov, sigma_cal), meta
+    meta["whitening"] = white
+    return records, default_detectors(config, cov, sigma_cal, whitened), meta
 
 
 def format_table(curves_, detectors) -> str:

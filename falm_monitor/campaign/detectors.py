@@ -62,6 +62,8 @@ class RunData:
     result: BatchResult
     config: MonitorConfig
     model: dict[str, np.ndarray] = field(default_factory=dict)
+    #: the same run through the configuration with calibrate's full weight matrix
+    whitened: RunData | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -139,6 +141,48 @@ class Falm(Detector):
                 and run.config.estimator.alpha_threshold == threshold:
             return np.array([e.t for e in run.result.events if e.kind == Transition.RAISED])
         return _falm_rises(run, self.config(run, threshold), Transition.RAISED)
+
+
+class FalmWhitened(Falm):
+    """The alarm with ``falm calibrate --whiten``'s W = S^(-1/2) and levels.
+
+    W and the levels from the campaign's nominal-flight calibration stream;
+    ``alpha_threshold`` swept.
+
+    Its divergence limit is then a chi-square test on the whitened error; the growth
+    test and the warning come on top.
+    """
+
+    name, label = "falm_white", "FALM alarm, W = S^-1/2 (calibrated)"
+
+    def alarms(self, run: RunData, threshold: float) -> np.ndarray:
+        w = run.whitened
+        if w is None:
+            return np.zeros(0)
+        if threshold == w.config.estimator.alpha_threshold:
+            return np.array([e.t for e in w.result.events if e.kind == Transition.RAISED])
+        return _falm_rises(w, w.config.with_values(alpha_threshold=float(threshold)),
+                           Transition.RAISED)
+
+
+class FalmWhitenedWarning(Detector):
+    """The whitened configuration's level >= 1 at its calibrated warning_sigma (one point)."""
+
+    name, label, unit = "falm_white_warning", "FALM warning, W = S^-1/2 (calibrated)", \
+        "warning_sigma"
+
+    def __init__(self, operating: float | None = None) -> None:
+        self.operating = operating
+        self.grid = np.array([operating]) if operating is not None else np.zeros(0)
+
+    def alarms(self, run: RunData, threshold: float) -> np.ndarray:
+        w = run.whitened
+        if w is None:
+            return np.zeros(0)
+        res = w.result
+        level, t = res["level"][res["accepted"]], res["t"][res["accepted"]]
+        up = np.flatnonzero(np.diff(np.concatenate([[0.0], level >= 1]).astype(np.int8)) > 0)
+        return t[up]
 
 
 class FalmGrowth(Falm):
@@ -329,21 +373,27 @@ class InstantAlpha(Detector):
 
 
 def default_detectors(config: MonitorConfig, nominal_cov: np.ndarray,
-                      warning_sigma: float | None = None) -> list[Detector]:
+                      warning_sigma: float | None = None,
+                      whitened: MonitorConfig | None = None) -> list[Detector]:
     """Return the campaign's detectors, FALM's operating points from ``config``.
 
     ``warning_sigma``: the warning's level calibrated on the nominal training runs,
-    marked beside the shipped one.
+    marked beside the shipped one; ``whitened``: the configuration with calibrate's
+    full weight matrix, whose alarm and warning are compared too.
     """
     c = config.estimator
     limit = c.amplitude_limit or c.divergence_factor * c.amplitude_floor
-    return [Falm(c.alpha_threshold), FalmGrowth(c.alpha_threshold),
+    white: list[Detector] = [] if whitened is None else [
+        FalmWhitened(whitened.estimator.alpha_threshold),
+        FalmWhitenedWarning(whitened.estimator.warning_sigma)]
+    return [Falm(c.alpha_threshold), *white, FalmGrowth(c.alpha_threshold),
             FalmLimit(limit if limit > c.amplitude_floor else None, c.amplitude_floor),
             FalmWarning(c.warning_sigma, warning_sigma), NormThreshold(),
             Cusum(nu=0.5 * c.alpha_threshold),
             Nis(nominal_cov), JacobianMu(), InstantAlpha()]
 
 
-__all__ = ["Cusum", "Detector", "Falm", "FalmGrowth", "FalmLimit", "FalmWarning", "InstantAlpha",
+__all__ = ["Cusum", "Detector", "Falm", "FalmGrowth", "FalmLimit", "FalmWarning", "FalmWhitened",
+           "FalmWhitenedWarning", "InstantAlpha",
            "JacobianMu", "Nis", "NormThreshold", "RunData", "cusum", "default_detectors",
            "jacobian_mu", "rises"]

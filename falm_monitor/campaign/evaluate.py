@@ -108,6 +108,44 @@ def run_data(tel: Telemetry, config) -> RunData:
     return RunData(p, phase, res, config, model_arrays(tel, p.idx))
 
 
+def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
+    """Return the configuration ``falm calibrate --whiten`` proposes from nominal flight.
+
+    Its rule on the campaign's calibration stream (never the scored runs): the
+    nominal error's covariance S over the compared elements (unweighted, shrunk
+    toward its diagonal by the independent samples the correlation time allows),
+    W = S^(-1/2), the amplitude floor 1.25 times the whitened ||dX||'s 99.9th
+    percentile, the warning floor the larger of a quarter of it and the median,
+    and warning_sigma for the campaign's false-warning budget. Returns (the
+    configuration, its figures).
+    """
+    from ..config import element_weights
+
+    scenarios = list(scenarios)
+    w_el = np.array(element_weights(config))
+    raw, taus, seconds = [], [], 0.0
+    for tel in simulate_many(scenarios):
+        d = run_data(tel, config)
+        raw.append(d.p.dx / w_el)
+        taus.append(nominal.correlation_time(d.t, raw[-1]))
+        seconds += float(d.t[-1] - d.t[0])
+    tau = float(np.median([x for x in taus if x == x])) if taus else 1.0
+    S, lam = nominal.shrunk_covariance(np.concatenate(raw), seconds / (2.0 * max(tau, 1e-3)))
+    W = nominal.whitening(S)
+    norms = np.linalg.norm(np.concatenate(raw) @ W.T, axis=1)
+    p999, p50 = nominal.quantile(norms, 0.999), nominal.quantile(norms, 0.5)
+    floor = float(f"{1.25 * p999:.3g}")
+    cfg = config.with_values(weights=[float(f"{v:.6g}") for v in W.ravel()],
+                             amplitude_floor=floor,
+                             warning_floor=float(f"{max(floor / 4.0, p50):.3g}"))
+    sigma, _ = calibrate_warning(scenarios, cfg, jobs)
+    if sigma is not None:
+        cfg = cfg.with_values(warning_sigma=sigma)
+    return cfg, {"S": S.tolist(), "shrinkage": lam, "corr_s": tau, "norm_p999": p999,
+                 "amplitude_floor": floor, "warning_sigma": sigma, "n_runs": len(scenarios),
+                 "runs": "the nominal-flight calibration stream (seeded apart from the scored)"}
+
+
 def nominal_covariance(scenarios, config) -> np.ndarray:
     """Covariance of dX over nominal training runs (for the chi-square baseline)."""
     dx = [run_data(tel, config).p.dx for tel in simulate_many(list(scenarios))]
@@ -175,17 +213,22 @@ def calibrate_warning(scenarios, config, jobs: int = 1) -> tuple[float | None, d
 
 def evaluate_runs(runs: list[Run], config, cov: np.ndarray,
                   detectors: list[Detector] | None = None,
-                  warning_sigma: float | None = None) -> list[dict]:
+                  warning_sigma: float | None = None, whitened=None) -> list[dict]:
     """Simulate runs and return one record each: label and every detector's alarms.
 
     A record's ``alarms`` maps a detector's name to one array of rise times per
-    threshold of its grid (simulated seconds). A process-pool worker runs this.
+    threshold of its grid (simulated seconds). ``whitened``: the configuration with
+    calibrate's full weight matrix (:func:`whitened_config`), run beside the shipped
+    one. A process-pool worker runs this.
     """
-    dets = detectors if detectors is not None else default_detectors(config, cov, warning_sigma)
+    dets = detectors if detectors is not None else default_detectors(config, cov, warning_sigma,
+                                                                      whitened)
     out = []
     for run, tel in zip(runs, simulate_many([r.scenario for r in runs])):
         lab: Label = label_of(run, tel)
         data = run_data(tel, config)
+        if whitened is not None:
+            data.whitened = run_data(tel, whitened)
         alarms = {d.name: [d.alarms(data, float(th)) - EPOCH for th in d.grid]
                   for d in dets}
         out.append({"run": run.index, "kind": run.kind, "harmful": run.harmful,
