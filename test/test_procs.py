@@ -75,6 +75,24 @@ def test_validate_mc_workers_die_with_it(tmp_path, delay, sig):
 
 
 @LINUX
+@pytest.mark.slow
+@pytest.mark.parametrize(("delay", "sig"), [(0.0, signal.SIGKILL), (0.5, signal.SIGTERM),
+                                            (2.0, signal.SIGKILL)])
+def test_campaign_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, delay, sig):
+    tmpd = tmp_path / "tmp"
+    tmpd.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmpd))
+    cmd = [sys.executable, "-m", "falm_monitor", "campaign", "--n", "60", "--jobs", "2",
+           "--calibrate", "20", "--train", "4", "--quiet", "--out", str(tmp_path / "out")]
+    seen, left = kill_at(cmd, env, delay, sig=sig, timeout=120)
+    assert seen and not left, f"{len(left)} of {len(seen)} outlived the signal"
+    assert not list(tmpd.iterdir()), list(tmpd.iterdir())
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == [".falm-run", "summary.json"]
+    assert json.loads((out / "summary.json").read_text())["status"] == "failed"
+
+
+@LINUX
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 @pytest.mark.parametrize("delay", [0.0, 0.5, 2.0])
 def test_fleet_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, delay, sig):
