@@ -31,8 +31,12 @@ def node_cmd(*ros_args):
             f"__node:={name}", *ros_args]
 
 
-def read_until(p, text, timeout=20.0):
-    """Read the process's output until ``text`` appears (or it ends); return what came."""
+def read_until(p, text, timeout=60.0):
+    """Read the process's output until ``text`` appears (or it ends); return what came.
+
+    Returns as soon as it appears: the minute is for a machine loaded by other suites
+    (the node once took over 20 s to start there).
+    """
     import selectors
 
     out = ""
