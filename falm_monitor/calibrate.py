@@ -196,10 +196,9 @@ def covariance(logs: list[Nominal], stats: dict) -> dict:
     Independent samples: the logs' duration over twice the longest correlation time.
     """
     taus = [s["corr_s"] for s in stats.values() if math.isfinite(s["corr_s"])]
-    seconds = sum(float(n.t[-1] - n.t[0]) for n in logs)
-    n_eff = seconds / (2.0 * max(max(taus, default=0.0), 1e-3))
-    S, lam = nominal.shrunk_covariance(np.concatenate([n.dx for n in logs]), n_eff)
-    return {"S": S, "shrinkage": lam, "n_eff": n_eff, "W": nominal.whitening(S)}
+    return nominal.whitening_of(np.concatenate([n.dx for n in logs]),
+                                sum(float(n.t[-1] - n.t[0]) for n in logs),
+                                max(taus, default=0.0))
 
 
 def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
@@ -218,8 +217,8 @@ def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
         weights = [float(f"{v:.6g}") for v in np.asarray(cov["W"]).ravel()]
     wcfg = MonitorConfig.from_flat({**config.to_flat(), "weights": weights})
     norms = np.concatenate([np.linalg.norm(weigh(wcfg, n.dx), axis=1) for n in logs])
-    p999, p50 = nominal.quantile(norms, 0.999), nominal.quantile(norms, 0.5)
-    floor = 1.25 * p999
+    lv = nominal.proposed_levels(norms)
+    p999, p50, floor = lv["norm_p999"], lv["norm_p50"], lv["amplitude_floor"]
     notes = []
     if tolerances:
         if p999 < 1.0:
@@ -231,7 +230,7 @@ def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
     window = min(max(4.0 * max(taus), 5.0), 120.0) if taus else 10.0
     window = math.ceil(window * 2.0) / 2.0
     flat = {**config.to_flat(), "weights": weights, "amplitude_floor": _nice(floor),
-            "warning_floor": _nice(max(floor / 4.0, p50)), "window_s": window,
+            "warning_floor": _nice(max(floor / 4.0, lv["norm_p50"])), "window_s": window,
             "noise_corr_s": 0.0}
     return MonitorConfig.from_flat(flat), {"norm_p999": p999, "norm_p50": p50, "notes": notes}
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from .adapters import FrameTable
 from .adapters.cdr import header_first
+from .adapters.perturbation import Perturbation
 from .config import MonitorConfig
 from .core.align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
 from .core.association import Clock
@@ -110,7 +111,7 @@ def start_after_fit(alignment: Alignment, ps: np.ndarray, pr: np.ndarray,
     """
     if config.align in (AlignMode.NONE, AlignMode.ORIGIN) or config.align_s > 0 or not len(ps):
         return ""
-    pert = MonitorPipeline(config, clock=Clock.STAMP).perturbation
+    pert = Perturbation(config)
     w = [wt for wt, lab in zip(pert.weights, pert.labels) if lab.startswith("position.")]
     limit = math.exp(config.estimator.log_limit)
     if not w or not math.isfinite(limit):

@@ -130,14 +130,13 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
         taus.append(nominal.correlation_time(d.t, raw[-1]))
         seconds += float(d.t[-1] - d.t[0])
     tau = float(np.median([x for x in taus if x == x])) if taus else 1.0
-    S, lam = nominal.shrunk_covariance(np.concatenate(raw), seconds / (2.0 * max(tau, 1e-3)))
-    W = nominal.whitening(S)
-    norms = np.linalg.norm(np.concatenate(raw) @ W.T, axis=1)
-    p999, p50 = nominal.quantile(norms, 0.999), nominal.quantile(norms, 0.5)
-    floor = float(f"{1.25 * p999:.3g}")
+    wh = nominal.whitening_of(np.concatenate(raw), seconds, tau)
+    S, lam, W = wh["S"], wh["shrinkage"], wh["W"]
+    lv = nominal.proposed_levels(np.linalg.norm(np.concatenate(raw) @ W.T, axis=1))
+    p999, floor = lv["norm_p999"], float(f"{lv['amplitude_floor']:.3g}")
     cfg = config.with_values(weights=[float(f"{v:.6g}") for v in W.ravel()],
                              amplitude_floor=floor,
-                             warning_floor=float(f"{max(floor / 4.0, p50):.3g}"))
+                             warning_floor=float(f"{max(floor / 4.0, lv['norm_p50']):.3g}"))
     sigma, _ = calibrate_warning(scenarios, cfg, jobs)
     if sigma is not None:
         cfg = cfg.with_values(warning_sigma=sigma)

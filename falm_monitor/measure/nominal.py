@@ -210,3 +210,27 @@ def chi2_fit(z2: np.ndarray, dof: int) -> float:
     z2 = np.asarray(z2, dtype=float)
     z2 = z2[np.isfinite(z2)]
     return float(kstest(z2, chi2(dof).cdf).pvalue) if len(z2) > 2 else math.nan
+
+
+def whitening_of(dx: np.ndarray, seconds: float, corr_s: float) -> dict:
+    """Return calibrate's full weight matrix of nominal errors ``dx`` (N, n), unweighted.
+
+    The independent samples they amount to are ``seconds`` over twice ``corr_s``;
+    S is :func:`shrunk_covariance` with them, W its :func:`whitening`. Returns S,
+    the shrinkage, the independent samples and W.
+    """
+    n_eff = seconds / (2.0 * max(corr_s, 1e-3))
+    S, lam = shrunk_covariance(dx, n_eff)
+    return {"S": S, "shrinkage": lam, "n_eff": n_eff, "W": whitening(S)}
+
+
+def proposed_levels(norms: np.ndarray) -> dict:
+    """Return calibrate's levels from the nominal ``||dX||`` (at the proposed weights).
+
+    ``amplitude_floor`` 1.25 times the 99.9th percentile, ``warning_floor`` the larger
+    of a quarter of it and the median (both unrounded), and the two percentiles.
+    """
+    p999, p50 = quantile(norms, 0.999), quantile(norms, 0.5)
+    floor = 1.25 * p999
+    return {"norm_p999": p999, "norm_p50": p50, "amplitude_floor": floor,
+            "warning_floor": max(floor / 4.0, p50)}
