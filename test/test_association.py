@@ -25,6 +25,7 @@ from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
 from falm_monitor.core.association import Clock, wait_of
 from falm_monitor.core.pipeline import MonitorPipeline
+from falm_monitor.core.status import INDICATOR_LABELS
 
 ODOM = "nav_msgs/msg/Odometry"
 
@@ -86,7 +87,8 @@ def test_slow_late_reference_every_state_interpolated_and_dx_is_the_truth(tmp_pa
     rows = np.loadtxt(tmp_path / "o" / "indicators.csv", delimiter=",", skiprows=1)
     d = np.hstack([(sp - interp(tr, rp, ts)) / 0.5, (sv - interp(tr, rv, ts)) / 0.5])[inside]
     np.testing.assert_array_equal(rows[:, 0], ts[inside])
-    np.testing.assert_allclose(np.exp(rows[:, 1]), np.linalg.norm(d, axis=1), rtol=1e-9)
+    lv = rows[:, INDICATOR_LABELS.index("log_norm")]
+    np.testing.assert_allclose(np.exp(lv), np.linalg.norm(d, axis=1), rtol=1e-9)
 
 
 def test_slow_late_reference_the_old_rule_would_have_dropped_most(tmp_path, capsys):
@@ -150,7 +152,7 @@ def test_any_time_offset_inside_the_overlap_interpolates_the_truth(tmp_path, cap
     got = rows[np.isin(np.round(rows[:, 0], 6), np.round(shifted[inside], 6))]
     np.testing.assert_allclose(got[:, 0], shifted[inside], rtol=0, atol=1e-6)
     want = np.linalg.norm((sp - interp(tr, rp, shifted))[inside] / 0.3, axis=1)
-    np.testing.assert_allclose(np.exp(got[:, 1]), want, rtol=1e-6)
+    np.testing.assert_allclose(np.exp(got[:, INDICATOR_LABELS.index("log_norm")]), want, rtol=1e-6)
 
 
 def late_bag(path, stamp_shift, recv_delay):

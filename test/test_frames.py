@@ -18,6 +18,7 @@ from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
 from falm_monitor.core.align import AlignmentError, fit_alignment, umeyama
 from falm_monitor.core.pipeline import MonitorPipeline
+from falm_monitor.core.status import INDICATOR_LABELS
 from falm_monitor.core.tf import TfBuffer
 from falm_monitor.replay import CSV_COLUMNS
 
@@ -142,7 +143,7 @@ def test_different_frames_without_tf_are_refused_and_ignore_runs_as_before(tmp_p
     s = json.loads((tmp_path / "o2" / "summary.json").read_text())
     assert s["n_samples"] == len(t)
     # compared as they are: the map->odom offset is in dX (at least its position part)
-    lv = indicators(tmp_path / "o2")[:, 1]
+    lv = indicators(tmp_path / "o2")[:, INDICATOR_LABELS.index("log_norm")]
     dist = np.linalg.norm(st_pos - ref_o, axis=1)
     assert np.all(lv >= np.log(dist / 0.5) - 1e-9) and dist.min() > 5.0
 

@@ -25,6 +25,7 @@ from rostools import Harness, message, odom, play_bag  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from falm_monitor.core.status import INDICATOR_LABELS  # noqa: E402
+from falm_monitor.estimator.records import INDICATORS  # noqa: E402
 from falm_monitor.ros.node import LifecycleMonitorNode, MonitorNode  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -103,7 +104,7 @@ def test_no_indicator_publication_until_the_window_is_valid(harness):
     h = harness()
     drive(h, 0.0, 80, x=lambda t: 2.0)
     h.spin_for(0.2)
-    valid = [m.data[-1] for m in h.got["indicators"]]
+    valid = [m.data[INDICATOR_LABELS.index("valid")] for m in h.got["indicators"]]
     assert valid[0] == 0.0 and valid[-1] == 1.0
     assert len(h.got["alpha"]) == valid.count(1.0)  # falm/alpha only for valid samples
     assert len(h.got["log_norm"]) == len(valid)
@@ -119,7 +120,7 @@ def test_scalar_topics_at_publish_rate_hz_indicators_and_alarm_at_every_sample(h
     # at most 10 Hz on the state stamps: 15 of the 150 samples, 0.1 s apart
     assert len(h.got["log_norm"]) == 15
     # falm/alarm follows every sample's alarm flag (not decimated): one True per rise
-    flags = [m.data[-2] for m in h.got["indicators"]]
+    flags = [m.data[INDICATOR_LABELS.index("alarm")] for m in h.got["indicators"]]
     rises = sum(1 for a, b in zip([0.0, *flags], flags) if b > a)
     assert rises >= 1 and h.got["alarm"].count(True) == rises
     assert stamps[flags.index(1.0)] < 100.0 + 0.5 and h.got["alarm"][-1] is False
@@ -130,7 +131,8 @@ def test_publish_scalars_false_leaves_only_indicators(harness):
     h = harness("-p", "publish_scalars:=false")
     drive(h, 0.0, 80, x=lambda t: 2.0)
     h.spin_for(0.2)
-    assert len(h.got["indicators"]) == 80 and h.got["indicators"][-1].data[-1] == 1.0
+    assert len(h.got["indicators"]) == 80
+    assert h.got["indicators"][-1].data[INDICATOR_LABELS.index("valid")] == 1.0
     assert not h.got["alpha"] and not h.got["log_norm"]
     names = {n for n, _ in h.monitor.get_publisher_names_and_types_by_node(
         h.monitor.get_name(), h.monitor.get_namespace())}
@@ -475,15 +477,17 @@ def test_node_equals_replay_on_the_same_bag(tmp_path):
     rep = np.loadtxt(tmp_path / "o" / "indicators.csv", delimiter=",", skiprows=1)
     assert node.shape == rep.shape and len(rep) > 800
     np.testing.assert_array_equal(node[:, 0], rep[:, 0])
-    np.testing.assert_array_equal(node[:, -2:], rep[:, -2:])  # alarm, valid
-    for j in range(1, rep.shape[1] - 2):
+    for j, spec in enumerate(INDICATORS, start=1):  # by the table, never by position
         a, b = node[:, j], rep[:, j]
+        if spec.flag:
+            np.testing.assert_array_equal(a, b, spec.name)
+            continue
         m = np.isfinite(a)
         np.testing.assert_array_equal(m, np.isfinite(b))
-        assert close(INDICATOR_LABELS[j], a[m], b[m]), INDICATOR_LABELS[j]
+        assert close(spec.name, a[m], b[m]), spec.name
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["phase_changes"] == 1
-    raised = np.flatnonzero(np.diff(node[:, -2]) > 0)
+    raised = np.flatnonzero(np.diff(node[:, INDICATOR_LABELS.index("alarm")]) > 0)
     assert s["alarm_intervals"] and node[raised[0] + 1, 0] == s["alarm_intervals"][0][0]
 
 

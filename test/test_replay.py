@@ -20,6 +20,7 @@ from falm_monitor.cli import main
 from falm_monitor.config import MonitorConfig
 from falm_monitor.core.pipeline import MonitorPipeline
 from falm_monitor.core.status import INDICATOR_LABELS
+from falm_monitor.estimator.records import INDICATORS
 from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 from falm_monitor.replay import CSV_COLUMNS, replay_bag
 
@@ -86,15 +87,16 @@ def test_replay_equals_node_pipeline(tmp_path, storage):
     ref = np.array(rows)
     assert got.shape == ref.shape
     np.testing.assert_array_equal(got[:, 0], ref[:, 0])  # %.17g round-trips exactly
-    np.testing.assert_array_equal(got[:, -2:], ref[:, -2:])  # alarm, valid
-    fin = np.isfinite(ref[:, 1:-2])
-    np.testing.assert_array_equal(np.isfinite(got[:, 1:-2]), fin)
-    # CSV keeps 12 significant digits; values near a column's rounding floor (alpha
-    # near 0) compare against the column's scale, as in the estimator's parity tests
-    for j in range(1, len(CSV_COLUMNS) - 2):
-        m = fin[:, j - 1]
-        a, b = ref[m, j], got[m, j]
-        assert close(CSV_COLUMNS[j], a, b), CSV_COLUMNS[j]
+    # the flags (the table says which) exactly; the floats to 12 significant digits,
+    # values near a column's rounding floor (alpha near 0) against the column's scale,
+    # as in the estimator's parity tests. Columns found by the table, never by position
+    for j, spec in enumerate(INDICATORS, start=1):
+        if spec.flag:
+            np.testing.assert_array_equal(got[:, j], ref[:, j], spec.name)
+            continue
+        fin = np.isfinite(ref[:, j])
+        np.testing.assert_array_equal(np.isfinite(got[:, j]), fin, spec.name)
+        assert close(spec.name, ref[fin, j], got[fin, j]), spec.name
     assert s["n_state"] == 4000 and s["n_reference"] == 4000
     assert s["n_rejected"]["bad_state"] == 2
     assert s["alarm"] is True and s["alarm_intervals"][0][2] == "growth"

@@ -109,9 +109,11 @@ class Indicators(_IndicatorsRecord):
     """The indicators of one accepted sample: ``t``, then :data:`INDICATORS` in order.
 
     A named tuple made from the table, so a field added there is a field here, in
-    the CSV column's place; built with :meth:`_make`, which refuses a value list of
-    another length. ``alpha_norm`` is NaN when no speed was supplied; the others are
-    finite whenever ``valid`` is true. Units: :data:`INDICATORS`.
+    the CSV column's place. The hot path (``streaming.step``) builds it with
+    ``tuple.__new__``, which checks no length: ``test/test_pipeline.py`` proves the
+    record it builds has every field of the table, in order. ``alpha_norm`` is NaN
+    when no speed was supplied; the others are finite whenever ``valid`` is true.
+    Units: :data:`INDICATORS`.
     """
 
     __slots__ = ()

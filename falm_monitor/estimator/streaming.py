@@ -63,8 +63,8 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
     Never raises on data: a stamp or an element that is not a finite real number,
     a wrong length or a duplicate stamp is counted in ``s.counters`` and rejected.
 
-    One function on purpose (about 150 lines): it is the node's per-message hot
-    path, and each helper call costs a Python frame per sample (measured: a
+    One function on purpose (about 170 lines with this docstring): it is the node's
+    per-message hot path, and each helper call costs a Python frame per sample (measured: a
     5-argument call is about 4 % of an update, and the window slide it once
     called is now inline for that reason). The rules it applies are each
     stated in :mod:`.rules`, :mod:`.noise` and :mod:`.alarm` and called from

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from functools import partial
 
 import numpy as np
 
@@ -38,9 +37,6 @@ class TransientEstimator:
         self.config = config if config is not None else EstimatorConfig()
         self.params = Params.of(self.config)
         self.state = EstimatorState()
-        # the per-message call: step() bound to this state, without a Python frame
-        # in between (the method below documents it)
-        self.update = partial(step, self.state, self.params)
 
     @property
     def counters(self):
