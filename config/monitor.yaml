@@ -19,7 +19,7 @@
     reference_tf_child: ''
     # perturbation components, in order: position, velocity, attitude, angular_rate, array one of position, velocity, attitude, angular_rate, array
     components: [position, velocity]
-    # weight per component (one value: all), per scalar element (one per element), or one per component; dX = W (state - reference); 1/tolerance makes ||dX|| = 1 the tolerance range [0, 1e+12]
+    # one value (all elements), one per component, one per element, or n*n values: a full matrix W row by row (S^(-1/2) of the nominal covariance S: falm calibrate); dX = W (state - reference); 1/tolerance makes ||dX|| = 1 the tolerance range [-1e+12, 1e+12]
     weights: [1.0]
     # Float64MultiArray element indices used by the 'array' component range [0, 1e+06]
     array_indices: [0]
@@ -117,3 +117,5 @@
     noise_pool_s: 300.0
     # after a guidance phase change (phase_topic) nothing raises the alarm this long (its transient is not instability), nor warns unless the slope test does [s] range [0, 1e+06]
     phase_settle_s: 5.0
+    # the settling after a phase change silences the divergence limit too (false: the limit applies through it, as one calibrated on nominal flight, gates included)
+    phase_settle_divergence: true

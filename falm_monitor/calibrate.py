@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import calibrate_report as report
 from .config import EstimatorConfig, MonitorConfig
 from .config.files import config_to_yaml
 from .config.weights import weigh
@@ -44,6 +45,7 @@ from .core.pipeline import MonitorPipeline
 from .core.pipeline_batch import perturbations
 from .errors import ExitCode, FalmError, InputError, short
 from .estimator import estimate_batch
+from .estimator.alarm import rises
 from .interfaces import AlignMode
 from .io.bags import BagReadError
 from .io.outputs import RunOutput, write_text_atomic
@@ -67,6 +69,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--false-warnings", type=float, default=0.05, metavar="PER_HOUR",
                    help="false-warning rate to choose warning_sigma for, per hour of nominal "
                         "data")
+    p.add_argument("--false-alarms", type=float, default=0.01, metavar="PER_HOUR",
+                   help="false-alarm rate of the divergence limit alone, per hour of nominal "
+                        "data (the limit goes above what the logs hold for hold_s)")
     p.add_argument("--holdout", type=float, default=0.3, metavar="FRACTION",
                    help="share of the logs held out to check the chosen settings (0: none)")
     p.add_argument("--whiten", action="store_true",
@@ -300,17 +305,40 @@ def choose_sigma(cal: list[Nominal], cfg: MonitorConfig, rate: float) -> tuple[f
                    "counts": dict(zip(SIGMAS.tolist(), counts.tolist()))}
 
 
+def limit(cal: list[Nominal], cfg: MonitorConfig, rate: float, tolerances: bool
+          ) -> MonitorConfig:
+    """Return ``cfg`` with the divergence limit for ``rate`` false alarms per hour.
+
+    ``divergence_factor`` by :func:`~falm_monitor.measure.nominal.choose_limit` on the
+    calibration logs' ``||dX||``; with tolerances, never below the configured factor
+    (the tolerance says what is acceptable; the data only raise it).
+    """
+    est = cfg.estimator
+    counts = nominal.limit_counts([(n.t, z_series(n, cfg)[2]) for n in cal],
+                                  est.amplitude_floor, est.hold_s, est.clear_s)
+    factor = nominal.choose_limit(counts, rate * sum(n.hours for n in cal))
+    if factor != factor:
+        raise InputError(f"the nominal error stays above {nominal.LIMIT_FACTORS[-1]:g} "
+                         "amplitude floors for hold_s on these logs: are they nominal?")
+    factor = max(factor, est.divergence_factor) if tolerances else factor
+    # counted through the phase changes the logs hold: the limit lies above their nominal
+    # transients, so the settling need not silence it
+    return MonitorConfig.from_flat({**cfg.to_flat(), "divergence_factor": _nice(factor),
+                                    "amplitude_limit": 0.0, "phase_settle_divergence": False})
+
+
 def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
     hours = sum(n.hours for n in logs)
-    k = 0
+    est = cfg.estimator
+    k = a = 0
     for n in logs:
-        z, el, _ = z_series(n, cfg)
-        k += int(nominal.warning_counts(n.t, z, el, [cfg.estimator.warning_sigma],
-                                        cfg.estimator.hold_s,
-                                        cfg.estimator.warning_clear_s)[0])
+        z, el, norm = z_series(n, cfg)
+        k += int(nominal.warning_counts(n.t, z, el, [est.warning_sigma], est.hold_s,
+                                        est.warning_clear_s)[0])
+        a += len(rises(n.t, norm > math.exp(est.log_limit), est.hold_s, est.clear_s))
     return {"logs": len(logs), "hours": hours, "false_warnings": k,
             "per_hour": k / hours if hours > 0 else math.nan,
-            "per_hour_95_upper": nominal.poisson_upper(k, hours)}
+            "per_hour_95_upper": nominal.poisson_upper(k, hours), "limit_alarms": a}
 
 
 def split(logs: list[Path], holdout: float) -> tuple[list[int], list[int]]:
@@ -331,6 +359,8 @@ def run(args: argparse.Namespace) -> int:
         raise FalmError(f"--holdout {args.holdout:g}: give a share in [0, 1), e.g. 0.3")
     if not args.false_warnings > 0.0:
         raise FalmError(f"--false-warnings {args.false_warnings:g}: give a rate > 0 per hour")
+    if not args.false_alarms > 0.0:
+        raise FalmError(f"--false-alarms {args.false_alarms:g}: give a rate > 0 per hour")
     config, explicit = config_of(args)
     # the output first: a failure anywhere below leaves --out marked failed, never an
     # older calibration's params.yaml looking current
@@ -365,6 +395,7 @@ def run(args: argparse.Namespace) -> int:
                              "or calibrate without --whiten")
         cfg, fig = propose(cal, stats, logs[0].config,
                            list(config.weights) if tolerances else None, cov)
+        cfg = limit(cal, cfg, args.false_alarms, tolerances)
         sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
         cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
         result = {
@@ -373,23 +404,25 @@ def run(args: argparse.Namespace) -> int:
             "samples": sum(len(n.t) for n in logs), "hours": sum(n.hours for n in logs),
             "components": stats, "figures": fig, "sigma": sig,
             "target_false_warnings_per_hour": args.false_warnings,
+            "target_false_alarms_per_hour": args.false_alarms,
             "achieved": {"calibration": rate_at(cal, cfg),
                          "held_out": rate_at(held, cfg) if held else None},
             "proposed": {k: cfg.to_flat()[k] for k in (
-                "weights", "amplitude_floor", "warning_floor", "window_s", "noise_corr_s",
-                "warning_sigma")},
+                "weights", "amplitude_floor", "divergence_factor", "phase_settle_divergence",
+                "warning_floor", "window_s", "noise_corr_s", "warning_sigma")},
             "notes": [f"{n.log}: {x}" for n in logs for x in n.notes] + fig["notes"],
         }
         if cov is not None:
             result["covariance"] = whitened_figures(cov, cfg, cal, held, stats)
-        header = "".join(f"# {line}\n" for line in summary_lines(result))
+        header = "".join(f"# {line}\n" for line in report.summary_lines(result))
         write_text_atomic(out.path / "params.yaml", header + config_to_yaml(cfg))
         write_text_atomic(out.path / "calibration.json",
                           json.dumps(result, indent=2, sort_keys=True, default=_num) + "\n")
-        _page(out.path, result, cal, cfg)
+        report.write_page(out.path, result, [(*z_series(n, cfg), n.dx) for n in cal], cfg,
+                          _component_of(cal[0].labels))
         out.commit()
     if not args.quiet:
-        print("\n".join(summary_lines(result)))
+        print("\n".join(report.summary_lines(result)))
         print(f"  outputs: {args.out}/ (params.yaml loads in the node and in falm replay "
               "--config)")
     for note in result["notes"]:
@@ -399,90 +432,3 @@ def run(args: argparse.Namespace) -> int:
 
 def _num(x):
     return None if isinstance(x, float) and not math.isfinite(x) else str(x)
-
-
-def summary_lines(r: dict) -> list[str]:
-    cal, held = r["achieved"]["calibration"], r["achieved"]["held_out"]
-    lines = [f"falm calibrate: {len(r['logs']['calibration'])} calibration and "
-             f"{len(r['logs']['held_out'])} held-out logs, {r['samples']} samples, "
-             f"{r['hours']:.2f} h of nominal data"]
-    for c, s in r["components"].items():
-        lo, hi = min(s["scale_per_log"]), max(s["scale_per_log"])
-        lines.append(f"  {c}: scale {s['scale']:.4g} per element (logs {lo:.4g}-{hi:.4g}), "
-                     f"correlation time {s['corr_s']:.3g} s")
-    p = r["proposed"]
-    cov = r.get("covariance")
-    shown_w = ([round(w, 4) for w in p["weights"]] if cov is None else
-               f"a {len(cov['S'])}x{len(cov['S'])} matrix W = S^(-1/2) (shrinkage "
-               f"{cov['shrinkage']:.3g}, {cov['n_eff']:.0f} independent samples; whitened "
-               f"||dX||^2 against chi-square: p = {cov['chi2_p']['calibration']:.3g})")
-    lines.append(f"  proposed: weights {shown_w}, amplitude_floor "
-                 f"{p['amplitude_floor']:g}, warning_floor {p['warning_floor']:g}, window_s "
-                 f"{p['window_s']:g}, noise_corr_s {p['noise_corr_s']:g}, warning_sigma "
-                 f"{p['warning_sigma']:g}")
-    need = 3.0 / r["target_false_warnings_per_hour"]
-    if r["hours"] < need:
-        lines.append(f"  too little nominal data to show {r['target_false_warnings_per_hour']:g}"
-                     f" false warnings per hour: that takes {need:.3g} h without one")
-    for name, a in (("calibration", cal), ("held-out", held)):
-        if a is None:
-            lines.append("  held-out: none (a single log, or --holdout 0): the rate is unchecked")
-            continue
-        lines.append(f"  {name}: {a['false_warnings']} false warnings in {a['hours']:.2f} h "
-                     f"({a['per_hour']:.3g}/h; 95 % upper bound {a['per_hour_95_upper']:.3g}/h; "
-                     f"target {r['target_false_warnings_per_hour']:g}/h)")
-    return lines
-
-
-def _page(folder: Path, r: dict, cal: list[Nominal], cfg: MonitorConfig) -> None:
-    """Write calibration.png (distributions, thresholds drawn) and calibration.html."""
-    import html
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-    zs, norms = [], []
-    for n in cal:
-        z, el, norm = z_series(n, cfg)
-        zs.append(z[el])
-        norms.append(norm[np.isfinite(norm)])
-    norm = np.concatenate(norms)
-    est = cfg.estimator
-    ax[0].hist(norm, bins=np.geomspace(max(norm.min(), 1e-9), norm.max() * 1.5 + 1e-12, 80))
-    ax[0].set_xscale("log")
-    for x, lab in ((est.warning_floor, "warning_floor"), (est.amplitude_floor, "amplitude_floor")):
-        ax[0].axvline(x, color="C3", ls="--")
-        ax[0].text(x, ax[0].get_ylim()[1] * 0.9, lab, rotation=90, ha="right", va="top")
-    ax[0].set(xlabel="nominal ||dX|| (proposed weights)", ylabel="samples")
-    of = np.array(_component_of(cal[0].labels))
-    for c in r["components"]:
-        scale = r["components"][c]["scale"]
-        vals = np.concatenate([n.dx[:, of == c].ravel() for n in cal]) / (scale or 1.0)
-        vals = vals[np.isfinite(vals)]
-        if len(vals) and vals.min() < vals.max():
-            ax[1].hist(vals, bins=80, histtype="step", label=c)
-    ax[1].set(xlabel="element error / its scale", ylabel="samples", yscale="log")
-    ax[1].legend()
-    z = np.concatenate(zs)
-    z = z[np.isfinite(z)]
-    ax[2].hist(z, bins=120)
-    ax[2].axvline(est.warning_sigma, color="C3", ls="--")
-    ax[2].text(est.warning_sigma, 1, " warning_sigma", rotation=90, va="bottom")
-    ax[2].set(xlabel="alpha / alpha_se (where the warning could fire)", ylabel="samples",
-              yscale="log")
-    fig.tight_layout()
-    fig.savefig(folder / "calibration.png", dpi=90)
-    plt.close(fig)
-    rows = "".join(f"<li>{html.escape(x)}</li>" for x in summary_lines(r))
-    notes = "".join(f"<li>{html.escape(x)}</li>" for x in r["notes"]) or "<li>none</li>"
-    write_text_atomic(folder / "calibration.html", (
-        "<!doctype html><meta charset='utf-8'><title>falm calibrate</title>"
-        "<h1>Calibration from nominal logs</h1><ul>" + rows + "</ul>"
-        "<p>Thresholds drawn on the nominal distributions of the calibration logs.</p>"
-        "<img src='calibration.png' alt='nominal distributions' style='max-width:100%'>"
-        "<h2>Notes</h2><ul>" + notes + "</ul>"
-        "<p>The proposals: <code>params.yaml</code>; every figure: "
-        "<code>calibration.json</code>.</p>\n"))

@@ -245,6 +245,33 @@ def test_a_phase_change_settles_with_no_level_and_what_outlasts_it_alarms_after_
     assert est.alarm
 
 
+def test_with_phase_settle_divergence_off_only_the_divergence_limit_sees_through_the_settle():
+    """phase_settle_divergence false: an error beyond the limit inside the settling
+    period alarms hold_s after it crossed, on both paths; growth above the floor but
+    within the limit is still silent there."""
+    cfg = dataclasses.replace(CFG, phase_settle_s=5.0, phase_settle_divergence=False,
+                              window_s=1.0)  # a window valid again within the settle
+    t = np.arange(0.0, 60.0, 1.0 / RATE)
+    at = int(np.searchsorted(t, 20.0))
+    rng = np.random.default_rng(5)
+    base = np.array([0.5, 0.0, 0.0]) + rng.normal(0.0, 0.01, (len(t), 3))
+    short = base.copy()
+    short[(t >= 20.0) & (t < 23.0), 0] += 4.5  # 5 m for 3 s: inside the settling period
+    levels, _ = _through_a_phase_change(cfg, t, short, at)
+    raised = first(levels == 2, t)
+    assert 20.0 + cfg.hold_s - 1e-9 <= raised <= 20.0 + cfg.hold_s + 2.0 / RATE
+    inside = base.copy()
+    lo = math.exp(0.5 * (math.log(cfg.amplitude_floor) + cfg.log_limit))  # floor < lo < limit
+    grow = (t >= 20.0) & (t < 24.0)
+    inside[grow, 0] = lo * np.exp(0.5 * (t[grow] - 24.0))  # growing, up to lo at 24 s
+    levels, _ = _through_a_phase_change(cfg, t, inside, at)
+    assert np.linalg.norm(inside[grow], axis=1).max() < math.exp(cfg.log_limit)
+    assert levels[t < 25.0].max() < 2
+    unsettled, _ = _through_a_phase_change(dataclasses.replace(cfg, phase_settle_s=0.0), t,
+                                           inside, at)
+    assert unsettled[t < 25.0].max() == 2  # the growth alarms where nothing settles
+
+
 def test_the_slope_test_still_warns_inside_a_long_settling_period():
     """The settle silences the alarm's conditions, not the early warning: a growth the
     slope test sees once the restarted window is valid warns before the period ends."""

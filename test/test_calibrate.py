@@ -180,6 +180,35 @@ def test_warning_counts_follow_the_machine_s_clear_time():
     assert nominal.warning_counts(t, z, on, np.array([1.0]), 1.0, 1.0).tolist() == [2]
 
 
+def test_the_divergence_limit_goes_above_what_nominal_flight_holds_for_hold_s():
+    """A plateau of 5 floors held 3 s is one alarm below 5 floors and none above; one of
+    20 floors held 1 s (less than hold_s) is none; the limit is the margin above 5."""
+    t = np.arange(0.0, 60.0, 0.1)
+    norm = np.where((t >= 10) & (t < 13), 5.0, 1.0) + np.where((t >= 30) & (t < 31), 19.0, 0.0)
+    counts = nominal.limit_counts([(t, norm)], 1.0, 2.0, 10.0)
+    f = nominal.LIMIT_FACTORS
+    assert (counts[f < 5.0] == 1).all() and (counts[f >= 5.0] == 0).all()
+    first = f[f >= 5.0][0]
+    assert nominal.choose_limit(counts, 0.0) == pytest.approx(nominal.LIMIT_MARGIN * first)
+    assert nominal.choose_limit(counts, 1.0) == pytest.approx(nominal.LIMIT_MARGIN * f[0])
+    assert math.isnan(nominal.choose_limit(np.ones(len(f)), 0.0))
+    # two plateaus 5 s apart are one alarm when clearing takes 10 s, two when it takes 1 s
+    twice = np.where(((t >= 10) & (t < 13)) | ((t >= 18) & (t < 21)), 5.0, 1.0)
+    assert nominal.limit_counts([(t, twice)], 1.0, 2.0, 10.0)[0] == 1
+    assert nominal.limit_counts([(t, twice)], 1.0, 2.0, 1.0)[0] == 2
+
+
+def test_the_proposed_limit_leaves_nominal_logs_quiet_and_is_the_one_the_file_loads(calibrated):
+    _, out, r = calibrated
+    p = r["proposed"]
+    assert p["divergence_factor"] > 1.0
+    assert r["achieved"]["calibration"]["limit_alarms"] == 0
+    assert r["achieved"]["held_out"]["limit_alarms"] == 0
+    cfg = load_config(out / "params.yaml")
+    assert cfg.estimator.divergence_factor == p["divergence_factor"]
+    assert cfg.estimator.amplitude_limit == 0.0
+
+
 def test_split_by_log_holds_out_at_least_one_and_a_zero_error_component_is_refused(
         calibrated, tmp_path, capsys):
     from falm_monitor.calibrate import split

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from falm_monitor.campaign.detectors import Falm, FalmWarning, Nis, cusum, jacobian_mu, rises
+from falm_monitor.campaign.detectors import Falm, FalmWarning, Nis, cusum, jacobian_mu
 from falm_monitor.campaign.evaluate import (
     EPOCH,
     calibrate_warning,
@@ -32,6 +32,7 @@ from falm_monitor.cli import main
 from falm_monitor.config import load_config
 from falm_monitor.core.pipeline import MonitorPipeline
 from falm_monitor.demo import demo_config_path
+from falm_monitor.estimator.alarm import rises
 from falm_monitor.sim import SUCCESS, Fault, dispersed, simulate_many
 
 CFG = load_config(demo_config_path())

@@ -100,6 +100,7 @@ CHANGE: dict[str, tuple] = {
     "noise_corr_s": (0.5, {}),
     "noise_pool_s": (0.0, {}),
     "phase_settle_s": (20.0, {"phase_topic": "phase"}),
+    "phase_settle_divergence": (False, {"phase_topic": "phase", "divergence_factor": 1.2}),
 }
 
 

@@ -43,7 +43,7 @@ from ..config import MonitorConfig
 from ..core.pipeline import MonitorPipeline
 from ..core.pipeline_batch import Perturbations, estimate
 from ..estimator import BatchResult, Transition
-from ..estimator.alarm import AlarmState, machine_batch
+from ..estimator.alarm import rises
 
 
 @dataclass
@@ -64,6 +64,8 @@ class RunData:
     model: dict[str, np.ndarray] = field(default_factory=dict)
     #: the same run through the configuration with calibrate's full weight matrix
     whitened: RunData | None = None
+    #: each statistic detector's series over this run, by detector name (computed once)
+    stats: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def t(self) -> np.ndarray:
@@ -97,19 +99,9 @@ class Detector:
         return rises(run.t, self._stat(run) > threshold, c.hold_s, c.clear_s)
 
     def _stat(self, run: RunData) -> np.ndarray:
-        cache = run.__dict__.setdefault("_stats", {})
-        if self.name not in cache:
-            cache[self.name] = np.nan_to_num(self.statistic(run), nan=-np.inf)
-        return cache[self.name]
-
-
-def rises(t: np.ndarray, over: np.ndarray, hold_s: float, clear_s: float) -> np.ndarray:
-    """Rise times of the alarm machine fed ``over`` as its cause, ``~over`` as clearing."""
-    if not len(t):
-        return np.zeros(0)
-    events: list = []
-    machine_batch(AlarmState(), t, over.astype(np.int8), ~over, hold_s, clear_s, events)
-    return np.array([e.t for e in events if e.kind == Transition.RAISED])
+        if self.name not in run.stats:
+            run.stats[self.name] = np.nan_to_num(self.statistic(run), nan=-np.inf)
+        return run.stats[self.name]
 
 
 def _falm_rises(run: RunData, config: MonitorConfig, kind: Transition) -> np.ndarray:

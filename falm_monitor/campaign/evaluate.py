@@ -116,6 +116,8 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
     toward its diagonal by the independent samples the correlation time allows),
     W = S^(-1/2), the amplitude floor 1.25 times the whitened ||dX||'s 99.9th
     percentile, the warning floor the larger of a quarter of it and the median,
+    the divergence limit for the campaign's false-alarm budget (``choose_limit``: above
+    the nominal gates' transients too, so the settling no longer silences it),
     and warning_sigma for the campaign's false-warning budget. Returns (the
     configuration, its figures).
     """
@@ -123,10 +125,11 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
 
     scenarios = list(scenarios)
     w_el = np.array(element_weights(config))
-    raw, taus, seconds = [], [], 0.0
+    raw, times, taus, seconds = [], [], [], 0.0
     for tel in simulate_many(scenarios):
         d = run_data(tel, config)
         raw.append(d.p.dx / w_el)
+        times.append(d.t)
         taus.append(nominal.correlation_time(d.t, raw[-1]))
         seconds += float(d.t[-1] - d.t[0])
     tau = float(np.median([x for x in taus if x == x])) if taus else 1.0
@@ -134,14 +137,21 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
     S, lam, W = wh["S"], wh["shrinkage"], wh["W"]
     lv = nominal.proposed_levels(np.linalg.norm(np.concatenate(raw) @ W.T, axis=1))
     p999, floor = lv["norm_p999"], float(f"{lv['amplitude_floor']:.3g}")
+    est = config.estimator
+    counts = nominal.limit_counts([(t, np.linalg.norm(r @ W.T, axis=1))
+                                   for t, r in zip(times, raw)], floor, est.hold_s, est.clear_s)
+    factor = nominal.choose_limit(counts, TARGET_PER_DESCENT * len(scenarios))
+    factor = float(f"{factor:.3g}") if factor == factor else est.divergence_factor
     cfg = config.with_values(weights=[float(f"{v:.6g}") for v in W.ravel()],
-                             amplitude_floor=floor,
+                             amplitude_floor=floor, amplitude_limit=0.0,
+                             divergence_factor=factor, phase_settle_divergence=False,
                              warning_floor=float(f"{max(floor / 4.0, lv['norm_p50']):.3g}"))
     sigma, _ = calibrate_warning(scenarios, cfg, jobs)
     if sigma is not None:
         cfg = cfg.with_values(warning_sigma=sigma)
     return cfg, {"S": S.tolist(), "shrinkage": lam, "corr_s": tau, "norm_p999": p999,
-                 "amplitude_floor": floor, "warning_sigma": sigma, "n_runs": len(scenarios),
+                 "amplitude_floor": floor, "divergence_factor": factor,
+                 "warning_sigma": sigma, "n_runs": len(scenarios),
                  "runs": "the nominal-flight calibration stream (seeded apart from the scored)"}
 
 

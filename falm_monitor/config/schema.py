@@ -146,6 +146,9 @@ class EstimatorConfig(Validated):
         "long (its transient is not instability), nor warns unless the slope test does",
         unit="s", lo=0.0, hi=1e6,
     )
+    phase_settle_divergence: bool = param(
+        True, "the settling after a phase change silences the divergence limit too (false: "
+        "the limit applies through it, as one calibrated on nominal flight, gates included)")
 
     @property
     def warning_clear_s(self) -> float:

@@ -24,7 +24,10 @@ are silent for ``phase_settle_s``: a gain step or a re-targeting makes a
 transient that is not instability, so it neither alarms nor warns (the early
 warning's own slope test still runs once the restarted window is valid). A
 divergence or growth that outlasts the settling period raises the alarm
-``hold_s`` after the period ends (the condition counts from there).
+``hold_s`` after the period ends (the condition counts from there). With
+``phase_settle_divergence`` false the divergence limit is not silenced: a limit
+calibrated on nominal flight (``falm calibrate``) lies above the gates' nominal
+transients, and a gate that takes the error beyond it is the fault showing.
 
 Each machine is :func:`machine_step` per sample (the node) and
 :func:`machine_batch` over runs (the replay); ``test/test_rules.py`` checks the
@@ -64,6 +67,7 @@ class AlarmThresholds:
     log_warn: float = math.inf  # ln warning_floor (inf: no warning)
     warn_sigma: float = 0.0
     warn_clear_s: float = 1.0  # the warning's clear time (EstimatorConfig.warning_clear_s)
+    settle_limit: bool = True  # the settling silences divergence too (phase_settle_divergence)
 
 
 def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: float,
@@ -75,8 +79,9 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
     ALPHA_AND_P_BOUND), RISK for ``p_bound > p_max`` (P_BOUND, or
     ALPHA_OR_P_BOUND when alpha is not above its threshold); it is a cause above
     the amplitude floor, and divergence (``lv`` above the limit) is one anywhere.
-    ``quiet``: within ``phase_settle_s`` of a phase change (no alarm cause; the
-    warning is its own slope test alone).
+    ``quiet``: within ``phase_settle_s`` of a phase change (no alarm cause but
+    divergence when ``phase_settle_divergence`` is false; the warning is its own slope
+    test alone).
     """
     growing = _NONE
     if valid:
@@ -99,7 +104,7 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
     clear_ok = not cause and not growing and not above
     warn = (valid and lv > th.log_warn and alpha > 0.0
             and alpha > th.warn_sigma * alpha_se)
-    if quiet:
+    if quiet and (th.settle_limit or cause is not _AMPLITUDE):
         return _NONE, clear_ok, warn
     return cause, clear_ok, warn
 
@@ -156,7 +161,8 @@ def conditions_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
     else:
         warn = none
     if quiet is not None:
-        code = np.where(quiet, np.int8(_NONE), code).astype(np.int8, copy=False)
+        muted = quiet if th.settle_limit else quiet & (code != _AMPLITUDE)
+        code = np.where(muted, np.int8(_NONE), code).astype(np.int8, copy=False)
     return code, clear_ok, warn
 
 
@@ -311,3 +317,19 @@ def level_batch(alarm: np.ndarray, warning: np.ndarray) -> np.ndarray:
 def level_of(alarm: bool, warning: bool) -> int:
     """Return ``falm/level`` of a sample: ALARM, else WARNING, else NOMINAL."""
     return _ALARM if alarm else (_WARN if warning else _NOMINAL)
+
+
+def rises(t: np.ndarray, over: np.ndarray, hold_s: float, clear_s: float) -> np.ndarray:
+    """Return the times the alarm machine raises, fed ``over`` as cause and ``~over`` as clear.
+
+    A statistic's own alarm (a threshold held for ``hold_s``, cleared after ``clear_s``
+    below it) by the estimator's machine: what the campaign's statistic detectors and
+    the calibration of the divergence limit count.
+    """
+    t = np.asarray(t, dtype=float)
+    if not len(t):
+        return np.zeros(0)
+    over = np.asarray(over, dtype=bool)
+    events: list[AlarmEvent] = []
+    machine_batch(AlarmState(), t, over.astype(np.int8), ~over, hold_s, clear_s, events)
+    return np.array([e.t for e in events if e.kind == Transition.RAISED])

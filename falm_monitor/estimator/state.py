@@ -70,6 +70,7 @@ class Params:
                 log_limit=c.log_limit, alpha_threshold=float(c.alpha_threshold),
                 p_max=float(c.p_max), mode=GrowthCondition(c.growth_condition),
                 hold_s=float(c.hold_s), clear_s=float(c.clear_s),
+                settle_limit=bool(c.phase_settle_divergence),
                 log_warn=(math.log(c.warning_floor) if c.warning_sigma > 0
                           and c.warning_floor > 0 else (-math.inf if c.warning_sigma > 0
                                                         else math.inf)),

@@ -7,6 +7,8 @@ The analysis behind ``falm calibrate`` (ROS-free, arrays in, numbers out):
 * :func:`warning_counts`: how many warnings ``alpha > sigma alpha_se``, held for
   ``hold_s``, a series gives at each sigma of a grid (the choice of
   ``warning_sigma`` for a false-warning rate);
+* :func:`limit_counts`, :func:`choose_limit`: the divergence limit for a
+  false-alarm budget (the alarms ``||dX||`` held above a limit raises);
 * :func:`poisson_upper`: the upper confidence bound of a rate from a count;
 * :func:`shrunk_covariance`, :func:`whitening`, :func:`chi2_fit`: the full weight
   matrix W = S^(-1/2) of the nominal error's covariance, and how chi-square the
@@ -20,7 +22,7 @@ import math
 import numpy as np
 from scipy.stats import chi2
 
-from ..estimator.alarm import EVIDENCE_SIGMA
+from ..estimator.alarm import EVIDENCE_SIGMA, rises
 
 
 def rms(dx: np.ndarray) -> np.ndarray:
@@ -234,3 +236,39 @@ def proposed_levels(norms: np.ndarray) -> dict:
     floor = 1.25 * p999
     return {"norm_p999": p999, "norm_p50": p50, "amplitude_floor": floor,
             "warning_floor": max(floor / 4.0, p50)}
+
+
+#: the divergence limit's grid, in amplitude floors, and the factor it is given beyond
+#: the smallest that meets the budget (chosen on the data it is counted on: optimistic)
+LIMIT_FACTORS = np.round(np.geomspace(1.05, 30.0, 120), 4)
+LIMIT_MARGIN = 1.1
+
+
+def limit_counts(series: list[tuple[np.ndarray, np.ndarray]], floor: float, hold_s: float,
+                 clear_s: float) -> np.ndarray:
+    """Count the alarms the divergence limit alone raises at each of :data:`LIMIT_FACTORS`.
+
+    ``series``: each nominal run's (t, ||dX||) at the proposed weights. An alarm rises
+    when ``||dX||`` has stayed above ``factor * floor`` for ``hold_s`` and clears after
+    ``clear_s`` at or below it: the estimator's alarm machine (cause AMPLITUDE), so the
+    growth test's alarms come on top of these.
+    """
+    out = np.zeros(len(LIMIT_FACTORS), dtype=int)
+    for t, norm in series:
+        norm = np.nan_to_num(np.asarray(norm, dtype=float), nan=-math.inf)
+        peak = float(norm.max()) if len(norm) else -math.inf
+        for i, f in enumerate(LIMIT_FACTORS.tolist()):
+            if peak <= f * floor:  # the grid ascends: no crossing from here on
+                break
+            out[i] += len(rises(t, norm > f * floor, hold_s, clear_s))
+    return out
+
+
+def choose_limit(counts: np.ndarray, allowed: float) -> float:
+    """Return the divergence factor for at most ``allowed`` alarms (counts on the grid).
+
+    :data:`LIMIT_MARGIN` times the smallest :data:`LIMIT_FACTORS` point whose count is
+    within ``allowed``; NaN when none is (the nominal error outgrows 30 floors).
+    """
+    met = np.flatnonzero(np.asarray(counts) <= allowed)
+    return float(LIMIT_FACTORS[met[0]]) * LIMIT_MARGIN if len(met) else math.nan
