@@ -58,8 +58,9 @@ $(FULL_STAMP): setup.py setup.cfg package.xml $(ROS_REQS)
 demo: $(DEMO_STAMP)
 	$(BIN)/falm demo
 
-# the suite but its slow cases (campaigns, ten million updates, seeds of the demo):
-# the maintainer's loop, about 3 minutes here; `make test-slow` runs the slow cases and
+# the suite but its slow cases (each over about 5 s: campaigns, ten million updates, the
+# demo's scenarios, kill tests of fleets and studies): the maintainer's loop, 3 minutes
+# on 2 cores; `make test-slow` runs the slow cases and
 # CI runs both (.ci/run)
 test: $(TEST_STAMP)
 	@$(NO_ROS_ENV) FALM_REQUIRE_ROS=1 PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python $(PYTEST) \

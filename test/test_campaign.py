@@ -39,6 +39,7 @@ CFG = load_config(demo_config_path())
 
 
 # -- labels from truth ------------------------------------------------------------------
+@pytest.mark.slow
 def test_labels_come_from_the_truth():
     forced = Run(0, "thrust_loss", True,
                  dispersed(SUCCESS, 5, faults=(Fault("thrust_loss", 300.0, 0.6),)))
@@ -163,6 +164,7 @@ def test_point_counts_what_its_docstring_says():
 
 
 # -- the pipeline path and determinism ----------------------------------------------------
+@pytest.mark.slow
 def test_arrays_path_equals_the_bag_replay(tmp_path):
     """The campaign feeds the pipeline what the replay reads from the demo's bags."""
     import parity
@@ -189,6 +191,7 @@ def test_arrays_path_equals_the_bag_replay(tmp_path):
     assert len(phase) == s["phase_changes"] + 1  # the first only sets the phase
 
 
+@pytest.mark.slow
 def test_falm_at_its_operating_point_is_the_estimators_own_alarm():
     sc = dispersed(SUCCESS, 32, faults=(Fault("engine_lag", 690.0, 1.5),
                                         Fault("gain_overcorrection", 690.0, 3.0)))

@@ -41,6 +41,7 @@ def test_plan_is_kinematically_consistent_and_feasible():
     assert abs(V[k, 2]) < 2.0 and abs(V[k, 0]) < 0.5
 
 
+@pytest.mark.slow
 def test_energy_balance_of_the_flight():
     """Without dispersions the truth follows the plan; thrust work explains the energy."""
     quiet = dataclasses.replace(SUCCESS, thrust_noise=0.0, init_pos_sigma=0.0,
@@ -60,6 +61,7 @@ def test_reproducible_by_seed_and_seed_matters():
     assert not np.array_equal(a.nav_pos, c.nav_pos)
 
 
+@pytest.mark.slow
 def test_outcomes_of_the_scenarios():
     s, b, f = simulate_many([SUCCESS, BIASED, FAILED])
     assert s.outcome == "landed" and b.outcome == "landed" and f.outcome == "crashed"
@@ -145,6 +147,7 @@ def _replay(tel, tmp_path, name, **changes):
     return replay_bag(bag, cfg, tmp_path / "out" / name)
 
 
+@pytest.mark.slow
 def test_the_phase_topic_is_what_keeps_the_biased_gate_transient_quiet(tmp_path):
     """Without the phase input the biased descent's gate transient alarms (a false
     alarm: it lands); with it, no alarm, and the fault-only descent still alarms."""

@@ -79,6 +79,7 @@ def _kill_replay(bag, out, delay):
 KILL_DELAYS = (0.0, 0.0, 0.01, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 def test_sigkill_leaves_no_orphan_and_nothing_that_claims_to_be_complete(tmp_path, long_bag):
     for k, delay in enumerate(KILL_DELAYS):
@@ -163,7 +164,8 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
-@pytest.mark.parametrize("n", [20_000, 210_000])  # main-process writer; worker process
+# main-process writer; worker process (the long one slow)
+@pytest.mark.parametrize("n", [20_000, pytest.param(210_000, marks=pytest.mark.slow)])
 def test_full_disk_is_exit_2_within_seconds_with_a_marker(tmp_path, small_disk, n):
     bag = flight_bag(tmp_path / "bag", n=n)
     out = small_disk / "out"

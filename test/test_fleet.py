@@ -144,6 +144,7 @@ def test_the_local_pool_gives_identical_outputs(fleet_dir, sequential, tmp_path)
     assert tree(par) == tree(out)
 
 
+@pytest.mark.slow
 def test_a_dask_local_cluster_gives_identical_outputs(fleet_dir, sequential, tmp_path):
     from distributed import Client, LocalCluster
 
@@ -178,6 +179,7 @@ def _slow_fleet(root: Path) -> Path:
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ["pool", "dask"])
 def test_a_worker_killed_mid_task_is_retried_elsewhere(tmp_path, engine):
     root = _slow_fleet(tmp_path / "logs")
@@ -228,6 +230,7 @@ def test_fleet_command_exit_codes_and_junit(fleet_dir, tmp_path, capsys):
     assert tree(out) == before
 
 
+@pytest.mark.slow
 def test_dask_local_from_the_command_line(fleet_dir, tmp_path, capsys):
     site = str(fleet_dir / "site1")
     assert main(["fleet", site, *ARGS, "--out", str(tmp_path / "a"), "--quiet"]) == 0

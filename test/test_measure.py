@@ -150,6 +150,7 @@ def test_m2_equals_growth_rate_of_the_integrated_pair():
         assert float(fa_measure(mc_field, x0, dx0, 2)) == pytest.approx(rate, rel=1e-7)
 
 
+@pytest.mark.slow
 def test_homogeneity_subadditivity_and_lipschitz_bound_pointwise_and_sup():
     rng = np.random.default_rng(6)
     x = rng.uniform(-1, 1, (5000, 2))

@@ -389,6 +389,7 @@ def test_frames_from_tf_static_and_mismatch_is_an_error(harness, _):
     np.testing.assert_allclose(lv, math.log(0.3), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_lifecycle_node_monitors_only_while_active():
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState

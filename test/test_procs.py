@@ -94,7 +94,7 @@ def test_campaign_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, dela
 
 @LINUX
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-@pytest.mark.parametrize("delay", [0.0, 0.5, 2.0])
+@pytest.mark.parametrize("delay", [0.0, 0.5, pytest.param(2.0, marks=pytest.mark.slow)])
 def test_fleet_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, delay, sig):
     from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
 
@@ -121,6 +121,7 @@ def test_fleet_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, delay, 
         assert not [p for p in tmp_path.iterdir() if ".part" in p.name]
 
 
+@pytest.mark.slow
 @LINUX
 def test_validate_mc_starts_no_more_workers_than_processors(tmp_path):
     """--jobs 100000 on this machine: the pool has as many workers as processors."""

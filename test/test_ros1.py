@@ -144,6 +144,7 @@ def test_a_merged_bag_reads_each_chunk_once(tmp_path, monkeypatch):
     assert counts[Reader] > 5 * n_chunks  # what the cache saves
 
 
+@pytest.mark.slow
 def test_a_replayed_ros1_bag_is_converted_the_fast_way_with_the_general_fallback(tmp_path):
     """Every message of a bag: the fast conversion == rosbags' from the bag's definition."""
     path = bt.write_bag1(tmp_path / "b.bag", _streams(60))

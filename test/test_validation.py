@@ -75,6 +75,7 @@ def test_escape_is_detected_and_truncated():
     assert agg_t["n_escaped"] == 1 and agg_t["n_compared"] == 2 and agg_x["n_compared"] == 1
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_jobs(tmp_path):
     study = Study(n=30, seed=4)
     a = run_study(study, "exact", jobs=1)
@@ -85,6 +86,7 @@ def test_results_do_not_depend_on_jobs(tmp_path):
     assert [r.__dict__ for r in p] == [r.__dict__ for r in q]
 
 
+@pytest.mark.slow
 def test_cli_writes_table_json_csv_and_plots(tmp_path, capsys):
     rc = main(["validate-mc", "--n", "20", "--protocol", "both", "--out", str(tmp_path),
                "--plots", "--quiet"])
