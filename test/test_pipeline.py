@@ -335,6 +335,47 @@ def test_status_levels_and_indicator_vector():
     assert pipe.warnings == []
 
 
+
+def test_diagnostics_and_the_summary_read_one_frozen_record_of_the_pipeline():
+    """/diagnostics and summary.json format pipe.figures(): one count, one value."""
+    import dataclasses
+    from pathlib import Path
+
+    from falm_monitor.core.result import DiagnosticsReport, InputFigures
+    from falm_monitor.core.status import diagnostic_values
+    from falm_monitor.io.summary import Stats, build_summary
+
+    pipe, rows = run_streaming(scenario())
+    fig = pipe.figures()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fig.alarm = False
+    assert fig.alarm == pipe.estimator.alarm and fig.pipeline["n_state"] == 3000
+    quiet = InputFigures(0.1, 0, 0, 0, 0)
+    vals = diagnostic_values(DiagnosticsReport(OK, "nominal", rows[-1], fig,
+                                               {"state": quiet, "reference": quiet}, 0.25,
+                                               "", "single"))
+    assert {k: vals[f"pipeline.{k}"] for k in fig.pipeline} == {
+        k: str(v) for k, v in fig.pipeline.items()}
+    assert {k: vals[f"estimator.{k}"] for k in fig.estimator} == {
+        k: str(v) for k, v in fig.estimator.items()}
+    assert vals["alarm"] == str(fig.alarm).lower() and vals["input.busy_fraction"] == "0.250"
+    assert vals["association.held_now"] == "0" and vals["association.wait_s"] == f"{fig.wait_s:g}"
+    assert "pipeline.phase_changes" not in vals and "alignment" not in vals
+    summary = build_summary(Path("x.mcap"), pipe, Stats(), {}, {})
+    assert summary["n_state"] == fig.pipeline["n_state"] and "bag" not in summary
+    assert {k: summary["n_rejected"][k] for k in fig.unmatched} == fig.unmatched
+    assert summary["association"]["clock"] == fig.clock == "stamp"
+    assert "tf" not in summary and fig.tf is None
+
+
+def test_a_busy_node_is_never_ok_but_an_alarm_stays_error():
+    cfg = MonitorConfig()
+    st = monitor_status(cfg, None, False, 0.1, 0.1, busy=0.95)
+    assert st.level == WARN and st.message.startswith("busy 95 % of the time")
+    assert monitor_status(cfg, None, False, 0.1, 0.1, busy=0.85).level == OK
+    assert monitor_status(cfg, None, True, 0.1, 0.1, busy=0.95).level == ERROR
+    assert monitor_status(cfg, None, False, 5.0, 0.1, busy=0.95).level == STALE
+
 def test_the_indicator_table_drives_every_output():
     """CSV columns and formats, falm/indicators' labels and vector: the table's order."""
     from falm_monitor.estimator import Indicators

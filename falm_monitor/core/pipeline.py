@@ -40,6 +40,7 @@ from .conversion import (
 )
 from .frames import FrameRule
 from .reference import Loc, ReferenceBuffer, interpolate, locate
+from .result import PipelineFigures
 from .tf import TfBuffer
 
 _INSIDE, _BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.INSIDE, Loc.BEFORE, Loc.AFTER,
@@ -411,6 +412,24 @@ class MonitorPipeline:
         setattr(self.counters, name, getattr(self.counters, name) + 1)
         self.last_reason = name
         return None
+
+    def figures(self) -> PipelineFigures:
+        """Return what the pipeline has counted and decided so far (a frozen record).
+
+        The one place outputs read the pipeline: /diagnostics
+        (:func:`~falm_monitor.core.status.diagnostic_values`) and summary.json.
+        """
+        tf = self.tf
+        ident = self.alignment.identity
+        return PipelineFigures(
+            alarm=self.estimator.alarm, pipeline=self.counters.as_dict(),
+            estimator=self.estimator.counters.as_dict(), unmatched=dict(self.counters.unmatched()),
+            clock=self.clock.value, wait_s=self.wait_s, held_now=len(self.held),
+            latency_s=self.latency_s, latency_max_s=self.latency_max_s,
+            phase_changes=self.phase_changes if self.config.phase_topic else None,
+            alignment=None if ident else self.alignment.as_dict(),
+            alignment_text=None if ident else self.alignment.describe(),
+            tf=tf.counters.as_dict() if tf.edges or tf.counters.received else None)
 
     def reset(self) -> list[Indicators] | tuple:
         """Forget references, transforms and the window (time jumped: sim reset, bag loop).

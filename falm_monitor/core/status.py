@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from ..config import MonitorConfig, ParamSpec
 from ..estimator import INDICATOR_NAMES, Indicators
 from ..estimator.records import FLAG_NAMES, INDICATORS, Level
+from .result import DiagnosticsReport
 
 # diagnostic_msgs/msg/DiagnosticStatus levels
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -98,6 +99,8 @@ FRAME_REASONS = {"frame_mismatch": "state and reference frames differ and nothin
 #: /diagnostics is WARN, and above which ERROR: the monitor then sees a fraction of
 #: the navigation state, and what it computes is not what it claims to be
 LOSS_WARN, LOSS_ERROR = 0.01, 0.25
+#: above this share of wall time in its input callbacks the node's queues overflow
+BUSY_WARN = 0.9
 
 
 def loss_fraction(received: int, lost: int) -> float:
@@ -109,7 +112,7 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
                    state_age_s: float | None, reference_age_s: float | None,
                    last_reason: str = "", aligner=None,
                    since_sample_s: float | None = None,
-                   lost: dict[str, float] | None = None) -> Status:
+                   lost: dict[str, float] | None = None, busy: float = 0.0) -> Status:
     """Return the /diagnostics level of the monitor (REP 107 levels).
 
     The level is the monitor's level (OK 0, WARN 1 growth warning, ERROR 2 alarm),
@@ -121,9 +124,22 @@ def monitor_status(config: MonitorConfig, last: Indicators | None, alarm: bool,
     silent (the message says so): STALE would hide it from an aggregator, which
     ranks STALE above ERROR. ``lost``: each input's share of messages lost over
     the last period (:func:`loss_fraction`): WARN above :data:`LOSS_WARN`, ERROR
-    above :data:`LOSS_ERROR`, the share named. ``p_bound`` and every other figure
-    are values, never a level of their own.
+    above :data:`LOSS_ERROR`, the share named. ``busy``: the share of wall time
+    in the input callbacks; above :data:`BUSY_WARN` the queues overflow, so the
+    status is at least WARN. ``p_bound`` and every other figure are values, never
+    a level of their own.
     """
+    st = _status(config, last, alarm, state_age_s, reference_age_s, last_reason, aligner,
+                 since_sample_s, lost)
+    if busy > BUSY_WARN and st.level < WARN:
+        return Status(WARN, f"busy {100 * busy:.0f} % of the time in its input callbacks: "
+                            "messages are dropped from the queues (lower the input rate, or "
+                            "publish_scalars false)")
+    return st
+
+
+def _status(config, last, alarm, state_age_s, reference_age_s, last_reason, aligner,
+            since_sample_s, lost) -> Status:
     tmo = config.stale_timeout_s
     silent = ""
     for name, age in (("state", state_age_s), ("reference", reference_age_s)):
@@ -188,51 +204,34 @@ def indicator_values(last: Indicators | None, alarm: bool) -> dict[str, str]:
     return out
 
 
-@dataclass(frozen=True)
-class InputFigures:
-    """What the node measured of one input.
-
-    Seconds since its last message (None: never), messages it estimates lost from
-    stamp gaps, stamp jumps, messages the middleware reported lost, QoS
-    incompatibilities with its publishers.
-    """
-
-    age_s: float | None
-    dropped_estimated: int
-    stamp_jumps: int
-    message_lost: int
-    qos_incompatible: int
-
-
-def diagnostic_values(last: Indicators | None, pipe, counts: dict,
-                      inputs: dict[str, InputFigures], busy: float, last_rejection: str,
-                      executor: str) -> dict[str, str]:
-    """Return the /diagnostics key-values of the monitor (the node only publishes them).
+def diagnostic_values(report: DiagnosticsReport) -> dict[str, str]:
+    """Return the /diagnostics key-values of one report (the node only publishes them).
 
     One key, one meaning: the indicators with their units (:func:`indicator_values`),
-    then per input its figures, the pipeline's and estimator's counters since start
-    (``counts``), the association's latency, the alignment and the executor.
+    then per input its figures, the pipeline's and estimator's counters since start,
+    the association's latency, the alignment and the executor.
     """
-    values = indicator_values(last, pipe.estimator.alarm)
-    values["input.busy_fraction"] = f"{busy:.3f}"
-    for role, f in inputs.items():
+    fig = report.figures
+    values = indicator_values(report.last, fig.alarm)
+    values["input.busy_fraction"] = f"{report.busy_fraction:.3f}"
+    for role, f in report.inputs.items():
         values[f"input.{role}.age_s"] = "never" if f.age_s is None else f"{f.age_s:.3f}"
         values[f"input.{role}.dropped_estimated"] = str(f.dropped_estimated)
         values[f"input.{role}.stamp_jumps"] = str(f.stamp_jumps)
         values[f"input.{role}.message_lost"] = str(f.message_lost)
         values[f"input.{role}.qos_incompatible"] = str(f.qos_incompatible)
-    values.update({f"pipeline.{k}": str(v) for k, v in counts["pipeline"].items()})
-    values["pipeline.last_rejection"] = last_rejection or "none"
-    values.update({"association.wait_s": f"{pipe.wait_s:g}",
-                   "association.held_now": str(len(pipe.held)),
-                   "association.latency_s": f"{pipe.latency_s:.6f}",
-                   "association.latency_max_s": f"{pipe.latency_max_s:.6f}"})
-    if pipe.config.phase_topic:
-        values["pipeline.phase_changes"] = str(pipe.phase_changes)
-    values.update({f"estimator.{k}": str(v) for k, v in counts["estimator"].items()})
-    if not pipe.alignment.identity:
-        values["alignment"] = pipe.alignment.describe()
-    values["executor"] = executor
+    values.update({f"pipeline.{k}": str(v) for k, v in fig.pipeline.items()})
+    values["pipeline.last_rejection"] = report.last_rejection or "none"
+    values.update({"association.wait_s": f"{fig.wait_s:g}",
+                   "association.held_now": str(fig.held_now),
+                   "association.latency_s": f"{fig.latency_s:.6f}",
+                   "association.latency_max_s": f"{fig.latency_max_s:.6f}"})
+    if fig.phase_changes is not None:
+        values["pipeline.phase_changes"] = str(fig.phase_changes)
+    values.update({f"estimator.{k}": str(v) for k, v in fig.estimator.items()})
+    if fig.alignment_text is not None:
+        values["alignment"] = fig.alignment_text
+    values["executor"] = report.executor
     return values
 
 

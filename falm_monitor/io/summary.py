@@ -210,9 +210,9 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
     warns = list(s.warnings)
     if s.open_warning is not None:
         warns.append([s.open_warning[0], s.t_last])
-    est = pipe.estimator.counters.as_dict()
-    pc = pipe.counters.as_dict()
-    rejected = dict(pipe.counters.unmatched())
+    fig = pipe.figures()
+    est, pc = fig.estimator, fig.pipeline
+    rejected = dict(fig.unmatched)
     rejected.update({k: est[k] for k in REJECT_REASONS})
     events = {k: pc[k] for k in ("bad_reference", "absent_reference", "reference_duplicate",
                                  "reference_backwards", "extrapolated", "interpolated", "held",
@@ -230,7 +230,6 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
                                                                                         700.0))}
     out = {
         "log": str(log),
-        "bag": str(log),
         "status": "ok",
         "complete": True,
         "alpha_max": _num(s.alpha_max),
@@ -266,8 +265,7 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         "rejected_reasons": {"state": pc["bad_state_reasons"],
                              "reference": pc["bad_reference_reasons"]},
         "n_events": events,
-        "association": {"rule": ASSOCIATION_RULE, "clock": pipe.clock.value,
-                        "wait_s": pipe.wait_s,
+        "association": {"rule": ASSOCIATION_RULE, "clock": fig.clock, "wait_s": fig.wait_s,
                         **{k: pc[k] for k in ("interpolated", "extrapolated", "held",
                                               "wait_expired")}},
         "duration_s": dur,
@@ -277,10 +275,10 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         "topics": topics,
         "config": pipe.config.to_flat(),
     }
-    if pipe.tf.edges or pipe.tf.counters.received:
-        out["tf"] = pipe.tf.counters.as_dict()
-    if not pipe.alignment.identity:
-        out["alignment"] = pipe.alignment.as_dict()
+    if fig.tf is not None:
+        out["tf"] = fig.tf
+    if fig.alignment is not None:
+        out["alignment"] = fig.alignment
     out.update(extra)
     return out
 

@@ -65,10 +65,6 @@ def as_declared(param, spec):
     return param
 
 
-#: /diagnostics WARN when the input callbacks take more than this share of the time
-BUSY_WARN = 0.9
-
-
 def sum_counts(a: dict, b: dict) -> dict:
     """Add nested counters (ints, and dicts of counts by reason) key by key."""
     out = dict(b)

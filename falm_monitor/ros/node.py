@@ -34,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from dataclasses import replace
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType, JumpThreshold
@@ -58,11 +59,10 @@ except ImportError:  # Humble and older
 from ..config import NODE_NAME, ConfigError, MonitorConfig
 from ..core.frames import OnlineAligner
 from ..core.pipeline import MonitorPipeline
+from ..core.result import DiagnosticsReport, InputFigures
 from ..core.status import (
     FRAME_REASONS,
     STALE,
-    WARN,
-    InputFigures,
     InputRate,
     diagnostic_values,
     float64_cdr,
@@ -72,7 +72,7 @@ from ..core.status import (
 )
 from ..estimator.records import Transition
 from ..interfaces import SCALAR_TOPICS, AlignMode
-from .interfaces import BUSY_WARN, msg_class, sum_counts
+from .interfaces import msg_class, sum_counts
 from .params import NodeParameters
 from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
 
@@ -376,24 +376,23 @@ class _Monitor(NodeParameters):
             m = self._lost.get(role, 0)
             lost[role] = loss_fraction(rate.received - r0, max(rate.dropped - d0, m - m0))
             self._rate_marks[role] = (rate.received, rate.dropped, m)
-        st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
-                            ages["reference"], reason, pipe.aligner, since_sample, lost)
         busy = self._busy_s / max(wall - self._busy_since, 1e-9)
         self._busy_s, self._busy_since = 0.0, wall
-        level, message = st.level, st.message
-        if busy > BUSY_WARN and level < WARN:  # its queues overflow: inputs are being lost
-            level, message = WARN, (f"busy {100 * busy:.0f} % of the time in its input "
-                                    "callbacks: messages are dropped from the queues (lower "
-                                    "the input rate, or publish_scalars false)")
-        status = DiagnosticStatus(level=bytes([level]), name=self._diag_name, message=message,
+        st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
+                            ages["reference"], reason, pipe.aligner, since_sample, lost, busy)
+        fig = pipe.figures()  # the counters are totals since start, a parameter change kept
+        totals = sum_counts(self._carried, self._counts(pipe))
+        report = DiagnosticsReport(
+            st.level, st.message, self._last,
+            replace(fig, pipeline=totals["pipeline"], estimator=totals["estimator"]),
+            {role: InputFigures(ages[role], dropped[role], self._rates[role].jumps,
+                                self._lost[role], self._qos_incompatible[role])
+             for role in ("state", "reference")},
+            busy, reason, getattr(self, "executor_name", "external"))
+        status = DiagnosticStatus(level=bytes([report.level]), name=self._diag_name,
+                                  message=report.message,
                                   hardware_id=self.get_fully_qualified_name())
-        inputs = {role: InputFigures(ages[role], dropped[role], self._rates[role].jumps,
-                                     self._lost[role], self._qos_incompatible[role])
-                  for role in ("state", "reference")}
-        values = diagnostic_values(self._last, pipe, sum_counts(self._carried,
-                                                                self._counts(pipe)),
-                                   inputs, busy, reason,
-                                   getattr(self, "executor_name", "external"))
+        values = diagnostic_values(report)
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
