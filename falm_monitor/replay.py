@@ -264,14 +264,15 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
     wall = time.perf_counter()
     with RunOutput(out, overwrite) as run, open_source(log) as src:
         config, plan = src.resolve(config, set(explicit))
-        pipe = MonitorPipeline(config, clock=Clock.STAMP)
+        header = bool(plan.phase_topic) and _phase_header(src.topics[plan.phase_topic])
+        pipe = MonitorPipeline(config, clock=Clock.STAMP, phase_header=header)
         pr = probe(src, config, plan, pipe.perturbation.indices)
         check_overlap(pr, config)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
-        for note in (check_blank(pr, config, set(explicit)), check_planar(pr, config)):
-            if note:
-                src.notes.append(note)
+        # the replay's own notes (the reader keeps its notes on the log)
+        notes = [n for n in (check_blank(pr, config, set(explicit)), check_planar(pr, config))
+                 if n]
         alignment = NO_ALIGNMENT
         chunks: Iterable[Chunk] = src.chunks(config, plan, pipe.frames_table,
                                              pipe.perturbation.indices)
@@ -279,12 +280,10 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
             tape = ChunkTape(src, config, plan, pipe.frames_table, pipe.perturbation.indices)
             alignment, note = fit_offline(tape.first(), config, pipe.frames_table)
             if note:
-                src.notes.append(note)
+                notes.append(note)
             pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP,
-                                   frames=pipe.frames_table)
+                                   frames=pipe.frames_table, phase_header=header)
             chunks = tape.second()
-        if plan.phase_topic:
-            pipe.phase_header = _phase_header(src.topics[plan.phase_topic])
         stats, read, damage = _replay_into(src, chunks, plan, pipe, run.path, write_bag,
                                            progress)
         claimed = _claimed(src, plan)
@@ -300,7 +299,7 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         summary = build_summary(log, pipe, stats, topics, {
             "n_read": read, "n_claimed": claimed, "log_kind": src.kind,
             "phase_changes": pipe.phase_changes})
-        warnings = list(pipe.warnings) + list(src.notes)
+        warnings = list(pipe.warnings) + list(src.notes) + notes
         warnings += diagnose(summary, config, float(np.median(stats.ref_steps))
                              if stats.ref_steps else pr.reference_period)
         if damage is not None:

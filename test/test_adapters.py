@@ -208,10 +208,9 @@ def test_phase_payloads_are_compared_without_their_header():
     assert without_header(raw(1.0, 2.0)) == without_header(raw(7.5, 2.0))
     assert without_header(raw(1.0, 2.0)) != without_header(raw(1.0, 3.0))
     assert without_header(b"\x00\x01\x00\x00") == b"\x00\x01\x00\x00"  # too short: whole
-    pipe = MonitorPipeline()
-    pipe.phase_header = True
+    pipe = MonitorPipeline(phase_header=True)
     changes = [pipe.on_phase(raw(t, x)) for t, x in ((1.0, 0.0), (2.0, 0.0), (3.0, 1.0),
                                                      (4.0, 1.0))]
     assert changes == [False, False, True, False] and pipe.phase_changes == 1
-    pipe.phase_header = False  # compared whole, every stamp would be a change
-    assert pipe.on_phase(raw(5.0, 1.0))
+    pipe = MonitorPipeline()  # compared whole, every stamp would be a change
+    assert pipe.on_phase(raw(1.0, 1.0)) is False and pipe.on_phase(raw(5.0, 1.0))

@@ -222,8 +222,7 @@ def test_origin_alignment_is_evos_whatever_is_compared(tmp_path, capsys, compone
 
     cfg = MonitorConfig(components=components.split(","), align="origin",
                         state_type=ODOM, reference_type=ODOM)
-    pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
-    pipe.aligner = OnlineAligner(cfg)  # as the node sets it up
+    pipe = MonitorPipeline(cfg, clock=Clock.STAMP, aligner=OnlineAligner(cfg))  # as the node
     with AnyReader([bag]) as rd:
         for conn, ts, raw in rd.messages():
             m = rd.deserialize(raw, conn.msgtype)

@@ -153,3 +153,84 @@ def test_no_private_name_is_imported_across_modules():
                 found += [f"{_name(p)}: {node.module}.{a.name}" for a in node.names
                           if a.name.startswith("_") and not a.name.startswith("__")]
     assert not found, found
+
+
+#: the names other modules hold one stage's object by, and the modules that own it:
+#: only those write its attributes or fill its containers. A pipeline's, a reference
+#: buffer's, a held queue's, a node's or a log source's insides change through its
+#: own methods (``carry``, ``reset``, ``saw_state``, ``clock_at``, ``executed_by``,
+#: constructor arguments); the records a pure step takes (the estimator's state, the
+#: counters) are written by the steps, by design, and are not stages.
+STAGE_OWNERS = {
+    "pipe": {"core/pipeline.py"}, "pipeline": {"core/pipeline.py"},
+    "references": {"core/reference.py"}, "buf": {"core/reference.py"},
+    "held": {"core/association.py"}, "tf": {"core/tf.py"},
+    "estimator": {"estimator/transient.py"},
+    "node": {"ros/node.py", "ros/params.py"},
+    "src": {"io/bags.py", "io/bagread.py", "io/ulog.py"},
+}
+RECORDS = {"counters"}
+MUTATORS = {"append", "appendleft", "extend", "clear", "pop", "popleft", "insert", "remove",
+            "update", "setdefault", "add", "discard", "sort"}
+
+
+def _chain(e: ast.expr) -> tuple[str | None, list[str]]:
+    names = []
+    while isinstance(e, ast.Attribute):
+        names.append(e.attr)
+        e = e.value
+    return (e.id if isinstance(e, ast.Name) else None), names[::-1]
+
+
+def stage_writes(text: str, where: str) -> list[str]:
+    """Each write, in ``text`` (module ``where``), to another stage's attributes."""
+    out = []
+    for node in ast.walk(ast.parse(text)):
+        hits = []
+        if isinstance(node, (ast.Assign, ast.AugAssign, ast.AnnAssign)):
+            for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                hits += [a for a in ast.walk(t)
+                         if isinstance(a, ast.Attribute) and isinstance(a.ctx, ast.Store)]
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            recv = node.func.value  # pipe.held.queue.append(...): fills held's queue
+            if (node.func.attr in MUTATORS and isinstance(recv, ast.Attribute)
+                    and recv.attr not in STAGE_OWNERS):
+                hits.append(recv)
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+              and node.func.id == "setattr" and node.args):
+            hits.append(ast.Attribute(value=node.args[0], attr="?", ctx=ast.Store()))
+        for h in hits:
+            root, names = _chain(h)
+            if root == "self":  # its own attribute, or one of a stage it holds
+                root, names = (names[0], names[1:]) if len(names) > 1 else (None, [])
+            # the innermost stage the chain passes through owns what is written
+            stages = [n for n in (root, *names[:-1]) if n in STAGE_OWNERS]
+            if (stages and names and where not in STAGE_OWNERS[stages[-1]]
+                    and not RECORDS & set(names)):
+                out.append((node.lineno, f"{where}:{node.lineno}: {ast.unparse(h)}"))
+    return [w for _, w in sorted(out)]
+
+
+def test_no_module_writes_another_stages_attributes():
+    bad = [w for p in sorted(PKG.rglob("*.py"))
+           for w in stage_writes(p.read_text(encoding="utf-8"),
+                                 p.relative_to(PKG).as_posix())]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_stage_write_check_sees_each_kind_of_write():
+    """The check above can fail: each way of reaching into a stage is found."""
+    code = ("def f(pipe, buf, node):\n"
+            "    pipe.t_state = 1.0\n"
+            "    buf.floor_t += 2\n"
+            "    pipe.held.queue.append(3)\n"
+            "    setattr(node, 'x', 4)\n"
+            "    self.pipeline.aligner = None\n"
+            "    pipe.counters.samples += 1\n"  # a record: allowed
+            "    pipe.tf.add(1)\n")  # a stage's own method: allowed
+    got = stage_writes(code, "core/matching.py")
+    assert [g.split(": ")[1] for g in got] == [
+        "pipe.t_state", "buf.floor_t", "pipe.held.queue", "node.?", "self.pipeline.aligner"]
+    # the pipeline's own module writes its attributes, not its parts'
+    assert stage_writes(code.replace("node", "q"), "core/pipeline.py") == [
+        "core/pipeline.py:3: buf.floor_t", "core/pipeline.py:4: pipe.held.queue"]

@@ -129,6 +129,14 @@ class HeldStates:
     def __len__(self) -> int:
         return len(self.queue)
 
+    def carry(self, entries: list[tuple[Fields, float, float]]) -> None:
+        """Hold ``entries`` (fields, receive time, deadline) as the queue, in order.
+
+        What the batch path leaves held after a chunk, as the streaming path would.
+        """
+        self.queue.clear()
+        self.queue.extend(entries)
+
 
 def release_positions(t: np.ndarray, arrival: np.ndarray, due: np.ndarray, T: np.ndarray,
                       ref_seq: np.ndarray, H: int, bad_seq: np.ndarray, seg_start: np.ndarray,

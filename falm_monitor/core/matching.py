@@ -221,7 +221,7 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     c.held += int(held[n_h:].sum())
     cuts = _trim_cuts(pipe, T, H, rf_g, st_g)
     if len(st_g):
-        pipe.t_state = max(pipe.t_state, float(st_g.t.max()))
+        pipe.saw_state(float(st_g.t.max()))
     dec = np.flatnonzero(pos >= 0)
     _hold_rest(pipe, np.flatnonzero(pos < 0), qt, recv, due, qf, qframe, keys)
     _carry_references(pipe, T, R, rf_g, bad_seq, H, keys, cuts)
@@ -288,14 +288,14 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
 def _hold_rest(pipe: MonitorPipeline, rest: np.ndarray, qt, recv, due, qf: dict, qframe,
                keys) -> None:
     """Leave the states still held in the pipeline's queue (as the streaming path would)."""
-    q = pipe.held.queue
-    q.clear()
     names = pipe.frames_table.names
+    entries = []
     for r in rest.tolist():
         code = int(qframe[r]) if qframe is not None else -1
         f = Fields(float(qt[r]), *(None if k not in qf else tuple(qf[k][r].tolist())
                                    for k in keys), frame=names[code] if code >= 0 else "")
-        q.append((f, float(recv[r]), float(due[r])))
+        entries.append((f, float(recv[r]), float(due[r])))
+    pipe.held.carry(entries)
 
 
 def _claim_enu(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays) -> None:
@@ -352,23 +352,22 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
     if start >= len(T) or not len(cuts):
         return
     lo = max(int(np.searchsorted(T, cuts[-1], side="left")), len(T) - MAX_REFERENCES, start)
-    if last_bad >= 0 or buf.broken:  # the history after a rejection starts at T[start]
-        buf.floor_t = float(T[start])
+    # the history after a rejection starts at T[start]
+    floor = float(T[start]) if last_bad >= 0 or buf.broken else None
     names = pipe.frames_table.names
     carried = list(buf.rows)
-    buf.clear()
+    rows = []
     for r in range(lo, len(T)):
         if r < H:
             fr = carried[r].frame
         else:
             code = rf_g.frame[r - H] if rf_g.frame is not None else -1
             fr = names[code] if code >= 0 else ""
-        buf.rows.append(Fields(float(T[r]), *(None if k not in R else tuple(R[k][r].tolist())
-                                              for k in keys), frame=fr))
-        buf.times.append(float(T[r]))
-    buf.broken = False
+        rows.append(Fields(float(T[r]), *(None if k not in R else tuple(R[k][r].tolist())
+                                          for k in keys), frame=fr))
+    buf.carry(rows, floor)
     if pipe.clock is Clock.STAMP:
-        pipe.now = float(T[-1])
+        pipe.clock_at(float(T[-1]))
 
 
 __all__ = ["Matched", "TfArrays", "match_arrays"]

@@ -22,6 +22,7 @@ the same rules on arrays of fields in arrival order, on the stamp clock.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 
 from ..adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
@@ -129,7 +130,8 @@ class MonitorPipeline:
 
     def __init__(self, config: MonitorConfig | None = None,
                  alignment: Alignment = NO_ALIGNMENT, clock: Clock = Clock.RECEIVE,
-                 frames: FrameTable | None = None) -> None:
+                 frames: FrameTable | None = None, phase_header: bool = False,
+                 aligner=None) -> None:
         self.config = c = config if config is not None else MonitorConfig()
         self.perturbation = Perturbation(c)
         self.estimator = TransientEstimator(c.estimator)
@@ -151,11 +153,11 @@ class MonitorPipeline:
         self.enu = EnuOrigin()
         self.frames = FrameRule(c, self.tf)
         self.alignment = alignment
-        self.aligner = None  # the node's OnlineAligner, when it fits one
+        self.aligner = aligner  # the node's OnlineAligner, when it fits one
         self.last_reason = ""  # why the last state made no sample ('' if it made one)
         self.last_stamp: dict[str, float | None] = {"state": None, "reference": None}
         self.phase: bytes | None = None  # the last phase message's payload
-        self.phase_header = False  # phase messages start with a Header (left out)
+        self.phase_header = phase_header  # phase messages start with a Header (left out)
         self.phase_changes = 0
         self.phase_messages = 0
         # the node's raw subscriptions read CDR bytes with the replay's own layouts
@@ -413,6 +415,24 @@ class MonitorPipeline:
         self.last_reason = name
         return None
 
+    def saw_state(self, t: float) -> None:
+        """Take ``t`` as a state stamp seen (the newest bounds the reference trimming)."""
+        if t > self.t_state:
+            self.t_state = t
+
+    def clock_at(self, now: float) -> None:
+        """Set the association's clock (the batch path: the newest reference stamp)."""
+        self.now = now
+
+    @contextmanager
+    def receive_times(self):
+        """Collect the receive time of each sample released inside the block (a list)."""
+        self.sample_recv = recvs = []
+        try:
+            yield recvs
+        finally:
+            self.sample_recv = None
+
     def figures(self) -> PipelineFigures:
         """Return what the pipeline has counted and decided so far (a frozen record).
 
@@ -438,9 +458,7 @@ class MonitorPipeline:
         (rule 4); their indicators are returned.
         """
         out = self.flush()
-        self.references.clear()
-        self.references.broken = False
-        self.references.floor_t = -math.inf
+        self.references.reset()
         self.t_state = -math.inf
         self.now = -math.inf
         self.tf = TfBuffer(self.config.tf_tolerance_s, self.config.tf_buffer_s)

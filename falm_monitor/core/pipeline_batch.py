@@ -143,32 +143,31 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
     events.sort()
     rows: list[Indicators] = []
     c = pipe.counters
-    pipe.sample_recv = recvs = []  # the receive time of each released sample's state
-    for _, kind, k in events:
-        if kind == 3:
-            pipe.on_phase(phase[k][1])
-            continue
-        if kind == 2:
-            pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
-                        tuple(tf.trans[k].tolist()), tuple(tf.quat[k].tolist()),
-                        bool(tf.static[k]), int(tf.seq[k]))
-            continue
-        fa = st if kind == 0 else ref
-        role = "state" if kind == 0 else "reference"
-        f, recv = fa.row(k, names)
-        if not fa.ok[k]:
-            f, reason = None, "malformed"
-        else:
-            f, reason = convert(f, recv, pipe.specs[role], pipe.enu)
-        if kind == 1:
-            c.n_reference += 1
-            rows += pipe.add_reference(f, reason, recv)
-            continue
-        c.n_state += 1
-        rows += pipe.add_state(f, reason, recv)
-    if final:
-        rows += pipe.flush()
-    pipe.sample_recv = None
+    with pipe.receive_times() as recvs:  # the receive time of each released sample
+        for _, kind, k in events:
+            if kind == 3:
+                pipe.on_phase(phase[k][1])
+                continue
+            if kind == 2:
+                pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
+                            tuple(tf.trans[k].tolist()), tuple(tf.quat[k].tolist()),
+                            bool(tf.static[k]), int(tf.seq[k]))
+                continue
+            fa = st if kind == 0 else ref
+            role = "state" if kind == 0 else "reference"
+            f, recv = fa.row(k, names)
+            if not fa.ok[k]:
+                f, reason = None, "malformed"
+            else:
+                f, reason = convert(f, recv, pipe.specs[role], pipe.enu)
+            if kind == 1:
+                c.n_reference += 1
+                rows += pipe.add_reference(f, reason, recv)
+                continue
+            c.n_state += 1
+            rows += pipe.add_state(f, reason, recv)
+        if final:
+            rows += pipe.flush()
     if not rows:
         return None, np.zeros(0)
     cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}

@@ -127,6 +127,25 @@ class ReferenceBuffer:
         self.rows.clear()
         self.times.clear()
 
+    def reset(self) -> None:
+        """Forget every reference and rejection (a time jump: the history starts over)."""
+        self.clear()
+        self.broken = False
+        self.floor_t = -math.inf
+
+    def carry(self, rows: list[Fields], floor_t: float | None = None) -> None:
+        """Hold ``rows`` (ascending stamps) as the buffer, as the batch path leaves it.
+
+        ``floor_t``: the first stamp after a rejection in the chunk (None: unchanged).
+        What the streaming path's :meth:`add` would have left after the same chunk.
+        """
+        if floor_t is not None:
+            self.floor_t = floor_t
+        self.clear()
+        self.rows.extend(rows)
+        self.times.extend(f.t for f in rows)
+        self.broken = False
+
 
 def locate(times: list[float], t: float, timeout: float, max_extrap: float
            ) -> tuple[Loc, int, int, float]:

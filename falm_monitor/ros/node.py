@@ -118,13 +118,12 @@ class _Monitor(NodeParameters):
                 "estimator": pipe.estimator.counters.as_dict()}
 
     def _make_pipeline(self, cfg: MonitorConfig) -> MonitorPipeline:
-        pipe = MonitorPipeline(cfg)
+        header = False
         if cfg.phase_topic:  # a Header's stamp changes every message: not a phase change
             fields = msg_class(cfg.phase_type).get_fields_and_field_types()
-            pipe.phase_header = next(iter(fields.items()), ("", ""))[:2] == (
-                "header", "std_msgs/Header")
-        if cfg.align != AlignMode.NONE:
-            pipe.aligner = OnlineAligner(cfg)
+            header = next(iter(fields.items()), ("", ""))[:2] == ("header", "std_msgs/Header")
+        pipe = MonitorPipeline(cfg, phase_header=header, aligner=OnlineAligner(cfg)
+                               if cfg.align != AlignMode.NONE else None)
         self._last = None
         self._aligned_logged = False
         return pipe
@@ -350,6 +349,10 @@ class _Monitor(NodeParameters):
                                 hardware_id=self.get_fully_qualified_name(),
                                 values=[KeyValue(key="lifecycle_state", value=state)])
 
+    def executed_by(self, name: str) -> None:
+        """Say which executor spins the node (its /diagnostics 'executor' value)."""
+        self.executor_name = name
+
     def _publish_diagnostics(self) -> None:
         if not self._active or not hasattr(self, "pipeline") or not hasattr(self, "_rates"):
             arr = DiagnosticArray(status=[self._heartbeat()])
@@ -388,7 +391,7 @@ class _Monitor(NodeParameters):
             {role: InputFigures(ages[role], dropped[role], self._rates[role].jumps,
                                 self._lost[role], self._qos_incompatible[role])
              for role in ("state", "reference")},
-            busy, reason, getattr(self, "executor_name", "external"))
+            busy, reason, self.executor_name)
         status = DiagnosticStatus(level=bytes([report.level]), name=self._diag_name,
                                   message=report.message,
                                   hardware_id=self.get_fully_qualified_name())
@@ -404,6 +407,7 @@ class MonitorNode(_Monitor, Node):
 
     def __init__(self, argv: list[str] | None = None, **kwargs) -> None:
         self._node_cli_args = list(kwargs.get("cli_args") or [])
+        self.executor_name = "external"  # the executor spinning it (executed_by)
         super().__init__(NODE_NAME, **kwargs)
         try:
             self._setup_parameters(argv)
@@ -428,6 +432,7 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
 
     def __init__(self, argv: list[str] | None = None, **kwargs) -> None:
         self._node_cli_args = list(kwargs.get("cli_args") or [])
+        self.executor_name = "external"  # the executor spinning it (executed_by)
         super().__init__(NODE_NAME, **kwargs)
         try:
             self._setup_parameters(argv)

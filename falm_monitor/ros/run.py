@@ -57,7 +57,7 @@ def spin(make, args=None) -> None:
     try:
         node = make(argv=sys.argv if args is None else args)
         executor, name = make_executor(node.get_parameter("executor").value)
-        node.executor_name = name
+        node.executed_by(name)
         node.get_logger().info(f"executor: {name}")
         executor.add_node(node)
         # everything made so far (rclpy, numpy, scipy, the node: ~60 000 objects) lives
