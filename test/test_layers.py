@@ -130,6 +130,16 @@ def test_log_formats_sit_behind_one_protocol():
     offenders = [str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
                  if asks.search(p.read_text(encoding="utf-8"))]
     assert offenders == []
+    # no backend imports another (the formats' table sits below both), and each
+    # format the table knows has its opener: the table's own, or the bag backend's
+    from falm_monitor.io.formats import MAGIC
+    from falm_monitor.io.reading import OPENERS
+
+    graph = import_graph()
+    backends = {"falm_monitor.io.bags", "falm_monitor.io.ulog"}
+    assert all(not graph[b] & (backends - {b}) for b in backends)
+    assert set(MAGIC.values()) - set(OPENERS) == {"mcap", "sqlite3", "ros1"}
+    assert OPENERS["ulog"] is __import__("falm_monitor.io.ulog").io.ulog.open_ulog
 
 
 def test_the_subcommands_do_not_import_the_command_that_loads_them():

@@ -238,6 +238,27 @@ class FieldArrays:
         return f, float(self.recv[i])
 
 
+@dataclass
+class TfArrays:
+    """Transforms of many /tf and /tf_static messages, one row per transform.
+
+    What a log reader yields for the transform topics, beside :class:`FieldArrays`.
+    """
+
+    seq: np.ndarray
+    t: np.ndarray
+    parent: list[str]
+    child: list[str]
+    trans: np.ndarray
+    quat: np.ndarray
+    static: np.ndarray
+
+    @classmethod
+    def empty(cls) -> TfArrays:
+        return cls(np.zeros(0, np.int64), np.zeros(0), [], [], np.zeros((0, 3)),
+                   np.zeros((0, 4)), np.zeros(0, bool))
+
+
 def convert_batch(fa: FieldArrays, spec: RoleSpec, origin: EnuOrigin, frames: FrameTable
                   ) -> tuple[FieldArrays, np.ndarray, Counter]:
     """Batch form of :func:`convert`: the converted rows, their indices, the reasons.

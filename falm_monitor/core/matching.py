@@ -18,30 +18,12 @@ import numpy as np
 from ..adapters import FrameTable
 from ..adapters.fields import Fields
 from .association import Clock, deadline, release_positions
-from .conversion import NO_FIX, FieldArrays, convert_batch
+from .conversion import NO_FIX, FieldArrays, TfArrays, convert_batch
 from .pipeline import MonitorPipeline, PipelineCounters
 from .reference import MAX_REFERENCES, Loc, interpolate_batch, locate_batch
 
 _BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.BEFORE, Loc.AFTER, Loc.STALE, Loc.BEYOND,
                                           Loc.NONE)
-
-
-@dataclass
-class TfArrays:
-    """Transforms of many /tf and /tf_static messages, one row per transform."""
-
-    seq: np.ndarray
-    t: np.ndarray
-    parent: list[str]
-    child: list[str]
-    trans: np.ndarray
-    quat: np.ndarray
-    static: np.ndarray
-
-    @classmethod
-    def empty(cls) -> TfArrays:
-        return cls(np.zeros(0, np.int64), np.zeros(0), [], [], np.zeros((0, 3)),
-                   np.zeros((0, 4)), np.zeros(0, bool))
 
 
 def _feed_tf(pipe: MonitorPipeline, tf: TfArrays | None) -> None:
@@ -370,4 +352,4 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
         pipe.clock_at(float(T[-1]))
 
 
-__all__ = ["Matched", "TfArrays", "match_arrays"]
+__all__ = ["Matched", "match_arrays"]

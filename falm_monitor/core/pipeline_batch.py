@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators
-from .conversion import FieldArrays, convert
-from .matching import Matched, TfArrays, match_arrays
+from .conversion import FieldArrays, TfArrays, convert
+from .matching import Matched, match_arrays
 from .pipeline import (
     MonitorPipeline,
 )

@@ -26,7 +26,7 @@ import glob
 from pathlib import Path
 
 from ..errors import InputError
-from ..io.bags import sniff
+from ..io.formats import sniff
 from ..io.outputs import RUN_MARK, out_names  # out_names: the one naming rule, shared with replay
 
 __all__ = ["LOG_SUFFIXES", "discover", "out_names"]

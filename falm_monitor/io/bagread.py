@@ -26,8 +26,7 @@ from ..adapters import CdrExtractor, FrameTable, parse_tf_message
 from ..adapters.cdr import LAYOUTS, cdr_string
 from ..adapters.fields import TF_MESSAGE, stamp_s
 from ..config import ConfigError, MonitorConfig
-from ..core.conversion import FieldArrays
-from ..core.pipeline_batch import TfArrays
+from ..core.conversion import FieldArrays, TfArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
 from ..interfaces import TYPES

@@ -38,33 +38,10 @@ from ..core.conversion import FieldArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
 from . import bagread
+from .formats import one_line, sniff
 from .procs import sweep_tmp
 from .recover import TMP_PREFIX, copy_bounded, sqlite_prefix
 from .source import CHUNK, BagReadError, Chunk, ListRow, Plan
-
-MAGIC = {b"\x89MCAP0\r\n": "mcap", b"SQLite format 3\x00": "sqlite3", b"#ROSBAG V2.0": "ros1",
-         b"ULog\x01\x12\x35": "ulog"}
-
-
-def one_line(err: BaseException, limit: int = 160) -> str:
-    """Return an exception as one short line (parser dumps are cut)."""
-    text = " ".join((str(err) or type(err).__name__).split())
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
-def sniff(path: Path) -> str | None:
-    """Return the storage format of a file by its first bytes (mcap, sqlite3, ros1, ulog).
-
-    Only a regular file is opened: a FIFO or a device would block the read.
-    """
-    if not Path(path).is_file():
-        return None
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(16)
-    except OSError:
-        return None
-    return next((kind for magic, kind in MAGIC.items() if head.startswith(magic)), None)
 
 
 @dataclass(frozen=True)

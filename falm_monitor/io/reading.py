@@ -12,23 +12,26 @@ side in :mod:`.bagread`, a ULog's in :mod:`.ulog`.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from ..adapters import FrameTable
 from ..config import MonitorConfig
 from ..errors import escaped
-from .bags import open_log, sniff
+from .bags import open_log
+from .formats import sniff
 from .source import BagReadError, Chunk, LogSource, Plan
 from .ulog import open_ulog
+
+#: a file's format (:func:`.formats.sniff`) -> the backend that opens it; anything
+#: else (a rosbag2 folder, its storage files, a ROS 1 bag) is a bag (:func:`.bags.open_log`)
+OPENERS: dict[str, Callable[[Path], LogSource]] = {"ulog": open_ulog}
 
 
 def open_source(path: Path) -> LogSource:
     """Open any supported log (a context manager): bags, mcap, db3, ROS 1 or ULog."""
     path = Path(path)
-    if path.is_file() and sniff(path) == "ulog":
-        return open_ulog(path)
-    return open_log(path)
+    return OPENERS.get(sniff(path) or "", open_log)(path)
 
 
 #: messages a :class:`ChunkTape` keeps for its second pass (about 160 bytes each)
@@ -98,4 +101,4 @@ def list_topics(src: LogSource) -> str:
 
 
 
-__all__ = ["ChunkTape", "list_topics", "open_source"]
+__all__ = ["OPENERS", "ChunkTape", "list_topics", "open_source"]

@@ -24,8 +24,7 @@ import numpy as np
 
 from ..adapters import FrameTable
 from ..config import MonitorConfig
-from ..core.conversion import FieldArrays
-from ..core.pipeline_batch import TfArrays
+from ..core.conversion import FieldArrays, TfArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError, short
 

@@ -33,7 +33,7 @@ from ..config import MonitorConfig
 from ..core.conversion import FieldArrays
 from ..core.tf import TfBuffer
 from ..errors import InputError
-from .bags import one_line
+from .formats import one_line
 from .source import CHUNK, ULOG_TYPE, Chunk, ListRow, Plan, match_topic
 
 LOCAL_FRAME = "px4_local_ned"
