@@ -40,8 +40,15 @@ except ImportError:  # the test extra not installed: the property tests skip by 
 
 REQUIRE_ROS = os.environ.get("FALM_REQUIRE_ROS") == "1"
 REQUIRE_FULLROS = os.environ.get("FALM_REQUIRE_FULLROS") == "1"
-# a DDS domain of this test session's own, on loopback: no cross-talk with other ROS
-os.environ.setdefault("ROS_DOMAIN_ID", str(30 + os.getpid() % 150))
+# a DDS domain of each test process's own, on loopback: no cross-talk with other ROS,
+# nor between the session's xdist workers, which inherit the controller's environment
+# (a default set there once was every worker's: two workers' nodes of one name on one
+# domain saw each other's topics, and node tests failed at random)
+_BASE = int(os.environ.setdefault("FALM_TEST_DOMAIN_BASE", os.environ.get(
+    "ROS_DOMAIN_ID", str(30 + os.getpid() % 60))))
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+os.environ["ROS_DOMAIN_ID"] = str(
+    (_BASE + 1 + int(_WORKER[2:])) % 232 if _WORKER[2:].isdigit() else _BASE)
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 #: what a test needs beyond the card's PyPI packages, and the module that shows it
