@@ -6,6 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from bagtools import TS2
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from props import examples
 from rosbags.typesys import Stores, get_typestore
 
 from falm_monitor.adapters import (
@@ -214,3 +218,32 @@ def test_phase_payloads_are_compared_without_their_header():
     assert changes == [False, False, True, False] and pipe.phase_changes == 1
     pipe = MonitorPipeline()  # compared whole, every stamp would be a change
     assert pipe.on_phase(raw(1.0, 1.0)) is False and pipe.on_phase(raw(5.0, 1.0))
+
+
+_NAME = st.sampled_from(["map", "/map", "odom", "/base_link", "", "a/b"])
+_VAL = st.one_of(st.floats(-1e6, 1e6), st.just(math.nan), st.just(math.inf))
+
+
+@settings(max_examples=examples(100), deadline=None)
+@given(st.lists(st.tuples(st.integers(-5, 2**31 - 1), st.integers(0, 2**32 - 1), _NAME, _NAME,
+                          st.tuples(*[_VAL] * 7)), max_size=4))
+def test_a_tf_message_reads_the_same_as_an_object_and_as_cdr(trs):
+    """tf_from_msg (the node's TFMessage objects) == parse_tf_message (the replay's CDR),
+    bad nanosec (NaN stamp), NaN and infinite values and '/'-prefixed names included."""
+    from falm_monitor.adapters import parse_tf_message, tf_from_msg
+
+    T = TS2.types
+    msg = T["tf2_msgs/msg/TFMessage"](transforms=[T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=parent),
+        child_frame_id=child, transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=v[0], y=v[1], z=v[2]),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=v[3], y=v[4], z=v[5], w=v[6])))
+        for sec, nsec, parent, child, v in trs])
+    raw = bytes(TS2.serialize_cdr(msg, "tf2_msgs/msg/TFMessage"))
+    as_obj = tf_from_msg(TS2.deserialize_cdr(raw, "tf2_msgs/msg/TFMessage"))
+    as_cdr = parse_tf_message(raw)
+    assert len(as_obj) == len(as_cdr) == len(trs)
+    for a, b, (_sec, nsec, *_rest) in zip(as_obj, as_cdr, trs):
+        assert repr(a) == repr(tuple(b[:3]) + (tuple(b[3]), tuple(b[4])))  # NaN == NaN
+        assert math.isnan(a[0]) == (nsec >= 1_000_000_000)

@@ -59,11 +59,13 @@ def test_alpha_converges_alarm_latches_layout_and_diagnostics_go_stale(harness):
     h = harness()
     rate = 0.8
     drive(h, rate, 300, x=lambda t: math.exp(rate * (t - 100.0)))  # ||dX|| = e^{0.8 t}
-    h.spin_for(0.3)
+    # every state is taken (drive waits for it); the outputs reach the test's
+    # subscriptions when they do (a loaded machine: later than a fixed spin)
+    h.wait(lambda: h.got["alarm"][-1:] == [True] and h.got["level"][-1:] == [2], 10.0)
     alphas = h.got["alpha"]
     assert alphas and all(math.isfinite(a) for a in alphas)  # never NaN on falm/alpha
     assert alphas[-1] == pytest.approx(rate, rel=1e-6)
-    assert h.got["alarm"][-1] is True and h.got["level"][-1] == 2
+    assert h.got["alarm"][-1] is True and h.got["level"][-1] == 2, h.got["alarm"][-5:]
     ind = h.got["indicators"][-1]
     assert [d.label for d in ind.layout.dim] == list(INDICATOR_LABELS)
     assert ind.data[INDICATOR_LABELS.index("alpha")] == pytest.approx(rate, rel=1e-6)
@@ -94,7 +96,7 @@ def test_alarm_raises_and_clears_without_crashing(harness):
     drive(h, 0.0, 150, x=lambda t: math.exp(2.0 * (t - 100.0)))
     # back within the floor after 1.84 s, and held there beyond clear_s
     drive(h, 0.0, 300, t0=101.5, x=lambda t: math.exp(3.0 - 2.0 * (t - 101.5)))
-    h.spin_for(0.2)
+    h.wait(lambda: True in h.got["alarm"] and h.got["alarm"][-1] is False, 10.0)
     assert True in h.got["alarm"] and h.got["alarm"][-1] is False
     events = h.monitor.pipeline.estimator.state.alarm
     assert events.raised is False

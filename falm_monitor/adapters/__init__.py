@@ -28,6 +28,7 @@ from .fields import (
     AdapterError,
     Fields,
     fields_from_msg,
+    tf_from_msg,
 )
 from .perturbation import Perturbation
 from .rotations import (
@@ -44,5 +45,5 @@ __all__ = [
     "TF_MESSAGE", "TRANSFORM_STAMPED", "TWIST_STAMPED", "AdapterError", "CdrExtractor",
     "Fields", "FrameTable", "Perturbation", "attitude_error", "attitude_error_batch",
     "fields_from_msg", "parse_tf_message", "quat_normalise", "quat_normalise_batch", "slerp",
-    "slerp_batch",
+    "slerp_batch", "tf_from_msg",
 ]

@@ -92,6 +92,21 @@ def _transform(tr) -> Fields:
                   frame=tr.header.frame_id, child=tr.child_frame_id)
 
 
+def tf_from_msg(msg) -> list[tuple[float, str, str, tuple[float, float, float],
+                                   tuple[float, float, float, float]]]:
+    """Read a tf2_msgs/TFMessage object: (stamp, parent, child, translation, rotation)s.
+
+    The message-object twin of :func:`~.cdr.parse_tf_message` (its CDR form), in the
+    same records, the stamp by :func:`stamp_s`.
+    """
+    out = []
+    for tr in msg.transforms:
+        x = tr.transform
+        out.append((_stamp(tr.header), tr.header.frame_id, tr.child_frame_id,
+                    _v3(x.translation), _q(x.rotation)))
+    return out
+
+
 def fields_from_msg(msg, msgtype: str, indices: Sequence[int] = (), tf_child: str = ""
                     ) -> Fields | None:
     """Extract the kinematic fields of a message object of a supported type.

@@ -3,7 +3,7 @@
 The node and the replay both run this; neither holds math of its own.
 
 Streaming (:class:`MonitorPipeline`, the node): ``on_reference`` converts and
-buffers a reference; ``on_tf`` feeds the transform buffer; ``on_state``
+buffers a reference; ``on_transforms`` feeds the transform buffer; ``on_state``
 converts the state and holds it until the reference has passed its stamp (the
 time-association rule, :mod:`falm_monitor.core.association`); a state that is
 released finds its reference (:mod:`falm_monitor.core.reference`), both are
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, fields
 
 from ..adapters import AdapterError, CdrExtractor, FrameTable, Perturbation, fields_from_msg
 from ..adapters.cdr import ABSENT_FIELDS, without_header
-from ..adapters.fields import Fields, stamp_s
+from ..adapters.fields import Fields
 from ..config import MonitorConfig
 from ..estimator import Indicators, TransientEstimator
 from ..interfaces import AlignMode, TimeSource
@@ -257,15 +257,16 @@ class MonitorPipeline:
             self.estimator.phase_change()
         return changed
 
-    def on_tf(self, msg, static: bool = False) -> None:
-        """Feed the transforms of one tf2_msgs/TFMessage (from /tf or /tf_static)."""
-        for tr in msg.transforms:
-            s = tr.header.stamp
-            x = tr.transform
-            self.tf.add(tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"),
-                        stamp_s(s.sec, s.nanosec),
-                        (x.translation.x, x.translation.y, x.translation.z),
-                        (x.rotation.x, x.rotation.y, x.rotation.z, x.rotation.w), static)
+    def on_transforms(self, transforms, static: bool = False) -> None:
+        """Feed the transforms of one TFMessage (from /tf or /tf_static).
+
+        ``transforms``: its (stamp, parent, child, translation, rotation) records, as
+        :func:`~falm_monitor.adapters.tf_from_msg` (objects) and
+        :func:`~falm_monitor.adapters.parse_tf_message` (CDR) read them; frame ids
+        without a leading '/', as tf2 names them.
+        """
+        for stamp, parent, child, trans, rot in transforms:
+            self.tf.add(parent.lstrip("/"), child.lstrip("/"), stamp, trans, rot, static)
 
     def on_state(self, msg, recv_t: float) -> list[Indicators] | tuple:
         """Process one state message; return the indicators of the samples it released.

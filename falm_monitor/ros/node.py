@@ -75,14 +75,10 @@ from ..interfaces import SCALAR_TOPICS, AlignMode
 from .interfaces import msg_class, sum_counts
 from .params import NodeParameters
 from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
+from .tf_listener import TfListener
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
-TF_STATIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                       history=HistoryPolicy.KEEP_LAST)
-TF_DYNAMIC = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
-                        history=HistoryPolicy.KEEP_LAST)
 
 
 #: the QoS policies of the inputs ROS 2's qos_overrides parameters may set
@@ -162,7 +158,7 @@ class _Monitor(NodeParameters):
             self._subscribe(msg_class(c.reference_type), c.reference_topic, "reference",
                             self._on_reference, qos),
         ]
-        self._tf_subs = []  # made when the frames first differ (_want_tf)
+        self._tf_listener: TfListener | None = None  # made when the frames first differ
         self._no_tf2 = False  # TF is needed but tf2_msgs is not installed
         if c.phase_topic:  # guidance phase changes: compared as payloads, any type
             self._subs.append(self.create_subscription(
@@ -211,9 +207,10 @@ class _Monitor(NodeParameters):
         The messages feed the pipeline's ROS-free :class:`~falm_monitor.core.tf.TfBuffer`,
         not a tf2_ros.Buffer: the replay uses that buffer on the bag's /tf, so the
         node and the replay interpolate, hold and refuse transforms by the same rules
-        (and give the same indicators on a bag), with no listener thread here.
+        (and give the same indicators on a bag), with no listener thread here
+        (:class:`~.tf_listener.TfListener`).
         """
-        if self._tf_subs or not self.pipeline.frames.active or self._no_tf2:
+        if self._tf_listener is not None or not self.pipeline.frames.active or self._no_tf2:
             return
         try:
             TFMessage = msg_class("tf2_msgs/msg/TFMessage")  # a class
@@ -221,20 +218,19 @@ class _Monitor(NodeParameters):
             self._no_tf2 = True
             self.get_logger().error(FRAME_REASONS["no_tf2_msgs"])
             return
-        none = SubscriptionEventCallbacks(use_default_callbacks=False)
-        self._tf_subs = [
-            self.create_subscription(TFMessage, "/tf", lambda m: self.pipeline.on_tf(m, False),
-                                     TF_DYNAMIC, event_callbacks=none),
-            self.create_subscription(TFMessage, "/tf_static",
-                                     lambda m: self.pipeline.on_tf(m, True), TF_STATIC,
-                                     event_callbacks=none)]
+        # the pipeline of the moment: a parameter change makes a new one
+        self._tf_listener = TfListener(
+            self, TFMessage, lambda trs, static: self.pipeline.on_transforms(trs, static))
         self.get_logger().info("state and reference frames differ: subscribed to /tf and "
                                "/tf_static")
 
     def _destroy_inputs(self) -> None:
-        for s in getattr(self, "_subs", []) + getattr(self, "_tf_subs", []):
+        for s in getattr(self, "_subs", []):
             self.destroy_subscription(s)
-        self._subs, self._tf_subs = [], []
+        self._subs = []
+        if getattr(self, "_tf_listener", None) is not None:
+            self._tf_listener.destroy()
+            self._tf_listener = None
         if getattr(self, "_jump", None) is not None:
             self._jump.unregister()
             self._jump = None
@@ -294,7 +290,7 @@ class _Monitor(NodeParameters):
             self.get_logger().info(pipe.alignment.describe())
         if released:
             self._emit(released)
-        elif pipe.last_reason in ("frame_mismatch", "no_transform") and not self._tf_subs:
+        elif pipe.last_reason in ("frame_mismatch", "no_transform") and self._tf_listener is None:
             self._want_tf()
         self._busy_s += time.perf_counter() - t0
 
