@@ -31,13 +31,10 @@ or ``ros2 launch falm_monitor monitor.launch.py``.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
-from dataclasses import replace
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.clock import Clock, ClockType, JumpThreshold
+from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
@@ -59,20 +56,16 @@ except ImportError:  # Humble and older
 from ..config import NODE_NAME, ConfigError, MonitorConfig
 from ..core.frames import OnlineAligner
 from ..core.pipeline import MonitorPipeline
-from ..core.result import DiagnosticsReport, InputFigures
 from ..core.status import (
     FRAME_REASONS,
-    STALE,
     InputRate,
-    diagnostic_values,
     float64_cdr,
     indicators_cdr,
-    loss_fraction,
-    monitor_status,
 )
 from ..estimator.records import Transition
 from ..interfaces import SCALAR_TOPICS, AlignMode
-from .interfaces import msg_class, sum_counts
+from .diagnostics import DiagnosticsMixin
+from .interfaces import msg_class
 from .params import NodeParameters
 from .run import make_executor, spin  # noqa: F401  (make_executor: a name users import)
 from .tf_listener import TfListener
@@ -91,22 +84,48 @@ _EVENT_TEXT = {"raised": "alarm raised", "cleared": "alarm cleared",
                "warning": "growth warning", "warning_cleared": "growth warning cleared"}
 
 
-class _Monitor(NodeParameters):
+class _Monitor(DiagnosticsMixin, NodeParameters):
     """The wiring both nodes share (a mixin over rclpy's Node or LifecycleNode)."""
 
     _active = True  # a lifecycle node is active only between activate and deactivate
 
-    def _create_diagnostics(self) -> None:
-        """/diagnostics from construction on, on the steady clock.
+    def _furnish(self) -> None:
+        """Set every attribute the node has, at construction, to its 'not yet' value.
 
-        A supervisor hears a lifecycle node that is not active (a heartbeat saying
-        so), and a node whose sim time stopped still reports, and goes STALE.
+        The create methods below (re)make them; nothing is read behind a guard for
+        an attribute that might not exist.
         """
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._diag_name = f"{self.get_fully_qualified_name()}: transient"
-        self._diag_timer = self.create_timer(
-            self.get_parameter("diagnostics_period_s").value, self._publish_diagnostics,
-            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.config: MonitorConfig | None = None
+        self.pipeline: MonitorPipeline | None = None
+        self._pending: MonitorConfig | None = None  # a checked parameter change
+        self._last = None  # the last indicators
+        self._aligned_logged = False
+        # outputs (_create_publishers)
+        self._pubs: dict = {}
+        self._log_norm_pub = None
+        self._valid_pubs: list = []
+        self._scalar_period = 0.0
+        self._scalar_t = -math.inf
+        self._alarm_pub = self._level_pub = self._ind_pub = None
+        self._clock_handle = None
+        self._published: tuple[bool, int] | None = None  # (alarm, level) last published
+        # inputs (_create_inputs)
+        self._subs: list = []
+        self._tf_listener: TfListener | None = None  # made when the frames first differ
+        self._no_tf2 = False  # TF is needed but tf2_msgs is not installed
+        self._jump = None
+        self._rates: dict[str, InputRate] | None = None
+        self._rate_marks: dict[str, tuple[int, int, int]] = {}  # at the last /diagnostics
+        self._carried: dict = {}  # counters of the pipelines before a parameter change
+        self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
+        self._busy_since = self._started = time.perf_counter()
+        self._lost = {"state": 0, "reference": 0}
+        self._qos_incompatible = {"state": 0, "reference": 0}
+        self._last_rx: dict[str, float | None] = {"state": None, "reference": None}
+        self._last_sample_rx: float | None = None  # steady clock of the last sample made
+        # /diagnostics (DiagnosticsMixin._create_diagnostics)
+        self._diag_pub = self._diag_timer = None
+        self._diag_name = ""
 
     @staticmethod
     def _counts(pipe: MonitorPipeline) -> dict:
@@ -146,9 +165,9 @@ class _Monitor(NodeParameters):
         c = self.config
         qos = self._input_qos((c.state_topic, c.reference_topic))
         self._rates = {"state": InputRate(), "reference": InputRate()}
-        self._rate_marks: dict[str, tuple[int, int, int]] = {}  # at the last /diagnostics
-        self._carried: dict = {}  # counters of the pipelines before a parameter change
-        self._busy_s = 0.0  # time in the input callbacks since the last /diagnostics
+        self._rate_marks = {}
+        self._carried = {}
+        self._busy_s = 0.0
         self._busy_since = self._started = time.perf_counter()
         self._lost = {"state": 0, "reference": 0}
         # raw: the CDR bytes, read with the replay's layouts; no Python message objects
@@ -158,8 +177,8 @@ class _Monitor(NodeParameters):
             self._subscribe(msg_class(c.reference_type), c.reference_topic, "reference",
                             self._on_reference, qos),
         ]
-        self._tf_listener: TfListener | None = None  # made when the frames first differ
-        self._no_tf2 = False  # TF is needed but tf2_msgs is not installed
+        self._tf_listener = None  # made when the frames first differ
+        self._no_tf2 = False
         if c.phase_topic:  # guidance phase changes: compared as payloads, any type
             self._subs.append(self.create_subscription(
                 msg_class(c.phase_type), c.phase_topic, self._on_phase, 10, raw=True,
@@ -170,7 +189,7 @@ class _Monitor(NodeParameters):
                           on_clock_change=True),
             post_callback=self._on_time_jump)
         self._last_rx = {"state": None, "reference": None}  # steady clock, for staleness
-        self._last_sample_rx: float | None = None  # steady clock of the last sample made
+        self._last_sample_rx = None
         self._qos_incompatible = {"state": 0, "reference": 0}
 
     def _subscribe(self, cls, topic: str, role: str, callback, qos):
@@ -225,13 +244,13 @@ class _Monitor(NodeParameters):
                                "/tf_static")
 
     def _destroy_inputs(self) -> None:
-        for s in getattr(self, "_subs", []):
+        for s in self._subs:
             self.destroy_subscription(s)
         self._subs = []
-        if getattr(self, "_tf_listener", None) is not None:
+        if self._tf_listener is not None:
             self._tf_listener.destroy()
             self._tf_listener = None
-        if getattr(self, "_jump", None) is not None:
+        if self._jump is not None:
             self._jump.unregister()
             self._jump = None
 
@@ -252,7 +271,7 @@ class _Monitor(NodeParameters):
     @property
     def incompatible_qos_events(self) -> int:
         """QoS incompatibilities met by the inputs since start (both roles)."""
-        return sum(getattr(self, "_qos_incompatible", {}).values())
+        return sum(self._qos_incompatible.values())
 
     def _on_time_jump(self, _info) -> None:
         self._emit(self.pipeline.reset())
@@ -335,69 +354,6 @@ class _Monitor(NodeParameters):
                 self._level_pub.publish(UInt8(data=now_pub[1]))
             self._published = now_pub
 
-    def _heartbeat(self) -> DiagnosticStatus:
-        """Return the status of a node that is not monitoring (a lifecycle node not active)."""
-        state = "unconfigured"
-        with contextlib.suppress(AttributeError, IndexError, TypeError):
-            state = self._state_machine.current_state[1]
-        return DiagnosticStatus(level=bytes([STALE]), name=self._diag_name,
-                                message=f"lifecycle state {state}: not monitoring",
-                                hardware_id=self.get_fully_qualified_name(),
-                                values=[KeyValue(key="lifecycle_state", value=state)])
-
-    def executed_by(self, name: str) -> None:
-        """Say which executor spins the node (its /diagnostics 'executor' value)."""
-        self.executor_name = name
-
-    def _publish_diagnostics(self) -> None:
-        if not self._active or not hasattr(self, "pipeline") or not hasattr(self, "_rates"):
-            arr = DiagnosticArray(status=[self._heartbeat()])
-            arr.header.stamp = self.get_clock().now().to_msg()
-            self._diag_pub.publish(arr)
-            return
-        now = self._now_s()
-        pipe = self.pipeline
-        if pipe.held.queue:  # inputs silent: the held states whose wait ran out
-            self._emit(pipe.tick(now))
-        wall = time.perf_counter()
-        ages = {k: None if v is None else wall - v for k, v in self._last_rx.items()}
-        since_sample = (None if ages["state"] is None else
-                        wall - (self._last_sample_rx if self._last_sample_rx is not None
-                                else self._started))
-        dropped = {k: self._rates[k].dropped for k in self._rates}
-        reason = ("no_tf2_msgs" if self._no_tf2 and pipe.last_reason in
-                  ("frame_mismatch", "no_transform") else pipe.last_reason)
-        lost = {}
-        for role, rate in self._rates.items():  # this period's share of messages lost
-            # by the stamps' gaps (a queue overflowed here) or by the middleware's own
-            # count (message_lost: lost before the queue), whichever saw more
-            r0, d0, m0 = self._rate_marks.get(role, (0, 0, 0))
-            m = self._lost.get(role, 0)
-            lost[role] = loss_fraction(rate.received - r0, max(rate.dropped - d0, m - m0))
-            self._rate_marks[role] = (rate.received, rate.dropped, m)
-        busy = self._busy_s / max(wall - self._busy_since, 1e-9)
-        self._busy_s, self._busy_since = 0.0, wall
-        st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
-                            ages["reference"], reason, pipe.aligner, since_sample, lost, busy)
-        fig = pipe.figures()  # the counters are totals since start, a parameter change kept
-        totals = sum_counts(self._carried, self._counts(pipe))
-        report = DiagnosticsReport(
-            st.level, st.message, self._last,
-            replace(fig, pipeline=totals["pipeline"], estimator=totals["estimator"]),
-            {role: InputFigures(ages[role], dropped[role], self._rates[role].jumps,
-                                self._lost[role], self._qos_incompatible[role])
-             for role in ("state", "reference")},
-            busy, reason, self.executor_name)
-        status = DiagnosticStatus(level=bytes([report.level]), name=self._diag_name,
-                                  message=report.message,
-                                  hardware_id=self.get_fully_qualified_name())
-        values = diagnostic_values(report)
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(arr)
-
-
 class MonitorNode(_Monitor, Node):
     """Transient-stability monitor beside a GNC stack (module docstring)."""
 
@@ -405,6 +361,7 @@ class MonitorNode(_Monitor, Node):
         self._node_cli_args = list(kwargs.get("cli_args") or [])
         self.executor_name = "external"  # the executor spinning it (executed_by)
         super().__init__(NODE_NAME, **kwargs)
+        self._furnish()
         try:
             self._setup_parameters(argv)
             self._create_diagnostics()
@@ -430,6 +387,7 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
         self._node_cli_args = list(kwargs.get("cli_args") or [])
         self.executor_name = "external"  # the executor spinning it (executed_by)
         super().__init__(NODE_NAME, **kwargs)
+        self._furnish()
         try:
             self._setup_parameters(argv)
             self._create_diagnostics()

@@ -63,7 +63,7 @@ class NodeParameters:
         for name in [n for n in overrides if n in RETIRED]:
             self.get_logger().warning(f"parameter '{name}' is retired and ignored: "
                                       f"{RETIRED[name]}")
-        self._pending: MonitorConfig | None = None
+        self._pending = None
         self.add_pre_set_parameters_callback(
             lambda params: [self._as_declared(p) for p in params])
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -98,7 +98,7 @@ class NodeParameters:
     def _apply_parameters(self, params) -> None:
         """Apply a checked change (post-set callback): a new pipeline, the window afresh."""
         cfg, self._pending = self._pending, None
-        if cfg is None or not hasattr(self, "pipeline"):
+        if cfg is None or self.pipeline is None:
             return
         self.config = cfg
         # the counters are totals since start: a change resets the window, not them
