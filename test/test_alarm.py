@@ -222,17 +222,24 @@ def _through_a_phase_change(cfg: EstimatorConfig, t: np.ndarray, dx: np.ndarray,
     return np.asarray(levels), est
 
 
-def test_a_phase_change_settles_with_no_level_and_what_outlasts_it_alarms_after_it():
-    """Within phase_settle_s of a phase change an error beyond the divergence limit
-    neither alarms nor warns (the transient is expected); one that outlasts the
-    settling period alarms hold_s after it ends, on both paths."""
-    cfg = dataclasses.replace(CFG, phase_settle_s=5.0)
+def _settle_series():
+    """60 s at RATE, a phase change at 20 s, a quiet 0.5 m error and the same with 5 m
+    for 3 s from the change (inside a 5 s settling period): (t, at, base, short)."""
     t = np.arange(0.0, 60.0, 1.0 / RATE)
     at = int(np.searchsorted(t, 20.0))
     rng = np.random.default_rng(5)
     base = np.array([0.5, 0.0, 0.0]) + rng.normal(0.0, 0.01, (len(t), 3))
     short = base.copy()
-    short[(t >= 20.0) & (t < 23.0), 0] += 4.5  # 5 m for 3 s: inside the settling period
+    short[(t >= 20.0) & (t < 23.0), 0] += 4.5
+    return t, at, base, short
+
+
+def test_a_phase_change_settles_with_no_level_and_what_outlasts_it_alarms_after_it():
+    """Within phase_settle_s of a phase change an error beyond the divergence limit
+    neither alarms nor warns (the transient is expected); one that outlasts the
+    settling period alarms hold_s after it ends, on both paths."""
+    cfg = dataclasses.replace(CFG, phase_settle_s=5.0)
+    t, at, base, short = _settle_series()
     levels, _ = _through_a_phase_change(cfg, t, short, at)
     assert np.linalg.norm(short, axis=1).max() > LIMIT
     assert levels.max() == 0
@@ -251,12 +258,7 @@ def test_with_phase_settle_divergence_off_only_the_divergence_limit_sees_through
     within the limit is still silent there."""
     cfg = dataclasses.replace(CFG, phase_settle_s=5.0, phase_settle_divergence=False,
                               window_s=1.0)  # a window valid again within the settle
-    t = np.arange(0.0, 60.0, 1.0 / RATE)
-    at = int(np.searchsorted(t, 20.0))
-    rng = np.random.default_rng(5)
-    base = np.array([0.5, 0.0, 0.0]) + rng.normal(0.0, 0.01, (len(t), 3))
-    short = base.copy()
-    short[(t >= 20.0) & (t < 23.0), 0] += 4.5  # 5 m for 3 s: inside the settling period
+    t, at, base, short = _settle_series()
     levels, _ = _through_a_phase_change(cfg, t, short, at)
     raised = first(levels == 2, t)
     assert 20.0 + cfg.hold_s - 1e-9 <= raised <= 20.0 + cfg.hold_s + 2.0 / RATE
