@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from . import __version__
-from .errors import ExitCode, FalmError, escaped
+from .errors import ExitCode, FalmError, Terminated, escaped, terminate
 
 _SUBCOMMANDS: list[tuple[str, str, str]] = [
     # (name, module, help); each module has add_arguments(parser) and run(args) -> int
@@ -75,22 +75,6 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, taken as Ctrl-C is.
-
-    The run's --out is marked failed, its temporaries removed, its workers ended;
-    the exit status is the signal's (128 + its number).
-    """
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = signum
-
-
-def _terminate(signum: int, _frame) -> None:
-    raise Terminated(signum)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     import signal
     import threading
@@ -109,7 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     before = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGHUP):
-            before[sig] = signal.signal(sig, _terminate)
+            before[sig] = signal.signal(sig, terminate)
     try:
         return int(run(args))
     except FalmError as err:  # control characters from a log's names written out

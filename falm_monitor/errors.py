@@ -63,3 +63,38 @@ class InputError(FalmError):
 
 class OutputError(FalmError):
     """Results cannot be written (the message names the path and the OS error)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, taken as Ctrl-C is.
+
+    The run's --out is marked failed, its temporaries removed, its workers ended;
+    the exit status is the signal's (128 + its number).
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+#: the termination signals received by this process, in order
+_RECEIVED: list[int] = []
+
+
+def terminate(signum: int, _frame) -> None:
+    """Signal handler of SIGTERM and SIGHUP: note the signal, then raise :class:`Terminated`.
+
+    The note outlives the exception: raised while the interpreter runs a finaliser
+    or a ``__del__`` (a pool's process being cleaned up), an exception is printed
+    and dropped, and the run would go on; :func:`check_terminated` then stops it
+    before it commits a result.
+    """
+    _RECEIVED.append(signum)
+    raise Terminated(signum)
+
+
+def check_terminated() -> None:
+    """Raise :class:`Terminated` if a termination signal was received (even one dropped)."""
+    if _RECEIVED:
+        raise Terminated(_RECEIVED[0])
+

@@ -585,6 +585,37 @@ def test_sigterm_and_sighup_end_a_rerun_as_ctrl_c_does(tmp_path, long_bag, sig):
     assert not carrying(env["FALM_KILL_TOKEN"])
 
 
+
+def test_a_sigterm_whose_exception_was_dropped_still_ends_the_run_unwritten(
+        tmp_path, monkeypatch, capsys):
+    """Raised inside a finaliser (a pool's process cleaned up), the handler's exception is
+    printed and dropped and the run goes on; the run still ends at its commit, exit
+    128 + the signal, --out marked failed, never a terminated run's results written."""
+    import gc
+
+    from falm_monitor import errors
+
+    monkeypatch.setattr(errors, "_RECEIVED", [])
+    small = flight_bag(tmp_path / "small")
+    out = tmp_path / "res"
+    real_commit = __import__("falm_monitor.io.outputs").io.outputs.RunOutput.commit
+
+    class Dropping:  # what the interpreter does with an exception raised in __del__
+        def __del__(self):
+            errors.terminate(signal.SIGTERM, None)
+
+    def commit(self):
+        Dropping()
+        gc.collect()
+        real_commit(self)
+
+    monkeypatch.setattr("falm_monitor.io.outputs.RunOutput.commit", commit)
+    rc = main(["replay", str(small), "--out", str(out), *CFG_ARGS])
+    err = capsys.readouterr().err
+    assert rc == 128 + signal.SIGTERM, err
+    assert err.strip().endswith("falm: terminated by SIGTERM"), err
+    assert status(out) == "failed"
+
 def test_a_closed_pipe_is_a_quiet_exit_and_an_os_error_one_line(monkeypatch, capsys):
     """`falm replay ... | head -1`: exit 0, no error line; an OS error without a file
     name is one line without an empty field."""

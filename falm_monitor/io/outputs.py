@@ -31,7 +31,7 @@ from types import TracebackType
 import numpy as np
 
 from ..core.status import INDICATOR_LABELS
-from ..errors import OutputError
+from ..errors import OutputError, check_terminated
 from ..estimator.records import INDICATORS
 from .csvwriter import END, HEADER, frame, os_problem, rows_text
 from .procs import spawn_child
@@ -224,6 +224,9 @@ class RunOutput:
         meanwhile) and ``overwrite`` was not given: never one run's results
         silently replaced by another's.
         """
+        # a SIGTERM whose exception a finaliser dropped still ends the run here: the
+        # results of a terminated run are never committed
+        check_terminated()
         if self._taken():
             raise OutputError(f"output folder {self.final} was written by another run while "
                               "this one ran; give each run its own --out (or --overwrite)")
