@@ -269,12 +269,18 @@ def _nice(x: float) -> float:
     return float(f"{x:.3g}")
 
 
+#: parameters that change only what the alarm machines make of the indicators
+_LEVELS_ONLY = frozenset({"warning_sigma", "divergence_factor", "amplitude_limit",
+                          "phase_settle_divergence"})
+
+
 def z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return alpha / alpha_se, where the warning could fire, and ||dX|| (proposed config).
 
-    None of them depends on warning_sigma: computed once per log and configuration.
+    None of them depends on the alarm's levels (warning_sigma, the divergence limit):
+    computed once per log and configuration of the rest.
     """
-    key = repr(sorted((k, v) for k, v in cfg.to_flat().items() if k != "warning_sigma"))
+    key = repr(sorted((k, v) for k, v in cfg.to_flat().items() if k not in _LEVELS_ONLY))
     if key not in n.z_cache:
         n.z_cache[key] = _z_series(n, cfg)
     return n.z_cache[key]

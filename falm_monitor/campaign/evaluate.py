@@ -135,11 +135,11 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
     tau = float(np.median([x for x in taus if x == x])) if taus else 1.0
     wh = nominal.whitening_of(np.concatenate(raw), seconds, tau)
     S, lam, W = wh["S"], wh["shrinkage"], wh["W"]
-    lv = nominal.proposed_levels(np.linalg.norm(np.concatenate(raw) @ W.T, axis=1))
+    norms = [np.linalg.norm(r @ W.T, axis=1) for r in raw]  # whitened ||dX|| of each run
+    lv = nominal.proposed_levels(np.concatenate(norms))
     p999, floor = lv["norm_p999"], float(f"{lv['amplitude_floor']:.3g}")
     est = config.estimator
-    counts = nominal.limit_counts([(t, np.linalg.norm(r @ W.T, axis=1))
-                                   for t, r in zip(times, raw)], floor, est.hold_s, est.clear_s)
+    counts = nominal.limit_counts(list(zip(times, norms)), floor, est.hold_s, est.clear_s)
     factor = nominal.choose_limit(counts, TARGET_PER_DESCENT * len(scenarios))
     factor = float(f"{factor:.3g}") if factor == factor else est.divergence_factor
     cfg = config.with_values(weights=[float(f"{v:.6g}") for v in W.ravel()],
