@@ -39,20 +39,31 @@ def read_until(p, text, timeout=60.0):
     """
     import selectors
 
-    out = ""
+    # the pipe's descriptor read directly: a buffered readline could take two lines
+    # from the pipe and hand back one, and the selector would then wait for ever on
+    # the line already read into the buffer
+    out = b""
+    fd = p.stdout.fileno()
     sel = selectors.DefaultSelector()
-    sel.register(p.stdout, selectors.EVENT_READ)
+    sel.register(fd, selectors.EVENT_READ)
     end = time.monotonic() + timeout
-    while time.monotonic() < end and text not in out:
+    want = text.encode()
+
+    def line_came() -> bool:  # the text and the end of its line
+        at = out.find(want)
+        return at >= 0 and b"\n" in out[at:]
+
+    while time.monotonic() < end and not line_came():
         if not sel.select(timeout=0.2):
             if p.poll() is not None:
                 break
             continue
-        line = p.stdout.readline()
-        if not line:
+        chunk = os.read(fd, 65536)
+        if not chunk:
             break
-        out += line
-    return out
+        out += chunk
+    sel.close()
+    return out.decode(errors="replace")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
