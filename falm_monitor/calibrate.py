@@ -48,9 +48,11 @@ from .estimator import estimate_batch
 from .estimator.alarm import rises
 from .interfaces import AlignMode
 from .io.bags import BagReadError
+from .io.extract import Extraction
 from .io.outputs import RunOutput, write_text_atomic
 from .io.probe import check_overlap, probe
-from .io.reading import ChunkTape, open_source
+from .io.reading import ChunkTape, open_source, read_chunks
+from .io.resolve import resolve
 from .measure import nominal
 from .options import HelpFormatter, add_config_arguments, config_of
 from .replay import fit_offline
@@ -99,19 +101,20 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
     """Run ``log`` through the replay's pipeline up to dX, with unit weights."""
     unit = MonitorConfig.from_flat({**config.to_flat(), "weights": [1.0]})
     with open_source(log) as src:
-        cfg, plan = src.resolve(unit, set(explicit) | {"weights"})
+        cfg, plan = resolve(src, unit, set(explicit) | {"weights"})
         pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
+        ex = Extraction(cfg, pipe.frames_table, pipe.perturbation.indices)
         pr = probe(src, cfg, plan, pipe.perturbation.indices)
         check_overlap(pr, cfg)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(cfg, pr.state_frame, pr.reference_frame, pr.tf)
-        chunks = src.chunks(cfg, plan, pipe.frames_table, pipe.perturbation.indices)
+        chunks = read_chunks(src, plan, ex)
         if cfg.align != AlignMode.NONE:  # the fit's chunks kept for the pass below
-            tape = ChunkTape(src, cfg, plan, pipe.frames_table, pipe.perturbation.indices)
+            tape = ChunkTape(lambda: read_chunks(src, plan, ex))
             pipe = MonitorPipeline(cfg, fit_offline(tape.first(), cfg, pipe.frames_table)[0],
                                    clock=Clock.STAMP, frames=pipe.frames_table)
             chunks = tape.second()
-        ts, dxs, notes, last = [], [], list(src.notes), None
+        ts, dxs, notes, last = [], [], list(src.notes) + list(plan.notes), None
         try:
             for ch in chunks:
                 last = ch

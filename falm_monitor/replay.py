@@ -40,10 +40,12 @@ from .interfaces import (
     AlignMode,
     TimeSource,
 )
+from .io.extract import Extraction
 from .io.outbag import OutputBag
 from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
 from .io.probe import check_blank, check_overlap, check_planar, probe
-from .io.reading import ChunkTape, list_topics, open_source
+from .io.reading import ChunkTape, list_topics, open_source, read_chunks
+from .io.resolve import resolve
 from .io.source import BagReadError, Chunk, LogSource, Plan
 from .io.summary import Stats, build_summary, diagnose, write_junit
 from .io.terminal import format_summary, rank_runs
@@ -263,9 +265,10 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
     """
     wall = time.perf_counter()
     with RunOutput(out, overwrite) as run, open_source(log) as src:
-        config, plan = src.resolve(config, set(explicit))
+        config, plan = resolve(src, config, set(explicit))
         header = bool(plan.phase_topic) and _phase_header(src.topics[plan.phase_topic])
         pipe = MonitorPipeline(config, clock=Clock.STAMP, phase_header=header)
+        ex = Extraction(config, pipe.frames_table, pipe.perturbation.indices)
         pr = probe(src, config, plan, pipe.perturbation.indices)
         check_overlap(pr, config)
         if pr.state_frame is not None and pr.reference_frame is not None:
@@ -274,10 +277,9 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         notes = [n for n in (check_blank(pr, config, set(explicit)), check_planar(pr, config))
                  if n]
         alignment = NO_ALIGNMENT
-        chunks: Iterable[Chunk] = src.chunks(config, plan, pipe.frames_table,
-                                             pipe.perturbation.indices)
+        chunks: Iterable[Chunk] = read_chunks(src, plan, ex)
         if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
-            tape = ChunkTape(src, config, plan, pipe.frames_table, pipe.perturbation.indices)
+            tape = ChunkTape(lambda: read_chunks(src, plan, ex))
             alignment, note = fit_offline(tape.first(), config, pipe.frames_table)
             if note:
                 notes.append(note)
@@ -299,7 +301,7 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         summary = build_summary(log, pipe, stats, topics, {
             "n_read": read, "n_claimed": claimed, "log_kind": src.kind,
             "phase_changes": pipe.phase_changes})
-        warnings = list(pipe.warnings) + list(src.notes) + notes
+        warnings = list(pipe.warnings) + list(src.notes) + list(plan.notes) + notes
         warnings += diagnose(summary, config, float(np.median(stats.ref_steps))
                              if stats.ref_steps else pr.reference_period)
         if damage is not None:

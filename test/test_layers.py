@@ -122,9 +122,10 @@ def test_log_formats_sit_behind_one_protocol():
     from falm_monitor.io.ulog import UlogSource
 
     for cls in (BagSource, UlogSource):
-        for name in ("resolve", "chunks", "stretch", "tf_start", "claimed_on", "rows",
+        for name in ("topics", "chunks", "stretch", "tf_start", "claimed_on", "rows",
                      "__enter__", "__exit__", "receive_lags"):
-            assert hasattr(cls, name), (cls.__name__, name)
+            # an attribute set in __init__ is declared on the class
+            assert hasattr(cls, name) or name in cls.__annotations__, (cls.__name__, name)
     assert isinstance(UlogSource(Path("x.ulg")), LogSource)
     asks = re.compile(r"isinstance\([^)]*\b(BagSource|UlogSource)\b")
     offenders = [str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
@@ -140,6 +141,42 @@ def test_log_formats_sit_behind_one_protocol():
     assert all(not graph[b] & (backends - {b}) for b in backends)
     assert set(MAGIC.values()) - set(OPENERS) == {"mcap", "sqlite3", "ros1"}
     assert OPENERS["ulog"] is __import__("falm_monitor.io.ulog").io.ulog.open_ulog
+
+
+#: the log readers: each format's backend and what they share
+READERS = ("io/source.py", "io/bags.py", "io/bagread.py", "io/ros1bag.py", "io/ulog.py",
+           "io/recover.py", "io/salvage.py", "io/formats.py", "io/reading.py")
+
+
+def config_takers(text: str, where: str) -> list[str]:
+    """Each function of ``text`` that takes the monitor's configuration, each import of it."""
+    found = []
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, ast.ImportFrom) and any(a.name == "MonitorConfig"
+                                                    for a in node.names):
+            found.append(f"{where}: imports MonitorConfig")
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            a = node.args
+            for arg in [*a.posonlyargs, *a.args, *a.kwonlyargs]:
+                ann = ast.unparse(arg.annotation) if arg.annotation is not None else ""
+                if "MonitorConfig" in ann or arg.arg in ("config", "cfg"):
+                    found.append(f"{where}: {node.name}({arg.arg})")
+    return found
+
+
+def test_no_reader_takes_the_monitors_configuration():
+    """A reader yields what the log stores; which topics play which role is decided by
+    :mod:`io.resolve` and which fields are read by the adapter stage (:mod:`io.extract`):
+    no reader function takes the monitor's configuration, or imports it."""
+    found = [f for rel in READERS
+             for f in config_takers((PKG / rel).read_text(encoding="utf-8"), rel)]
+    assert not found, found
+    # the check finds each way a reader could take it
+    bad = ("from ..config import MonitorConfig\n"
+           "def chunks(src, plan, c: 'MonitorConfig'): ...\n"
+           "class S:\n    def stretch(self, *, config=None): ...\n")
+    assert config_takers(bad, "x") == ["x: imports MonitorConfig", "x: chunks(c)",
+                                       "x: stretch(config)"]
 
 
 def test_the_subcommands_do_not_import_the_command_that_loads_them():

@@ -111,10 +111,10 @@ def test_chunk_tape_keeps_the_first_pass_and_raises_its_damage_after_it():
     damage = BagReadError("damaged (CRC)")
     a, b = SimpleNamespace(n_read=5), SimpleNamespace(n_read=5)
 
-    class Source:  # a LogSource's chunks(): two chunks, then the damage
+    class Source:  # a pass over a log: two chunks, then the damage
         calls = 0
 
-        def chunks(self, *args):
+        def chunks(self):
             Source.calls += 1
             yield a
             yield b
@@ -122,7 +122,7 @@ def test_chunk_tape_keeps_the_first_pass_and_raises_its_damage_after_it():
 
     for keep, want_calls in ((None, 1), (0, 2)):
         Source.calls = 0
-        tape = reading.ChunkTape(Source(), None, None, None, keep=keep)
+        tape = reading.ChunkTape(Source().chunks, keep=keep)
         got = list(tape.first())
         assert got == [a, b]
         again = []

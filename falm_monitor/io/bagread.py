@@ -1,13 +1,12 @@
 """A bag's side of the :class:`~.source.LogSource` protocol (:class:`~.bags.BagSource`).
 
-* :func:`resolve_bag` finds the state and reference topics (relative names match
-  any namespace), takes their types from the bag unless the configuration sets
-  them, and refuses what cannot be compared, with the bag's topics listed;
-* :func:`bag_chunks` yields the bag in chunks of :class:`~.source.Chunk` (field
-  arrays of both roles and the /tf transforms, in arrival order), reading the
-  needed fields straight from the CDR bytes;
+* :func:`bag_chunks` yields the plan's topics in chunks of :class:`~.source.RawChunk`
+  (the CDR bytes of both roles, the /tf messages, the phase messages, in arrival
+  order); the adapter stage (:mod:`.extract`) reads the fields from the bytes;
 * :func:`bag_stretch` and :func:`bag_tf_start`: what the probe reads first;
 * :func:`bag_rows`: the rows of ``--list``.
+
+Which topics play which role is decided before (:mod:`.resolve`).
 
 The functions take the bag (anything with ``topics``, ``claimed``, ``kind`` and
 ``messages()``), so this module needs nothing of :mod:`.bags` itself.
@@ -15,176 +14,35 @@ The functions take the bag (anything with ``topics``, ``claimed``, ``kind`` and
 
 from __future__ import annotations
 
-import math
 import struct
 from collections.abc import Iterator
 from itertools import islice
 
 import numpy as np
 
-from ..adapters import CdrExtractor, FrameTable, parse_tf_message
 from ..adapters.cdr import LAYOUTS, cdr_string
-from ..adapters.fields import TF_MESSAGE, stamp_s
-from ..config import ConfigError, MonitorConfig
-from ..core.conversion import FieldArrays, TfArrays
-from ..core.tf import TfBuffer
-from ..errors import InputError
+from ..adapters.fields import stamp_s
 from ..interfaces import TYPES
-from . import pairing
 from .source import (
     CHUNK,
     TF_TOPICS,
     BagReadError,
-    Chunk,
     ListRow,
     Plan,
-    has_topic,
-    match_topic,
-    topic_listing,
+    RawChunk,
+    RawMessages,
+    RawTf,
 )
 
 
-def resolve_bag(src, config: MonitorConfig, explicit: set[str]
-                ) -> tuple[MonitorConfig, Plan]:
-    """:meth:`~.source.LogSource.resolve` of a bag.
-
-    ``explicit`` names the parameters the user set (file or command line): a type
-    set there must match the log; otherwise the log's type is used. No topic given
-    and none by the default names: the pairing rule (:mod:`.pairing`).
-
-    Raises:
-        InputError: a topic absent (the log's topics listed), the same topic twice
-            (but one TF topic read as two child frames), an unsupported type, a
-            serialization that is not CDR, a topic with no messages.
-    """
-    topics = src.topics
-    if topics and not any(i.count for i in topics.values()) and not any(src.claimed.values()):
-        raise InputError(f"{src.path}: the log is empty: its {len(topics)} topic(s) hold no "
-                         "message")
-    config = _pair_when_unnamed(src, config, explicit)
-    names = {}
-    values = {}
-    for role in ("state", "reference"):
-        name = match_topic(topics, getattr(config, f"{role}_topic"), role)
-        info = topics[name]
-        key = f"{role}_type"
-        if key in explicit and info.msgtype != getattr(config, key):
-            raise InputError(f"{role} topic '{name}' has type {info.msgtype}, but the "
-                             f"configuration expects {getattr(config, key)} (set {key}, or "
-                             f"--{role}-type)")
-        if info.serialization not in ("cdr", "ros1"):
-            raise InputError(f"{role} topic '{name}' has serialization format "
-                             f"'{info.serialization}'; only cdr (and ROS 1 bags) are supported")
-        if info.msgtype not in TYPES:
-            raise InputError(f"{role} topic '{name}' has type {info.msgtype}, which the "
-                             "monitor cannot read (the supported types: falm replay --help; "
-                             "which topics can be used: --list)")
-        if not info.count:
-            claimed = src.claimed.get(name, 0)
-            if claimed:
-                raise InputError(f"{src.path}: metadata claims {claimed} messages on {role} "
-                                 f"topic '{name}', but none could be read (truncated or "
-                                 "corrupted?)")
-            raise InputError(f"{role} topic '{name}' has no messages in the log")
-        names[role] = name
-        values[key] = info.msgtype
-    if names["state"] == names["reference"] and not _two_children(config, values):
-        raise InputError(f"state and reference are the same topic '{names['state']}': dX would "
-                         "be zero; give two topics (--list shows them)" + (
-                             ", or two child frames (--state-tf-child, --reference-tf-child)"
-                             if values["state_type"] == TF_MESSAGE else ""))
-    try:
-        config = config.with_values(**values)
-    except ConfigError as err:
-        raise InputError(f"the log's types do not fit the configuration: {err}") from None
-    tf = tuple(t for t in TF_TOPICS if t in topics and topics[t].msgtype ==
-               "tf2_msgs/msg/TFMessage" and t not in names.values())
-    phase = match_topic(topics, config.phase_topic, "phase") if config.phase_topic else ""
-    return config, Plan(names["state"], names["reference"], tf, phase)
-
-
-def _two_children(config: MonitorConfig, values: dict) -> bool:
-    """One TF topic compared with itself: fine when the two roles read two child frames."""
-    return (values["state_type"] == TF_MESSAGE and config.state_tf_child != ""
-            and config.reference_tf_child not in ("", config.state_tf_child))
-
-
-def _pair_when_unnamed(src, config: MonitorConfig, explicit: set[str]
-                       ) -> MonitorConfig:
-    """No topic given and none by the default names: the pairing rule (:mod:`.pairing`)."""
-    topics = src.topics
-    if {"state_topic", "reference_topic"} & set(explicit) or any(
-            has_topic(topics, getattr(config, f"{r}_topic")) for r in ("state", "reference")):
-        return config
-    chosen = pairing.choose(topics)
-    if chosen is None:
-        ranked = pairing.pairings(topics)
-        if not ranked:
-            if topics and not any(i.msgtype in TYPES for i in topics.values()):
-                raise InputError(f"no topics given, and none of the {len(topics)} topics has a "
-                                 f"type the monitor reads: {topic_listing(topics, 75)} "
-                                 "(falm replay --help)")
-            return config  # one readable topic, no pair: the usual refusal names the topics
-        _, s, r = ranked[0]
-        raise InputError(f"no topics given, and several pairings are possible; e.g. "
-                         f"--state-topic {s} --reference-topic {r} (--list shows all)")
-    s, r = chosen
-    values = {"state_topic": s, "reference_topic": r}
-    if "components" not in explicit:
-        values["components"] = pairing.shared_components(topics[s].msgtype, topics[r].msgtype)
-        if "weights" in explicit and len(config.weights) != 1:
-            values.pop("components")
-    comps = ",".join(values.get("components", config.components))
-    others = [f"{a} / {b}" for score, a, b in pairing.pairings(topics)[1:]
-              if score > 0 and {a, b} != {s, r}][:2]
-    src.notes.append(f"no topics given: comparing {s} (state) with {r} (reference), the "
-                     f"likely pairing; components {comps}" + (
-                         f"; also possible (state / reference): {'; '.join(others)}"
-                         if others else ""))
-    try:
-        return config.with_values(**values)
-    except ConfigError as err:
-        raise InputError(f"the likely pairing {s} / {r} does not fit the configuration: {err}"
-                         ) from None
-
-
 # -- reading in chunks ------------------------------------------------------------
-def _arrays(ext: CdrExtractor, raws: list, recv: list, seq: np.ndarray) -> FieldArrays:
-    return FieldArrays.from_extract(ext.extract(raws), seq, recv)
-
-
-def _tf_arrays(raws: list, seqs: np.ndarray, static: list[bool]) -> TfArrays:
-    rows_seq, t, par, chi, tr, q, st = [], [], [], [], [], [], []
-    for raw, s, is_static in zip(raws, seqs.tolist(), static):
-        for stamp, parent, child, trans, rot in parse_tf_message(raw) or ():
-            rows_seq.append(s)
-            t.append(stamp)
-            par.append(parent.lstrip("/"))
-            chi.append(child.lstrip("/"))
-            tr.append(trans)
-            q.append(rot)
-            st.append(is_static)
-    if not rows_seq:
-        return TfArrays.empty()
-    return TfArrays(np.array(rows_seq, np.int64), np.array(t), par, chi, np.array(tr),
-                    np.array(q), np.array(st, bool))
-
-
-def extractors(config: MonitorConfig, indices, frames: FrameTable
-               ) -> tuple[CdrExtractor, CdrExtractor]:
-    return (CdrExtractor(config.state_type, indices, config.state_tf_child, frames),
-            CdrExtractor(config.reference_type, indices, config.reference_tf_child, frames))
-
-
-def bag_chunks(src, config: MonitorConfig, plan: Plan, frames: FrameTable, indices=(),
-               chunk: int = CHUNK) -> Iterator[Chunk]:
-    """Yield the log as :class:`Chunk` s in arrival order (see the module docstring).
+def bag_chunks(src, plan: Plan, chunk: int = CHUNK) -> Iterator[RawChunk]:
+    """Yield the plan's topics as :class:`RawChunk` s in arrival order (module docstring).
 
     Raises:
         BagReadError: the storage is damaged part-way (the chunks before it were
             yielded).
     """
-    st_ext, rf_ext = extractors(config, indices, frames)
     # one TF topic for both (two child frames): each message is read for both roles
     shared = plan.state_topic == plan.reference_topic
     role_of = {plan.reference_topic: 1, plan.state_topic: 5 if shared else 0}
@@ -238,23 +96,22 @@ def bag_chunks(src, config: MonitorConfig, plan: Plan, frames: FrameTable, indic
             damage = BagReadError(f"{damage} after {read + n} messages of the replayed topics")
         if n:
             read += n
-            tf = _tf_arrays(t_raw, np.asarray(t_seq, np.int64), t_static) if t_raw else None
-            yield Chunk(_arrays(st_ext, s_raw, s_recv, np.asarray(s_seq, np.int64)),
-                        _arrays(rf_ext, r_raw, r_recv, np.asarray(r_seq, np.int64)), tf, n,
-                        np.asarray(s_recv, np.int64), phase)
+            yield RawChunk(RawMessages(s_raw, s_recv, np.asarray(s_seq, np.int64)),
+                           RawMessages(r_raw, r_recv, np.asarray(r_seq, np.int64)),
+                           RawTf(t_raw, t_seq, t_static) if t_raw else None, n,
+                           np.asarray(s_recv, np.int64), phase)
         if damage is None and n < chunk:
             return
     raise damage
 
 
-def bag_stretch(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
-                start_ns: int | None, limit: int, indices=()) -> dict[str, FieldArrays]:
+def bag_stretch(src, plan: Plan, start_ns: int | None, limit: int
+                ) -> dict[str, RawMessages]:
     """Return :meth:`~.source.LogSource.stretch` of a bag.
 
     The head of both topics (at least ``limit`` of each, at most ``50 limit``
     messages), or all from ``start_ns`` on.
     """
-    st_ext, rf_ext = extractors(config, indices, frames)
     raws = {"state": ([], []), "reference": ([], [])}
     # a topic's roles (one TF topic can hold both, as two child frames)
     topic_roles: dict[str, list[str]] = {}
@@ -271,22 +128,22 @@ def bag_stretch(src, config: MonitorConfig, plan: Plan, frames: FrameTable,
                 break  # the head: enough of both (the tail is read to the end)
     except BagReadError:
         pass  # a stretch is what came before the damage: the replay's read reports it
-    return {role: _arrays(ext, *raws[role], np.arange(len(raws[role][0]), dtype=np.int64))
-            for role, ext in (("state", st_ext), ("reference", rf_ext))}
+    return {role: RawMessages(r, rc, np.arange(len(r), dtype=np.int64))
+            for role, (r, rc) in raws.items()}
 
 
-def bag_tf_start(src, config: MonitorConfig, plan: Plan) -> TfBuffer:
+def bag_tf_start(src, plan: Plan) -> RawTf:
     """:meth:`~.source.LogSource.tf_start` of a bag: its /tf_static and the start of /tf."""
-    tf = TfBuffer(config.tf_tolerance_s, math.inf)
+    out = RawTf()
     if not plan.tf_topics:
-        return tf
+        return out
     for n, (conn, _, raw) in enumerate(src.messages(list(plan.tf_topics))):
-        for stamp, parent, child, trans, rot in parse_tf_message(raw) or ():
-            tf.add(parent.lstrip("/"), child.lstrip("/"), stamp, trans, rot,
-                   TF_TOPICS[conn.topic])
+        out.raws.append(raw)
+        out.seq.append(n)
+        out.static.append(TF_TOPICS[conn.topic])
         if n > 20_000:  # the tree is known by then; the replay reads all of it
             break
-    return tf
+    return out
 
 
 # -- --list --------------------------------------------------------------------------

@@ -31,17 +31,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
-from ..adapters import FrameTable
 from ..adapters.cdr import ROS1_MD5, ros1_to_cdr
-from ..config import ConfigError, MonitorConfig
-from ..core.conversion import FieldArrays
-from ..core.tf import TfBuffer
+from ..config import ConfigError
 from ..errors import InputError
 from . import bagread
 from .formats import one_line, sniff
 from .procs import sweep_tmp
 from .recover import TMP_PREFIX, copy_bounded, sqlite_prefix
-from .source import CHUNK, BagReadError, Chunk, ListRow, Plan
+from .source import CHUNK, BagReadError, ListRow, Plan, RawChunk, RawMessages, RawTf
 
 
 @dataclass(frozen=True)
@@ -73,6 +70,8 @@ class BagSource:
         claimed: the message count the metadata claims per topic.
         notes: remarks worth a line in the log (a split folder read as one bag).
     """
+
+    topics: dict[str, TopicInfo]
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
@@ -110,21 +109,15 @@ class BagSource:
     # -- the LogSource protocol (the bag's side: bagread.py) --------------------------
     receive_lags = True  # receive times: the recorder's clock
 
-    def resolve(self, config: MonitorConfig, explicit: set[str]
-                ) -> tuple[MonitorConfig, Plan]:
-        return bagread.resolve_bag(self, config, explicit)
+    def chunks(self, plan: Plan, chunk: int = CHUNK) -> Iterator[RawChunk]:
+        return bagread.bag_chunks(self, plan, chunk)
 
-    def chunks(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
-               indices: Sequence[int] = (), chunk: int = CHUNK) -> Iterator[Chunk]:
-        return bagread.bag_chunks(self, config, plan, frames, indices, chunk)
+    def stretch(self, plan: Plan, start_ns: int | None, limit: int
+                ) -> dict[str, RawMessages]:
+        return bagread.bag_stretch(self, plan, start_ns, limit)
 
-    def stretch(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
-                start_ns: int | None, limit: int, indices: Sequence[int] = ()
-                ) -> dict[str, FieldArrays]:
-        return bagread.bag_stretch(self, config, plan, frames, start_ns, limit, indices)
-
-    def tf_start(self, config: MonitorConfig, plan: Plan) -> TfBuffer:
-        return bagread.bag_tf_start(self, config, plan)
+    def tf_start(self, plan: Plan) -> RawTf:
+        return bagread.bag_tf_start(self, plan)
 
     def claimed_on(self, topics: Sequence[str]) -> int:
         return sum(self.claimed.get(t, 0) for t in dict.fromkeys(topics))

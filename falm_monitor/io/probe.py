@@ -19,6 +19,7 @@ from ..core.conversion import EnuOrigin, RoleSpec, convert_batch
 from ..core.tf import TfBuffer
 from ..errors import InputError
 from ..interfaces import TimeSource
+from .extract import Extraction
 from .source import LogSource, Plan
 
 
@@ -43,12 +44,13 @@ class Probe:
     tracks: dict = field(default_factory=dict)
 
 
-def _stamps_frames(src: LogSource, config: MonitorConfig, plan: Plan, frames: FrameTable,
-                   start_ns: int | None, limit: int, indices) -> dict:
+def _stamps_frames(src: LogSource, config: MonitorConfig, plan: Plan, ex: Extraction,
+                   start_ns: int | None, limit: int) -> dict:
     """Return converted stamps and the first frame of each role, from a stretch of the log."""
     out: dict = {"state": ([], None, np.zeros(0)), "reference": ([], None, np.zeros(0))}
     zeros: dict[str, set] = {}
-    arrays = src.stretch(config, plan, frames, start_ns, limit, indices)
+    frames = ex.frames
+    arrays = ex.stretch(src.stretch(plan, start_ns, limit))
     for role, fa in arrays.items():
         spec = RoleSpec.of(config, role)
         good, _, _ = convert_batch(fa, spec, EnuOrigin(), frames)
@@ -83,14 +85,14 @@ def _stamps_frames(src: LogSource, config: MonitorConfig, plan: Plan, frames: Fr
 def probe(src: LogSource, config: MonitorConfig, plan: Plan, indices=(),
           limit: int = 64) -> Probe:
     """Look at the start and the end of both topics (module docstring)."""
-    frames = FrameTable()
-    head = _stamps_frames(src, config, plan, frames, None, limit, indices)
+    ex = Extraction(config, FrameTable(), indices)
+    head = _stamps_frames(src, config, plan, ex, None, limit)
     tail = head
     if src.end_ns > src.start_ns:  # a log read apart in stretches: its end too
         span = 1_000_000_000
         while True:
-            tail = _stamps_frames(src, config, plan, frames, max(src.end_ns - span,
-                                                                 src.start_ns), limit, indices)
+            tail = _stamps_frames(src, config, plan, ex,
+                                  max(src.end_ns - span, src.start_ns), limit)
             if all(len(tail[r][0]) for r in ("state", "reference")) or \
                     src.end_ns - span <= src.start_ns:
                 break
@@ -103,7 +105,7 @@ def probe(src: LogSource, config: MonitorConfig, plan: Plan, indices=(),
         allt = np.concatenate(ts)
         return float(allt.min()), float(allt.max())
 
-    tf = src.tf_start(config, plan)
+    tf = ex.tf_buffer(src.tf_start(plan))
     ref_t = np.sort(head["reference"][0])
     period = float(np.median(np.diff(ref_t))) if len(ref_t) > 2 else None
     lags = {r: head[r][2] for r in ("state", "reference")} if src.receive_lags else {}

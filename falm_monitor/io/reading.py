@@ -4,6 +4,8 @@
   (rosbag2 folders and files, ROS 1 bags, PX4 ULog), by its content;
 * :class:`ChunkTape` reads a log once for two passes (an alignment fit, then the
   replay);
+* :func:`read_chunks`: a source's raw chunks through the adapter stage
+  (:mod:`.extract`), as the pipeline takes them;
 * :func:`list_topics` is ``falm replay LOG --list``.
 
 What a format does differently sits behind the protocol (:mod:`.source`): a bag's
@@ -15,10 +17,9 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from ..adapters import FrameTable
-from ..config import MonitorConfig
 from ..errors import escaped
 from .bags import open_log
+from .extract import Extraction
 from .formats import sniff
 from .source import BagReadError, Chunk, LogSource, Plan
 from .ulog import open_ulog
@@ -49,10 +50,9 @@ class ChunkTape:
     the same :class:`~.bags.BagReadError` after the chunks before the damage.
     """
 
-    def __init__(self, src: LogSource, config: MonitorConfig, plan: Plan,
-                 frames: FrameTable, indices=(), keep: int | None = None) -> None:
-        self._src, self._args = src, (config, plan, frames, indices)
-        self._it = src.chunks(*self._args)
+    def __init__(self, read: Callable[[], Iterator[Chunk]], keep: int | None = None) -> None:
+        self._read = read  # a new pass over the log (:func:`read_chunks`)
+        self._it = read()
         self._kept: list[Chunk] | None = []
         self._held = 0
         self._keep = KEEP_MESSAGES if keep is None else keep
@@ -75,7 +75,7 @@ class ChunkTape:
         if self._kept is None:
             self._it.close()
             self.rereads = 1
-            yield from self._src.chunks(*self._args)
+            yield from self._read()
             return
         kept, self._kept = self._kept, []
         kept.reverse()
@@ -84,6 +84,15 @@ class ChunkTape:
         if self._error is not None:
             raise self._error
         yield from self._it
+
+
+def read_chunks(src: LogSource, plan: Plan, extraction: Extraction) -> Iterator[Chunk]:
+    """Yield the plan's topics of ``src`` as the pipeline's chunks, in arrival order.
+
+    Raises:
+        BagReadError: the storage is damaged part-way (after the chunks before it).
+    """
+    return extraction.chunks(src.chunks(plan))
 
 
 def list_topics(src: LogSource) -> str:
@@ -99,6 +108,4 @@ def list_topics(src: LogSource) -> str:
     return "\n".join(lines)
 
 
-
-
-__all__ = ["OPENERS", "ChunkTape", "list_topics", "open_source"]
+__all__ = ["OPENERS", "ChunkTape", "list_topics", "open_source", "read_chunks"]

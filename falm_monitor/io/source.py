@@ -8,9 +8,15 @@ none of them asks which format it holds. The two backends:
   stream of messages read by topic (:mod:`.bagread` holds its side of the protocol);
 * :class:`~.ulog.UlogSource` (PX4 ULog): topics as arrays, read whole.
 
-Also here, what both need: the records a replay reads into (:class:`Plan`,
-:class:`Chunk`), the storage error :class:`BagReadError`, and the rule that finds a
-topic by name (:func:`match_topic`).
+A source knows nothing of the monitor that reads it: it yields what it stores,
+in arrival order and sorted by role (:class:`RawChunk`: CDR bytes or a ULog's
+columns, with receive times and arrival numbers), and the one adapter stage
+(:mod:`.extract`) turns that into the pipeline's field arrays (:class:`Chunk`)
+by the monitor's configuration. Which topics play which role is decided before
+(:mod:`.resolve`), from the source's topic table.
+
+Also here, what the stages share: those records, the storage error
+:class:`BagReadError`, and the rule that finds a topic by name (:func:`match_topic`).
 """
 
 from __future__ import annotations
@@ -22,10 +28,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..adapters import FrameTable
-from ..config import MonitorConfig
 from ..core.conversion import FieldArrays, TfArrays
-from ..core.tf import TfBuffer
 from ..errors import InputError, short
 
 CHUNK = 1 << 16  # messages per vectorised chunk
@@ -38,12 +41,74 @@ class BagReadError(InputError):
 
 @dataclass(frozen=True)
 class Plan:
-    """What a replay reads: the two topics, their types, the transform topics."""
+    """What a replay reads: the two topics, their types, the transform topics.
+
+    ``notes``: what choosing them found worth saying (the pairing chosen when no
+    topic was named).
+    """
 
     state_topic: str
     reference_topic: str
     tf_topics: tuple[str, ...] = ()
     phase_topic: str = ""
+    notes: tuple[str, ...] = ()
+
+
+@dataclass
+class RawMessages:
+    """One role's messages as stored: CDR bytes, receive times (ns), arrival numbers."""
+
+    raws: list
+    recv_ns: list
+    seq: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.raws)
+
+
+@dataclass
+class UlogColumns:
+    """One role's rows of a ULog topic.
+
+    Its columns, the rows taken (in stamp order), their arrival numbers and stamps (s).
+    """
+
+    topic: str
+    data: dict
+    rows: np.ndarray
+    seq: np.ndarray
+    t: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def take(self, idx: np.ndarray) -> UlogColumns:
+        return UlogColumns(self.topic, self.data, self.rows[idx], self.seq[idx], self.t[idx])
+
+
+#: what a source yields of one role
+RawRole = RawMessages | UlogColumns
+
+
+@dataclass
+class RawTf:
+    """The TFMessages of a stretch, as stored: CDR bytes, arrival numbers, static or not."""
+
+    raws: list = field(default_factory=list)
+    seq: list = field(default_factory=list)
+    static: list = field(default_factory=list)
+
+
+@dataclass
+class RawChunk:
+    """One chunk of a log as stored, sorted by role (see the module docstring)."""
+
+    state: RawRole
+    reference: RawRole
+    tf: RawTf | None
+    n_read: int
+    state_recv_ns: np.ndarray
+    phase: list = field(default_factory=list)  # (arrival number, payload) of phase messages
 
 
 @dataclass
@@ -67,11 +132,12 @@ class LogSource(Protocol):
     """An opened log, as the replay uses it (a context manager).
 
     ``kind`` names the format for a person ('rosbag2', 'rosbag1', 'ulog', ...);
-    ``notes`` collects what opening it found worth saying; ``damaged`` says why
-    only a prefix could be read ('' if whole). ``start_ns``/``end_ns`` bound the
-    receive times (0 and 0 for a log read whole: no stretch of it is read apart).
-    ``receive_lags``: whether receive times are a recorder's own clock, so that
-    receive minus header stamp measures a topic's lag.
+    ``topics`` is its topic table (name -> what the format knows of it), which
+    :mod:`.resolve` reads; ``notes`` collects what opening it found worth saying;
+    ``damaged`` says why only a prefix could be read ('' if whole).
+    ``start_ns``/``end_ns`` bound the receive times (0 and 0 for a log read whole:
+    no stretch of it is read apart). ``receive_lags``: whether receive times are a
+    recorder's own clock, so that receive minus header stamp measures a topic's lag.
     """
 
     path: Path
@@ -86,19 +152,11 @@ class LogSource(Protocol):
 
     def __exit__(self, *exc: object) -> None: ...
 
-    def resolve(self, config: MonitorConfig, explicit: set[str]
-                ) -> tuple[MonitorConfig, Plan]:
-        """Find the state and reference topics and types; refuse what cannot be compared.
+    @property
+    def topics(self) -> dict: ...
 
-        Raises:
-            InputError: a topic absent (the log's topics listed), the same topic
-                twice, an unsupported type, a topic with no messages.
-        """
-        ...
-
-    def chunks(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
-               indices: Sequence[int] = (), chunk: int = CHUNK) -> Iterator[Chunk]:
-        """Yield the log as chunks in arrival order.
+    def chunks(self, plan: Plan, chunk: int = CHUNK) -> Iterator[RawChunk]:
+        """Yield the plan's topics as raw chunks in arrival order.
 
         Raises:
             BagReadError: the storage is damaged part-way (the chunks before it
@@ -106,17 +164,15 @@ class LogSource(Protocol):
         """
         ...
 
-    def stretch(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
-                start_ns: int | None, limit: int, indices: Sequence[int] = ()
-                ) -> dict[str, FieldArrays]:
-        """Return both roles' fields over a stretch of the log.
+    def stretch(self, plan: Plan, start_ns: int | None, limit: int) -> dict[str, RawRole]:
+        """Return both roles' messages over a stretch of the log, as stored.
 
         The head (``start_ns`` None: at least ``limit`` of each, if there are), or
         from ``start_ns`` to the end.
         """
         ...
 
-    def tf_start(self, config: MonitorConfig, plan: Plan) -> TfBuffer:
+    def tf_start(self, plan: Plan) -> RawTf:
         """Return the transforms known before the replay (/tf_static, the start of /tf)."""
         ...
 
@@ -189,4 +245,5 @@ def type_text(info) -> str:
 
 
 __all__ = ["CHUNK", "TF_TOPICS", "BagReadError", "Chunk", "ListRow", "LogSource", "Plan",
-           "has_topic", "match_topic", "topic_listing", "type_text"]
+           "RawChunk", "RawMessages", "RawRole", "RawTf", "UlogColumns", "has_topic",
+           "match_topic", "topic_listing", "type_text"]

@@ -21,20 +21,15 @@ first instance (multi_id 0) of a topic is read.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..adapters.cdr import FrameTable
-from ..config import MonitorConfig
-from ..core.conversion import FieldArrays
-from ..core.tf import TfBuffer
 from ..errors import InputError
 from .formats import one_line
-from .source import CHUNK, ULOG_TYPE, Chunk, ListRow, Plan, match_topic
+from .source import CHUNK, ULOG_TYPE, ListRow, Plan, RawChunk, RawTf, UlogColumns
 
 LOCAL_FRAME = "px4_local_ned"
 
@@ -140,45 +135,49 @@ class UlogSource:
         self.data = {}
 
     # -- the LogSource protocol ---------------------------------------------------------
-    def resolve(self, config: MonitorConfig, explicit: set[str]
-                ) -> tuple[MonitorConfig, Plan]:
-        """Find the topics by the components (:data:`PAIRS`) unless given; as Odometry."""
-        if config.phase_topic:
-            raise InputError(f"phase_topic '{config.phase_topic}' is set, but a ULog log has "
-                             "no ROS topics to take guidance phases from; leave phase_topic "
-                             "empty for ULog logs")
-        st, rf = ulog_topics(config, explicit)
-        st, rf = (match_topic(self.data, st, "state", "ULog"),
-                  match_topic(self.data, rf, "reference", "ULog"))
-        if st == rf:
-            raise InputError(f"state and reference are the same ULog topic '{st}'")
-        # a ULog topic reads like an Odometry whose velocity is in the pose frame (NED)
-        config = config.with_values(state_type="nav_msgs/msg/Odometry",
-                                    reference_type="nav_msgs/msg/Odometry",
-                                    twist_frame="header")
-        return config, Plan(st, rf)
-
-    def chunks(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
-               indices: Sequence[int] = (), chunk: int = CHUNK) -> Iterator[Chunk]:
-        st, rf = ulog_arrays(self, config, plan.state_topic, plan.reference_topic, frames)
+    def chunks(self, plan: Plan, chunk: int = CHUNK) -> Iterator[RawChunk]:
+        st, rf = self._arrival(plan)
         total = len(st) + len(rf)
         for a in range(0, max(total, 1), chunk):
             b = a + chunk
-            si = np.flatnonzero((st.seq >= a) & (st.seq < b))
-            ri = np.flatnonzero((rf.seq >= a) & (rf.seq < b))
-            part = st.take(si)
-            yield Chunk(part, rf.take(ri), None, len(si) + len(ri),
-                        np.round(part.t * 1e9).astype(np.int64))
+            parts = [c.take(np.flatnonzero((c.seq >= a) & (c.seq < b))) for c in (st, rf)]
+            yield RawChunk(parts[0], parts[1], None, len(parts[0]) + len(parts[1]),
+                           np.round(parts[0].t * 1e9).astype(np.int64))
 
-    def stretch(self, config: MonitorConfig, plan: Plan, frames: FrameTable,
-                start_ns: int | None, limit: int, indices: Sequence[int] = ()
-                ) -> dict[str, FieldArrays]:
+    def stretch(self, plan: Plan, start_ns: int | None, limit: int
+                ) -> dict[str, UlogColumns]:
         """Return the whole topics (a ULog is read whole)."""
-        st, rf = ulog_arrays(self, config, plan.state_topic, plan.reference_topic, frames)
+        st, rf = self._arrival(plan)
         return {"state": st, "reference": rf}
 
-    def tf_start(self, config: MonitorConfig, plan: Plan) -> TfBuffer:
-        return TfBuffer(config.tf_tolerance_s, math.inf)  # one local frame: no TF
+    def tf_start(self, plan: Plan) -> RawTf:
+        return RawTf()  # one local frame: no TF
+
+    def _arrival(self, plan: Plan) -> tuple[UlogColumns, UlogColumns]:
+        """Return the two topics' rows in arrival order.
+
+        By stamp, a reference before a state at the same stamp.
+
+        Raises:
+            InputError: a topic absent from the log.
+        """
+        out = []
+        for role, topic in (("state", plan.state_topic), ("reference", plan.reference_topic)):
+            d = self.data.get(topic)
+            if d is None:
+                have = ", ".join(sorted(self.data)) or "none"
+                raise InputError(f"{role} topic '{topic}' is not in the ULog; topics: {have}")
+            t = np.asarray(d["timestamp"], dtype=np.float64) * 1e-6
+            order = np.argsort(t, kind="stable")  # log order is stamp order; make sure
+            out.append(UlogColumns(topic, d, order, np.zeros(len(t), np.int64), t[order]))
+        st, rf = out
+        stamps = np.concatenate([rf.t, st.t])
+        role = np.concatenate([np.zeros(len(rf.t), np.int8), np.ones(len(st.t), np.int8)])
+        order = np.lexsort((role, stamps))
+        seq = np.empty(len(order), np.int64)
+        seq[order] = np.arange(len(order))
+        rf.seq, st.seq = seq[:len(rf.t)], seq[len(rf.t):]
+        return st, rf
 
     def claimed_on(self, topics: Sequence[str]) -> int:
         have = self.topics
@@ -248,51 +247,3 @@ def group_of(components: list[str]) -> str:
                          "different topics at different rates: compare one group per replay "
                          f"(components {components})")
     return groups.pop()
-
-
-def ulog_topics(config: MonitorConfig, explicit: set[str]) -> tuple[str, str]:
-    """Return the state and reference topics of a ULog replay (default: by components)."""
-    st, rf, _ = PAIRS[group_of(list(config.components))]
-    return (config.state_topic if "state_topic" in explicit else st,
-            config.reference_topic if "reference_topic" in explicit else rf)
-
-
-def ulog_arrays(src: UlogSource, config: MonitorConfig, state_topic: str, ref_topic: str,
-                frames: FrameTable) -> tuple[FieldArrays, FieldArrays]:
-    """Return the state and reference topics as field arrays in arrival (stamp) order.
-
-    Raises:
-        InputError: a topic absent from the log, or without the needed fields.
-    """
-    group = group_of(list(config.components))
-    cols = PAIRS[group][2]
-    out = []
-    for k, (role, topic) in enumerate((("state", state_topic), ("reference", ref_topic))):
-        d = src.data.get(topic)
-        if d is None:
-            have = ", ".join(sorted(src.data)) or "none"
-            raise InputError(f"{role} topic '{topic}' is not in the ULog; topics: {have}")
-        fields = {}
-        for name, pair in cols.items():
-            missing = [c for c in pair[k] if c not in d]
-            if missing:
-                raise InputError(f"ULog topic '{topic}' has no field {', '.join(missing)} "
-                                 f"(needed for {name})")
-            fields[name] = np.stack([np.asarray(d[c], dtype=float) for c in pair[k]], axis=1)
-        t = np.asarray(d["timestamp"], dtype=np.float64) * 1e-6
-        order = np.argsort(t, kind="stable")  # log order is stamp order; make sure
-        t = t[order]
-        fields = {name: a[order] for name, a in fields.items()}
-        n = len(t)
-        out.append(FieldArrays(seq=np.zeros(n, np.int64), t=t, ok=np.ones(n, bool),
-                               recv=t.copy(), frame=np.full(n, frames.code(LOCAL_FRAME),
-                                                            np.int32), **fields))
-    st, rf = out
-    # arrival order: by stamp, a reference before a state at the same stamp
-    stamps = np.concatenate([rf.t, st.t])
-    role = np.concatenate([np.zeros(len(rf.t), np.int8), np.ones(len(st.t), np.int8)])
-    order = np.lexsort((role, stamps))
-    seq = np.empty(len(order), np.int64)
-    seq[order] = np.arange(len(order))
-    rf.seq, st.seq = seq[:len(rf.t)], seq[len(rf.t):]
-    return st, rf
