@@ -158,7 +158,7 @@ def pipeline() -> None:
 
     from falm_monitor.config import MonitorConfig
     from falm_monitor.core.pipeline import MonitorPipeline
-    from falm_monitor.io.simbags import OdometryEncoder
+    from falm_monitor.io.logs.simbags import OdometryEncoder
 
     print("pipeline (issue 4)")
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -239,7 +239,7 @@ def _replay_child(bag: str, out: str) -> None:
 
 
 def _bench_bag(path, n_msgs: int, storage: str):
-    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+    from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
     n = n_msgs // 2
     rng = np.random.default_rng(1)
@@ -427,7 +427,7 @@ def fleet() -> None:
     from falm_monitor.config import MonitorConfig
     from falm_monitor.fleet.cli import run_fleet
     from falm_monitor.fleet.sources import discover
-    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+    from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
     print("fleet (issue 16)")
     cfg = MonitorConfig(state_topic="/s", reference_topic="/r", components=["position"])

@@ -47,12 +47,12 @@ from .errors import ExitCode, FalmError, InputError, short
 from .estimator import estimate_batch
 from .estimator.alarm import rises
 from .interfaces import AlignMode
-from .io.bags import BagReadError
-from .io.extract import Extraction
-from .io.outputs import RunOutput, write_text_atomic
-from .io.probe import check_overlap, probe
-from .io.reading import ChunkTape, open_source, read_chunks
-from .io.resolve import resolve
+from .io.logs.bags import BagReadError
+from .io.logs.extract import Extraction
+from .io.logs.probe import check_overlap, probe
+from .io.logs.reading import ChunkTape, open_source, read_chunks
+from .io.logs.resolve import resolve
+from .io.results.outputs import RunOutput, write_text_atomic
 from .measure import nominal
 from .options import HelpFormatter, add_config_arguments, config_of
 from .replay import fit_offline

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import MonitorConfig
-from .io.outputs import write_text_atomic
+from .io.results.outputs import write_text_atomic
 
 
 def summary_lines(r: dict) -> list[str]:

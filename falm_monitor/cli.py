@@ -118,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               "failed; rerun with fewer --jobs (or a smaller --batch)", file=sys.stderr)
         return ExitCode.ERROR
     except OSError as err:  # an I/O failure the command did not name itself
-        from .io.outputs import os_problem
+        from .io.results.outputs import os_problem
 
         name = f"{err.filename}: " if err.filename else ""
         print(escaped(f"falm: error: {name}{os_problem(err)}"), file=sys.stderr)

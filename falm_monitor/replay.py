@@ -1,7 +1,7 @@
 """Offline replay of recorded logs (``falm replay``), no ROS install needed.
 
 Reads rosbag2 folders and files, split mcap folders, ROS 1 bags and PX4 ULog
-files (:mod:`falm_monitor.io.bags`, :mod:`falm_monitor.io.ulog`), runs the same
+files (:mod:`falm_monitor.io.logs.bags`, :mod:`falm_monitor.io.logs.ulog`), runs the same
 pipeline as the node on the state and reference topics, and writes per log:
 
 * ``indicators.csv``: a row per sample, ``t`` and every indicator (node names);
@@ -12,7 +12,7 @@ pipeline as the node on the state and reference topics, and writes per log:
 A log either replays correctly or fails loudly: a pairing whose stamps do not
 overlap, whose frames nothing relates, or that yields no valid sample is an
 error; a log damaged part-way gives the results of its readable prefix, marked
-incomplete. Results are written as a set (:class:`~falm_monitor.io.outputs.RunOutput`).
+incomplete. Results are written as a set (:class:`~falm_monitor.io.results.outputs.RunOutput`).
 """
 
 from __future__ import annotations
@@ -40,15 +40,15 @@ from .interfaces import (
     AlignMode,
     TimeSource,
 )
-from .io.extract import Extraction
-from .io.outbag import OutputBag
-from .io.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
-from .io.probe import check_blank, check_overlap, check_planar, probe
-from .io.reading import ChunkTape, list_topics, open_source, read_chunks
-from .io.resolve import resolve
-from .io.source import BagReadError, Chunk, LogSource, Plan
-from .io.summary import Stats, build_summary, diagnose, write_junit
-from .io.terminal import format_summary, rank_runs
+from .io.logs.extract import Extraction
+from .io.logs.probe import check_blank, check_overlap, check_planar, probe
+from .io.logs.reading import ChunkTape, list_topics, open_source, read_chunks
+from .io.logs.resolve import resolve
+from .io.logs.source import BagReadError, Chunk, LogSource, Plan
+from .io.results.outbag import OutputBag
+from .io.results.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
+from .io.results.summary import Stats, build_summary, diagnose, write_junit
+from .io.results.terminal import format_summary, rank_runs
 from .options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 
 __all__ = ["CSV_COLUMNS", "open_source", "replay_bag", "replay_log", "run"]
@@ -70,7 +70,7 @@ def fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTab
 
     Returns the fit and a warning on it ('': none, see :func:`start_after_fit`).
 
-    ``chunks``: the log's first pass (:meth:`~.io.reading.ChunkTape.first`), read with
+    ``chunks``: the log's first pass (:meth:`~.io.logs.reading.ChunkTape.first`), read with
     the frame codes of ``frames``.
     """
     pipe = MonitorPipeline(config, clock=Clock.STAMP, frames=frames)

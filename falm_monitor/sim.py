@@ -471,7 +471,7 @@ def write_bags(tel: Telemetry, path, storage: str = "mcap", epoch: float = 1.7e9
     """
     from scipy.spatial.transform import Rotation
 
-    from .io.simbags import OdometrySeries, write_odometry_bag
+    from .io.logs.simbags import OdometrySeries, write_odometry_bag
 
     t = epoch + tel.t
     q = z_towards(tel.thrust_dir)

@@ -204,7 +204,7 @@ def play_bag(h: Harness, bag: Path, state_topic: str, ref_topic: str, state_cls,
     is published only after the monitor took the one before. ``phase``: (topic,
     message class) of a phase topic to play too. Returns the count.
     """
-    from falm_monitor.io.bags import open_log
+    from falm_monitor.io.logs.bags import open_log
 
     n = 0
     topics = [state_topic, ref_topic] + ([phase[0]] if phase else [])

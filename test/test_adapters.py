@@ -28,7 +28,7 @@ from falm_monitor.adapters import (
     slerp_batch,
 )
 from falm_monitor.config import ConfigError, MonitorConfig
-from falm_monitor.io.simbags import OdometryEncoder
+from falm_monitor.io.logs.simbags import OdometryEncoder
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types

@@ -291,7 +291,7 @@ def test_the_association_line_adds_up_to_the_samples(tmp_path, capsys, shape):
                 capsys)
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     a = s["association"]
-    from falm_monitor.io.terminal import format_summary
+    from falm_monitor.io.results.terminal import format_summary
 
     line = next(ln for ln in format_summary(s).splitlines()
                 if ln.lstrip().startswith("association"))

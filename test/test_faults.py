@@ -23,7 +23,7 @@ import pytest
 from proctools import carrying, kill_at
 
 from falm_monitor.cli import main
-from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -247,7 +247,7 @@ def test_logs_named_alike_and_like_a_numbered_name_never_share_a_folder(tmp_path
     assert len(folders) == 3 and all(status(out / f) == "ok" for f in folders), folders
     assert sorted(json.loads((out / f / "summary.json").read_text())["log"]
                   for f in folders) == sorted(str(p) for p in logs)
-    from falm_monitor.io.outputs import out_names
+    from falm_monitor.io.results.outputs import out_names
     assert out_names([Path("/x/a"), Path("/y/a"), Path("/x/a-2"), Path("/z/a")]) == [
         "x__a", "y__a", "x__a-2", "z__a"]
     assert len(set(out_names([Path("/x/a"), Path("/x/a")]))) == 2  # asked twice: two names
@@ -268,7 +268,7 @@ def test_out_dot_and_concurrent_runs_and_foreign_files_are_refused(tmp_path, cap
     assert rc == 2 and "notes.txt" in err and (res / "notes.txt").read_text() == "mine"
     # another run fills the folder while this one runs: refused at the swap, not replaced
     from falm_monitor.errors import OutputError
-    from falm_monitor.io.outputs import RunOutput
+    from falm_monitor.io.results.outputs import RunOutput
 
     late = tmp_path / "late"
     with pytest.raises(OutputError, match="another run"), RunOutput(late) as run:
@@ -547,7 +547,7 @@ def test_a_fifo_in_place_of_a_file_is_refused_not_waited_on(tmp_path, where):
 def test_junit_stays_well_formed_whatever_a_log_path_holds(tmp_path):
     import xml.etree.ElementTree as ET
 
-    from falm_monitor.io.summary import write_junit
+    from falm_monitor.io.results.summary import write_junit
 
     odd = "/logs/a\x01b\x1b[31m\udcff\nc\x7f\ufffe.mcap"
     j = tmp_path / "j.xml"
@@ -598,7 +598,7 @@ def test_a_sigterm_whose_exception_was_dropped_still_ends_the_run_unwritten(
     monkeypatch.setattr(errors, "_RECEIVED", [])
     small = flight_bag(tmp_path / "small")
     out = tmp_path / "res"
-    real_commit = __import__("falm_monitor.io.outputs").io.outputs.RunOutput.commit
+    real_commit = __import__("falm_monitor.io.results.outputs").io.results.outputs.RunOutput.commit
 
     class Dropping:  # what the interpreter does with an exception raised in __del__
         def __del__(self):
@@ -609,7 +609,7 @@ def test_a_sigterm_whose_exception_was_dropped_still_ends_the_run_unwritten(
         gc.collect()
         real_commit(self)
 
-    monkeypatch.setattr("falm_monitor.io.outputs.RunOutput.commit", commit)
+    monkeypatch.setattr("falm_monitor.io.results.outputs.RunOutput.commit", commit)
     rc = main(["replay", str(small), "--out", str(out), *CFG_ARGS])
     err = capsys.readouterr().err
     assert rc == 128 + signal.SIGTERM, err
@@ -647,7 +647,7 @@ def _parser_running(fn):
 def test_control_characters_in_a_logs_names_reach_the_terminal_as_text(tmp_path, capsys):
     """A frame id with ESC, an OSC title sequence, CR and a newline: --list and the
     error lines write them out, so nothing in a log commands the terminal."""
-    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+    from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
     n = 50
     t = 1.7e9 + np.arange(n) * 0.1

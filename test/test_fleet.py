@@ -22,7 +22,7 @@ from falm_monitor.config import EstimatorConfig, MonitorConfig
 from falm_monitor.errors import InputError
 from falm_monitor.fleet.cli import run_fleet
 from falm_monitor.fleet.sources import discover, out_names
-from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
 # the bags are 8 s long: a 2 s window
 ARGS = ["--state-topic", "/s", "--reference-topic", "/r", "--components", "position", "--set",

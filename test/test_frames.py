@@ -179,7 +179,7 @@ def test_alignment_recovers_a_known_offset_and_removes_false_alarms(tmp_path, ca
     assert a["residual_rms"] < 1e-8 and s["alarm"] is False
     # a result of the run: its own field and line, not a warning
     assert not any("alignment" in w for w in s["warnings"])
-    from falm_monitor.io.terminal import format_summary
+    from falm_monitor.io.results.terminal import format_summary
 
     line = next(ln for ln in format_summary(s).splitlines() if ln.startswith("  alignment"))
     assert line.split()[:2] == ["alignment", f"{mode}:"] and "residual" in line
@@ -358,7 +358,7 @@ def test_aligning_reads_the_log_once_and_a_reread_gives_the_same_run(tmp_path, c
                                                                      monkeypatch):
     """The fit's pass keeps its chunks for the replay; past the budget the log is read
     again. Both give the same files; the first reads each message once."""
-    from falm_monitor.io import bags, reading
+    from falm_monitor.io.logs import bags, reading
 
     t, ref, st_pos, q, vb = motion(n=1200, seed=5)
     rot = Rotation.from_rotvec([0.0, 0.0, 0.4])

@@ -117,9 +117,9 @@ def test_log_formats_sit_behind_one_protocol():
     it holds (no ``isinstance`` of a source class, not even one of the two)."""
     import re
 
-    from falm_monitor.io.bags import BagSource
-    from falm_monitor.io.source import LogSource
-    from falm_monitor.io.ulog import UlogSource
+    from falm_monitor.io.logs.bags import BagSource
+    from falm_monitor.io.logs.source import LogSource
+    from falm_monitor.io.logs.ulog import UlogSource
 
     for cls in (BagSource, UlogSource):
         for name in ("topics", "chunks", "stretch", "tf_start", "claimed_on", "rows",
@@ -133,19 +133,29 @@ def test_log_formats_sit_behind_one_protocol():
     assert offenders == []
     # no backend imports another (the formats' table sits below both), and each
     # format the table knows has its opener: the table's own, or the bag backend's
-    from falm_monitor.io.formats import MAGIC
-    from falm_monitor.io.reading import OPENERS
+    from falm_monitor.io.logs.formats import MAGIC
+    from falm_monitor.io.logs.reading import OPENERS
 
     graph = import_graph()
-    backends = {"falm_monitor.io.bags", "falm_monitor.io.ulog"}
+    backends = {"falm_monitor.io.logs.bags", "falm_monitor.io.logs.ulog"}
     assert all(not graph[b] & (backends - {b}) for b in backends)
     assert set(MAGIC.values()) - set(OPENERS) == {"mcap", "sqlite3", "ros1"}
-    assert OPENERS["ulog"] is __import__("falm_monitor.io.ulog").io.ulog.open_ulog
+    assert OPENERS["ulog"] is __import__("falm_monitor.io.logs.ulog").io.logs.ulog.open_ulog
 
 
 #: the log readers: each format's backend and what they share
-READERS = ("io/source.py", "io/bags.py", "io/bagread.py", "io/ros1bag.py", "io/ulog.py",
-           "io/recover.py", "io/salvage.py", "io/formats.py", "io/reading.py")
+READERS = tuple(f"io/logs/{m}.py" for m in ("source", "bags", "bagread", "ros1bag", "ulog",
+                                             "recover", "salvage", "formats", "reading"))
+
+
+def test_logs_in_and_results_out_are_apart():
+    """io.logs (reading logs) and io.results (writing a run) import nothing of each other."""
+    graph = import_graph()
+    for a, b in (("logs", "results"), ("results", "logs")):
+        crossing = sorted(f"{m} -> {d}" for m, deps in graph.items()
+                          if m.startswith(f"falm_monitor.io.{a}")
+                          for d in deps if d.startswith(f"falm_monitor.io.{b}"))
+        assert not crossing, crossing
 
 
 def config_takers(text: str, where: str) -> list[str]:
@@ -166,7 +176,8 @@ def config_takers(text: str, where: str) -> list[str]:
 
 def test_no_reader_takes_the_monitors_configuration():
     """A reader yields what the log stores; which topics play which role is decided by
-    :mod:`io.resolve` and which fields are read by the adapter stage (:mod:`io.extract`):
+    :mod:`io.logs.resolve` and which fields are read by the adapter stage
+    (:mod:`io.logs.extract`):
     no reader function takes the monitor's configuration, or imports it."""
     found = [f for rel in READERS
              for f in config_takers((PKG / rel).read_text(encoding="utf-8"), rel)]
@@ -214,7 +225,7 @@ STAGE_OWNERS = {
     "held": {"core/association.py"}, "tf": {"core/tf.py"},
     "estimator": {"estimator/transient.py"},
     "node": {"ros/node.py", "ros/params.py"},
-    "src": {"io/bags.py", "io/bagread.py", "io/ulog.py"},
+    "src": {"io/logs/bags.py", "io/logs/bagread.py", "io/logs/ulog.py"},
 }
 RECORDS = {"counters"}
 MUTATORS = {"append", "appendleft", "extend", "clear", "pop", "popleft", "insert", "remove",

@@ -27,7 +27,7 @@ from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from falm_monitor.config import parameter_specs  # noqa: E402
 from falm_monitor.core.status import monitor_status  # noqa: E402
-from falm_monitor.io.simbags import OdometryEncoder  # noqa: E402
+from falm_monitor.io.logs.simbags import OdometryEncoder  # noqa: E402
 from falm_monitor.ros.node import MonitorNode  # noqa: E402
 from falm_monitor.ros.run import make_executor  # noqa: E402
 

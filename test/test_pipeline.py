@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from parity import tolerance
 from props import examples
 from rosbags.typesys import Stores, get_typestore
 
+import falm_monitor
 from falm_monitor.adapters import CdrExtractor
 from falm_monitor.config import MonitorConfig
 from falm_monitor.core.association import Clock
@@ -27,7 +29,7 @@ from falm_monitor.core.status import (
     monitor_status,
 )
 from falm_monitor.estimator import INDICATOR_NAMES
-from falm_monitor.io.simbags import OdometryEncoder
+from falm_monitor.io.logs.simbags import OdometryEncoder
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ENC = OdometryEncoder("moon", "lander")
@@ -343,7 +345,7 @@ def test_diagnostics_and_the_summary_read_one_frozen_record_of_the_pipeline():
 
     from falm_monitor.core.result import DiagnosticsReport, InputFigures
     from falm_monitor.core.status import diagnostic_values
-    from falm_monitor.io.summary import Stats, build_summary
+    from falm_monitor.io.results.summary import Stats, build_summary
 
     pipe, rows = run_streaming(scenario())
     fig = pipe.figures()
@@ -380,7 +382,7 @@ def test_the_indicator_table_drives_every_output():
     """CSV columns and formats, falm/indicators' labels and vector: the table's order."""
     from falm_monitor.estimator import Indicators
     from falm_monitor.estimator.records import INDICATORS
-    from falm_monitor.io.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
+    from falm_monitor.io.results.outputs import CSV_COLUMNS, CSV_FORMATS, csv_text
 
     names = [s.name for s in INDICATORS]
     assert list(CSV_COLUMNS) == list(INDICATOR_LABELS) == ["t", *names]
@@ -411,7 +413,7 @@ def test_the_csv_writer_process_writes_the_bytes_the_replay_would(tmp_path):
     """indicators.csv from the writer process (long logs) equals the in-process file,
     NaN, infinities and a one-row block included; a block of another width is refused
     before it reaches the process."""
-    from falm_monitor.io.outputs import CSV_FORMATS, CsvSink
+    from falm_monitor.io.results.outputs import CSV_FORMATS, CsvSink
 
     rng = np.random.default_rng(3)
     blocks = [rng.standard_normal((n, len(CSV_FORMATS))) for n in (1, 3000, 7)]
@@ -467,3 +469,73 @@ def test_an_input_stamp_outlier_costs_one_event_and_real_losses_are_counted(
             r.add(t)
         assert r.dropped == lost and r.jumps == 0, (r.dropped, r.jumps)
         assert r.received == len(ts)
+
+
+# -- following the pipeline's state ---------------------------------------------------------
+def package_stacks(run) -> set[tuple[str, ...]]:
+    """Every call stack inside the package while ``run()`` runs, as the files it passes
+    through (a function calling another of its own file is one visit)."""
+    import sys
+
+    pkg = str(Path(falm_monitor.__file__).resolve().parent)
+    stacks: set[tuple[str, ...]] = set()
+
+    def prof(frame, event, arg):
+        if event != "call":
+            return
+        files = []
+        f = frame
+        while f is not None:
+            if f.f_code.co_filename.startswith(pkg):
+                files.append(f.f_code.co_filename[len(pkg) + 1:])
+            f = f.f_back
+        files.reverse()
+        stacks.add(tuple(x for i, x in enumerate(files) if i == 0 or files[i - 1] != x))
+
+    sys.setprofile(prof)
+    try:
+        run()
+    finally:
+        sys.setprofile(None)
+    return stacks
+
+
+def revisits(stacks) -> list[str]:
+    """The stacks that come back to a file they left (A -> B -> A)."""
+    return sorted(" > ".join(s) for s in stacks if len(set(s)) < len(s))
+
+
+def test_following_the_state_through_process_arrays_visits_no_file_twice():
+    """The chunk's state goes down from pipeline_batch through each stage's module and
+    comes back only by returning: no call stack inside the package re-enters a file it
+    left, on the vectorised path and on the streaming fallback (a reference loop), with
+    phase messages and the end of a log."""
+    def fa(n, t0=0.0, off=0.0, seq0=0):
+        t = t0 + 0.1 * np.arange(n)
+        return FieldArrays(seq=seq0 + 2 * np.arange(n), t=t, ok=np.ones(n, bool),
+                           pos=np.c_[t, 0 * t, 0 * t] + off, vel=np.ones((n, 3)),
+                           quat=np.tile([0, 0, 0, 1.0], (n, 1)), recv=t.copy(),
+                           frame=np.zeros(n, np.int32))
+
+    def vectorised():
+        pipe = MonitorPipeline(MonitorConfig(), clock=Clock.STAMP)
+        pipe.frames_table.code("map")
+        process_arrays(pipe, fa(200, off=0.01, seq0=1), fa(200))
+        res, _ = process_arrays(pipe, fa(50, 20.0, 0.01, 401), fa(50, 20.0, 0.0, 400),
+                                phase=[(450, b"a"), (460, b"b")], final=True)
+        assert pipe.counters.samples == 250 and pipe.phase_changes == 1
+
+    def fallback():
+        pipe = MonitorPipeline(MonitorConfig(), clock=Clock.STAMP)
+        pipe.frames_table.code("map")
+        ref = fa(100)
+        ref.t[50:] -= 3.0  # references out of stamp order: the streaming path
+        process_arrays(pipe, fa(100, off=0.01, seq0=1), ref, phase=[(30, b"a")], final=True)
+        assert pipe.counters.samples > 0
+
+    for run in (vectorised, fallback):
+        stacks = package_stacks(run)
+        assert any("core/matching.py" in s for s in stacks)  # the path was followed
+        assert revisits(stacks) == [], revisits(stacks)
+    # the check sees a stack that comes back
+    assert revisits({("core/pipeline_batch.py", "core/matching.py", "core/pipeline_batch.py")})

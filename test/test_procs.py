@@ -96,7 +96,7 @@ def test_campaign_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, dela
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 @pytest.mark.parametrize("delay", [0.0, 0.5, pytest.param(2.0, marks=pytest.mark.slow)])
 def test_fleet_workers_die_with_it_and_leave_nothing_in_tmpdir(tmp_path, delay, sig):
-    from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+    from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
     for i in range(3):
         t = 1.7e9 + np.arange(30_000) * 0.02

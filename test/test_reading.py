@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from falm_monitor.cli import _SUBCOMMANDS, build_parser, main
-from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 
 
 def diverging_bag(path):
@@ -105,8 +105,8 @@ def test_chunk_tape_keeps_the_first_pass_and_raises_its_damage_after_it():
     then the same error, as a single pass would (the prefix replayed, exit 3)."""
     from types import SimpleNamespace
 
-    from falm_monitor.io import reading
-    from falm_monitor.io.source import BagReadError
+    from falm_monitor.io.logs import reading
+    from falm_monitor.io.logs.source import BagReadError
 
     damage = BagReadError("damaged (CRC)")
     a, b = SimpleNamespace(n_read=5), SimpleNamespace(n_read=5)

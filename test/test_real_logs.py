@@ -563,7 +563,7 @@ def test_px4_nan_setpoints_get_the_hint_their_cause_calls_for(tmp_path, capsys, 
 # -- no input gives exit 0 with nothing computed ------------------------------------------------
 @pytest.mark.skipif(not FIXTURES.is_dir(), reason=f"fixture bags not found at {FIXTURES}")
 def test_no_fixture_bag_and_topic_pair_gives_exit_0(tmp_path, capsys):
-    from falm_monitor.io.bags import open_log
+    from falm_monitor.io.logs.bags import open_log
 
     for bag in sorted(FIXTURES.iterdir()):
         if not bag.is_dir():

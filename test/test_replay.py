@@ -21,7 +21,7 @@ from falm_monitor.config import MonitorConfig
 from falm_monitor.core.pipeline import MonitorPipeline
 from falm_monitor.core.status import INDICATOR_LABELS
 from falm_monitor.estimator.records import INDICATORS
-from falm_monitor.io.simbags import OdometrySeries, write_odometry_bag
+from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
 from falm_monitor.replay import CSV_COLUMNS, replay_bag
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -145,7 +145,7 @@ def test_fail_on_alarm_junit_and_ranking(tmp_path, capsys):
 def test_the_terminal_summary_explains_its_counts_and_summarises_many_intervals(tmp_path):
     """n_samples and n_valid say what they count; 36 warning intervals are a count, the
     total time and the longest three, and where all of them are, not 36 lines."""
-    from falm_monitor.io.terminal import INTERVALS_INLINE, LONGEST, format_summary
+    from falm_monitor.io.results.terminal import INTERVALS_INLINE, LONGEST, format_summary
 
     bag = make_bag(tmp_path / "bag", n=2000)
     assert main(["replay", str(bag), "--out", str(tmp_path / "o"), "--quiet"]) == 0
@@ -303,7 +303,7 @@ def test_zstd_compressed_bags(tmp_path, mode, monkeypatch):
     (stale / "big.db3").write_bytes(b"0" * 1000)
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-    from falm_monitor.io.simbags import OdometryEncoder
+    from falm_monitor.io.logs.simbags import OdometryEncoder
 
     ref, st = flight(n=600, diverge_at=5.0)
     path = tmp_path / f"zstd_{mode}"

@@ -2,7 +2,7 @@
 
 The conversion (:func:`falm_monitor.adapters.cdr.ros1_to_cdr`) must give, byte for
 byte, what the same message serialised as CDR by rosbags' Jazzy store is; the
-reader (:class:`falm_monitor.io.ros1bag.CachedReader`) must yield exactly what
+reader (:class:`falm_monitor.io.logs.ros1bag.CachedReader`) must yield exactly what
 rosbags' own reader yields, in its order, on bags recorded in time order and on bags
 merged offline (chunks that overlap in time), reading each chunk once.
 """
@@ -22,8 +22,8 @@ from rosbags.rosbag1 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from falm_monitor.adapters.cdr import LAYOUTS, ROS1_MD5, ros1_to_cdr
-from falm_monitor.io import ros1bag
-from falm_monitor.io.bags import open_log
+from falm_monitor.io.logs import ros1bag
+from falm_monitor.io.logs.bags import open_log
 
 FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
 V3 = st.tuples(FLOATS, FLOATS, FLOATS)

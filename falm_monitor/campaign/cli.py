@@ -20,7 +20,7 @@ from pathlib import Path
 from ..config import load_config
 from ..errors import InputError
 from ..io import procs
-from ..io.outputs import RunOutput
+from ..io.results.outputs import RunOutput
 from ..options import HelpFormatter
 from ..sim import LANDING
 from .detectors import default_detectors

@@ -46,7 +46,7 @@ def telemetry_arrays(tel: Telemetry, pipe: MonitorPipeline
     """
     from scipy.spatial.transform import Rotation
 
-    from ..io.simbags import encode_string
+    from ..io.logs.simbags import encode_string
 
     n = len(tel.t)
     t = EPOCH + tel.t

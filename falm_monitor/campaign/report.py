@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.outputs import write_text_atomic
+from ..io.results.outputs import write_text_atomic
 from .metrics import BUDGETS, Point, matched, operating_point
 
 

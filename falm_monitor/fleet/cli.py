@@ -18,8 +18,8 @@ from pathlib import Path
 
 from ..errors import ExitCode, InputError, escaped
 from ..io import procs
-from ..io.outputs import RunOutput, sweep_stale
-from ..io.summary import write_junit
+from ..io.results.outputs import RunOutput, sweep_stale
+from ..io.results.summary import write_junit
 from ..options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 from . import report
 from .engine import Outcome, Task, dask_client, run_dask, run_local

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config.files import flatten
-from ..io.outputs import write_text_atomic
-from ..io.terminal import RANK_KEY, RANK_NOTE, rank_order
+from ..io.results.outputs import write_text_atomic
+from ..io.results.terminal import RANK_KEY, RANK_NOTE, rank_order
 from .engine import Outcome
 
 LEAD = ["rank", "log", "name", "status", "error", "attempts"]

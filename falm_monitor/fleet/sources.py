@@ -26,8 +26,11 @@ import glob
 from pathlib import Path
 
 from ..errors import InputError
-from ..io.formats import sniff
-from ..io.outputs import RUN_MARK, out_names  # out_names: the one naming rule, shared with replay
+from ..io.logs.formats import sniff
+from ..io.results.outputs import (  # out_names: the one naming rule, shared with replay
+    RUN_MARK,
+    out_names,
+)
 
 __all__ = ["LOG_SUFFIXES", "discover", "out_names"]
 

@@ -18,10 +18,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from ..adapters.fields import TF_MESSAGE
-from ..config import ConfigError, MonitorConfig
-from ..errors import InputError
-from ..interfaces import TYPES
+from ...adapters.fields import TF_MESSAGE
+from ...config import ConfigError, MonitorConfig
+from ...errors import InputError
+from ...interfaces import TYPES
 from . import pairing
 from .source import TF_TOPICS, LogSource, Plan, has_topic, match_topic, topic_listing
 from .ulog import PAIRS, group_of

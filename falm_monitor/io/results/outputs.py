@@ -30,11 +30,11 @@ from types import TracebackType
 
 import numpy as np
 
-from ..core.status import INDICATOR_LABELS
-from ..errors import OutputError, check_terminated
-from ..estimator.records import INDICATORS
+from ...core.status import INDICATOR_LABELS
+from ...errors import OutputError, check_terminated
+from ...estimator.records import INDICATORS
+from ..procs import spawn_child
 from .csvwriter import END, HEADER, frame, os_problem, rows_text
-from .procs import spawn_child
 
 #: indicators.csv's columns: the labels of the node's falm/indicators topic
 CSV_COLUMNS = INDICATOR_LABELS
@@ -330,7 +330,7 @@ class CsvSink:
             if not self._parallel:
                 self._fh = open(self.path, "a", encoding="ascii", newline="")
                 return self
-            self._proc = spawn_child("falm_monitor.io.csvwriter",
+            self._proc = spawn_child("falm_monitor.io.results.csvwriter",
                                      [str(self.path), ",".join(CSV_FORMATS)],
                                      stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE)

@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from ..errors import escaped
+from ...errors import escaped
 from .bags import open_log
 from .extract import Extraction
 from .formats import sniff

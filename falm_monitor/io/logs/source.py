@@ -28,8 +28,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..core.conversion import FieldArrays, TfArrays
-from ..errors import InputError, short
+from ...core.conversion import FieldArrays, TfArrays
+from ...errors import InputError, short
 
 CHUNK = 1 << 16  # messages per vectorised chunk
 TF_TOPICS = {"/tf": False, "/tf_static": True}

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ...errors import InputError
 from .formats import one_line
 from .source import CHUNK, ULOG_TYPE, ListRow, Plan, RawChunk, RawTf, UlogColumns
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import re
 
-from ..interfaces import COMPONENTS, TYPES
+from ...interfaces import COMPONENTS, TYPES
 
 #: words in a topic name that make it a reference (ground truth, plan) or a state
 REFERENCE_WORDS = ("ground_truth", "groundtruth", "truth", "gt", "vicon", "mocap", "optitrack",

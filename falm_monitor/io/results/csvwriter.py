@@ -1,7 +1,7 @@
 """Formatting indicator rows as CSV, in the replay's process or in a writer process.
 
 On long logs formatting the rows costs about as much as reading the messages, so
-:class:`~falm_monitor.io.outputs.CsvSink` hands blocks to a second process that
+:class:`~falm_monitor.io.results.outputs.CsvSink` hands blocks to a second process that
 runs :func:`main`. The two talk over the child's standard input and nothing else:
 a frame is a header of two little-endian int64 (rows, columns) and the rows as
 float64; a header with rows = -1 ends the file. The replay is the only writer of

@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..adapters import FrameTable
-from ..config import MonitorConfig
-from ..core.conversion import EnuOrigin, RoleSpec, convert_batch
-from ..core.tf import TfBuffer
-from ..errors import InputError
-from ..interfaces import TimeSource
+from ...adapters import FrameTable
+from ...config import MonitorConfig
+from ...core.conversion import EnuOrigin, RoleSpec, convert_batch
+from ...core.tf import TfBuffer
+from ...errors import InputError
+from ...interfaces import TimeSource
 from .extract import Extraction
 from .source import LogSource, Plan
 

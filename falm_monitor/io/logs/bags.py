@@ -31,12 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
-from ..adapters.cdr import ROS1_MD5, ros1_to_cdr
-from ..config import ConfigError
-from ..errors import InputError
+from ...adapters.cdr import ROS1_MD5, ros1_to_cdr
+from ...config import ConfigError
+from ...errors import InputError
+from ..procs import sweep_tmp
 from . import bagread
 from .formats import one_line, sniff
-from .procs import sweep_tmp
 from .recover import TMP_PREFIX, copy_bounded, sqlite_prefix
 from .source import CHUNK, BagReadError, ListRow, Plan, RawChunk, RawMessages, RawTf
 
@@ -266,7 +266,8 @@ def open_log(path: Path) -> BagSource:
                 src.kind = "rosbag1"
                 _open_ros1(src, [path])
             elif kind == "ulog":
-                raise InputError(f"{path}: a PX4 ULog file; open it with falm_monitor.io.ulog")
+                raise InputError(f"{path}: a PX4 ULog file; open it with "
+                                 "falm_monitor.io.logs.ulog")
             else:
                 raise InputError(f"{path}: not a recorded log (expected a rosbag2 folder, or "
                                  ".mcap, .db3, .bag or .ulg file)")
@@ -302,7 +303,7 @@ def _open_folder(src: BagSource, path: Path) -> None:
 
 
 def _open_rosbag2(src: BagSource, path: Path, meta: Path) -> None:
-    from ..config.files import load_yaml
+    from ...config.files import load_yaml
 
     sweep_tmp(TMP_PREFIX)  # the copies a replay killed while decompressing left behind
     if not meta.is_file():

@@ -30,10 +30,10 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
-from ..config import MonitorConfig
-from ..core.conversion import FIELD_OF, UNSET
-from ..core.pipeline import MonitorPipeline
-from ..estimator.records import REJECT_REASONS, Transition
+from ...config import MonitorConfig
+from ...core.conversion import FIELD_OF, UNSET
+from ...core.pipeline import MonitorPipeline
+from ...estimator.records import REJECT_REASONS, Transition
 from .outputs import write_text_atomic
 
 

@@ -17,11 +17,11 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from ..adapters import CdrExtractor, FrameTable, parse_tf_message
-from ..config import MonitorConfig
-from ..core.conversion import FieldArrays, TfArrays
-from ..core.tf import TfBuffer
-from ..errors import InputError
+from ...adapters import CdrExtractor, FrameTable, parse_tf_message
+from ...config import MonitorConfig
+from ...core.conversion import FieldArrays, TfArrays
+from ...core.tf import TfBuffer
+from ...errors import InputError
 from .source import Chunk, RawChunk, RawMessages, RawRole, RawTf, UlogColumns
 from .ulog import LOCAL_FRAME, PAIRS, group_of
 

@@ -20,9 +20,9 @@ from itertools import islice
 
 import numpy as np
 
-from ..adapters.cdr import LAYOUTS, cdr_string
-from ..adapters.fields import stamp_s
-from ..interfaces import TYPES
+from ...adapters.cdr import LAYOUTS, cdr_string
+from ...adapters.fields import stamp_s
+from ...interfaces import TYPES
 from .source import (
     CHUNK,
     TF_TOPICS,

@@ -17,8 +17,8 @@ import struct
 import tempfile
 from pathlib import Path
 
-from ..errors import InputError, short
-from .procs import sweep_tmp
+from ...errors import InputError, short
+from ..procs import sweep_tmp
 from .salvage import MAX_RATIO, RATIO_FLOOR_BYTES
 
 #: decompressed and recovered copies live in $TMPDIR/falm-bag-<pid>-*

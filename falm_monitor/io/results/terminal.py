@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..core.align import describe_alignment
+from ...core.align import describe_alignment
 
 #: what a count means, where the name alone could be misread
 MEANING = {
@@ -115,7 +115,7 @@ def rank_order(summaries: Sequence[dict], horizon: float) -> list[tuple[dict, ob
     growing alpha never reads as safe. Returns (summary, DesignRow) pairs; runs
     of the same name are told apart by their position.
     """
-    from ..measure import rank_designs
+    from ...measure import rank_designs
 
     keyed = []
     for i, s in enumerate(summaries):

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import OutputError
-from ..interfaces import OUTPUT_TOPICS, SCALAR_TOPICS
+from ...errors import OutputError
+from ...interfaces import OUTPUT_TOPICS, SCALAR_TOPICS
 from .outputs import CSV_COLUMNS, os_problem
 
 
