@@ -103,22 +103,22 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
     with open_source(log) as src:
         cfg, plan = resolve(src, unit, set(explicit) | {"weights"})
         pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
-        ex = Extraction(cfg, pipe.frames_table, pipe.perturbation.indices)
-        pr = probe(src, cfg, plan, pipe.perturbation.indices)
+        ex = Extraction(cfg, pipe.state.frames_table, pipe.params.perturbation.indices)
+        pr = probe(src, cfg, plan, pipe.params.perturbation.indices)
         check_overlap(pr, cfg)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(cfg, pr.state_frame, pr.reference_frame, pr.tf)
         chunks = read_chunks(src, plan, ex)
         if cfg.align != AlignMode.NONE:  # the fit's chunks kept for the pass below
             tape = ChunkTape(lambda: read_chunks(src, plan, ex))
-            pipe = MonitorPipeline(cfg, fit_offline(tape.first(), cfg, pipe.frames_table)[0],
-                                   clock=Clock.STAMP, frames=pipe.frames_table)
+            pipe = MonitorPipeline(cfg, fit_offline(tape.first(), cfg, pipe.state.frames_table)[0],
+                                   clock=Clock.STAMP, frames=pipe.state.frames_table)
             chunks = tape.second()
         ts, dxs, notes, last = [], [], list(src.notes) + list(plan.notes), None
         try:
             for ch in chunks:
                 last = ch
-                p = perturbations(pipe, ch.state, ch.reference, ch.tf)
+                p = perturbations(pipe.state, pipe.params, ch.state, ch.reference, ch.tf)
                 if p is None:
                     raise InputError(f"{log}: references out of stamp order (a bag loop?): "
                                      "calibrate needs a log in time order")
@@ -128,18 +128,18 @@ def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nomin
             notes.append(f"damaged: {err}; calibrated on the messages before it")
         if last is not None:
             none = np.zeros(0, dtype=np.intp)
-            p = perturbations(pipe, last.state.take(none), last.reference.take(none),
-                              final=True)
+            p = perturbations(pipe.state, pipe.params, last.state.take(none),
+                              last.reference.take(none), final=True)
             if p is not None:
                 ts.append(p.t)
                 dxs.append(p.dx)
     t = np.concatenate(ts) if ts else np.zeros(0)
-    dx = np.concatenate(dxs) if dxs else np.zeros((0, pipe.perturbation.dim))
+    dx = np.concatenate(dxs) if dxs else np.zeros((0, pipe.params.perturbation.dim))
     ok = np.isfinite(t) & np.isfinite(dx).all(axis=1)
     if ok.sum() < 100:
         raise InputError(f"{log}: {int(ok.sum())} usable samples; calibrate needs at least "
                          "100 per log (check the topics with falm replay --list)")
-    return Nominal(log, t[ok], dx[ok], cfg, list(pipe.perturbation.labels), notes)
+    return Nominal(log, t[ok], dx[ok], cfg, list(pipe.params.perturbation.labels), notes)
 
 
 #: a nominal log's error does not grow: its RMS over the last tenth at most this many

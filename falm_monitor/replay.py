@@ -77,7 +77,7 @@ def fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTab
     pos_s, pos_r, q0 = [], [], None
     t_end = None
     for ch in chunks:
-        m = match_arrays(pipe, ch.state, ch.reference, ch.tf)
+        m = match_arrays(pipe.state, pipe.params, ch.state, ch.reference, ch.tf)
         if m is None or not len(m.idx):
             continue
         st, rf = m.state, m.reference
@@ -132,9 +132,9 @@ def _replay_into(src, chunks: Iterable[Chunk], plan: Plan, pipe: MonitorPipeline
                  write_bag: bool, progress: bool) -> tuple[Stats, int, BagReadError | None]:
     """Run the main pass: ``chunks`` through the pipeline into the run folder.
 
-    The chunks were read with ``pipe.frames_table``'s frame codes.
+    The chunks were read with ``pipe.state.frames_table``'s frame codes.
     """
-    stats = Stats(log_floor=pipe.estimator.params.alarm.log_floor)
+    stats = Stats(log_floor=pipe.state.estimator.params.alarm.log_floor)
     claimed = _claimed(src, plan)
     bar = None
     if progress:
@@ -165,25 +165,26 @@ def _replay_into(src, chunks: Iterable[Chunk], plan: Plan, pipe: MonitorPipeline
                     read += ch.n_read
                     last = ch
                     if stats.t_log is None and len(ch.state):
-                        stats.t_log = _first_stamp(ch.state, pipe.config)
+                        stats.t_log = _first_stamp(ch.state, pipe.params.config)
                     if len(ref_steps) < 1000 and len(ch.reference):
                         rt = ch.reference.t[np.isfinite(ch.reference.t)]
                         if ref_last is not None and len(rt):
                             rt = np.concatenate([[ref_last], rt])
                         ref_steps += np.diff(rt)[:1000].tolist()
                         ref_last = float(rt[-1]) if len(rt) else ref_last
-                    emit(*process_arrays(pipe, ch.state, ch.reference, ch.tf, ch.phase))
+                    emit(*process_arrays(pipe.state, pipe.params, ch.state, ch.reference,
+                                         ch.tf, ch.phase))
                     if bar is not None:
                         bar.update(ch.n_read)
                 if last is not None:  # the end of the log: decide the states still held
                     none = np.zeros(0, dtype=np.intp)
-                    emit(*process_arrays(pipe, last.state.take(none),
+                    emit(*process_arrays(pipe.state, pipe.params, last.state.take(none),
                                          last.reference.take(none), final=True))
             except BagReadError as err:
                 damage = err
                 if last is not None:  # the readable prefix ends here: decide what is held
                     none = np.zeros(0, dtype=np.intp)
-                    emit(*process_arrays(pipe, last.state.take(none),
+                    emit(*process_arrays(pipe.state, pipe.params, last.state.take(none),
                                          last.reference.take(none), final=True))
             finally:
                 if obag_cm is not None:
@@ -268,8 +269,8 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         config, plan = resolve(src, config, set(explicit))
         header = bool(plan.phase_topic) and _phase_header(src.topics[plan.phase_topic])
         pipe = MonitorPipeline(config, clock=Clock.STAMP, phase_header=header)
-        ex = Extraction(config, pipe.frames_table, pipe.perturbation.indices)
-        pr = probe(src, config, plan, pipe.perturbation.indices)
+        ex = Extraction(config, pipe.state.frames_table, pipe.params.perturbation.indices)
+        pr = probe(src, config, plan, pipe.params.perturbation.indices)
         check_overlap(pr, config)
         if pr.state_frame is not None and pr.reference_frame is not None:
             check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
@@ -280,11 +281,11 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         chunks: Iterable[Chunk] = read_chunks(src, plan, ex)
         if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
             tape = ChunkTape(lambda: read_chunks(src, plan, ex))
-            alignment, note = fit_offline(tape.first(), config, pipe.frames_table)
+            alignment, note = fit_offline(tape.first(), config, pipe.state.frames_table)
             if note:
                 notes.append(note)
             pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP,
-                                   frames=pipe.frames_table, phase_header=header)
+                                   frames=pipe.state.frames_table, phase_header=header)
             chunks = tape.second()
         stats, read, damage = _replay_into(src, chunks, plan, pipe, run.path, write_bag,
                                            progress)
@@ -300,8 +301,8 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
                                                          "reference": pr.reference_frame}}
         summary = build_summary(log, pipe, stats, topics, {
             "n_read": read, "n_claimed": claimed, "log_kind": src.kind,
-            "phase_changes": pipe.phase_changes})
-        warnings = list(pipe.warnings) + list(src.notes) + list(plan.notes) + notes
+            "phase_changes": pipe.state.phase_changes})
+        warnings = list(pipe.params.warnings) + list(src.notes) + list(plan.notes) + notes
         warnings += diagnose(summary, config, float(np.median(stats.ref_steps))
                              if stats.ref_steps else pr.reference_period)
         if damage is not None:

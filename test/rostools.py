@@ -170,7 +170,7 @@ class Harness:
         return cond()
 
     def taken(self) -> int:
-        p = self.monitor.pipeline.counters
+        p = self.monitor.pipeline.state.counters
         return p.n_state + p.n_reference
 
     def send(self, pub, msg, timeout: float = 5.0) -> None:
@@ -219,9 +219,9 @@ def play_bag(h: Harness, bag: Path, state_topic: str, ref_topic: str, state_cls,
                 h.clock_pub.publish(c)
                 h.wait(lambda ns=ns: h.monitor.get_clock().now().nanoseconds >= ns, 2.0)
             if phase and conn.topic == phase[0]:
-                k = h.monitor.pipeline.phase_messages
+                k = h.monitor.pipeline.state.phase_messages
                 phase_pub.publish(deserialize_message(bytes(raw), phase[1]))
-                assert h.wait(lambda k=k: h.monitor.pipeline.phase_messages > k, 5.0)
+                assert h.wait(lambda k=k: h.monitor.pipeline.state.phase_messages > k, 5.0)
             elif conn.topic == state_topic:
                 h.send(h.state_pub, deserialize_message(bytes(raw), state_cls))
             else:

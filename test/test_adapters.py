@@ -215,7 +215,7 @@ def test_phase_payloads_are_compared_without_their_header():
     pipe = MonitorPipeline(phase_header=True)
     changes = [pipe.on_phase(raw(t, x)) for t, x in ((1.0, 0.0), (2.0, 0.0), (3.0, 1.0),
                                                      (4.0, 1.0))]
-    assert changes == [False, False, True, False] and pipe.phase_changes == 1
+    assert changes == [False, False, True, False] and pipe.state.phase_changes == 1
     pipe = MonitorPipeline()  # compared whole, every stamp would be a change
     assert pipe.on_phase(raw(1.0, 1.0)) is False and pipe.on_phase(raw(5.0, 1.0))
 

@@ -194,7 +194,7 @@ def test_states_that_lag_their_references_need_no_hand_raised_buffer(tmp_path, c
             rows += (pipe.on_state if conn.topic == "/mav/estimate" else pipe.on_reference)(
                 m, ts * 1e-9)
     rows += pipe.flush()
-    assert len(rows) == 400 and not any(pipe.counters.unmatched().values())
+    assert len(rows) == 400 and not any(pipe.state.counters.unmatched().values())
 
 
 @pytest.mark.parametrize("latency", [0.03, 0.087, 0.25])
@@ -237,24 +237,24 @@ def msg(t, x):
 
 def test_receive_clock_hold_interpolate_expire_in_order():
     pipe = MonitorPipeline(CFG, clock=Clock.RECEIVE)
-    wait = pipe.wait_s
+    wait = pipe.params.wait_s
     assert wait == wait_of(CFG.reference_wait_s, CFG.estimator.window_s) == 1.0
     assert pipe.on_reference(msg(10.0, 10.0), 10.4) == ()
     # a state ahead of the newest reference is held, and so is the one behind it
     assert pipe.on_state(msg(10.2, 10.25), 10.21) == ()
     assert pipe.on_state(msg(10.3, 10.35), 10.31) == ()
-    assert len(pipe.held) == 2
+    assert len(pipe.state.held) == 2
     # the reference that passes both releases both, interpolated (x_ref = t exactly)
     out = pipe.on_reference(msg(10.5, 10.5), 10.9)
     assert [r.t for r in out] == [10.2, 10.3]
     np.testing.assert_allclose([np.exp(r.log_norm) for r in out], [0.05, 0.05], rtol=1e-9)
-    assert pipe.latency_max_s == pytest.approx(10.9 - 10.21)
+    assert pipe.state.latency_max_s == pytest.approx(10.9 - 10.21)
     # no reference comes: the wait runs out on the receive clock, then extrapolation
     assert pipe.on_state(msg(10.6, 10.65), 11.0) == ()
     assert pipe.tick(11.0 + wait) == ()  # not yet (more than the wait)
     (r,) = pipe.tick(11.0 + wait + 1e-3)
     assert r.t == 10.6 and np.exp(r.log_norm) == pytest.approx(0.05, rel=1e-9)
-    c = pipe.counters
+    c = pipe.state.counters
     assert (c.held, c.interpolated, c.extrapolated, c.wait_expired) == (3, 2, 1, 1)
     # beyond max_extrapolation_s: rejected and counted, not guessed
     assert pipe.on_state(msg(11.0, 11.0), 12.0) == ()
@@ -271,13 +271,13 @@ def test_a_rejected_reference_decides_the_held_states_first():
                                         (0, 0, 0)), ODOM)
     (r,) = pipe.on_reference(bad, 10.2)  # extrapolated 0.05 s from before the rejection
     assert r.t == 10.15 and np.exp(r.log_norm) == pytest.approx(0.05, rel=1e-9)
-    assert pipe.counters.extrapolated == 1 and pipe.references.broken
+    assert pipe.state.counters.extrapolated == 1 and pipe.state.references.broken
     # a state older than the first reference after the rejection is never extrapolated
     # back across it
     pipe.on_reference(msg(10.3, 10.3), 10.3)
     pipe.on_reference(msg(10.4, 10.4), 10.4)
     assert pipe.on_state(msg(10.25, 10.25), 10.41) == ()
-    assert pipe.counters.invalid_reference == 1
+    assert pipe.state.counters.invalid_reference == 1
 
 
 def test_receive_and_stamp_clocks_agree_when_the_wait_covers_the_lag():
@@ -295,12 +295,12 @@ def test_receive_and_stamp_clocks_agree_when_the_wait_covers_the_lag():
         # the wait (1.5 s) covers the reference's period and lag (0.7 + 0.4 s)
         pipe = MonitorPipeline(CFG.with_values(reference_timeout_s=1.0, window_s=2.0),
                                clock=clock)
-        assert pipe.wait_s == 1.5
+        assert pipe.params.wait_s == 1.5
         rows = []
         for role, recv, m in msgs:
             rows += (pipe.on_reference if role == "ref" else pipe.on_state)(m, recv)
         rows += pipe.flush()
-        out[clock] = (np.array([[r.t, r.log_norm] for r in rows]), pipe.counters)
+        out[clock] = (np.array([[r.t, r.log_norm] for r in rows]), pipe.state.counters)
     (a, ca), (b, cb) = out[Clock.RECEIVE], out[Clock.STAMP]
     np.testing.assert_array_equal(a, b)
     assert ca == cb and ca.interpolated == len(a) > 480

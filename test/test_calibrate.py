@@ -343,5 +343,6 @@ def test_the_matrix_params_file_loads_in_the_replay_and_a_nominal_log_stays_quie
 def test_the_matrix_params_file_starts_the_node_with_the_matrix(whitened):
     _, out, r = whitened
     lines = node_prints(out / "params.yaml", [], "print(list(n.config.weights)); "
-                        "print(n.pipeline.perturbation.matrix is not None)").strip().splitlines()
+                        "print(n.pipeline.params.perturbation.matrix is not None)"
+                        ).strip().splitlines()
     assert eval(lines[-2]) == r["proposed"]["weights"] and lines[-1] == "True"

@@ -188,6 +188,6 @@ def test_a_nanosec_of_a_second_or_more_is_no_time_on_every_path(nsec):
     pipe = MonitorPipeline(MonitorConfig())
     pipe.on_reference_raw(raw, 100.0)
     pipe.on_state_raw(raw, 100.0)
-    c = pipe.counters.as_dict()
+    c = pipe.state.counters.as_dict()
     assert c["bad_state_reasons"] == {"stamp": 1} and c["bad_reference_reasons"] == {"stamp": 1}
     assert c["samples"] == 0

@@ -227,7 +227,7 @@ def test_origin_alignment_is_evos_whatever_is_compared(tmp_path, capsys, compone
         for conn, ts, raw in rd.messages():
             m = rd.deserialize(raw, conn.msgtype)
             (pipe.on_state if conn.topic == "/state" else pipe.on_reference)(m, ts * 1e-9)
-    np.testing.assert_allclose(Rotation.from_quat(pipe.alignment.quat).as_matrix(),
+    np.testing.assert_allclose(Rotation.from_quat(pipe.state.alignment.quat).as_matrix(),
                                R.as_matrix(), atol=1e-9)
 
 
@@ -283,15 +283,15 @@ def test_planar_compares_x_y_and_heading_only():
     cfg = MonitorConfig(components=["position", "velocity", "attitude", "angular_rate"],
                         planar=True)
     pipe = MonitorPipeline(cfg)
-    assert pipe.perturbation.labels == ["position.x", "position.y", "velocity.x", "velocity.y",
-                                        "attitude.yaw", "angular_rate.z"]
+    assert pipe.params.perturbation.labels == ["position.x", "position.y", "velocity.x",
+                                               "velocity.y", "attitude.yaw", "angular_rate.z"]
     from falm_monitor.adapters.fields import Fields
 
     q = Rotation.from_euler("xyz", [0.3, -0.2, 1.0]).as_quat()
     qr = Rotation.from_euler("xyz", [0.0, 0.0, 0.6]).as_quat()
     s = Fields(0.0, (1.0, 2.0, 50.0), (1.0, 0.0, 9.0), tuple(q), (0.1, 0.2, 0.3))
     r = Fields(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), tuple(qr), (0.0, 0.0, 0.1))
-    v = pipe.perturbation.vector(s, r)
+    v = pipe.params.perturbation.vector(s, r)
     yaw_s = math.atan2(2 * (q[3] * q[2] + q[0] * q[1]), 1 - 2 * (q[1] ** 2 + q[2] ** 2))
     np.testing.assert_allclose(v, [1.0, 2.0, 1.0, 0.0, yaw_s - 0.6, 0.2], atol=1e-12)
 

@@ -221,6 +221,8 @@ def test_no_private_name_is_imported_across_modules():
 #: counters) are written by the steps, by design, and are not stages.
 STAGE_OWNERS = {
     "pipe": {"core/pipeline.py"}, "pipeline": {"core/pipeline.py"},
+    # the pipeline's state record: written by the functions of (state, params, input)
+    "ps": {"core/pipeline.py", "core/matching.py", "core/pipeline_batch.py"},
     "references": {"core/reference.py"}, "buf": {"core/reference.py"},
     "held": {"core/association.py"}, "tf": {"core/tf.py"},
     "estimator": {"estimator/transient.py"},

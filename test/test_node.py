@@ -98,7 +98,7 @@ def test_alarm_raises_and_clears_without_crashing(harness):
     drive(h, 0.0, 300, t0=101.5, x=lambda t: math.exp(3.0 - 2.0 * (t - 101.5)))
     h.wait(lambda: True in h.got["alarm"] and h.got["alarm"][-1] is False, 10.0)
     assert True in h.got["alarm"] and h.got["alarm"][-1] is False
-    events = h.monitor.pipeline.estimator.state.alarm
+    events = h.monitor.pipeline.state.estimator.state.alarm
     assert events.raised is False
 
 
@@ -166,7 +166,7 @@ def test_every_supported_input_type(harness, msgtype):
         h.send(h.ref_pub, message(msgtype, t, 0.0))
         h.send(h.state_pub, message(msgtype, t, 1.0 + 0.01 * k))
     h.spin_for(0.1)
-    c = h.monitor.pipeline.counters
+    c = h.monitor.pipeline.state.counters
     assert c.samples >= 58 and c.bad_state == 0, c
     assert h.got["indicators"]
 
@@ -195,12 +195,12 @@ def drive_sim(h, n, x):
 def test_sim_time_and_a_clock_jump_backwards_reset_the_window(harness):
     h = harness(sim_time=True)
     drive_sim(h, 100, lambda k: 1.0 + 0.01 * k)
-    assert h.monitor.pipeline.estimator.window_len > 10
+    assert h.monitor.pipeline.state.estimator.window_len > 10
     h.clock(50.0)  # a bag loop
-    assert h.wait(lambda: h.monitor.pipeline.estimator.window_len == 0)
+    assert h.wait(lambda: h.monitor.pipeline.state.estimator.window_len == 0)
     h.send(h.ref_pub, odom(50.0))
     h.send(h.state_pub, odom(50.0, (1.0, 0, 0)))
-    assert h.monitor.pipeline.estimator.window_len == 1
+    assert h.monitor.pipeline.state.estimator.window_len == 1
 
 
 def test_diagnostics_go_stale_when_sim_time_stops(harness):
@@ -247,12 +247,12 @@ def _set(h, name, value: ParameterValue):
 def test_parameters_through_the_services(harness):
     h = harness()
     drive(h, 0.0, 80, x=lambda t: 1.0)
-    assert h.monitor.pipeline.estimator.window_len > 10
+    assert h.monitor.pipeline.state.estimator.window_len > 10
     r = _set(h, "window_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
                                             double_value=1.5))
     assert r.successful
     assert h.monitor.config.estimator.window_s == 1.5
-    assert h.monitor.pipeline.estimator.window_len == 0  # the window afresh
+    assert h.monitor.pipeline.state.estimator.window_len == 0  # the window afresh
     r = _set(h, "window_s", ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
                                             double_value=-1.0))
     assert not r.successful and "window_s" in r.reason and "range" in r.reason
@@ -304,7 +304,7 @@ def test_the_shipped_params_file():
         assert h.monitor.config.estimator.window_s == 3.0
         assert h.monitor.config.components == ["position", "velocity"]
         drive(h, 0.0, 20, x=lambda t: 1.0)
-        assert h.monitor.pipeline.counters.samples == 20
+        assert h.monitor.pipeline.state.counters.samples == 20
     finally:
         h.close()
 
@@ -340,7 +340,7 @@ def test_dropped_inputs_are_counted(harness):
     h.spin_for(0.3)
     d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
     assert int(d["estimator.received"]) == received
-    assert h.monitor.pipeline.estimator.window_len == 0
+    assert h.monitor.pipeline.state.estimator.window_len == 0
 
 
 def test_frames_differ_without_tf2_msgs_is_an_error_naming_the_package(harness):
@@ -353,7 +353,7 @@ def test_frames_differ_without_tf2_msgs_is_an_error_naming_the_package(harness):
         h.send(h.ref_pub, odom(t, (1.0, 0, 0), frame="odom"))
         h.send(h.state_pub, odom(t, (0.0, 0, 0), frame="map"))
     h.spin_for(0.25)
-    assert h.monitor.pipeline.counters.frame_mismatch == 40 and not h.got["indicators"]
+    assert h.monitor.pipeline.state.counters.frame_mismatch == 40 and not h.got["indicators"]
     d = h.got["diagnostics"][-1]
     assert d.level == bytes([2]) and "ros-jazzy-tf2-msgs" in d.message, d.message
 
@@ -374,12 +374,12 @@ def test_frames_from_tf_static_and_mismatch_is_an_error(harness, _):
         h.send(h.ref_pub, odom(t, (1.0, 0, 0), frame="odom"))
         h.send(h.state_pub, odom(t, (0.0, 0, 0), frame="map"))
     h.spin_for(0.25)
-    assert h.monitor.pipeline.counters.frame_mismatch == 80
+    assert h.monitor.pipeline.state.counters.frame_mismatch == 80
     assert not h.got["indicators"]
     assert h.got["diagnostics"][-1].level == bytes([2])
     assert "frames differ" in h.got["diagnostics"][-1].message
     h.tf_static_pub.publish(TFMessage(transforms=[tr]))
-    assert h.wait(lambda: bool(h.monitor.pipeline.tf.edges), 5.0)
+    assert h.wait(lambda: bool(h.monitor.pipeline.state.tf.edges), 5.0)
     for k in range(80):
         t = 101.0 + 0.01 * k
         p_odom = (1.0, 0.0, 0.0)
@@ -412,7 +412,7 @@ def test_lifecycle_node_monitors_only_while_active():
             h.state_pub.publish(odom(100 + 0.01 * k, (1.0, 0, 0)))
         h.got["diagnostics"].clear()
         h.spin_for(0.3)
-        assert h.monitor.pipeline.counters.n_state == 0  # configured, not active
+        assert h.monitor.pipeline.state.counters.n_state == 0  # configured, not active
         # a heartbeat says so: a supervisor tells inactive from dead
         beat = h.got["diagnostics"][-1]
         assert beat.level == bytes([3]) and "inactive" in beat.message, beat.message
@@ -420,7 +420,7 @@ def test_lifecycle_node_monitors_only_while_active():
         change(Transition.TRANSITION_ACTIVATE)
         drive(h, 0.0, 60, t0=101.0, x=lambda t: 1.0)
         h.spin_for(0.2)
-        assert h.got["indicators"] and h.monitor.pipeline.counters.samples == 60
+        assert h.got["indicators"] and h.monitor.pipeline.state.counters.samples == 60
         change(Transition.TRANSITION_DEACTIVATE)
         change(Transition.TRANSITION_CLEANUP)
         h.got["diagnostics"].clear()
@@ -471,10 +471,10 @@ def test_node_equals_replay_on_the_same_bag(tmp_path):
         # the log ends: the last state waits for a reference that never comes; time goes
         # on past its wait and /diagnostics' timer decides it (the replay: the log's end)
         h.clock(t[-1] + 3.0)
-        assert h.wait(lambda: not h.monitor.pipeline.held.queue, 5.0)
+        assert h.wait(lambda: not h.monitor.pipeline.state.held.queue, 5.0)
         h.spin_for(0.2)
         node = np.array([list(m.data) for m in h.got["indicators"]])
-        assert h.monitor.pipeline.phase_changes == 1
+        assert h.monitor.pipeline.state.phase_changes == 1
     finally:
         h.close()
     rep = np.loadtxt(tmp_path / "o" / "indicators.csv", delimiter=",", skiprows=1)
@@ -518,10 +518,10 @@ def test_node_equals_replay_on_a_slow_late_reference(tmp_path):
     try:
         play_bag(h, tmp_path / "bag", "/odom", "/localisation", Odometry, Odometry)
         h.clock(1.7e9 + 20.0)
-        assert h.wait(lambda: not h.monitor.pipeline.held.queue, 5.0)
+        assert h.wait(lambda: not h.monitor.pipeline.state.held.queue, 5.0)
         h.spin_for(0.5)
         node = np.array([list(m.data) for m in h.got["indicators"]])
-        c = h.monitor.pipeline.counters
+        c = h.monitor.pipeline.state.counters
         assert c.interpolated == 300 and c.extrapolated == 0 and c.held > 270
         d = {kv.key: kv.value for kv in h.got["diagnostics"][-1].values}
         # held from the state's arrival until the reference after it arrived: up to the
@@ -647,9 +647,9 @@ def test_a_transient_local_reference_published_before_the_start_is_received():
         ex.add_node(node)
         ex.add_node(io)
         end = time.monotonic() + 10
-        while node.pipeline.counters.n_reference == 0 and time.monotonic() < end:
+        while node.pipeline.state.counters.n_reference == 0 and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
-        assert node.pipeline.counters.n_reference == 1
+        assert node.pipeline.state.counters.n_reference == 1
         assert node.get_parameter(
             "qos_overrides./reference.subscription.durability").value == "transient_local"
         ex.shutdown()

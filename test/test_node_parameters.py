@@ -168,7 +168,7 @@ def _plain(x, depth: int = 0):
         return None
     if isinstance(x, (bool, int, float, str, type(None))):
         return round(x, 9) if isinstance(x, float) and math.isfinite(x) else x
-    if depth > 3:
+    if depth > 4:  # the pipeline, its state or params, a stage, its params, their fields
         return type(x).__name__
     if isinstance(x, (list, tuple)):
         return tuple(_plain(v, depth + 1) for v in x[:20])
@@ -206,12 +206,12 @@ def observe(node: MonitorNode, msgs) -> dict:
     rows += pipe.flush()
     last = rows[-1] if rows else None
     levels = [monitor_status(node.config, seen, alarm, a, a).level
-              for seen, alarm in ((last, pipe.estimator.alarm), (None, False))
+              for seen, alarm in ((last, pipe.state.estimator.alarm), (None, False))
               for a in (0.3, 0.8, 2.0, 5.0)]
     return {"subscriptions": subs, "publishers": pubs, "timers": timers, "executor": ex_name,
             "scalar_period": node._scalar_period, "built": built, "levels": levels,
             "rows": [tuple(_plain(v) if v == v else "nan" for v in r) for r in rows],
-            "counters": (pipe.counters.as_dict(), pipe.estimator.counters.as_dict())}
+            "counters": (pipe.state.counters.as_dict(), pipe.state.estimator.counters.as_dict())}
 
 
 def _node(ctx, values: dict) -> MonitorNode:

@@ -103,7 +103,7 @@ def run_streaming(msgs, cfg=CFG, clock=Clock.STAMP):
 def run_vectorised(msgs, cfg=CFG, chunk=1000):
     """The replay's path, in chunks, with the end of the log as a last empty chunk."""
     pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
-    ext = CdrExtractor("nav_msgs/msg/Odometry", frames=pipe.frames_table)
+    ext = CdrExtractor("nav_msgs/msg/Odometry", frames=pipe.state.frames_table)
     cols = {n: [] for n in ("t", *INDICATOR_NAMES)}
     events = []
     starts = list(range(0, len(msgs), chunk)) + [len(msgs)]
@@ -115,7 +115,7 @@ def run_vectorised(msgs, cfg=CFG, chunk=1000):
             d = ext.extract([m[2] for _, m in sel])
             arrays[role] = FieldArrays.from_extract(
                 d, [i for i, _ in sel], [round(m[1] * 1e9) for _, m in sel])
-        res, _src = process_arrays(pipe, arrays["state"], arrays["ref"],
+        res, _src = process_arrays(pipe.state, pipe.params, arrays["state"], arrays["ref"],
                                    final=a == len(msgs))
         if res is None:
             continue
@@ -149,10 +149,10 @@ def test_streaming_pipeline_equals_vectorised(chunk):
     pipe_s, rows = run_streaming(msgs)
     pipe_v, cols, events = run_vectorised(msgs, chunk=chunk)
     compare(rows, cols)
-    assert pipe_s.counters == pipe_v.counters
-    assert pipe_s.estimator.counters == pipe_v.estimator.counters
-    assert pipe_s.estimator.pop_events() == events
-    c = pipe_s.counters
+    assert pipe_s.state.counters == pipe_v.state.counters
+    assert pipe_s.state.estimator.counters == pipe_v.state.estimator.counters
+    assert pipe_s.state.estimator.pop_events() == events
+    c = pipe_s.state.counters
     assert c.stale_reference > 0 and c.bad_state == 1
     assert any(e.kind == "raised" for e in events)
 
@@ -177,11 +177,12 @@ def test_a_full_weight_matrix_gives_the_same_bits_on_both_paths(form):
     msgs = scenario()
     pipe_s, rows = run_streaming(msgs, cfg=cfg)
     pipe_v, cols, events = run_vectorised(msgs, cfg=cfg, chunk=700)
-    assert pipe_s.perturbation.matrix is not None
+    assert pipe_s.params.perturbation.matrix is not None
     np.testing.assert_array_equal([r.t for r in rows], cols["t"])
     compare(rows, cols)  # within the paths' stated tolerance (the attitude error's rounding)
-    assert pipe_s.counters == pipe_v.counters
-    assert pipe_s.estimator.pop_events() == events and any(e.kind == "raised" for e in events)
+    assert pipe_s.state.counters == pipe_v.state.counters
+    assert pipe_s.state.estimator.pop_events() == events
+    assert any(e.kind == "raised" for e in events)
 
 
 def test_a_diagonal_matrix_is_the_per_element_weights_to_the_bit():
@@ -201,8 +202,8 @@ def test_late_states_are_dropped_and_counted_the_window_goes_on(late):
     pipe_s, rows = run_streaming(msgs)
     pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
     compare(rows, cols)
-    assert pipe_s.estimator.counters == pipe_v.estimator.counters
-    c, c0 = pipe_s.estimator.counters, clean_s.estimator.counters
+    assert pipe_s.state.estimator.counters == pipe_v.state.estimator.counters
+    c, c0 = pipe_s.state.estimator.counters, clean_s.state.estimator.counters
     n_late = c.late_t
     assert n_late > 0 and c.time_backwards == 0
     # each late state costs itself only (those in an outage were never compared)
@@ -211,7 +212,7 @@ def test_late_states_are_dropped_and_counted_the_window_goes_on(late):
     assert n_valid >= sum(r.valid for r in clean_rows) - 3 * n_late
     # the node's clock gives the same rule
     node, _ = run_streaming(msgs, clock=Clock.RECEIVE)
-    assert node.estimator.counters.late_t == n_late
+    assert node.state.estimator.counters.late_t == n_late
 
 
 def test_a_state_stamped_far_ahead_does_not_hold_the_states_behind_it():
@@ -220,11 +221,11 @@ def test_a_state_stamped_far_ahead_does_not_hold_the_states_behind_it():
     pipe_s, rows = run_streaming(msgs)
     pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
     compare(rows, cols)
-    assert pipe_s.counters == pipe_v.counters
+    assert pipe_s.state.counters == pipe_v.state.counters
     clean, clean_rows = run_streaming(scenario())
     assert len(rows) >= len(clean_rows) - 3  # itself, and the reset it causes
-    assert pipe_s.counters.samples == clean.counters.samples - 1
-    lost, lost0 = (sum(p.counters.unmatched().values()) for p in (pipe_s, clean))
+    assert pipe_s.state.counters.samples == clean.state.counters.samples - 1
+    lost, lost0 = (sum(p.state.counters.unmatched().values()) for p in (pipe_s, clean))
     assert lost == lost0 + 1
 
 
@@ -236,11 +237,11 @@ def test_an_outlier_first_stamp_is_dropped_and_counted_alike_on_both_paths(first
     pipe_s, rows = run_streaming(msgs)
     pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
     compare(rows, cols)
-    assert pipe_s.counters == pipe_v.counters
-    assert pipe_s.estimator.counters == pipe_v.estimator.counters
+    assert pipe_s.state.counters == pipe_v.state.counters
+    assert pipe_s.state.estimator.counters == pipe_v.state.estimator.counters
     clean, clean_rows = run_streaming(scenario())
-    assert pipe_s.counters.samples == clean.counters.samples - 1
-    lost, lost0 = (sum(p.counters.unmatched().values()) + p.estimator.counters.rejected
+    assert pipe_s.state.counters.samples == clean.state.counters.samples - 1
+    lost, lost0 = (sum(p.state.counters.unmatched().values()) + p.state.estimator.counters.rejected
                    for p in (pipe_s, clean))
     assert lost == lost0 + 1
     assert rows[0].t == pytest.approx(10.024, abs=1e-9)  # the second state's stamp
@@ -251,8 +252,8 @@ def test_reference_loop_takes_streaming_rules_too():
     pipe_s, rows = run_streaming(msgs)
     pipe_v, cols, _ = run_vectorised(msgs, chunk=500)
     compare(rows, cols)
-    assert pipe_s.counters == pipe_v.counters
-    assert pipe_s.counters.reference_backwards >= 1
+    assert pipe_s.state.counters == pipe_v.state.counters
+    assert pipe_s.state.counters.reference_backwards >= 1
 
 
 def test_interpolation_is_exact_on_a_linear_reference():
@@ -277,11 +278,11 @@ def test_interpolation_is_exact_on_a_linear_reference():
     assert pipe.on_state(TS.deserialize_cdr(ENC.encode(t, (0, 0, 0), (0, 0, 0, 1), (0, 0, 0),
                                                        (0, 0, 0)), "nav_msgs/msg/Odometry"),
                          t) == ()
-    assert len(pipe.held) == 1
-    assert pipe.tick(t + pipe.wait_s) == () and len(pipe.held) == 1  # not yet
-    assert pipe.tick(t + pipe.wait_s + 1e-6) == ()
-    assert len(pipe.held) == 0
-    assert pipe.counters.stale_reference == 1 and pipe.counters.wait_expired == 1
+    assert len(pipe.state.held) == 1
+    assert pipe.tick(t + pipe.params.wait_s) == () and len(pipe.state.held) == 1  # not yet
+    assert pipe.tick(t + pipe.params.wait_s + 1e-6) == ()
+    assert len(pipe.state.held) == 0
+    assert pipe.state.counters.stale_reference == 1 and pipe.state.counters.wait_expired == 1
 
 
 def test_status_levels_and_indicator_vector():
@@ -334,7 +335,7 @@ def test_status_levels_and_indicator_vector():
     v = indicator_vector(high)
     assert len(v) == len(INDICATOR_LABELS) and v[0] == 1.0 and v[4] == 0.04
     assert v[-3:] == [0.0, 0.0, 1.0]
-    assert pipe.warnings == []
+    assert pipe.params.warnings == ()
 
 
 
@@ -351,7 +352,7 @@ def test_diagnostics_and_the_summary_read_one_frozen_record_of_the_pipeline():
     fig = pipe.figures()
     with pytest.raises(dataclasses.FrozenInstanceError):
         fig.alarm = False
-    assert fig.alarm == pipe.estimator.alarm and fig.pipeline["n_state"] == 3000
+    assert fig.alarm == pipe.state.estimator.alarm and fig.pipeline["n_state"] == 3000
     quiet = InputFigures(0.1, 0, 0, 0, 0)
     vals = diagnostic_values(DiagnosticsReport(OK, "nominal", rows[-1], fig,
                                                {"state": quiet, "reference": quiet}, 0.25,
@@ -362,7 +363,7 @@ def test_diagnostics_and_the_summary_read_one_frozen_record_of_the_pipeline():
         k: str(v) for k, v in fig.estimator.items()}
     assert vals["alarm"] == str(fig.alarm).lower() and vals["input.busy_fraction"] == "0.250"
     assert vals["association.held_now"] == "0" and vals["association.wait_s"] == f"{fig.wait_s:g}"
-    assert "pipeline.phase_changes" not in vals and "alignment" not in vals
+    assert "pipeline.state.phase_changes" not in vals and "alignment" not in vals
     summary = build_summary(Path("x.mcap"), pipe, Stats(), {}, {})
     assert summary["n_state"] == fig.pipeline["n_state"] and "bag" not in summary
     assert {k: summary["n_rejected"][k] for k in fig.unmatched} == fig.unmatched
@@ -519,19 +520,20 @@ def test_following_the_state_through_process_arrays_visits_no_file_twice():
 
     def vectorised():
         pipe = MonitorPipeline(MonitorConfig(), clock=Clock.STAMP)
-        pipe.frames_table.code("map")
-        process_arrays(pipe, fa(200, off=0.01, seq0=1), fa(200))
-        res, _ = process_arrays(pipe, fa(50, 20.0, 0.01, 401), fa(50, 20.0, 0.0, 400),
-                                phase=[(450, b"a"), (460, b"b")], final=True)
-        assert pipe.counters.samples == 250 and pipe.phase_changes == 1
+        pipe.state.frames_table.code("map")
+        process_arrays(pipe.state, pipe.params, fa(200, off=0.01, seq0=1), fa(200))
+        process_arrays(pipe.state, pipe.params, fa(50, 20.0, 0.01, 401),
+                       fa(50, 20.0, 0.0, 400), phase=[(450, b"a"), (460, b"b")], final=True)
+        assert pipe.state.counters.samples == 250 and pipe.state.phase_changes == 1
 
     def fallback():
         pipe = MonitorPipeline(MonitorConfig(), clock=Clock.STAMP)
-        pipe.frames_table.code("map")
+        pipe.state.frames_table.code("map")
         ref = fa(100)
         ref.t[50:] -= 3.0  # references out of stamp order: the streaming path
-        process_arrays(pipe, fa(100, off=0.01, seq0=1), ref, phase=[(30, b"a")], final=True)
-        assert pipe.counters.samples > 0
+        process_arrays(pipe.state, pipe.params, fa(100, off=0.01, seq0=1), ref,
+                       phase=[(30, b"a")], final=True)
+        assert pipe.state.counters.samples > 0
 
     for run in (vectorised, fallback):
         stacks = package_stacks(run)

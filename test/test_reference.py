@@ -173,8 +173,8 @@ RULES = ("no_reference", "invalid_reference", "stale_reference", "beyond_extrapo
 def test_reference_rules_node_path_equals_replay_path(msgs, chunk):
     pipe_s, rows = run_streaming(msgs, CFG)
     pipe_v, cols, events = run_vectorised(msgs, CFG, chunk=chunk)
-    assert pipe_s.counters == pipe_v.counters
-    c = pipe_s.counters
+    assert pipe_s.state.counters == pipe_v.state.counters
+    c = pipe_s.state.counters
     note(str(c.as_dict()))
     for name in RULES:
         SEEN[name] += bool(getattr(c, name))

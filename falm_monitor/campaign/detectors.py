@@ -106,7 +106,7 @@ class Detector:
 
 def _falm_rises(run: RunData, config: MonitorConfig, kind: Transition) -> np.ndarray:
     pipe = MonitorPipeline(config)
-    res = estimate(pipe, run.p, run.phase)
+    res = estimate(pipe.state, pipe.params, run.p, run.phase)
     if res is None:
         return np.zeros(0)
     return np.array([e.t for e in res.events if e.kind == kind])
@@ -228,7 +228,7 @@ class FalmWarning(Detector):
     def alarms(self, run: RunData, threshold: float) -> np.ndarray:
         cfg = run.config.with_values(warning_sigma=float(threshold))
         pipe = MonitorPipeline(cfg)
-        res = estimate(pipe, run.p, run.phase)
+        res = estimate(pipe.state, pipe.params, run.p, run.phase)
         if res is None:
             return np.zeros(0)
         level = res["level"][res["accepted"]]

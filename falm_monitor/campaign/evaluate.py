@@ -62,7 +62,7 @@ def telemetry_arrays(tel: Telemetry, pipe: MonitorPipeline
     seq = np.empty(len(ns), dtype=np.int64)
     seq[order] = np.arange(len(ns))
     stamps = _stamps(t)
-    moon, lander = pipe.frames_table.code("moon"), pipe.frames_table.code("lander")
+    moon, lander = pipe.state.frames_table.code("moon"), pipe.state.frames_table.code("lander")
 
     def role(pos, vel, rows):
         return FieldArrays(seq[rows], stamps, np.ones(n, dtype=bool), pos=pos,
@@ -99,10 +99,10 @@ def run_data(tel: Telemetry, config) -> RunData:
     """Run one telemetry through a fresh pipeline (the replay's vectorised path)."""
     pipe = MonitorPipeline(config, clock=Clock.STAMP)
     state, ref, phase = telemetry_arrays(tel, pipe)
-    p = perturbations(pipe, state, ref, final=True)
+    p = perturbations(pipe.state, pipe.params, state, ref, final=True)
     if p is None:  # the simulated references are in stamp order: never
         raise RuntimeError("the simulated telemetry took the streaming path")
-    res = estimate(pipe, p, phase)
+    res = estimate(pipe.state, pipe.params, p, phase)
     if res is None:
         raise RuntimeError(f"{tel.name}: no sample")
     return RunData(p, phase, res, config, model_arrays(tel, p.idx))
@@ -185,7 +185,8 @@ def _warning_counts(scenarios, config) -> np.ndarray:
         eligible = res["valid"][acc] & (res["log_norm"][acc] > np.log(est.warning_floor))
         total += nominal.warning_counts(res["t"][acc], z, eligible, nominal.SIGMAS, est.hold_s,
                                         est.warning_clear_s)
-        other = estimate(MonitorPipeline(off), r.p, r.phase)
+        fresh = MonitorPipeline(off)
+        other = estimate(fresh.state, fresh.params, r.p, r.phase)
         if other is not None:
             up = np.diff(np.concatenate([[0], other["level"][other["accepted"]] >= 1]).astype(
                 np.int8))

@@ -19,18 +19,18 @@ from ..adapters import FrameTable
 from ..adapters.fields import Fields
 from .association import Clock, deadline, release_positions
 from .conversion import NO_FIX, FieldArrays, TfArrays, convert_batch
-from .pipeline import MonitorPipeline, PipelineCounters
+from .pipeline_state import PipelineCounters, PipelineParams, PipelineState
 from .reference import MAX_REFERENCES, Loc, interpolate_batch, locate_batch
 
 _BEFORE, _AFTER, _STALE, _BEYOND, _NONE = (Loc.BEFORE, Loc.AFTER, Loc.STALE, Loc.BEYOND,
                                           Loc.NONE)
 
 
-def _feed_tf(pipe: MonitorPipeline, tf: TfArrays | None) -> None:
+def _feed_tf(ps: PipelineState, pp: PipelineParams, tf: TfArrays | None) -> None:
     if tf is None:
         return
     for k in range(len(tf.seq)):
-        pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]), tuple(tf.trans[k].tolist()),
+        ps.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]), tuple(tf.trans[k].tolist()),
                     tuple(tf.quat[k].tolist()), bool(tf.static[k]), int(tf.seq[k]),
                     prune=False)
 
@@ -80,7 +80,8 @@ class Matched:
     recv: np.ndarray
 
 
-def _deadlines(pipe: MonitorPipeline, due: np.ndarray, t: np.ndarray, arrival: np.ndarray,
+def _deadlines(ps: PipelineState, pp: PipelineParams,
+               due: np.ndarray, t: np.ndarray, arrival: np.ndarray,
                seg_a: np.ndarray, T: np.ndarray, ref_seq: np.ndarray, H: int, n_h: int) -> None:
     """Set the chunk's states' deadlines in ``due``; the carried ones keep theirs.
 
@@ -93,17 +94,17 @@ def _deadlines(pipe: MonitorPipeline, due: np.ndarray, t: np.ndarray, arrival: n
     m_a = H + np.searchsorted(ref_seq, a, side="left")  # references that had arrived
     have = m_a > seg_a[n_h:]
     newest = np.where(have, T[np.maximum(m_a - 1, 0)] if len(T) else -np.inf, -np.inf)
-    due[n_h:] = deadline(Clock.STAMP, t[n_h:], None, pipe.wait_s, newest, pipe.lead_s)
+    due[n_h:] = deadline(Clock.STAMP, t[n_h:], None, pp.wait_s, newest, pp.lead_s)
 
 
-def _queue(pipe: MonitorPipeline, st_g: FieldArrays, keys) -> tuple:
+def _queue(ps: PipelineState, pp: PipelineParams, st_g: FieldArrays, keys) -> tuple:
     """Return the association queue of a chunk: the states held over, then the chunk's.
 
     Returns (stamps, arrival positions, deadlines, receive times, field arrays,
     frame codes, chunk index, number carried); the chunk's deadlines are NaN
     here, set by :func:`_deadlines` once the references are known.
     """
-    held = list(pipe.held.queue)
+    held = list(ps.held.queue)
     n_h = len(held)
     t = st_g.t
     arrival = st_g.seq + 1  # a state is in the queue from the position after it
@@ -114,7 +115,7 @@ def _queue(pipe: MonitorPipeline, st_g: FieldArrays, keys) -> tuple:
     idx = np.arange(len(t), dtype=np.intp)
     if not n_h:
         return t, arrival, due, recv, fields, frame, idx, 0
-    names = pipe.frames_table
+    names = ps.frames_table
     ht = np.array([f.t for f, _, _ in held])
     fields = {k: np.concatenate([np.array([getattr(f, k) for f, _, _ in held],
                                           dtype=float).reshape(n_h, -1), v])
@@ -144,12 +145,12 @@ def _segment_start(pos: np.ndarray, bad_seq: np.ndarray, ref_seq: np.ndarray, H:
     return start, k_bad
 
 
-def _trim_cuts(pipe: MonitorPipeline, T: np.ndarray, H: int, rf_g: FieldArrays,
+def _trim_cuts(ps: PipelineState, pp: PipelineParams, T: np.ndarray, H: int, rf_g: FieldArrays,
                st_g: FieldArrays) -> np.ndarray:
     """Return the running trim stamp after each of the chunk's references (trim_cut)."""
     if not len(rf_g):
         return np.zeros(0)
-    t_prev = pipe.t_state
+    t_prev = ps.t_state
     if len(st_g):
         cm = np.maximum(np.maximum.accumulate(st_g.t), t_prev)
         k = np.searchsorted(st_g.seq, rf_g.seq, side="left") - 1
@@ -158,12 +159,12 @@ def _trim_cuts(pipe: MonitorPipeline, T: np.ndarray, H: int, rf_g: FieldArrays,
         s_t = np.full(len(rf_g), t_prev)
     tr = T[H:]
     # reference.trim_cut on arrays: none drops out before the first state
-    cut = np.where(s_t > tr, tr, s_t) - pipe.config.reference_buffer_s
+    cut = np.where(s_t > tr, tr, s_t) - pp.config.reference_buffer_s
     cut[s_t == -np.inf] = -np.inf
     return np.maximum.accumulate(cut)
 
 
-def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
+def match_arrays(ps: PipelineState, pp: PipelineParams, state: FieldArrays, ref: FieldArrays,
                  tf: TfArrays | None = None, final: bool = False) -> Matched | None:
     """Run the vectorised path up to dX: each released state and its reference, one frame.
 
@@ -172,13 +173,13 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     (decided when ``final``); or None when this chunk must take the streaming
     path instead (the caller then does; nothing was counted).
     """
-    c = pipe.counters
-    buf = pipe.references
-    if (pipe.clock is not Clock.STAMP or pipe.aligner is not None and not pipe.aligner.ready):
+    c = ps.counters
+    buf = ps.references
+    if (pp.clock is not Clock.STAMP or ps.aligner is not None and not ps.aligner.ready):
         return None
-    st_g, st_idx, st_why = convert_batch(state, pipe.specs["state"], pipe.enu, pipe.frames_table)
-    rf_g, rf_idx, rf_why = convert_batch(ref, pipe.specs["reference"], pipe.enu,
-                                         pipe.frames_table)
+    st_g, st_idx, st_why = convert_batch(state, pp.specs["state"], ps.enu, ps.frames_table)
+    rf_g, rf_idx, rf_why = convert_batch(ref, pp.specs["reference"], ps.enu,
+                                         ps.frames_table)
     tr = rf_g.t
     carried = list(buf.rows)
     monotone = len(tr) < 2 or bool(np.all(tr[1:] > tr[:-1]))
@@ -186,8 +187,8 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
         monotone = False
     if not monotone:
         return None
-    _claim_enu(pipe, state, ref)
-    _feed_tf(pipe, tf)
+    _claim_enu(ps, pp, state, ref)
+    _feed_tf(ps, pp, tf)
     c.n_state += len(state)
     c.n_reference += len(ref)
     _count_reasons(c, "state", st_why)
@@ -196,17 +197,17 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     was_broken = buf.broken  # before this chunk (the buffer is carried on below)
     floor0 = buf.floor_t
     # the association (falm_monitor.core.association): where each queued state is released
-    qt, arrival, due, recv, qf, qframe, qidx, n_h = _queue(pipe, st_g, keys)
+    qt, arrival, due, recv, qf, qframe, qidx, n_h = _queue(ps, pp, st_g, keys)
     seg_a, _ = _segment_start(arrival, bad_seq, rf_g.seq, H)
-    _deadlines(pipe, due, qt, arrival, seg_a, T, rf_g.seq, H, n_h)
+    _deadlines(ps, pp, due, qt, arrival, seg_a, T, rf_g.seq, H, n_h)
     pos, held = release_positions(qt, arrival, due, T, rf_g.seq, H, bad_seq, seg_a, final)
     c.held += int(held[n_h:].sum())
-    cuts = _trim_cuts(pipe, T, H, rf_g, st_g)
+    cuts = _trim_cuts(ps, pp, T, H, rf_g, st_g)
     if len(st_g):
-        pipe.saw_state(float(st_g.t.max()))
+        ps.t_state = max(ps.t_state, float(st_g.t.max()))
     dec = np.flatnonzero(pos >= 0)
-    _hold_rest(pipe, np.flatnonzero(pos < 0), qt, recv, due, qf, qframe, keys)
-    _carry_references(pipe, T, R, rf_g, bad_seq, H, keys, cuts)
+    _hold_rest(ps, pp, np.flatnonzero(pos < 0), qt, recv, due, qf, qframe, keys)
+    _carry_references(ps, pp, T, R, rf_g, bad_seq, H, keys, cuts)
     empty = Matched({}, {}, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64),
                     np.zeros(0))
     if not len(dec):
@@ -221,8 +222,8 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
         lo_trim[new] = np.searchsorted(T, cuts[m[new] - 1 - H], side="left")
     lo_trim = np.maximum(lo_trim, m - MAX_REFERENCES)
     lo = np.maximum(seg, np.minimum(lo_trim, np.maximum(m - 1, 0)))
-    loc, j0, j1, u = locate_batch(T, lo, m, ts, pipe.config.reference_timeout_s,
-                                  pipe.config.max_extrapolation_s)
+    loc, j0, j1, u = locate_batch(T, lo, m, ts, pp.config.reference_timeout_s,
+                                  pp.config.max_extrapolation_s)
     # never back across a rejected reference (reference.py): older than its history's start
     fresh = (k_bad >= 0) | (was_broken and not H)
     floor = np.where(fresh, T[np.minimum(seg, len(T) - 1)] if len(T) else np.inf, floor0)
@@ -240,56 +241,58 @@ def match_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     use = np.flatnonzero(loc < _STALE)
     if not len(use):
         return empty
-    rf_at = interpolate_batch(R, j0[use], j1[use], u[use], pipe.want)
+    rf_at = interpolate_batch(R, j0[use], j1[use], u[use], pp.want)
     rf_at["t"] = ts[use]
-    rf_at["frame"] = _frame_codes(rf_g.frame, j1[use] - H, carried, pipe.frames_table)
+    rf_at["frame"] = _frame_codes(rf_g.frame, j1[use] - H, carried, ps.frames_table)
     d_use = dec[use]
     st = {k: v[d_use] for k, v in qf.items()}
     if qframe is not None:
         st["frame"] = qframe[d_use]
     st["t"] = ts[use]
-    if not pipe.alignment.identity:
-        st["pos"], st["vel"], st["quat"] = pipe.alignment.apply_batch(
+    if not ps.alignment.identity:
+        st["pos"], st["vel"], st["quat"] = ps.alignment.apply_batch(
             st.get("pos"), st.get("vel"), st.get("quat"))
         st = {k: v for k, v in st.items() if v is not None}
     lu = loc[use]
     extrap = (lu == _BEFORE) | ((lu == _AFTER) & (ts[use] > newest[use]))
-    ok, why = pipe.frames.express_batch(st, rf_at, p[use], pipe.frames_table.names)
+    ok, why = ps.frames.express_batch(st, rf_at, p[use], ps.frames_table.names)
     for name, n in why.items():
         setattr(c, name, getattr(c, name) + n)
     c.extrapolated += int((extrap & ok).sum())
     c.interpolated += int((~extrap & ok).sum())
     sel = np.flatnonzero(ok)
-    pipe.tf.prune()
+    ps.tf.prune()
     st = {k: v[sel] for k, v in st.items()}
     rf_at = {k: v[sel] for k, v in rf_at.items()}
     rows = d_use[sel]
     return Matched(st, rf_at, qidx[rows], p[use][sel], recv[rows])
 
 
-def _hold_rest(pipe: MonitorPipeline, rest: np.ndarray, qt, recv, due, qf: dict, qframe,
+def _hold_rest(ps: PipelineState, pp: PipelineParams,
+               rest: np.ndarray, qt, recv, due, qf: dict, qframe,
                keys) -> None:
     """Leave the states still held in the pipeline's queue (as the streaming path would)."""
-    names = pipe.frames_table.names
+    names = ps.frames_table.names
     entries = []
     for r in rest.tolist():
         code = int(qframe[r]) if qframe is not None else -1
         f = Fields(float(qt[r]), *(None if k not in qf else tuple(qf[k][r].tolist())
                                    for k in keys), frame=names[code] if code >= 0 else "")
         entries.append((f, float(recv[r]), float(due[r])))
-    pipe.held.carry(entries)
+    ps.held.carry(entries)
 
 
-def _claim_enu(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays) -> None:
+def _claim_enu(ps: PipelineState, pp: PipelineParams,
+               state: FieldArrays, ref: FieldArrays) -> None:
     """Claim the ENU origin: the first valid fix of either NavSatFix topic, in order."""
     cands = []
     for fa, role in ((state, "state"), (ref, "reference")):
-        if pipe.specs[role].navsat and len(fa):
-            t = fa.t if pipe.specs[role].use_header else fa.recv
+        if pp.specs[role].navsat and len(fa):
+            t = fa.t if pp.specs[role].use_header else fa.recv
             good = np.flatnonzero(fa.ok & (fa.status != NO_FIX) & np.isfinite(t)
                                   & np.isfinite(fa.pos).all(axis=1))
             cands.append((fa.seq[good], fa.pos[good]))
-    pipe.enu.claim_first(cands)
+    ps.enu.claim_first(cands)
 
 
 def _count_reasons(c: PipelineCounters, role: str, why: Counter) -> None:
@@ -321,10 +324,11 @@ def _frame_codes(new_frames, rows: np.ndarray, carried: list[Fields], table: Fra
     return out
 
 
-def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: FieldArrays,
+def _carry_references(ps: PipelineState, pp: PipelineParams,
+                      T: np.ndarray, R: dict, rf_g: FieldArrays,
                       bad_seq: np.ndarray, H: int, keys, cuts: np.ndarray) -> None:
     """Leave the reference buffer as the streaming path would after this chunk."""
-    buf = pipe.references
+    buf = ps.references
     last_good = int(rf_g.seq[-1]) if len(rf_g.seq) else -1
     last_bad = int(bad_seq[-1]) if len(bad_seq) else -1
     if last_bad > last_good or (last_bad >= 0 and not len(T)):
@@ -336,7 +340,7 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
     lo = max(int(np.searchsorted(T, cuts[-1], side="left")), len(T) - MAX_REFERENCES, start)
     # the history after a rejection starts at T[start]
     floor = float(T[start]) if last_bad >= 0 or buf.broken else None
-    names = pipe.frames_table.names
+    names = ps.frames_table.names
     carried = list(buf.rows)
     rows = []
     for r in range(lo, len(T)):
@@ -348,8 +352,8 @@ def _carry_references(pipe: MonitorPipeline, T: np.ndarray, R: dict, rf_g: Field
         rows.append(Fields(float(T[r]), *(None if k not in R else tuple(R[k][r].tolist())
                                           for k in keys), frame=fr))
     buf.carry(rows, floor)
-    if pipe.clock is Clock.STAMP:
-        pipe.clock_at(float(T[-1]))
+    if pp.clock is Clock.STAMP:
+        ps.now = float(T[-1])
 
 
 __all__ = ["Matched", "match_arrays"]

@@ -22,11 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators
+from . import pipeline as streaming
 from .conversion import FieldArrays, TfArrays, convert
 from .matching import Matched, match_arrays
-from .pipeline import (
-    MonitorPipeline,
-)
+from .pipeline_state import PipelineParams, PipelineState
 
 
 @dataclass
@@ -48,7 +47,7 @@ class Perturbations:
     recv: np.ndarray
 
 
-def perturbations(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
+def perturbations(ps: PipelineState, pp: PipelineParams, state: FieldArrays, ref: FieldArrays,
                   tf: TfArrays | None = None, final: bool = False) -> Perturbations | None:
     """Run a chunk up to dX with the vectorised path (counters updated).
 
@@ -57,21 +56,21 @@ def perturbations(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     out of stamp order, the node's online alignment still fitting, the receive
     clock): nothing has been counted then.
     """
-    m = match_arrays(pipe, state, ref, tf, final)
+    m = match_arrays(ps, pp, state, ref, tf, final)
     if m is None:
         return None
     if not len(m.idx):
         z = np.zeros(0)
-        return Perturbations(z, np.zeros((0, pipe.perturbation.dim)), None,
+        return Perturbations(z, np.zeros((0, pp.perturbation.dim)), None,
                              np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int64), z)
     st, rf = m.state, m.reference
-    dx = pipe.perturbation.vectors(st, rf)
+    dx = pp.perturbation.vectors(st, rf)
     speed = np.sqrt(np.einsum("ij,ij->i", rf["vel"], rf["vel"])) if "vel" in rf else None
-    pipe.counters.samples += len(m.idx)
+    ps.counters.samples += len(m.idx)
     return Perturbations(st["t"], dx, speed, m.idx, m.pos, m.recv)
 
 
-def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
+def estimate(ps: PipelineState, pp: PipelineParams, p: Perturbations, phase: list | None = None
              ) -> BatchResult | None:
     """Run the estimator over a chunk's perturbations, phase changes in their places.
 
@@ -81,9 +80,9 @@ def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
     """
     if not len(p.idx):
         for _, payload in phase or ():
-            pipe.on_phase(payload)
+            streaming.on_phase(ps, pp, payload)
         return None
-    est = pipe.estimator
+    est = ps.estimator
     if not phase:
         return est.update_batch(p.t, p.dx, p.speed)
     parts, a = [], 0
@@ -93,17 +92,17 @@ def estimate(pipe: MonitorPipeline, p: Perturbations, phase: list | None = None
             parts.append(est.update_batch(p.t[a:b], p.dx[a:b],
                                           None if p.speed is None else p.speed[a:b]))
         a = b
-        pipe.on_phase(payload)
+        streaming.on_phase(ps, pp, payload)
     if a < len(p.idx) or not parts:
         parts.append(est.update_batch(p.t[a:], p.dx[a:],
                                       None if p.speed is None else p.speed[a:]))
     return _join(parts)
 
 
-def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
+def process_arrays(ps: PipelineState, pp: PipelineParams, state: FieldArrays, ref: FieldArrays,
                    tf: TfArrays | None = None, phase: list | None = None, final: bool = False
                    ) -> tuple[BatchResult | None, np.ndarray]:
-    """Run one chunk of messages through ``pipe`` with the vectorised path.
+    """Run one chunk of messages through the pipeline ``ps``/``pp`` with the vectorised path.
 
     :func:`perturbations` then :func:`estimate`. Returns the estimator's batch
     result over the samples this chunk released and the receive time (s) of the
@@ -114,10 +113,10 @@ def process_arrays(pipe: MonitorPipeline, state: FieldArrays, ref: FieldArrays,
     of stamp order (a bag loop), the node's online alignment and the receive
     clock take the streaming path for the chunk: same rules, just slower.
     """
-    p = perturbations(pipe, state, ref, tf, final)
+    p = perturbations(ps, pp, state, ref, tf, final)
     if p is None:
-        return _process_streaming(pipe, state, ref, tf, phase, final)
-    return estimate(pipe, p, phase), p.recv
+        return _process_streaming(ps, pp, state, ref, tf, phase, final)
+    return estimate(ps, pp, p, phase), p.recv
 
 
 def _join(parts: list[BatchResult]) -> BatchResult:
@@ -125,11 +124,11 @@ def _join(parts: list[BatchResult]) -> BatchResult:
     return BatchResult(cols, [e for p in parts for e in p.events], parts[-1].counters)
 
 
-def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
+def _process_streaming(ps: PipelineState, pp: PipelineParams, st: FieldArrays, ref: FieldArrays,
                        tf: TfArrays | None, phase: list | None = None, final: bool = False
                        ) -> tuple[BatchResult | None, np.ndarray]:
     """Fallback of :func:`process_arrays`: interleave by arrival order, one at a time."""
-    names = pipe.frames_table.names
+    names = ps.frames_table.names
     events = []
     for k in range(len(st)):
         events.append((int(st.seq[k]), 0, k))
@@ -142,14 +141,14 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
         events.append((int(p_seq), 3, k))
     events.sort()
     rows: list[Indicators] = []
-    c = pipe.counters
-    with pipe.receive_times() as recvs:  # the receive time of each released sample
+    c = ps.counters
+    with streaming.receive_times(ps) as recvs:  # the receive time of each released sample
         for _, kind, k in events:
             if kind == 3:
-                pipe.on_phase(phase[k][1])
+                streaming.on_phase(ps, pp, phase[k][1])
                 continue
             if kind == 2:
-                pipe.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
+                ps.tf.add(tf.parent[k], tf.child[k], float(tf.t[k]),
                             tuple(tf.trans[k].tolist()), tuple(tf.quat[k].tolist()),
                             bool(tf.static[k]), int(tf.seq[k]))
                 continue
@@ -159,22 +158,22 @@ def _process_streaming(pipe: MonitorPipeline, st: FieldArrays, ref: FieldArrays,
             if not fa.ok[k]:
                 f, reason = None, "malformed"
             else:
-                f, reason = convert(f, recv, pipe.specs[role], pipe.enu)
+                f, reason = convert(f, recv, pp.specs[role], ps.enu)
             if kind == 1:
                 c.n_reference += 1
-                rows += pipe.add_reference(f, reason, recv)
+                rows += streaming.add_reference(ps, pp, f, reason, recv)
                 continue
             c.n_state += 1
-            rows += pipe.add_state(f, reason, recv)
+            rows += streaming.add_state(ps, pp, f, reason, recv)
         if final:
-            rows += pipe.flush()
+            rows += streaming.flush(ps, pp)
     if not rows:
         return None, np.zeros(0)
     cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}
     for name in INDICATOR_NAMES:
         cols[name] = np.array([getattr(r, name) for r in rows],
                               dtype=bool if name in FLAG_NAMES else float)
-    res = BatchResult(cols, pipe.estimator.pop_events(), pipe.estimator.counters.copy())
+    res = BatchResult(cols, ps.estimator.pop_events(), ps.estimator.counters.copy())
     return res, np.array(recvs)
 
 

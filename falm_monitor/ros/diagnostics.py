@@ -57,7 +57,7 @@ class DiagnosticsMixin:
             return
         now = self._now_s()
         pipe = self.pipeline
-        if pipe.held.queue:  # inputs silent: the held states whose wait ran out
+        if pipe.state.held.queue:  # inputs silent: the held states whose wait ran out
             self._emit(pipe.tick(now))
         wall = time.perf_counter()
         ages = {k: None if v is None else wall - v for k, v in self._last_rx.items()}
@@ -65,8 +65,8 @@ class DiagnosticsMixin:
                         wall - (self._last_sample_rx if self._last_sample_rx is not None
                                 else self._started))
         dropped = {k: self._rates[k].dropped for k in self._rates}
-        reason = ("no_tf2_msgs" if self._no_tf2 and pipe.last_reason in
-                  ("frame_mismatch", "no_transform") else pipe.last_reason)
+        reason = ("no_tf2_msgs" if self._no_tf2 and pipe.state.last_reason in
+                  ("frame_mismatch", "no_transform") else pipe.state.last_reason)
         lost = {}
         for role, rate in self._rates.items():  # this period's share of messages lost
             # by the stamps' gaps (a queue overflowed here) or by the middleware's own
@@ -77,8 +77,9 @@ class DiagnosticsMixin:
             self._rate_marks[role] = (rate.received, rate.dropped, m)
         busy = self._busy_s / max(wall - self._busy_since, 1e-9)
         self._busy_s, self._busy_since = 0.0, wall
-        st = monitor_status(self.config, self._last, pipe.estimator.alarm, ages["state"],
-                            ages["reference"], reason, pipe.aligner, since_sample, lost, busy)
+        st = monitor_status(self.config, self._last, pipe.state.estimator.alarm, ages["state"],
+                            ages["reference"], reason, pipe.state.aligner, since_sample, lost,
+                            busy)
         fig = pipe.figures()  # the counters are totals since start, a parameter change kept
         totals = sum_counts(self._carried, self._counts(pipe))
         report = DiagnosticsReport(

@@ -129,8 +129,8 @@ class _Monitor(DiagnosticsMixin, NodeParameters):
 
     @staticmethod
     def _counts(pipe: MonitorPipeline) -> dict:
-        return {"pipeline": pipe.counters.as_dict(),
-                "estimator": pipe.estimator.counters.as_dict()}
+        return {"pipeline": pipe.state.counters.as_dict(),
+                "estimator": pipe.state.estimator.counters.as_dict()}
 
     def _make_pipeline(self, cfg: MonitorConfig) -> MonitorPipeline:
         header = False
@@ -229,7 +229,7 @@ class _Monitor(DiagnosticsMixin, NodeParameters):
         (and give the same indicators on a bag), with no listener thread here
         (:class:`~.tf_listener.TfListener`).
         """
-        if self._tf_listener is not None or not self.pipeline.frames.active or self._no_tf2:
+        if self._tf_listener is not None or not self.pipeline.state.frames.active or self._no_tf2:
             return
         try:
             TFMessage = msg_class("tf2_msgs/msg/TFMessage")  # a class
@@ -255,12 +255,12 @@ class _Monitor(DiagnosticsMixin, NodeParameters):
             self._jump = None
 
     def _announce(self) -> None:
-        for w in self.pipeline.warnings:
+        for w in self.pipeline.params.warnings:
             self.get_logger().warning(w)  # once, at start: e.g. no header on a topic
         self.get_logger().info(
             f"monitoring {self.resolve_topic_name(self.config.state_topic)} against "
             f"{self.resolve_topic_name(self.config.reference_topic)}: "
-            f"dX = {self.pipeline.perturbation.labels}")
+            f"dX = {self.pipeline.params.perturbation.labels}")
 
     # -- callbacks --------------------------------------------------------------------
     def _now_s(self) -> float:
@@ -290,7 +290,7 @@ class _Monitor(DiagnosticsMixin, NodeParameters):
         self._last_rx["reference"] = t0
         pipe = self.pipeline
         released = pipe.on_reference_raw(raw, now)  # held states the reference passed
-        self._rates["reference"].add(pipe.last_stamp["reference"])
+        self._rates["reference"].add(pipe.state.last_stamp["reference"])
         if released:
             self._emit(released)
         self._busy_s += time.perf_counter() - t0
@@ -303,13 +303,15 @@ class _Monitor(DiagnosticsMixin, NodeParameters):
         self._last_rx["state"] = t0
         pipe = self.pipeline
         released = pipe.on_state_raw(raw, now)
-        self._rates["state"].add(pipe.last_stamp["state"])
-        if pipe.aligner is not None and pipe.aligner.ready and not self._aligned_logged:
+        self._rates["state"].add(pipe.state.last_stamp["state"])
+        aligner = pipe.state.aligner
+        if aligner is not None and aligner.ready and not self._aligned_logged:
             self._aligned_logged = True
-            self.get_logger().info(pipe.alignment.describe())
+            self.get_logger().info(pipe.state.alignment.describe())
         if released:
             self._emit(released)
-        elif pipe.last_reason in ("frame_mismatch", "no_transform") and self._tf_listener is None:
+        elif (pipe.state.last_reason in ("frame_mismatch", "no_transform")
+              and self._tf_listener is None):
             self._want_tf()
         self._busy_s += time.perf_counter() - t0
 
@@ -338,7 +340,7 @@ class _Monitor(DiagnosticsMixin, NodeParameters):
         # serialized here (core.status.indicators_cdr): rclpy's conversion of the
         # labelled layout from Python objects costs ~0.4 ms a message, the bytes ~2 us
         self._ind_pub.publish(indicators_cdr(ind))
-        for ev in pipe.estimator.pop_events():
+        for ev in pipe.state.estimator.pop_events():
             text = f"{_EVENT_TEXT.get(ev.kind, ev.kind)} at t={ev.t:.3f} s (cause: {ev.cause})"
             if ev.kind == Transition.RAISED:  # one severity per call site: rclpy requires it
                 self.get_logger().error(text)
@@ -412,7 +414,7 @@ class LifecycleMonitorNode(_Monitor, LifecycleNode):
         ret = super().on_activate(state)  # activates the lifecycle publishers
         self._active = True
         # the latched outputs once, as the plain node does at start
-        alarm = self.pipeline.estimator.alarm
+        alarm = self.pipeline.state.estimator.alarm
         self._published = (alarm, int(self._last.level) if self._last is not None
                            else 2 * alarm)
         self._alarm_pub.publish(Bool(data=self._published[0]))

@@ -273,7 +273,7 @@ def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
         "t_end": s.t_last,
         "time_jumps_back": s.n_jumps,
         "topics": topics,
-        "config": pipe.config.to_flat(),
+        "config": pipe.params.config.to_flat(),
     }
     if fig.tf is not None:
         out["tf"] = fig.tf
