@@ -467,8 +467,8 @@ def fleet() -> None:
     report("fleet on a 2-worker Dask LocalCluster", t_dask, "s")
     report("Dask overhead per task (against half the sequential time)",
            1000 * (t_dask - t_seq / 2) / m, "ms")
-    rss = [o.summary["worker_peak_rss_kb"] / 1024 for o in pool]
-    rss_small = [o.summary["worker_peak_rss_kb"] / 1024 for o in small]
+    rss = [o.summary.worker_peak_rss_kb / 1024 for o in pool]
+    rss_small = [o.summary.worker_peak_rss_kb / 1024 for o in small]
     report("peak memory per pool worker, 50 logs", max(rss_small), "MiB")
     report("  same, 200 logs (flat: no growth with the number of logs)", max(rss), "MiB",
            f"<= {1.1 * max(rss_small):.1f}")

@@ -17,7 +17,7 @@ from .errors import ExitCode, FalmError, Terminated, escaped, terminate
 
 _SUBCOMMANDS: list[tuple[str, str, str]] = [
     # (name, module, help); each module has add_arguments(parser) and run(args) -> int
-    ("replay", "falm_monitor.replay",
+    ("replay", "falm_monitor.replay_cli",
      "replay recorded logs (ROS 2 and ROS 1 bags, PX4 ULog) through the monitor"),
     ("validate-mc", "falm_monitor.validation", "reproduce the paper's Monte Carlo table"),
     ("report", "falm_monitor.report", "telemetry figures and an HTML page of replay outputs"),

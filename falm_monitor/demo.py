@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import load_config
+from .core.result import RunResult
 from .errors import FalmError
 from .options import HelpFormatter
 
@@ -62,23 +63,24 @@ def demo_config_path() -> Path:
     raise FalmError("config/demo.yaml not found; pass --config FILE")
 
 
-def lunar_table(failed: dict, success: dict) -> str:
+def lunar_table(failed: RunResult, success: RunResult) -> str:
     head = (f"{'Metric':<30} {'paper failed':>13} {'ours failed':>12} "
             f"{'paper success':>14} {'ours success':>13}")
     lines = ["Table tab:lunar_metrics (simulated descents; the paper's flight-like telemetry "
              "is not public)", head, "-" * len(head)]
     for key, (label, pf, ps) in PAPER_LUNAR.items():
         ps_txt = PAPER_NOTE.get(key, f"{ps:.4g}")
-        lines.append(f"{label:<30} {pf:>13.4g} {failed[key]:>12.4g} {ps_txt:>14} "
-                     f"{success[key]:>13.4g}")
+        lines.append(f"{label:<30} {pf:>13.4g} {getattr(failed, key):>12.4g} {ps_txt:>14} "
+                     f"{getattr(success, key):>13.4g}")
     return "\n".join(lines)
 
 
-def lunar_table_html(failed: dict, success: dict) -> str:
+def lunar_table_html(failed: RunResult, success: RunResult) -> str:
     """Return the paper-comparison table of :func:`lunar_table`, for the report page."""
     rows = "".join(
-        f"<tr><td>{label}</td><td>{pf:.4g}</td><td>{failed[key]:.4g}</td>"
-        f"<td>{PAPER_NOTE.get(key, format(ps, '.4g'))}</td><td>{success[key]:.4g}</td></tr>"
+        f"<tr><td>{label}</td><td>{pf:.4g}</td><td>{getattr(failed, key):.4g}</td>"
+        f"<td>{PAPER_NOTE.get(key, format(ps, '.4g'))}</td>"
+        f"<td>{getattr(success, key):.4g}</td></tr>"
         for key, (label, pf, ps) in PAPER_LUNAR.items())
     return ("<h2>Table tab:lunar_metrics</h2><p>The paper's values beside ours (simulated "
             "descents; the paper's flight-like telemetry is not public: the same kind of "
@@ -95,15 +97,15 @@ class Claim:
     held: bool
 
 
-def detection(summary: dict, onset: float | None, end: float) -> dict:
+def detection(summary: RunResult, onset: float | None, end: float) -> dict:
     """Alarm timing of a run against the event it names (times: simulated seconds).
 
     Alarms raised before ``onset`` (all of them without a fault) are false; the
     first alarm at or after it is the detection: its delay from the onset and
     its lead before ``end`` (the crash or the touchdown).
     """
-    shift = summary["t_start"] - EPOCH  # 0: the log starts with the simulation
-    raised = [a + shift for a, _, _ in summary["alarm_intervals_since_start"]]
+    shift = summary.t_start - EPOCH  # 0: the log starts with the simulation
+    raised = [a + shift for a, _, _ in summary.alarm_intervals_since_start]
     cut = math.inf if onset is None else onset
     false = [a for a in raised if a < cut]
     hits = [a for a in raised if a >= cut]
@@ -123,7 +125,7 @@ def claims(results: dict) -> list[Claim]:
                  tel_s.outcome == "landed" and d_s["false_alarms"] == 0),
            Claim(f"biased descent (thrust -3 %, no fault) {tel_b.outcome}, no alarm at its "
                  f"gate transient ({d_b['false_alarms']} false; "
-                 f"{len(s_b['warning_intervals_since_start'])} warning(s))",
+                 f"{len(s_b.warning_intervals_since_start)} warning(s))",
                  tel_b.outcome == "landed" and d_b["false_alarms"] == 0),
            Claim(f"failed descent {tel_f.outcome}; no alarm before the fault "
                  f"({d_f['false_alarms']} false)",
@@ -139,7 +141,7 @@ def claims(results: dict) -> list[Claim]:
     return out
 
 
-def warning_story(name: str, summary: dict, folder: Path, config) -> str:
+def warning_story(name: str, summary: RunResult, folder: Path, config) -> str:
     """Say, measured, whether a run warned and why (or why not) from its indicators.
 
     A run without a fault should not warn; a failed one should warn before its
@@ -151,12 +153,12 @@ def warning_story(name: str, summary: dict, folder: Path, config) -> str:
 
     d = np.genfromtxt(folder / "indicators.csv", delimiter=",", names=True)
     est = config.estimator
-    t = d["t"] - summary["t_start"]
+    t = d["t"] - summary.t_start
     with np.errstate(divide="ignore", invalid="ignore"):
         z = d["alpha"] / d["alpha_se"]
     ok = (d["valid"] > 0) & (d["log_norm"] > math.log(est.warning_floor)) & np.isfinite(z)
-    warns = summary["warning_intervals_since_start"]
-    alarms = summary["alarm_intervals_since_start"]
+    warns = summary.warning_intervals_since_start
+    alarms = summary.alarm_intervals_since_start
     if name == "failed":
         t_alarm = alarms[0][0] if alarms else math.inf
         before = ok & (t < t_alarm)
@@ -209,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     (_, s_s, _), (_, s_f, _) = results["successful"], results["failed"]
     print()
     print(lunar_table(s_f, s_s))
-    beats = [k for k in PAPER_LUNAR if s_f[k] > s_s[k]]
+    beats = [k for k in PAPER_LUNAR if getattr(s_f, k) > getattr(s_s, k)]
     print(f"failed above successful on {len(beats)} of {len(PAPER_LUNAR)} metrics"
           + ("" if len(beats) == len(PAPER_LUNAR) else
              f" (not on: {', '.join(k for k in PAPER_LUNAR if k not in beats)})"))
@@ -218,8 +220,8 @@ def run(args: argparse.Namespace) -> int:
           f"t_start = {EPOCH:.1f}), the simulator's clock; guidance gate (phase change) at "
           f"{T_GATE:.0f} s")
     for name, (_tel, s, _d) in results.items():
-        iv = [f"{a:.1f}-{b:.1f} s ({c})" for a, b, c in s["alarm_intervals_since_start"]]
-        wr = [f"{a:.1f}-{b:.1f} s" for a, b in s["warning_intervals_since_start"]]
+        iv = [f"{a:.1f}-{b:.1f} s ({c})" for a, b, c in s.alarm_intervals_since_start]
+        wr = [f"{a:.1f}-{b:.1f} s" for a, b in s.warning_intervals_since_start]
         print(f"  {name:<11} alarm: {', '.join(iv) if iv else 'never raised'}; "
               f"warning: {', '.join(wr[:4]) + (' ...' if len(wr) > 4 else '') or 'none'}")
     checks = claims(results)
@@ -231,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
         print("    " + warning_story(name, s, out / "replay" / name, config))
     rel = {}  # the report's time base: seconds since each run's first sample
     for name, (tel, s, _d) in results.items():
-        shift = EPOCH - s["t_start"]
+        shift = EPOCH - s.t_start
         ev = {"gate": T_GATE + shift, "touchdown" if tel.outcome == "landed" else "crash":
               tel.touchdown_t + shift}
         if "fault" in tel.events:

@@ -13,15 +13,20 @@ A log either replays correctly or fails loudly: a pairing whose stamps do not
 overlap, whose frames nothing relates, or that yields no valid sample is an
 error; a log damaged part-way gives the results of its readable prefix, marked
 incomplete. Results are written as a set (:class:`~falm_monitor.io.results.outputs.RunOutput`).
+
+:func:`replay_source` computes a :class:`~falm_monitor.core.result.RunResult`;
+:func:`replay_log` opens the log and the run folder around it and writes the
+result; the command line is :mod:`falm_monitor.replay_cli` (as evo keeps
+``main_ape`` apart from its parser).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,23 +40,23 @@ from .core.association import Clock
 from .core.frames import check_frames
 from .core.pipeline import MonitorPipeline
 from .core.pipeline_batch import match_arrays, process_arrays
-from .errors import ExitCode, FalmError, InputError, escaped
+from .core.result import RunResult
+from .core.runstats import Stats, run_result
+from .errors import InputError
 from .interfaces import (
     AlignMode,
     TimeSource,
 )
 from .io.logs.extract import Extraction
 from .io.logs.probe import check_blank, check_overlap, check_planar, probe
-from .io.logs.reading import ChunkTape, list_topics, open_source, read_chunks
+from .io.logs.reading import ChunkTape, open_source, read_chunks
 from .io.logs.resolve import resolve
 from .io.logs.source import BagReadError, Chunk, LogSource, Plan
 from .io.results.outbag import OutputBag
-from .io.results.outputs import CSV_COLUMNS, CsvSink, RunOutput, out_names, write_text_atomic
-from .io.results.summary import Stats, build_summary, diagnose, write_junit
-from .io.results.terminal import format_summary, rank_runs
-from .options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
+from .io.results.outputs import CSV_COLUMNS, CsvSink, RunOutput
+from .io.results.summary import diagnose, write_summary
 
-__all__ = ["CSV_COLUMNS", "open_source", "replay_bag", "replay_log", "run"]
+__all__ = ["CSV_COLUMNS", "open_source", "replay_bag", "replay_log", "replay_source"]
 
 
 
@@ -225,12 +230,12 @@ def _claimed(src: LogSource, plan: Plan) -> int:
     return src.claimed_on((plan.state_topic, plan.reference_topic, *plan.tf_topics))
 
 
-def _nothing_computed(summary: dict, config: MonitorConfig, warnings: list[str]) -> str:
+def _nothing_computed(result: RunResult, config: MonitorConfig, warnings: list[str]) -> str:
     """Return one line on why a run has no valid sample."""
-    n, s = summary["n_state"], summary["n_samples"]
+    n, s = result.n_state, result.n_samples
     also = f"; {warnings[-1]}" if warnings else ""
-    if s and not summary["n_valid"]:
-        dur = summary["duration_s"]
+    if s and not result.n_valid:
+        dur = result.duration_s
         w = config.estimator.window_s
         if dur < w:
             return (f"no valid sample: the {s} samples span {dur:.3g} s but window_s is "
@@ -244,8 +249,13 @@ def _nothing_computed(summary: dict, config: MonitorConfig, warnings: list[str])
 
 def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozenset = frozenset(),
                write_bag: bool = False, progress: bool = False, overwrite: bool = False
-               ) -> dict:
-    """Replay one log into ``out``; return its summary (also written as summary.json).
+               ) -> RunResult:
+    """Replay one log into ``out``; return its result (also written as summary.json).
+
+    :func:`replay_source` computes (indicators.csv and the output bag stream into the
+    run folder as it goes); summary.json is the result's record
+    (:func:`~falm_monitor.io.results.summary.write_summary`); the folder is committed
+    as a set.
 
     Args:
         log: the log (see :func:`open_source`).
@@ -257,8 +267,8 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
         overwrite: replace a non-empty ``out``.
 
     Returns:
-        The summary; ``summary['complete']`` is False when the log was damaged
-        part-way (its readable prefix was replayed).
+        The result; ``complete`` is False when the log was damaged part-way (its
+        readable prefix was replayed); ``wall_time_s`` the replay's wall time.
 
     Raises:
         FalmError: the log, its topics, frames or stamps cannot be used; nothing
@@ -266,69 +276,78 @@ def replay_log(log: Path, config: MonitorConfig, out: Path, *, explicit: frozens
     """
     wall = time.perf_counter()
     with RunOutput(out, overwrite) as run, open_source(log) as src:
-        config, plan = resolve(src, config, set(explicit))
-        header = bool(plan.phase_topic) and _phase_header(src.topics[plan.phase_topic])
-        pipe = MonitorPipeline(config, clock=Clock.STAMP, phase_header=header)
-        ex = Extraction(config, pipe.state.frames_table, pipe.params.perturbation.indices)
-        pr = probe(src, config, plan, pipe.params.perturbation.indices)
-        check_overlap(pr, config)
-        if pr.state_frame is not None and pr.reference_frame is not None:
-            check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
-        # the replay's own notes (the reader keeps its notes on the log)
-        notes = [n for n in (check_blank(pr, config, set(explicit)), check_planar(pr, config))
-                 if n]
-        alignment = NO_ALIGNMENT
-        chunks: Iterable[Chunk] = read_chunks(src, plan, ex)
-        if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
-            tape = ChunkTape(lambda: read_chunks(src, plan, ex))
-            alignment, note = fit_offline(tape.first(), config, pipe.state.frames_table)
-            if note:
-                notes.append(note)
-            pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP,
-                                   frames=pipe.state.frames_table, phase_header=header)
-            chunks = tape.second()
-        stats, read, damage = _replay_into(src, chunks, plan, pipe, run.path, write_bag,
-                                           progress)
-        claimed = _claimed(src, plan)
-        if read == 0 and claimed > 0 and damage is None:
-            raise InputError(f"{log}: metadata claims {claimed} messages on the state and "
-                             "reference topics, but none could be read (truncated or "
-                             "corrupted?)")
-        topics = {"state": plan.state_topic, "reference": plan.reference_topic,
-                  "phase": plan.phase_topic,
-                  "state_type": config.state_type, "reference_type": config.reference_type,
-                  "tf": list(plan.tf_topics), "frames": {"state": pr.state_frame,
-                                                         "reference": pr.reference_frame}}
-        summary = build_summary(log, pipe, stats, topics, {
-            "n_read": read, "n_claimed": claimed, "log_kind": src.kind,
-            "phase_changes": pipe.state.phase_changes})
-        warnings = list(pipe.params.warnings) + list(src.notes) + list(plan.notes) + notes
-        warnings += diagnose(summary, config, float(np.median(stats.ref_steps))
-                             if stats.ref_steps else pr.reference_period)
-        if damage is not None:
-            summary.update(status="incomplete", complete=False,
-                           incomplete_reason=f"{damage}; results cover the {read} messages "
-                           "before it")
-        elif read != claimed and claimed:
-            warnings.append(f"the metadata claims {claimed} messages on these topics; the "
-                            f"storage held {read}" + (" (more: files that overlap?)"
-                                                      if read > claimed else ""))
-        if getattr(src, "damaged", ""):
-            summary.update(status="incomplete", complete=False,
-                           incomplete_reason=src.damaged)
-        summary["warnings"] = warnings
-        if not summary["n_valid"]:
-            kept = {k: summary[k] for k in FAILED_KEEPS if k in summary}
-            raise InputError(f"{log}: " + _nothing_computed(summary, config, warnings),
-                             details=kept)
-        import json
-
-        # byte-identical across runs: the wall time goes to the caller (JUnit), not here
-        write_text_atomic(run.path / "summary.json",
-                          json.dumps(summary, indent=2, sort_keys=True) + "\n")
+        result = replay_source(src, log, config, run.path, explicit=explicit,
+                               write_bag=write_bag, progress=progress)
+        write_summary(run.path / "summary.json", result)
         run.commit()
-        summary["wall_time_s"] = time.perf_counter() - wall
-    return summary
+    return replace(result, wall_time_s=time.perf_counter() - wall)
+
+
+def replay_source(src: LogSource, log: Path, config: MonitorConfig, folder: Path, *,
+                  explicit: frozenset = frozenset(), write_bag: bool = False,
+                  progress: bool = False) -> RunResult:
+    """Run an opened log through the pipeline; return its result.
+
+    The per-sample outputs (indicators.csv, with ``write_bag`` the output bag) are
+    streamed into ``folder``; nothing else is written.
+
+    Raises:
+        FalmError: as :func:`replay_log`.
+    """
+    config, plan = resolve(src, config, set(explicit))
+    header = bool(plan.phase_topic) and _phase_header(src.topics[plan.phase_topic])
+    pipe = MonitorPipeline(config, clock=Clock.STAMP, phase_header=header)
+    ex = Extraction(config, pipe.state.frames_table, pipe.params.perturbation.indices)
+    pr = probe(src, config, plan, pipe.params.perturbation.indices)
+    check_overlap(pr, config)
+    if pr.state_frame is not None and pr.reference_frame is not None:
+        check_frames(config, pr.state_frame, pr.reference_frame, pr.tf)
+    # the replay's own notes (the reader keeps its notes on the log)
+    notes = [n for n in (check_blank(pr, config, set(explicit)), check_planar(pr, config))
+             if n]
+    alignment = NO_ALIGNMENT
+    chunks: Iterable[Chunk] = read_chunks(src, plan, ex)
+    if config.align != AlignMode.NONE:  # the fit's chunks kept for the main pass
+        tape = ChunkTape(lambda: read_chunks(src, plan, ex))
+        alignment, note = fit_offline(tape.first(), config, pipe.state.frames_table)
+        if note:
+            notes.append(note)
+        pipe = MonitorPipeline(config, alignment, clock=Clock.STAMP,
+                               frames=pipe.state.frames_table, phase_header=header)
+        chunks = tape.second()
+    stats, read, damage = _replay_into(src, chunks, plan, pipe, folder, write_bag, progress)
+    claimed = _claimed(src, plan)
+    if read == 0 and claimed > 0 and damage is None:
+        raise InputError(f"{log}: metadata claims {claimed} messages on the state and "
+                         "reference topics, but none could be read (truncated or "
+                         "corrupted?)")
+    topics = {"state": plan.state_topic, "reference": plan.reference_topic,
+              "phase": plan.phase_topic,
+              "state_type": config.state_type, "reference_type": config.reference_type,
+              "tf": list(plan.tf_topics), "frames": {"state": pr.state_frame,
+                                                     "reference": pr.reference_frame}}
+    result = run_result(log, pipe.figures(), config, stats, topics, {
+        "n_read": read, "n_claimed": claimed, "log_kind": src.kind,
+        "phase_changes": pipe.state.phase_changes})
+    warnings = list(pipe.params.warnings) + list(src.notes) + list(plan.notes) + notes
+    warnings += diagnose(result, config, float(np.median(stats.ref_steps))
+                         if stats.ref_steps else pr.reference_period)
+    done: dict = {}
+    if damage is not None:
+        done = {"status": "incomplete", "complete": False,
+                "incomplete_reason": f"{damage}; results cover the {read} messages before it"}
+    elif read != claimed and claimed:
+        warnings.append(f"the metadata claims {claimed} messages on these topics; the "
+                        f"storage held {read}" + (" (more: files that overlap?)"
+                                                  if read > claimed else ""))
+    if src.damaged:
+        done = {"status": "incomplete", "complete": False, "incomplete_reason": src.damaged}
+    result = replace(result, warnings=warnings, **done)
+    if not result.n_valid:
+        d = result.to_json()
+        raise InputError(f"{log}: " + _nothing_computed(result, config, warnings),
+                         details={k: d[k] for k in FAILED_KEEPS if k in d})
+    return result
 
 
 def replay_bag(bag: Path, config: MonitorConfig, out: Path, *, write_bag: bool = False,
@@ -343,75 +362,3 @@ def replay_bag(bag: Path, config: MonitorConfig, out: Path, *, write_bag: bool =
                               "reference_type"})
     return replay_log(bag, config, out, explicit=frozenset(explicit), write_bag=write_bag,
                       progress=progress, overwrite=overwrite)
-
-
-# -- command line (the shared options: falm_monitor.options) --------------------------------
-EXIT_CODES = ("exit codes: 0 every log replayed, results complete; 1 an alarm was raised and "
-              "--fail-on-alarm was given; 2 bad usage, bad input, nothing computed, or an I/O "
-              "error (one line on stderr); 3 a log was damaged part-way: its readable prefix "
-              "was replayed and marked incomplete")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = HelpFormatter
-    p.epilog = EXIT_CODES
-    p.add_argument("logs", nargs="+", metavar="LOG", type=Path,
-                   help="rosbag2 folders (sqlite3 or mcap), folders of .mcap files, single "
-                        ".db3/.mcap files, ROS 1 .bag files, PX4 .ulg files")
-    p.add_argument("--list", action="store_true",
-                   help="print each log's topics (type, count, rate, stamps, frames, which can "
-                        "be used) and exit")
-    add_config_arguments(p)
-    p.add_argument("--out", type=Path, default=Path("falm-replay"),
-                   help="output folder; one sub-folder per log when several")
-    add_output_arguments(p)
-
-
-def _out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
-    """One folder per log, distinct, always inside ``out`` (:func:`~.outputs.out_names`)."""
-    if len(logs) == 1:
-        return [out]
-    return [out / name for name in out_names([Path(b) for b in logs])]
-
-
-def run(args: argparse.Namespace) -> int:
-    config, explicit = config_of(args)
-    if args.list:
-        for log in args.logs:
-            with open_source(log) as src:
-                print(list_topics(src))
-        return ExitCode.OK
-    progress = not args.quiet and sys.stderr.isatty()
-    if len(args.logs) > 1 and args.out.is_dir() and any(args.out.iterdir()) \
-            and not args.overwrite:
-        raise FalmError(f"output folder {args.out} is not empty: give --overwrite to replace "
-                        "its results, or another --out")
-    results: list[tuple[str, dict | None, str | None]] = []
-    summaries, code = [], ExitCode.OK
-    for log, out in zip(args.logs, _out_dirs(args.logs, args.out)):
-        try:
-            s = replay_log(log, config, out, explicit=explicit, write_bag=args.write_bag,
-                           progress=progress, overwrite=args.overwrite or len(args.logs) > 1)
-        except FalmError as err:
-            print(f"falm: error: {escaped(str(err))}", file=sys.stderr)
-            results.append((str(log), None, str(err)))
-            code = ExitCode.ERROR
-            continue
-        results.append((str(log), s, None))
-        summaries.append(s)
-        if not s["complete"]:
-            print(escaped(f"falm: warning: {log}: incomplete: {s['incomplete_reason']}"),
-                  file=sys.stderr)
-            code = max(code, ExitCode.INCOMPLETE) if code != ExitCode.ERROR else code
-        if not args.quiet:
-            print(format_summary(s))
-            print(f"  outputs: {out}/")
-    if args.junit:
-        write_junit(args.junit, results)
-    if not args.quiet and len(summaries) > 1:
-        print(rank_runs(summaries, config.estimator.horizon_s))
-    if code != ExitCode.OK:
-        return code
-    if args.fail_on_alarm and any(s["alarm"] for s in summaries):
-        return ExitCode.ALARM
-    return ExitCode.OK

@@ -186,9 +186,9 @@ def test_arrays_path_equals_the_bag_replay(tmp_path):
         np.testing.assert_array_equal(np.isfinite(rows[:, j]), np.isfinite(want), name)
         m = np.isfinite(want)
         assert parity.close(name, want[m], rows[m, j], 1e-10), name
-    assert [a for a, _, _ in s["alarm_intervals"]] == list(Falm(0.05).alarms(data, 0.05))
+    assert [a for a, _, _ in s.alarm_intervals] == list(Falm(0.05).alarms(data, 0.05))
     state, ref, phase = telemetry_arrays(tel, MonitorPipeline(CFG))
-    assert len(phase) == s["phase_changes"] + 1  # the first only sets the phase
+    assert len(phase) == s.phase_changes + 1  # the first only sets the phase
 
 
 @pytest.mark.slow

@@ -113,13 +113,14 @@ def test_the_warning_story_is_what_the_indicators_show(demo_dir):
     import numpy as np
 
     from falm_monitor.config import load_config
+    from falm_monitor.core.result import RunResult
     from falm_monitor.demo import demo_config_path, warning_story
 
     cfg = load_config(demo_config_path())
     for name in ("successful", "biased", "failed"):
         folder = demo_dir / "replay" / name
         s = json.loads((folder / "summary.json").read_text())
-        line = warning_story(name, s, folder, cfg)
+        line = warning_story(name, RunResult.from_json(s), folder, cfg)
         warned = s["warning_intervals_since_start"]
         if name == "failed":
             d = np.genfromtxt(folder / "indicators.csv", delimiter=",", names=True)
@@ -153,13 +154,13 @@ def test_the_phase_topic_is_what_keeps_the_biased_gate_transient_quiet(tmp_path)
     alarm: it lands); with it, no alarm, and the fault-only descent still alarms."""
     b, f = simulate_many([BIASED, FAILED])
     blind = _replay(b, tmp_path, "blind", phase_topic="")
-    assert blind["alarm"] and blind["phase_changes"] == 0
-    first = blind["alarm_intervals"][0][0] - 1.7e9
+    assert blind.alarm and blind.phase_changes == 0
+    first = blind.alarm_intervals[0][0] - 1.7e9
     assert 680.0 <= first < 690.0  # at the gate
     told = _replay(b, tmp_path, "told")
-    assert not told["alarm"] and told["level_max"] == 0  # the settle period shows nothing
+    assert not told.alarm and told.level_max == 0  # the settle period shows nothing
     fault = _replay(f, tmp_path, "fault")
-    assert fault["alarm"] and fault["alarm_intervals"][0][0] - 1.7e9 >= 690.0
+    assert fault.alarm and fault.alarm_intervals[0][0] - 1.7e9 >= 690.0
 
 
 @pytest.mark.slow
@@ -170,7 +171,7 @@ def test_claims_hold_on_other_seeds(tmp_path):
     scs = [dispersed(base, s) for s in seeds for base in (SUCCESS, BIASED, FAILED)]
     for sc, tel in zip(scs, simulate_many(scs)):
         s = _replay(tel, tmp_path, f"{sc.name}{sc.seed}")
-        raised = [a - 1.7e9 for a, _, _ in s["alarm_intervals"]]
+        raised = [a - 1.7e9 for a, _, _ in s.alarm_intervals]
         if sc.faults:
             assert tel.outcome == "crashed", sc
             assert raised and raised[0] >= sc.faults[0].onset_s, (sc, raised)

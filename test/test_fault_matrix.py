@@ -291,9 +291,10 @@ def test_the_association_line_adds_up_to_the_samples(tmp_path, capsys, shape):
                 capsys)
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     a = s["association"]
+    from falm_monitor.core.result import RunResult
     from falm_monitor.io.results.terminal import format_summary
 
-    line = next(ln for ln in format_summary(s).splitlines()
+    line = next(ln for ln in format_summary(RunResult.from_json(s)).splitlines()
                 if ln.lstrip().startswith("association"))
     nums = [int(x) for x in re.findall(r"(\d+) (?:interpolated|extrapolated|of them)", line)]
     assert rc == 0 and nums[:2] == [a["interpolated"], a["extrapolated"]], line

@@ -203,10 +203,10 @@ def test_a_worker_killed_mid_task_is_retried_elsewhere(tmp_path, engine):
         th.join()
     assert killer, "the big log's worker was never seen"
     big = outcomes[index]
-    assert big.summary is not None and big.summary["complete"], big.error
+    assert big.summary is not None and big.summary.complete, big.error
     assert big.attempts == 2  # the killed attempt, and the one that finished
     assert all(o.summary is not None for o in outcomes)
-    assert big.summary["n_samples"] > 100_000
+    assert big.summary.n_samples > 100_000
     # the killed attempt's temporary folder is swept, not left beside the results
     assert not [p.name for p in (out / "logs").iterdir() if p.name.startswith(".")]
 

@@ -179,9 +179,11 @@ def test_alignment_recovers_a_known_offset_and_removes_false_alarms(tmp_path, ca
     assert a["residual_rms"] < 1e-8 and s["alarm"] is False
     # a result of the run: its own field and line, not a warning
     assert not any("alignment" in w for w in s["warnings"])
+    from falm_monitor.core.result import RunResult
     from falm_monitor.io.results.terminal import format_summary
 
-    line = next(ln for ln in format_summary(s).splitlines() if ln.startswith("  alignment"))
+    line = next(ln for ln in format_summary(RunResult.from_json(s)).splitlines()
+                if ln.startswith("  alignment"))
     assert line.split()[:2] == ["alignment", f"{mode}:"] and "residual" in line
 
 

@@ -345,8 +345,8 @@ def test_diagnostics_and_the_summary_read_one_frozen_record_of_the_pipeline():
     from pathlib import Path
 
     from falm_monitor.core.result import DiagnosticsReport, InputFigures
+    from falm_monitor.core.runstats import Stats, run_result
     from falm_monitor.core.status import diagnostic_values
-    from falm_monitor.io.results.summary import Stats, build_summary
 
     pipe, rows = run_streaming(scenario())
     fig = pipe.figures()
@@ -363,8 +363,10 @@ def test_diagnostics_and_the_summary_read_one_frozen_record_of_the_pipeline():
         k: str(v) for k, v in fig.estimator.items()}
     assert vals["alarm"] == str(fig.alarm).lower() and vals["input.busy_fraction"] == "0.250"
     assert vals["association.held_now"] == "0" and vals["association.wait_s"] == f"{fig.wait_s:g}"
-    assert "pipeline.state.phase_changes" not in vals and "alignment" not in vals
-    summary = build_summary(Path("x.mcap"), pipe, Stats(), {}, {})
+    assert "pipeline.phase_changes" not in vals and "alignment" not in vals
+    result = run_result(Path("x.mcap"), fig, pipe.params.config, Stats(), {}, {
+        "n_read": 0, "n_claimed": 0, "log_kind": "mcap", "phase_changes": 0})
+    summary = result.to_json()
     assert summary["n_state"] == fig.pipeline["n_state"] and "bag" not in summary
     assert {k: summary["n_rejected"][k] for k in fig.unmatched} == fig.unmatched
     assert summary["association"]["clock"] == fig.clock == "stamp"

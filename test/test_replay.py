@@ -97,11 +97,11 @@ def test_replay_equals_node_pipeline(tmp_path, storage):
         fin = np.isfinite(ref[:, j])
         np.testing.assert_array_equal(np.isfinite(got[:, j]), fin, spec.name)
         assert close(spec.name, ref[fin, j], got[fin, j]), spec.name
-    assert s["n_state"] == 4000 and s["n_reference"] == 4000
-    assert s["n_rejected"]["bad_state"] == 2
-    assert s["alarm"] is True and s["alarm_intervals"][0][2] == "growth"
-    assert 60.0 <= s["alarm_intervals"][0][0] - 1.7e9 <= 60.0 + 1.0 + 0.2
-    assert s["alpha_max"] > 0.5 and s["n_samples"] == len(got)
+    assert s.n_state == 4000 and s.n_reference == 4000
+    assert s.n_rejected["bad_state"] == 2
+    assert s.alarm is True and s.alarm_intervals[0][2] == "growth"
+    assert 60.0 <= s.alarm_intervals[0][0] - 1.7e9 <= 60.0 + 1.0 + 0.2
+    assert s.alpha_max > 0.5 and s.n_samples == len(got)
 
 
 def test_outputs_are_deterministic_and_complete(tmp_path):
@@ -150,14 +150,18 @@ def test_the_terminal_summary_explains_its_counts_and_summarises_many_intervals(
     bag = make_bag(tmp_path / "bag", n=2000)
     assert main(["replay", str(bag), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
-    lines = format_summary(s).splitlines()
+    from falm_monitor.core.result import RunResult
+
+    lines = format_summary(RunResult.from_json(s)).splitlines()
     n_samples = next(ln for ln in lines if ln.split()[0] == "n_samples")
     n_valid = next(ln for ln in lines if ln.split()[0] == "n_valid")
     assert "paired with a reference" in n_samples and "filled window" in n_valid
     spans = [[1.0 * k, 1.0 * k + 0.1 + 0.01 * (k % 7)] for k in range(36)]
-    few = format_summary({**s, "warning_intervals_since_start": spans[:INTERVALS_INLINE]})
+    few = format_summary(RunResult.from_json(
+        {**s, "warning_intervals_since_start": spans[:INTERVALS_INLINE]}))
     assert sum(ln.startswith("  warning ") for ln in few.splitlines()) == INTERVALS_INLINE
-    many = format_summary({**s, "warning_intervals_since_start": spans}).splitlines()
+    many = format_summary(RunResult.from_json(
+        {**s, "warning_intervals_since_start": spans})).splitlines()
     listed = [ln for ln in many if ln.strip().startswith("warning ") and ".." in ln]
     assert len(listed) == LONGEST
     head = next(ln for ln in many if "warning intervals:" in ln)
@@ -325,5 +329,27 @@ def test_zstd_compressed_bags(tmp_path, mode, monkeypatch):
         assert len(src.topics) == 2 and not list(tmpd.iterdir())
     a = replay_bag(path, CFG, tmp_path / "oa")
     b = replay_bag(plain, CFG, tmp_path / "ob")
-    assert a["n_samples"] == b["n_samples"] == 600 and a["alarm"] and b["alarm"]
-    assert a["alpha_max"] == pytest.approx(b["alpha_max"], rel=1e-9)
+    assert a.n_samples == b.n_samples == 600 and a.alarm and b.alarm
+    assert a.alpha_max == pytest.approx(b.alpha_max, rel=1e-9)
+
+
+def test_summary_json_is_the_run_results_record(tmp_path):
+    """summary.json is RunResult.to_json: every field of the record but what the process
+    measured (the wall time), the optional ones only when set, and it reads back as the
+    same record; the terminal table, JUnit and the fleet report format that record."""
+    from dataclasses import fields
+
+    from falm_monitor.core.result import NOT_WRITTEN, OPTIONAL, RunResult
+
+    bag = make_bag(tmp_path / "bag", n=1500)
+    res = replay_bag(bag, CFG, tmp_path / "o")
+    on_disk = json.loads((tmp_path / "o" / "summary.json").read_text())
+    names = {f.name for f in fields(RunResult)}
+    assert set(on_disk) == {n for n in names - NOT_WRITTEN
+                            if n not in OPTIONAL or getattr(res, n) is not None}
+    assert res.wall_time_s > 0 and "wall_time_s" not in on_disk
+    back = RunResult.from_json(on_disk)
+    assert back.to_json() == on_disk == json.loads(json.dumps(res.to_json()))
+    # the record is frozen: an output formats it, never changes it
+    with pytest.raises(AttributeError):
+        res.alarm = not res.alarm

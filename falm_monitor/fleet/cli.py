@@ -155,14 +155,14 @@ def run(args: argparse.Namespace) -> int:
     if args.junit:
         write_junit(args.junit, results)
     failed = [o for o in outcomes if o.summary is None]
-    partial = [o for o in outcomes if o.summary is not None and not o.summary["complete"]]
+    partial = [o for o in outcomes if o.summary is not None and not o.summary.complete]
     for o in failed:
         print(escaped(f"falm: error: {o.task.log}: {o.error} ({o.attempts} attempts)"),
               file=sys.stderr)
     for o in partial:
-        print(f"falm: warning: {o.task.log}: incomplete: {o.summary['incomplete_reason']}",
+        print(f"falm: warning: {o.task.log}: incomplete: {o.summary.incomplete_reason}",
               file=sys.stderr)
-    alarmed = [o for o in outcomes if o.summary is not None and o.summary["alarm"]]
+    alarmed = [o for o in outcomes if o.summary is not None and o.summary.alarm]
     if not args.quiet:
         print(f"{len(outcomes)} logs: {len(outcomes) - len(failed) - len(partial)} replayed, "
               f"{len(partial)} incomplete, {len(failed)} failed; {len(alarmed)} alarmed")

@@ -27,9 +27,10 @@ import os
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from ..core.result import RunResult
 from ..io import procs
 
 LOST = ("the worker running it was lost twice (killed, out of memory, or a crash); "
@@ -50,7 +51,7 @@ class Outcome:
     """What became of a task: a summary, or the error of its last attempt."""
 
     task: Task
-    summary: dict | None = None
+    summary: RunResult | None = None
     error: str | None = None
     attempts: int = 0
 
@@ -69,8 +70,9 @@ def attempts_of(work: str, index: int) -> int:
         return 0
 
 
-def replay_task(task: Task, config, explicit: frozenset, write_bag: bool, work: str) -> dict:
-    """Replay one log into its folder (the worker's whole job); return its summary.
+def replay_task(task: Task, config, explicit: frozenset, write_bag: bool, work: str
+                ) -> RunResult:
+    """Replay one log into its folder (the worker's whole job); return its result.
 
     Raises:
         Exception: whatever :func:`~falm_monitor.replay.replay_log` raises (a
@@ -84,8 +86,7 @@ def replay_task(task: Task, config, explicit: frozenset, write_bag: bool, work: 
     s = replay_log(Path(task.log), config, Path(task.out), explicit=explicit,
                    write_bag=write_bag, overwrite=True)
     # for the caller only (summary.json is already written): the worker's peak memory
-    s["worker_peak_rss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return s
+    return replace(s, worker_peak_rss_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def one_line(err: BaseException) -> str:

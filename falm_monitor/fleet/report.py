@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config.files import flatten
+from ..core.result import RunResult
 from ..io.results.outputs import write_text_atomic
 from ..io.results.terminal import RANK_KEY, RANK_NOTE, rank_order
 from .engine import Outcome
@@ -60,7 +61,7 @@ def _text(v) -> str:
 def status_of(o: Outcome) -> str:
     if o.summary is None:
         return "error"
-    return "ok" if o.summary.get("complete", True) else "incomplete"
+    return "ok" if o.summary.complete else "incomplete"
 
 
 def ranks(outcomes: list[Outcome], horizon: float) -> dict[int, int]:
@@ -75,9 +76,8 @@ def rows(outcomes: list[Outcome], names: dict[int, str], horizon: float
          ) -> tuple[list[str], list[list[str]]]:
     """Return the table's header and rows (module docstring), rows in task order."""
     rk = ranks(outcomes, horizon)
-    flat = {o.task.index: flatten({k: v for k, v in o.summary.items()
-                                 if k not in ("wall_time_s", "worker_peak_rss_kb")})
-            if o.summary is not None else {} for o in outcomes}
+    flat = {o.task.index: flatten(o.summary.to_json()) if o.summary is not None else {}
+            for o in outcomes}
     keys = sorted({k for f in flat.values() for k in f} - set(LEAD))
     head = LEAD + keys
     body = []
@@ -115,7 +115,7 @@ def write_json(out: Path, outcomes: list[Outcome], names: dict[int, str], horizo
     st = [status_of(o) for o in outcomes]
     doc = {"n_logs": len(outcomes), "n_ok": st.count("ok"),
            "n_incomplete": st.count("incomplete"), "n_error": st.count("error"),
-           "n_alarmed": sum(bool(o.summary and o.summary["alarm"]) for o in outcomes),
+           "n_alarmed": sum(bool(o.summary and o.summary.alarm) for o in outcomes),
            "complete": st.count("ok") == len(outcomes),
            "ranking": RANK_KEY.format(h=horizon) + "; " + RANK_NOTE,
            "logs": [{"log": o.task.log, "name": names[o.task.index], "status": s,
@@ -142,12 +142,12 @@ def _hist(values: list[float], title: str, xlabel: str) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def alarm_share(s: dict) -> float | None:
+def alarm_share(s: RunResult) -> float | None:
     """Share of a log's samples' time span under alarm."""
-    d = s.get("duration_s") or 0.0
+    d = s.duration_s or 0.0
     if not d > 0:
         return None
-    return sum(b - a for a, b, _c in s["alarm_intervals_since_start"]) / d
+    return sum(b - a for a, b, _c in s.alarm_intervals_since_start) / d
 
 
 def write_html(out: Path, outcomes: list[Outcome], names: dict[int, str], horizon: float,
@@ -155,8 +155,8 @@ def write_html(out: Path, outcomes: list[Outcome], names: dict[int, str], horizo
     """Write the fleet page: counts, distributions, the worst logs first, failures."""
     rk = ranks(outcomes, horizon)
     done = [o for o in outcomes if o.summary is not None]
-    imgs = [_hist([o.summary["alpha_max"] for o in done], "peak alpha", "alpha_max [1/s]"),
-            _hist([o.summary["instability_frequency"] for o in done], "instability frequency",
+    imgs = [_hist([o.summary.alpha_max for o in done], "peak alpha", "alpha_max [1/s]"),
+            _hist([o.summary.instability_frequency for o in done], "instability frequency",
                   "share of time with alpha > 0"),
             _hist([alarm_share(o.summary) for o in done], "alarm", "share of time alarmed")]
     worst = sorted(done, key=lambda o: -rk[o.task.index])
@@ -167,8 +167,8 @@ def write_html(out: Path, outcomes: list[Outcome], names: dict[int, str], horizo
     table = "".join(
         f"<tr><td>{rk[o.task.index]}</td><td><a href=\"logs/{html.escape(names[o.task.index])}/"
         f"{link}\">{html.escape(o.task.log)}</a></td><td>{status_of(o)}</td>"
-        f"<td>{'yes' if o.summary['alarm'] else 'no'}</td><td>{f(o.summary['alpha_max'])}</td>"
-        f"<td>{f(o.summary['alpha_mean'])}</td><td>{f(o.summary['instability_frequency'])}</td>"
+        f"<td>{'yes' if o.summary.alarm else 'no'}</td><td>{f(o.summary.alpha_max)}</td>"
+        f"<td>{f(o.summary.alpha_mean)}</td><td>{f(o.summary.instability_frequency)}</td>"
         f"<td>{f(alarm_share(o.summary))}</td></tr>" for o in worst)
     errors = "".join(f"<li>{html.escape(o.task.log)} ({o.attempts} attempts): "
                      f"{html.escape(o.error or '')}</li>" for o in outcomes if o.summary is None)
@@ -181,7 +181,7 @@ td:nth-child(2){{text-align:left}}img{{margin-right:1em}}</style></head><body>
 <h1>Fleet replay</h1>
 <p>{len(outcomes)} logs: {st.count('ok')} replayed, {st.count('incomplete')} incomplete (a
 damaged log's readable prefix), {st.count('error')} failed;
-{sum(bool(o.summary['alarm']) for o in done)} raised the alarm.
+{sum(bool(o.summary.alarm) for o in done)} raised the alarm.
 {'' if st.count('ok') == len(outcomes) else '<b>The fleet is not complete: see the failures.</b>'}
 </p>
 <h2>Across the fleet</h2>

@@ -1,291 +1,24 @@
-"""What a replay reports: summary.json, the terminal table, the ranking, JUnit XML.
+"""What a replay writes of its result: summary.json, JUnit XML, the diagnosis.
 
-Time base: everything a person reads (terminal, JUnit, HTML, figures, the
-demo) gives times in seconds since ``t_start``, the start of the log: the time
-of its first state message in the monitor's time base (header stamps, or
-receive times with ``time_source: receive``, plus ``state_time_offset_s``),
-skipping a first stamp that its successor does not follow within ``max_gap_s``
-(an outlier), and never later than the first sample.
-``t_start`` is printed once; summary.json keeps ``t_start`` and ``t_end`` (the
-last sample) as absolute stamps, ``alarm_intervals`` in absolute stamps (to
-match other logs), ``*_since_start`` fields in the seconds of the rest, and
-indicators.csv's ``t`` column is absolute (subtract ``t_start``).
+Each formats a :class:`~falm_monitor.core.result.RunResult`, which the core fills
+(:mod:`falm_monitor.core.runstats`); the terminal table is :mod:`.terminal`.
 
-Figures that carry information (theory.md section 3): ``p_bound`` is 1 whenever
-alpha >= 0 and ``J_risk`` is blind to the sign of alpha, so their extremes over a
-run say little. The summary gives them where they mean something, over the
-*stable* valid samples (alpha < 0: the Chernoff bound of contraction), the
-valid time spent growing (alpha > 0), above the amplitude floor too, and the
-worst contiguous growing stretch with its growth factor exp(integral alpha).
+The time base and the meaning of the figures: :mod:`falm_monitor.core.runstats`.
 """
 
 from __future__ import annotations
 
-import math
+import json
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-import numpy as np
-
 from ...config import MonitorConfig
 from ...core.conversion import FIELD_OF, UNSET
-from ...core.pipeline import MonitorPipeline
-from ...estimator.records import REJECT_REASONS, Transition
+from ...core.result import RunResult
 from .outputs import write_text_atomic
 
-
-@dataclass
-class Stats:
-    """Running summary of a replay's samples, O(1) memory, fed chunk by chunk."""
-
-    log_floor: float = -math.inf
-    n: int = 0
-    n_valid: int = 0
-    alpha_max: float = -math.inf
-    alpha_sum: float = 0.0
-    beta_max: float = -math.inf
-    beta_sum: float = 0.0
-    j_risk_min: float = math.inf
-    p_bound_max: float = -math.inf
-    n_stable: int = 0
-    j_stable_sum: float = 0.0
-    p_stable_sum: float = 0.0
-    time_growing: float = 0.0
-    time_growing_above: float = 0.0
-    freq: float = 0.0
-    cum: float = 0.0
-    t_first: float | None = None  # the first sample's stamp
-    t_log: float | None = None  # the log's start (its first state message), if known
-    t_last: float | None = None
-    intervals: list = field(default_factory=list)
-    open_interval: list | None = None
-    warnings: list = field(default_factory=list)  # growth-warning intervals
-    open_warning: list | None = None
-    run: list | None = None  # current growing stretch: [start, last, integral]
-    worst: list | None = None  # [start, end, integral]
-    ref_steps: list = field(default_factory=list)  # a sample of reference periods
-    n_jumps: int = 0  # times the samples' stamps went back
-    t_last_event: float = -math.inf
-
-    def add(self, res, events) -> None:
-        t = res["t"]
-        if not len(t):
-            return
-        self.n += len(t)
-        v = np.asarray(res["valid"], dtype=bool)
-        prev = self.t_last
-        if self.t_first is None:
-            self.t_first = float(t[0])
-        self.t_last = float(t[-1])
-        a = res["alpha"]
-        if v.any():
-            av, b, j, pb = a[v], res["beta"][v], res["j_risk"][v], res["p_bound"][v]
-            self.n_valid += int(v.sum())
-            self.alpha_max = max(self.alpha_max, float(av.max()))
-            self.alpha_sum += float(av.sum())
-            self.beta_max = max(self.beta_max, float(b.max()))
-            self.beta_sum += float(b.sum())
-            self.j_risk_min = min(self.j_risk_min, float(j.min()))
-            self.p_bound_max = max(self.p_bound_max, float(pb.max()))
-            stable = av < 0.0
-            self.n_stable += int(stable.sum())
-            self.j_stable_sum += float(j[stable].sum())
-            self.p_stable_sum += float(pb[stable].sum())
-        self._growth(t, a, v, res["log_norm"], prev)
-        self.freq = float(res["instability_frequency"][-1])
-        self.cum = float(res["cumulative_instability"][-1])
-        segments = self._segments(t, prev)
-        seg, last_ev = 0, self.t_last_event
-        for ev in events:
-            # the part of the log (between jumps back in time) this event is in: the
-            # first from here that spans its stamp without going back from the last event
-            while seg + 1 < len(segments) and not (
-                    segments[seg][0] <= ev.t <= segments[seg][1] and ev.t >= last_ev):
-                self._jump(segments[seg][1], segments[seg + 1][0])
-                seg, last_ev = seg + 1, -math.inf
-            last_ev = ev.t
-            if ev.kind == Transition.RAISED:
-                self.open_interval = [ev.t, None, ev.cause]
-            elif ev.kind == Transition.CLEARED and self.open_interval is not None:
-                self.open_interval[1] = ev.t
-                self.intervals.append(self.open_interval)
-                self.open_interval = None
-            elif ev.kind == Transition.WARNING:
-                self.open_warning = [ev.t, None]
-            elif ev.kind == Transition.WARNING_CLEARED and self.open_warning is not None:
-                self.open_warning[1] = ev.t
-                self.warnings.append(self.open_warning)
-                self.open_warning = None
-        for k in range(seg, len(segments) - 1):
-            self._jump(segments[k][1], segments[k + 1][0])
-            last_ev = -math.inf
-        self.t_last_event = last_ev
-
-    def _segments(self, t: np.ndarray, prev: float | None) -> list[tuple[float, float]]:
-        """Return the chunk's stretches between jumps back in time, as (first, last) stamps.
-
-        The first continues the chunk before (it starts at -inf); it holds only
-        ``prev`` when the chunk starts with a jump.
-        """
-        d = np.diff(t)
-        cuts = np.flatnonzero(d < 0.0) + 1
-        if prev is not None and t[0] < prev:
-            cuts = np.concatenate([[0], cuts])
-        bounds = [0, *cuts.tolist(), len(t)]
-        out = []
-        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-            if a == b:  # the chunk starts with a jump: the first stretch ended at prev
-                out.append((-math.inf, float(prev)))
-            else:
-                out.append((-math.inf if k == 0 else float(t[a]), float(t[b - 1])))
-        self.n_jumps += len(out) - 1
-        return out
-
-    def _jump(self, end: float, start: float) -> None:
-        """Split the open intervals where time went back.
-
-        A log recorded twice, split files that overlap: an interval still raised
-        ends at the last stamp before the jump and goes on after it, so none
-        ends before it starts.
-        """
-        if self.open_interval is not None:
-            self.intervals.append([self.open_interval[0], end, self.open_interval[2]])
-            self.open_interval = [start, None, self.open_interval[2]]
-        if self.open_warning is not None:
-            self.warnings.append([self.open_warning[0], end])
-            self.open_warning = [start, None]
-
-    def _growth(self, t, a, v, lv, prev: float | None) -> None:
-        """Add the valid time growing, and track the longest contiguous growing stretch."""
-        d = np.empty(len(t))
-        d[1:] = np.diff(t)
-        d[0] = t[0] - prev if prev is not None else 0.0
-        grow = v & (a > 0.0) & (d >= 0.0)  # a jump back in time ends a growing stretch
-        np.maximum(d, 0.0, out=d)  # and is no time growing
-        dg = np.where(grow, d, 0.0)
-        self.time_growing += float(dg.sum())
-        self.time_growing_above += float(dg[lv > self.log_floor].sum())
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], grow.astype(np.int8), [0]])))
-        starts, ends = edges[::2], edges[1::2]  # runs [s, e) of growing rows
-        if self.run is not None and not (len(starts) and starts[0] == 0):
-            self._close_run()  # the open stretch ended with the last chunk
-        for s, e in zip(starts.tolist(), ends.tolist()):
-            integ = float((a[s:e] * d[s:e]).sum())
-            if s == 0 and self.run is not None:  # continues from the last chunk
-                self.run = [self.run[0], float(t[e - 1]), self.run[2] + integ]
-            else:
-                self._close_run()
-                self.run = [float(t[s]), float(t[e - 1]), integ]
-            if e < len(t):
-                self._close_run()
-
-    def _close_run(self) -> None:
-        if self.run is None:
-            return
-        if self.worst is None or self.run[1] - self.run[0] > self.worst[1] - self.worst[0]:
-            self.worst = list(self.run)
-        self.run = None
-
-
-def _num(x: float) -> float | None:
-    return x if isinstance(x, float) and math.isfinite(x) else (x if isinstance(x, int)
-                                                                  else None)
-
-
-def _mean(total: float, n: int) -> float | None:
-    return total / n if n else None
-
-
-def build_summary(log: Path, pipe: MonitorPipeline, stats: Stats, topics: dict,
-                  extra: dict) -> dict:
-    """Return the summary.json content of one replay (module docstring: the fields)."""
-    s = stats
-    s._close_run()
-    intervals = list(s.intervals)
-    if s.open_interval is not None:  # still raised at the end of the log
-        intervals.append([s.open_interval[0], s.t_last, s.open_interval[2]])
-    warns = list(s.warnings)
-    if s.open_warning is not None:
-        warns.append([s.open_warning[0], s.t_last])
-    fig = pipe.figures()
-    est, pc = fig.estimator, fig.pipeline
-    rejected = dict(fig.unmatched)
-    rejected.update({k: est[k] for k in REJECT_REASONS})
-    events = {k: pc[k] for k in ("bad_reference", "absent_reference", "reference_duplicate",
-                                 "reference_backwards", "extrapolated", "interpolated", "held",
-                                 "wait_expired")}
-    events.update({k: est[k] for k in ("time_backwards", "gap", "floored", "nonfinite_speed",
-                                       "nonfinite_indicator")})
-    # the log's start, never after its first sample (times since start are >= 0 from there)
-    t0 = s.t_log if s.t_log is not None and (s.t_first is None or s.t_log <= s.t_first) \
-        else s.t_first
-    dur = (s.t_last - s.t_first) if s.t_first is not None else 0.0
-    worst = None
-    if s.worst is not None:
-        a, b, integ = s.worst
-        worst = {"start_s": a - t0, "duration_s": b - a, "growth_factor": math.exp(min(integ,
-                                                                                        700.0))}
-    out = {
-        "log": str(log),
-        "status": "ok",
-        "complete": True,
-        "alpha_max": _num(s.alpha_max),
-        "alpha_mean": _mean(s.alpha_sum, s.n_valid),
-        "beta_max": _num(s.beta_max),
-        "beta_mean": _mean(s.beta_sum, s.n_valid),
-        "j_risk_min": _num(s.j_risk_min),
-        "p_bound_max": _num(s.p_bound_max),
-        "j_risk_mean_stable": _mean(s.j_stable_sum, s.n_stable),
-        "p_bound_mean_stable": _mean(s.p_stable_sum, s.n_stable),
-        "stable_fraction": s.n_stable / s.n_valid if s.n_valid else None,
-        "time_growing_s": s.time_growing,
-        "time_growing_above_floor_s": s.time_growing_above,
-        "worst_growing_stretch": worst,
-        "instability_frequency": s.freq,
-        "cumulative_instability": s.cum,
-        "alarm": bool(intervals),
-        "alarm_intervals": intervals,
-        "alarm_intervals_since_start": [[a - t0, b - t0, c] for a, b, c in intervals],
-        "warning_intervals_since_start": [[a - t0, b - t0] for a, b in warns],
-        "level_max": 2 if intervals else (1 if warns else 0),
-        # an interval still open at the end of the log ends at its last sample
-        "level_at_end": 2 if s.open_interval is not None else (
-            1 if s.open_warning is not None else 0),
-        "time_base": "seconds since t_start, the log's first state message (indicators.csv "
-                     "t is absolute: subtract t_start)",
-        "first_sample_s": None if s.t_first is None else s.t_first - t0,
-        "n_state": pc["n_state"],
-        "n_reference": pc["n_reference"],
-        "n_samples": s.n,
-        "n_valid": s.n_valid,
-        "n_rejected": rejected,
-        "rejected_reasons": {"state": pc["bad_state_reasons"],
-                             "reference": pc["bad_reference_reasons"]},
-        "n_events": events,
-        "association": {"rule": ASSOCIATION_RULE, "clock": fig.clock, "wait_s": fig.wait_s,
-                        **{k: pc[k] for k in ("interpolated", "extrapolated", "held",
-                                              "wait_expired")}},
-        "duration_s": dur,
-        "t_start": t0,
-        "t_end": s.t_last,
-        "time_jumps_back": s.n_jumps,
-        "topics": topics,
-        "config": pipe.params.config.to_flat(),
-    }
-    if fig.tf is not None:
-        out["tf"] = fig.tf
-    if fig.alignment is not None:
-        out["alignment"] = fig.alignment
-    out.update(extra)
-    return out
-
-
-ASSOCIATION_RULE = ("each state compared with the reference interpolated at its stamp once a "
-                    "reference at or after it arrived, waiting at most wait_s on the clock, "
-                    "then extrapolated within max_extrapolation_s or rejected")
 #: more than this share of samples compared with an extrapolated reference is said
 EXTRAPOLATED_SHARE = 0.05
 
@@ -309,15 +42,15 @@ def _rejections(reasons: dict) -> str:
     return text
 
 
-def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> list[str]:
+def diagnose(result: RunResult, config: MonitorConfig, ref_period: float | None) -> list[str]:
     """Return warnings: most states made no sample (the cause, the fix); many extrapolated."""
-    n = summary["n_state"]
-    lost = {k: v for k, v in summary["n_rejected"].items() if v}
+    n = result.n_state
+    lost = {k: v for k, v in result.n_rejected.items() if v}
     total = sum(lost.values())
     out = []
-    assoc = summary.get("association") or {}
-    if summary.get("time_jumps_back"):
-        out.append(f"the samples' stamps went back {summary['time_jumps_back']} time(s) (a log "
+    assoc = result.association or {}
+    if result.time_jumps_back:
+        out.append(f"the samples' stamps went back {result.time_jumps_back} time(s) (a log "
                    "recorded twice? split files that overlap?): alarm intervals are split at "
                    "each jump; replay the parts apart")
     samples = assoc.get("interpolated", 0) + assoc.get("extrapolated", 0)
@@ -351,9 +84,9 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
         "no_reference": "there was no reference yet at their stamps (it starts later, or the "
                         "clocks differ: --list shows both ranges; --time-offset)",
         "invalid_reference": "the reference had just been rejected ("
-                             + _rejections(summary["rejected_reasons"]["reference"]),
+                             + _rejections(result.rejected_reasons["reference"]),
         "bad_state": "the state messages were rejected ("
-                     + _rejections(summary["rejected_reasons"]["state"]),
+                     + _rejections(result.rejected_reasons["state"]),
         "duplicate_t": f"their stamps were closer than min_dt_s = "
                        f"{config.estimator.min_dt_s:g} to the previous one",
         "late_t": "they were stamped before the previous state (out of order, within "
@@ -373,7 +106,16 @@ def diagnose(summary: dict, config: MonitorConfig, ref_period: float | None) -> 
 _NOT_XML = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
 
 
-def write_junit(path: Path, results: Sequence[tuple[str, dict | None, str | None]]) -> None:
+def write_summary(path: Path, result: RunResult) -> None:
+    """Write ``result`` as summary.json.
+
+    Byte-identical across runs: keys sorted, the wall time left out (JUnit has it).
+    """
+    write_text_atomic(path, json.dumps(result.to_json(), indent=2, sort_keys=True) + "\n")
+
+
+def write_junit(path: Path, results: Sequence[tuple[str, RunResult | None, str | None]]
+                ) -> None:
     """JUnit XML: a test case per log; failure when alarmed; error when unusable or partial.
 
     ``time`` is the wall time of each replay; the log's duration is a property.
@@ -388,25 +130,25 @@ def write_junit(path: Path, results: Sequence[tuple[str, dict | None, str | None
     fails = errors = 0
     cases = []
     for log, s, err in results:
-        wall = (s or {}).get("wall_time_s", 0.0)
+        wall = (s.wall_time_s if s is not None else None) or 0.0
         lines = [f'  <testcase classname="falm.replay" name="{q(str(log))}" time="{wall:.3f}">']
         if s is not None:
             lines.append("    <properties>")
             for k in ("duration_s", "t_start", "n_samples", "n_valid"):
-                lines.append(f'      <property name="{k}" value="{q(str(s.get(k)))}"/>')
+                lines.append(f'      <property name="{k}" value="{q(str(getattr(s, k)))}"/>')
             lines.append("    </properties>")
         if err is not None:
             errors += 1
             lines.append(f'    <error message="{q(err)}"/>')
         else:
-            if not s.get("complete", True):
+            if not s.complete:
                 errors += 1
                 lines.append(f'    <error message="incomplete: '
-                             f'{q(s.get("incomplete_reason", ""))}"/>')
-            if s["alarm"]:
+                             f'{q(s.incomplete_reason or "")}"/>')
+            if s.alarm:
                 fails += 1
                 msg = "; ".join(f"{a:.3f}-{b:.3f} s {c}"
-                                for a, b, c in s["alarm_intervals_since_start"])
+                                for a, b, c in s.alarm_intervals_since_start)
                 lines.append(f'    <failure message="transient-instability alarm (seconds since '
                              f't_start): {q(msg)}"/>')
         lines.append("  </testcase>")
