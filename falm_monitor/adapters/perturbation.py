@@ -19,7 +19,6 @@ from .rotations import (
     attitude_error,
     attitude_error_batch,
     wrap_angle,
-    wrap_angle_batch,
     yaw_batch,
 )
 from .rotations import yaw as yaw_of
@@ -98,7 +97,7 @@ class Perturbation:
         for c in self.components:
             if c == "attitude":
                 if planar:
-                    cols.append(wrap_angle_batch(yaw_batch(s["quat"]) - yaw_batch(r["quat"]))
+                    cols.append(wrap_angle(yaw_batch(s["quat"]) - yaw_batch(r["quat"]))
                                 [:, None])
                 else:
                     cols.append(attitude_error_batch(r["quat"], s["quat"]))

@@ -144,14 +144,13 @@ def yaw_batch(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def wrap_angle(a: float) -> float:
-    """Return an angle difference in [-pi, pi)."""
+def wrap_angle(a):
+    """Return an angle difference in [-pi, pi): of a float, or of each element of an array.
+
+    One body for both paths: Python's ``%`` on floats and numpy's on arrays are the
+    same floored modulo (fmod, then the divisor's sign), so the bits agree.
+    """
     return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def wrap_angle_batch(a: np.ndarray) -> np.ndarray:
-    """Row-wise :func:`wrap_angle`."""
-    return np.remainder(a + np.pi, 2.0 * np.pi) - np.pi
 
 
 def z_towards(dirs: np.ndarray) -> np.ndarray:
