@@ -716,12 +716,16 @@ def test_the_indicators_bytes_are_what_rclpy_serializes():
     from falm_monitor.estimator import Indicators
 
     rng = np.random.default_rng(8)
+    floats = [s.name for s in INDICATORS if s.kind is float]
     for k in range(200):
-        vals = rng.standard_normal(len(INDICATOR_LABELS) - 4) * 10.0 ** rng.integers(-300, 300)
+        vals = rng.standard_normal(len(floats)) * 10.0 ** rng.integers(-300, 300)
         if k % 3 == 0:
             vals[rng.integers(len(vals))] = rng.choice([np.nan, np.inf, -np.inf])
-        ind = Indicators(1.7e9 + k * 0.01, *map(float, vals), int(k % 3), bool(k % 2),
-                         bool(k % 5))
+        given = dict(zip(floats, map(float, vals)))
+        # built by the table's names, never by position: a column added anywhere fits
+        ind = Indicators(t=1.7e9 + k * 0.01, **{
+            s.name: given[s.name] if s.kind is float else
+            (int(k % 3) if s.kind is int else bool((k + j) % 2)) for j, s in enumerate(INDICATORS)})
         msg = Float64MultiArray(data=indicator_vector(ind))
         msg.layout.dim = [MultiArrayDimension(label=lab, size=1, stride=1)
                           for lab in INDICATOR_LABELS]

@@ -292,12 +292,16 @@ def test_status_levels_and_indicator_vector():
     assert monitor_status(cfg, None, False, 0.1, 5.0).level == STALE
     assert monitor_status(cfg, None, True, 0.1, 0.1).level == ERROR
     from falm_monitor.estimator import Indicators
+    from falm_monitor.estimator.records import INDICATORS
 
     def ind(log_norm, p_bound=1.0, level=0, alarm=False):
-        return Indicators(t=1.0, log_norm=log_norm, alpha_inst=0.1, alpha=0.2, alpha_se=0.04,
-                          alpha_norm=math.nan, beta=0.01, j_risk=4.0, p_bound=p_bound,
-                          instability_frequency=0.5, cumulative_instability=0.1, level=level,
-                          alarm=alarm, valid=True)
+        # every field of the table, by name (a column added anywhere gets its default)
+        base = {s.name: s.kind(0) for s in INDICATORS}
+        return Indicators(**{**base, "t": 1.0, "log_norm": log_norm, "alpha_inst": 0.1,
+                             "alpha": 0.2, "alpha_se": 0.04, "alpha_norm": math.nan,
+                             "beta": 0.01, "j_risk": 4.0, "p_bound": p_bound,
+                             "instability_frequency": 0.5, "cumulative_instability": 0.1,
+                             "level": level, "alarm": alarm, "valid": True})
 
     high = ind(math.log(5.0))
     # the level is the monitor's: p_bound 1 above the floor is a value, not a WARN
@@ -333,8 +337,9 @@ def test_status_levels_and_indicator_vector():
     assert vals["alarm"] == "true" and vals["alpha [1/s]"] == "0.2"
     assert indicator_values(None, False) == {"level": "0", "alarm": "false"}
     v = indicator_vector(high)
-    assert len(v) == len(INDICATOR_LABELS) and v[0] == 1.0 and v[4] == 0.04
-    assert v[-3:] == [0.0, 0.0, 1.0]
+    at = dict(zip(INDICATOR_LABELS, v))  # by name: a column added anywhere moves nothing
+    assert len(v) == len(INDICATOR_LABELS) and at["t"] == 1.0 and at["alpha_se"] == 0.04
+    assert [at["level"], at["alarm"], at["valid"]] == [0.0, 0.0, 1.0]
     assert pipe.params.warnings == ()
 
 
@@ -396,7 +401,11 @@ def test_the_indicator_table_drives_every_output():
     assert [f == "%d" for f in CSV_FORMATS[1:]] == [s.flag for s in INDICATORS]
     _, rows = run_streaming(scenario())
     ind = next(r for r in rows if r.valid and r.alarm is not None)
-    assert len(ind) == len(Indicators._fields)  # the step fills every field of the table
+    # the step fills every field of the table (it builds the record with tuple.__new__,
+    # which checks no length)
+    assert tuple.__len__(ind) == len(Indicators._fields), (
+        f"estimator/streaming.py step's last statement gives {tuple.__len__(ind)} values, the "
+        f"table (estimator/records.py INDICATORS) {len(Indicators._fields)} fields")
     vec = indicator_vector(ind)
     assert vec == [float(getattr(ind, n)) for n in INDICATOR_LABELS]
     # each column written with its format: a float keeps its digits, a flag is 0/1

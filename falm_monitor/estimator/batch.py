@@ -206,9 +206,14 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     cnt.gap += n_gap
     T, L, seg_starts, H, hist = _segments(s, tc, lv, reset, hist)
     direct = cand is None  # every row accepted: compute into the output columns
+    # the columns computed in place (direct): the log norm already is (_candidates)
+    into: set[str] = {"log_norm"} if direct else set()
 
     def dest(name: str) -> np.ndarray:
-        return out[name] if direct else np.empty(M)
+        if direct:
+            into.add(name)
+            return out[name]
+        return np.empty(M)
 
     alpha_inst = dest("alpha_inst")
     np.subtract(lv[1:], lv[:-1], out=alpha_inst[1:])
@@ -251,6 +256,13 @@ def _chunk(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
             cols["alpha_norm"], n_bad = rules.normalised_alpha_batch(
                 alpha, sp if cand is None else sp[cand], k.v_min)
             cnt.nonfinite_speed += n_bad
+    # a column of the table neither computed in place nor in cols would be left as
+    # np.empty made it: say which, where the batch form is missing
+    left = set(out) - into - set(cols) - {"alarm", "valid", "accepted"}
+    if left:
+        raise AssertionError(f"the batch form of indicator(s) {', '.join(sorted(left))} is not "
+                             "written: estimator/batch.py _chunk puts each in cols (or "
+                             "computes it into dest(name))")
     _write(out, cols, raised, valid, cand, N, alarm_before)
     return hist
 
