@@ -725,7 +725,8 @@ def test_the_indicators_bytes_are_what_rclpy_serializes():
         # built by the table's names, never by position: a column added anywhere fits
         ind = Indicators(t=1.7e9 + k * 0.01, **{
             s.name: given[s.name] if s.kind is float else
-            (int(k % 3) if s.kind is int else bool((k + j) % 2)) for j, s in enumerate(INDICATORS)})
+            (int(k % 3) if s.kind is int else bool((k + j) % 2))
+            for j, s in enumerate(INDICATORS)})
         msg = Float64MultiArray(data=indicator_vector(ind))
         msg.layout.dim = [MultiArrayDimension(label=lab, size=1, stride=1)
                           for lab in INDICATOR_LABELS]
