@@ -56,9 +56,16 @@ class Extraction:
                      tf, raw.n_read, raw.state_recv_ns, raw.phase)
 
     def chunks(self, raws: Iterable[RawChunk]) -> Iterator[Chunk]:
-        """Yield the chunks of ``raws`` in their order (a storage error passes through)."""
-        for raw in raws:
-            yield self.chunk(raw)
+        """Yield the chunks of ``raws`` in their order (a storage error passes through).
+
+        One chunk's bytes are alive at a time: each raw chunk is let go before the
+        next is read (a ``for`` loop would hold it through the read).
+        """
+        it = iter(raws)
+        while (raw := next(it, None)) is not None:
+            ch = self.chunk(raw)
+            del raw
+            yield ch
 
     def stretch(self, raws: dict[str, RawRole]) -> dict[str, FieldArrays]:
         return {role: self.fields(role, raw) for role, raw in raws.items()}
