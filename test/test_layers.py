@@ -216,9 +216,9 @@ def test_no_private_name_is_imported_across_modules():
 #: the names other modules hold one stage's object by, and the modules that own it:
 #: only those write its attributes or fill its containers. A pipeline's, a reference
 #: buffer's, a held queue's, a node's or a log source's insides change through its
-#: own methods (``carry``, ``reset``, ``saw_state``, ``clock_at``, ``executed_by``,
-#: constructor arguments); the records a pure step takes (the estimator's state, the
-#: counters) are written by the steps, by design, and are not stages.
+#: own methods (``carry``, ``reset``, ``executed_by``, constructor arguments); the
+#: records a pure step takes (the estimator's state, the pipeline's ``PipelineState``,
+#: the counters) are written by the steps, by design, and are not stages.
 STAGE_OWNERS = {
     "pipe": {"core/pipeline.py"}, "pipeline": {"core/pipeline.py"},
     # the pipeline's state record: written by the functions of (state, params, input)
