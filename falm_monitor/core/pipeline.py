@@ -419,17 +419,11 @@ class MonitorPipeline:
     def flush(self) -> Released:
         return flush(self.state, self.params)
 
-    def reference_at(self, t: float) -> tuple[Fields | None, Loc]:
-        return reference_at(self.state, self.params, t)
-
     def figures(self) -> PipelineFigures:
         return figures(self.state, self.params)
 
     def reset(self) -> Released:
         return reset(self.state, self.params)
-
-    def receive_times(self):
-        return receive_times(self.state)
 
 
 __all__ = ["MonitorPipeline", "PipelineCounters", "PipelineParams", "PipelineState",

@@ -96,7 +96,9 @@ def _ulog_fields(ex: Extraction, role: str, raw: UlogColumns) -> FieldArrays:
         if missing:
             raise InputError(f"ULog topic '{raw.topic}' has no field {', '.join(missing)} "
                              f"(needed for {name})")
-        fields[name] = np.stack([np.asarray(raw.data[c], dtype=float)[raw.rows]
+        # the chunk's rows first, then float: a whole column converted per chunk would
+        # make reading a long log quadratic
+        fields[name] = np.stack([np.asarray(raw.data[c][raw.rows], dtype=float)
                                  for c in pair[k]], axis=1).reshape(len(raw), len(pair[k]))
     n = len(raw)
     return FieldArrays(seq=raw.seq, t=raw.t, ok=np.ones(n, bool), recv=raw.t.copy(),
