@@ -25,7 +25,7 @@
     array_indices: [0]
     # compare in the x-y plane only: x, y, vx, vy, heading, yaw rate (wheeled robots); alignment fits a planar transform
     planar: false
-    # optional topic that marks guidance phase changes (gain steps, re-targeting): a message whose payload differs from the last one's is a change (any type)
+    # optional topic that marks guidance phase changes (gain steps, re-targeting): a message whose payload differs from the last one's is a change (any type; phase_floors name phases by std_msgs/String text)
     phase_topic: ''
     # message type of phase_topic (the node subscribes to it; the replay compares payloads, whatever the type)
     phase_type: std_msgs/msg/String
@@ -119,3 +119,7 @@
     phase_settle_s: 5.0
     # the settling after a phase change silences the divergence limit too (false: the limit applies through it, as one calibrated on nominal flight, gates included)
     phase_settle_divergence: true
+    # while a phase change settles, ||dX|| above this alarms (the gates' own divergence limit: falm calibrate --phase-floors); 0: the settling silences the limit [dX units] range [0, 1e+09]
+    phase_settle_limit: 0.0
+    # amplitude floors of guidance phases of their own, 'name=floor, ...' (the std_msgs/String text of phase_topic); the divergence limit is divergence_factor times the phase's floor; other phases, and before the first phase message: amplitude_floor [dX units]
+    phase_floors: ''

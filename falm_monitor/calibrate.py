@@ -36,26 +36,18 @@ from pathlib import Path
 import numpy as np
 
 from . import calibrate_report as report
+from .calibrate_logs import Nominal, component_of, not_nominal, read_nominal
 from .config import EstimatorConfig, MonitorConfig
 from .config.files import config_to_yaml
+from .config.phases import floor_text
 from .config.weights import weigh
-from .core.association import Clock
-from .core.frames import check_frames
-from .core.pipeline import MonitorPipeline
-from .core.pipeline_batch import perturbations
+from .core.phases import settle_mask
 from .errors import ExitCode, FalmError, InputError, short
 from .estimator import estimate_batch
 from .estimator.alarm import rises
-from .interfaces import AlignMode
-from .io.logs.bags import BagReadError
-from .io.logs.extract import Extraction
-from .io.logs.probe import check_overlap, probe
-from .io.logs.reading import ChunkTape, open_source, read_chunks
-from .io.logs.resolve import resolve
 from .io.results.outputs import RunOutput, write_text_atomic
 from .measure import nominal
 from .options import HelpFormatter, add_config_arguments, config_of
-from .replay import fit_offline
 
 SIGMAS = nominal.SIGMAS
 
@@ -80,110 +72,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="propose a full weight matrix W = S^(-1/2) of the nominal error's "
                         "covariance S (shrunk toward its diagonal when the logs are short): "
                         "||dX|| is then the whitened error, its square chi-square")
+    p.add_argument("--phase-floors", action="store_true",
+                   help="an amplitude floor per guidance phase of phase_topic (std_msgs/String"
+                        "), each from its own samples; the settling after a change is left "
+                        "out and silenced (phase_settle_divergence true)")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
-
-
-class Nominal:
-    """Hold one log's nominal samples: stamps, dX with unit weights, and what was said."""
-
-    def __init__(self, log: Path, t: np.ndarray, dx: np.ndarray, config: MonitorConfig,
-                 labels: list[str], notes: list[str]) -> None:
-        self.log, self.t, self.dx, self.config = log, t, dx, config
-        self.labels, self.notes = labels, notes
-        self.z_cache: dict = {}  # z_series by configuration (warning_sigma left out)
-
-    @property
-    def hours(self) -> float:
-        return float(self.t[-1] - self.t[0]) / 3600.0 if len(self.t) > 1 else 0.0
-
-
-def read_nominal(log: Path, config: MonitorConfig, explicit: frozenset) -> Nominal:
-    """Run ``log`` through the replay's pipeline up to dX, with unit weights."""
-    unit = MonitorConfig.from_flat({**config.to_flat(), "weights": [1.0]})
-    with open_source(log) as src:
-        cfg, plan = resolve(src, unit, set(explicit) | {"weights"})
-        pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
-        ex = Extraction(cfg, pipe.state.frames_table, pipe.params.perturbation.indices)
-        pr = probe(src, cfg, plan, pipe.params.perturbation.indices)
-        check_overlap(pr, cfg)
-        if pr.state_frame is not None and pr.reference_frame is not None:
-            check_frames(cfg, pr.state_frame, pr.reference_frame, pr.tf)
-        chunks = read_chunks(src, plan, ex)
-        if cfg.align != AlignMode.NONE:  # the fit's chunks kept for the pass below
-            tape = ChunkTape(lambda: read_chunks(src, plan, ex))
-            pipe = MonitorPipeline(cfg, fit_offline(tape.first(), cfg, pipe.state.frames_table)[0],
-                                   clock=Clock.STAMP, frames=pipe.state.frames_table)
-            chunks = tape.second()
-        ts, dxs, notes, last = [], [], list(src.notes) + list(plan.notes), None
-        try:
-            for ch in chunks:
-                last = ch
-                p = perturbations(pipe.state, pipe.params, ch.state, ch.reference, ch.tf)
-                if p is None:
-                    raise InputError(f"{log}: references out of stamp order (a bag loop?): "
-                                     "calibrate needs a log in time order")
-                ts.append(p.t)
-                dxs.append(p.dx)
-        except BagReadError as err:
-            notes.append(f"damaged: {err}; calibrated on the messages before it")
-        if last is not None:
-            none = np.zeros(0, dtype=np.intp)
-            p = perturbations(pipe.state, pipe.params, last.state.take(none),
-                              last.reference.take(none), final=True)
-            if p is not None:
-                ts.append(p.t)
-                dxs.append(p.dx)
-    t = np.concatenate(ts) if ts else np.zeros(0)
-    dx = np.concatenate(dxs) if dxs else np.zeros((0, pipe.params.perturbation.dim))
-    ok = np.isfinite(t) & np.isfinite(dx).all(axis=1)
-    if ok.sum() < 100:
-        raise InputError(f"{log}: {int(ok.sum())} usable samples; calibrate needs at least "
-                         "100 per log (check the topics with falm replay --list)")
-    return Nominal(log, t[ok], dx[ok], cfg, list(pipe.params.perturbation.labels), notes)
-
-
-#: a nominal log's error does not grow: its RMS over the last tenth at most this many
-#: times its RMS over the first half, per component (stationary noise: about 1; a random
-#: walk's drift: about 2; a diverging error: orders of magnitude)
-GROWTH_LIMIT = 5.0
-#: nor is one log's error scale this many times the median of the others' (3 logs or more)
-SCALE_LIMIT = 5.0
-
-
-def not_nominal(logs: list[Nominal]) -> str:
-    """Return why a log is not nominal ('' when every one is): the two rules above."""
-    comps = _component_of(logs[0].labels)
-    for n in logs:
-        k = len(n.t)
-        for c in dict.fromkeys(comps):
-            cols = np.array(comps) == c
-            first = float(np.sqrt(np.mean(n.dx[: k // 2, cols] ** 2)))
-            last = float(np.sqrt(np.mean(n.dx[k - k // 10:, cols] ** 2)))
-            if last > GROWTH_LIMIT * first and last > 0:
-                return (f"{short(str(n.log), 60)} is not nominal: its {c} error grows "
-                        f"x{last / max(first, 1e-300):.3g} from its first half to its last "
-                        f"tenth (limit x{GROWTH_LIMIT:g}); calibrate on fault-free logs")
-    if len(logs) >= 3:
-        for c in dict.fromkeys(comps):
-            cols = np.array(comps) == c
-            rms = np.array([float(np.sqrt(np.mean(n.dx[:, cols] ** 2))) for n in logs])
-            for i, n in enumerate(logs):
-                others = float(np.median(np.delete(rms, i)))
-                if others > 0 and rms[i] > SCALE_LIMIT * others:
-                    return (f"{short(str(n.log), 60)} is not nominal: its {c} error is "
-                            f"x{rms[i] / others:.3g} the other logs' median (limit "
-                            f"x{SCALE_LIMIT:g}); calibrate on fault-free logs")
-    return ""
-
-
-def _component_of(labels: list[str]) -> list[str]:
-    return [lb.split(".")[0].split("[")[0] for lb in labels]
 
 
 def measure_logs(logs: list[Nominal]) -> dict:
     """Measure per component the scale (RMS per element) and correlation time."""
     comps = list(logs[0].config.components)
-    of = np.array(_component_of(logs[0].labels))
+    of = np.array(component_of(logs[0].labels))
     out = {}
     for c in comps:
         cols = of == c
@@ -243,6 +142,38 @@ def propose(logs: list[Nominal], stats: dict, config: MonitorConfig,
     return MonitorConfig.from_flat(flat), {"norm_p999": p999, "norm_p50": p50, "notes": notes}
 
 
+def propose_phase_floors(cal: list[Nominal], cfg: MonitorConfig) -> tuple[MonitorConfig, dict]:
+    """Return ``cfg`` with an amplitude floor per guidance phase, and the figures behind it.
+
+    Each phase's floor by :func:`~falm_monitor.measure.nominal.proposed_levels` on its
+    own samples at the proposed weights, the settling after each change left out (it is
+    silenced: ``phase_settle_divergence`` true). A phase with too few samples keeps
+    ``amplitude_floor`` (said in the notes).
+    """
+    est = cfg.estimator
+    floors, levels = nominal.proposed_phase_floors(
+        np.concatenate([np.linalg.norm(weigh(cfg, n.dx), axis=1) for n in cal]),
+        np.concatenate([n.names for n in cal]),
+        np.concatenate([settle_mask(n.t, n.changes, est.phase_settle_s) for n in cal]))
+    if not floors:
+        raise InputError(f"--phase-floors: no guidance phase has {nominal.MIN_PHASE_SAMPLES} "
+                         "samples in the calibration logs (is the phase topic published?)")
+    notes = [f"phase {k!r}: {v['samples']} samples outside its settling, fewer than "
+             f"{nominal.MIN_PHASE_SAMPLES}: amplitude_floor applies to it"
+             for k, v in levels.items() if k not in floors]
+    cfg = MonitorConfig.from_flat({**cfg.to_flat(), "phase_type": "std_msgs/msg/String",
+                                   "phase_floors": floor_text(floors),
+                                   "phase_settle_divergence": True})
+    return cfg, {"phases": levels, "notes": notes}
+
+
+def in_floor_units(n: Nominal, cfg: MonitorConfig, norm: np.ndarray) -> np.ndarray:
+    """``||dX||`` over the floor in force at each sample, -inf while a phase change settles."""
+    est = cfg.estimator
+    floors = nominal.row_floors(n.names, est.floors_by_phase, est.amplitude_floor)
+    return nominal.in_floors(norm, floors, settle_mask(n.t, n.changes, est.phase_settle_s))
+
+
 def whitened_figures(cov: dict, cfg: MonitorConfig, cal: list[Nominal], held: list[Nominal],
                      stats: dict) -> dict:
     """Return the covariance, its shrinkage, and how chi-square the whitened ||dX||^2 is.
@@ -274,7 +205,7 @@ def _nice(x: float) -> float:
 
 #: parameters that change only what the alarm machines make of the indicators
 _LEVELS_ONLY = frozenset({"warning_sigma", "divergence_factor", "amplitude_limit",
-                          "phase_settle_divergence"})
+                          "phase_settle_divergence", "phase_floors", "phase_settle_limit"})
 
 
 def z_series(n: Nominal, cfg: MonitorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -323,17 +254,43 @@ def limit(cal: list[Nominal], cfg: MonitorConfig, rate: float, tolerances: bool
     (the tolerance says what is acceptable; the data only raise it).
     """
     est = cfg.estimator
-    counts = nominal.limit_counts([(n.t, z_series(n, cfg)[2]) for n in cal],
-                                  est.amplitude_floor, est.hold_s, est.clear_s)
-    factor = nominal.choose_limit(counts, rate * sum(n.hours for n in cal))
+    by_phase = bool(est.phase_floors)
+    allowed = rate * sum(n.hours for n in cal)
+    if by_phase:  # in units of each sample's floor, the settling left out
+        series = [(n.t, in_floor_units(n, cfg, z_series(n, cfg)[2])) for n in cal]
+        counts = nominal.limit_counts(series, 1.0, est.hold_s, est.clear_s)
+    else:
+        counts = nominal.limit_counts([(n.t, z_series(n, cfg)[2]) for n in cal],
+                                      est.amplitude_floor, est.hold_s, est.clear_s)
+    factor = nominal.choose_limit(counts, allowed)
     if factor != factor:
         raise InputError(f"the nominal error stays above {nominal.LIMIT_FACTORS[-1]:g} "
                          "amplitude floors for hold_s on these logs: are they nominal?")
-    factor = max(factor, est.divergence_factor) if tolerances else factor
+    factor = _nice(max(factor, est.divergence_factor) if tolerances else factor)
     # counted through the phase changes the logs hold: the limit lies above their nominal
-    # transients, so the settling need not silence it
-    return MonitorConfig.from_flat({**cfg.to_flat(), "divergence_factor": _nice(factor),
-                                    "amplitude_limit": 0.0, "phase_settle_divergence": False})
+    # transients, so the settling need not silence it (by phase: it was left out, and the
+    # settling has a limit of its own, counted on the settling alone with what is left of
+    # the budget)
+    settle = 0.0
+    if by_phase:
+        left = allowed - nominal.alarms_above(series, factor, est.hold_s, est.clear_s)
+        settle = nominal.settle_limit(
+            [(n.t, z_series(n, cfg)[2], settle_mask(n.t, n.changes, est.phase_settle_s))
+             for n in cal], est.amplitude_floor, est.hold_s, est.clear_s, left)
+        settle = _nice(settle) if settle == settle else 0.0  # none: the settling silenced
+    return MonitorConfig.from_flat({**cfg.to_flat(), "divergence_factor": factor,
+                                    "amplitude_limit": 0.0, "phase_settle_divergence": by_phase,
+                                    "phase_settle_limit": settle})
+
+
+def _beyond_limit(n: Nominal, cfg: MonitorConfig, norm: np.ndarray) -> np.ndarray:
+    """Where ``||dX||`` is beyond the divergence limit in force (by phase: the settling's own)."""
+    est = cfg.estimator
+    if not est.phase_floors:
+        return norm > math.exp(est.log_limit)
+    settling = settle_mask(n.t, n.changes, est.phase_settle_s)
+    limit = est.phase_settle_limit if est.phase_settle_limit > 0 else math.inf
+    return (in_floor_units(n, cfg, norm) > est.divergence_factor) | (settling & (norm > limit))
 
 
 def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
@@ -344,7 +301,7 @@ def rate_at(logs: list[Nominal], cfg: MonitorConfig) -> dict:
         z, el, norm = z_series(n, cfg)
         k += int(nominal.warning_counts(n.t, z, el, [est.warning_sigma], est.hold_s,
                                         est.warning_clear_s)[0])
-        a += len(rises(n.t, norm > math.exp(est.log_limit), est.hold_s, est.clear_s))
+        a += len(rises(n.t, _beyond_limit(n, cfg, norm), est.hold_s, est.clear_s))
     return {"logs": len(logs), "hours": hours, "false_warnings": k,
             "per_hour": k / hours if hours > 0 else math.nan,
             "per_hour_95_upper": nominal.poisson_upper(k, hours), "limit_alarms": a}
@@ -382,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
                 raise FalmError(f"{short(str(log), 56)} is the same log as "
                                 f"{short(str(seen[key]), 56)}: give each nominal log once")
             seen[key] = log
-        logs = [read_nominal(log, config, explicit) for log in args.logs]
+        logs = [read_nominal(log, config, explicit, args.phase_floors) for log in args.logs]
         kinds = {(n.config.state_type, n.config.reference_type, tuple(n.labels)) for n in logs}
         if len(kinds) > 1:
             raise InputError("the logs differ in message types or dX elements: calibrate one "
@@ -404,6 +361,10 @@ def run(args: argparse.Namespace) -> int:
                              "or calibrate without --whiten")
         cfg, fig = propose(cal, stats, logs[0].config,
                            list(config.weights) if tolerances else None, cov)
+        phases = None
+        if args.phase_floors:
+            cfg, phases = propose_phase_floors(cal, cfg)
+            fig["notes"] += phases["notes"]
         cfg = limit(cal, cfg, args.false_alarms, tolerances)
         sigma, sig = choose_sigma(cal, cfg, args.false_warnings)
         cfg = MonitorConfig.from_flat({**cfg.to_flat(), "warning_sigma": sigma})
@@ -418,17 +379,20 @@ def run(args: argparse.Namespace) -> int:
                          "held_out": rate_at(held, cfg) if held else None},
             "proposed": {k: cfg.to_flat()[k] for k in (
                 "weights", "amplitude_floor", "divergence_factor", "phase_settle_divergence",
-                "warning_floor", "window_s", "noise_corr_s", "warning_sigma")},
+                "phase_floors", "phase_settle_limit", "warning_floor", "window_s",
+                "noise_corr_s", "warning_sigma")},
             "notes": [f"{n.log}: {x}" for n in logs for x in n.notes] + fig["notes"],
         }
         if cov is not None:
             result["covariance"] = whitened_figures(cov, cfg, cal, held, stats)
+        if phases is not None:
+            result["phases"] = phases["phases"]
         header = "".join(f"# {line}\n" for line in report.summary_lines(result))
         write_text_atomic(out.path / "params.yaml", header + config_to_yaml(cfg))
         write_text_atomic(out.path / "calibration.json",
                           json.dumps(result, indent=2, sort_keys=True, default=_num) + "\n")
         report.write_page(out.path, result, [(*z_series(n, cfg), n.dx) for n in cal], cfg,
-                          _component_of(cal[0].labels))
+                          component_of(cal[0].labels))
         out.commit()
     if not args.quiet:
         print("\n".join(report.summary_lines(result)))

@@ -31,6 +31,11 @@ def summary_lines(r: dict) -> list[str]:
                  f"warning_floor {p['warning_floor']:g}, window_s "
                  f"{p['window_s']:g}, noise_corr_s {p['noise_corr_s']:g}, warning_sigma "
                  f"{p['warning_sigma']:g}")
+    if p.get("phase_floors"):
+        settle = (f"its own limit {p['phase_settle_limit']:g}" if p.get("phase_settle_limit")
+                  else "silenced")
+        lines.append(f"  by guidance phase: amplitude floors {p['phase_floors']} (the settling "
+                     f"after a change left out; there the divergence limit is {settle})")
     need = 3.0 / r["target_false_warnings_per_hour"]
     if r["hours"] < need:
         lines.append(f"  too little nominal data to show {r['target_false_warnings_per_hour']:g}"

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .config import ConfigError, MonitorConfig, load_values, params_from_yaml, shown
-from .config.schema import RETIRED
+from .config.schema import RETIRED, parameter_specs
 from .interfaces import COMPONENTS, MESSAGE_TYPES, AlignMode, FramePolicy, TimeSource, values_of
 
 
@@ -143,8 +143,15 @@ def settings_of(items: Sequence[str]) -> dict:
             raise ConfigError(f"--set: parameter '{name}' is given twice")
         if name in RETIRED:  # a file's is dropped with a note; one set here is refused
             MonitorConfig.from_flat({name: text})
+        if not text.strip() and name in _STRINGS:  # --set phase_topic= : the empty string
+            out[name] = ""
+            continue
         out[name] = params_from_yaml(f"{name}: {text}", f"--set {name}")[name]
     return out
+
+
+#: the string parameters (an empty --set value is the empty string, not YAML's null)
+_STRINGS = frozenset(s.name for s in parameter_specs() if s.type is str)
 
 
 def config_of(args: argparse.Namespace) -> tuple[MonitorConfig, frozenset]:

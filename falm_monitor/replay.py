@@ -156,7 +156,7 @@ def _replay_into(src, chunks: Iterable[Chunk], plan: Plan, pipe: MonitorPipeline
             return
         acc = res["accepted"]
         rows = {k: v[acc] for k, v in res.items()}
-        stats.add(rows, res.events)
+        stats.add(rows, res.events, None if res.log_floor is None else res.log_floor[acc])
         sink.write(np.column_stack([rows[c].astype(float) for c in CSV_COLUMNS]))
         if obag is not None:
             obag.write(np.round(recv[acc] * 1e9).astype(np.int64), rows)

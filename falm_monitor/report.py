@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .config.phases import phase_floors
 from .errors import FalmError, short
 from .options import HelpFormatter
 
@@ -157,13 +158,15 @@ def _thresholds(ax, col: str, runs: list[Run]) -> list:
                 lines.append((np.log(floor), "--", f"amplitude floor {floor:g}"))
             if limit > 0:
                 lines.append((np.log(limit), "-.", f"divergence limit {limit:g}"))
+            for name, f in phase_floors(c.get("phase_floors") or "").items():  # by phase
+                lines.append((np.log(f), (0, (6, 2, 1, 2)), f"amplitude floor {f:g} in {name}"))
             if c.get("eps"):
                 lines.append((np.log(c["eps"]), ":", f"ln eps (eps {c['eps']:g}): log norm "
                               "floored"))
         for y, ls, label in lines:
-            if (round(y, 12), ls) in seen:
+            if (round(y, 12), str(ls)) in seen:
                 continue
-            seen.add((round(y, 12), ls))
+            seen.add((round(y, 12), str(ls)))
             drawn.append(ax.axhline(y, color="0.35", ls=ls, lw=0.9, label=label))
     return drawn
 

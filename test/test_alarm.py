@@ -274,6 +274,23 @@ def test_with_phase_settle_divergence_off_only_the_divergence_limit_sees_through
     assert unsettled[t < 25.0].max() == 2  # the growth alarms where nothing settles
 
 
+def test_a_settling_limit_of_its_own_sees_through_the_settle_what_outgrows_it():
+    """phase_settle_limit: inside the settling period an error beyond it alarms hold_s
+    after it crossed (the settle is not blind), one within it stays silent, on both
+    paths; 0 silences the settle as before."""
+    t, at, base, short = _settle_series()  # 5 m for 3 s from the change at 20 s
+    cfg = dataclasses.replace(CFG, phase_settle_s=5.0, phase_settle_limit=4.0)
+    levels, _ = _through_a_phase_change(cfg, t, short, at)
+    raised = first(levels == 2, t)
+    assert 20.0 + cfg.hold_s - 1e-9 <= raised <= 20.0 + cfg.hold_s + 2.0 / RATE
+    within, _ = _through_a_phase_change(dataclasses.replace(cfg, phase_settle_limit=6.0), t,
+                                        short, at)
+    assert within.max() == 0  # 5 m stays within a settling limit of 6
+    silent, _ = _through_a_phase_change(dataclasses.replace(cfg, phase_settle_limit=0.0), t,
+                                        short, at)
+    assert silent.max() == 0
+
+
 def test_the_slope_test_still_warns_inside_a_long_settling_period():
     """The settle silences the alarm's conditions, not the early warning: a growth the
     slope test sees once the restarted window is valid warns before the period ends."""

@@ -346,3 +346,95 @@ def test_the_matrix_params_file_starts_the_node_with_the_matrix(whitened):
                         "print(n.pipeline.params.perturbation.matrix is not None)"
                         ).strip().splitlines()
     assert eval(lines[-2]) == r["proposed"]["weights"] and lines[-1] == "True"
+
+
+# -- amplitude floors by guidance phase (--phase-floors) -----------------------------------
+LOUD = 4.0  # the terminal phase's nominal error, in braking's
+
+
+def phased_bag(path: Path, seed: int, braking: float = 1.0) -> Path:
+    """A nominal log in two guidance phases: 'braking' for 200 s at the module's error
+    scales (times ``braking``), then 'terminal' with LOUD times them; a std_msgs/String
+    /phase topic."""
+    rng = np.random.default_rng(100 + seed)
+    n = int(DURATION * RATE)
+    t = 1.7e9 + seed * 1000.0 + np.arange(n) / RATE
+    loud = np.where(t - t[0] < 200.0, braking, LOUD)[:, None]
+    ref = np.stack([0.5 * (t - t[0]), np.zeros(n), np.full(n, 5.0)], axis=1)
+    vel = np.tile([0.5, 0.0, 0.0], (n, 1))
+    st = ref + loud * ou(rng, n, SIGMA["position"])
+    sv = vel + loud * ou(rng, n, SIGMA["velocity"])
+    ns = np.round(t * 1e9).astype(np.int64)
+    String = TS2.types["std_msgs/msg/String"]
+    return write_bag2(path, {
+        "/s": (ODOM, [(int(ns[k] + 2e6), odometry(TS2, t[k], st[k], vel=sv[k]))
+                      for k in range(n)]),
+        "/r": (ODOM, [(int(ns[k] + 1e6), odometry(TS2, t[k], ref[k], vel=vel[k]))
+                      for k in range(n)]),
+        "/phase": ("std_msgs/msg/String", [(int(ns[0]), String(data="braking")),
+                                           (int(ns[4000]), String(data="terminal"))])})
+
+
+@pytest.fixture(scope="module")
+def phased(tmp_path_factory):
+    root = tmp_path_factory.mktemp("phased")
+    logs = [phased_bag(root / f"log{i}", i) for i in range(4)]
+    out = root / "out"
+    rc = main(["calibrate", *map(str, logs), *ARGS, "--set", "phase_topic=/phase",
+               "--phase-floors", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return logs, out, json.loads((out / "calibration.json").read_text())
+
+
+def test_each_phase_gets_the_floor_of_its_own_nominal_error(phased):
+    """The weighted error is a scaled chi(6) in each phase: weights 1 / the pooled scale
+    make braking's sqrt(2 / (1 + LOUD^2)) chi(6) and terminal's LOUD times that; each
+    floor is 1.25 times its 99.9th percentile (20 %: OU samples, a few hundred
+    independent ones per phase), the whole-flight floor terminal's."""
+    from scipy.stats import chi2
+
+    _, _, r = phased
+    p999 = math.sqrt(chi2.ppf(0.999, 6)) * math.sqrt(2.0 / (1.0 + LOUD ** 2))
+    floors = {k: float(v) for k, v in (e.split("=") for e in
+                                       r["proposed"]["phase_floors"].split(", "))}
+    assert list(floors) == ["braking", "terminal"]
+    assert floors["braking"] == pytest.approx(1.25 * p999, rel=0.2)
+    assert floors["terminal"] == pytest.approx(1.25 * LOUD * p999, rel=0.2)
+    assert floors["terminal"] / floors["braking"] == pytest.approx(LOUD, rel=0.15)
+    assert r["proposed"]["amplitude_floor"] >= 0.9 * floors["terminal"]
+    assert r["proposed"]["phase_settle_divergence"] is True
+    # the settling after the change has a limit of its own, above the louder phase's floor
+    assert r["proposed"]["phase_settle_limit"] > floors["terminal"]
+    assert r["phases"]["braking"]["samples"] > 10_000
+    assert r["achieved"]["held_out"]["limit_alarms"] == 0
+
+
+def test_the_phase_floors_file_loads_and_a_braking_offset_alarms_only_by_phase(
+        phased, tmp_path):
+    """The written file loads in the replay; a held-out log stays quiet; the same log
+    with braking's error raised to terminal's alarms with the floors by phase and not
+    with the whole-flight floor."""
+    logs, out, r = phased
+    cfg = load_config(out / "params.yaml")
+    assert cfg.estimator.floors_by_phase and cfg.phase_topic == "/phase"
+    assert main(["replay", r["logs"]["held_out"][0], "--config", str(out / "params.yaml"),
+                 "--out", str(tmp_path / "held"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "held" / "summary.json").read_text())["level_max"] == 0
+    loud = phased_bag(tmp_path / "loud", 9, braking=LOUD)  # terminal's error all along
+    assert main(["replay", str(loud), "--config", str(out / "params.yaml"), "--out",
+                 str(tmp_path / "by_phase"), "--quiet"]) == 0
+    s = json.loads((tmp_path / "by_phase" / "summary.json").read_text())
+    assert s["alarm_intervals_since_start"] and all(
+        a < 200.0 for a, _, _ in s["alarm_intervals_since_start"])
+    assert main(["replay", str(loud), "--config", str(out / "params.yaml"), "--set",
+                 "phase_floors=", "--out", str(tmp_path / "whole"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "whole" / "summary.json").read_text())["level_max"] < 2
+
+
+def test_phase_floors_need_a_string_phase_topic(phased, tmp_path, capsys):
+    logs, _, _ = phased
+    rc = main(["calibrate", *map(str, logs[:2]), *ARGS, "--phase-floors", "--out",
+               str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "set --set phase_topic=" in err
+    assert len(err.strip()) <= 200

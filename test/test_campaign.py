@@ -275,18 +275,29 @@ def test_the_whitened_falm_is_calibrated_on_the_nominal_stream_only():
     """calibrate --whiten's rule on the campaign's nominal-flight stream: W whitens that
     stream (W S W = I), the floor sits above the whitened error, and the scored runs'
     seeds are not in it."""
-    from falm_monitor.campaign.detectors import FalmWhitened, default_detectors
+    from falm_monitor.campaign.detectors import FalmPhased, FalmWhitened, default_detectors
     from falm_monitor.campaign.evaluate import whitened_config
     from falm_monitor.config import weight_matrix
 
     stream = nominal_flight_scenarios(8, 3)
-    cfg, fig = whitened_config(stream, CFG)
+    cfg, phased, fig = whitened_config(stream, CFG)
     W = weight_matrix(cfg)
     S = np.array(fig["S"])
     assert W is not None and 0.0 <= fig["shrinkage"] <= 1.0
     np.testing.assert_allclose(W @ S @ W, np.eye(len(S)), atol=1e-3)
     assert cfg.estimator.amplitude_floor == fig["amplitude_floor"] > 0
-    dets = default_detectors(CFG, np.eye(len(S)), None, cfg)
+    dets = default_detectors(CFG, np.eye(len(S)), None, cfg, phased)
     assert any(isinstance(d, FalmWhitened) for d in dets)
+    assert any(isinstance(d, FalmPhased) for d in dets)
+    # floors by phase: calibrate --phase-floors' rule on the same stream and W
+    floors = phased.estimator.floors_by_phase
+    assert set(floors) == {"braking", "terminal"}  # 'final' is too short for one
+    assert floors["braking"] < cfg.estimator.amplitude_floor  # the gate no longer sets it
+    assert phased.estimator.phase_settle_divergence and phased.weights == cfg.weights
+    # the gates' settling has a limit of its own, above their nominal transient
+    assert phased.estimator.phase_settle_limit > floors["terminal"]
+    levels = fig["by_phase"]["phases"]
+    assert all(floors[k] == pytest.approx(levels[k]["amplitude_floor"], rel=5e-3)
+               for k in floors)
     scored = {r.scenario.seed for r in draw_scenarios(20, 3)}
     assert not scored & {sc.seed for sc in stream}

@@ -101,6 +101,8 @@ CHANGE: dict[str, tuple] = {
     "noise_pool_s": (0.0, {}),
     "phase_settle_s": (20.0, {"phase_topic": "phase"}),
     "phase_settle_divergence": (False, {"phase_topic": "phase", "divergence_factor": 1.2}),
+    "phase_floors": ("braking=0.5", {"phase_topic": "phase"}),
+    "phase_settle_limit": (2.0, {"phase_topic": "phase"}),
 }
 
 
@@ -256,3 +258,24 @@ def test_every_declared_parameter_changes_what_the_node_does(ctx, name, value, b
     where = (SHOWS_IN[name],) if name in SHOWS_IN else PIPELINE
     assert set(changed) & set(where), (
         f"changing {name} to {value!r} changed nothing of {where} (changed: {changed})")
+
+
+def test_a_live_parameter_change_keeps_the_phase_in_force_and_its_floor(ctx):
+    """A change rebuilds the pipeline (the window afresh); the guidance phase in force,
+    and so its floor, carry over: not a phase change, and never the default floor until
+    the next phase message."""
+    node = _node(ctx, {**FAST, "phase_topic": "phase", "phase_floors": "braking=0.5"})
+    String = TS.types["std_msgs/msg/String"]
+    try:
+        node.pipeline.on_phase(bytes(TS.serialize_cdr(String(data="braking"),
+                                                      "std_msgs/msg/String")))
+        assert node.pipeline.figures().phase_floor == "braking (amplitude floor 0.5)"
+        old = node.pipeline
+        assert node.set_parameters([Parameter("hold_s", value=0.5)])[0].successful
+        assert node.pipeline is not old and node.config.estimator.hold_s == 0.5
+        assert node.pipeline.figures().phase_floor == "braking (amplitude floor 0.5)"
+        assert node.pipeline.state.phase_changes == 0
+        bad = node.set_parameters([Parameter("phase_floors", value="braking=-1")])[0]
+        assert not bad.successful and "give a finite number > 0" in bad.reason
+    finally:
+        node.destroy_node()

@@ -68,7 +68,7 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
     cov = nominal_covariance(training_scenarios(train, seed), config)
     stream = nominal_flight_scenarios(calibrate, seed)
     sigma_cal, cal = calibrate_warning(stream, config, jobs)
-    whitened, white = whitened_config(stream, config, jobs)
+    whitened, phased, white = whitened_config(stream, config, jobs)
     chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
     records: list[dict] = []
     bar = None
@@ -79,7 +79,8 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
     if jobs > 1 and len(chunks) > 1:
         ctx = multiprocessing.get_context("spawn")
         with procs.pool(min(jobs, len(chunks)), ctx) as pool:
-            futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal, whitened)
+            futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal, whitened,
+                                 phased)
                     for c in chunks]
             for fut, c in zip(futs, chunks):
                 records += fut.result()
@@ -87,7 +88,7 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
                     bar.update(len(c))
     else:
         for c in chunks:
-            records += evaluate_runs(c, config, cov, None, sigma_cal, whitened)
+            records += evaluate_runs(c, config, cov, None, sigma_cal, whitened, phased)
             if bar is not None:
                 bar.update(len(c))
     if bar is not None:
@@ -104,7 +105,7 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
             "wall_s": time.perf_counter() - wall, "jobs": jobs}
     meta["warning_calibration"] = cal
     meta["whitening"] = white
-    return records, default_detectors(config, cov, sigma_cal, whitened), meta
+    return records, default_detectors(config, cov, sigma_cal, whitened, phased), meta
 
 
 def format_table(curves_, detectors) -> str:

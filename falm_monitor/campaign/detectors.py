@@ -64,6 +64,8 @@ class RunData:
     model: dict[str, np.ndarray] = field(default_factory=dict)
     #: the same run through the configuration with calibrate's full weight matrix
     whitened: RunData | None = None
+    #: and through the one with its floors by guidance phase too (--phase-floors)
+    phased: RunData | None = None
     #: each statistic detector's series over this run, by detector name (computed once)
     stats: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -146,15 +148,23 @@ class FalmWhitened(Falm):
     """
 
     name, label = "falm_white", "FALM alarm, W = S^-1/2 (calibrated)"
+    which = "whitened"  # the RunData field of the configuration
 
     def alarms(self, run: RunData, threshold: float) -> np.ndarray:
-        w = run.whitened
+        w = getattr(run, self.which)
         if w is None:
             return np.zeros(0)
         if threshold == w.config.estimator.alpha_threshold:
             return np.array([e.t for e in w.result.events if e.kind == Transition.RAISED])
         return _falm_rises(w, w.config.with_values(alpha_threshold=float(threshold)),
                            Transition.RAISED)
+
+
+class FalmPhased(FalmWhitened):
+    """The whitened alarm with calibrate's amplitude floors by guidance phase."""
+
+    name, label = "falm_phase", "FALM alarm, whitened, floors by phase"
+    which = "phased"
 
 
 class FalmWhitenedWarning(Detector):
@@ -366,18 +376,22 @@ class InstantAlpha(Detector):
 
 def default_detectors(config: MonitorConfig, nominal_cov: np.ndarray,
                       warning_sigma: float | None = None,
-                      whitened: MonitorConfig | None = None) -> list[Detector]:
+                      whitened: MonitorConfig | None = None,
+                      phased: MonitorConfig | None = None) -> list[Detector]:
     """Return the campaign's detectors, FALM's operating points from ``config``.
 
     ``warning_sigma``: the warning's level calibrated on the nominal training runs,
     marked beside the shipped one; ``whitened``: the configuration with calibrate's
-    full weight matrix, whose alarm and warning are compared too.
+    full weight matrix, whose alarm and warning are compared too; ``phased``: that
+    one with its floors by guidance phase, whose alarm is compared too.
     """
     c = config.estimator
     limit = c.amplitude_limit or c.divergence_factor * c.amplitude_floor
     white: list[Detector] = [] if whitened is None else [
         FalmWhitened(whitened.estimator.alpha_threshold),
         FalmWhitenedWarning(whitened.estimator.warning_sigma)]
+    if phased is not None:
+        white.insert(1, FalmPhased(phased.estimator.alpha_threshold))
     return [Falm(c.alpha_threshold), *white, FalmGrowth(c.alpha_threshold),
             FalmLimit(limit if limit > c.amplitude_floor else None, c.amplitude_floor),
             FalmWarning(c.warning_sigma, warning_sigma), NormThreshold(),
@@ -385,7 +399,8 @@ def default_detectors(config: MonitorConfig, nominal_cov: np.ndarray,
             Nis(nominal_cov), JacobianMu(), InstantAlpha()]
 
 
-__all__ = ["Cusum", "Detector", "Falm", "FalmGrowth", "FalmLimit", "FalmWarning", "FalmWhitened",
+__all__ = ["Cusum", "Detector", "Falm", "FalmGrowth", "FalmLimit", "FalmPhased", "FalmWarning",
+           "FalmWhitened",
            "FalmWhitenedWarning", "InstantAlpha",
            "JacobianMu", "Nis", "NormThreshold", "RunData", "cusum", "default_detectors",
            "jacobian_mu", "rises"]

@@ -12,8 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..adapters.rotations import z_towards
+from ..config.phases import floor_text
 from ..core.association import Clock
 from ..core.conversion import FieldArrays
+from ..core.phases import sample_phases, settle_mask
 from ..core.pipeline import MonitorPipeline
 from ..core.pipeline_batch import estimate, perturbations
 from ..measure import nominal
@@ -109,7 +111,7 @@ def run_data(tel: Telemetry, config) -> RunData:
 
 
 def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
-    """Return the configuration ``falm calibrate --whiten`` proposes from nominal flight.
+    """Return the configurations ``falm calibrate --whiten`` (and ``--phase-floors``) propose.
 
     Its rule on the campaign's calibration stream (never the scored runs): the
     nominal error's covariance S over the compared elements (unweighted, shrunk
@@ -118,18 +120,22 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
     percentile, the warning floor the larger of a quarter of it and the median,
     the divergence limit for the campaign's false-alarm budget (``choose_limit``: above
     the nominal gates' transients too, so the settling no longer silences it),
-    and warning_sigma for the campaign's false-warning budget. Returns (the
-    configuration, its figures).
+    and warning_sigma for the campaign's false-warning budget. With
+    ``--phase-floors`` besides: each guidance phase's floor from its own samples (the
+    settling after each change left out and silenced), the divergence factor counted
+    over the floor in force at each sample, the same W and warning. Returns (the
+    configuration, the one with floors by phase, their figures).
     """
     from ..config import element_weights
 
     scenarios = list(scenarios)
     w_el = np.array(element_weights(config))
-    raw, times, taus, seconds = [], [], [], 0.0
+    raw, times, taus, seconds, phases = [], [], [], 0.0, []
     for tel in simulate_many(scenarios):
         d = run_data(tel, config)
         raw.append(d.p.dx / w_el)
         times.append(d.t)
+        phases.append(sample_phases(d.p.seq, d.phase))
         taus.append(nominal.correlation_time(d.t, raw[-1]))
         seconds += float(d.t[-1] - d.t[0])
     tau = float(np.median([x for x in taus if x == x])) if taus else 1.0
@@ -149,10 +155,37 @@ def whitened_config(scenarios, config, jobs: int = 1) -> tuple:
     sigma, _ = calibrate_warning(scenarios, cfg, jobs)
     if sigma is not None:
         cfg = cfg.with_values(warning_sigma=sigma)
-    return cfg, {"S": S.tolist(), "shrinkage": lam, "corr_s": tau, "norm_p999": p999,
-                 "amplitude_floor": floor, "divergence_factor": factor,
-                 "warning_sigma": sigma, "n_runs": len(scenarios),
-                 "runs": "the nominal-flight calibration stream (seeded apart from the scored)"}
+    phased, by_phase = _phase_floors(cfg, times, norms, phases, len(scenarios))
+    return cfg, phased, {
+        "S": S.tolist(), "shrinkage": lam, "corr_s": tau, "norm_p999": p999,
+        "amplitude_floor": floor, "divergence_factor": factor, "warning_sigma": sigma,
+        "n_runs": len(scenarios), "by_phase": by_phase,
+        "runs": "the nominal-flight calibration stream (seeded apart from the scored)"}
+
+
+def _phase_floors(cfg, times, norms, phases, n_runs: int) -> tuple:
+    """``falm calibrate --phase-floors``' rule over the calibration stream's whitened norms.
+
+    Returns (``cfg`` with the floors by phase and their divergence factor, figures).
+    """
+    est = cfg.estimator
+    muted = [settle_mask(t, ch, est.phase_settle_s) for t, (_, ch) in zip(times, phases)]
+    floors, levels = nominal.proposed_phase_floors(
+        np.concatenate(norms), np.concatenate([nm for nm, _ in phases]), np.concatenate(muted))
+    series = [(t, nominal.in_floors(n, nominal.row_floors(nm, floors, est.amplitude_floor), m))
+              for t, n, (nm, _), m in zip(times, norms, phases, muted)]
+    counts = nominal.limit_counts(series, 1.0, est.hold_s, est.clear_s)
+    allowed = TARGET_PER_DESCENT * n_runs
+    factor = nominal.choose_limit(counts, allowed)
+    factor = float(f"{factor:.3g}") if factor == factor else est.divergence_factor
+    left = allowed - nominal.alarms_above(series, factor, est.hold_s, est.clear_s)
+    settle = nominal.settle_limit(list(zip(times, norms, muted)), est.amplitude_floor,
+                                  est.hold_s, est.clear_s, left)
+    settle = float(f"{settle:.3g}") if settle == settle else 0.0
+    phased = cfg.with_values(phase_floors=floor_text(floors), divergence_factor=factor,
+                             phase_settle_divergence=True, phase_settle_limit=settle)
+    return phased, {"phase_floors": phased.estimator.phase_floors, "divergence_factor": factor,
+                    "phase_settle_limit": settle, "phases": levels}
 
 
 def nominal_covariance(scenarios, config) -> np.ndarray:
@@ -223,7 +256,8 @@ def calibrate_warning(scenarios, config, jobs: int = 1) -> tuple[float | None, d
 
 def evaluate_runs(runs: list[Run], config, cov: np.ndarray,
                   detectors: list[Detector] | None = None,
-                  warning_sigma: float | None = None, whitened=None) -> list[dict]:
+                  warning_sigma: float | None = None, whitened=None, phased=None
+                  ) -> list[dict]:
     """Simulate runs and return one record each: label and every detector's alarms.
 
     A record's ``alarms`` maps a detector's name to one array of rise times per
@@ -232,13 +266,15 @@ def evaluate_runs(runs: list[Run], config, cov: np.ndarray,
     one. A process-pool worker runs this.
     """
     dets = detectors if detectors is not None else default_detectors(config, cov, warning_sigma,
-                                                                      whitened)
+                                                                      whitened, phased)
     out = []
     for run, tel in zip(runs, simulate_many([r.scenario for r in runs])):
         lab: Label = label_of(run, tel)
         data = run_data(tel, config)
         if whitened is not None:
             data.whitened = run_data(tel, whitened)
+        if phased is not None:
+            data.phased = run_data(tel, phased)
         alarms = {d.name: [d.alarms(data, float(th)) - EPOCH for th in d.grid]
                   for d in dets}
         out.append({"run": run.index, "kind": run.kind, "harmful": run.harmful,

@@ -27,6 +27,7 @@ from ..interfaces import (
     values_of,
 )
 from .params import ConfigError, ParamSpec, Validated, param, shown, specs_of
+from .phases import phase_floors
 from .weights import element_weights, reach_of, weight_matrix
 
 GROWTH_CONDITIONS = values_of(GrowthCondition)
@@ -149,6 +150,15 @@ class EstimatorConfig(Validated):
     phase_settle_divergence: bool = param(
         True, "the settling after a phase change silences the divergence limit too (false: "
         "the limit applies through it, as one calibrated on nominal flight, gates included)")
+    phase_settle_limit: float = param(
+        0.0, "while a phase change settles, ||dX|| above this alarms (the gates' own "
+        "divergence limit: falm calibrate --phase-floors); 0: the settling silences the "
+        "limit", unit="dX units", lo=0.0, hi=1e9)
+    phase_floors: str = param(
+        "", "amplitude floors of guidance phases of their own, 'name=floor, ...' (the "
+        "std_msgs/String text of phase_topic); the divergence limit is divergence_factor "
+        "times the phase's floor; other phases, and before the first phase message: "
+        "amplitude_floor", unit="dX units")
 
     @property
     def warning_clear_s(self) -> float:
@@ -162,11 +172,25 @@ class EstimatorConfig(Validated):
     @property
     def log_limit(self) -> float:
         """Ln of the divergence limit (+inf: no divergence alarm)."""
+        return self.log_limit_at(self.amplitude_floor)
+
+    def log_limit_at(self, floor: float) -> float:
+        """Ln of the divergence limit over an amplitude floor ``floor`` (a phase's)."""
         if self.amplitude_limit > 0:
             return math.log(self.amplitude_limit)
-        if self.divergence_factor > 0 and self.amplitude_floor > 0:
-            return math.log(self.divergence_factor * self.amplitude_floor)
+        if self.divergence_factor > 0 and floor > 0:
+            return math.log(self.divergence_factor * floor)
         return math.inf
+
+    @property
+    def floors_by_phase(self) -> dict[str, float]:
+        """``phase_floors`` read: {phase name: amplitude floor} (config.phases)."""
+        return phase_floors(self.phase_floors)
+
+    @property
+    def all_floors(self) -> list[float]:
+        """Every amplitude floor that can be in force: amplitude_floor and the phases'."""
+        return [self.amplitude_floor, *self.floors_by_phase.values()]
 
     def never_grows(self) -> str:
         """Why the growth condition can never hold ('' if it can): one line.
@@ -183,7 +207,7 @@ class EstimatorConfig(Validated):
                   if self.p_max >= 1.0 else "")
         rate = max(self.alpha_threshold, self.alpha_resolution)
         rise = rate * (self.window_s + self.hold_s)
-        room = LN_DBL_MAX - math.log(max(self.amplitude_floor, self.eps))
+        room = LN_DBL_MAX - math.log(max(*self.all_floors, self.eps))
         a_dead = (f"alpha > {rate:g}/s for window_s + hold_s = {self.window_s + self.hold_s:g}"
                   f" s is ||dX|| x e^{rise:.3g}; lower alpha_threshold, alpha_resolution, "
                   "hold_s" if rise > room else "")
@@ -198,6 +222,21 @@ class EstimatorConfig(Validated):
                 f"parameter 'eps' = {self.eps!r} must be below 'amplitude_floor' = "
                 f"{self.amplitude_floor!r}: below eps ||dX|| reads as eps, growth there is "
                 "invisible")
+        if self.phase_settle_limit > 0 and not self.phase_settle_divergence:
+            raise ConfigError("parameter 'phase_settle_limit': with phase_settle_divergence "
+                              "false the divergence limit applies through the settling; "
+                              "set phase_settle_limit 0, or phase_settle_divergence true")
+        if 0 < self.phase_settle_limit <= self.eps:
+            raise ConfigError(f"parameter 'phase_settle_limit' = {self.phase_settle_limit!r} "
+                              f"must exceed eps = {self.eps!r} (or be 0)")
+        for name, floor in self.floors_by_phase.items():  # the same two rules, per phase
+            if self.eps >= floor:
+                raise ConfigError(f"parameter 'phase_floors': the floor of phase {shown(name)}, "
+                                  f"{floor:g}, must exceed eps = {self.eps!r}")
+            if self.amplitude_limit and self.amplitude_limit <= floor:
+                raise ConfigError(f"parameter 'phase_floors': the floor of phase {shown(name)}, "
+                                  f"{floor:g}, must be below amplitude_limit = "
+                                  f"{self.amplitude_limit!r} (or set amplitude_limit 0)")
         why = self.never_grows()
         if why:
             raise ConfigError(("can never alarm (no divergence limit): " if self.log_limit ==
@@ -274,7 +313,8 @@ class MonitorConfig(Validated):
         "robots); alignment fits a planar transform")
     phase_topic: str = param(
         "", "optional topic that marks guidance phase changes (gain steps, re-targeting): a "
-        "message whose payload differs from the last one's is a change (any type)",
+        "message whose payload differs from the last one's is a change (any type; "
+        "phase_floors name phases by std_msgs/String text)",
         read_only=True)
     phase_type: str = param(
         "std_msgs/msg/String", "message type of phase_topic (the node subscribes to it; the "
@@ -385,11 +425,20 @@ class MonitorConfig(Validated):
             raise ConfigError("parameter 'estimator' must be an EstimatorConfig")
         element_weights(self)
         est = self.estimator
+        if est.phase_floors and not self.phase_topic:
+            raise ConfigError("parameter 'phase_floors': phases are read from phase_topic; "
+                              "set phase_topic, or clear phase_floors")
+        if est.phase_floors and self.phase_type != "std_msgs/msg/String":
+            raise ConfigError(f"parameter 'phase_floors': phases are named by std_msgs/String "
+                              f"text, phase_type is {shown(self.phase_type)}; clear "
+                              "phase_floors or publish the phase as a String")
         reach = reach_of(self)
-        if reach <= max(est.amplitude_floor, est.eps):
+        top = max(est.all_floors)
+        if reach <= max(top, est.eps):
+            what = "amplitude_floor" if top == est.amplitude_floor else "a phase_floors floor"
             raise ConfigError(
                 f"can never alarm: with these weights ||dX|| reaches at most {reach:.3g} (errors "
-                f"of 4e8 m, 1e5 m/s, pi rad), not amplitude_floor = {est.amplitude_floor:g}; "
+                f"of 4e8 m, 1e5 m/s, pi rad), not {what} = {top:g}; "
                 "raise the weights (lower the tolerances)")
 
     # -- flat views ---------------------------------------------------------------

@@ -29,7 +29,7 @@ import math
 from contextlib import contextmanager
 
 from ..adapters import AdapterError, FrameTable, fields_from_msg
-from ..adapters.cdr import ABSENT_FIELDS, without_header
+from ..adapters.cdr import ABSENT_FIELDS
 from ..adapters.fields import Fields
 from ..config import MonitorConfig
 from ..estimator import Indicators
@@ -37,6 +37,7 @@ from .align import NO_ALIGNMENT, Alignment
 from .association import Clock, is_expired, is_ready
 from .conversion import convert
 from .frames import FrameRule
+from .phases import comparable, is_change, phase_name
 from .pipeline_state import PipelineCounters, PipelineParams, PipelineState, new_state
 from .reference import Loc, interpolate, locate
 from .result import PipelineFigures
@@ -132,13 +133,24 @@ def on_phase(s: PipelineState, p: PipelineParams, payload: bytes) -> bool:
     for ``phase_settle_s``.
     """
     s.phase_messages += 1
-    payload = without_header(payload) if p.phase_header else bytes(payload)
-    changed = s.phase is not None and payload != s.phase
-    s.phase = payload
+    payload = comparable(payload, p.phase_header)
+    changed = is_change(s.phase, payload)
+    set_phase(s, p, payload)
     if changed:
         s.phase_changes += 1
         s.estimator.phase_change()
     return changed
+
+
+def set_phase(s: PipelineState, p: PipelineParams, payload: bytes) -> None:
+    """Take ``payload`` as the phase in force (no change: the first message, or carried over).
+
+    With ``phase_floors`` the estimator is told the phase's name (the String's text),
+    which selects its amplitude floor from the next sample.
+    """
+    s.phase = payload
+    if p.config.estimator.phase_floors:
+        s.estimator.set_phase(phase_name(payload))
 
 
 def on_transforms(s: PipelineState, transforms, static: bool = False) -> None:
@@ -329,9 +341,27 @@ def figures(s: PipelineState, p: PipelineParams) -> PipelineFigures:
         clock=p.clock.value, wait_s=p.wait_s, held_now=len(s.held),
         latency_s=s.latency_s, latency_max_s=s.latency_max_s,
         phase_changes=s.phase_changes if p.config.phase_topic else None,
+        phase_floor=phase_floor_text(s, p),
         alignment=None if ident else s.alignment.as_dict(),
         alignment_text=None if ident else s.alignment.describe(),
         tf=tf.counters.as_dict() if tf.edges or tf.counters.received else None)
+
+
+def phase_floor_text(s: PipelineState, p: PipelineParams) -> str | None:
+    """Return the phase in force and its amplitude floor, as /diagnostics shows it.
+
+    None without ``phase_floors``; a phase they do not list has ``amplitude_floor``.
+    """
+    est = p.config.estimator
+    if not est.phase_floors:
+        return None
+    name = s.estimator.state.phase_name
+    floors = est.floors_by_phase
+    if name in floors:
+        return f"{name} (amplitude floor {floors[name]:g})"
+    what = ("none yet" if s.phase is None else "unnamed" if name is None
+            else f"{name}, not in phase_floors")
+    return f"{what} (amplitude_floor {est.amplitude_floor:g})"
 
 
 @contextmanager
@@ -410,6 +440,9 @@ class MonitorPipeline:
     def on_phase(self, payload: bytes) -> bool:
         return on_phase(self.state, self.params, payload)
 
+    def set_phase(self, payload: bytes) -> None:
+        set_phase(self.state, self.params, payload)
+
     def on_transforms(self, transforms, static: bool = False) -> None:
         on_transforms(self.state, transforms, static)
 
@@ -429,4 +462,4 @@ class MonitorPipeline:
 __all__ = ["MonitorPipeline", "PipelineCounters", "PipelineParams", "PipelineState",
            "add_reference", "add_state", "figures", "flush", "new_state", "on_phase",
            "on_reference", "on_reference_raw", "on_state", "on_state_raw", "on_transforms",
-           "receive_times", "reference_at", "reset", "tick"]
+           "receive_times", "reference_at", "reset", "set_phase", "tick"]

@@ -22,9 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..estimator import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Indicators
+from ..estimator.state import thresholds
 from . import pipeline as streaming
 from .conversion import FieldArrays, TfArrays, convert
 from .matching import Matched, match_arrays
+from .phases import phase_starts
 from .pipeline_state import PipelineParams, PipelineState
 
 
@@ -75,8 +77,8 @@ def estimate(ps: PipelineState, pp: PipelineParams, p: Perturbations, phase: lis
     """Run the estimator over a chunk's perturbations, phase changes in their places.
 
     ``phase``: (arrival number, payload) of the chunk's phase messages; each is
-    taken before the first sample that arrived after it. None when the chunk
-    made no sample (the phase messages are still taken).
+    taken before the first sample released after it (core.phases.phase_starts).
+    None when the chunk made no sample (the phase messages are still taken).
     """
     if not len(p.idx):
         for _, payload in phase or ():
@@ -86,8 +88,8 @@ def estimate(ps: PipelineState, pp: PipelineParams, p: Perturbations, phase: lis
     if not phase:
         return est.update_batch(p.t, p.dx, p.speed)
     parts, a = [], 0
-    for p_seq, payload in phase:
-        b = int(np.searchsorted(p.seq, p_seq))
+    starts = phase_starts(p.seq, [s for s, _ in phase]).tolist()
+    for (_, payload), b in zip(phase, starts):
         if b > a:
             parts.append(est.update_batch(p.t[a:b], p.dx[a:b],
                                           None if p.speed is None else p.speed[a:b]))
@@ -121,7 +123,9 @@ def process_arrays(ps: PipelineState, pp: PipelineParams, state: FieldArrays, re
 
 def _join(parts: list[BatchResult]) -> BatchResult:
     cols = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
-    return BatchResult(cols, [e for p in parts for e in p.events], parts[-1].counters)
+    floor = (None if any(p.log_floor is None for p in parts)
+             else np.concatenate([p.log_floor for p in parts]))
+    return BatchResult(cols, [e for p in parts for e in p.events], parts[-1].counters, floor)
 
 
 def _process_streaming(ps: PipelineState, pp: PipelineParams, st: FieldArrays, ref: FieldArrays,
@@ -141,9 +145,13 @@ def _process_streaming(ps: PipelineState, pp: PipelineParams, st: FieldArrays, r
         events.append((int(p_seq), 3, k))
     events.sort()
     rows: list[Indicators] = []
+    floors: list[float] = []  # the floor in force as each row was released (phase_floors)
+    by_phase = bool(ps.estimator.params.phase_alarm)
     c = ps.counters
     with streaming.receive_times(ps) as recvs:  # the receive time of each released sample
         for _, kind, k in events:
+            if by_phase:  # the rows the last message released, under the floor it left
+                floors += [_log_floor(ps)] * (len(rows) - len(floors))
             if kind == 3:
                 streaming.on_phase(ps, pp, phase[k][1])
                 continue
@@ -165,16 +173,26 @@ def _process_streaming(ps: PipelineState, pp: PipelineParams, st: FieldArrays, r
                 continue
             c.n_state += 1
             rows += streaming.add_state(ps, pp, f, reason, recv)
+        if by_phase:
+            floors += [_log_floor(ps)] * (len(rows) - len(floors))
         if final:
             rows += streaming.flush(ps, pp)
+        if by_phase:
+            floors += [_log_floor(ps)] * (len(rows) - len(floors))
     if not rows:
         return None, np.zeros(0)
     cols = {"t": np.array([r.t for r in rows]), "accepted": np.ones(len(rows), dtype=bool)}
     for name in INDICATOR_NAMES:
         cols[name] = np.array([getattr(r, name) for r in rows],
                               dtype=bool if name in FLAG_NAMES else float)
-    res = BatchResult(cols, ps.estimator.pop_events(), ps.estimator.counters.copy())
+    res = BatchResult(cols, ps.estimator.pop_events(), ps.estimator.counters.copy(),
+                      np.array(floors) if by_phase else None)
     return res, np.array(recvs)
+
+
+def _log_floor(ps: PipelineState) -> float:
+    est = ps.estimator
+    return thresholds(est.state, est.params).log_floor
 
 
 __all__ = ["FieldArrays", "Matched", "Perturbations", "TfArrays", "estimate", "match_arrays",

@@ -26,9 +26,10 @@ class PipelineFigures:
     reason; ``clock``: the association's clock (``stamp`` or ``receive``) and
     ``wait_s`` its wait; ``held_now`` the states held for a reference now;
     ``latency_s``/``latency_max_s`` how long the last and the longest-held sample
-    waited; ``phase_changes`` None without a phase input; ``alignment`` (its
-    record) and ``alignment_text`` None without an alignment; ``tf`` the TF
-    buffer's counters, None when no TF was seen.
+    waited; ``phase_changes`` None without a phase input; ``phase_floor`` the phase
+    in force and the amplitude floor it has (None without ``phase_floors``);
+    ``alignment`` (its record) and ``alignment_text`` None without an alignment;
+    ``tf`` the TF buffer's counters, None when no TF was seen.
     """
 
     alarm: bool
@@ -41,6 +42,7 @@ class PipelineFigures:
     latency_s: float
     latency_max_s: float
     phase_changes: int | None
+    phase_floor: str | None
     alignment: dict[str, Any] | None
     alignment_text: str | None
     tf: dict[str, Any] | None

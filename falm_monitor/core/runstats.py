@@ -71,7 +71,8 @@ class Stats:
     n_jumps: int = 0  # times the samples' stamps went back
     t_last_event: float = -math.inf
 
-    def add(self, res, events) -> None:
+    def add(self, res, events, log_floor: np.ndarray | None = None) -> None:
+        """Take a chunk's accepted rows; ``log_floor``: the floor in force at each (by phase)."""
         t = res["t"]
         if not len(t):
             return
@@ -95,7 +96,8 @@ class Stats:
             self.n_stable += int(stable.sum())
             self.j_stable_sum += float(j[stable].sum())
             self.p_stable_sum += float(pb[stable].sum())
-        self._growth(t, a, v, res["log_norm"], prev)
+        self._growth(t, a, v, res["log_norm"], prev,
+                     self.log_floor if log_floor is None else log_floor)
         self.freq = float(res["instability_frequency"][-1])
         self.cum = float(res["cumulative_instability"][-1])
         segments = self._segments(t, prev)
@@ -159,7 +161,7 @@ class Stats:
             self.warnings.append([self.open_warning[0], end])
             self.open_warning = [start, None]
 
-    def _growth(self, t, a, v, lv, prev: float | None) -> None:
+    def _growth(self, t, a, v, lv, prev: float | None, log_floor) -> None:
         """Add the valid time growing, and track the longest contiguous growing stretch."""
         d = np.empty(len(t))
         d[1:] = np.diff(t)
@@ -168,7 +170,7 @@ class Stats:
         np.maximum(d, 0.0, out=d)  # and is no time growing
         dg = np.where(grow, d, 0.0)
         self.time_growing += float(dg.sum())
-        self.time_growing_above += float(dg[lv > self.log_floor].sum())
+        self.time_growing_above += float(dg[lv > log_floor].sum())
         edges = np.flatnonzero(np.diff(np.concatenate([[0], grow.astype(np.int8), [0]])))
         starts, ends = edges[::2], edges[1::2]  # runs [s, e) of growing rows
         if self.run is not None and not (len(starts) and starts[0] == 0):

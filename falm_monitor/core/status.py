@@ -228,6 +228,8 @@ def diagnostic_values(report: DiagnosticsReport) -> dict[str, str]:
                    "association.latency_max_s": f"{fig.latency_max_s:.6f}"})
     if fig.phase_changes is not None:
         values["pipeline.phase_changes"] = str(fig.phase_changes)
+    if fig.phase_floor is not None:
+        values["pipeline.phase"] = fig.phase_floor
     values.update({f"estimator.{k}": str(v) for k, v in fig.estimator.items()})
     if fig.alignment_text is not None:
         values["alignment"] = fig.alignment_text

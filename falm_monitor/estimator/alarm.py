@@ -68,6 +68,7 @@ class AlarmThresholds:
     warn_sigma: float = 0.0
     warn_clear_s: float = 1.0  # the warning's clear time (EstimatorConfig.warning_clear_s)
     settle_limit: bool = True  # the settling silences divergence too (phase_settle_divergence)
+    log_settle_limit: float = math.inf  # ...but for this limit of its own (phase_settle_limit)
 
 
 def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: float,
@@ -80,8 +81,8 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
     ALPHA_OR_P_BOUND when alpha is not above its threshold); it is a cause above
     the amplitude floor, and divergence (``lv`` above the limit) is one anywhere.
     ``quiet``: within ``phase_settle_s`` of a phase change (no alarm cause but
-    divergence when ``phase_settle_divergence`` is false; the warning is its own slope
-    test alone).
+    divergence when ``phase_settle_divergence`` is false, or beyond
+    ``phase_settle_limit`` when it is true; the warning is its own slope test alone).
     """
     growing = _NONE
     if valid:
@@ -104,8 +105,11 @@ def conditions(lv: float, valid: bool, alpha: float, alpha_se: float, p_bound: f
     clear_ok = not cause and not growing and not above
     warn = (valid and lv > th.log_warn and alpha > 0.0
             and alpha > th.warn_sigma * alpha_se)
-    if quiet and (th.settle_limit or cause is not _AMPLITUDE):
-        return _NONE, clear_ok, warn
+    if quiet:
+        if th.settle_limit:  # silenced, but for the settling's own limit
+            return (_AMPLITUDE if lv > th.log_settle_limit else _NONE), clear_ok, warn
+        if cause is not _AMPLITUDE:
+            return _NONE, clear_ok, warn
     return cause, clear_ok, warn
 
 
@@ -160,7 +164,11 @@ def conditions_batch(lv: np.ndarray, valid: np.ndarray, alpha: np.ndarray,
             warn = valid & (lv > th.log_warn) & (alpha > 0.0) & (alpha > th.warn_sigma * alpha_se)
     else:
         warn = none
-    if quiet is not None:
+    if quiet is not None and th.settle_limit and th.log_settle_limit < math.inf:
+        # silenced, but for the settling's own limit
+        settled = np.where(lv > th.log_settle_limit, np.int8(_AMPLITUDE), np.int8(_NONE))
+        code = np.where(quiet, settled, code).astype(np.int8, copy=False)
+    elif quiet is not None:
         muted = quiet if th.settle_limit else quiet & (code != _AMPLITUDE)
         code = np.where(muted, np.int8(_NONE), code).astype(np.int8, copy=False)
     return code, clear_ok, warn

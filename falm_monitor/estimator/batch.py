@@ -17,7 +17,7 @@ import numpy as np
 from . import alarm, noise, rules
 from .lognorm import log_norm_batch
 from .records import FLAG_NAMES, INDICATOR_NAMES, BatchResult, Cause
-from .state import EstimatorState, Params
+from .state import EstimatorState, Params, thresholds
 from .sums import prefix_chunks, recompute, window_starts, window_sums
 
 _BATCH_CHUNK = 1 << 16  # rows per vectorised chunk of update_batch
@@ -88,7 +88,8 @@ def update_batch(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
         s.win = deque(zip(hist[0].tolist(), hist[1].tolist(), [0.0] * len(hist[0]),
                           hist[2].tolist(), hist[3].tolist()))
         recompute(s)
-    return BatchResult(cols, events, s.counters.copy())
+    floor = np.full(N, thresholds(s, k).log_floor) if k.phase_alarm else None
+    return BatchResult(cols, events, s.counters.copy(), floor)
 
 
 def _fill_empty(s: EstimatorState, out: dict[str, np.ndarray]) -> None:
@@ -331,7 +332,7 @@ def _alarms(s: EstimatorState, k: Params, tc: np.ndarray, lv: np.ndarray, valid:
     The transitions are appended to ``events`` in the streaming path's order: by
     row, on one row the alarm's transition first.
     """
-    th = k.alarm
+    th = thresholds(s, k)
     quiet = tc < s.quiet_until if tc[0] < s.quiet_until else None
     code, clear_ok, warn = alarm.conditions_batch(lv, valid, alpha, alpha_se, p_bound, quiet,
                                                   th)

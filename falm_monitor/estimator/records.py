@@ -200,6 +200,9 @@ class BatchResult(Mapping):
     columns: dict[str, np.ndarray]
     events: list[AlarmEvent]
     counters: Counters
+    #: ln of the amplitude floor in force at each row, with floors by phase (phase_floors;
+    #: None: amplitude_floor on every row)
+    log_floor: np.ndarray | None = None
 
     def __getitem__(self, key: str) -> np.ndarray:
         return self.columns[key]

@@ -16,6 +16,7 @@ of ``q`` over the window's increments, shifted by the rate ``c``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -49,9 +50,24 @@ class Params:
     settle_s: float  # after a phase change nothing alarms this long
     noise: NoiseParams  # what alpha_se uses (noise.slope_se_step)
     alarm: AlarmThresholds
+    #: the thresholds of each phase with a floor of its own (phase_floors): its floor and
+    #: the divergence limit over it; other phases use ``alarm``
+    phase_alarm: dict = field(default_factory=dict)
 
     @classmethod
     def of(cls, c: EstimatorConfig) -> Params:
+        alarm = AlarmThresholds(
+            log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
+            log_limit=c.log_limit, alpha_threshold=float(c.alpha_threshold),
+            p_max=float(c.p_max), mode=GrowthCondition(c.growth_condition),
+            hold_s=float(c.hold_s), clear_s=float(c.clear_s),
+            settle_limit=bool(c.phase_settle_divergence),
+            log_settle_limit=(math.log(c.phase_settle_limit) if c.phase_settle_limit > 0
+                              else math.inf),
+            log_warn=(math.log(c.warning_floor) if c.warning_sigma > 0
+                      and c.warning_floor > 0 else (-math.inf if c.warning_sigma > 0
+                                                    else math.inf)),
+            warn_sigma=float(c.warning_sigma), warn_clear_s=c.warning_clear_s)
         return cls(
             config=c, p=float(c.p), log_norm=log_norm_fn(float(c.p)), window_s=float(c.window_s),
             log_eps=math.log(c.eps), beta_min=float(c.beta_min),
@@ -65,16 +81,10 @@ class Params:
                 pool_s=float(c.noise_pool_s),
                 pool_w0=(min(float(c.window_s) / c.noise_pool_s, 1.0) if c.noise_pool_s > 0
                          else 1.0)),
-            alarm=AlarmThresholds(
-                log_floor=math.log(c.amplitude_floor) if c.amplitude_floor > 0 else -math.inf,
-                log_limit=c.log_limit, alpha_threshold=float(c.alpha_threshold),
-                p_max=float(c.p_max), mode=GrowthCondition(c.growth_condition),
-                hold_s=float(c.hold_s), clear_s=float(c.clear_s),
-                settle_limit=bool(c.phase_settle_divergence),
-                log_warn=(math.log(c.warning_floor) if c.warning_sigma > 0
-                          and c.warning_floor > 0 else (-math.inf if c.warning_sigma > 0
-                                                        else math.inf)),
-                warn_sigma=float(c.warning_sigma), warn_clear_s=c.warning_clear_s),
+            alarm=alarm,
+            phase_alarm={name: dataclasses.replace(alarm, log_floor=math.log(floor),
+                                                   log_limit=c.log_limit_at(floor))
+                         for name, floor in c.floors_by_phase.items()},
         )
 
 
@@ -91,6 +101,7 @@ class EstimatorState:
     warning: AlarmState = field(default_factory=AlarmState)
     quiet_until: float = -math.inf  # growth ignored before this stamp (a phase change)
     phase_pending: bool = False  # a phase change arrived: the next sample takes it
+    phase_name: str | None = None  # the guidance phase in force (its floor: phase_floors)
     cum: Cumulative = field(default_factory=Cumulative)
     win: deque = field(default_factory=deque)  # (t, l, q) of the window's samples
     c: float = 0.0  # shift rate of the increment sum
@@ -125,7 +136,7 @@ class EstimatorState:
         self.quiet_until = t + settle_s
 
     def reset(self) -> None:
-        """Forget everything but the counters: window, cumulative indicators, alarm."""
+        """Forget everything but the counters and the phase: window, indicators, alarm."""
         self.clear_window()
         self.t_prev = None
         self.cum = Cumulative()
@@ -133,3 +144,15 @@ class EstimatorState:
         self.warning = AlarmState()
         self.quiet_until = -math.inf
         self.pool = (math.nan, math.nan, math.nan)
+
+
+def thresholds(s: EstimatorState, k: Params) -> AlarmThresholds:
+    """Return what the alarm compares with now: the phase's floor and limit, or the default.
+
+    The one rule of ``phase_floors``, on both paths: a phase listed there has its own
+    amplitude floor and divergence limit; any other phase, and no phase yet, the
+    configuration's ``amplitude_floor``.
+    """
+    if k.phase_alarm:
+        return k.phase_alarm.get(s.phase_name, k.alarm)
+    return k.alarm

@@ -41,7 +41,7 @@ from .rules import (
     normalised_alpha,
     step_kind,
 )
-from .state import EstimatorState, Params
+from .state import EstimatorState, Params, thresholds
 from .sums import CANCEL, RECOMPUTE_MIN, recompute
 
 _NONE, _SIGNIFICANT = Cause.NONE, Cause.SIGNIFICANT
@@ -200,7 +200,7 @@ def step(s: EstimatorState, k: Params, t: float, dx: Sequence[float],
         else:
             alpha_norm = normalised_alpha(alpha, sp, k.v_min)
 
-    th = k.alarm
+    th = thresholds(s, k)
     cause, clear_ok, warn = conditions(lv, valid, alpha, alpha_se, p_bound, t < s.quiet_until,
                                        th)
     # a machine at rest (not raised, no run of its condition) given no cause stays at

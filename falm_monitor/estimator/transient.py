@@ -88,6 +88,13 @@ class TransientEstimator:
         """
         self.state.phase_pending = True
 
+    def set_phase(self, name: str | None) -> None:
+        """Name the guidance phase in force (its floor, ``phase_floors``), from the next sample.
+
+        None: a phase with no name (an unreadable phase message): ``amplitude_floor``.
+        """
+        self.state.phase_name = name
+
     @property
     def alarm(self) -> bool:
         """Whether the alarm is raised now."""

@@ -9,6 +9,8 @@ The analysis behind ``falm calibrate`` (ROS-free, arrays in, numbers out):
   ``warning_sigma`` for a false-warning rate);
 * :func:`limit_counts`, :func:`choose_limit`: the divergence limit for a
   false-alarm budget (the alarms ``||dX||`` held above a limit raises);
+* :func:`phase_levels`, :func:`row_floors`, :func:`in_floors`: amplitude floors by
+  guidance phase (``phase_floors``), each from its own phase's samples;
 * :func:`poisson_upper`: the upper confidence bound of a rate from a count;
 * :func:`shrunk_covariance`, :func:`whitening`, :func:`chi2_fit`: the full weight
   matrix W = S^(-1/2) of the nominal error's covariance, and how chi-square the
@@ -272,3 +274,77 @@ def choose_limit(counts: np.ndarray, allowed: float) -> float:
     """
     met = np.flatnonzero(np.asarray(counts) <= allowed)
     return float(LIMIT_FACTORS[met[0]]) * LIMIT_MARGIN if len(met) else math.nan
+
+
+#: a phase needs this many nominal samples (outside its settling) for a floor of its
+#: own: a 99.9th percentile of fewer is the few largest samples
+MIN_PHASE_SAMPLES = 2000
+
+
+def phase_levels(norms: np.ndarray, names: np.ndarray, muted: np.ndarray) -> dict[str, dict]:
+    """Return per named phase its samples and :func:`proposed_levels` (in order of appearance).
+
+    ``norms``, ``names`` (a phase name or None per sample), ``muted`` (the samples
+    within a settling period, left out: the alarm is silent there): arrays of one length.
+    A phase with fewer than :data:`MIN_PHASE_SAMPLES` has ``amplitude_floor`` NaN.
+    """
+    out: dict[str, dict] = {}
+    for name in dict.fromkeys(x for x in names.tolist() if x is not None):
+        x = norms[(names == name) & ~muted]
+        x = x[np.isfinite(x)]
+        lv = (proposed_levels(x) if len(x) >= MIN_PHASE_SAMPLES else
+              {"norm_p999": math.nan, "norm_p50": math.nan, "amplitude_floor": math.nan,
+               "warning_floor": math.nan})
+        out[name] = {"samples": int(len(x)), **lv}
+    return out
+
+
+def proposed_phase_floors(norms: np.ndarray, names: np.ndarray, muted: np.ndarray
+                          ) -> tuple[dict[str, float], dict[str, dict]]:
+    """Return calibrate's floor of each phase with enough samples (3 digits), and the figures.
+
+    :func:`phase_levels` of each phase; the phases with too few samples are left out
+    (``amplitude_floor`` applies to them).
+    """
+    levels = phase_levels(norms, names, muted)
+    floors = {k: float(f"{v['amplitude_floor']:.3g}") for k, v in levels.items()
+              if v["amplitude_floor"] == v["amplitude_floor"]}
+    return floors, levels
+
+
+def alarms_above(series: list[tuple[np.ndarray, np.ndarray]], level: float, hold_s: float,
+                 clear_s: float) -> int:
+    """Count the alarms ``x`` held above ``level`` for ``hold_s`` raises over the series."""
+    return sum(len(rises(t, np.nan_to_num(x, nan=-math.inf) > level, hold_s, clear_s))
+               for t, x in series)
+
+
+def settle_limit(series: list[tuple[np.ndarray, np.ndarray, np.ndarray]], floor: float,
+                 hold_s: float, clear_s: float, allowed: float) -> float:
+    """Return the divergence limit of the settling after phase changes (``phase_settle_limit``).
+
+    ``series``: each nominal run's (t, ||dX||, settling mask). The rule of the limit
+    (:func:`limit_counts`, :func:`choose_limit`) over the settling samples alone, in
+    ``floor`` units: the smallest limit they exceed for ``hold_s`` no more than
+    ``allowed`` times, with the margin. NaN when none is (the transient outgrows 30
+    floors).
+    """
+    counts = limit_counts([(t, np.where(m, n, -math.inf)) for t, n, m in series], floor,
+                          hold_s, clear_s)
+    return choose_limit(counts, allowed) * floor
+
+
+def row_floors(names: np.ndarray, floors: dict[str, float], default: float) -> np.ndarray:
+    """Return the amplitude floor in force at each sample: its phase's, or ``default``."""
+    return np.array([floors.get(x, default) for x in names.tolist()], dtype=float)
+
+
+def in_floors(norms: np.ndarray, floors: np.ndarray, muted: np.ndarray) -> np.ndarray:
+    """Return ``||dX||`` in units of the floor in force, -inf where the alarm is muted.
+
+    What :func:`limit_counts` takes with ``floor`` 1 when the floor changes by phase.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.asarray(norms, dtype=float) / floors
+    out[np.asarray(muted, dtype=bool)] = -math.inf
+    return out

@@ -103,7 +103,10 @@ class NodeParameters:
         self.config = cfg
         # the counters are totals since start: a change resets the window, not them
         self._carried = sum_counts(self._carried, self._counts(self.pipeline))
+        phase = self.pipeline.state.phase
         self.pipeline = self._make_pipeline(cfg)
+        if phase is not None:  # the phase in force goes on (its floor), not a change
+            self.pipeline.set_phase(phase)
         names = ", ".join(p.name for p in params)
         self.get_logger().info(f"parameters changed ({names}): window reset")
 

@@ -96,6 +96,11 @@ def resolve_bag(src, config: MonitorConfig, explicit: set[str]
     tf = tuple(t for t in TF_TOPICS if t in topics and topics[t].msgtype ==
                "tf2_msgs/msg/TFMessage" and t not in names.values())
     phase = match_topic(topics, config.phase_topic, "phase") if config.phase_topic else ""
+    if phase and config.estimator.phase_floors:  # phases named by their text: a String topic
+        try:
+            config = config.with_values(phase_type=topics[phase].msgtype)
+        except ConfigError as err:
+            raise InputError(f"the log's phase topic '{phase}': {err}") from None
     return config, Plan(names["state"], names["reference"], tf, phase, notes)
 
 
