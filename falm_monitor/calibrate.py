@@ -14,7 +14,10 @@ and the settings proposed:
   tells growth from wander only over a window longer than the wander);
 * ``noise_corr_s``: 0 (the warning measures the error's correlation online);
 * ``warning_sigma``: half a sigma above the smallest that gives at most the
-  chosen false-warning rate on the calibration logs.
+  chosen false-warning rate on the calibration logs;
+* with ``--phase-floors``: ``phase_floors`` (each guidance phase's floor from its own
+  samples, the settling after a change left out), the divergence factor over the
+  floor in force, and ``phase_settle_limit`` (the settling's own limit).
 
 A log whose error grows within it, or is far larger than the others', is refused
 as not nominal (:func:`not_nominal` states the two rules). The logs are split:
@@ -75,7 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--phase-floors", action="store_true",
                    help="an amplitude floor per guidance phase of phase_topic (std_msgs/String"
                         "), each from its own samples; the settling after a change is left "
-                        "out and silenced (phase_settle_divergence true)")
+                        "out of them and gets a divergence limit of its own "
+                        "(phase_settle_limit)")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
 
 
@@ -146,9 +150,9 @@ def propose_phase_floors(cal: list[Nominal], cfg: MonitorConfig) -> tuple[Monito
     """Return ``cfg`` with an amplitude floor per guidance phase, and the figures behind it.
 
     Each phase's floor by :func:`~falm_monitor.measure.nominal.proposed_levels` on its
-    own samples at the proposed weights, the settling after each change left out (it is
-    silenced: ``phase_settle_divergence`` true). A phase with too few samples keeps
-    ``amplitude_floor`` (said in the notes).
+    own samples at the proposed weights, the settling after each change left out
+    (``phase_settle_divergence`` true: :func:`limit` gives the settling a limit of its
+    own). A phase with too few samples keeps ``amplitude_floor`` (said in the notes).
     """
     est = cfg.estimator
     floors, levels = nominal.proposed_phase_floors(
