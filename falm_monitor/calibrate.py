@@ -260,28 +260,24 @@ def limit(cal: list[Nominal], cfg: MonitorConfig, rate: float, tolerances: bool
     est = cfg.estimator
     by_phase = bool(est.phase_floors)
     allowed = rate * sum(n.hours for n in cal)
-    if by_phase:  # in units of each sample's floor, the settling left out
-        series = [(n.t, in_floor_units(n, cfg, z_series(n, cfg)[2])) for n in cal]
-        counts = nominal.limit_counts(series, 1.0, est.hold_s, est.clear_s)
+    at_least = est.divergence_factor if tolerances else 0.0
+    settle = 0.0
+    if by_phase:  # in units of each sample's floor, the settling left out with its own limit
+        factor, settle = nominal.limits_by_phase(
+            [(n.t, z_series(n, cfg)[2], n.names, settle_mask(n.t, n.changes, est.phase_settle_s))
+             for n in cal], est.floors_by_phase, est.amplitude_floor, est.hold_s, est.clear_s,
+            allowed, at_least)
     else:
         counts = nominal.limit_counts([(n.t, z_series(n, cfg)[2]) for n in cal],
                                       est.amplitude_floor, est.hold_s, est.clear_s)
-    factor = nominal.choose_limit(counts, allowed)
+        factor = nominal.choose_limit(counts, allowed)
+        factor = _nice(max(factor, at_least)) if factor == factor else factor
     if factor != factor:
         raise InputError(f"the nominal error stays above {nominal.LIMIT_FACTORS[-1]:g} "
                          "amplitude floors for hold_s on these logs: are they nominal?")
-    factor = _nice(max(factor, est.divergence_factor) if tolerances else factor)
     # counted through the phase changes the logs hold: the limit lies above their nominal
     # transients, so the settling need not silence it (by phase: it was left out, and the
-    # settling has a limit of its own, counted on the settling alone with what is left of
-    # the budget)
-    settle = 0.0
-    if by_phase:
-        left = allowed - nominal.alarms_above(series, factor, est.hold_s, est.clear_s)
-        settle = nominal.settle_limit(
-            [(n.t, z_series(n, cfg)[2], settle_mask(n.t, n.changes, est.phase_settle_s))
-             for n in cal], est.amplitude_floor, est.hold_s, est.clear_s, left)
-        settle = _nice(settle) if settle == settle else 0.0  # none: the settling silenced
+    # settling has a limit of its own, counted on it with what is left of the budget)
     return MonitorConfig.from_flat({**cfg.to_flat(), "divergence_factor": factor,
                                     "amplitude_limit": 0.0, "phase_settle_divergence": by_phase,
                                     "phase_settle_limit": settle})

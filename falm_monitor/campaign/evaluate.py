@@ -172,16 +172,10 @@ def _phase_floors(cfg, times, norms, phases, n_runs: int) -> tuple:
     muted = [settle_mask(t, ch, est.phase_settle_s) for t, (_, ch) in zip(times, phases)]
     floors, levels = nominal.proposed_phase_floors(
         np.concatenate(norms), np.concatenate([nm for nm, _ in phases]), np.concatenate(muted))
-    series = [(t, nominal.in_floors(n, nominal.row_floors(nm, floors, est.amplitude_floor), m))
-              for t, n, (nm, _), m in zip(times, norms, phases, muted)]
-    counts = nominal.limit_counts(series, 1.0, est.hold_s, est.clear_s)
-    allowed = TARGET_PER_DESCENT * n_runs
-    factor = nominal.choose_limit(counts, allowed)
-    factor = float(f"{factor:.3g}") if factor == factor else est.divergence_factor
-    left = allowed - nominal.alarms_above(series, factor, est.hold_s, est.clear_s)
-    settle = nominal.settle_limit(list(zip(times, norms, muted)), est.amplitude_floor,
-                                  est.hold_s, est.clear_s, left)
-    settle = float(f"{settle:.3g}") if settle == settle else 0.0
+    runs = [(t, n, nm, m) for t, n, (nm, _), m in zip(times, norms, phases, muted)]
+    factor, settle = nominal.limits_by_phase(runs, floors, est.amplitude_floor, est.hold_s,
+                                             est.clear_s, TARGET_PER_DESCENT * n_runs)
+    factor = factor if factor == factor else est.divergence_factor
     phased = cfg.with_values(phase_floors=floor_text(floors), divergence_factor=factor,
                              phase_settle_divergence=True, phase_settle_limit=settle)
     return phased, {"phase_floors": phased.estimator.phase_floors, "divergence_factor": factor,

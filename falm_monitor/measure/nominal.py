@@ -334,6 +334,28 @@ def settle_limit(series: list[tuple[np.ndarray, np.ndarray, np.ndarray]], floor:
     return choose_limit(counts, allowed) * floor
 
 
+def limits_by_phase(runs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                    floors: dict[str, float], default: float, hold_s: float, clear_s: float,
+                    allowed: float, at_least: float = 0.0) -> tuple[float, float]:
+    """Return the divergence factor and the settling's limit with floors by phase (3 digits).
+
+    ``runs``: each nominal run's (t, ||dX||, phase name per sample, settling mask);
+    ``floors`` by phase, ``default`` for the rest. The factor by :func:`choose_limit`
+    over ``||dX||`` in units of the floor in force, the settling left out (at least
+    ``at_least``); the settling's limit by :func:`settle_limit` with what the factor's
+    alarms left of ``allowed`` (0: none meets it, the settling stays silenced). The
+    factor is NaN when none meets the budget.
+    """
+    series = [(t, in_floors(n, row_floors(nm, floors, default), m)) for t, n, nm, m in runs]
+    factor = choose_limit(limit_counts(series, 1.0, hold_s, clear_s), allowed)
+    if factor != factor:
+        return math.nan, 0.0
+    factor = float(f"{max(factor, at_least):.3g}")
+    left = allowed - alarms_above(series, factor, hold_s, clear_s)
+    settle = settle_limit([(t, n, m) for t, n, _, m in runs], default, hold_s, clear_s, left)
+    return factor, float(f"{settle:.3g}") if settle == settle else 0.0
+
+
 def row_floors(names: np.ndarray, floors: dict[str, float], default: float) -> np.ndarray:
     """Return the amplitude floor in force at each sample: its phase's, or ``default``."""
     return np.array([floors.get(x, default) for x in names.tolist()], dtype=float)
