@@ -137,9 +137,23 @@ def _end_children() -> None:
 
 
 def pytest_sessionstart(session):
-    """SIGTERM (a CI time-out) ends the session through its teardown, not mid-air."""
+    """SIGTERM (a CI time-out) ends the session through its teardown, not mid-air.
+
+    The first lines say which SIMD kernels numpy chose on this CPU (a twin's last bit
+    depends on them) and the numpy, scipy and Python the report comes from, under -q
+    too; once, from the controller of an xdist run.
+    """
     import atexit
+    import platform
     import signal
+
+    import scipy
+    from simd import simd_report
+
+    tr = session.config.pluginmanager.get_plugin("terminalreporter")
+    if tr is not None and not hasattr(session.config, "workerinput"):
+        tr.write_line(simd_report())
+        tr.write_line(f"scipy {scipy.__version__}, Python {platform.python_version()}")
 
     def on_term(signum, frame):
         _end_children()

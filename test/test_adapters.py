@@ -9,6 +9,7 @@ import pytest
 from bagtools import TS2
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from parity import contract
 from props import examples
 from rosbags.typesys import Stores, get_typestore
 
@@ -155,8 +156,8 @@ def test_attitude_error_is_rotation_vector_and_wraps():
     assert np.linalg.norm(attitude_error(q, tuple(-c for c in q))) == pytest.approx(0, abs=1e-12)
     qs = np.array([q_axis(np.random.default_rng(i).normal(size=3), i * 0.7) for i in range(20)])
     qr = np.roll(qs, 1, axis=0)
-    np.testing.assert_allclose(attitude_error_batch(qr, qs),
-                               [attitude_error(a, b) for a, b in zip(qr, qs)], atol=1e-12)
+    contract("attitude_error").check(attitude_error_batch(qr, qs),
+                                     [attitude_error(a, b) for a, b in zip(qr, qs)])
 
 
 def test_slerp_halfway_and_shortest_path():
@@ -167,7 +168,7 @@ def test_slerp_halfway_and_shortest_path():
     assert slerp(q0, tuple(-c for c in q1), 0.5) == pytest.approx(mid)  # sign-flipped q1
     u = np.array([0.0, 0.25, 0.5, 1.0, 1.2])
     got = slerp_batch(np.tile(q0, (5, 1)), np.tile(q1, (5, 1)), u)
-    np.testing.assert_allclose(got, [slerp(q0, q1, x) for x in u], atol=1e-14)
+    contract("slerp").check(got, [slerp(q0, q1, x) for x in u])
 
 
 def test_perturbation_mixed_types_weights_and_errors():

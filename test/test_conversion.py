@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from parity import contract
 from props import examples
 
 from falm_monitor.adapters.cdr import FrameTable
@@ -101,8 +102,8 @@ def test_scalar_convert_equals_convert_batch_on_bad_input(m, header):
                     name != "quat" or spec.needs_quat):
                 # rounding is relative to the vector's size (1e308 components are drawn)
                 scale = max(1.0, float(np.max(np.abs(a), where=np.isfinite(a), initial=0.0)))
-                np.testing.assert_allclose(a, getattr(good, name)[j], rtol=1e-12,
-                                           atol=1e-12 * scale)
+                contract("convert").check(np.asarray(a) / scale, getattr(good, name)[j] / scale,
+                                          name)
     for reason in reasons:
         SEEN[reason] += 1
     SEEN["kept"] += bool(kept)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from parity import contract
 from props import examples
 
 from falm_monitor.config import EstimatorConfig
@@ -103,13 +104,11 @@ def test_rules_batch_equal_scalar(rows, corr_s, beta_min, pool_s, carried):
     vp = np.r_[v_in[0], v[:-1]]
     se, end = noise.slope_se_rows(v, n, s2.copy(), dxx, beta, alpha, valid, ap, vp, t, span,
                                   carried, k)
-    np.testing.assert_array_equal(np.isnan(se), np.isnan(want_se))
-    ok = ~np.isnan(se)
-    np.testing.assert_allclose(se[ok], np.array(want_se)[ok], rtol=1e-9)
-    np.testing.assert_allclose(end, pool, rtol=1e-9, atol=1e-12)
+    contract("slope_se_step").check(se, want_se)
+    contract("pool_step").check(end, pool)
     fl = noise.floor_inflation_batch(n, span, corr_s)
-    np.testing.assert_allclose(fl, [noise.floor_inflation(*r, corr_s)
-                                    for r in zip(n.tolist(), span.tolist())], rtol=1e-12)
+    contract("floor_inflation").check(fl, [noise.floor_inflation(*r, corr_s)
+                                           for r in zip(n.tolist(), span.tolist())])
 
 
 @SETTINGS
@@ -129,8 +128,8 @@ def test_pool_batch_equals_the_scalar_recursion(rows, pool_s, carried):
         if ui:
             pool = noise.pool_step(pool, ti, xi, 40.0, 0.1, pool_s)
         want.append(pool[0])
-    np.testing.assert_allclose(est, want, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(end, pool, rtol=1e-9, atol=1e-12)
+    contract("pool_step").check(est, want)
+    contract("pool_step").check(end, pool)
 
 
 def test_pool_forgets_its_prior_and_follows_the_data():

@@ -15,6 +15,7 @@ from collections import Counter
 import numpy as np
 from hypothesis import HealthCheck, example, given, note, settings
 from hypothesis import strategies as st
+from parity import contract
 from props import examples
 from test_pipeline import ENC, run_streaming, run_vectorised
 
@@ -72,7 +73,7 @@ def test_locate_batch_equals_scalar(h):
         assert loc_b[k] == loc
         if loc < Loc.STALE:
             assert (j0[k] - lo, j1[k] - lo) == (i0, i1)
-            assert u[k] == uu
+            contract("locate").check(u[k], uu, "u")
 
 
 def test_locate_rules_one_by_one():
@@ -114,7 +115,7 @@ def test_interpolate_batch_equals_scalar(u, seed):
     for k, uu in enumerate(u):
         f = interpolate(rows[j0[k]], rows[j1[k]], uu, 0.0, want)
         for name in ("pos", "vel", "quat", "rate"):
-            np.testing.assert_allclose(got[name][k], getattr(f, name), rtol=1e-12, atol=1e-12)
+            contract("interpolate").check(got[name][k], getattr(f, name), name)
 
 
 def test_extrapolation_is_exact_on_a_linear_reference():

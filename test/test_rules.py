@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from parity import contract
 from props import examples
 
 from falm_monitor.estimator import alarm, rules
@@ -109,8 +110,7 @@ def test_indicator_formulas_batch_equal_scalar(rows, beta_min, half_h, res):
     got = np.array(rules.indicators_batch(n, dxy, dxx, dyy, bnum.copy(), span, res, beta_min,
                                           half_h, out)).T
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    # numpy's exp may differ from libm's in the last bit
-    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=1e-13)
+    contract("indicators").check(got, want)  # numpy's exp may differ from libm's
 
 
 @SETTINGS
@@ -123,7 +123,7 @@ def test_validity_batch_equals_scalar(rows, min_samples):
     n, el, j, ai = (np.array([r[i] for r in rows], dtype=float) for i in range(4))
     want = [rules.is_valid(*r, min_samples, 1.5) for r in rows]
     got, bad = rules.is_valid_batch(n.astype(int), el, j, ai, min_samples, 1.5)
-    np.testing.assert_array_equal(got, [w is True for w in want])
+    contract("is_valid").check(got, [w is True for w in want])
     assert bad == sum(w is False for w in want)
 
 
@@ -143,8 +143,8 @@ def test_running_totals_batch_equal_scalar(rows, before):
     d, a, v = (np.array([r[i] for r in rows]) for i in range(3))
     freq_b = np.empty(len(rows))
     cum_b = rules.accumulate_batch(cb, d, a, v.astype(bool), freq_b, prefix_chunks)
-    np.testing.assert_allclose(freq_b, freq_s, rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(cum_b, cum_s, rtol=1e-12, atol=1e-15)
+    contract("accumulate").check(freq_b, freq_s)
+    contract("accumulate").check(cum_b, cum_s)
     assert (cb.t_total, cb.t_pos) == pytest.approx((cs.t_total, cs.t_pos), rel=1e-12)
 
 
@@ -156,8 +156,7 @@ def test_normalised_alpha_batch_equals_scalar(rows):
     a, sp = (np.array([r[i] for r in rows]) for i in range(2))
     want = np.array([rules.normalised_alpha(x, y, 0.5) for x, y in rows])
     got, bad = rules.normalised_alpha_batch(a, sp, 0.5)
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=1e-15)
+    contract("normalised_alpha").check(got, want)
     assert bad == int((~np.isfinite(sp)).sum())
 
 
@@ -180,9 +179,8 @@ def test_alarm_conditions_batch_equal_scalar_with_their_priority(rows, mode, lim
     lv, v, a, se, p, q = (np.array([r[i] for r in rows]) for i in range(6))
     code, clear_ok, warn = alarm.conditions_batch(lv, v.astype(bool), a, se, p, q.astype(bool),
                                                   th)
-    np.testing.assert_array_equal(code, [int(w[0]) for w in want])
-    np.testing.assert_array_equal(clear_ok, [w[1] for w in want])
-    np.testing.assert_array_equal(warn, [w[2] for w in want])
+    for got, k in ((code, 0), (clear_ok, 1), (warn, 2)):
+        contract("conditions").check(got, [float(w[k]) for w in want])
     # a cause and clearing exclude each other: what machine_batch relies on
     assert not (clear_ok & (code > 0)).any()
 
@@ -213,7 +211,7 @@ def test_alarm_machine_batch_equals_scalar_across_a_cut(codes, clears, dt, cut, 
     ev_b: list = []
     parts = [alarm.machine_batch(alb, t[a:b], code[a:b], clear_ok[a:b], hold, clear, ev_b)
              for a, b in ((0, cut), (cut, len(t))) if b > a]
-    np.testing.assert_array_equal(np.concatenate(parts), state_s)
+    contract("machine_step").check(np.concatenate(parts), state_s)
     assert ev_b == ev_s
     assert alb == al
 

@@ -20,12 +20,14 @@ import html
 import io
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from ..config.files import flatten
 from ..core.result import RunResult
+from ..errors import escaped
 from ..io.results.outputs import write_text_atomic
 from ..io.results.terminal import RANK_KEY, RANK_NOTE, rank_order
 from .engine import Outcome
@@ -100,7 +102,11 @@ def write_table(out: Path, head: list[str], body: list[list[str]]) -> list[Path]
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
-    except ImportError:
+    except ModuleNotFoundError:  # not installed: fleet.csv is the table
+        return made
+    except ImportError as err:  # installed but unusable here (built for another numpy)
+        why = escaped(" ".join(str(err).split()))[:160]
+        print(f"falm: note: fleet.parquet not written: {why}", file=sys.stderr)
         return made
     table = pa.table({h: [r[i] for r in body] for i, h in enumerate(head)})
     tmp = out / ".fleet.parquet.part"
