@@ -141,3 +141,77 @@ def test_validate_mc_starts_no_more_workers_than_processors(tmp_path):
         p.wait()
     # the workers, and multiprocessing's resource tracker
     assert 1 <= most <= procs.cap_jobs(100_000) + 1, most
+
+
+#: modules a child imports early (the guard's ctypes, the CSV writer's struct, numpy,
+#: a spawned worker's multiprocessing): planted in the working folder, each leaves a mark
+PLANTED = ("ctypes", "struct", "numpy", "multiprocessing")
+
+
+def _plant(folder: Path) -> Path:
+    folder.mkdir()
+    for name in PLANTED:
+        (folder / f"{name}.py").write_text(
+            "open(__file__ + '.ran', 'w').close()\n"
+            f"raise ImportError('the planted {name}.py of the working folder was imported')\n")
+    return folder
+
+
+def _marks(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.glob("*.ran"))
+
+
+@LINUX
+def test_a_guarded_child_never_imports_from_the_working_folder(tmp_path):
+    """spawn_child's child (the CSV writer's way) started in a folder holding modules of
+    the names it imports: it imports the real ones, and the planted ones never run."""
+    work = _plant(tmp_path / "work")
+    mod = tmp_path / "lib" / "uses_them.py"
+    mod.parent.mkdir()
+    mod.write_text("import ctypes, struct, multiprocessing\nimport numpy\n\n"
+                   "def main(argv):\n    print(numpy.__file__)\n    return 0\n")
+    parent = ("import sys, subprocess; sys.path.insert(0, sys.argv[1]);"
+              "from falm_monitor.io import procs;"
+              "p = procs.spawn_child('uses_them', [], cwd=sys.argv[2], stdout=subprocess.PIPE,"
+              " text=True); out = p.communicate()[0]; print(out.strip()); sys.exit(p.returncode)")
+    env = dict(os.environ, PYTHONPATH=str(mod.parent))
+    r = subprocess.run([sys.executable, "-c", parent, str(ROOT), str(work)], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "site-packages" in r.stdout or "dist-packages" in r.stdout, r.stdout
+    assert _marks(work) == []
+
+
+@LINUX
+@pytest.mark.parametrize("how", ["falm", "python -m"])
+@pytest.mark.parametrize("command", ["validate-mc", "fleet"])
+def test_no_command_nor_worker_imports_from_the_working_folder(tmp_path, how, command):
+    """validate-mc's and the fleet's spawned pools run from a folder holding ctypes.py,
+    struct.py, numpy.py and multiprocessing.py: the command and every worker import the
+    real modules (the planted ones would fail the run and leave a mark)."""
+    import shutil
+
+    from falm_monitor.io.logs.simbags import OdometrySeries, write_odometry_bag
+
+    work = _plant(tmp_path / "work")
+    if command == "fleet":
+        for i in range(2):
+            t = 1.7e9 + np.arange(600) * 0.02
+            p = np.stack([t - t[0], 0 * t, 0 * t + i], axis=1)
+            v = np.tile([1.0, 0, 0], (len(t), 1))
+            write_odometry_bag(tmp_path / "logs" / f"l{i}", {"/r": OdometrySeries(t, p, v),
+                                                              "/s": OdometrySeries(t, p, v)})
+        args = ["fleet", str(tmp_path / "logs"), "--jobs", "2", "--state-topic", "/s",
+                "--reference-topic", "/r", "--quiet", "--out", str(tmp_path / "out")]
+    else:
+        args = ["validate-mc", "--n", "200", "--jobs", "2", "--protocol", "exact", "--quiet",
+                "--out", str(tmp_path / "out")]
+    falm = shutil.which("falm")
+    if how == "falm" and falm is None:
+        pytest.skip("the falm command is not on PATH here (make test puts .venv/bin there)")
+    cmd = [falm, *args] if how == "falm" else [sys.executable, "-m", "falm_monitor", *args]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert _marks(work) == []
+    assert "planted" not in r.stderr

@@ -9,7 +9,6 @@ detector at its 1-in-10 threshold), ``roc.png``, ``amoc.png`` and
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import sys
 import time
@@ -77,7 +76,7 @@ def run_campaign(n: int, seed: int, config, jobs: int = 1, train: int = 20, batc
 
         bar = tqdm(total=len(runs), unit="run", file=sys.stderr, desc="campaign")
     if jobs > 1 and len(chunks) > 1:
-        ctx = multiprocessing.get_context("spawn")
+        ctx = procs.spawn_context()
         with procs.pool(min(jobs, len(chunks)), ctx) as pool:
             futs = [pool.submit(evaluate_runs, c, config, cov, None, sigma_cal, whitened,
                                  phased)

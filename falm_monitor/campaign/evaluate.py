@@ -231,11 +231,9 @@ def calibrate_warning(scenarios, config, jobs: int = 1) -> tuple[float | None, d
     scenarios = list(scenarios)
     parts = [scenarios[i:i + 25] for i in range(0, len(scenarios), 25)]
     if jobs > 1 and len(parts) > 1:
-        import multiprocessing
-
         from ..io import procs
 
-        ctx = multiprocessing.get_context("spawn")
+        ctx = procs.spawn_context()
         with procs.pool(min(jobs, len(parts)), ctx) as pool:
             counts = sum(f.result() for f in [pool.submit(_warning_counts, p, config)
                                               for p in parts])

@@ -126,6 +126,7 @@ def _local_cluster(jobs: int):
     # the workers' scratch space in a folder of this run, removed with it (dask's default,
     # $TMPDIR/dask-scratch-space, is left behind by every run)
     scratch = procs.private_tmp("falm-dask-")
+    procs.safe_children()  # the nannies and workers it spawns skip the working folder
     cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
                            dashboard_address=None, local_directory=str(scratch))
     return cluster, Client(cluster), scratch

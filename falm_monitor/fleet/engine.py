@@ -104,7 +104,7 @@ def _context():
     a ``$TMPDIR/pymp-*`` folder that only the command removes, so a fleet killed with
     SIGKILL left it behind; a spawned pool talks over pipes and leaves nothing there.
     """
-    return multiprocessing.get_context("spawn")
+    return procs.spawn_context()
 
 
 def _watch_fleet() -> None:

@@ -17,6 +17,13 @@ started this way hold no semaphore of their own, and once they are gone
 multiprocessing's resource tracker and forkserver, which live only while some
 process holds their pipes, end too. :func:`cap_jobs` bounds ``--jobs`` by the
 processors this process may run on.
+
+No child imports from the working folder. ``python -c`` puts the working folder first
+on ``sys.path``, so a ``ctypes.py``, ``numpy.py`` or ``multiprocessing.py`` in the
+folder a user runs ``falm`` from would run in the child: :func:`spawn_child`'s first
+statement takes that entry out before any import, and :func:`spawn_context` (every
+pool's context) makes multiprocessing start its workers, resource tracker and a Dask
+LocalCluster's processes without it (:func:`safe_children`).
 """
 
 from __future__ import annotations
@@ -30,9 +37,13 @@ from pathlib import Path
 PR_SET_PDEATHSIG = 1
 _SIGKILL = 9
 
-#: the child's first statements, before any import but ctypes (see :func:`spawn_child`)
+#: the child's first statements (see :func:`spawn_child`): the working folder ('', which
+#: ``-c`` puts first on sys.path) goes before any import; sys is built in and os already
+#: loaded by site, so neither is looked up on the path
 _BOOT = (
-    "import os,sys\n"
+    "import sys\n"
+    "while '' in sys.path:sys.path.remove('')\n"
+    "import os\n"
     "try:\n"
     " import ctypes;ctypes.CDLL(None).prctl(1,9)\n"
     "except Exception:\n"
@@ -114,6 +125,45 @@ def pool(jobs: int, context, initializer=None, initargs: tuple = ()) -> ProcessP
         parent = os.getpid()
     return GuardedPool(max_workers=cap_jobs(jobs), mp_context=context,
                        initializer=_init, initargs=(parent, initializer, initargs))
+
+
+def safe_children() -> None:
+    """Make every Python child multiprocessing starts from here skip the working folder.
+
+    A spawned worker (and the resource tracker) runs ``python -c ...`` with the flags
+    of this interpreter: the working folder comes first on its ``sys.path`` while it
+    imports multiprocessing, before the parent's ``sys.path`` is restored in it. From
+    Python 3.11 ``PYTHONSAFEPATH`` (inherited by every child) leaves it out; on 3.10,
+    which has no such setting, the children get ``-I`` (isolated: no working folder,
+    no ``PYTHON*`` variables), and multiprocessing then gives each worker this
+    process's ``sys.path``, so what it imports resolves as here.
+    """
+    os.environ["PYTHONSAFEPATH"] = "1"
+    if sys.version_info >= (3, 11):
+        return
+    from multiprocessing import util
+
+    flags = util._args_from_interpreter_flags  # what spawn and the tracker call
+    if getattr(flags, "falm_isolated", False):
+        return
+
+    def isolated() -> list[str]:
+        args = flags()
+        return args if "-I" in args else ["-I", *args]
+
+    isolated.falm_isolated = True  # type: ignore[attr-defined]
+    util._args_from_interpreter_flags = isolated
+
+
+def spawn_context():
+    """Return the spawn context every pool of the package uses.
+
+    Its children are kept from the working folder (:func:`safe_children`).
+    """
+    import multiprocessing
+
+    safe_children()
+    return multiprocessing.get_context("spawn")
 
 
 def package_root() -> str:

@@ -68,12 +68,10 @@ def run_study(study: Study, protocol: str, jobs: int = 1, progress: bool = False
                    leave=False)
     rows: list[Realisation] = []
     if jobs > 1:
-        import multiprocessing
-
         from ..io import procs
 
         # spawned, guarded and capped at the processors there are (--jobs 100000 starts 2)
-        with procs.pool(jobs, multiprocessing.get_context("spawn")) as ex:
+        with procs.pool(jobs, procs.spawn_context()) as ex:
             for part in ex.map(_run_chunk, chunks):
                 rows += part
                 if bar:
