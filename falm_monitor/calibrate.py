@@ -42,10 +42,11 @@ from . import calibrate_report as report
 from .calibrate_logs import Nominal, component_of, not_nominal, read_nominal
 from .config import EstimatorConfig, MonitorConfig
 from .config.files import config_to_yaml
-from .config.phases import floor_text
+from .config.params import shown
+from .config.phases import floor_text, name_problem
 from .config.weights import weigh
 from .core.phases import settle_mask
-from .errors import ExitCode, FalmError, InputError, short
+from .errors import ExitCode, FalmError, InputError, escaped, short
 from .estimator import estimate_batch
 from .estimator.alarm import rises
 from .io.results.outputs import RunOutput, write_text_atomic
@@ -162,9 +163,19 @@ def propose_phase_floors(cal: list[Nominal], cfg: MonitorConfig) -> tuple[Monito
     if not floors:
         raise InputError(f"--phase-floors: no guidance phase has {nominal.MIN_PHASE_SAMPLES} "
                          "samples in the calibration logs (is the phase topic published?)")
-    notes = [f"phase {k!r}: {v['samples']} samples outside its settling, fewer than "
-             f"{nominal.MIN_PHASE_SAMPLES}: amplitude_floor applies to it"
-             for k, v in levels.items() if k not in floors]
+    # a name phase_floors cannot hold (a newline, ESC, '=', a blank at an end: log text,
+    # never written as configuration) keeps amplitude_floor
+    unnamed = {k: why for k in floors if (why := name_problem(k)) is not None}
+    floors = {k: v for k, v in floors.items() if k not in unnamed}
+    if not floors:
+        raise InputError(f"--phase-floors: no guidance phase has {nominal.MIN_PHASE_SAMPLES} "
+                         "samples in the calibration logs under a name phase_floors can hold "
+                         "(printable, no '=' or ',')")
+    notes = [f"phase {shown(k)}: {why}, which phase_floors cannot hold: amplitude_floor "
+             "applies to it" for k, why in unnamed.items()]
+    notes += [f"phase {shown(k)}: {v['samples']} samples outside its settling, fewer than "
+              f"{nominal.MIN_PHASE_SAMPLES}: amplitude_floor applies to it"
+              for k, v in levels.items() if k not in floors and k not in unnamed]
     cfg = MonitorConfig.from_flat({**cfg.to_flat(), "phase_type": "std_msgs/msg/String",
                                    "phase_floors": floor_text(floors),
                                    "phase_settle_divergence": True})
@@ -387,7 +398,8 @@ def run(args: argparse.Namespace) -> int:
             result["covariance"] = whitened_figures(cov, cfg, cal, held, stats)
         if phases is not None:
             result["phases"] = phases["phases"]
-        header = "".join(f"# {line}\n" for line in report.summary_lines(result))
+        # a comment line each: escaped, so no text of a log can end a comment and begin YAML
+        header = "".join(f"# {escaped(line)}\n" for line in report.summary_lines(result))
         write_text_atomic(out.path / "params.yaml", header + config_to_yaml(cfg))
         write_text_atomic(out.path / "calibration.json",
                           json.dumps(result, indent=2, sort_keys=True, default=_num) + "\n")
@@ -395,7 +407,7 @@ def run(args: argparse.Namespace) -> int:
                           component_of(cal[0].labels))
         out.commit()
     if not args.quiet:
-        print("\n".join(report.summary_lines(result)))
+        print("\n".join(escaped(x) for x in report.summary_lines(result)))
         print(f"  outputs: {args.out}/ (params.yaml loads in the node and in falm replay "
               "--config)")
     for note in result["notes"]:

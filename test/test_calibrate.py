@@ -352,10 +352,12 @@ def test_the_matrix_params_file_starts_the_node_with_the_matrix(whitened):
 LOUD = 4.0  # the terminal phase's nominal error, in braking's
 
 
-def phased_bag(path: Path, seed: int, braking: float = 1.0) -> Path:
+def phased_bag(path: Path, seed: int, braking: float = 1.0,
+               names: tuple[str, str] = ("braking", "terminal"), offset: float = 0.0) -> Path:
     """A nominal log in two guidance phases: 'braking' for 200 s at the module's error
     scales (times ``braking``), then 'terminal' with LOUD times them; a std_msgs/String
-    /phase topic."""
+    /phase topic. ``names``: the two phases' texts; ``offset``: metres added to the
+    state's x from 250 s (a divergence)."""
     rng = np.random.default_rng(100 + seed)
     n = int(DURATION * RATE)
     t = 1.7e9 + seed * 1000.0 + np.arange(n) / RATE
@@ -363,6 +365,7 @@ def phased_bag(path: Path, seed: int, braking: float = 1.0) -> Path:
     ref = np.stack([0.5 * (t - t[0]), np.zeros(n), np.full(n, 5.0)], axis=1)
     vel = np.tile([0.5, 0.0, 0.0], (n, 1))
     st = ref + loud * ou(rng, n, SIGMA["position"])
+    st[t - t[0] >= 250.0, 0] += offset
     sv = vel + loud * ou(rng, n, SIGMA["velocity"])
     ns = np.round(t * 1e9).astype(np.int64)
     String = TS2.types["std_msgs/msg/String"]
@@ -371,8 +374,8 @@ def phased_bag(path: Path, seed: int, braking: float = 1.0) -> Path:
                       for k in range(n)]),
         "/r": (ODOM, [(int(ns[k] + 1e6), odometry(TS2, t[k], ref[k], vel=vel[k]))
                       for k in range(n)]),
-        "/phase": ("std_msgs/msg/String", [(int(ns[0]), String(data="braking")),
-                                           (int(ns[4000]), String(data="terminal"))])})
+        "/phase": ("std_msgs/msg/String", [(int(ns[0]), String(data=names[0])),
+                                           (int(ns[4000]), String(data=names[1]))])})
 
 
 @pytest.fixture(scope="module")
@@ -438,3 +441,59 @@ def test_phase_floors_need_a_string_phase_topic(phased, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "set --set phase_topic=" in err
     assert len(err.strip()) <= 200
+
+
+#: phase texts a log may carry that phase_floors cannot hold: YAML that would open a new
+#: section (a floor of 1e5, no divergence limit), ESC/NUL/BEL, a blank at an end
+HOSTILE = ["terminal\nfalm_monitor:\n  ros__parameters:\n    amplitude_floor: 100000.0\n"
+           "    divergence_factor: .inf\n#",
+           "\x1b]0;owned\x07\x1b[2J\x00terminal",
+           " terminal"]
+
+
+def test_phase_names_from_a_log_never_become_configuration(tmp_path):
+    """Calibration logs whose second phase is named by hostile text: calibrate gives
+    those phases no floor (each keeps amplitude_floor, a note says so, escaped), the
+    file loads to exactly the values proposed, nothing raw reaches the terminal, and a
+    replay with the file still alarms on a 1 km divergence in the hostile phase."""
+    logs = [phased_bag(tmp_path / f"log{i}", i, names=("braking", name))
+            for i, name in enumerate(HOSTILE)]
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "falm_monitor", "calibrate", *map(str, logs),
+                        *ARGS, "--set", "phase_topic=/phase", "--phase-floors", "--holdout",
+                        "0", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for stream in (r.stdout, r.stderr):
+        assert not any(not (c.isprintable() or c == "\n") for c in stream), repr(stream[-500:])
+    res = json.loads((out / "calibration.json").read_text())
+    assert res["proposed"]["phase_floors"].split("=")[0] == "braking"
+    assert sum("phase_floors cannot hold" in n for n in res["notes"]) == len(HOSTILE)
+    text = (out / "params.yaml").read_text()
+    body = [ln for ln in text.splitlines() if not ln.startswith("#")]
+    assert body[0] == "/**:" and all(ln.startswith("  ") for ln in body[1:])
+    assert yaml.safe_load(text).keys() == {"/**"}
+    cfg = load_config(out / "params.yaml")
+    assert {k: v for k, v in cfg.to_flat().items() if k in res["proposed"]} == res["proposed"]
+    assert cfg.estimator.amplitude_floor < 1e3 and math.isfinite(cfg.estimator.divergence_factor)
+    far = phased_bag(tmp_path / "far", 7, names=("braking", HOSTILE[0]), offset=1000.0)
+    assert main(["replay", str(far), "--config", str(out / "params.yaml"), "--out",
+                 str(tmp_path / "far_out"), "--quiet"]) == 0
+    s = json.loads((tmp_path / "far_out" / "summary.json").read_text())
+    assert s["level_max"] == 2 and any(a >= 250.0 for a, _, _ in s["alarm_intervals_since_start"])
+
+
+@pytest.mark.parametrize("name", [*HOSTILE, "", "a=b", "x" * 65])
+def test_phase_floors_refuse_a_name_outside_the_grammar_in_one_line(name):
+    from falm_monitor.config import ConfigError
+    from falm_monitor.config.phases import floor_text, name_problem, phase_floors
+
+    assert name_problem(name) is not None
+    with pytest.raises(ConfigError) as err:
+        floor_text({name: 1.0})
+    assert "\n" not in str(err.value) and len(str(err.value)) <= 200
+    assert str(err.value).isprintable()
+    if name == name.strip() and name and "=" not in name and "," not in name:
+        with pytest.raises(ConfigError) as err:
+            phase_floors(f"{name}=2.0")
+        assert str(err.value).isprintable() and len(str(err.value)) <= 200
+    assert name_problem("terminal") is None and phase_floors("terminal=2") == {"terminal": 2.0}
