@@ -80,20 +80,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     import threading
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:  # Ctrl-C while the subcommand's modules load (numpy, scipy): no traceback
-        parser = build_parser(argv)
-        args = parser.parse_args(argv)
-    except KeyboardInterrupt:
-        print("falm: interrupted", file=sys.stderr)
-        return 130
-    run: Callable[[argparse.Namespace], int] | None = getattr(args, "_run", None)
-    if run is None:
-        parser.print_help(sys.stderr)
-        return ExitCode.ERROR
+    # the handlers first: a SIGTERM while the subcommand's modules load (numpy, scipy:
+    # the first second) ends the command as one later does, with its line and 128 + N
     before = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGHUP):
             before[sig] = signal.signal(sig, terminate)
+    try:
+        try:  # Ctrl-C while the modules load: no traceback
+            parser = build_parser(argv)
+            args = parser.parse_args(argv)
+        except Terminated as sig:  # (a KeyboardInterrupt: before it)
+            print(f"falm: terminated by {signal.Signals(sig.signum).name}", file=sys.stderr)
+            return 128 + sig.signum
+        except KeyboardInterrupt:
+            print("falm: interrupted", file=sys.stderr)
+            return 130
+        run: Callable[[argparse.Namespace], int] | None = getattr(args, "_run", None)
+        if run is None:
+            parser.print_help(sys.stderr)
+            return ExitCode.ERROR
+        return _run(run, args)
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
+def _run(run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run a subcommand: each expected failure one line and its exit code."""
+    import signal
+
     try:
         return int(run(args))
     except FalmError as err:  # control characters from a log's names written out
@@ -129,9 +145,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("falm: interrupted", file=sys.stderr)
         return 130
-    finally:
-        for sig, handler in before.items():
-            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

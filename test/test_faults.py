@@ -616,6 +616,29 @@ def test_a_sigterm_whose_exception_was_dropped_still_ends_the_run_unwritten(
     assert err.strip().endswith("falm: terminated by SIGTERM"), err
     assert status(out) == "failed"
 
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_while_the_command_loads_ends_it_with_its_line(monkeypatch, capsys, sig):
+    """A SIGTERM or SIGHUP while the subcommand's modules load (numpy, scipy: the first
+    second of every command) ends it as one later does: its line and 128 + N, never
+    the default death (-15) with nothing said."""
+    import os
+
+    from falm_monitor import cli, errors
+
+    monkeypatch.setattr(errors, "_RECEIVED", [])
+    real = cli.build_parser
+
+    def loading(argv=None):
+        os.kill(os.getpid(), sig)  # arrives while the modules load
+        return real(argv)
+
+    monkeypatch.setattr(cli, "build_parser", loading)
+    rc = main(["replay", "--help"])
+    assert rc == 128 + sig
+    assert capsys.readouterr().err.strip() == f"falm: terminated by {signal.Signals(sig).name}"
+    assert signal.getsignal(sig) is not errors.terminate  # the handler is the caller's again
+
 def test_a_closed_pipe_is_a_quiet_exit_and_an_os_error_one_line(monkeypatch, capsys):
     """`falm replay ... | head -1`: exit 0, no error line; an OS error without a file
     name is one line without an empty field."""
