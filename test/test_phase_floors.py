@@ -174,8 +174,8 @@ def test_phase_floors_that_cannot_apply_or_never_alarm_are_refused(values, match
 
 
 @settings(max_examples=examples(30), deadline=None)
-@given(st.dictionaries(st.text(st.characters(blacklist_characters="=,", blacklist_categories=(
-    "Cs", "Zs", "Cc")), min_size=1, max_size=12),
+@given(st.dictionaries(st.text(st.characters(exclude_characters="=,", categories=(
+    "L", "N", "P", "S")), min_size=1, max_size=12).filter(str.isprintable),
     st.floats(1e-6, 1e6, allow_nan=False), max_size=5))
 def test_the_parser_reads_back_what_floor_text_writes(floors):
     text = floor_text(floors)
@@ -310,3 +310,95 @@ def test_a_phase_topic_that_is_not_a_string_is_refused_when_phases_have_floors(t
     assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert "phase topic '/phase'" in err and "std_msgs/msg/UInt8" in err
     assert len(err.strip()) <= 200
+
+
+# -- a phase storm: changes faster than phase_settle_s ---------------------------------------
+#: the shipped timing (window 10 s, settling 5 s = window / 2, hold 0.2 s), floor 1, limit 3
+STORM_CFG = EstimatorConfig(amplitude_floor=1.0, divergence_factor=3.0, warning_sigma=0.0)
+STORM_RATE = 100.0
+
+
+def _storm(hz: float, n_s: float = 40.0, start: float = 10.0):
+    """1 cm of error until ``start``, then 17 times the limit (51) while the phase
+    alternates 'a', 'b' at ``hz``: stamps, errors, the rows where a change lands."""
+    t = np.arange(0.0, n_s, 1.0 / STORM_RATE)
+    dx = np.zeros((len(t), 3))
+    dx[:, 0] = np.where(t < start, 0.01, 17.0 * 3.0)
+    dx[:, 1] = 1e-3 * np.sin(7.0 * t)
+    rows = np.flatnonzero(np.diff(np.floor((t - start) * hz), prepend=-1.0) > 0)
+    rows = rows[t[rows] >= start]
+    return t, dx, rows
+
+
+@pytest.mark.parametrize("hz", [2.0, 10.0])
+def test_a_phase_storm_cannot_keep_the_alarm_quiet(hz):
+    """Phases alternating at 2 Hz and 10 Hz from 10 s, the error 17 times the limit: the
+    first change settles for phase_settle_s, the storm's other changes start nothing
+    (counted), so the alarm rises within phase_settle_s + hold_s of the storm's start
+    (window_s / 2 + hold_s at the shipped timing) and stays up; the same on both paths."""
+    t, dx, rows = _storm(hz)
+    schedule = [(0, "a", False)] + [(int(r), "ab"[i % 2 == 0], True)
+                                    for i, r in enumerate(rows.tolist())]
+    levels, est = both_paths(STORM_CFG, t, dx, schedule)
+    c = STORM_CFG
+    raised = first(levels == 2, t)
+    assert c.phase_settle_s == c.window_s / 2
+    assert 10.0 + c.phase_settle_s + c.hold_s - 1e-9 <= raised
+    assert raised <= 10.0 + c.phase_settle_s + c.hold_s + 1.5 / STORM_RATE
+    assert levels[t >= raised].min() == 2
+    assert est.counters.phase_unsettled == len(rows) - 1
+
+
+def test_changes_slower_than_the_settling_each_settle():
+    """A change every 8 s (slower than phase_settle_s): each restarts the settling, none
+    is counted as a storm; the divergence alarms in the gaps between settlings."""
+    t, dx, _ = _storm(1.0)
+    rows = [int(np.searchsorted(t, s)) for s in (10.0, 18.0, 26.0, 34.0)]
+    schedule = [(0, "a", False)] + [(r, "ab"[i % 2], True) for i, r in enumerate(rows)]
+    levels, est = both_paths(STORM_CFG, t, dx, schedule)
+    assert est.counters.phase_unsettled == 0
+    assert first(levels == 2, t) == pytest.approx(10.0 + 5.0 + 0.2, abs=1.5 / STORM_RATE)
+
+
+def test_the_node_and_the_replay_see_a_phase_storm_alike_and_say_so(tmp_path):
+    """The 10 Hz storm as a bag: the replay alarms where the pipeline's message path does,
+    summary.json counts the changes that did not settle, /diagnostics shows them."""
+    t, dx, rows = _storm(10.0)
+    t = t + 1.7e9
+    z = np.zeros((len(t), 3))
+    ref = OdometrySeries(t, np.c_[t - 1.7e9, z[:, :2]], z)
+    est = OdometrySeries(t, ref.pos + dx, z)
+    strings = {"/phase": [(1.7e9 + 0.005, "a")] + [
+        (float(t[r]) - 0.005, "ab"[i % 2 == 0]) for i, r in enumerate(rows.tolist())]}
+    bag = write_odometry_bag(tmp_path / "bag", {"/state": est, "/reference": ref},
+                             strings=strings)
+    args = ["replay", str(bag), "--state-topic", "/state", "--reference-topic", "/reference",
+            "--components", "position", "--set", "phase_topic=/phase", "--set",
+            "amplitude_floor=1", "--set", "warning_sigma=0", "--quiet", "--out",
+            str(tmp_path / "o")]
+    assert main(args) == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    (a0, _, cause), = s["alarm_intervals_since_start"]
+    assert cause == "amplitude" and 15.2 - 1e-6 <= a0 - 0.0 <= 15.2 + 0.02
+    assert s["n_events"]["phase_unsettled"] == len(rows) - 1 and s["phase_changes"] == len(rows)
+    # the node's message path against the replay's arrays, message by message
+    t, dx, rows = _storm(10.0)
+    n = len(t)
+    cfg = MonitorConfig(components=["position"], phase_topic="/phase").with_values(
+        amplitude_floor=1.0, warning_sigma=0.0)
+    ref_seq, st_seq = 3 * np.arange(n), 3 * np.arange(n) + 1
+    phase = [(0, encode_string("a"))] + [(3 * int(r) - 1, encode_string("ab"[i % 2 == 0]))
+                                         for i, r in enumerate(rows.tolist())]
+    state = _arrays(t, np.c_[t, 0 * t, 0 * t] + dx, st_seq)
+    refs = _arrays(t, np.c_[t, 0 * t, 0 * t], ref_seq)
+    vec = MonitorPipeline(cfg, clock=Clock.STAMP)
+    vec.state.frames_table.code("map")
+    res, _ = process_arrays(vec.state, vec.params, state, refs, phase=phase, final=True)
+    one_pipe = MonitorPipeline(cfg, clock=Clock.STAMP)
+    one_pipe.state.frames_table.code("map")
+    one, _ = _process_streaming(one_pipe.state, one_pipe.params, state, refs, None, phase,
+                                final=True)
+    np.testing.assert_array_equal(one["level"], res["level"][res["accepted"]])
+    assert first(one["level"] == 2, t) == pytest.approx(15.2, abs=0.015)
+    for pipe in (vec, one_pipe):
+        assert _diag(pipe)["estimator.phase_unsettled"] == str(len(rows) - 1)

@@ -11,7 +11,10 @@ calibration (which floor each nominal sample was under) share:
   message ``p``);
 * a phase is named by the text of its std_msgs/String payload (:func:`phase_name`);
 * after a change nothing alarms for ``phase_settle_s`` from the change's first
-  sample (:func:`settle_mask`).
+  sample (:func:`settle_mask`); a change starts no
+  settling of its own when it comes within ``phase_settle_s`` of the change before it
+  (``estimator.state.starts_settling``): a storm of changes is quiet for at most
+  ``phase_settle_s`` from its first.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..adapters.cdr import cdr_string, without_header
+from ..estimator.state import starts_settling
 
 
 def is_change(last: bytes | None, payload: bytes) -> bool:
@@ -70,9 +74,16 @@ def sample_phases(seq: np.ndarray, phase: list, header: bool = False
 
 
 def settle_mask(t: np.ndarray, changes: np.ndarray, settle_s: float) -> np.ndarray:
-    """Return the samples within ``settle_s`` of a phase change's first sample."""
+    """Return the samples within ``settle_s`` of a settling phase change's first sample.
+
+    A change settles unless it comes within ``settle_s`` of the change before it
+    (:func:`~falm_monitor.estimator.state.starts_settling`).
+    """
     t = np.asarray(t, dtype=float)
     out = np.zeros(len(t), dtype=bool)
+    before = -np.inf
     for b in np.asarray(changes).tolist():
-        out |= (t >= t[b]) & (t < t[b] + settle_s)
+        if starts_settling(float(t[b]), before, settle_s):
+            out |= (t >= t[b]) & (t < t[b] + settle_s)
+        before = float(t[b])
     return out

@@ -220,7 +220,7 @@ def run_result(log: Path, fig: PipelineFigures, config: MonitorConfig, stats: St
                                  "reference_backwards", "extrapolated", "interpolated", "held",
                                  "wait_expired")}
     events.update({k: est[k] for k in ("time_backwards", "gap", "floored", "nonfinite_speed",
-                                       "nonfinite_indicator")})
+                                       "nonfinite_indicator", "phase_unsettled")})
     # the log's start, never after its first sample (times since start are >= 0 from there)
     t0 = s.t_log if s.t_log is not None and (s.t_first is None or s.t_log <= s.t_first) \
         else s.t_first

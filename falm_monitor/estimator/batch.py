@@ -282,8 +282,8 @@ def _accepted(s: EstimatorState, k: Params, t: np.ndarray, dx: np.ndarray,
     cand, tc, lv, n_ok = _candidates(s, k, t, dx, out)
     if s.phase_pending and len(tc):  # a guidance phase change starts at the first candidate
         s.phase_pending = False
-        s.new_phase(float(tc[0]), k.settle_s)
-        hist = None
+        if s.new_phase(float(tc[0]), k.settle_s):
+            hist = None
     keep, n_late = rules.accepted_stamps(tc, s.t_prev, k.min_dt, k.late)
     if keep is not None:
         cand = np.flatnonzero(keep) if cand is None else cand[keep]

@@ -155,8 +155,10 @@ class Counters:
     reset: a stamp further back than ``late_tolerance_s``, as after a bag loop
     or a simulation reset, or a pause longer than
     ``max_gap_s``), ``floored`` (``||dX|| < eps``, logged at ``ln eps``),
-    ``nonfinite_speed`` (speed ignored, ``alpha_norm`` NaN) and
-    ``nonfinite_indicator`` (an indicator overflowed; the sample is not valid).
+    ``nonfinite_speed`` (speed ignored, ``alpha_norm`` NaN),
+    ``nonfinite_indicator`` (an indicator overflowed; the sample is not valid) and
+    ``phase_unsettled`` (a guidance phase change within ``phase_settle_s`` of the one
+    before it: it restarted nothing, so a storm of changes cannot keep the alarm quiet).
     """
 
     received: int = 0
@@ -171,6 +173,7 @@ class Counters:
     floored: int = 0
     nonfinite_speed: int = 0
     nonfinite_indicator: int = 0
+    phase_unsettled: int = 0
 
     @property
     def rejected(self) -> int:

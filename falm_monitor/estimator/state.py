@@ -100,6 +100,7 @@ class EstimatorState:
     alarm: AlarmState = field(default_factory=AlarmState)
     warning: AlarmState = field(default_factory=AlarmState)
     quiet_until: float = -math.inf  # growth ignored before this stamp (a phase change)
+    last_change: float = -math.inf  # the stamp of the last phase change (settling or not)
     phase_pending: bool = False  # a phase change arrived: the next sample takes it
     phase_name: str | None = None  # the guidance phase in force (its floor: phase_floors)
     cum: Cumulative = field(default_factory=Cumulative)
@@ -129,11 +130,23 @@ class EstimatorState:
         self.since = 0
         self.a_last = self.v_last = math.nan
 
-    def new_phase(self, t: float, settle_s: float) -> None:
-        """Start a guidance phase at ``t``: the window restarts, growth is quiet a while."""
+    def new_phase(self, t: float, settle_s: float) -> bool:
+        """Start a guidance phase at ``t``: the window restarts, growth is quiet a while.
+
+        A change within ``phase_settle_s`` of the change before it (phases changing
+        faster than that: a storm) starts nothing: the window goes on and the settling
+        in force ends when it would have, so a run of changes is quiet for at most
+        ``phase_settle_s`` from its first and the alarm applies after it, however long
+        the storm lasts. Counted (``phase_unsettled``); returns whether it restarted.
+        """
+        before, self.last_change = self.last_change, t
+        if not starts_settling(t, before, settle_s):
+            self.counters.phase_unsettled += 1
+            return False
         self.clear_window()
         self.t_prev = None
         self.quiet_until = t + settle_s
+        return True
 
     def reset(self) -> None:
         """Forget everything but the counters and the phase: window, indicators, alarm."""
@@ -142,8 +155,17 @@ class EstimatorState:
         self.cum = Cumulative()
         self.alarm = AlarmState()
         self.warning = AlarmState()
-        self.quiet_until = -math.inf
+        self.quiet_until = self.last_change = -math.inf
         self.pool = (math.nan, math.nan, math.nan)
+
+
+def starts_settling(t: float, before: float, settle_s: float) -> bool:
+    """Return whether a phase change at ``t`` starts a settling.
+
+    Not within ``settle_s`` of the change before it (at ``before``): the rule of
+    :meth:`EstimatorState.new_phase` and of the calibration's settle mask.
+    """
+    return not t - before < settle_s
 
 
 def thresholds(s: EstimatorState, k: Params) -> AlarmThresholds:
