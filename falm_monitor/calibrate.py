@@ -334,10 +334,11 @@ def split(logs: list[Path], holdout: float) -> tuple[list[int], list[int]]:
 def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.holdout < 1.0:
         raise FalmError(f"--holdout {args.holdout:g}: give a share in [0, 1), e.g. 0.3")
-    if not args.false_warnings > 0.0:
-        raise FalmError(f"--false-warnings {args.false_warnings:g}: give a rate > 0 per hour")
-    if not args.false_alarms > 0.0:
-        raise FalmError(f"--false-alarms {args.false_alarms:g}: give a rate > 0 per hour")
+    if not 0.0 < args.false_warnings < math.inf:
+        raise FalmError(f"--false-warnings {args.false_warnings:g}: give a finite rate > 0 per "
+                        "hour")
+    if not 0.0 < args.false_alarms < math.inf:
+        raise FalmError(f"--false-alarms {args.false_alarms:g}: give a finite rate > 0 per hour")
     config, explicit = config_of(args)
     # the output first: a failure anywhere below leaves --out marked failed, never an
     # older calibration's params.yaml looking current

@@ -146,7 +146,11 @@ def settings_of(items: Sequence[str]) -> dict:
         if not text.strip() and name in _STRINGS:  # --set phase_topic= : the empty string
             out[name] = ""
             continue
-        out[name] = params_from_yaml(f"{name}: {text}", f"--set {name}")[name]
+        got = params_from_yaml(f"{name}: {text}", f"--set {name}")
+        if set(got) != {name}:  # a mapping ({a: 1}) flattens to other names
+            raise ConfigError(f"--set {name}={shown(text.strip())}: give one value (a number, "
+                              "a word or a [list]), not a mapping")
+        out[name] = got[name]
     return out
 
 

@@ -319,6 +319,10 @@ HOSTILE = [
     ["--set", "min_dt_s=1e-3", "--set", "max_gap_s=1e-6"],  # every step a duplicate or a gap
     ["--set", "max_gap_s=1e-5"],  # gaps at any real navigation rate
     ["--set", "warn_p_bound=0.5"],  # retired: refused where it is set, not ignored
+    ["--set", "window_s={a: 1}"],  # a mapping flattens to other names
+    ["--set", "window_s=[1, {b: 2}]"],
+    ["--set", "phase_topic=/phase", "--set", "phase_type=foo"],  # not a type name
+    ["--set", "phase_type=std_msgs/String"],
 ]
 
 
@@ -329,6 +333,23 @@ def test_hostile_configurations_are_one_line(tmp_path, capsys, extra):
     rc, err = run([str(log), "--out", str(out), *ARGS, *extra], capsys)
     assert_truthful(rc, err, out, tmp_path)
     assert rc == 2, err
+
+
+@pytest.mark.parametrize("args", [
+    ["validate-mc", "--n", "10", "--dx0", "1e-300"],  # rounding, not a perturbation
+    ["validate-mc", "--n", "10", "--bound", "inf"],  # an escape that never comes
+    ["calibrate", "LOG", "--false-alarms", "inf"],
+    ["calibrate", "LOG", "--false-warnings", "inf"],
+], ids=["dx0 1e-300", "bound inf", "false-alarms inf", "false-warnings inf"])
+def test_hostile_study_and_calibration_options_are_one_line(tmp_path, capsys, args):
+    """Refused at once, in one line naming the option and the fix: never a hang (a
+    study whose escape bound is infinite ran for ever), never a budget no data can show."""
+    log = rosbag2(tmp_path / "log", n=100)
+    args = [str(log) if a == "LOG" else a for a in args]
+    rc = main([*args, "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and len(err.strip()) <= 200, err
+    assert args[-2] in err, err
 
 
 # -- killed part-way --------------------------------

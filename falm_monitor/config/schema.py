@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,6 +32,8 @@ from .phases import phase_floors
 from .weights import element_weights, reach_of, weight_matrix
 
 GROWTH_CONDITIONS = values_of(GrowthCondition)
+#: the form of a ROS 2 message type name (a package, msg, a CamelCase name)
+TYPE_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*/msg/[A-Z][A-Za-z0-9]*")
 LN_DBL_MAX = math.log(1.7976931348623157e308)
 #: No navigation state comes faster: a window that needs more never fills.
 MAX_RATE_HZ = 1e4
@@ -425,6 +428,9 @@ class MonitorConfig(Validated):
             raise ConfigError("parameter 'estimator' must be an EstimatorConfig")
         element_weights(self)
         est = self.estimator
+        if not TYPE_NAME.fullmatch(self.phase_type):
+            raise ConfigError(f"parameter 'phase_type': {shown(self.phase_type)} is not a message "
+                              "type 'package/msg/Name' (e.g. std_msgs/msg/String)")
         if est.phase_floors and not self.phase_topic:
             raise ConfigError("parameter 'phase_floors': phases are read from phase_topic; "
                               "set phase_topic, or clear phase_floors")

@@ -18,9 +18,13 @@ from ..core.status import ros_parameter_kind
 
 def msg_class(name: str):
     """Return the message class of a type name (ConfigError, one line, if not installed)."""
-    pkg, _, cls = name.split("/")
+    pkg, _, cls = name.split("/")  # its form checked by the schema (TYPE_NAME)
     try:
         return getattr(importlib.import_module(f"{pkg}.msg"), cls)
+    except AttributeError:
+        raise ConfigError(f"type {name}: the ROS package {pkg} has no message {cls}; give a "
+                          f"type it has (e.g. {pkg}/msg/...), as 'ros2 interface list' shows"
+                          ) from None
     except ImportError:
         apt = "ros-jazzy-" + pkg.replace("_", "-")
         raise ConfigError(f"type {name} needs the ROS package {pkg}, which is not installed "

@@ -210,6 +210,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 #: what one run may ask for: beyond these a typo becomes hours of work and gigabytes
 MAX_STEPS = 1e7
 MAX_REALISATIONS = 1_000_000
+#: the smallest initial perturbation: the integrators' absolute tolerance (system.py)
+MIN_DX0 = 1e-12
 
 
 def run(args: argparse.Namespace) -> int:
@@ -217,8 +219,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.n < 2 or args.jobs < 1 or not (args.dt > 0 and args.t_end > args.dt * 4):
         raise FalmError("need --n >= 2, --jobs >= 1 and --t-end of at least 4 --dt")
-    if not (args.dx0 != 0 and math.isfinite(args.dx0) and args.bound > 1):
-        raise FalmError("need a finite non-zero --dx0 and --bound > 1")
+    if not (args.dx0 != 0 and math.isfinite(args.dx0) and 1 < args.bound < math.inf):
+        raise FalmError("need a finite non-zero --dx0 and a finite --bound > 1")
+    if abs(args.dx0) < MIN_DX0:  # below the integrators' atol: the difference is rounding
+        raise FalmError(f"--dx0 {args.dx0:g}: below the integrators' absolute tolerance, the "
+                        f"perturbation is rounding; give |--dx0| >= {MIN_DX0:g}")
     if not (math.isfinite(args.t_end) and args.t_end / args.dt <= MAX_STEPS):
         raise FalmError(f"--t-end {args.t_end:g} / --dt {args.dt:g}: at most {MAX_STEPS:g} "
                         "grid steps (a finite --t-end, a coarser --dt)")
