@@ -14,8 +14,8 @@ from pathlib import Path
 from .core.result import RunResult
 from .errors import ExitCode, FalmError, escaped
 from .io.logs.reading import list_topics, open_source
-from .io.results.outputs import out_names
-from .io.results.summary import write_junit
+from .io.results.outputs import RunOutput, out_names
+from .io.results.summary import write_junit, write_set_summary
 from .io.results.terminal import format_summary, rank_runs
 from .options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 from .replay import replay_log
@@ -41,11 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_output_arguments(p)
 
 
-def _out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
-    """One folder per log, distinct, always inside ``out`` (:func:`~.outputs.out_names`)."""
-    if len(logs) == 1:
-        return [out]
-    return [out / name for name in out_names([Path(b) for b in logs])]
+def _folder_names(logs: Sequence[Path]) -> list[str]:
+    """One sub-folder name per log, distinct (:func:`~.outputs.out_names`)."""
+    return out_names([Path(b) for b in logs])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,40 +54,74 @@ def run(args: argparse.Namespace) -> int:
                 print(list_topics(src))
         return ExitCode.OK
     progress = not args.quiet and sys.stderr.isatty()
-    if len(args.logs) > 1 and args.out.is_dir() and any(args.out.iterdir()) \
-            and not args.overwrite:
-        raise FalmError(f"output folder {args.out} is not empty: give --overwrite to replace "
-                        "its results, or another --out")
-    results: list[tuple[str, RunResult | None, str | None]] = []
-    summaries: list[RunResult] = []
-    code = ExitCode.OK
-    for log, out in zip(args.logs, _out_dirs(args.logs, args.out)):
-        try:
-            s = replay_log(log, config, out, explicit=explicit, write_bag=args.write_bag,
-                           progress=progress, overwrite=args.overwrite or len(args.logs) > 1)
-        except FalmError as err:
-            print(f"falm: error: {escaped(str(err))}", file=sys.stderr)
-            results.append((str(log), None, str(err)))
-            code = ExitCode.ERROR
-            continue
-        results.append((str(log), s, None))
-        summaries.append(s)
-        if not s.complete:
-            print(escaped(f"falm: warning: {log}: incomplete: {s.incomplete_reason}"),
-                  file=sys.stderr)
-            code = max(code, ExitCode.INCOMPLETE) if code != ExitCode.ERROR else code
-        if not args.quiet:
-            print(format_summary(s))
-            print(f"  outputs: {out}/")
+    if len(args.logs) == 1:
+        results = [_replay_one(args.logs[0], config, args.out, explicit, args, progress,
+                               args.overwrite)]
+    else:
+        results = _replay_many(args, config, explicit, progress)
+    summaries = [s for _, s, _ in results if s is not None]
     if args.junit:
         write_junit(args.junit, results)
     if not args.quiet and len(summaries) > 1:
         print(rank_runs(summaries, config.estimator.horizon_s))
+    code = _exit_code(results)
     if code != ExitCode.OK:
         return code
     if args.fail_on_alarm and any(s.alarm for s in summaries):
         return ExitCode.ALARM
     return ExitCode.OK
+
+
+#: what the replay of one log gives: the log, its result (None: it failed), the error
+Outcome = tuple[str, RunResult | None, str | None]
+
+
+def _replay_one(log: Path, config, out: Path, explicit, args, progress: bool,
+                overwrite: bool, shown: Path | None = None) -> Outcome:
+    """Replay ``log`` into ``out`` (``shown``: the folder the user will find it in)."""
+    try:
+        s = replay_log(log, config, out, explicit=explicit, write_bag=args.write_bag,
+                       progress=progress, overwrite=overwrite)
+    except FalmError as err:
+        print(f"falm: error: {escaped(str(err))}", file=sys.stderr)
+        return str(log), None, str(err)
+    if not s.complete:
+        print(escaped(f"falm: warning: {log}: incomplete: {s.incomplete_reason}"),
+              file=sys.stderr)
+    if not args.quiet:
+        print(format_summary(s))
+        print(f"  outputs: {shown or out}/")
+    return str(log), s, None
+
+
+def _replay_many(args, config, explicit, progress: bool) -> list[Outcome]:
+    """Several logs: one run folder holding a sub-folder per log, committed as one set.
+
+    Until it commits, ``--out`` holds only a marker saying the run failed (or is still
+    running): whatever it held before, a single log's results, another set's or a
+    fleet's, never survives looking current. The top summary.json lists each log's
+    status; a log that failed has its folder's failed marker, the others their results.
+    """
+    results: list[Outcome] = []
+    with RunOutput(args.out, args.overwrite) as run:
+        for log, name in zip(args.logs, _folder_names(args.logs)):
+            results.append(_replay_one(log, config, run.path / name, explicit, args,
+                                       progress, True, shown=args.out / name))
+        write_set_summary(run.path / "summary.json", "replay", [
+            (log, name, s, err) for (log, s, err), name in zip(results, _folder_names(args.logs))])
+        run.commit()
+    return results
+
+
+def _status(s: RunResult | None) -> str:
+    return "failed" if s is None else ("ok" if s.complete else "incomplete")
+
+
+def _exit_code(results: list[Outcome]) -> ExitCode:
+    st = {_status(s) for _, s, _ in results}
+    if "failed" in st:
+        return ExitCode.ERROR
+    return ExitCode.INCOMPLETE if "incomplete" in st else ExitCode.OK
 
 
 __all__ = ["EXIT_CODES", "add_arguments", "run"]

@@ -243,7 +243,7 @@ def test_logs_named_alike_and_like_a_numbered_name_never_share_a_folder(tmp_path
     out = tmp_path / "out"
     rc, err = cli([*map(str, logs), "--out", str(out), *CFG_ARGS], capsys)
     assert rc == 0, err
-    folders = sorted(p.name for p in out.iterdir())
+    folders = sorted(p.name for p in out.iterdir() if p.is_dir())
     assert len(folders) == 3 and all(status(out / f) == "ok" for f in folders), folders
     assert sorted(json.loads((out / f / "summary.json").read_text())["log"]
                   for f in folders) == sorted(str(p) for p in logs)
@@ -901,3 +901,91 @@ def test_a_ros1_bag_cut_short_gives_its_whole_chunks(tmp_path, capsys, compressi
         assert s["n_state"] == whole
     else:  # and the whole records of the chunk the cut runs through
         assert whole <= s["n_state"] <= whole + most
+
+
+# -- one commit rule for every output folder: a rerun of any layout over any other --------
+def _tree(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+@pytest.fixture(scope="module")
+def three_bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("three")
+    return [flight_bag(root / name, n=600, diverge_at=300 if name == "failed" else None)
+            for name in ("failed", "biased", "successful")]
+
+
+def _layout(kind: str, bags, out: Path, overwrite: bool) -> int:
+    over = ["--overwrite"] if overwrite else []
+    if kind == "single":
+        return main(["replay", str(bags[2]), "--out", str(out), *over, *CFG_ARGS])
+    if kind == "multi":
+        return main(["replay", *map(str, bags), "--out", str(out), *over, *CFG_ARGS])
+    return main(["fleet", *map(str, bags), "--out", str(out), "--jobs", "1", *over,
+                 *[a for a in CFG_ARGS if a != "--quiet"], "--quiet"])
+
+
+@pytest.mark.parametrize(("first", "then"), [("single", "multi"), ("multi", "single"),
+                                             ("fleet", "single"), ("multi", "fleet"),
+                                             ("multi", "multi")])
+def test_a_rerun_over_any_layout_leaves_only_its_own_results(tmp_path, three_bags, first,
+                                                            then):
+    """`--overwrite` into a folder a falm run of another layout wrote (one log, several, a
+    fleet): the folder then holds exactly what the second run writes into an empty one,
+    no file of the first, and the top summary.json is the second run's."""
+    out, fresh = tmp_path / "res", tmp_path / "fresh"
+    assert _layout(first, three_bags, out, False) == 0
+    assert _layout(then, three_bags, out, True) == 0
+    assert _layout(then, three_bags, fresh, False) == 0
+    assert _tree(out) == _tree(fresh)
+    s = json.loads((out / "summary.json").read_text())
+    assert s == json.loads((fresh / "summary.json").read_text())
+    if then == "multi":
+        assert s["status"] == "ok" and [x["folder"] for x in s["logs"]] == [
+            "failed", "biased", "successful"]
+
+
+def test_a_multi_log_run_with_a_failing_log_says_so_at_the_top(tmp_path, three_bags, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a log")
+    out = tmp_path / "res"
+    assert main(["replay", str(three_bags[0]), str(junk), "--out", str(out), *CFG_ARGS]) == 2
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and not s["complete"]
+    assert [x["status"] for x in s["logs"]] == ["ok", "failed"] and s["logs"][1]["error"]
+    assert status(out / s["logs"][1]["folder"]) == "failed"
+    assert status(out / s["logs"][0]["folder"]) == "ok"
+    assert capsys.readouterr().err.count("falm: error:") == 1
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+@pytest.mark.parametrize("delay", [0.3, 1.5, 3.0])
+def test_a_multi_log_rerun_killed_leaves_a_failed_marker_never_the_old_result(
+        tmp_path, long_bag, three_bags, sig, delay):
+    """The first command of the sequence, then the multi-log rerun killed by SIGKILL or
+    SIGTERM at several moments: --out holds the failed marker and nothing of the earlier
+    run (its indicators.csv and its 'ok' summary are gone)."""
+    out = tmp_path / "res"
+    assert _layout("single", three_bags, out, False) == 0
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "falm_monitor", "replay", str(three_bags[0]),
+                          str(long_bag), str(three_bags[1]), "--out", str(out), "--overwrite",
+                          *CFG_ARGS], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 60
+    while status(out) == "ok" and time.monotonic() < end:
+        time.sleep(0.01)  # until the rerun has marked the folder failed (its first act)
+    time.sleep(delay)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    if p.returncode == 0:  # finished before the signal: the complete new set
+        s = json.loads((out / "summary.json").read_text())
+        assert s["status"] == "ok" and len(s["logs"]) == 3
+        assert all((out / x["folder"] / "indicators.csv").exists() for x in s["logs"])
+        return
+    assert sorted(q.name for q in out.iterdir()) == [".falm-run", "summary.json"], err
+    assert status(out) == "failed"
+    if sig == signal.SIGKILL:  # no handler ran: the next run to this --out sweeps its part
+        assert _layout("single", three_bags, out, True) == 0
+    assert not [q.name for q in tmp_path.iterdir() if q.name.startswith(".")]

@@ -19,7 +19,7 @@ from pathlib import Path
 from ..errors import ExitCode, InputError, escaped
 from ..io import procs
 from ..io.results.outputs import RunOutput, sweep_stale
-from ..io.results.summary import write_junit
+from ..io.results.summary import write_junit, write_set_summary
 from ..options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 from . import report
 from .engine import Outcome, Task, dask_client, run_dask, run_local
@@ -114,6 +114,8 @@ def _replay_all(path: Path, logs: list[Path], names: list[str], client, config,
     report.write_table(path, head, body)
     report.write_json(path, outcomes, idx, horizon)
     report.write_html(path, outcomes, idx, horizon)
+    write_set_summary(path / "summary.json", "fleet", [
+        (o.task.log, f"logs/{idx[o.task.index]}", o.summary, o.error) for o in outcomes])
     return outcomes
 
 

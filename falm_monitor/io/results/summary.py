@@ -114,6 +114,30 @@ def write_summary(path: Path, result: RunResult) -> None:
     write_text_atomic(path, json.dumps(result.to_json(), indent=2, sort_keys=True) + "\n")
 
 
+def write_set_summary(path: Path, command: str,
+                      entries: Sequence[tuple[str, str, RunResult | None, str | None]]) -> dict:
+    """Write the top summary.json of a folder of several logs' results; return it.
+
+    ``entries``: each log's (log, folder name, result or None when it failed, error).
+    ``status`` is the worst of theirs (failed, incomplete, ok): the one rule of every
+    folder a falm run of several logs writes (``falm replay`` of several, ``falm
+    fleet``), so whatever replaces whatever, the top says which run wrote it and how
+    it ended. Byte-identical across runs.
+    """
+    def status(r: RunResult | None) -> str:
+        return "failed" if r is None else ("ok" if r.complete else "incomplete")
+
+    st = [status(r) for _, _, r, _ in entries]
+    worst = "failed" if "failed" in st else ("incomplete" if "incomplete" in st else "ok")
+    doc = {"command": command, "status": worst, "complete": worst == "ok",
+           "n_logs": len(entries),
+           "logs": [{"log": log, "folder": name, "status": x, "error": err,
+                     "alarm": None if r is None else r.alarm}
+                    for (log, name, r, err), x in zip(entries, st)]}
+    write_text_atomic(path, json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    return doc
+
+
 def write_junit(path: Path, results: Sequence[tuple[str, RunResult | None, str | None]]
                 ) -> None:
     """JUnit XML: a test case per log; failure when alarmed; error when unusable or partial.
