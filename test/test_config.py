@@ -18,6 +18,7 @@ from falm_monitor.config import (
     params_from_yaml,
     reach_of,
 )
+from falm_monitor.config.files import load_values
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE = "geometry_msgs/msg/PoseStamped"
@@ -72,6 +73,20 @@ def test_node_section_overrides_wildcard_and_unknown_is_named(tmp_path):
     assert cfg.estimator.window_s == 4.0 and cfg.estimator.hold_s == 0.5
     f.write_text("falm_monitor:\n  ros__parameters:\n    windw_s: 1.0\n")
     with pytest.raises(ConfigError, match="unknown parameter 'windw_s'.*window_s"):
+        load_config(f)
+    # a `ros2 param dump` of the node: rclpy's own parameters are the node's, left to ROS
+    # with a note; the monitor's apply; a typo beside them is still refused
+    dump = ("/falm_monitor:\n  ros__parameters:\n    use_sim_time: false\n"
+            "    start_type_description_service: true\n    qos_overrides:\n"
+            "      /parameter_events:\n        publisher:\n          depth: 1000\n"
+            "    window_s: 5.0\n")
+    f.write_text(dump)
+    notes: list = []
+    assert load_values(f, notes) == {"window_s": 5.0}
+    assert len(notes) == 1 and "qos_overrides, start_type_description_service, use_sim_time" \
+        in notes[0] and len(notes[0]) <= 200
+    f.write_text(dump + "    windw_s: 1.0\n")
+    with pytest.raises(ConfigError, match="unknown parameter 'windw_s'"):
         load_config(f)
     # two vehicles' sections are never merged (the last winning) without a word
     f.write_text("/veh1/falm_monitor:\n  ros__parameters:\n    window_s: 2.0\n"

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from ..errors import short
 from .params import NODE_NAME, ConfigError, shown
 from .schema import RETIRED, MonitorConfig, parameter_specs
 
@@ -260,7 +261,17 @@ def load_values(path: str | Path | None, notes: list[str] | None = None) -> dict
         raise ConfigError(f"config file {p} is a folder; give a YAML file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read config file {p}: {shown(str(err))}") from None
-    return params_from_yaml(text, str(p), notes=notes)
+    flat = params_from_yaml(text, str(p), notes=notes)
+    # a `ros2 param dump` of the node holds rclpy's own parameters too: the node's file,
+    # read here as it is there, with those left to ROS (nothing to do without a node)
+    ros = sorted(k for k in flat if k in ROS_OWN or k.startswith(ROS_OWN))
+    for k in ros:
+        del flat[k]
+    if ros and notes is not None:
+        kinds = sorted({k.split(".")[0] for k in ros})
+        notes.append(f"{short(str(p))}: {', '.join(kinds)}: rclpy's own parameters, not the "
+                     "monitor's: ignored without a node")
+    return flat
 
 
 def read_text_bounded(p: Path, limit: int = MAX_YAML_BYTES) -> str:
