@@ -91,6 +91,52 @@ def test_a_bad_parameter_at_start_is_one_line(args, words):
     assert lines and all(len(ln) <= 200 for ln in lines), err
 
 
+_QOS = "/**:\n  ros__parameters:\n    qos_overrides:\n      {topic}:\n        subscription:\n" \
+       "          {policy}: {value}\n"
+#: params files rcl cannot parse, and qos_overrides rclpy or rcl fail on at start or would
+#: ignore without a word: (file text or bytes, or None for a missing file; words of the line)
+BAD_FILES = {
+    "missing": (None, "not found"),
+    "a folder": ("FOLDER", "not a file"),
+    "not UTF-8": (b"\xff\xfe window_s: 2\n", "not UTF-8"),
+    "a top-level list": ("- a\n- b\n", "a list at the top level"),
+    "ros__parameters null": ("/**:\n  ros__parameters: null\n", "not a mapping"),
+    "a value before ros__parameters": ("window_s: 3\n", "not node keys"),
+    "over 4 MiB": ("#" * (5 << 20), "more than"),
+    "reliability bogus": (_QOS.format(topic="/state", policy="reliability", value="bogus"),
+                          "give one of reliable"),
+    "depth -1": (_QOS.format(topic="/state", policy="depth", value="-1"), "whole number"),
+    "depth 2^40": (_QOS.format(topic="/state", policy="depth", value=str(2**40)),
+                   "whole number"),
+    "a misspelt policy": (_QOS.format(topic="/state", policy="relaibility",
+                                      value="reliable"), "did you mean 'reliability'"),
+    "liveliness": (_QOS.format(topic="/state", policy="liveliness", value="automatic"),
+                   "not liveliness"),
+    "a relative topic": (_QOS.format(topic="state", policy="depth", value="5"),
+                         "fully qualified"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_a_params_file_the_node_cannot_use_is_one_line(tmp_path, case):
+    """rcl and rclpy would stop the node with a traceback (or ignore the setting without
+    a word): the node refuses at start in one line naming the file or the parameter."""
+    body, words = BAD_FILES[case]
+    f = tmp_path / "p.yaml"
+    if body == "FOLDER":
+        f.mkdir()
+    elif isinstance(body, bytes):
+        f.write_bytes(body)
+    elif body is not None:
+        f.write_text(body)
+    r = subprocess.run(node_cmd("--params-file", str(f)), capture_output=True, text=True,
+                       timeout=60, cwd=ROOT)
+    err = r.stdout + r.stderr
+    assert r.returncode != 0 and "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if words in ln]
+    assert len(lines) == 1 and len(lines[0]) <= 200, err
+
+
 @pytest.mark.skipif(have("tf2_msgs"), reason="tf2_msgs is installed here: nothing is missing")
 def test_a_tf_message_state_without_tf2_msgs_is_one_line_naming_the_package():
     r = subprocess.run(node_cmd("-p", "state_type:=tf2_msgs/msg/TFMessage",
@@ -114,7 +160,8 @@ def test_a_test_session_stopped_by_sigterm_leaves_no_node(tmp_path):
             os.replace({str(pid_file) + ".tmp"!r}, {str(pid_file)!r})  # whole, or absent
             time.sleep(120)
     """))
-    (tmp_path / "conftest.py").write_text((ROOT / "test" / "conftest.py").read_text())
+    for helper in ("conftest.py", "simd.py"):  # the conftest and what it imports
+        (tmp_path / helper).write_text((ROOT / "test" / helper).read_text())
     child = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-p", "no:launch_testing",
                               "-p", "no:launch_ros", "-p", "no:cacheprovider",
                               str(tmp_path / "test_child.py")], cwd=tmp_path,

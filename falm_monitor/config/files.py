@@ -166,6 +166,98 @@ def _names_node(key: str, fqn: str) -> bool:
     return re.fullmatch(pattern or "/", fqn) is not None
 
 
+def check_params_file(path: str | Path) -> None:
+    """Refuse, in one line, a params file rcl cannot parse.
+
+    rcl itself says it in a traceback at start. Refused: missing, not a file, over
+    :data:`MAX_YAML_BYTES`, not UTF-8, bad YAML, or not node keys over mappings that
+    reach ``ros__parameters`` (a top-level list, ``ros__parameters: null``, a value
+    before ``ros__parameters``). An empty file is rcl's no parameters.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"params file not found: {short(str(p), 80)}")
+    if not p.is_file():
+        raise ConfigError(f"params file {short(str(p), 80)} is not a file (a folder, a pipe?); "
+                          "give a YAML file")
+    try:
+        text = read_text_bounded(p)
+    except UnicodeDecodeError:
+        raise ConfigError(f"params file {short(str(p), 80)} is not UTF-8 text") from None
+    except OSError as err:
+        raise ConfigError(f"cannot read params file {short(str(p), 80)}: "
+                          f"{err.strerror}") from None
+    data = _yaml_safe_load(text, short(str(p), 80))
+    if data is None:
+        return
+
+    def reach(node: Any, keys: tuple[str, ...]) -> None:
+        where = f"under {shown(': '.join(keys), 50)}" if keys else "at the top level"
+        if not isinstance(node, Mapping):
+            raise ConfigError(f"params file {short(str(p), 60)}: a {type(node).__name__} "
+                              f"{where}, not node keys over ros__parameters (e.g. "
+                              "'/**: {ros__parameters: {window_s: 5}}')")
+        for key, value in node.items():
+            if key != "ros__parameters":
+                reach(value, (*keys, str(key)))
+            elif not isinstance(value, Mapping):
+                raise ConfigError(f"params file {short(str(p), 60)}: ros__parameters {where} "
+                                  f"is {shown(value, 20)}, not a mapping of parameters")
+
+    reach(data, ())
+
+
+#: what ROS 2 lets a qos_overrides parameter name (rclpy.qos_overriding_options)
+QOS_VALUES = {"reliability": ("reliable", "best_effort", "system_default"),
+              "durability": ("volatile", "transient_local", "system_default"),
+              "history": ("keep_last", "keep_all", "system_default")}
+QOS_POLICIES = ("reliability", "durability", "history", "depth", "deadline", "lifespan",
+                "liveliness", "liveliness_lease_duration", "avoid_ros_namespace_conventions")
+#: the policies the node lets qos_overrides set on its inputs (ros.node INPUT_OVERRIDES)
+INPUT_POLICIES = ("reliability", "durability", "history", "depth")
+MAX_QOS_DEPTH = 1_000_000
+
+
+def check_qos_overrides(overrides: Mapping[str, Any], inputs: set[str]) -> None:
+    """Refuse, in one line, a qos_overrides parameter the node cannot start with, or ignores.
+
+    rclpy raises on a bad value at start, rcl on a bad depth; others are ignored without a
+    word: a relative topic name, an entity other than publisher or subscription, a
+    policy ROS 2 does not have (the nearest named), one the node does not let its inputs
+    override (``inputs``: their fully qualified topics), a value outside its kind.
+    """
+    import difflib
+
+    for key, value in overrides.items():
+        if not key.startswith("qos_overrides."):
+            continue
+        rest = key[len("qos_overrides."):]
+        topic, _, tail = rest.rpartition(".")
+        topic, _, entity = topic.rpartition(".")
+        policy = tail
+        k = short(key, 90)
+        if not topic.startswith("/"):
+            raise ConfigError(f"parameter '{k}': give the topic fully qualified "
+                              "('qos_overrides./ns/state.subscription.depth'), as ROS reads it")
+        if entity not in ("subscription", "publisher"):
+            raise ConfigError(f"parameter '{k}': '{short(entity, 30)}' is neither "
+                              "'subscription' nor 'publisher'")
+        if policy not in QOS_POLICIES:
+            near = difflib.get_close_matches(policy, QOS_POLICIES, n=1, cutoff=0.6)
+            raise ConfigError(f"parameter '{k}': no QoS policy '{short(policy, 30)}'"
+                              + (f"; did you mean '{near[0]}'?" if near else ""))
+        if entity == "subscription" and topic in inputs and policy not in INPUT_POLICIES:
+            raise ConfigError(f"parameter '{k}': the monitor's inputs take "
+                              f"{', '.join(INPUT_POLICIES)} from qos_overrides, not {policy}")
+        if policy in QOS_VALUES and value not in QOS_VALUES[policy]:
+            raise ConfigError(f"parameter '{k}' = {shown(value, 30)}: give one of "
+                              f"{', '.join(QOS_VALUES[policy])}")
+        if policy == "depth" and not (isinstance(value, int) and not isinstance(value, bool)
+                                      and 1 <= value <= MAX_QOS_DEPTH):
+            raise ConfigError(f"parameter '{k}' = {shown(value, 30)}: give a whole number "
+                              f"from 1 to {MAX_QOS_DEPTH}")
+
+
 def node_file_keys(path: str | Path, fqn: str) -> set[str]:
     """Read a ROS 2 parameter file strictly for the node ``fqn``; return its wildcard keys.
 

@@ -12,7 +12,12 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..config import ConfigError, MonitorConfig, parameter_specs
-from ..config.files import check_node_overrides, node_file_keys, params_file_arguments
+from ..config.files import (
+    check_node_overrides,
+    check_qos_overrides,
+    node_file_keys,
+    params_file_arguments,
+)
 from ..config.params import shown
 from ..config.schema import RETIRED
 from ..core.pipeline import MonitorPipeline
@@ -120,6 +125,8 @@ class NodeParameters:
         """
         c = self.config
         given = self._parameter_overrides
+        check_qos_overrides({k: p.value for k, p in given.items()},
+                            {self.resolve_topic_name(t) for t in topics})
         for topic in topics:
             name = self.resolve_topic_name(topic)
             for mine, policy, value in (

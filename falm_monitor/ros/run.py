@@ -11,6 +11,8 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 
 from ..config import NODE_NAME, ConfigError
+from ..config.files import check_params_file, params_file_arguments
+from ..errors import short
 from ..interfaces import ExecutorKind
 
 
@@ -52,7 +54,18 @@ def spin(make, args=None) -> None:
     stop: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    argv = list(sys.argv if args is None else args)
+    try:  # what rcl would refuse in a traceback, refused first in one line
+        for path in params_file_arguments(argv):
+            check_params_file(path)
+    except ConfigError as err:
+        raise SystemExit(f"{NODE_NAME}: {err}") from None
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except RuntimeError as err:  # rclpy's RCLError: rcl refused the arguments
+        text = " ".join(str(err).split()).split(", at /")[0]
+        raise SystemExit(f"{NODE_NAME}: rcl cannot start: {short(text, 150)}; check the "
+                         "--ros-args") from None
     node = executor = None
     try:
         node = make(argv=sys.argv if args is None else args)
