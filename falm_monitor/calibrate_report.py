@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import MonitorConfig
+from .errors import warnings_as_notes
 from .io.results.outputs import write_text_atomic
 
 
@@ -51,6 +52,7 @@ def summary_lines(r: dict) -> list[str]:
     return lines
 
 
+@warnings_as_notes("calibration.png")
 def write_page(folder: Path, r: dict, series: list[tuple], cfg: MonitorConfig,
                of: list[str]) -> None:
     """Write calibration.png (distributions, thresholds drawn) and calibration.html.

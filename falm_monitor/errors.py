@@ -6,6 +6,8 @@ The command line prints ``falm: error: <message>`` and exits with the error's
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from enum import IntEnum
 
 
@@ -29,6 +31,24 @@ def escaped(text: str) -> str:
         return text
     return "".join(c if c.isprintable() or c == " " else
                    c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+@contextmanager
+def warnings_as_notes(what: str) -> Iterator[None]:
+    """Say a library's warnings while drawing ``what`` as one escaped note each.
+
+    matplotlib warns with its own source path and line (``.../axes/_base.py:123:
+    UserWarning: ...``) on stderr; a command's user gets ``falm: note: <what>: <the
+    message>``, once per distinct message, and nothing is lost. Also a decorator.
+    """
+    import sys
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    for text in dict.fromkeys(" ".join(str(w.message).split()) for w in caught):
+        print(f"falm: note: {what}: {escaped(text)[:160]}", file=sys.stderr)
 
 
 def short(name: str, limit: int = 40) -> str:

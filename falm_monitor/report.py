@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .config.phases import phase_floors
-from .errors import FalmError, short
+from .errors import FalmError, short, warnings_as_notes
 from .options import HelpFormatter
 
 FIGURES = [  # (file stem, column, y label, paper figure)
@@ -201,6 +201,7 @@ def run_events(run: Run) -> dict[str, float]:
     return {k: v for k, v in (run.events or {}).items() if v == v}
 
 
+@warnings_as_notes("figures")
 def make_figures(runs: list[Run], out: Path, events: dict[str, dict] | None = None
                  ) -> dict[str, dict]:
     """Write the six figures; return {stem: {'path', 'series', 'caption'}}.

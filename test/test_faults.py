@@ -221,7 +221,7 @@ def test_colliding_names_and_dot_paths_stay_inside_out(tmp_path, capsys, monkeyp
     rc, err = cli([str(a), str(b), "--out", str(out), *CFG_ARGS], capsys)
     assert rc == 0, err
     # named by their paths below the common folder, as the fleet names them
-    assert sorted(p.name for p in out.iterdir()) == ["a__bag", "b__bag"]
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["a__bag", "b__bag"]
     assert status(out / "a__bag") == status(out / "b__bag") == "ok"
     # '.' and '..' as logs: folders inside --out, never the cwd or its parent
     monkeypatch.chdir(tmp_path / "a" / "bag")
@@ -229,7 +229,7 @@ def test_colliding_names_and_dot_paths_stay_inside_out(tmp_path, capsys, monkeyp
     rc, err = cli([".", str(b), "--out", str(out2), *CFG_ARGS], capsys)
     assert rc == 0, err
     assert {p.parent for p in out2.iterdir()} == {out2}
-    assert sorted(p.name for p in out2.iterdir()) == ["a__bag", "b__bag"]
+    assert sorted(p.name for p in out2.iterdir() if p.is_dir()) == ["a__bag", "b__bag"]
     monkeypatch.chdir(tmp_path / "a" / "bag")
     rc, err = cli(["..", str(b), "--out", str(tmp_path / "out3"), *CFG_ARGS], capsys)
     assert rc == 2  # '..' is not a bag, said; and its folder is inside out3
@@ -979,7 +979,7 @@ def test_a_multi_log_rerun_killed_leaves_a_failed_marker_never_the_old_result(
     time.sleep(delay)
     p.send_signal(sig)
     _, err = p.communicate(timeout=60)
-    if p.returncode == 0:  # finished before the signal: the complete new set
+    if p.returncode == 0 or status(out) == "ok":  # committed before the signal: the new set
         s = json.loads((out / "summary.json").read_text())
         assert s["status"] == "ok" and len(s["logs"]) == 3
         assert all((out / x["folder"] / "indicators.csv").exists() for x in s["logs"])
@@ -989,3 +989,25 @@ def test_a_multi_log_rerun_killed_leaves_a_failed_marker_never_the_old_result(
     if sig == signal.SIGKILL:  # no handler ran: the next run to this --out sweeps its part
         assert _layout("single", three_bags, out, True) == 0
     assert not [q.name for q in tmp_path.iterdir() if q.name.startswith(".")]
+
+
+def test_a_librarys_warning_while_drawing_is_one_escaped_note(capsys):
+    """matplotlib's own warnings (with its source path and line) reach the user as one
+    note each, escaped, once per distinct message; the drawing's value comes back."""
+    import warnings
+
+    from falm_monitor.errors import warnings_as_notes
+
+    @warnings_as_notes("calibration.png")
+    def draw():
+        for _ in range(3):
+            warnings.warn("Data has no positive values,\n and therefore cannot be log-scaled.")
+        warnings.warn("a \x1b[31mname")
+        return 7
+
+    assert draw() == 7
+    err = capsys.readouterr().err
+    assert err.splitlines() == [
+        "falm: note: calibration.png: Data has no positive values, and therefore cannot be "
+        "log-scaled.", "falm: note: calibration.png: a \\x1b[31mname"]
+    assert ".py:" not in err

@@ -110,7 +110,8 @@ def test_a_corrupt_log_is_reported_and_the_rest_complete(sequential):
     out, outcomes = sequential
     bad = [o for o in outcomes if o.summary is None]
     assert [Path(o.task.log).name for o in bad] == ["zz_broken"]
-    assert bad[0].attempts == 2 and "mcap" in bad[0].error and "\n" not in bad[0].error
+    # refused for what it is: the same answer every time, so tried once
+    assert bad[0].attempts == 1 and "mcap" in bad[0].error and "\n" not in bad[0].error
     assert sum(o.summary is not None for o in outcomes) == 25
     doc = json.loads((out / "fleet.json").read_text())
     assert doc["n_error"] == 1 and doc["complete"] is False and doc["n_ok"] == 25
@@ -220,7 +221,7 @@ def test_fleet_command_exit_codes_and_junit(fleet_dir, tmp_path, capsys):
     assert xml.count("<testcase") == 12
     rc = main(["fleet", str(fleet_dir), *ARGS, "--out", str(out), "--overwrite", "--quiet"])
     err = capsys.readouterr().err
-    assert rc == 2 and "zz_broken" in err and "(2 attempts)" in err
+    assert rc == 2 and "zz_broken" in err and "(1 attempt: refused for what it is" in err
     # an unreachable scheduler: one line, nothing written over the last results
     before = tree(out)
     rc = main(["fleet", str(fleet_dir / "site1"), *ARGS, "--out", str(out), "--overwrite",

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import warnings_as_notes
 from ..io.results.outputs import write_text_atomic
 from .metrics import BUDGETS, Point, matched, operating_point
 
@@ -110,6 +111,7 @@ def _fmt(x) -> str:
     return "" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.6g}"
 
 
+@warnings_as_notes("campaign figures")
 def figures(out: Path, curves, detectors) -> dict[str, Path]:
     """ROC and AMOC, every detector, operating points marked."""
     import matplotlib

@@ -119,6 +119,10 @@ def _replay_all(path: Path, logs: list[Path], names: list[str], client, config,
     return outcomes
 
 
+def _attempts(n: int) -> str:
+    return "1 attempt: refused for what it is, not retried" if n == 1 else f"{n} attempts"
+
+
 def _local_cluster(jobs: int):
     try:
         from distributed import Client, LocalCluster
@@ -160,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     failed = [o for o in outcomes if o.summary is None]
     partial = [o for o in outcomes if o.summary is not None and not o.summary.complete]
     for o in failed:
-        print(escaped(f"falm: error: {o.task.log}: {o.error} ({o.attempts} attempts)"),
+        print(escaped(f"falm: error: {o.task.log}: {o.error} ({_attempts(o.attempts)})"),
               file=sys.stderr)
     for o in partial:
         print(f"falm: warning: {o.task.log}: incomplete: {o.summary.incomplete_reason}",

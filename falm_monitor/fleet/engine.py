@@ -17,7 +17,10 @@ each log at most two attempts:
   ``allowed-failures``, then ``KilledWorker``, reported).
 
 Either way a log's outcome is its summary, or its one-line error after the
-second failure; attempts are counted from the start records.
+second failure; attempts are counted from the start records. A log refused for what
+it is (an :class:`~falm_monitor.errors.InputError` or a ``ConfigError``: the log, its
+topics, the configuration) gets the same answer every time: the task returns the
+refusal (:class:`Refused`) instead of raising, and no engine tries it again.
 """
 
 from __future__ import annotations
@@ -70,23 +73,46 @@ def attempts_of(work: str, index: int) -> int:
         return 0
 
 
+@dataclass(frozen=True)
+class Refused:
+    """A log refused for what it is: the same input gives the same line, never retried."""
+
+    error: str
+
+
 def replay_task(task: Task, config, explicit: frozenset, write_bag: bool, work: str
-                ) -> RunResult:
+                ) -> RunResult | Refused:
     """Replay one log into its folder (the worker's whole job); return its result.
 
+    A refusal of the input (bad log, topics, configuration) is returned as
+    :class:`Refused`, so neither engine retries it.
+
     Raises:
-        Exception: whatever :func:`~falm_monitor.replay.replay_log` raises (a
-            :class:`~falm_monitor.errors.FalmError` with one line for bad input).
+        Exception: any other failure of :func:`~falm_monitor.replay.replay_log` (an
+            output error, a crash): retried once.
     """
     import resource
 
+    from ..config import ConfigError
+    from ..errors import InputError
     from ..replay import replay_log
 
     _mark(work, task.index)
-    s = replay_log(Path(task.log), config, Path(task.out), explicit=explicit,
-                   write_bag=write_bag, overwrite=True)
+    try:
+        s = replay_log(Path(task.log), config, Path(task.out), explicit=explicit,
+                       write_bag=write_bag, overwrite=True)
+    except (InputError, ConfigError) as err:
+        return Refused(one_line(err))
     # for the caller only (summary.json is already written): the worker's peak memory
     return replace(s, worker_peak_rss_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+def _outcome(t: Task, result: RunResult | Refused | None, error: str | None,
+             attempts: int) -> Outcome:
+    """Return a task's outcome from what it returned (a result, a refusal) or its error."""
+    if isinstance(result, Refused):
+        return Outcome(t, None, result.error, attempts)
+    return Outcome(t, result, error, attempts)
 
 
 def one_line(err: BaseException) -> str:
@@ -163,8 +189,8 @@ def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome
                     t = futs[fut]
                     err = fut.exception()
                     if err is None:
-                        outcomes[t.index] = Outcome(t, fut.result(), None, attempts_of(work,
-                                                                                      t.index))
+                        outcomes[t.index] = _outcome(t, fut.result(), None,
+                                                     attempts_of(work, t.index))
                         done(outcomes[t.index])
                     elif isinstance(err, BrokenProcessPool):
                         if attempts_of(work, t.index):  # it was running: lost with the worker
@@ -188,7 +214,7 @@ def run_local(tasks: list[Task], jobs: int, args: tuple, done: Callable[[Outcome
             err = fut.exception()
         n = attempts_of(work, t.index)
         if err is None:
-            outcomes[t.index] = Outcome(t, fut.result(), None, n)
+            outcomes[t.index] = _outcome(t, fut.result(), None, n)
         else:
             msg = LOST if isinstance(err, BrokenProcessPool) else one_line(err)
             outcomes[t.index] = Outcome(t, None, msg, n)
@@ -226,7 +252,7 @@ def run_dask(tasks: list[Task], client, args: tuple, done: Callable[[Outcome], N
     outcomes: dict[int, Outcome] = {}
 
     def record(t: Task, summary, error) -> None:
-        outcomes[t.index] = Outcome(t, summary, error, attempts_of(work, t.index))
+        outcomes[t.index] = _outcome(t, summary, error, attempts_of(work, t.index))
         done(outcomes[t.index])
 
     try:

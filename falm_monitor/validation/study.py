@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import warnings_as_notes
 from ..options import HelpFormatter
 from .metrics import Realisation, aggregate, diff4, evaluate
 from .system import (
@@ -128,6 +129,7 @@ def write_outputs(out: Path, results: dict[str, dict], rows: dict[str, list[Real
                 w.writerow([d[f] for f in fields if f != "x0"] + list(r.x0))
 
 
+@warnings_as_notes("Monte Carlo figures")
 def plots(out: Path, study: Study, rows: dict[str, list[Realisation]]) -> list[Path]:
     """Write the paper's four Monte Carlo figures as PNG (matplotlib, headless)."""
     import matplotlib
