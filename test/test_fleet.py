@@ -221,7 +221,7 @@ def test_fleet_command_exit_codes_and_junit(fleet_dir, tmp_path, capsys):
     assert xml.count("<testcase") == 12
     rc = main(["fleet", str(fleet_dir), *ARGS, "--out", str(out), "--overwrite", "--quiet"])
     err = capsys.readouterr().err
-    assert rc == 2 and "zz_broken" in err and "(1 attempt: refused for what it is" in err
+    assert rc == 2 and "zz_broken" in err and "(not retried)" in err
     # an unreachable scheduler: one line, nothing written over the last results
     before = tree(out)
     rc = main(["fleet", str(fleet_dir / "site1"), *ARGS, "--out", str(out), "--overwrite",

@@ -120,7 +120,8 @@ def _replay_all(path: Path, logs: list[Path], names: list[str], client, config,
 
 
 def _attempts(n: int) -> str:
-    return "1 attempt: refused for what it is, not retried" if n == 1 else f"{n} attempts"
+    # a refusal of the input is tried once: the same log gives the same answer
+    return "not retried" if n == 1 else f"{n} attempts"
 
 
 def _local_cluster(jobs: int):
