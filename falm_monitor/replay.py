@@ -35,7 +35,13 @@ from .adapters import FrameTable
 from .adapters.cdr import header_first
 from .adapters.perturbation import Perturbation
 from .config import MonitorConfig
-from .core.align import NO_ALIGNMENT, Alignment, AlignmentError, fit_alignment
+from .core.align import (
+    NO_ALIGNMENT,
+    Alignment,
+    AlignmentError,
+    fit_alignment,
+    window_that_fits,
+)
 from .core.association import Clock
 from .core.frames import check_frames
 from .core.pipeline import MonitorPipeline
@@ -79,45 +85,87 @@ def fit_offline(chunks: Iterable[Chunk], config: MonitorConfig, frames: FrameTab
     the frame codes of ``frames``.
     """
     pipe = MonitorPipeline(config, clock=Clock.STAMP, frames=frames)
-    pos_s, pos_r, q0 = [], [], None
+    ts, pos_s, pos_r, q0 = [], [], [], None
     t_end = None
-    for ch in chunks:
-        m = match_arrays(pipe.state, pipe.params, ch.state, ch.reference, ch.tf)
-        if m is None or not len(m.idx):
-            continue
-        st, rf = m.state, m.reference
-        t = st["t"]
-        if t_end is None:
-            t_end = t[0] + config.align_s if config.align_s > 0 else np.inf
-            if "quat" in st and "quat" in rf:
-                q0 = (tuple(st["quat"][0]), tuple(rf["quat"][0]))
-        keep = t <= t_end
-        if "pos" not in st or "pos" not in rf:
-            raise AlignmentError("alignment needs positions in both topics (components "
-                                 "must include position)")
-        pos_s.append(st["pos"][keep])
-        pos_r.append(rf["pos"][keep])
-        if not keep[-1]:
-            break
-    ps = np.concatenate(pos_s) if pos_s else np.zeros((0, 3))
-    pr = np.concatenate(pos_r) if pos_r else np.zeros((0, 3))
-    al = fit_alignment(config.align, ps, pr, planar=config.planar,
-                       state_quat0=q0[0] if q0 else None, ref_quat0=q0[1] if q0 else None)
-    return al, start_after_fit(al, ps[:20], pr[:20], config)
+    it = iter(chunks)
+
+    def read(whole: bool) -> None:
+        """Read matched positions to the fit window's end, or (``whole``) the log's."""
+        nonlocal t_end, q0
+        for ch in it:
+            m = match_arrays(pipe.state, pipe.params, ch.state, ch.reference, ch.tf)
+            if m is None or not len(m.idx):
+                continue
+            st, rf = m.state, m.reference
+            if t_end is None:
+                t_end = st["t"][0] + config.align_s if config.align_s > 0 else np.inf
+                if "quat" in st and "quat" in rf:
+                    q0 = (tuple(st["quat"][0]), tuple(rf["quat"][0]))
+            if "pos" not in st or "pos" not in rf:
+                raise AlignmentError("alignment needs positions in both topics (components "
+                                     "must include position)")
+            ts.append(st["t"])
+            pos_s.append(st["pos"])
+            pos_r.append(rf["pos"])
+            if not whole and st["t"][-1] > t_end:
+                return
+
+    def arrays() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not ts:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+        return np.concatenate(ts), np.concatenate(pos_s), np.concatenate(pos_r)
+
+    read(False)
+    t, ps, pr = arrays()
+    keep = t <= t_end if t_end is not None else np.ones(len(t), dtype=bool)
+    try:
+        al = fit_alignment(config.align, ps[keep], pr[keep], planar=config.planar,
+                           state_quat0=q0[0] if q0 else None, ref_quat0=q0[1] if q0 else None)
+    except AlignmentError as err:
+        if config.align in (AlignMode.NONE, AlignMode.ORIGIN) or not keep.any():
+            raise
+        read(True)  # the rest of the log: which window would determine the fit
+        t, ps, pr = arrays()
+        raise AlignmentError(refused_fit(config, t, ps, pr, str(err))) from None
+    return al, start_after_fit(al, t, ps, pr, config)
 
 
-def start_after_fit(alignment: Alignment, ps: np.ndarray, pr: np.ndarray,
+def refused_fit(config: MonitorConfig, t: np.ndarray, ps: np.ndarray, pr: np.ndarray,
+                why: str) -> str:
+    """Return the line refusing a fit the motion cannot determine, and a window that can.
+
+    The window is computed on the log (:func:`~.core.align.window_that_fits`); none
+    may.
+    """
+    found = window_that_fits(config.align, t, ps, pr, planar=config.planar,
+                             longer_than=config.align_s)
+    over = f"the first {config.align_s:g} s" if config.align_s > 0 else "the whole run"
+    head = why.split(": ", 1)[-1].split("; fit a window")[0]
+    if found is None:
+        return (f"--align {config.align} over {over}: {head}; no stretch of this log "
+                "determines it: use --align origin")
+    w, al = found
+    cond = al.conditioning
+    fix = "--align-s 0 (the whole run)" if w == 0 else f"--align-s {w:g}"
+    return (f"--align {config.align} over {over}: {head}; {fix} determines it "
+            f"(+-{cond.rotation_sd_deg:.2g} deg)")
+
+
+def start_after_fit(alignment: Alignment, t: np.ndarray, ps: np.ndarray, pr: np.ndarray,
                     config: MonitorConfig) -> str:
     """Return a warning when a fit over the whole run leaves the start beyond the limit.
 
     A drifting estimate fitted end to end is wrong at both ends: its first states
     land more than the divergence limit away and alarm from the start, by the fit,
-    not the flight. ``ps``, ``pr``: the first matched positions (unaligned state,
-    reference), weighed by the amplitude's position weights; '' when they are
-    within the limit, or the fit was of the start.
+    not the flight. ``t``, ``ps``, ``pr``: the matched stamps and positions (unaligned
+    state, reference); the first 20, weighed by the amplitude's position weights, are
+    checked; '' when they are within the limit, or the fit was of the start. The
+    window it proposes is one that determines the fit (never one it would refuse).
     """
     if config.align in (AlignMode.NONE, AlignMode.ORIGIN) or config.align_s > 0 or not len(ps):
         return ""
+    t_all, ps_all, pr_all = t, ps, pr
+    ps, pr = ps[:20], pr[:20]
     pert = Perturbation(config)
     w = [wt for wt, lab in zip(pert.weights, pert.labels) if lab.startswith("position.")]
     limit = math.exp(config.estimator.log_limit)
@@ -128,9 +176,12 @@ def start_after_fit(alignment: Alignment, ps: np.ndarray, pr: np.ndarray,
     worst = float(np.sqrt((d * d).sum(axis=1)).max())
     if worst <= limit:
         return ""
+    found = window_that_fits(config.align, t_all, ps_all, pr_all, planar=config.planar)
+    fix = (f"fit the start with --align-s {found[0]:g}" if found is not None and found[0] > 0
+           else "no shorter stretch determines the fit: try --align origin")
     return (f"--align {config.align} fitted over the whole run leaves its start "
             f"{worst / max(w):.3g} m off (beyond the divergence limit, {limit:g} in dX units): "
-            "alarms at the start are the fit's; fit the start with --align-s (e.g. 10)")
+            f"alarms at the start are the fit's; {fix}")
 
 
 def _replay_into(src, chunks: Iterable[Chunk], plan: Plan, pipe: MonitorPipeline, out: Path,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import math
 
 import numpy as np
@@ -252,9 +253,78 @@ def test_a_whole_run_fit_that_leaves_the_start_off_says_so_and_names_align_s(tmp
         s["alignment"]["translation"]
     off = float(np.linalg.norm(moved - ref[:20], axis=1).max())
     assert off > 3.0 and f"{off:.3g} m off" in said[0]  # measured independently
-    rc, err = run([str(bag), "--out", str(tmp_path / "s"), *args, "--align-s", "10"], capsys)
+    # the window the hint names is one the fit takes (computed on the log, never refused)
+    window = re.search(r"--align-s (\d+(?:\.\d+)?)$", said[0]).group(1)
+    rc, err = run([str(bag), "--out", str(tmp_path / "s"), *args, "--align-s", window], capsys)
+    assert rc == 0, err
     s = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert not [w for w in s["warnings"] if "whole run" in w]
+
+
+def _still_then_moving(seed=3, still_s=12.0, n=600, rate=10.0, noise=0.005):
+    """A visual-SLAM-like log at 10 Hz: the first ``still_s`` barely move (millimetres),
+    then a loop of metres; the estimate in a frame rotated 40 deg, with 5 mm of noise."""
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + np.arange(n) / rate
+    tau = t - t[0]
+    go = np.maximum(tau - still_s, 0.0)
+    ref = np.stack([4 * np.sin(0.2 * go), 3 * (1 - np.cos(0.2 * go)), 0.3 * np.sin(0.1 * go)],
+                   axis=1) + 0.002 * np.sin(np.outer(tau, [1.0, 1.3, 0.7]))
+    rot = Rotation.from_rotvec([0.1, -0.05, np.radians(40.0)])
+    est = rot.apply(ref) + np.array([1.0, -2.0, 0.5]) + noise * rng.standard_normal((n, 3))
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    return t, ref, est, q, rot
+
+
+def test_a_fit_the_motion_cannot_determine_is_refused_naming_a_window_that_can(tmp_path,
+                                                                              capsys):
+    """--align se3 --align-s 10 on a start that moves by millimetres (the rotation would
+    be fitted to the noise: 136 deg once, and an alarm to the end) is refused in one line
+    naming a window computed on the log; that window fits, and so does the whole run,
+    both to the true rotation within their stated uncertainty (+-3 sd), as evo's
+    Umeyama does."""
+    from falm_monitor.core.align import umeyama
+
+    t, ref, est, q, rot = _still_then_moving()
+    bag = bag_of(tmp_path / "bag", t, est, q, np.zeros_like(est), ref, q, "mocap",
+                 state_frame="slam")
+    args = ["--state-topic", "/state", "--reference-topic", "/reference", "--components",
+            "position", "--tolerance", "position=0.5", "--quiet", "--align", "se3"]
+    rc, err = run([str(bag), "--out", str(tmp_path / "s10"), *args, "--align-s", "10"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and len(err.strip()) <= 200, err
+    assert "undetermined" in err and "first 10 s" in err, err
+    named = re.search(r"--align-s (\d+(?:\.\d+)?) determines it \(\+-([\d.e-]+) deg\)", err)
+    assert named, err
+    window = float(named.group(1))
+    assert 12.0 < window <= 60.0  # the still start and a little motion, computed
+    truth = rot.inv()
+    for extra, out in ((["--align-s", named.group(1)], "named"), ([], "whole")):
+        rc, err = run([str(bag), "--out", str(tmp_path / out), *args, *extra], capsys)
+        assert rc == 0, err
+        a = json.loads((tmp_path / out / "summary.json").read_text())["alignment"]
+        off = np.degrees((Rotation.from_quat(a["rotation_xyzw"]) * truth.inv()).magnitude())
+        assert a["rotation_sd_deg"] <= 1.0 and off <= 3 * a["rotation_sd_deg"] + 1e-6, (off, a)
+        assert a["spread_m"] > 1.0 and 0 < a["sv_ratio"] <= 1.0
+    # the whole run, as evo's Umeyama (its own SVD here, independently)
+    R, _, _ = umeyama(est, ref, with_scale=False)
+    np.testing.assert_allclose(Rotation.from_quat(a["rotation_xyzw"]).as_matrix(), R,
+                               atol=1e-9)
+
+
+def test_the_conditioning_of_a_fit_is_measured_and_reported():
+    from falm_monitor.core.align import conditioning
+
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(400, 3)) * [10.0, 5.0, 0.0]  # planar motion: fine for SE(3)
+    c = conditioning(src, src, 0.01, planar=False)
+    assert c.spread_m == pytest.approx(np.sqrt((src.var(axis=0)).sum()), rel=1e-9)
+    assert c.rotation_sd_deg == pytest.approx(np.degrees(0.01 / (20 * src[:, 1].std())),
+                                              rel=0.05)
+    assert c.determined and c.sv_ratio < 1e-9  # no spread in z: its singular value is 0
+    tiny = rng.normal(size=(21, 3)) * 0.002
+    assert not conditioning(tiny, tiny, 0.005, planar=False).determined
+    with pytest.raises(AlignmentError, match="undetermined"):
+        fit_alignment("se3", tiny, tiny + 0.005 * rng.normal(size=(21, 3)))
 
 
 def test_umeyama_against_a_direct_fit_and_degenerate_input():

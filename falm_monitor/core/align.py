@@ -15,6 +15,16 @@ Applied to the state: ``p' = s R p + t``, ``v' = s R v`` (for a velocity already
 in the pose frame), ``q' = R q``; angular rates are body quantities and stay.
 The fitted transform and its residual go into summary.json and the node's log.
 
+How well the motion determines a fit (:func:`conditioning`): the spread of the
+fitted positions (RMS distance from their centroid), the smallest singular value of
+the cross-covariance against its largest, and the rotation's standard deviation,
+``residual / (sqrt(n) s2)`` with ``s2`` the spread along the second principal
+direction (a rotation by ``theta`` moves a point ``r`` away by ``r theta``; the
+worst-determined axis is the one whose perpendicular plane holds the least spread).
+A fit whose rotation is uncertain by more than :data:`MAX_ROTATION_SD_DEG` is
+refused: a metre-scale error made by fitting noise (millimetres of motion) would
+pass as the estimate's.
+
 Reference: S. Umeyama, "Least-squares estimation of transformation parameters
 between two point patterns", IEEE TPAMI 13(4), 1991.
 """
@@ -34,6 +44,48 @@ from ..interfaces import AlignMode
 
 class AlignmentError(FalmError):
     """The alignment cannot be fitted (too few pairs, degenerate geometry)."""
+
+
+#: a fit whose rotation is less certain than this (1 sigma) is refused: the motion did
+#: not determine it (millimetres of motion under millimetres of noise give tens of
+#: degrees); below it the uncertainty is stated with the fit (a drifting estimate
+#: fitted end to end is typically a few degrees)
+MAX_ROTATION_SD_DEG = 5.0
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """How well matched positions determine a rotation fit (module docstring)."""
+
+    spread_m: float  # RMS distance of the fitted state positions from their centroid
+    sv_ratio: float  # smallest singular value of the cross-covariance over its largest
+    rotation_sd_deg: float  # the fitted rotation's standard deviation, worst axis
+
+    @property
+    def determined(self) -> bool:
+        return self.rotation_sd_deg <= MAX_ROTATION_SD_DEG
+
+    def describe(self) -> str:
+        return (f"motion spread {self.spread_m:.3g} m, rotation +-{self.rotation_sd_deg:.2g} "
+                "deg")
+
+
+def conditioning(src: np.ndarray, dst: np.ndarray, residual_rms: float, planar: bool
+                 ) -> Conditioning:
+    """Return how well the (N, 3) positions ``src`` (fitted onto ``dst``) fix a rotation."""
+    d = 2 if planar else 3
+    xs = src[:, :d] - src[:, :d].mean(axis=0)
+    xd = dst[:, :d] - dst[:, :d].mean(axis=0)
+    n = len(xs)
+    ev = np.sort(np.linalg.eigvalsh(xs.T @ xs / n))[::-1]  # principal spreads^2
+    sv = np.linalg.svd(xd.T @ xs / n, compute_uv=False)
+    s2 = math.sqrt(max(ev[0] + ev[1], 0.0)) if planar else math.sqrt(max(ev[1], 0.0))
+    if residual_rms == 0.0:
+        sd = 0.0
+    else:
+        sd = math.degrees(residual_rms / (math.sqrt(n) * s2)) if s2 > 0 else math.inf
+    return Conditioning(float(math.sqrt(max(ev.sum(), 0.0))),
+                        float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0, float(min(sd, 180.0)))
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool
@@ -74,15 +126,21 @@ class Alignment:
     scale: float
     residual_rms: float  # of the matched positions after the fit [m]
     n_pairs: int
+    conditioning: Conditioning | None = None  # of se3 and sim3 fits
 
     @property
     def identity(self) -> bool:
         return self.mode == AlignMode.NONE
 
     def as_dict(self) -> dict:
-        return {"mode": self.mode, "rotation_xyzw": list(self.quat),
-                "translation": list(self.translation), "scale": self.scale,
-                "residual_rms": self.residual_rms, "n_pairs": self.n_pairs}
+        out = {"mode": self.mode, "rotation_xyzw": list(self.quat),
+               "translation": list(self.translation), "scale": self.scale,
+               "residual_rms": self.residual_rms, "n_pairs": self.n_pairs}
+        if self.conditioning is not None:
+            c = self.conditioning
+            out.update(spread_m=c.spread_m, sv_ratio=c.sv_ratio,
+                       rotation_sd_deg=c.rotation_sd_deg)
+        return out
 
     def describe(self) -> str:
         return "alignment " + describe_alignment(self.as_dict())
@@ -123,9 +181,12 @@ def describe_alignment(a: dict) -> str:
     """Return one line of an alignment (:meth:`Alignment.as_dict`): what it moved, how well."""
     ang = math.degrees(2.0 * math.acos(min(1.0, abs(a["rotation_xyzw"][3]))))
     t = ", ".join(f"{v:.4g}" for v in a["translation"])
-    return (f"{a['mode']}: rotation {ang:.3f} deg, translation ({t}) m, scale "
+    text = (f"{a['mode']}: rotation {ang:.3f} deg, translation ({t}) m, scale "
             f"{a['scale']:.6g}, residual {a['residual_rms']:.4g} m RMS over {a['n_pairs']} "
             "positions")
+    if "spread_m" in a:  # how well the motion determined it (the ratio: summary.json)
+        text += f" spanning {a['spread_m']:.3g} m (+-{a['rotation_sd_deg']:.2g} deg)"
+    return text
 
 
 def fit_alignment(mode: str, state_pos: np.ndarray, ref_pos: np.ndarray, *,
@@ -173,4 +234,33 @@ def fit_alignment(mode: str, state_pos: np.ndarray, ref_pos: np.ndarray, *,
     moved, _, _ = al.apply_batch(src, None, None)
     d = (moved - dst)[:, :2] if planar else moved - dst
     rms = float(np.sqrt((d * d).sum(axis=1).mean()))
-    return Alignment(al.mode, al.quat, al.translation, al.scale, rms, len(src))
+    cond = None if mode == "origin" else conditioning(src, dst, rms, planar)
+    if cond is not None and not cond.determined:
+        raise AlignmentError(
+            f"--align {mode} over these {len(src)} positions: the motion spans "
+            f"{cond.spread_m:.2g} m against a {rms:.2g} m residual, so the rotation is "
+            f"undetermined (+-{cond.rotation_sd_deg:.2g} deg); fit a window with more motion")
+    return Alignment(al.mode, al.quat, al.translation, al.scale, rms, len(src), cond)
+
+
+#: the fit windows tried when one is refused (s): the first that determines the fit is named
+WINDOWS_S = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0)
+
+
+def window_that_fits(mode: str, t: np.ndarray, state_pos: np.ndarray, ref_pos: np.ndarray, *,
+                     planar: bool = False, longer_than: float = 0.0
+                     ) -> tuple[float, Alignment] | None:
+    """Return the shortest fit window from the start that determines the fit, and the fit.
+
+    The windows of :data:`WINDOWS_S` longer than ``longer_than``; None if none does.
+    ``t``: the stamps of the matched positions. The window of the whole run is the last
+    one tried (returned as 0: ``align_s`` 0).
+    """
+    span = float(t[-1] - t[0]) if len(t) else 0.0
+    for w in [w for w in WINDOWS_S if longer_than < w < span] + [0.0]:
+        keep = t <= t[0] + w if w > 0 else np.ones(len(t), dtype=bool)
+        try:
+            return w, fit_alignment(mode, state_pos[keep], ref_pos[keep], planar=planar)
+        except AlignmentError:
+            continue
+    return None
