@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -1011,3 +1012,24 @@ def test_a_librarys_warning_while_drawing_is_one_escaped_note(capsys):
         "falm: note: calibration.png: Data has no positive values, and therefore cannot be "
         "log-scaled.", "falm: note: calibration.png: a \\x1b[31mname"]
     assert ".py:" not in err
+
+
+@pytest.mark.parametrize("frac", [0.1, 0.3, 0.5, 0.7, 0.9])
+def test_a_sqlite3_bag_cut_short_gives_the_messages_before_the_cut(tmp_path, capsys, frac):
+    """A recorder killed part-way: the rows of the whole pages before the cut are replayed
+    (exit 3, said incomplete, counted against what the metadata lists), never refused with
+    the NOT NULL IntegrityError a zeroed page's cells raised (10 % was refused so)."""
+    full = flight_bag(tmp_path / "full", n=20_000, storage="sqlite3")
+    bag = tmp_path / "cut"
+    shutil.copytree(full, bag)
+    db = next(bag.glob("*.db3"))
+    raw = db.read_bytes()
+    db.write_bytes(raw[:int(frac * len(raw))])
+    rc, err = cli([str(bag), "--out", str(tmp_path / "o"), *CFG_ARGS], capsys)
+    assert rc == 3, err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["status"] == "incomplete" and not s["complete"]
+    total = 2 * 20_000  # state and reference
+    assert s["n_claimed"] == total
+    assert 0.85 * frac * total <= s["n_read"] <= frac * total + 50, s["n_read"]
+    assert f"of {total} listed messages read" in err and len(err.strip()) <= 200, err

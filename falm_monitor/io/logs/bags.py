@@ -394,10 +394,11 @@ def _open_storages(src: BagSource, files: list[Path], kind: str) -> None:
         src._storages.append(st)
         if cut and not src.damaged:
             later = len(files) - k - 1
-            src.damaged = (f"{f.name} is truncated (its pages end at byte {cut[1]} of the "
-                           f"{cut[2]} its header states; {cut[3]} message rows before the cut "
-                           "read)" + (f" and {later} later file(s) are read after it"
-                                      if later else ""))
+            listed = sum(src.claimed.values())
+            src.damaged = (f"{f.name} truncated at byte {cut[1]} of {cut[2]}: {cut[3]} "
+                           + (f"of {listed} listed " if listed else "")
+                           + "messages read"
+                           + (f"; {later} later file(s) read after it" if later else ""))
         src.notes += [f"{f}: {n}" for n in getattr(st, "notes", ())]
         if getattr(st, "cut_at", None) is None:
             continue

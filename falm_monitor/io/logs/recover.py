@@ -65,7 +65,8 @@ def recover_sqlite(path, out) -> int:
     SQLite refuses a file shorter than its header states. Read through a VFS
     that gives the missing pages as zeros, its early pages (the schema and the
     topics tables) are whole, and the messages are read in row order until the
-    first missing page. Returns the number of message rows copied.
+    first missing page; a row of NULLs (a cell of a zeroed page) is not a message and
+    is left out. Returns the number of message rows copied.
     """
     import os
     import sqlite3
@@ -109,14 +110,22 @@ def recover_sqlite(path, out) -> int:
             dst.execute(sql)
             if table == "messages":
                 continue
-            rows = list(src.execute(f'SELECT * FROM "{table}"'))
+            try:
+                rows = list(src.execute(f'SELECT * FROM "{table}"'))
+            except apsw.Error:
+                if table == "topics":  # without it no message can be read
+                    raise
+                continue  # a table of extras (definitions, metadata) beyond the cut
             if rows:
                 dst.executemany(f'INSERT INTO "{table}" VALUES '
                                 f'({",".join("?" * len(rows[0]))})', rows)
-        cur = src.execute("SELECT * FROM messages ORDER BY rowid")
         batch: list = []
-        try:
-            for row in cur:
+        try:  # (the first step runs in execute: a page it needs may be beyond the cut)
+            for row in src.execute("SELECT * FROM messages ORDER BY rowid"):
+                # a page beyond the cut reads as zeros: cells of it decode as rows of NULLs
+                # (rowid 0), which no recorder wrote; the whole rows around them are kept
+                if None in row:
+                    continue
                 batch.append(row)
                 if len(batch) >= 10_000:
                     dst.executemany(f"INSERT INTO messages VALUES ({','.join('?' * len(row))})",
