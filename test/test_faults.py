@@ -1002,8 +1002,9 @@ def test_a_librarys_warning_while_drawing_is_one_escaped_note(capsys):
     @warnings_as_notes("calibration.png")
     def draw():
         for _ in range(3):
-            warnings.warn("Data has no positive values,\n and therefore cannot be log-scaled.")
-        warnings.warn("a \x1b[31mname")
+            warnings.warn("Data has no positive values,\n and therefore cannot be log-scaled.",
+                          stacklevel=1)
+        warnings.warn("a \x1b[31mname", stacklevel=1)
         return 7
 
     assert draw() == 7
