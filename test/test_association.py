@@ -45,6 +45,17 @@ def circle(t, t0):
     return pos, vel
 
 
+def lissajous(t, t0):
+    """A vehicle on a 3-D Lissajous figure (curvature and speed vary along it)."""
+    tau = t - t0
+    a = np.array([1.3, 2.1, 0.9])
+    amp = np.array([15.0, 10.0, 3.0])
+    ph = np.array([0.0, 0.5, 1.0])
+    pos = amp * np.sin(np.outer(tau, a * 0.1) + ph)
+    vel = amp * a * 0.1 * np.cos(np.outer(tau, a * 0.1) + ph)
+    return pos, vel
+
+
 def interp(t_ref, values, t):
     return np.stack([np.interp(t, t_ref, values[:, k]) for k in range(values.shape[1])], axis=1)
 
@@ -110,17 +121,23 @@ def test_slow_late_reference_the_old_rule_would_have_dropped_most(tmp_path, caps
     assert "association" in out and "1200 interpolated, 0 extrapolated" in out
 
 
-def mav_bag(path, base=0.0, n_truth=4000, seed=1, latency=0.03):
+def mav_bag(path, base=0.0, n_truth=4000, seed=1, latency=0.03, rotation=None):
     """Truth at 200 Hz stamped in epoch time; an estimate at 20 Hz stamped ``base`` earlier.
 
-    Both are received on the bag's one clock, with a few ms of transport lag.
+    Both are received on the bag's one clock, with a few ms of transport lag; with
+    ``rotation`` (a scipy Rotation) the estimate is in a frame rotated by it (and moved),
+    on a path no rigid motion maps onto itself shifted in time (a circle is one: a time
+    shift along it is a rotation about its axis, which no method can tell apart).
     """
     rng = np.random.default_rng(seed)
     t0 = 1.7e9
     tr = t0 + np.arange(n_truth) * 0.005
     ts = t0 + 0.0021 + np.arange(n_truth // 10) * 0.05
-    rp, rv = circle(tr, t0)
-    sp, sv = circle(ts, t0)
+    curve = circle if rotation is None else lissajous
+    rp, rv = curve(tr, t0)
+    sp, sv = curve(ts, t0)
+    if rotation is not None:
+        sp, sv = rotation.apply(sp) + np.array([3.0, -1.0, 0.5]), rotation.apply(sv)
     sp = sp + 0.01 * rng.standard_normal(sp.shape)
     r_msgs = [(int(round((tr[k] + 0.002 + 0.001 * rng.random()) * 1e9)),
                odometry(TS2, tr[k], rp[k], vel=rv[k])) for k in range(len(tr))]
@@ -208,7 +225,33 @@ def test_the_offset_hints_uncertainty_covers_its_error(tmp_path, capsys, latency
     assert rc == 2, err
     got = re.search(r"--time-offset (-?[0-9.]+) \(\+-([0-9.]+) s", err)
     hint, unc = float(got.group(1)), float(got.group(2))
-    assert abs(hint - base) <= unc < 0.02, (hint - base, unc)
+    assert abs(hint - base) <= unc < 0.03, (hint - base, unc)
+
+
+def test_the_offset_hints_interval_covers_it_under_a_rotated_frame_and_latency(tmp_path,
+                                                                             capsys):
+    """Twenty generated logs: the estimate's frame rotated (up to 120 deg about a random
+    axis) and moved, stamped 0.5 s either side of an epoch offset, received 0-100 ms
+    after its stamp: the interval the hint states covers the true offset in >= 90 % of
+    them (fitting a translation alone put it 80 ms off under +-1 ms)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(49)  # (seeds 44-47 chose the interval's rule)
+    covered, widths = 0, []
+    for k in range(20):
+        base = 1_700_000_000.0 - 12.345 + rng.uniform(-0.5, 0.5)
+        rot = Rotation.from_rotvec(rng.normal(size=3) / np.sqrt(3) * rng.uniform(0, 2.1))
+        mav_bag(tmp_path / f"b{k}", base=base, seed=k, latency=rng.uniform(0.0, 0.1),
+                rotation=rot)
+        rc, _, err = replay([str(tmp_path / f"b{k}"), "--out", str(tmp_path / f"o{k}"), *MAV],
+                            capsys)
+        got = re.search(r"--time-offset (-?[0-9.]+) \(\+-([0-9.]+) s", err)
+        assert rc == 2 and got, err
+        hint, unc = float(got.group(1)), float(got.group(2))
+        covered += abs(hint - base) <= unc
+        widths.append(unc)
+    assert covered >= 18, covered
+    assert np.median(widths) < 0.03  # an interval that says something
 
 
 def test_the_offset_hint_is_the_real_offset_and_absolute(tmp_path, capsys):

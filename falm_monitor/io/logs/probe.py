@@ -174,13 +174,14 @@ def check_blank(p: Probe, config: MonitorConfig, explicit: set[str]) -> str:
                      "to compare it anyway")
 
 
-def offset_estimate(p: Probe) -> tuple[float, float] | None:
+def offset_estimate(p: Probe) -> tuple[float, float, str] | None:
     """Estimate the ``--time-offset`` that puts the state's stamps on the reference's clock.
 
-    In a recording both topics' receive times share one clock, so the offset is
-    the difference of their median receive-time lags (receive - header stamp);
-    the uncertainty is the scatter of those lags (1.4826 MAD of each, combined).
-    Returns (offset, uncertainty) in seconds, or None without lags for both.
+    In a recording both topics' receive times share one clock, so the coarse offset
+    is the difference of their median receive-time lags (receive - header stamp),
+    its uncertainty the scatter of those lags (1.4826 MAD of each, combined); the
+    motion refines it (:func:`refine_offset`). Returns (offset, uncertainty in s, how
+    it was found), or None without lags for both.
     """
     ls, lr = p.lags.get("state"), p.lags.get("reference")
     if ls is None or lr is None or not len(ls) or not len(lr):
@@ -192,20 +193,31 @@ def offset_estimate(p: Probe) -> tuple[float, float] | None:
 
     coarse, scatter = ms - mr, math.hypot(mad(ls, ms), mad(lr, mr))
     fine = refine_offset(p, coarse)
-    return fine if fine is not None else (coarse, scatter)
+    return fine if fine is not None else (coarse, scatter, "receive lags")
+
+
+#: how an offset was refined: jointly with a frame rotation, or with frames taken as
+#: unrotated (the motion could not tell a time shift from a rotation)
+BY_MOTION = "motion"
+UNROTATED = "motion, no rotation"
 
 
 def refine_offset(p: Probe, coarse: float, reach: float = 0.5, steps: int = 500
-                  ) -> tuple[float, float] | None:
+                  ) -> tuple[float, float, str] | None:
     """Refine a receive-lag offset by the motion: the shift that lays the tracks on each other.
 
     The lags' difference holds the two topics' latencies (an estimator's processing,
     a link's delay), not only the clocks' offset: tens of milliseconds the lags'
     scatter does not show. Within ``reach`` s of ``coarse``, the shift is the one
-    whose state positions, less their mean difference (frames apart by a
-    translation), lie closest to the reference's interpolated at the shifted stamps.
-    The uncertainty is the grid step combined with the residual over the speed.
-    None when the start does not move enough to tell (or too few samples overlap).
+    whose state positions, after the rigid motion that fits them best (frames apart
+    by a rotation and a translation, as an estimate's and its ground truth's are),
+    lie closest to the reference's interpolated at the shifted stamps: the offset is
+    estimated jointly with the rotation (a translation alone put it tens of
+    milliseconds off under a rotated frame, well outside its stated interval). Where
+    the motion cannot tell a time shift from a rotation (a circle, a line: the rigid
+    cost is flat), the translation alone is fitted, said as an assumption
+    (:data:`UNROTATED`). The uncertainty is the 90 % interval of the least-squares
+    shift (:func:`_shift_interval`). None when the start does not move enough to tell.
     """
     s, r = p.tracks.get("state"), p.tracks.get("reference")
     if s is None or r is None or len(s[0]) < 8 or len(r[0]) < 8:
@@ -222,24 +234,86 @@ def refine_offset(p: Probe, coarse: float, reach: float = 0.5, steps: int = 500
     if not speed > 1e-3 or not (np.ptp(pr, axis=0).max() > 0.05):
         return None
     grid = coarse + np.linspace(-reach, reach, steps + 1)
-    cost = np.full(len(grid), np.inf)
+    rigid = np.full(len(grid), np.inf)
+    moved = np.full(len(grid), np.inf)
+    # one set of state samples for every shift (those the reference covers at all of
+    # them): a set that changed with the shift would make the cost jump between shifts
+    common = (ts + grid[0] >= tr[0]) & (ts + grid[-1] <= tr[-1])
     for k, off in enumerate(grid):
         t = ts + off
-        inside = (t >= tr[0]) & (t <= tr[-1])
+        inside = common if common.sum() >= 8 else (t >= tr[0]) & (t <= tr[-1])
         if inside.sum() < 8:
             continue
         q = np.stack([np.interp(t[inside], tr, pr[:, i]) for i in range(pr.shape[1])], 1)
+        rigid[k] = rigid_residual(ps[inside], q)
         e = ps[inside] - q
         e -= e.mean(axis=0)
-        cost[k] = float((e * e).sum(axis=1).mean())
-    best = int(np.argmin(cost))
-    if not np.isfinite(cost[best]) or best in (0, len(grid) - 1):
-        return None  # no minimum inside the reach: the motion does not tell
-    finite = cost[np.isfinite(cost)]
-    if not cost[best] < 0.25 * float(np.median(finite)):
-        return None  # a flat cost: nothing to choose by
+        moved[k] = float((e * e).sum(axis=1).mean())
     step = 2.0 * reach / steps
-    return float(grid[best]), math.hypot(step, math.sqrt(cost[best]) / speed)
+    n = int(common.sum()) if common.sum() >= 8 else int(len(ts))
+    for cost, how in ((rigid, BY_MOTION), (moved, UNROTATED)):
+        best = _sharp_minimum(cost)
+        if best is not None:
+            return float(grid[best]), _shift_interval(cost, best, step, n), how
+    return None
+
+
+#: the profile interval's chi-square(1) level: 95 % nominal, so that the stated
+#: interval covers the offset in 90 % of logs (it assumes white residuals; a short,
+#: nearly straight start makes the shift's tails heavier): 93 of 100 generated logs
+#: with rotated frames and 0-100 ms latency (test_association)
+CHI2_90 = 3.841
+
+
+def _shift_interval(cost: np.ndarray, best: int, step: float, n: int) -> float:
+    """Return the half-width of the shift's interval at the cost's minimum ``best``.
+
+    The profile interval of least squares: the shifts whose residual sum exceeds the
+    minimum's by at most ``CHI2_90 s^2`` (:data:`CHI2_90`), ``s^2`` the residual
+    variance per coordinate (the minimum's squared residuals over the degrees of
+    freedom left, three a sample less the rotation, translation and shift). Read off the cost itself, not a
+    parabola: a shallow minimum (a time shift that a translation or a rotation nearly
+    mimics over a short, straight stretch) gives a wide interval; half a grid step is
+    added for the grid.
+    """
+    dof = max(3 * n - 7, 1)
+    limit = cost[best] * (1.0 + CHI2_90 / dof)
+    lo = hi = best
+    while lo > 0 and cost[lo - 1] <= limit:
+        lo -= 1
+    while hi < len(cost) - 1 and cost[hi + 1] <= limit:
+        hi += 1
+    if lo == 0 or hi == len(cost) - 1:  # no bound inside the reach
+        return math.inf
+    return (max(best - lo, hi - best) + 0.5) * step
+
+
+def _sharp_minimum(cost: np.ndarray) -> int | None:
+    """Return the index of a cost's sharp minimum (inside the grid, well below its median).
+
+    None when there is none: the motion does not tell.
+    """
+    best = int(np.argmin(cost))
+    if not np.isfinite(cost[best]) or best in (0, len(cost) - 1):
+        return None
+    finite = cost[np.isfinite(cost)]
+    return best if cost[best] < 0.25 * float(np.median(finite)) else None
+
+
+def rigid_residual(a: np.ndarray, b: np.ndarray) -> float:
+    """Return the mean squared distance of ``b`` from ``a`` after the best rigid motion.
+
+    Umeyama's closed form without building the rotation: ``(|A|^2 + |B|^2 - 2 tr(S D))
+    / n`` for the centred sets, ``D`` the singular values of their cross-covariance and
+    ``S`` the reflection guard (:func:`~falm_monitor.core.align.umeyama`).
+    """
+    xa, xb = a - a.mean(axis=0), b - b.mean(axis=0)
+    u, d, vt = np.linalg.svd(xb.T @ xa)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d = d.copy()
+        d[-1] = -d[-1]
+    res = (xa * xa).sum() + (xb * xb).sum() - 2.0 * d.sum()
+    return float(max(res, 0.0) / len(a))
 
 
 def check_overlap(p: Probe, config: MonitorConfig) -> None:
@@ -260,9 +334,10 @@ def check_overlap(p: Probe, config: MonitorConfig) -> None:
     est = offset_estimate(p) if config.time_source == TimeSource.HEADER else None
     given = config.state_time_offset_s
     if est is not None:
-        off, unc = est
-        fix = (f"--time-offset {off:.3f} (+-{max(unc, 5e-4):.3f} s"
-               + (f", not {given:g}" if given else ", receive lags") + ")")
+        off, unc, how = est
+        # the interval printed rounded up, never narrower than computed
+        fix = (f"--time-offset {off:.3f} (+-{math.ceil(max(unc, 5e-4) * 1e3) / 1e3:.3f} s, {how}"
+               + (f", not {given:g}" if given else "") + ")")
     else:
         fix = f"--time-offset {b[0] - a[0] + given:.3f} (first stamps' difference)"
     raise InputError(f"no overlap: state stamps {a[0]:.3f}..{a[1]:.3f} s, reference "
@@ -270,4 +345,4 @@ def check_overlap(p: Probe, config: MonitorConfig) -> None:
 
 
 __all__ = ["Probe", "check_blank", "check_overlap", "offset_estimate", "probe",
-           "refine_offset"]
+           "refine_offset", "rigid_residual"]
