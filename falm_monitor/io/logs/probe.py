@@ -271,8 +271,8 @@ def _shift_interval(cost: np.ndarray, best: int, step: float, n: int) -> float:
     The profile interval of least squares: the shifts whose residual sum exceeds the
     minimum's by at most ``CHI2_90 s^2`` (:data:`CHI2_90`), ``s^2`` the residual
     variance per coordinate (the minimum's squared residuals over the degrees of
-    freedom left, three a sample less the rotation, translation and shift). Read off the cost itself, not a
-    parabola: a shallow minimum (a time shift that a translation or a rotation nearly
+    freedom left, three a sample less the rotation, translation and shift). Read off
+    the cost itself, not a parabola: a shallow minimum (a time shift that a translation or a rotation nearly
     mimics over a short, straight stretch) gives a wide interval; half a grid step is
     added for the grid.
     """
