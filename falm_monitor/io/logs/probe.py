@@ -272,9 +272,9 @@ def _shift_interval(cost: np.ndarray, best: int, step: float, n: int) -> float:
     minimum's by at most ``CHI2_90 s^2`` (:data:`CHI2_90`), ``s^2`` the residual
     variance per coordinate (the minimum's squared residuals over the degrees of
     freedom left, three a sample less the rotation, translation and shift). Read off
-    the cost itself, not a parabola: a shallow minimum (a time shift that a translation or a rotation nearly
-    mimics over a short, straight stretch) gives a wide interval; half a grid step is
-    added for the grid.
+    the cost itself, not a parabola: a shallow minimum (a time shift that a
+    translation or a rotation nearly mimics over a short, straight stretch) gives a
+    wide interval; half a grid step is added for the grid.
     """
     dof = max(3 * n - 7, 1)
     limit = cost[best] * (1.0 + CHI2_90 / dof)
