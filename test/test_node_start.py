@@ -97,7 +97,7 @@ _QOS = "/**:\n  ros__parameters:\n    qos_overrides:\n      {topic}:\n        su
 #: ignore without a word: (file text or bytes, or None for a missing file; words of the line)
 BAD_FILES = {
     "missing": (None, "not found"),
-    "a folder": ("FOLDER", "not a file"),
+    "a folder": ("FOLDER", "is a folder"),
     "not UTF-8": (b"\xff\xfe window_s: 2\n", "not UTF-8"),
     "a top-level list": ("- a\n- b\n", "a list at the top level"),
     "ros__parameters null": ("/**:\n  ros__parameters: null\n", "not a mapping"),

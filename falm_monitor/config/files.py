@@ -175,19 +175,7 @@ def check_params_file(path: str | Path) -> None:
     before ``ros__parameters``). An empty file is rcl's no parameters.
     """
     p = Path(path)
-    if not p.exists():
-        raise ConfigError(f"params file not found: {short(str(p), 80)}")
-    if not p.is_file():
-        raise ConfigError(f"params file {short(str(p), 80)} is not a file (a folder, a pipe?); "
-                          "give a YAML file")
-    try:
-        text = read_text_bounded(p)
-    except UnicodeDecodeError:
-        raise ConfigError(f"params file {short(str(p), 80)} is not UTF-8 text") from None
-    except OSError as err:
-        raise ConfigError(f"cannot read params file {short(str(p), 80)}: "
-                          f"{err.strerror}") from None
-    data = _yaml_safe_load(text, short(str(p), 80))
+    data = _yaml_safe_load(read_parameter_text(p, "params file"), short(str(p), 80))
     if data is None:
         return
 
@@ -342,18 +330,7 @@ def load_values(path: str | Path | None, notes: list[str] | None = None) -> dict
     if path is None:
         return {}
     p = Path(path)
-    if p.exists() and not p.is_file() and not p.is_dir():  # a FIFO, a device: would block
-        raise ConfigError(f"config file {p} is not a regular file (a pipe or a device?); "
-                          "give a YAML file")
-    try:
-        text = read_text_bounded(p)
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {p}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"config file {p} is a folder; give a YAML file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read config file {p}: {shown(str(err))}") from None
-    flat = params_from_yaml(text, str(p), notes=notes)
+    flat = params_from_yaml(read_parameter_text(p, "config file"), str(p), notes=notes)
     # a `ros2 param dump` of the node holds rclpy's own parameters too: the node's file,
     # read here as it is there, with those left to ROS (nothing to do without a node)
     ros = sorted(k for k in flat if k in ROS_OWN or k.startswith(ROS_OWN))
@@ -364,6 +341,29 @@ def load_values(path: str | Path | None, notes: list[str] | None = None) -> dict
         notes.append(f"{short(str(p))}: {', '.join(kinds)}: rclpy's own parameters, not the "
                      "monitor's: ignored without a node")
     return flat
+
+
+def read_parameter_text(p: Path, what: str) -> str:
+    """Read a parameter file's text; each way it cannot be one is a line naming ``what``.
+
+    Missing, a folder, not a regular file (a FIFO would block the read), over
+    :data:`MAX_YAML_BYTES`, not UTF-8, unreadable. The node's params files and the
+    replay's ``--config`` alike.
+    """
+    name = short(str(p), 80)
+    if not p.exists():
+        raise ConfigError(f"{what} not found: {name}")
+    if p.is_dir():
+        raise ConfigError(f"{what} {name} is a folder; give a YAML file")
+    if not p.is_file():
+        raise ConfigError(f"{what} {name} is not a regular file (a pipe or a device?); give "
+                          "a YAML file")
+    try:
+        return read_text_bounded(p)
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} {name} is not UTF-8 text") from None
+    except OSError as err:
+        raise ConfigError(f"cannot read {what} {name}: {err.strerror}") from None
 
 
 def read_text_bounded(p: Path, limit: int = MAX_YAML_BYTES) -> str:
