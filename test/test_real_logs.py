@@ -138,8 +138,10 @@ def test_everything_rejected_is_exit_2_with_junit_error_and_no_results(tmp_path,
     rc, _, err = replay([str(bag), "--out", str(tmp_path / "o"), *ARGS, "--junit",
                          str(junit), "--fail-on-alarm"], capsys)
     assert rc == 2 and err.count("\n") == 1
+    # every compared element NaN is 'unset' (nothing set), however many components are
+    # compared: never blamed on the one compared
     assert "400 of 400 states had no usable sample because the state messages were rejected " \
-           "(position: 400)" in err
+           "(unset: 400)" in err
     xml = junit.read_text()
     assert 'errors="1"' in xml and "<error" in xml
     marker = json.loads((tmp_path / "o" / "summary.json").read_text())
@@ -212,7 +214,7 @@ def test_nan_references_end_the_history_and_extrapolation_is_bounded(tmp_path, c
     assert rc == 0, err
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["n_rejected"]["invalid_reference"] == 400  # the states of the NaN stretch
-    assert s["rejected_reasons"]["reference"] == {"position": 400}
+    assert s["rejected_reasons"]["reference"] == {"unset": 400}  # nothing set, not 'position'
     assert s["alarm"] is False  # extrapolating the circle's chord would have diverged
     # the state is received just after its reference: each sample is extrapolated by 0,
     # beyond the newest only when a reference is late

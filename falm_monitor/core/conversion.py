@@ -11,10 +11,11 @@ Applied to every state and reference message, by the node one at a time
 3. NavSatFix: no fix (status STATUS_NO_FIX, -1) is rejected ('no_fix'; Jazzy's
    STATUS_UNKNOWN, -2, "not set", is accepted: a finite fix is a position); a fix
    becomes East, North, Up about the first fix of either topic (frame ``enu``);
-4. every element the comparison uses NaN, over two or more components (the
-   quaternion counted for attitude): nothing is set (a setpoint in a mode that
-   controls none of them, an estimator not yet started): rejected ('unset'),
-   before the checks below would blame one component for it;
+4. every element the comparison uses NaN, over every compared component (the
+   quaternion counted for attitude), one or several: nothing is set (a setpoint in
+   a mode that controls none of them, an estimator not yet started): rejected
+   ('unset'), before the checks below would blame a component for it (a NaN
+   among finite elements is that component's: rule 6);
 5. the orientation, where it is needed (attitude compared, or an Odometry
    twist to rotate), must be a non-zero finite quaternion ('quaternion'); it is
    normalised;
@@ -66,7 +67,7 @@ class RoleSpec:
     rotate_twist: bool
     navsat: bool
     tf_child: str
-    #: the Fields attributes compared, when two or more (rule 4: all NaN is 'unset')
+    #: the Fields attributes compared (rule 4: all NaN is 'unset'); none for NavSatFix
     unset_fields: tuple[str, ...] = ()
 
     @classmethod
@@ -86,8 +87,7 @@ class RoleSpec:
                    checked=tuple(c for c in comps if c != "attitude"),
                    rotate_twist=rotate, navsat=msgtype == NAVSATFIX,
                    tf_child=getattr(config, f"{role}_tf_child"),
-                   unset_fields=compared if len(compared) >= 2 and msgtype != NAVSATFIX
-                   else ())
+                   unset_fields=compared if msgtype != NAVSATFIX else ())
 
 
 class EnuOrigin:
@@ -121,7 +121,7 @@ def _finite(v) -> bool:
 
 
 def _unset(f: Fields, names: tuple[str, ...]) -> bool:
-    """Rule 4: every element of the compared fields NaN (and there are two or more)."""
+    """Rule 4: every element of the compared fields NaN."""
     if not names:
         return False
     for name in names:
