@@ -15,7 +15,7 @@ from .core.result import RunResult
 from .errors import ExitCode, FalmError, escaped
 from .io.logs.reading import list_topics, open_source
 from .io.results.outputs import RunOutput, out_names
-from .io.results.summary import write_junit, write_set_summary
+from .io.results.summary import result_status, worst_status, write_junit, write_set_summary
 from .io.results.terminal import format_summary, rank_runs
 from .options import HelpFormatter, add_config_arguments, add_output_arguments, config_of
 from .replay import replay_log
@@ -103,25 +103,23 @@ def _replay_many(args, config, explicit, progress: bool) -> list[Outcome]:
     status; a log that failed has its folder's failed marker, the others their results.
     """
     results: list[Outcome] = []
+    names = _folder_names(args.logs)
     with RunOutput(args.out, args.overwrite) as run:
-        for log, name in zip(args.logs, _folder_names(args.logs)):
+        for log, name in zip(args.logs, names):
             results.append(_replay_one(log, config, run.path / name, explicit, args,
                                        progress, True, shown=args.out / name))
         write_set_summary(run.path / "summary.json", "replay", [
-            (log, name, s, err) for (log, s, err), name in zip(results, _folder_names(args.logs))])
+            (log, name, s, err) for (log, s, err), name in zip(results, names)])
         run.commit()
     return results
 
 
-def _status(s: RunResult | None) -> str:
-    return "failed" if s is None else ("ok" if s.complete else "incomplete")
+#: the exit code of each status a set of logs can end in (summary.worst_status)
+_EXIT_OF = {"failed": ExitCode.ERROR, "incomplete": ExitCode.INCOMPLETE, "ok": ExitCode.OK}
 
 
 def _exit_code(results: list[Outcome]) -> ExitCode:
-    st = {_status(s) for _, s, _ in results}
-    if "failed" in st:
-        return ExitCode.ERROR
-    return ExitCode.INCOMPLETE if "incomplete" in st else ExitCode.OK
+    return _EXIT_OF[worst_status([result_status(s) for _, s, _ in results])]
 
 
 __all__ = ["EXIT_CODES", "add_arguments", "run"]

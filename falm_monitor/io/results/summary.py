@@ -114,6 +114,16 @@ def write_summary(path: Path, result: RunResult) -> None:
     write_text_atomic(path, json.dumps(result.to_json(), indent=2, sort_keys=True) + "\n")
 
 
+def result_status(r: RunResult | None) -> str:
+    """Return a log's status in a set: failed (no result), incomplete (a prefix), ok."""
+    return "failed" if r is None else ("ok" if r.complete else "incomplete")
+
+
+def worst_status(statuses: Sequence[str]) -> str:
+    """Return the status of a set of logs: the worst of theirs."""
+    return next((w for w in ("failed", "incomplete") if w in statuses), "ok")
+
+
 def write_set_summary(path: Path, command: str,
                       entries: Sequence[tuple[str, str, RunResult | None, str | None]]) -> dict:
     """Write the top summary.json of a folder of several logs' results; return it.
@@ -124,11 +134,8 @@ def write_set_summary(path: Path, command: str,
     fleet``), so whatever replaces whatever, the top says which run wrote it and how
     it ended. Byte-identical across runs.
     """
-    def status(r: RunResult | None) -> str:
-        return "failed" if r is None else ("ok" if r.complete else "incomplete")
-
-    st = [status(r) for _, _, r, _ in entries]
-    worst = "failed" if "failed" in st else ("incomplete" if "incomplete" in st else "ok")
+    st = [result_status(r) for _, _, r, _ in entries]
+    worst = worst_status(st)
     doc = {"command": command, "status": worst, "complete": worst == "ok",
            "n_logs": len(entries),
            "logs": [{"log": log, "folder": name, "status": x, "error": err,
